@@ -1,0 +1,301 @@
+//! Device context: either paravla's own adapter/device, or a host application's `Device` and
+//! `Queue` (how other wgpu apps embed paravla).
+
+use std::fmt;
+use std::str::FromStr;
+use std::sync::Arc;
+
+use crate::error::{Error, Result};
+use crate::kernels::KernelCache;
+use crate::pool::BufferPool;
+
+/// Which wgpu backend to open. `Auto` honours `WGPU_BACKEND` and otherwise prefers Vulkan, Metal
+/// and DX12 adapters over GL, and real GPUs over software ones.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub enum BackendChoice {
+    #[default]
+    Auto,
+    Vulkan,
+    Metal,
+    Dx12,
+    Gl,
+}
+
+impl BackendChoice {
+    pub fn backends(self) -> wgpu::Backends {
+        match self {
+            BackendChoice::Auto => wgpu::Backends::from_env().unwrap_or(wgpu::Backends::all()),
+            BackendChoice::Vulkan => wgpu::Backends::VULKAN,
+            BackendChoice::Metal => wgpu::Backends::METAL,
+            BackendChoice::Dx12 => wgpu::Backends::DX12,
+            BackendChoice::Gl => wgpu::Backends::GL,
+        }
+    }
+}
+
+impl FromStr for BackendChoice {
+    type Err = Error;
+    fn from_str(s: &str) -> Result<Self> {
+        match s.to_ascii_lowercase().as_str() {
+            "auto" => Ok(Self::Auto),
+            "vulkan" | "vk" => Ok(Self::Vulkan),
+            "metal" => Ok(Self::Metal),
+            "dx12" | "d3d12" => Ok(Self::Dx12),
+            "gl" | "gles" | "opengl" => Ok(Self::Gl),
+            other => Err(Error::UnknownBackend(other.to_string())),
+        }
+    }
+}
+
+impl fmt::Display for BackendChoice {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        let s = match self {
+            Self::Auto => "auto",
+            Self::Vulkan => "vulkan",
+            Self::Metal => "metal",
+            Self::Dx12 => "dx12",
+            Self::Gl => "gl",
+        };
+        f.write_str(s)
+    }
+}
+
+#[derive(Clone, Debug, Default)]
+pub struct ContextOptions {
+    pub backend: BackendChoice,
+    /// Pick the first adapter whose name contains this (case-insensitive).
+    pub adapter_name: Option<String>,
+}
+
+/// The smallest device the kernels are written for (checked for host-provided devices too).
+pub const MIN_STORAGE_BUFFERS_PER_STAGE: u32 = 8;
+pub const MIN_WORKGROUP_STORAGE: u32 = 2048;
+pub const MIN_INVOCATIONS: u32 = 256;
+
+/// Optional features paravla asks for when the adapter has them (none is required).
+fn wanted_features() -> wgpu::Features {
+    wgpu::Features::SHADER_F16
+        | wgpu::Features::SUBGROUP
+        | wgpu::Features::TIMESTAMP_QUERY
+        | wgpu::Features::TIMESTAMP_QUERY_INSIDE_ENCODERS
+        | wgpu::Features::TIMESTAMP_QUERY_INSIDE_PASSES
+}
+
+pub(crate) struct Inner {
+    pub device: wgpu::Device,
+    pub queue: wgpu::Queue,
+    pub info: wgpu::AdapterInfo,
+    pub host_provided: bool,
+    pub kernels: KernelCache,
+    pub pool: BufferPool,
+    /// Bound to kernel slots an op does not use.
+    pub dummy: wgpu::Buffer,
+}
+
+/// A device and queue plus paravla's caches. Cheap to clone.
+#[derive(Clone)]
+pub struct Context {
+    pub(crate) inner: Arc<Inner>,
+}
+
+/// All adapters wgpu can see for a backend choice, best first.
+pub fn list_adapters(backend: BackendChoice) -> Vec<wgpu::Adapter> {
+    let instance = new_instance(backend);
+    let mut adapters = pollster::block_on(instance.enumerate_adapters(backend.backends()));
+    adapters.sort_by_key(|a| adapter_rank(&a.get_info()));
+    adapters
+}
+
+fn new_instance(backend: BackendChoice) -> wgpu::Instance {
+    let mut desc = wgpu::InstanceDescriptor::new_without_display_handle_from_env();
+    desc.backends = backend.backends();
+    wgpu::Instance::new(desc)
+}
+
+/// Lower is better: primary backends before GL, then real GPUs before software rasterisers.
+fn adapter_rank(info: &wgpu::AdapterInfo) -> (u8, u8) {
+    let backend = match info.backend {
+        wgpu::Backend::Vulkan | wgpu::Backend::Metal | wgpu::Backend::Dx12 => 0,
+        _ => 1,
+    };
+    let kind = match info.device_type {
+        wgpu::DeviceType::DiscreteGpu => 0,
+        wgpu::DeviceType::IntegratedGpu => 1,
+        wgpu::DeviceType::VirtualGpu => 2,
+        wgpu::DeviceType::Cpu => 3,
+        wgpu::DeviceType::Other => 4,
+    };
+    (backend, kind)
+}
+
+impl Context {
+    /// Opens paravla's own adapter and device, with the adapter's limits (not wgpu's defaults).
+    pub fn new(opts: &ContextOptions) -> Result<Self> {
+        let adapters = list_adapters(opts.backend);
+        let seen = adapters
+            .iter()
+            .map(|a| {
+                let i = a.get_info();
+                format!("{} ({:?})", i.name, i.backend)
+            })
+            .collect::<Vec<_>>()
+            .join(", ");
+        let adapter = adapters
+            .into_iter()
+            .find(|a| match &opts.adapter_name {
+                Some(n) => a.get_info().name.to_lowercase().contains(&n.to_lowercase()),
+                None => true,
+            })
+            .ok_or_else(|| Error::NoAdapter {
+                backend: opts.backend.to_string(),
+                seen: if seen.is_empty() { "none".into() } else { seen },
+            })?;
+        let info = adapter.get_info();
+        let desc = wgpu::DeviceDescriptor {
+            label: Some("paravla"),
+            required_features: adapter.features() & wanted_features(),
+            required_limits: adapter.limits(),
+            ..Default::default()
+        };
+        let (device, queue) = pollster::block_on(adapter.request_device(&desc)).map_err(|e| {
+            Error::RequestDevice {
+                adapter: info.name.clone(),
+                message: e.to_string(),
+            }
+        })?;
+        Self::build(device, queue, info, false)
+    }
+
+    /// Wraps a device and queue the host application created; paravla creates no device of its
+    /// own and records into the host's queue.
+    pub fn from_device(device: wgpu::Device, queue: wgpu::Queue) -> Result<Self> {
+        let info = device.adapter_info();
+        Self::build(device, queue, info, true)
+    }
+
+    fn build(
+        device: wgpu::Device,
+        queue: wgpu::Queue,
+        info: wgpu::AdapterInfo,
+        host: bool,
+    ) -> Result<Self> {
+        let l = device.limits();
+        if l.max_storage_buffers_per_shader_stage < MIN_STORAGE_BUFFERS_PER_STAGE {
+            return Err(Error::Limit(format!(
+                "max_storage_buffers_per_shader_stage is {}, paravla's kernels bind up to {} (request the adapter's limits)",
+                l.max_storage_buffers_per_shader_stage, MIN_STORAGE_BUFFERS_PER_STAGE
+            )));
+        }
+        if l.max_compute_workgroup_storage_size < MIN_WORKGROUP_STORAGE
+            || l.max_compute_invocations_per_workgroup < MIN_INVOCATIONS
+        {
+            return Err(Error::Limit(format!(
+                "workgroup storage {} B / {} invocations; paravla needs {} B / {}",
+                l.max_compute_workgroup_storage_size,
+                l.max_compute_invocations_per_workgroup,
+                MIN_WORKGROUP_STORAGE,
+                MIN_INVOCATIONS
+            )));
+        }
+        let dummy = device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("paravla unused binding"),
+            size: 16,
+            usage: wgpu::BufferUsages::STORAGE,
+            mapped_at_creation: false,
+        });
+        Ok(Self {
+            inner: Arc::new(Inner {
+                kernels: KernelCache::default(),
+                pool: BufferPool::new(device.clone()),
+                device,
+                queue,
+                info,
+                host_provided: host,
+                dummy,
+            }),
+        })
+    }
+
+    pub fn device(&self) -> &wgpu::Device {
+        &self.inner.device
+    }
+    pub fn queue(&self) -> &wgpu::Queue {
+        &self.inner.queue
+    }
+    pub fn adapter_info(&self) -> &wgpu::AdapterInfo {
+        &self.inner.info
+    }
+    pub fn backend(&self) -> wgpu::Backend {
+        self.inner.info.backend
+    }
+    pub fn features(&self) -> wgpu::Features {
+        self.inner.device.features()
+    }
+    pub fn limits(&self) -> wgpu::Limits {
+        self.inner.device.limits()
+    }
+    /// True when the device came from [`Context::from_device`].
+    pub fn is_host_provided(&self) -> bool {
+        self.inner.host_provided
+    }
+    /// Bytes held by the buffer pool's free lists.
+    pub fn pooled_bytes(&self) -> u64 {
+        self.inner.pool.free_bytes()
+    }
+    /// Releases every idle pooled buffer.
+    pub fn trim_pool(&self) {
+        self.inner.pool.trim()
+    }
+
+    /// Adapter, backend, features and limits as `(key, value)` lines for `paravla info`.
+    pub fn report(&self) -> Vec<(String, String)> {
+        let i = &self.inner.info;
+        let f = self.features();
+        let l = self.limits();
+        let yes = |b: bool| if b { "yes" } else { "no" }.to_string();
+        vec![
+            ("adapter".into(), i.name.clone()),
+            ("backend".into(), format!("{:?}", i.backend)),
+            ("device type".into(), format!("{:?}", i.device_type)),
+            ("driver".into(), format!("{} {}", i.driver, i.driver_info)),
+            ("host-provided device".into(), yes(self.inner.host_provided)),
+            (
+                "shader-f16".into(),
+                yes(f.contains(wgpu::Features::SHADER_F16)),
+            ),
+            (
+                "subgroups".into(),
+                yes(f.contains(wgpu::Features::SUBGROUP)),
+            ),
+            (
+                "subgroup size".into(),
+                format!("{}..{}", i.subgroup_min_size, i.subgroup_max_size),
+            ),
+            (
+                "timestamps".into(),
+                yes(f.contains(wgpu::Features::TIMESTAMP_QUERY)),
+            ),
+            (
+                "max storage binding".into(),
+                format!("{} B", l.max_storage_buffer_binding_size),
+            ),
+            ("max buffer".into(), format!("{} B", l.max_buffer_size)),
+            (
+                "workgroup storage".into(),
+                format!("{} B", l.max_compute_workgroup_storage_size),
+            ),
+            (
+                "invocations per workgroup".into(),
+                l.max_compute_invocations_per_workgroup.to_string(),
+            ),
+            (
+                "workgroups per dimension".into(),
+                l.max_compute_workgroups_per_dimension.to_string(),
+            ),
+            (
+                "storage buffers per stage".into(),
+                l.max_storage_buffers_per_shader_stage.to_string(),
+            ),
+        ]
+    }
+}

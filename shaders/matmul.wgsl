@@ -1,0 +1,96 @@
+// Batched matmul with fused epilogue, register-blocked 4x4 outputs per invocation, no workgroup
+// memory (on lavapipe barriers cost more than they save; see ../shared/notes/platform.md).
+//
+//   NT (TRANS_W = 0): Y[b] = act(alpha * X[b] · W[b]ᵀ + bias) * scale + R[b]   (nn.Linear, W (N, K))
+//   NN (TRANS_W = 1): Y[b] = act(alpha * X[b] · W[b]  + bias) * scale + R[b]   (W (K, N), e.g. P·V)
+//
+// x:     (B, M, K) f32 at x_offset, row stride x_rs, batch stride x_bs
+// w:     (B, N, K) or (B, K, N) words of W_DTYPE at w_offset, row stride w_rs, batch stride w_bs (0: shared)
+// bias:  (N,) words of B_DTYPE          (read only if HAS_BIAS)
+// scale: (N,) words of B_DTYPE          (read only if HAS_SCALE; LayerScale)
+// res:   (B, M, N) f32, row stride r_rs, batch stride r_bs (read only if HAS_RES)
+// y:     (B, M, N) f32 at y_offset, row stride y_rs, batch stride y_bs
+
+struct Params {
+    m: u32, n: u32, k: u32, alpha: f32,
+    x_offset: u32, x_rs: u32, x_bs: u32, _p0: u32,
+    w_offset: u32, w_rs: u32, w_bs: u32, _p1: u32,
+    y_offset: u32, y_rs: u32, y_bs: u32, _p2: u32,
+    r_offset: u32, r_rs: u32, r_bs: u32, _p3: u32,
+}
+
+override W_DTYPE: u32 = 0u;
+override B_DTYPE: u32 = 0u;
+override TRANS_W: u32 = 0u;
+override ACT: u32 = 0u;
+override HAS_BIAS: bool = false;
+override HAS_SCALE: bool = false;
+override HAS_RES: bool = false;
+override WG_X: u32 = 8u;
+override WG_Y: u32 = 8u;
+
+@group(0) @binding(0) var<uniform> P: Params;
+@group(0) @binding(1) var<storage, read> x: array<f32>;
+@group(0) @binding(2) var<storage, read> w: array<u32>;
+@group(0) @binding(3) var<storage, read> bias: array<u32>;
+@group(0) @binding(4) var<storage, read> scale: array<u32>;
+@group(0) @binding(5) var<storage, read> res: array<f32>;
+@group(0) @binding(6) var<storage, read_write> y: array<f32>;
+
+fn load_w(i: u32) -> f32 {
+    return decode(w[word_index(i, W_DTYPE)], i, W_DTYPE);
+}
+
+@compute @workgroup_size(WG_X, WG_Y, 1)
+fn matmul(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>) {
+    let row0 = (wid.y * WG_Y + lid.y) * 4u;
+    let col0 = (wid.x * WG_X + lid.x) * 4u;
+    if (row0 >= P.m || col0 >= P.n) { return; }
+    let b = wid.z;
+
+    // Out-of-range rows/columns read the last valid one (clamped) and are not stored.
+    let xb = P.x_offset + b * P.x_bs;
+    let x0 = xb + min(row0, P.m - 1u) * P.x_rs;
+    let x1 = xb + min(row0 + 1u, P.m - 1u) * P.x_rs;
+    let x2 = xb + min(row0 + 2u, P.m - 1u) * P.x_rs;
+    let x3 = xb + min(row0 + 3u, P.m - 1u) * P.x_rs;
+
+    let wb = P.w_offset + b * P.w_bs;
+    let c0 = min(col0, P.n - 1u);
+    let c1 = min(col0 + 1u, P.n - 1u);
+    let c2 = min(col0 + 2u, P.n - 1u);
+    let c3 = min(col0 + 3u, P.n - 1u);
+    // Element (n, k) of W sits at wb + n*cs + k*ks.
+    var cs = P.w_rs;
+    var ks = 1u;
+    if (TRANS_W == 1u) { cs = 1u; ks = P.w_rs; }
+
+    var a0 = vec4<f32>(0.0);
+    var a1 = vec4<f32>(0.0);
+    var a2 = vec4<f32>(0.0);
+    var a3 = vec4<f32>(0.0);
+    for (var kk = 0u; kk < P.k; kk = kk + 1u) {
+        let kw = wb + kk * ks;
+        let wv = vec4<f32>(load_w(kw + c0 * cs), load_w(kw + c1 * cs), load_w(kw + c2 * cs), load_w(kw + c3 * cs));
+        a0 = fma(vec4<f32>(x[x0 + kk]), wv, a0);
+        a1 = fma(vec4<f32>(x[x1 + kk]), wv, a1);
+        a2 = fma(vec4<f32>(x[x2 + kk]), wv, a2);
+        a3 = fma(vec4<f32>(x[x3 + kk]), wv, a3);
+    }
+
+    var acc = array<vec4<f32>, 4>(a0, a1, a2, a3);
+    for (var r = 0u; r < 4u; r = r + 1u) {
+        let row = row0 + r;
+        if (row >= P.m) { break; }
+        for (var c = 0u; c < 4u; c = c + 1u) {
+            let col = col0 + c;
+            if (col >= P.n) { break; }
+            var v = P.alpha * acc[r][c];
+            if (HAS_BIAS) { v = v + decode(bias[word_index(col, B_DTYPE)], col, B_DTYPE); }
+            v = activate(v, ACT);
+            if (HAS_SCALE) { v = v * decode(scale[word_index(col, B_DTYPE)], col, B_DTYPE); }
+            if (HAS_RES) { v = v + res[P.r_offset + b * P.r_bs + row * P.r_rs + col]; }
+            y[P.y_offset + b * P.y_bs + row * P.y_rs + col] = v;
+        }
+    }
+}

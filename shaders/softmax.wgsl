@@ -1,0 +1,44 @@
+// Row softmax over the last dimension with max subtraction, y = softmax(scale * x), f32.
+// One workgroup per row.
+// x: (R, D) f32;  y: (R, D) f32
+
+struct Params { rows: u32, d: u32, scale: f32, _p0: u32, }
+
+const WG: u32 = 64u;
+
+@group(0) @binding(0) var<uniform> P: Params;
+@group(0) @binding(1) var<storage, read> x: array<f32>;
+@group(0) @binding(2) var<storage, read_write> y: array<f32>;
+
+var<workgroup> red: array<f32, WG>;
+
+@compute @workgroup_size(WG, 1, 1)
+fn softmax(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+           @builtin(local_invocation_index) t: u32) {
+    let row = linear_workgroup(wid, nwg);
+    if (row >= P.rows) { return; }
+    let base = row * P.d;
+
+    var m = -3.0e38;
+    for (var j = t; j < P.d; j = j + WG) { m = max(m, P.scale * x[base + j]); }
+    red[t] = m;
+    workgroupBarrier();
+    for (var s = WG / 2u; s > 0u; s = s >> 1u) {
+        if (t < s) { red[t] = max(red[t], red[t + s]); }
+        workgroupBarrier();
+    }
+    let row_max = red[0];
+    workgroupBarrier();
+
+    var sum = 0.0;
+    for (var j = t; j < P.d; j = j + WG) { sum = sum + exp(P.scale * x[base + j] - row_max); }
+    red[t] = sum;
+    workgroupBarrier();
+    for (var s = WG / 2u; s > 0u; s = s >> 1u) {
+        if (t < s) { red[t] = red[t] + red[t + s]; }
+        workgroupBarrier();
+    }
+    let inv = 1.0 / red[0];
+
+    for (var j = t; j < P.d; j = j + WG) { y[base + j] = exp(P.scale * x[base + j] - row_max) * inv; }
+}
