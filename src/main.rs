@@ -1,1 +1,230 @@
-fn main() {}
+//! `paravla`: the command-line front of the engine, models, simulator and evaluator.
+
+use anyhow::{Context as _, Result};
+use clap::{Args, Parser, Subcommand, ValueEnum};
+use engine::bench::{self, BenchOp};
+use engine::{BackendChoice, Context, ContextOptions, DType};
+use serde_json::json;
+
+#[derive(Parser)]
+#[command(
+    name = "paravla",
+    version,
+    about = "GPU-first engine for language-robust robot policies (ParaVLA, GSR) and LIBERO-Para evaluation"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Adapters, the chosen backend, its features and limits.
+    Info(InfoArgs),
+    /// Benchmarks.
+    #[command(subcommand)]
+    Bench(BenchCommand),
+}
+
+#[derive(Args)]
+struct DeviceArgs {
+    /// wgpu backend: auto, vulkan, metal, dx12 or gl.
+    #[arg(long, default_value = "auto")]
+    backend: String,
+    /// Use the first adapter whose name contains this.
+    #[arg(long)]
+    adapter: Option<String>,
+}
+
+impl DeviceArgs {
+    fn context(&self) -> Result<Context> {
+        let backend: BackendChoice = self.backend.parse()?;
+        Ok(Context::new(&ContextOptions {
+            backend,
+            adapter_name: self.adapter.clone(),
+        })?)
+    }
+}
+
+#[derive(Args)]
+struct InfoArgs {
+    #[command(flatten)]
+    device: DeviceArgs,
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Subcommand)]
+enum BenchCommand {
+    /// GFLOP/s and GB/s of the matmul and attention kernels at T5-large, DINOv2-L and expert
+    /// shapes, beside a CPU gemm reference measured in the same run.
+    Kernels(KernelArgs),
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum WeightDtype {
+    F32,
+    F16,
+    Bf16,
+}
+
+#[derive(Args)]
+struct KernelArgs {
+    #[command(flatten)]
+    device: DeviceArgs,
+    /// Storage dtype of the linear layers' weights.
+    #[arg(long, value_enum, default_value = "f32")]
+    dtype: WeightDtype,
+    /// Seconds to spend measuring each case (GPU and CPU each).
+    #[arg(long, default_value_t = 0.5)]
+    min_time: f64,
+    /// Only cases whose model or name contains this.
+    #[arg(long)]
+    filter: Option<String>,
+    /// CPU reference threads (default: all cores).
+    #[arg(long)]
+    threads: Option<usize>,
+    #[arg(long)]
+    json: bool,
+}
+
+fn main() -> Result<()> {
+    match Cli::parse().command {
+        Command::Info(a) => info(a),
+        Command::Bench(BenchCommand::Kernels(a)) => bench_kernels(a),
+    }
+}
+
+fn info(a: InfoArgs) -> Result<()> {
+    let choice: BackendChoice = a.device.backend.parse()?;
+    let adapters = engine::list_adapters(choice);
+    let ctx = a.device.context()?;
+    if a.json {
+        let list: Vec<_> = adapters
+            .iter()
+            .map(|ad| {
+                let i = ad.get_info();
+                json!({"name": i.name, "backend": format!("{:?}", i.backend), "device_type": format!("{:?}", i.device_type)})
+            })
+            .collect();
+        let chosen: serde_json::Map<String, serde_json::Value> = ctx
+            .report()
+            .into_iter()
+            .map(|(k, v)| (k, json!(v)))
+            .collect();
+        println!(
+            "{}",
+            serde_json::to_string_pretty(&json!({"adapters": list, "chosen": chosen}))?
+        );
+        return Ok(());
+    }
+    println!("adapters ({}):", choice);
+    for ad in &adapters {
+        let i = ad.get_info();
+        println!("  {} [{:?}, {:?}]", i.name, i.backend, i.device_type);
+    }
+    println!("chosen:");
+    for (k, v) in ctx.report() {
+        println!("  {k:<28}{v}");
+    }
+    if ctx.backend() == wgpu::Backend::Gl {
+        println!("note: the GL backend lacks f16 and subgroups; install a Vulkan driver (mesa-vulkan-drivers) for lavapipe");
+    }
+    Ok(())
+}
+
+fn bench_kernels(a: KernelArgs) -> Result<()> {
+    let ctx = a.device.context()?;
+    let wdtype = match a.dtype {
+        WeightDtype::F32 => DType::F32,
+        WeightDtype::F16 => DType::F16,
+        WeightDtype::Bf16 => DType::BF16,
+    };
+    let threads = a.threads.unwrap_or_else(|| {
+        std::thread::available_parallelism()
+            .map(|n| n.get())
+            .unwrap_or(1)
+    });
+    let cases: Vec<_> = bench::transformer_cases()
+        .into_iter()
+        .filter(|c| {
+            a.filter
+                .as_ref()
+                .is_none_or(|f| c.model.contains(f.as_str()) || c.name.contains(f.as_str()))
+        })
+        .collect();
+    let info = ctx.adapter_info().clone();
+    if !a.json {
+        println!(
+            "adapter: {} ({:?}); weights {:?}; CPU reference: gemm crate on {threads} thread(s)",
+            info.name, info.backend, wdtype
+        );
+        println!(
+            "{:<9} {:<18} {:<22} {:>9} {:>9} {:>8} {:>6} {:>9} {:>9} {:>8}",
+            "model",
+            "kernel",
+            "shape",
+            "GPU ms",
+            "GFLOP/s",
+            "GB/s",
+            "disp",
+            "CPU ms",
+            "GFLOP/s",
+            "GPU/CPU"
+        );
+    }
+    let mut rows = Vec::new();
+    let mut total_dispatches = 0;
+    for case in &cases {
+        let g = bench::time_gpu(&ctx, case, wdtype, a.min_time)
+            .with_context(|| format!("{} {}", case.model, case.name))?;
+        let cpu = bench::time_cpu(case, threads, a.min_time);
+        let gpu_s = g.gpu_seconds.unwrap_or(g.seconds);
+        let flops = case.flops();
+        let wbytes = match case.op {
+            BenchOp::Linear { .. } => wdtype,
+            BenchOp::Attention { .. } => DType::F32,
+        };
+        let bytes = case.bytes(wbytes);
+        total_dispatches += g.dispatches_per_op;
+        if !a.json {
+            println!(
+                "{:<9} {:<18} {:<22} {:>9.3} {:>9.2} {:>8.2} {:>6} {:>9.3} {:>9.2} {:>8.3}",
+                case.model,
+                case.name,
+                case.shape(),
+                gpu_s * 1e3,
+                flops / gpu_s * 1e-9,
+                bytes / gpu_s * 1e-9,
+                g.dispatches_per_op,
+                cpu * 1e3,
+                flops / cpu * 1e-9,
+                cpu / gpu_s
+            );
+        }
+        rows.push(json!({
+            "model": case.model, "kernel": case.name, "shape": case.shape(),
+            "flop": flops, "bytes": bytes,
+            "gpu_wall_ms": g.seconds * 1e3, "gpu_timestamp_ms": g.gpu_seconds.map(|s| s * 1e3),
+            "gpu_gflops": flops / gpu_s * 1e-9, "gpu_gbps": bytes / gpu_s * 1e-9,
+            "reps": g.reps, "dispatches_per_op": g.dispatches_per_op,
+            "cpu_ms": cpu * 1e3, "cpu_gflops": flops / cpu * 1e-9, "gpu_over_cpu": cpu / gpu_s,
+        }));
+    }
+    if a.json {
+        let out = json!({
+            "adapter": info.name, "backend": format!("{:?}", info.backend), "weights": format!("{wdtype:?}"),
+            "cpu_reference": {"library": "gemm 0.19", "threads": threads},
+            "timing": "GPU: timestamp queries when available, else wall clock of one submit of `reps` ops; CPU: wall clock",
+            "cases": rows, "dispatches": total_dispatches,
+        });
+        println!("{}", serde_json::to_string_pretty(&out)?);
+    } else {
+        println!("GPU ms: GPU timestamps per op when the device has them, else wall clock; GPU/CPU > 1 means the GPU is faster.");
+        println!(
+            "dispatches: {total_dispatches} over {} cases (one per op)",
+            cases.len()
+        );
+    }
+    Ok(())
+}

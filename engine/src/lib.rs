@@ -31,3 +31,4 @@ pub use error::{Error, Result};
 pub use kernels::{validate_all_shaders, Family};
 pub use recorder::{Readback, Recorder, Submitted};
 pub use tensor::{DType, Tensor};
+pub mod bench;

@@ -1,0 +1,7 @@
+# Sourced by the scripts: environment for running paravla headless.
+# wgpu/Vulkan loaders print warnings without a runtime dir; give them a private one.
+if [ -z "${XDG_RUNTIME_DIR:-}" ] || [ ! -d "${XDG_RUNTIME_DIR}" ]; then
+  export XDG_RUNTIME_DIR="${TMPDIR:-/tmp}/paravla-xdg-$(id -u)"
+  mkdir -p -m 700 "$XDG_RUNTIME_DIR"
+fi
+export PATH="$HOME/.cargo/bin:$PATH"

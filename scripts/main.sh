@@ -1,0 +1,11 @@
+#!/usr/bin/env bash
+# Sets up a fresh machine, builds paravla and runs its main job on this machine's adapter.
+# Until the evaluator lands (issue: LIBERO-Para evaluation harness) the main job is the kernel
+# benchmark at the transformer shapes the policies use.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+bash scripts/setup.sh
+source scripts/env.sh
+cargo build --release --locked
+./target/release/paravla info
+./target/release/paravla bench kernels "$@"

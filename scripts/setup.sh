@@ -1,0 +1,31 @@
+#!/usr/bin/env bash
+# Installs what paravla needs on a fresh Debian/Ubuntu machine (no GPU required):
+#   - Mesa's Vulkan driver (lavapipe), so wgpu gets a Vulkan adapter on CPU-only machines;
+#   - EGL/Mesa GL libraries for headless MuJoCo rendering;
+#   - a Rust toolchain if cargo is missing.
+# Idempotent; runs apt only for packages that are missing.
+set -euo pipefail
+
+APT_PACKAGES=(mesa-vulkan-drivers libvulkan1 libegl1 libegl-mesa0 libgl1-mesa-dri libgbm1)
+
+missing=()
+for p in "${APT_PACKAGES[@]}"; do
+  dpkg -s "$p" >/dev/null 2>&1 || missing+=("$p")
+done
+if [ ${#missing[@]} -gt 0 ]; then
+  SUDO=""
+  [ "$(id -u)" -ne 0 ] && SUDO="sudo"
+  echo "setup: installing ${missing[*]}"
+  $SUDO apt-get update -qq
+  DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq --no-install-recommends "${missing[@]}"
+fi
+
+if ! command -v cargo >/dev/null 2>&1; then
+  if [ -x "$HOME/.cargo/bin/cargo" ]; then
+    export PATH="$HOME/.cargo/bin:$PATH"
+  else
+    echo "setup: cargo not found; install Rust (https://rustup.rs) or the distribution's rustc/cargo >= 1.87" >&2
+    exit 1
+  fi
+fi
+echo "setup: ok"

@@ -1,0 +1,8 @@
+#!/usr/bin/env bash
+# Sets up a fresh machine and runs the whole test suite (what CI runs).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+bash scripts/setup.sh
+source scripts/env.sh
+cargo fmt --all -- --check
+cargo test --workspace --all-targets --locked
