@@ -1,1 +1,20 @@
-//! LIBERO-Goal simulator on MuJoCo 3.17 (scene, OSC controller, cameras, predicates, batched worlds). Not built yet: see the simulator issue.
+//! LIBERO-Goal on MuJoCo 3.17 without Python: the scene (vendored MJCF, assets from a folder),
+//! robosuite's OSC_POSE controller with LIBERO's parameters and quirks, the 10 tasks with their
+//! init states, openpi fixture poses and success predicates, and batched worlds.
+//! Spec: ../shared/spec/sim.md; ground truth: ../shared/libero/reference.
+
+pub mod batch;
+pub mod controller;
+pub mod error;
+mod mj;
+pub mod predicates;
+pub mod scene;
+pub mod tasks;
+pub mod world;
+
+pub use batch::Batch;
+pub use controller::OscController;
+pub use error::{Error, Result};
+pub use scene::Scene;
+pub use tasks::{FixturePoses, Task};
+pub use world::{Obs8, StepOutput, World, WAIT_ACTION};
