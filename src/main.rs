@@ -6,6 +6,8 @@ use engine::bench::{self, BenchOp};
 use engine::{BackendChoice, Context, ContextOptions, DType};
 use serde_json::json;
 
+mod sim_cli;
+
 #[derive(Parser)]
 #[command(
     name = "paravla",
@@ -24,6 +26,9 @@ enum Command {
     /// Benchmarks.
     #[command(subcommand)]
     Bench(BenchCommand),
+    /// The LIBERO-Goal simulator.
+    #[command(subcommand)]
+    Sim(sim_cli::SimCommand),
 }
 
 #[derive(Args)]
@@ -92,6 +97,7 @@ fn main() -> Result<()> {
     match Cli::parse().command {
         Command::Info(a) => info(a),
         Command::Bench(BenchCommand::Kernels(a)) => bench_kernels(a),
+        Command::Sim(c) => sim_cli::run(c),
     }
 }
 

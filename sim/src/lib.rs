@@ -4,6 +4,7 @@
 //! Spec: ../shared/spec/sim.md; ground truth: ../shared/libero/reference.
 
 pub mod batch;
+pub mod bench;
 pub mod controller;
 pub mod error;
 mod mj;

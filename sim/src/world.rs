@@ -3,7 +3,7 @@
 //!
 //! ```text
 //! for i in 0..25:            # 500 Hz, 0.002 s
-//!     mj_forward
+//!     mj_forward               # (mj_step1 here and mj_step2 below: the same for Euler)
 //!     if i == 0: controller.set_goal(action)
 //!     ctrl[arm] = controller.torques(); ctrl[fingers] = gripper ramp
 //!     mj_step
@@ -11,7 +11,7 @@
 //! success = goal on the final data, without a forward (as LIBERO reads sim.data)
 //! ```
 
-use mujoco_rs::mujoco_c::{mj_forward, mj_resetData, mj_step};
+use mujoco_rs::mujoco_c::{mj_forward, mj_resetData, mj_step1, mj_step2};
 use mujoco_rs::prelude::{MjData, MjModel};
 
 use crate::controller::{OscController, Scratch};
@@ -175,7 +175,10 @@ impl World {
             unsafe {
                 let m: *const _ = self.data.model().ffi();
                 let d: *mut _ = self.data.ffi_mut();
-                mj_forward(m, d);
+                // robosuite: `sim.forward()`, controller, `sim.step()`. With the Euler integrator
+                // mj_step1 (position/velocity stages: everything the controller reads) + mj_step2
+                // computes the same as forward + step, without the solver running twice.
+                mj_step1(m, d);
                 if i == 0 {
                     self.controller
                         .set_goal(&*m, &*d, &self.arm, &mut self.scratch, action);
@@ -190,7 +193,7 @@ impl World {
                 for k in 0..2 {
                     *(*d).ctrl.add(self.arm.gripper_actuators[k]) = grip[k];
                 }
-                mj_step(m, d);
+                mj_step2(m, d);
             }
             if i == OBS_SUBSTEP {
                 obs = self.observe_obs8();

@@ -1,0 +1,229 @@
+//! `paravla sim ...`: replay, success checks and throughput of the LIBERO-Goal simulator.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context as _, Result};
+use clap::{Args, Subcommand};
+use serde_json::{json, Value};
+use sim::tasks::STATE_LEN;
+use sim::{Scene, World};
+
+#[derive(Subcommand)]
+pub enum SimCommand {
+    /// Replays actions from an init state (LIBERO episode start) and writes states, 8-d
+    /// observations and success per step.
+    Replay(ReplayArgs),
+    /// Evaluates the task's goal on states (fixture poses applied, forward kinematics).
+    Success(SuccessArgs),
+    /// Control steps per second of batched worlds (no rendering).
+    Bench(BenchArgs),
+}
+
+#[derive(Args)]
+pub struct AssetArgs {
+    /// LIBERO asset folder (holds libero/ and robosuite/); default $PARAVLA_LIBERO_ASSETS or
+    /// third_party/libero-assets.
+    #[arg(long)]
+    assets: Option<PathBuf>,
+}
+
+impl AssetArgs {
+    fn scene(&self) -> Result<Scene> {
+        let dir = self
+            .assets
+            .clone()
+            .unwrap_or_else(sim::scene::default_assets_dir);
+        Ok(Scene::load(&dir)?)
+    }
+}
+
+#[derive(Args)]
+pub struct ReplayArgs {
+    /// Task id (0..9) or name.
+    #[arg(long)]
+    task: String,
+    /// Row K of the task's init states.
+    #[arg(long, conflicts_with = "state")]
+    init_state: Option<usize>,
+    /// A JSON file with the 79 numbers [time, qpos(41), qvel(37)].
+    #[arg(long)]
+    state: Option<PathBuf>,
+    /// Fixture poses of this openpi episode (default: the init-state index, else 0).
+    #[arg(long)]
+    fixture_episode: Option<usize>,
+    /// A JSON file [[7 floats], ...].
+    #[arg(long)]
+    actions: PathBuf,
+    #[arg(long)]
+    out: PathBuf,
+    #[command(flatten)]
+    assets: AssetArgs,
+}
+
+#[derive(Args)]
+pub struct SuccessArgs {
+    #[arg(long)]
+    task: String,
+    /// A JSON file [{"state": [79 numbers], "fixture_episode": E}, ...] (E defaults to 0).
+    #[arg(long)]
+    states: PathBuf,
+    #[command(flatten)]
+    assets: AssetArgs,
+}
+
+#[derive(Args)]
+pub struct BenchArgs {
+    /// Comma-separated world counts.
+    #[arg(long, default_value = "1,2,8", value_delimiter = ',')]
+    envs: Vec<usize>,
+    /// Control steps per world.
+    #[arg(long, default_value_t = 100)]
+    steps: usize,
+    /// Worker threads (0: all cores).
+    #[arg(long, default_value_t = 0)]
+    threads: usize,
+    #[arg(long)]
+    json: bool,
+    #[command(flatten)]
+    assets: AssetArgs,
+}
+
+fn read_json(path: &Path) -> Result<Value> {
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    serde_json::from_str(&text).with_context(|| format!("{} is not valid JSON", path.display()))
+}
+
+fn numbers<const N: usize>(v: &Value, what: &str) -> Result<[f64; N]> {
+    let arr = v
+        .as_array()
+        .with_context(|| format!("{what}: expected an array of {N} numbers"))?;
+    if arr.len() != N {
+        bail!("{what}: {} numbers, expected {N}", arr.len());
+    }
+    let mut out = [0.0; N];
+    for (i, x) in arr.iter().enumerate() {
+        out[i] = x
+            .as_f64()
+            .with_context(|| format!("{what}[{i}] is not a number"))?;
+        if !out[i].is_finite() {
+            bail!("{what}[{i}] is not finite");
+        }
+    }
+    Ok(out)
+}
+
+fn fixture<'a>(scene: &'a Scene, e: usize) -> Result<&'a sim::FixturePoses> {
+    scene.fixtures.get(e).with_context(|| {
+        format!(
+            "fixture episode {e} is out of range (0..{})",
+            scene.fixtures.len()
+        )
+    })
+}
+
+fn row(w: &World, obs: &[f64; 8], success: bool) -> Value {
+    json!({"state": w.state().to_vec(), "obs": obs.to_vec(), "success": success})
+}
+
+pub fn run(cmd: SimCommand) -> Result<()> {
+    match cmd {
+        SimCommand::Replay(a) => {
+            let scene = a.assets.scene()?;
+            let task = scene.task(&a.task)?;
+            let state: [f64; STATE_LEN] = match (&a.state, a.init_state) {
+                (Some(p), _) => numbers(&read_json(p)?, &p.display().to_string())?,
+                (None, Some(k)) => *task.init_states.get(k).with_context(|| {
+                    format!(
+                        "init state {k} is out of range (0..{})",
+                        task.init_states.len()
+                    )
+                })?,
+                (None, None) => bail!("give --init-state K or --state FILE.json"),
+            };
+            let e = a.fixture_episode.or(a.init_state).unwrap_or(0);
+            let actions_v = read_json(&a.actions)?;
+            let list = actions_v
+                .as_array()
+                .with_context(|| format!("{}: expected [[7 floats], ...]", a.actions.display()))?;
+            let actions = list
+                .iter()
+                .enumerate()
+                .map(|(i, v)| numbers::<7>(v, &format!("{} row {i}", a.actions.display())))
+                .collect::<Result<Vec<_>>>()?;
+            let mut w = World::new(&scene, task)?;
+            let first = w.reset(&scene, task, &state, fixture(&scene, e)?)?;
+            let mut rows = vec![row(&w, &first.obs, first.success)];
+            for act in &actions {
+                let out = w.step(act);
+                rows.push(row(&w, &out.obs, out.success));
+            }
+            std::fs::write(&a.out, serde_json::to_string(&rows)?)
+                .with_context(|| format!("writing {}", a.out.display()))?;
+            eprintln!(
+                "{} steps of task {} ({}); success at the end: {}",
+                actions.len(),
+                task.id,
+                task.name,
+                rows.last().unwrap()["success"]
+            );
+        }
+        SimCommand::Success(a) => {
+            let scene = a.assets.scene()?;
+            let task = scene.task(&a.task)?;
+            let v = read_json(&a.states)?;
+            let list = v.as_array().with_context(|| {
+                format!(
+                    "{}: expected [{{\"state\": [...], \"fixture_episode\": E}}, ...]",
+                    a.states.display()
+                )
+            })?;
+            let mut w = World::new(&scene, task)?;
+            let mut out = Vec::new();
+            for (i, item) in list.iter().enumerate() {
+                let what = format!("{} item {i}", a.states.display());
+                let s: [f64; STATE_LEN] = numbers(
+                    item.get("state")
+                        .with_context(|| format!("{what}: no `state`"))?,
+                    &format!("{what} state"),
+                )?;
+                let e = match item.get("fixture_episode") {
+                    None => 0,
+                    Some(x) => x.as_u64().with_context(|| {
+                        format!("{what}: fixture_episode must be a non-negative integer")
+                    })? as usize,
+                };
+                out.push(w.success_of(&s, fixture(&scene, e)?)?);
+            }
+            println!("{}", serde_json::to_string(&out)?);
+        }
+        SimCommand::Bench(a) => {
+            let scene = a.assets.scene()?;
+            let mut rows = Vec::new();
+            for &n in &a.envs {
+                let b = sim::bench::run(&scene, n, a.steps, a.threads)?;
+                if !a.json {
+                    println!(
+                        "envs {:>3}  threads {:>2}  {:>8.1} control steps/s  ({:.1} per thread, {} steps in {:.2} s)",
+                        b.envs,
+                        b.threads,
+                        b.steps_per_second,
+                        b.steps_per_second / b.threads.min(b.envs) as f64,
+                        b.envs * b.steps,
+                        b.seconds
+                    );
+                }
+                rows.push(json!({"envs": b.envs, "threads": b.threads, "steps": b.steps, "seconds": b.seconds, "steps_per_second": b.steps_per_second}));
+            }
+            if a.json {
+                println!(
+                    "{}",
+                    serde_json::to_string_pretty(&json!({"render": false, "results": rows}))?
+                );
+            } else {
+                println!("one control step = 25 MuJoCo substeps + OSC; robosuite/LIBERO on a 2-core VM: ~58 steps/s (../shared/spec/sim.md)");
+            }
+        }
+    }
+    Ok(())
+}
