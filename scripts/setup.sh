@@ -2,9 +2,11 @@
 # Installs what paravla needs on a fresh Debian/Ubuntu machine (no GPU required):
 #   - Mesa's Vulkan driver (lavapipe), so wgpu gets a Vulkan adapter on CPU-only machines;
 #   - EGL/Mesa GL libraries for headless MuJoCo rendering;
-#   - a Rust toolchain if cargo is missing.
+#   - a Rust toolchain check;
+#   - libmujoco 3.17.0 from the PyPI wheel (scripts/setup_mujoco.sh).
 # Idempotent; runs apt only for packages that are missing.
 set -euo pipefail
+cd "$(dirname "$0")/.."
 
 APT_PACKAGES=(mesa-vulkan-drivers libvulkan1 libegl1 libegl-mesa0 libgl1-mesa-dri libgbm1)
 
@@ -28,4 +30,5 @@ if ! command -v cargo >/dev/null 2>&1; then
     exit 1
   fi
 fi
+bash scripts/setup_mujoco.sh
 echo "setup: ok"

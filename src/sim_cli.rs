@@ -15,8 +15,33 @@ pub enum SimCommand {
     Replay(ReplayArgs),
     /// Evaluates the task's goal on states (fixture poses applied, forward kinematics).
     Success(SuccessArgs),
-    /// Control steps per second of batched worlds (no rendering).
+    /// Control steps per second of batched worlds, optionally rendering both cameras.
     Bench(BenchArgs),
+    /// Renders a camera frame of an init state to PNG (top row first, as seen).
+    Render(RenderArgs),
+}
+
+#[derive(Args)]
+pub struct RenderArgs {
+    #[arg(long)]
+    task: String,
+    #[arg(long, default_value_t = 0)]
+    init_state: usize,
+    /// Fixture poses of this episode (default: the init-state index).
+    #[arg(long)]
+    fixture_episode: Option<usize>,
+    /// agentview or robot0_eye_in_hand.
+    #[arg(long, default_value = "agentview")]
+    camera: String,
+    #[arg(long, default_value_t = 224)]
+    size: usize,
+    /// Rotate 180° as openpi/lerobot feed LIBERO policies (`raw[::-1, ::-1]`).
+    #[arg(long)]
+    policy_view: bool,
+    #[arg(long)]
+    out: PathBuf,
+    #[command(flatten)]
+    assets: AssetArgs,
 }
 
 #[derive(Args)]
@@ -82,6 +107,12 @@ pub struct BenchArgs {
     /// Worker threads (0: all cores).
     #[arg(long, default_value_t = 0)]
     threads: usize,
+    /// Render both cameras of every world at this size.
+    #[arg(long)]
+    render: Option<usize>,
+    /// Render every k-th control step (8 = at each replanning step of an 8-step chunk).
+    #[arg(long, default_value_t = 1)]
+    render_every: usize,
     #[arg(long)]
     json: bool,
     #[command(flatten)]
@@ -201,10 +232,20 @@ pub fn run(cmd: SimCommand) -> Result<()> {
             let scene = a.assets.scene()?;
             let mut rows = Vec::new();
             for &n in &a.envs {
-                let b = sim::bench::run(&scene, n, a.steps, a.threads)?;
+                let b = sim::bench::run(
+                    &scene,
+                    n,
+                    a.steps,
+                    a.threads,
+                    a.render.map(|s| (s, a.render_every)),
+                )?;
                 if !a.json {
+                    let r = a
+                        .render
+                        .map(|s| format!("  render 2x{s}² every {} step(s)", a.render_every))
+                        .unwrap_or_default();
                     println!(
-                        "envs {:>3}  threads {:>2}  {:>8.1} control steps/s  ({:.1} per thread, {} steps in {:.2} s)",
+                        "envs {:>3}  threads {:>2}{r}  {:>8.1} control steps/s  ({:.1} per thread, {} steps in {:.2} s)",
                         b.envs,
                         b.threads,
                         b.steps_per_second,
@@ -218,11 +259,52 @@ pub fn run(cmd: SimCommand) -> Result<()> {
             if a.json {
                 println!(
                     "{}",
-                    serde_json::to_string_pretty(&json!({"render": false, "results": rows}))?
+                    serde_json::to_string_pretty(
+                        &json!({"render": a.render, "render_every": a.render_every, "results": rows})
+                    )?
                 );
             } else {
-                println!("one control step = 25 MuJoCo substeps + OSC; robosuite/LIBERO on a 2-core VM: ~58 steps/s (../shared/spec/sim.md)");
+                println!("one control step = 25 MuJoCo substeps + OSC; robosuite/LIBERO on a 2-core VM: ~58 steps/s, 4.2 with two 224² cameras (../shared/spec/sim.md)");
             }
+        }
+        SimCommand::Render(a) => {
+            let scene = a.assets.scene()?;
+            let task = scene.task(&a.task)?;
+            let state = *task.init_states.get(a.init_state).with_context(|| {
+                format!(
+                    "init state {} is out of range (0..{})",
+                    a.init_state,
+                    task.init_states.len()
+                )
+            })?;
+            let mut w = World::new(&scene, task)?;
+            w.reset(
+                &scene,
+                task,
+                &state,
+                fixture(&scene, a.fixture_episode.unwrap_or(a.init_state))?,
+            )?;
+            let mut r = sim::render::Renderer::new(&scene, a.size)?;
+            let mut rgb = r.render(&mut w, sim::render::Camera::parse(&a.camera)?)?;
+            if a.policy_view {
+                rgb = sim::render::rotate_180(&rgb, a.size);
+            }
+            let file = std::fs::File::create(&a.out)
+                .with_context(|| format!("creating {}", a.out.display()))?;
+            let mut enc =
+                png::Encoder::new(std::io::BufWriter::new(file), a.size as u32, a.size as u32);
+            enc.set_color(png::ColorType::Rgb);
+            enc.set_depth(png::BitDepth::Eight);
+            enc.write_header()?.write_image_data(&rgb)?;
+            eprintln!(
+                "{} {}x{} of task {} init state {} -> {}",
+                a.camera,
+                a.size,
+                a.size,
+                task.id,
+                a.init_state,
+                a.out.display()
+            );
         }
     }
     Ok(())

@@ -1,5 +1,6 @@
-//! Control-step throughput of batched worlds (no rendering): seeded random actions, the same
-//! task and init states as an evaluation would use.
+//! Control-step throughput of batched worlds: seeded random actions, the task and init states an
+//! evaluation would use; optionally both cameras rendered every k-th step (on the calling
+//! thread, which holds the GL context).
 
 use std::time::Instant;
 
@@ -15,11 +16,23 @@ pub struct SimBench {
     pub seconds: f64,
     /// Control steps (25 physics substeps each) per second, all worlds together.
     pub steps_per_second: f64,
+    /// Frame size rendered (both cameras of every world) every `render_every` steps, if any.
+    pub render: Option<(usize, usize)>,
 }
 
 /// Steps `envs` worlds of task 0 (init states 0..envs) for `steps` control steps with actions
 /// from a fixed linear congruential sequence in [-1, 1].
-pub fn run(scene: &Scene, envs: usize, steps: usize, threads: usize) -> Result<SimBench> {
+pub fn run(
+    scene: &Scene,
+    envs: usize,
+    steps: usize,
+    threads: usize,
+    render: Option<(usize, usize)>,
+) -> Result<SimBench> {
+    let mut renderer = match render {
+        Some((size, _)) => Some(crate::render::Renderer::new(scene, size)?),
+        None => None,
+    };
     let task = &scene.tasks[0];
     let mut batch = Batch::new(scene, task, envs, threads)?;
     for i in 0..envs {
@@ -42,8 +55,20 @@ pub fn run(scene: &Scene, envs: usize, steps: usize, threads: usize) -> Result<S
         .map(|_| (0..envs).map(|_| std::array::from_fn(|_| next())).collect())
         .collect();
     let t0 = Instant::now();
-    for a in &actions {
+    for (t, a) in actions.iter().enumerate() {
         batch.step(a);
+        if let (Some(r), Some((_, every))) = (renderer.as_mut(), render) {
+            if t % every.max(1) == 0 {
+                for i in 0..envs {
+                    for cam in [
+                        crate::render::Camera::AgentView,
+                        crate::render::Camera::EyeInHand,
+                    ] {
+                        r.render(batch.world_mut(i), cam)?;
+                    }
+                }
+            }
+        }
     }
     let seconds = t0.elapsed().as_secs_f64();
     let threads = if threads == 0 {
@@ -57,5 +82,6 @@ pub fn run(scene: &Scene, envs: usize, steps: usize, threads: usize) -> Result<S
         steps,
         seconds,
         steps_per_second: (envs * steps) as f64 / seconds,
+        render,
     })
 }

@@ -9,6 +9,7 @@ pub mod controller;
 pub mod error;
 mod mj;
 pub mod predicates;
+pub mod render;
 pub mod scene;
 pub mod tasks;
 pub mod world;

@@ -270,4 +270,23 @@ impl World {
     pub fn model(&self) -> &MjModel {
         self.data.model()
     }
+
+    pub fn qpos(&self) -> &[f64] {
+        mj::qpos(self.data.model().ffi(), self.data.ffi())
+    }
+
+    pub(crate) fn data_mut(&mut self) -> &mut MjData<Box<MjModel>> {
+        &mut self.data
+    }
+
+    pub(crate) fn model_site_alpha(&self, site: usize) -> f32 {
+        // SAFETY: site ids come from this model; site_rgba has 4 floats per site.
+        unsafe { *self.data.model().ffi().site_rgba.add(4 * site + 3) }
+    }
+
+    /// Render-only: robosuite hides sites by negative alpha.
+    pub(crate) fn set_site_alpha(&mut self, site: usize, alpha: f32) {
+        // SAFETY: as above; colours do not affect physics.
+        unsafe { *self.data.model_mut().ffi_mut().site_rgba.add(4 * site + 3) = alpha }
+    }
 }
