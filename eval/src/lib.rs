@@ -1,1 +1,11 @@
-//! LIBERO-Para evaluation (episodes, runner, results files, metrics, reports). Not built yet: see the evaluation issue.
+//! LIBERO-Goal and LIBERO-Para evaluation: episode sets, the batched policy–simulator runner,
+//! resumable JSONL results, the benchmark's metrics and reports.
+//! Spec: ../shared/spec/eval.md.
+
+pub mod episodes;
+pub mod error;
+pub mod metrics;
+pub mod report;
+
+pub use episodes::{Episode, Filter, Suite};
+pub use error::{Error, Result};

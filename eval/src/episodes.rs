@@ -1,0 +1,238 @@
+//! Episode sets: LIBERO-Goal (10 tasks × 50 init states, fixture episode = init index) and
+//! LIBERO-Para (4,092 paraphrase episodes keyed by their BDDL stem, each from init state 0 of its
+//! task, fixture episode 0), vendored in data/libero_para_episodes.csv (LIBERO-Para, MIT).
+//!
+//! Task-index pitfall (../shared/spec/eval.md §3): LIBERO-Para's `eval_id` is the alphabetical
+//! index of the LIBERO-Goal BDDL names; `task_id` here is always the upstream LIBERO-Goal id.
+
+use serde::Deserialize;
+
+use crate::error::{file_err, Error, Result};
+
+const PARA_CSV: &str = include_str!("../data/libero_para_episodes.csv");
+const PARA_FILE: &str = "eval/data/libero_para_episodes.csv";
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub enum Suite {
+    LiberoGoal,
+    LiberoPara,
+}
+
+impl Suite {
+    pub fn name(self) -> &'static str {
+        match self {
+            Suite::LiberoGoal => "libero-goal",
+            Suite::LiberoPara => "libero-para",
+        }
+    }
+    pub fn parse(s: &str) -> Result<Suite> {
+        match s.replace('_', "-").as_str() {
+            "libero-goal" | "goal" => Ok(Suite::LiberoGoal),
+            "libero-para" | "para" => Ok(Suite::LiberoPara),
+            other => Err(Error::Invalid(format!(
+                "unknown suite `{other}` (libero-goal or libero-para)"
+            ))),
+        }
+    }
+    /// Policy steps allowed after the wait steps (openpi/lerobot budget for libero_goal).
+    pub fn max_steps(self) -> usize {
+        300
+    }
+}
+
+#[derive(Clone, Debug, PartialEq)]
+pub struct Episode {
+    pub key: String,
+    pub suite: Suite,
+    /// `act`, `obj` or `comp` for LIBERO-Para; `canonical` for LIBERO-Goal.
+    pub axis: String,
+    /// LIBERO-Para cell `obj_type|act_type` (`None` where an axis is absent); `canonical`.
+    pub cell: String,
+    /// Upstream LIBERO-Goal task id (0..9).
+    pub task_id: usize,
+    pub instruction: String,
+    pub init_state: usize,
+    pub fixture_episode: usize,
+    /// Keyword and structural similarity to the original instruction (1, 1 for canonical).
+    pub s_k: f64,
+    pub s_t: f64,
+}
+
+impl Episode {
+    /// PRIDE's paraphrase distance `1 − (α·S_K + (1−α)·S_T)`.
+    pub fn pd(&self, alpha: f64) -> f64 {
+        1.0 - (alpha * self.s_k + (1.0 - alpha) * self.s_t)
+    }
+}
+
+/// The 500 canonical episodes: task-major, init states 0..49.
+pub fn libero_goal(tasks: &[sim::Task]) -> Vec<Episode> {
+    let mut out = Vec::new();
+    for t in tasks {
+        for k in 0..t.init_states.len() {
+            out.push(Episode {
+                key: format!("{}_init{k}", t.name),
+                suite: Suite::LiberoGoal,
+                axis: "canonical".into(),
+                cell: "canonical".into(),
+                task_id: t.id,
+                instruction: t.language.clone(),
+                init_state: k,
+                fixture_episode: k,
+                s_k: 1.0,
+                s_t: 1.0,
+            });
+        }
+    }
+    out
+}
+
+#[derive(Deserialize)]
+struct ParaRow {
+    episode_key: String,
+    axis: String,
+    obj_type: String,
+    act_type: String,
+    upstream_libero_goal_task_id: usize,
+    init_state_idx: usize,
+    instruction: String,
+    #[serde(rename = "S_K")]
+    s_k: f64,
+    #[serde(rename = "S_T")]
+    s_t: f64,
+}
+
+/// The 4,092 LIBERO-Para episodes in the table's order.
+pub fn libero_para() -> Result<Vec<Episode>> {
+    let mut rdr = csv::Reader::from_reader(PARA_CSV.as_bytes());
+    let mut out = Vec::new();
+    for (i, row) in rdr.deserialize::<ParaRow>().enumerate() {
+        let r = row.map_err(|e| file_err(PARA_FILE, format!("row {}: {e}", i + 1)))?;
+        out.push(Episode {
+            key: r.episode_key,
+            suite: Suite::LiberoPara,
+            cell: format!("{}|{}", r.obj_type, r.act_type),
+            axis: r.axis,
+            task_id: r.upstream_libero_goal_task_id,
+            instruction: r.instruction,
+            init_state: r.init_state_idx,
+            fixture_episode: 0,
+            s_k: r.s_k,
+            s_t: r.s_t,
+        });
+    }
+    Ok(out)
+}
+
+/// Episode selection; all set fields must match.
+#[derive(Clone, Debug, Default)]
+pub struct Filter {
+    pub task: Option<usize>,
+    pub axis: Option<String>,
+    pub cell: Option<String>,
+    pub limit: Option<usize>,
+    /// `(k, n)`: every n-th episode starting at k (deterministic shards).
+    pub shard: Option<(usize, usize)>,
+}
+
+impl Filter {
+    pub fn apply(&self, episodes: Vec<Episode>) -> Vec<Episode> {
+        let mut out: Vec<Episode> = episodes
+            .into_iter()
+            .filter(|e| self.task.is_none_or(|t| e.task_id == t))
+            .filter(|e| self.axis.as_ref().is_none_or(|a| &e.axis == a))
+            .filter(|e| self.cell.as_ref().is_none_or(|c| &e.cell == c))
+            .collect();
+        if let Some(n) = self.limit {
+            out.truncate(n);
+        }
+        if let Some((k, n)) = self.shard {
+            out = out
+                .into_iter()
+                .enumerate()
+                .filter(|(i, _)| i % n == k)
+                .map(|(_, e)| e)
+                .collect();
+        }
+        out
+    }
+}
+
+/// Parses `K/N` (0 ≤ K < N).
+pub fn parse_shard(s: &str) -> Result<(usize, usize)> {
+    let bad = || Error::Invalid(format!("--shard `{s}`: expected K/N with 0 <= K < N"));
+    let (k, n) = s.split_once('/').ok_or_else(bad)?;
+    let (k, n): (usize, usize) = (
+        k.trim().parse().map_err(|_| bad())?,
+        n.trim().parse().map_err(|_| bad())?,
+    );
+    if n == 0 || k >= n {
+        return Err(bad());
+    }
+    Ok((k, n))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::collections::BTreeMap;
+
+    #[test]
+    fn libero_para_accounting_matches_the_paper() {
+        let eps = libero_para().unwrap();
+        assert_eq!(eps.len(), 4092);
+        let mut axes = BTreeMap::new();
+        let mut cells = BTreeMap::new();
+        for e in &eps {
+            *axes.entry(e.axis.clone()).or_insert(0) += 1;
+            *cells.entry(e.cell.clone()).or_insert(0) += 1;
+            assert_eq!(e.init_state, 0);
+        }
+        assert_eq!(
+            axes,
+            BTreeMap::from([
+                ("act".to_string(), 870),
+                ("comp".to_string(), 2963),
+                ("obj".to_string(), 259)
+            ])
+        );
+        assert_eq!(cells.len(), 43);
+        // eval_id 1 is upstream task 3 (the alphabetical-order pitfall)
+        let e = eps.iter().find(|e| e.key.ends_with("_eval1_ver0")).unwrap();
+        assert_eq!(e.task_id, 3);
+        let per_task: Vec<usize> = (0..10)
+            .map(|t| eps.iter().filter(|e| e.task_id == t).count())
+            .collect();
+        // eval.md §3 per eval_id [416, 410, 406, 386, 403, 410, 411, 413, 423, 414], mapped to
+        // upstream ids (eval 1 -> 3, 2 -> 5, 3 -> 8, 4 -> 1, 5 -> 4, 7 -> 9, 8 -> 2, 9 -> 7)
+        assert_eq!(
+            per_task,
+            vec![416, 403, 423, 410, 410, 406, 411, 414, 386, 413]
+        );
+        let keys: std::collections::HashSet<_> = eps.iter().map(|e| &e.key).collect();
+        assert_eq!(keys.len(), 4092);
+    }
+
+    #[test]
+    fn filters_and_shards() {
+        let eps = libero_para().unwrap();
+        let f = Filter {
+            axis: Some("obj".into()),
+            ..Default::default()
+        };
+        assert_eq!(f.apply(eps.clone()).len(), 259);
+        let shards: Vec<Vec<Episode>> = (0..3)
+            .map(|k| {
+                Filter {
+                    shard: Some((k, 3)),
+                    ..Default::default()
+                }
+                .apply(eps.clone())
+            })
+            .collect();
+        assert_eq!(shards.iter().map(|s| s.len()).sum::<usize>(), 4092);
+        assert!(shards[0].iter().all(|e| !shards[1].contains(e)));
+        assert_eq!(parse_shard("2/5").unwrap(), (2, 5));
+        assert!(parse_shard("5/5").is_err() && parse_shard("x").is_err());
+    }
+}
