@@ -1,1 +1,6 @@
-//! ParaVLA and GSR model layer (T5, DINOv2, the flow-matching expert, checkpoints, tokenizer) on `engine`. Not built yet: see the T5, DINOv2 and ParaVLA issues.
+//! ParaVLA and GSR model layer on `engine`. Today it holds the `Policy` interface the evaluator
+//! drives; T5, DINOv2, the flow-matching expert and checkpoints are the next issues.
+
+pub mod policy;
+
+pub use policy::{Action, Frames, Observation, Policy, PolicyError};

@@ -103,7 +103,8 @@ impl Renderer {
         self.size
     }
 
-    /// RGB8 frame (size × size × 3, top row first) of the world's current state.
+    /// RGB8 frame (size × size × 3, top row first): of the observation the last step captured
+    /// ([`World::capture_frame_state`]), else of the world's current state.
     pub fn render(&mut self, world: &mut World, camera: Camera) -> Result<Vec<u8>> {
         let on = world.qpos()[self.knob_qposadr] >= 0.5;
         for &s in &self.hidden {
@@ -115,8 +116,9 @@ impl Renderer {
             Camera::EyeInHand => 1,
         }];
         self.inner.set_camera(MjvCamera::new_fixed(id));
-        self.inner
-            .sync_data(world.data_mut())
+        let inner = &mut self.inner;
+        world
+            .with_frame_kinematics(|d| inner.sync_data(d))
             .map_err(|e| Error::Render(e.to_string()))?;
         self.inner
             .render()

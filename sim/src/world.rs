@@ -11,7 +11,9 @@
 //! success = goal on the final data, without a forward (as LIBERO reads sim.data)
 //! ```
 
-use mujoco_rs::mujoco_c::{mj_forward, mj_resetData, mj_step1, mj_step2};
+use mujoco_rs::mujoco_c::{
+    mj_camlight, mj_forward, mj_kinematics, mj_resetData, mj_step1, mj_step2,
+};
 use mujoco_rs::prelude::{MjData, MjModel};
 
 use crate::controller::{OscController, Scratch};
@@ -63,6 +65,9 @@ pub struct World {
     goal: Goal,
     task_id: usize,
     steps: usize,
+    /// Record the observation-time qpos during the next step (a policy will read frames).
+    capture: bool,
+    frame_qpos: Option<Vec<f64>>,
 }
 
 impl World {
@@ -90,6 +95,8 @@ impl World {
             goal,
             task_id: task.id,
             steps: 0,
+            capture: false,
+            frame_qpos: None,
         };
         w.reset(scene, task, &task.init_states[0], &scene.fixtures[0])?;
         Ok(w)
@@ -117,6 +124,7 @@ impl World {
             &scene.reset_pose,
         );
         self.steps = 0;
+        self.frame_qpos = None;
         self.set_state(state);
         Ok(self.observe_now())
     }
@@ -170,6 +178,9 @@ impl World {
     /// One control step of 25 physics substeps.
     pub fn step(&mut self, action: &[f64; 7]) -> StepOutput {
         let mut obs = [0.0; 8];
+        if !self.capture {
+            self.frame_qpos = None;
+        }
         for i in 0..SUBSTEPS {
             // SAFETY: model and data match for the lifetime of self.
             unsafe {
@@ -179,6 +190,10 @@ impl World {
                 // mj_step1 (position/velocity stages: everything the controller reads) + mj_step2
                 // computes the same as forward + step, without the solver running twice.
                 mj_step1(m, d);
+                if i == OBS_SUBSTEP && self.capture {
+                    // robosuite renders after this substep with the kinematics of this qpos
+                    self.frame_qpos = Some(mj::view((*d).qpos, 0, NQ).to_vec());
+                }
                 if i == 0 {
                     self.controller
                         .set_goal(&*m, &*d, &self.arm, &mut self.scratch, action);
@@ -200,6 +215,7 @@ impl World {
             }
         }
         self.steps += 1;
+        self.capture = false;
         StepOutput {
             obs,
             success: self.success(),
@@ -275,8 +291,41 @@ impl World {
         mj::qpos(self.data.model().ffi(), self.data.ffi())
     }
 
-    pub(crate) fn data_mut(&mut self) -> &mut MjData<Box<MjModel>> {
-        &mut self.data
+    /// Makes the next [`World::step`] keep the configuration robosuite renders observations
+    /// from (qpos at the start of substep 24, whose kinematics stand after that substep).
+    pub fn capture_frame_state(&mut self) {
+        self.capture = true;
+    }
+
+    /// Runs `f` on data whose kinematics are those of the last captured observation (if the
+    /// last step captured one), then restores the current configuration.
+    pub(crate) fn with_frame_kinematics<R>(
+        &mut self,
+        f: impl FnOnce(&mut MjData<Box<MjModel>>) -> R,
+    ) -> R {
+        let Some(snap) = self.frame_qpos.clone() else {
+            return f(&mut self.data);
+        };
+        // SAFETY: qpos has NQ entries; model and data match.
+        unsafe {
+            let m: *const _ = self.data.model().ffi();
+            let d = self.data.ffi_mut();
+            let now = mj::view(d.qpos, 0, NQ).to_vec();
+            std::ptr::copy_nonoverlapping(snap.as_ptr(), d.qpos, NQ);
+            mj_kinematics(m, d);
+            mj_camlight(m, d);
+            let r = f(&mut self.data);
+            let d = self.data.ffi_mut();
+            std::ptr::copy_nonoverlapping(now.as_ptr(), d.qpos, NQ);
+            mj_kinematics(m, d);
+            mj_camlight(m, d);
+            r
+        }
+    }
+
+    /// The configuration the last step captured for frames, if any.
+    pub fn frame_qpos(&self) -> Option<&[f64]> {
+        self.frame_qpos.as_deref()
     }
 
     pub(crate) fn model_site_alpha(&self, site: usize) -> f32 {

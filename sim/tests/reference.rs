@@ -326,3 +326,41 @@ fn diagnose() {
         );
     }
 }
+
+#[test]
+fn captured_frame_configuration_is_robosutes_observation_time() {
+    // robosuite renders observations after substep 24 with the kinematics of the qpos after
+    // substep 23; the reference records that qpos for every step.
+    let file = "traj_task3_init7.safetensors";
+    let bytes = std::fs::read(shared().join("libero/reference").join(file)).unwrap();
+    let st = SafeTensors::deserialize(&bytes).unwrap();
+    let task = &scene().tasks[3];
+    let (q23, _) = f64s(&st, "qpos_after_substep23");
+    let (actions, ashape) = f64s(&st, "actions");
+    let (init, _) = f64s(&st, "init_state");
+    let fx = fixtures(
+        &f64s(&st, "fixture_body_pos").0,
+        &f64s(&st, "fixture_body_quat_wxyz").0,
+    );
+    let mut w = World::new(scene(), task).unwrap();
+    w.reset(scene(), task, &init.try_into().unwrap(), &fx)
+        .unwrap();
+    let mut worst: f64 = 0.0;
+    for j in 0..ashape[0] {
+        w.capture_frame_state();
+        w.step(&actions[j * 7..j * 7 + 7].try_into().unwrap());
+        let snap = w.frame_qpos().expect("captured");
+        worst = snap
+            .iter()
+            .zip(&q23[j * 41..(j + 1) * 41])
+            .map(|(a, b)| (a - b).abs())
+            .fold(worst, f64::max);
+    }
+    assert!(
+        worst < 1e-6,
+        "captured qpos differs from qpos_after_substep23 by {worst:e}"
+    );
+    // without a request nothing is kept
+    w.step(&[0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0]);
+    assert!(w.frame_qpos().is_none());
+}

@@ -1,0 +1,51 @@
+//! The interface between policies and the evaluator: plain data, no simulator types, so models
+//! stay independent of MuJoCo.
+
+/// A 7-d LIBERO action `[dx, dy, dz, rx, ry, rz, gripper]` in [-1, 1] (delta end-effector pose;
+/// gripper < 0 opens).
+pub type Action = [f64; 7];
+
+/// Both camera frames of one environment, RGB8, `size × size × 3`, in the orientation the
+/// policy was trained on (LIBERO policies: rotated 180°, as openpi and lerobot feed them).
+#[derive(Clone, Debug)]
+pub struct Frames {
+    pub size: usize,
+    pub agentview: Vec<u8>,
+    pub wrist: Vec<u8>,
+}
+
+/// What a policy sees of one environment when it is asked for actions.
+#[derive(Clone, Debug)]
+pub struct Observation {
+    /// Environment slot; stable for the whole episode.
+    pub env: usize,
+    /// Per-episode seed (noise is drawn from (seed, step) so results reproduce on any backend).
+    pub episode_seed: u64,
+    /// Policy steps already taken in this episode.
+    pub step: u64,
+    pub task_id: usize,
+    pub instruction: String,
+    /// `[eef_pos(3), axis_angle(3), gripper_qpos(2)]` (openpi's LIBERO state).
+    pub state: [f64; 8],
+    /// Present when [`Policy::frame_size`] asks for frames.
+    pub frames: Option<Frames>,
+}
+
+#[derive(Debug, thiserror::Error)]
+#[error("{0}")]
+pub struct PolicyError(pub String);
+
+/// A policy evaluated by `eval::runner`: one batched call returns an action chunk per
+/// observation; the runner executes the whole chunk before asking that environment again, so
+/// the chunk length is the replanning horizon.
+pub trait Policy {
+    /// Identifier written into results (`noop`, `replay:FILE`, a checkpoint path).
+    fn id(&self) -> String;
+    /// Frame size the policy reads; frames are rendered only when this is Some.
+    fn frame_size(&self) -> Option<usize> {
+        None
+    }
+    /// A new episode starts in slot `env`.
+    fn reset(&mut self, _env: usize, _episode_key: &str) {}
+    fn act(&mut self, obs: &[Observation]) -> Result<Vec<Vec<Action>>, PolicyError>;
+}
