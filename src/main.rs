@@ -6,6 +6,7 @@ use engine::bench::{self, BenchOp};
 use engine::{BackendChoice, Context, ContextOptions, DType};
 use serde_json::json;
 
+mod eval_cli;
 mod sim_cli;
 
 #[derive(Parser)]
@@ -29,6 +30,10 @@ enum Command {
     /// The LIBERO-Goal simulator.
     #[command(subcommand)]
     Sim(sim_cli::SimCommand),
+    /// Runs a policy on LIBERO-Goal or LIBERO-Para episodes; results appended as they finish.
+    Eval(eval_cli::EvalArgs),
+    /// SR, Wilson, PRIDE, bootstrap, per-axis/task tables and McNemar from results files.
+    Report(eval_cli::ReportArgs),
 }
 
 #[derive(Args)]
@@ -98,6 +103,8 @@ fn main() -> Result<()> {
         Command::Info(a) => info(a),
         Command::Bench(BenchCommand::Kernels(a)) => bench_kernels(a),
         Command::Sim(c) => sim_cli::run(c),
+        Command::Eval(a) => eval_cli::eval(a),
+        Command::Report(a) => eval_cli::report_cmd(a),
     }
 }
 

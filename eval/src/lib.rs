@@ -9,3 +9,5 @@ pub mod report;
 
 pub use episodes::{Episode, Filter, Suite};
 pub use error::{Error, Result};
+pub mod policies;
+pub mod runner;

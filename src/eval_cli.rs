@@ -1,0 +1,240 @@
+//! `paravla eval` and `paravla report`.
+
+use std::collections::HashMap;
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+
+use anyhow::{bail, Context as _, Result};
+use clap::Args;
+use eval::episodes::{self, Filter, Suite};
+use eval::report::{self, ReportOptions};
+use eval::runner::{self, RunConfig};
+
+#[derive(Args)]
+pub struct EvalArgs {
+    /// libero-goal (10 tasks × 50 init states) or libero-para (4,092 paraphrases).
+    #[arg(long, default_value = "libero-para")]
+    suite: String,
+    /// noop, replay:FILE (trained checkpoints arrive with the ParaVLA issue).
+    #[arg(long, default_value = "noop")]
+    policy: String,
+    /// Results file (JSON lines, appended; an existing file is resumed).
+    #[arg(long, default_value = "results.jsonl")]
+    out: PathBuf,
+    /// Only this LIBERO-Goal task id.
+    #[arg(long)]
+    task: Option<usize>,
+    /// Only this axis (act, obj, comp; canonical for libero-goal).
+    #[arg(long)]
+    axis: Option<String>,
+    /// Only this LIBERO-Para cell `obj_type|act_type`.
+    #[arg(long)]
+    cell: Option<String>,
+    /// The first N episodes (after the filters).
+    #[arg(long)]
+    limit: Option<usize>,
+    /// K/N: every N-th episode from K, for running shards on many machines.
+    #[arg(long)]
+    shard: Option<String>,
+    /// Worlds stepped in parallel.
+    #[arg(long, default_value_t = 8)]
+    envs: usize,
+    /// Simulation threads (0: all cores).
+    #[arg(long, default_value_t = 0)]
+    threads: usize,
+    /// Base seed; each episode's seed derives from it and the episode key.
+    #[arg(long, default_value_t = 7)]
+    seed: u64,
+    #[arg(long, default_value_t = 300)]
+    max_steps: usize,
+    #[arg(long, default_value_t = 10)]
+    wait_steps: usize,
+    /// wgpu backend for model policies (auto, vulkan, metal, dx12, gl); built-in policies need none.
+    #[arg(long, default_value = "auto")]
+    backend: String,
+    /// LIBERO asset folder (default $PARAVLA_LIBERO_ASSETS or third_party/libero-assets).
+    #[arg(long)]
+    assets: Option<PathBuf>,
+    /// No progress bar.
+    #[arg(long)]
+    quiet: bool,
+}
+
+#[derive(Args)]
+pub struct ReportArgs {
+    /// Results files (JSON lines from `paravla eval`, or CSV with episode_key,success), pooled.
+    #[arg(required = true)]
+    results: Vec<PathBuf>,
+    /// Results of another run to compare with (paired by episode and seed).
+    #[arg(long, num_args = 1..)]
+    baseline: Vec<PathBuf>,
+    /// PRIDE α values besides 0, 0.25, 0.5, 0.75, 1.
+    #[arg(long)]
+    alpha: Vec<f64>,
+    /// json or md.
+    #[arg(long, default_value = "json")]
+    format: String,
+    /// Write sr_per_axis.svg and pride_vs_alpha.svg into this folder.
+    #[arg(long)]
+    plots: Option<PathBuf>,
+    #[arg(long, default_value_t = 10_000)]
+    bootstrap: usize,
+    #[arg(long, default_value_t = 0)]
+    bootstrap_seed: u64,
+}
+
+pub fn eval(a: EvalArgs) -> Result<()> {
+    let suite = Suite::parse(&a.suite)?;
+    let _backend: engine::BackendChoice = a.backend.parse()?;
+    let scene = sim::Scene::load(
+        &a.assets
+            .clone()
+            .unwrap_or_else(sim::scene::default_assets_dir),
+    )?;
+    let all = match suite {
+        Suite::LiberoGoal => episodes::libero_goal(&scene.tasks),
+        Suite::LiberoPara => episodes::libero_para()?,
+    };
+    let filter = Filter {
+        task: a.task,
+        axis: a.axis.clone(),
+        cell: a.cell.clone(),
+        limit: a.limit,
+        shard: a.shard.as_deref().map(episodes::parse_shard).transpose()?,
+    };
+    let eps = filter.apply(all);
+    if eps.is_empty() {
+        bail!("no episodes match the filters");
+    }
+    let mut policy = eval::policies::builtin(&a.policy)?;
+    let stop = Arc::new(AtomicBool::new(false));
+    {
+        let stop = stop.clone();
+        ctrlc::set_handler(move || stop.store(true, Ordering::SeqCst))
+            .context("installing the Ctrl-C handler")?;
+    }
+    let bar = if a.quiet {
+        indicatif::ProgressBar::hidden()
+    } else {
+        indicatif::ProgressBar::new(eps.len() as u64)
+    };
+    bar.set_style(
+        indicatif::ProgressStyle::with_template(
+            "{bar:40} {pos}/{len} episodes  {per_sec}  ETA {eta}  {msg}",
+        )
+        .expect("a valid template"),
+    );
+    let cfg = RunConfig {
+        envs: a.envs,
+        threads: a.threads,
+        base_seed: a.seed,
+        wait_steps: a.wait_steps,
+        max_steps: a.max_steps,
+        results: a.out.clone(),
+    };
+    let summary = runner::run(&scene, policy.as_mut(), &eps, &cfg, &stop, |p| {
+        bar.set_position(p.finished as u64);
+        bar.set_message(format!("{} successes this run", p.successes));
+    })?;
+    bar.finish_and_clear();
+    eprintln!(
+        "{} episodes of {} ({}): {} run now ({} successes), {} already in {}{}",
+        eps.len(),
+        suite.name(),
+        policy.id(),
+        summary.ran,
+        summary.successes,
+        summary.skipped,
+        a.out.display(),
+        if summary.stopped {
+            "; stopped by Ctrl-C, rerun the same command to resume"
+        } else {
+            ""
+        }
+    );
+    if !summary.stopped {
+        let recs = report::read_results(&a.out)?;
+        let keys: std::collections::HashSet<&str> = eps.iter().map(|e| e.key.as_str()).collect();
+        let mine: Vec<_> = recs
+            .into_iter()
+            .filter(|r| keys.contains(r.key.as_str()))
+            .collect();
+        let v = report::build(
+            &mine,
+            &index(&scene),
+            None,
+            &ReportOptions {
+                bootstrap_draws: 0,
+                ..Default::default()
+            },
+        )?;
+        eprintln!(
+            "SR {:.1}% of {}{}",
+            v["sr"].as_f64().unwrap_or(f64::NAN),
+            v["n"],
+            v["pride"]["0.5"]["rounded"]
+                .as_f64()
+                .map(|p| format!(", PRIDE(0.5) {p:.1}"))
+                .unwrap_or_default()
+        );
+    }
+    Ok(())
+}
+
+fn index(scene: &sim::Scene) -> HashMap<String, eval::Episode> {
+    let mut m: HashMap<String, eval::Episode> = episodes::libero_goal(&scene.tasks)
+        .into_iter()
+        .map(|e| (e.key.clone(), e))
+        .collect();
+    if let Ok(p) = episodes::libero_para() {
+        m.extend(p.into_iter().map(|e| (e.key.clone(), e)));
+    }
+    m
+}
+
+fn read_all(files: &[PathBuf]) -> Result<Vec<report::Record>> {
+    let parts = files
+        .iter()
+        .map(|f| Ok((f.display().to_string(), report::read_results(f)?)))
+        .collect::<Result<Vec<_>>>()?;
+    Ok(report::pool(&parts)?)
+}
+
+pub fn report_cmd(a: ReportArgs) -> Result<()> {
+    // LIBERO-Goal keys need the task list only (no assets): the vendored task files suffice
+    let tasks = sim::tasks::tasks()?;
+    let mut idx: HashMap<String, eval::Episode> = episodes::libero_goal(&tasks)
+        .into_iter()
+        .map(|e| (e.key.clone(), e))
+        .collect();
+    idx.extend(
+        episodes::libero_para()?
+            .into_iter()
+            .map(|e| (e.key.clone(), e)),
+    );
+    let recs = read_all(&a.results)?;
+    let base = if a.baseline.is_empty() {
+        None
+    } else {
+        Some(read_all(&a.baseline)?)
+    };
+    let opts = ReportOptions {
+        extra_alphas: a.alpha.clone(),
+        bootstrap_draws: a.bootstrap,
+        bootstrap_seed: a.bootstrap_seed,
+    };
+    let v = report::build(&recs, &idx, base.as_deref(), &opts)?;
+    match a.format.as_str() {
+        "json" => println!("{}", serde_json::to_string_pretty(&v)?),
+        "md" | "markdown" => print!("{}", report::markdown(&v)),
+        f => bail!("unknown --format `{f}` (json or md)"),
+    }
+    if let Some(dir) = &a.plots {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+        let (bars, line) = report::svg_plots(&v);
+        std::fs::write(dir.join("sr_per_axis.svg"), bars)?;
+        std::fs::write(dir.join("pride_vs_alpha.svg"), line)?;
+    }
+    Ok(())
+}

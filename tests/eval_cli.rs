@@ -1,0 +1,271 @@
+//! `paravla eval` and `paravla report` end to end.
+
+use std::collections::BTreeSet;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::time::{Duration, Instant};
+
+fn shared() -> PathBuf {
+    std::env::var_os("PARAVLA_SHARED")
+        .map(Into::into)
+        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared"))
+}
+
+fn assets() -> String {
+    std::env::var("PARAVLA_LIBERO_ASSETS")
+        .unwrap_or_else(|_| shared().join("libero/scene/assets").display().to_string())
+}
+
+fn cmd(args: &[&str]) -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_paravla"));
+    c.args(args).args(["--assets", &assets(), "--quiet"]);
+    c
+}
+
+fn tmp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("paravla-eval-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+/// Records without the wall time, as a set.
+fn records(p: &Path) -> BTreeSet<String> {
+    std::fs::read_to_string(p)
+        .unwrap()
+        .lines()
+        .map(|l| {
+            let mut v: serde_json::Value = serde_json::from_str(l).unwrap();
+            v.as_object_mut().unwrap().remove("wall_time_s");
+            v.to_string()
+        })
+        .collect()
+}
+
+#[test]
+fn noop_on_twenty_libero_para_episodes_end_to_end() {
+    let d = tmp("noop");
+    let out = d.join("r.jsonl");
+    let o = cmd(&[
+        "eval",
+        "--suite",
+        "libero-para",
+        "--policy",
+        "noop",
+        "--limit",
+        "20",
+        "--out",
+        out.to_str().unwrap(),
+    ])
+    .output()
+    .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let lines: Vec<serde_json::Value> = std::fs::read_to_string(&out)
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(lines.len(), 20);
+    for l in &lines {
+        assert_eq!(
+            l["success"], false,
+            "the wait action completes no task: {l}"
+        );
+        assert_eq!(l["steps"], 300);
+        assert_eq!(l["policy"], "noop");
+        assert!(l["seed"].as_u64().is_some() && l["instruction"].as_str().is_some());
+    }
+    // the report reads the file
+    let r = Command::new(env!("CARGO_BIN_EXE_paravla"))
+        .args(["report", out.to_str().unwrap(), "--bootstrap", "100"])
+        .output()
+        .unwrap();
+    assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&r.stdout).unwrap();
+    assert_eq!(v["n"], 20);
+    assert_eq!(v["sr"], 0.0);
+}
+
+#[test]
+fn a_killed_run_resumes_to_the_same_results() {
+    let d = tmp("resume");
+    let (full, cut) = (d.join("full.jsonl"), d.join("cut.jsonl"));
+    let args = |out: &Path| {
+        vec![
+            "eval".to_string(),
+            "--suite".into(),
+            "libero-goal".into(),
+            "--policy".into(),
+            "noop".into(),
+            "--task".into(),
+            "8".into(),
+            "--limit".into(),
+            "8".into(),
+            "--envs".into(),
+            "1".into(),
+            "--max-steps".into(),
+            "40".into(),
+            "--out".into(),
+            out.display().to_string(),
+        ]
+    };
+    let run = |a: &[String]| {
+        cmd(&a.iter().map(|s| s.as_str()).collect::<Vec<_>>())
+            .output()
+            .unwrap()
+    };
+    assert!(run(&args(&full)).status.success());
+    // start again on another file, kill it once a few episodes are written
+    let a = args(&cut);
+    let mut child = cmd(&a.iter().map(|s| s.as_str()).collect::<Vec<_>>())
+        .spawn()
+        .unwrap();
+    let t0 = Instant::now();
+    loop {
+        let n = std::fs::read_to_string(&cut)
+            .map(|s| s.lines().count())
+            .unwrap_or(0);
+        if n >= 3 || t0.elapsed() > Duration::from_secs(120) {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    child.kill().unwrap();
+    let status = child.wait().unwrap();
+    let partial = records(&cut).len();
+    assert!(
+        !status.success() && partial < 8,
+        "the run should have been killed mid-way ({partial} episodes written)"
+    );
+    // a torn last line, as a kill during a write leaves it
+    std::fs::OpenOptions::new()
+        .append(true)
+        .open(&cut)
+        .map(|mut f| std::io::Write::write_all(&mut f, b"{\"episode_key\":\"put_the_bo"))
+        .unwrap()
+        .unwrap();
+    assert!(run(&a).status.success());
+    assert_eq!(records(&cut), records(&full));
+    assert_eq!(records(&full).len(), 8);
+}
+
+#[test]
+fn replayed_robosuite_pick_and_place_is_judged_a_success() {
+    // robosuite's recorded actions for task 6, init state 0, fixture episode 0 (= LIBERO-Goal
+    // episode put_the_cream_cheese_in_the_bowl_init0); its first success is row 100, i.e. after
+    // the 10 wait steps and 90 policy steps.
+    let bytes = std::fs::read(
+        shared()
+            .join("libero/reference/scripted_task6_arm_pick_place_cheese_into_bowl.safetensors"),
+    )
+    .unwrap();
+    let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+    let a: Vec<f64> = st
+        .tensor("actions")
+        .unwrap()
+        .data()
+        .chunks_exact(8)
+        .map(|c| f64::from_le_bytes(c.try_into().unwrap()))
+        .collect();
+    let acts: Vec<&[f64]> = a.chunks_exact(7).skip(10).collect();
+    let d = tmp("replay");
+    let file = d.join("actions.json");
+    std::fs::write(
+        &file,
+        serde_json::to_string(&serde_json::json!({"put_the_cream_cheese_in_the_bowl_init0": acts}))
+            .unwrap(),
+    )
+    .unwrap();
+    let out = d.join("r.jsonl");
+    let policy = format!("replay:{}", file.display());
+    let o = cmd(&[
+        "eval",
+        "--suite",
+        "libero-goal",
+        "--task",
+        "6",
+        "--limit",
+        "2",
+        "--policy",
+        &policy,
+        "--out",
+        out.to_str().unwrap(),
+    ])
+    .output()
+    .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let lines: Vec<serde_json::Value> = std::fs::read_to_string(&out)
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    let ep0 = lines
+        .iter()
+        .find(|l| l["episode_key"] == "put_the_cream_cheese_in_the_bowl_init0")
+        .unwrap();
+    assert_eq!(ep0["success"], true);
+    assert_eq!(ep0["steps"], 90);
+    // init state 1 has no recorded actions: it waits and fails
+    let ep1 = lines
+        .iter()
+        .find(|l| l["episode_key"] == "put_the_cream_cheese_in_the_bowl_init1")
+        .unwrap();
+    assert_eq!(ep1["success"], false);
+}
+
+#[test]
+fn report_reproduces_the_official_figures_from_the_cli() {
+    let csv = shared().join("libero-para/reference/xiaomi_seed7_outcomes.csv");
+    let d = tmp("report");
+    let o = Command::new(env!("CARGO_BIN_EXE_paravla"))
+        .args([
+            "report",
+            csv.to_str().unwrap(),
+            "--alpha",
+            "0.3",
+            "--bootstrap",
+            "500",
+            "--plots",
+            d.to_str().unwrap(),
+        ])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let want: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(
+            shared().join("libero-para/reference/xiaomi_seed7_reference_metrics.json"),
+        )
+        .unwrap(),
+    )
+    .unwrap();
+    assert_eq!(v["successes"], want["all"]["successes"]);
+    assert!(
+        (v["pride"]["0.5"]["value"].as_f64().unwrap()
+            - want["all"]["PRIDE_a0_5"].as_f64().unwrap())
+        .abs()
+            < 1e-9
+    );
+    assert!(v["pride"]["0.3"]["value"].is_number());
+    for k in ["0", "0.25", "0.5", "0.75", "1"] {
+        assert!(v["pride"][k]["rounded"].is_number(), "pride {k}");
+    }
+    assert!(v["bootstrap95"][0].as_f64().unwrap() < v["sr"].as_f64().unwrap());
+    assert!(d.join("sr_per_axis.svg").exists() && d.join("pride_vs_alpha.svg").exists());
+    // the same run as its own baseline: no discordant pairs
+    let o = Command::new(env!("CARGO_BIN_EXE_paravla"))
+        .args([
+            "report",
+            csv.to_str().unwrap(),
+            "--baseline",
+            csv.to_str().unwrap(),
+            "--bootstrap",
+            "0",
+            "--format",
+            "md",
+        ])
+        .output()
+        .unwrap();
+    assert!(o.status.success());
+    assert!(String::from_utf8_lossy(&o.stdout).contains("b = 0, c = 0, p = 1.0000"));
+}
