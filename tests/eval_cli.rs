@@ -269,3 +269,50 @@ fn report_reproduces_the_official_figures_from_the_cli() {
     assert!(o.status.success());
     assert!(String::from_utf8_lossy(&o.stdout).contains("b = 0, c = 0, p = 1.0000"));
 }
+
+#[test]
+fn ctrl_c_stops_cleanly_with_finished_episodes_saved() {
+    let d = tmp("sigint");
+    let out = d.join("r.jsonl");
+    let mut child = cmd(&[
+        "eval",
+        "--suite",
+        "libero-goal",
+        "--policy",
+        "noop",
+        "--task",
+        "2",
+        "--envs",
+        "1",
+        "--max-steps",
+        "40",
+        "--out",
+        out.to_str().unwrap(),
+    ])
+    .stderr(std::process::Stdio::piped())
+    .spawn()
+    .unwrap();
+    let t0 = Instant::now();
+    while std::fs::read_to_string(&out)
+        .map(|s| s.lines().count())
+        .unwrap_or(0)
+        < 2
+        && t0.elapsed() < Duration::from_secs(120)
+    {
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    Command::new("kill")
+        .args(["-INT", &child.id().to_string()])
+        .status()
+        .unwrap();
+    let o = child.wait_with_output().unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{err}");
+    assert!(err.contains("stopped by Ctrl-C"), "{err}");
+    let n = records(&out).len();
+    assert!((2..50).contains(&n), "{n} episodes saved");
+    // every saved line is a complete record
+    for l in std::fs::read_to_string(&out).unwrap().lines() {
+        serde_json::from_str::<serde_json::Value>(l).unwrap();
+    }
+}

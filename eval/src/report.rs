@@ -166,6 +166,27 @@ fn outcomes(
         .collect()
 }
 
+fn outcomes_cells(
+    records: &[Record],
+    episodes: &HashMap<String, Episode>,
+) -> Result<Vec<(Outcome, String)>> {
+    records
+        .iter()
+        .map(|r| {
+            let e = &episodes[&r.key];
+            Ok((
+                Outcome {
+                    success: r.success,
+                    s_k: e.s_k,
+                    s_t: e.s_t,
+                    task_id: e.task_id,
+                },
+                e.cell.clone(),
+            ))
+        })
+        .collect()
+}
+
 fn group(o: &[Outcome], alphas: &[f64]) -> Value {
     let s = o.iter().filter(|x| x.success).count();
     let (lo, hi) = metrics::wilson95(s, o.len());
@@ -227,6 +248,14 @@ pub fn build(
         by_axis.insert(ax, group(&g, &alphas));
     }
     v["by_axis"] = Value::Object(by_axis);
+    let mut by_cell = BTreeMap::new();
+    for (o, cell) in outcomes_cells(records, episodes)? {
+        by_cell.entry(cell).or_insert_with(Vec::new).push(o);
+    }
+    v["by_cell"] = json!(by_cell
+        .iter()
+        .map(|(k, g)| (k.clone(), group(g, &alphas)))
+        .collect::<BTreeMap<_, _>>());
     let mut by_task = BTreeMap::new();
     for t in 0..10 {
         let g: Vec<Outcome> = all.iter().filter(|o| o.task_id == t).cloned().collect();

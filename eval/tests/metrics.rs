@@ -84,6 +84,17 @@ fn reproduces_the_official_xiaomi_seed7_metrics() {
     assert_eq!(v["sr_rounded"].as_f64().unwrap(), 76.1);
     assert_eq!(v["pride"]["0.5"]["rounded"].as_f64().unwrap(), 69.3);
     assert_eq!(v["by_task"].as_object().unwrap().len(), 10);
+    // 43 cells whose sizes add up to the whole set
+    let cells = v["by_cell"].as_object().unwrap();
+    assert_eq!(cells.len(), 43);
+    assert_eq!(
+        cells
+            .values()
+            .map(|c| c["n"].as_u64().unwrap())
+            .sum::<u64>(),
+        4092
+    );
+    assert_eq!(cells["None|hint"]["n"], 88);
 }
 
 #[test]
