@@ -1,6 +1,10 @@
-//! ParaVLA and GSR model layer on `engine`. Today it holds the `Policy` interface the evaluator
-//! drives; T5, DINOv2, the flow-matching expert and checkpoints are the next issues.
+//! ParaVLA and GSR model layer on `engine`: checkpoint loading, the T5 text encoder and its
+//! tokenizer, and the `Policy` interface the evaluator drives. DINOv2, the flow-matching expert
+//! and ParaVLA are the next issues.
 
+pub mod checkpoint;
 pub mod policy;
+pub mod t5;
+pub mod tokenizer;
 
 pub use policy::{Action, Frames, Observation, Policy, PolicyError};

@@ -1,0 +1,216 @@
+//! Hugging Face checkpoint folders: `config.json` plus `model.safetensors`, or shards listed in
+//! `model.safetensors.index.json` (`weight_map`). Tensors keep their stored dtype.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use engine::{Context, DType, Tensor};
+use safetensors::SafeTensors;
+
+#[derive(Debug, thiserror::Error)]
+pub enum CheckpointError {
+    #[error("{path}: {message}")]
+    File { path: String, message: String },
+    #[error("{folder}: tensor `{name}` is missing")]
+    Missing { folder: String, name: String },
+    #[error("{folder}: tensor `{name}` has shape {got:?}, expected {want:?}")]
+    Shape {
+        folder: String,
+        name: String,
+        got: Vec<usize>,
+        want: Vec<usize>,
+    },
+    #[error(transparent)]
+    Engine(#[from] engine::Error),
+}
+
+pub type Result<T> = std::result::Result<T, CheckpointError>;
+
+fn file_err(path: &Path, m: impl std::fmt::Display) -> CheckpointError {
+    CheckpointError::File {
+        path: path.display().to_string(),
+        message: m.to_string(),
+    }
+}
+
+/// The safetensors files of a folder, read into memory, with a name → file index.
+pub struct Checkpoint {
+    pub folder: PathBuf,
+    files: Vec<(PathBuf, Vec<u8>)>,
+    index: BTreeMap<String, usize>,
+    /// 64-bit digest of every weight byte and name (identifies the checkpoint's contents).
+    pub fingerprint: u64,
+}
+
+/// A fast 64-bit digest over bytes (FNV-style mixing on 8-byte words, SplitMix64 finaliser).
+pub fn digest(mut h: u64, bytes: &[u8]) -> u64 {
+    let mut chunks = bytes.chunks_exact(8);
+    for c in &mut chunks {
+        h = (h ^ u64::from_le_bytes(c.try_into().unwrap()))
+            .wrapping_mul(0x0000_0100_0000_01b3)
+            .rotate_left(23);
+    }
+    for &b in chunks.remainder() {
+        h = (h ^ b as u64).wrapping_mul(0x0000_0100_0000_01b3);
+    }
+    h ^= bytes.len() as u64;
+    h = (h ^ (h >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    h = (h ^ (h >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    h ^ (h >> 31)
+}
+
+impl Checkpoint {
+    pub fn open(folder: &Path) -> Result<Checkpoint> {
+        let single = folder.join("model.safetensors");
+        let index_path = folder.join("model.safetensors.index.json");
+        let names: Vec<PathBuf> = if single.is_file() {
+            vec![single]
+        } else if index_path.is_file() {
+            let v: serde_json::Value = serde_json::from_str(
+                &std::fs::read_to_string(&index_path).map_err(|e| file_err(&index_path, e))?,
+            )
+            .map_err(|e| file_err(&index_path, e))?;
+            let map = v["weight_map"]
+                .as_object()
+                .ok_or_else(|| file_err(&index_path, "no weight_map"))?;
+            let mut files: Vec<String> = map
+                .values()
+                .filter_map(|f| f.as_str().map(String::from))
+                .collect();
+            files.sort();
+            files.dedup();
+            files.into_iter().map(|f| folder.join(f)).collect()
+        } else {
+            return Err(file_err(
+                folder,
+                "no model.safetensors or model.safetensors.index.json",
+            ));
+        };
+        let mut files = Vec::new();
+        let mut index = BTreeMap::new();
+        let mut fingerprint = 0x6a09_e667_f3bc_c908u64;
+        for (i, p) in names.into_iter().enumerate() {
+            let bytes = std::fs::read(&p).map_err(|e| file_err(&p, e))?;
+            {
+                let st = SafeTensors::deserialize(&bytes).map_err(|e| file_err(&p, e))?;
+                let mut tnames: Vec<String> = st.names().into_iter().map(String::from).collect();
+                tnames.sort();
+                for n in tnames {
+                    let t = st.tensor(&n).map_err(|e| file_err(&p, e))?;
+                    fingerprint = digest(digest(fingerprint, n.as_bytes()), t.data());
+                    index.insert(n, i);
+                }
+            }
+            files.push((p, bytes));
+        }
+        Ok(Checkpoint {
+            folder: folder.to_path_buf(),
+            files,
+            index,
+            fingerprint,
+        })
+    }
+
+    pub fn config(&self) -> Result<serde_json::Value> {
+        let p = self.folder.join("config.json");
+        serde_json::from_str(&std::fs::read_to_string(&p).map_err(|e| file_err(&p, e))?)
+            .map_err(|e| file_err(&p, e))
+    }
+
+    pub fn has(&self, name: &str) -> bool {
+        self.index.contains_key(name)
+    }
+
+    pub fn names(&self) -> impl Iterator<Item = &String> {
+        self.index.keys()
+    }
+
+    fn view(&self, name: &str) -> Result<(safetensors::tensor::TensorView<'_>, &Path)> {
+        let i = *self
+            .index
+            .get(name)
+            .ok_or_else(|| CheckpointError::Missing {
+                folder: self.folder.display().to_string(),
+                name: name.into(),
+            })?;
+        let (p, bytes) = &self.files[i];
+        let st = SafeTensors::deserialize(bytes).map_err(|e| file_err(p, e))?;
+        let v = st.tensor(name).map_err(|e| file_err(p, e))?;
+        Ok((v, p))
+    }
+
+    fn check_shape(&self, name: &str, got: &[usize], want: &[usize]) -> Result<()> {
+        if got != want {
+            return Err(CheckpointError::Shape {
+                folder: self.folder.display().to_string(),
+                name: name.into(),
+                got: got.to_vec(),
+                want: want.to_vec(),
+            });
+        }
+        Ok(())
+    }
+
+    /// A tensor uploaded in its stored dtype, shape checked.
+    pub fn tensor(&self, ctx: &Context, name: &str, shape: &[usize]) -> Result<Tensor> {
+        let (v, _) = self.view(name)?;
+        self.check_shape(name, v.shape(), shape)?;
+        Ok(ctx.upload_view(name, &v)?)
+    }
+
+    /// Several same-dtype tensors concatenated along dim 0 into one (e.g. fused Q/K/V).
+    pub fn concat_rows(
+        &self,
+        ctx: &Context,
+        names: &[String],
+        row_shape: &[usize],
+    ) -> Result<Tensor> {
+        let mut bytes = Vec::new();
+        let mut rows = 0;
+        let mut dtype = None;
+        for n in names {
+            let (v, _) = self.view(n)?;
+            let d = to_dtype(n, v.dtype(), &self.folder)?;
+            if dtype.is_some_and(|x| x != d) {
+                return Err(file_err(
+                    &self.folder,
+                    format!("`{n}` has dtype {d:?}, unlike the tensors it is fused with"),
+                ));
+            }
+            dtype = Some(d);
+            if v.shape().len() != 1 + row_shape.len() || v.shape()[1..] != *row_shape {
+                return Err(CheckpointError::Shape {
+                    folder: self.folder.display().to_string(),
+                    name: n.clone(),
+                    got: v.shape().to_vec(),
+                    want: [&[0usize][..], row_shape].concat(),
+                });
+            }
+            rows += v.shape()[0];
+            bytes.extend_from_slice(v.data());
+        }
+        let shape: Vec<usize> = [&[rows][..], row_shape].concat();
+        Ok(ctx.upload_bytes(&shape, dtype.unwrap_or(DType::F32), &bytes)?)
+    }
+
+    /// A tensor decoded to f32 on the CPU (embedding tables gathered on the host).
+    pub fn f32s(&self, name: &str, shape: &[usize]) -> Result<Vec<f32>> {
+        let (v, _) = self.view(name)?;
+        self.check_shape(name, v.shape(), shape)?;
+        let d = to_dtype(name, v.dtype(), &self.folder)?;
+        let n: usize = shape.iter().product();
+        Ok(engine::tensor::decode_to_f32(d, v.data(), n))
+    }
+}
+
+fn to_dtype(name: &str, d: safetensors::Dtype, folder: &Path) -> Result<DType> {
+    match d {
+        safetensors::Dtype::F32 => Ok(DType::F32),
+        safetensors::Dtype::F16 => Ok(DType::F16),
+        safetensors::Dtype::BF16 => Ok(DType::BF16),
+        other => Err(file_err(
+            folder,
+            format!("tensor `{name}` has dtype {other:?} (F32, F16 or BF16 expected)"),
+        )),
+    }
+}

@@ -1,0 +1,69 @@
+//! T5 tokenisation with the `tokenizers` crate from a folder's `tokenizer.json` (SentencePiece
+//! Unigram; the file's post-processor appends `</s>`, id 1, as T5 does; no BOS).
+
+use std::path::Path;
+
+#[derive(Debug, thiserror::Error)]
+pub enum TokenizerError {
+    #[error("{path}: {message}")]
+    Load { path: String, message: String },
+    #[error("cannot tokenize an empty instruction")]
+    Empty,
+    #[error("tokenizing {text:?}: {message}")]
+    Encode { text: String, message: String },
+}
+
+pub struct T5Tokenizer {
+    inner: tokenizers::Tokenizer,
+}
+
+/// Ids (EOS included) and the vocabulary pieces they name.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Encoded {
+    pub ids: Vec<u32>,
+    pub tokens: Vec<String>,
+}
+
+impl T5Tokenizer {
+    pub fn from_file(path: &Path) -> Result<T5Tokenizer, TokenizerError> {
+        let inner = tokenizers::Tokenizer::from_file(path).map_err(|e| TokenizerError::Load {
+            path: path.display().to_string(),
+            message: e.to_string(),
+        })?;
+        Ok(T5Tokenizer { inner })
+    }
+
+    /// `tokenizer.json` in a model folder.
+    pub fn from_folder(folder: &Path) -> Result<T5Tokenizer, TokenizerError> {
+        Self::from_file(&folder.join("tokenizer.json"))
+    }
+
+    /// As Hugging Face's fast tokenizer does (an empty text gives just EOS).
+    pub fn encode(&self, text: &str) -> Result<Encoded, TokenizerError> {
+        let e = self
+            .inner
+            .encode(text, true)
+            .map_err(|e| TokenizerError::Encode {
+                text: text.into(),
+                message: e.to_string(),
+            })?;
+        let ids = e.get_ids().to_vec();
+        let tokens = ids
+            .iter()
+            .map(|&i| self.inner.id_to_token(i).unwrap_or_else(|| "<unk>".into()))
+            .collect();
+        Ok(Encoded { ids, tokens })
+    }
+
+    /// An instruction for the encoder: refuses empty or blank text.
+    pub fn encode_instruction(&self, text: &str) -> Result<Encoded, TokenizerError> {
+        if text.trim().is_empty() {
+            return Err(TokenizerError::Empty);
+        }
+        self.encode(text)
+    }
+
+    pub fn vocab_size(&self) -> usize {
+        self.inner.get_vocab_size(true)
+    }
+}
