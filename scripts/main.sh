@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Sets up a fresh machine, builds paravla and runs its main job: an evaluation on LIBERO-Para
-# (64 episodes by default; pass other `paravla eval` options, e.g. `--limit 4092` for all)
+# (every 64th episode: 64 spread over all axes and tasks; extra `paravla eval` options are
+# passed on)
 # followed by its report. The policy is the built-in `noop` until trained checkpoints and the
 # scripted expert land (see the issues). Results go to out/, and a rerun resumes.
 set -euo pipefail
@@ -11,5 +12,5 @@ source scripts/env.sh
 cargo build --release --locked
 mkdir -p out
 ./target/release/paravla info
-./target/release/paravla eval --suite libero-para --policy noop --limit 64 --out out/libero-para-noop.jsonl "$@"
+./target/release/paravla eval --suite libero-para --policy noop --shard 0/64 --out out/libero-para-noop.jsonl "$@"
 ./target/release/paravla report out/libero-para-noop.jsonl --format md

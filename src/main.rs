@@ -7,6 +7,7 @@ use engine::{BackendChoice, Context, ContextOptions, DType};
 use serde_json::json;
 
 mod eval_cli;
+mod models_cli;
 mod sim_cli;
 
 #[derive(Parser)]
@@ -34,10 +35,14 @@ enum Command {
     Eval(eval_cli::EvalArgs),
     /// SR, Wilson, PRIDE, bootstrap, per-axis/task tables and McNemar from results files.
     Report(eval_cli::ReportArgs),
+    /// T5 token features of instructions (or token ids) to safetensors.
+    EncodeText(models_cli::EncodeTextArgs),
+    /// T5 token ids (EOS included) and pieces of a text.
+    Tokenize(models_cli::TokenizeArgs),
 }
 
 #[derive(Args)]
-struct DeviceArgs {
+pub struct DeviceArgs {
     /// wgpu backend: auto, vulkan, metal, dx12 or gl.
     #[arg(long, default_value = "auto")]
     backend: String,
@@ -47,7 +52,7 @@ struct DeviceArgs {
 }
 
 impl DeviceArgs {
-    fn context(&self) -> Result<Context> {
+    pub fn context(&self) -> Result<Context> {
         let backend: BackendChoice = self.backend.parse()?;
         Ok(Context::new(&ContextOptions {
             backend,
@@ -69,6 +74,8 @@ enum BenchCommand {
     /// GFLOP/s and GB/s of the matmul and attention kernels at T5-large, DINOv2-L and expert
     /// shapes, beside a CPU gemm reference measured in the same run.
     Kernels(KernelArgs),
+    /// T5-large encode time for 1..64 tokens (random weights, real configuration).
+    T5(models_cli::BenchT5Args),
 }
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -105,6 +112,9 @@ fn main() -> Result<()> {
         Command::Sim(c) => sim_cli::run(c),
         Command::Eval(a) => eval_cli::eval(a),
         Command::Report(a) => eval_cli::report_cmd(a),
+        Command::EncodeText(a) => models_cli::encode_text(a),
+        Command::Tokenize(a) => models_cli::tokenize(a),
+        Command::Bench(BenchCommand::T5(a)) => models_cli::bench_t5(a),
     }
 }
 

@@ -5,6 +5,7 @@
 pub mod checkpoint;
 pub mod policy;
 pub mod t5;
+pub mod text_cache;
 pub mod tokenizer;
 
 pub use policy::{Action, Frames, Observation, Policy, PolicyError};

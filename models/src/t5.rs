@@ -365,3 +365,92 @@ impl T5Encoder {
             .unwrap_or(DType::F32)
     }
 }
+
+impl T5Config {
+    /// `google-t5/t5-large` (v1.0, ReLU feed-forward).
+    pub fn t5_large() -> T5Config {
+        T5Config {
+            d_model: 1024,
+            d_kv: 64,
+            num_heads: 16,
+            d_ff: 4096,
+            num_layers: 24,
+            vocab_size: 32128,
+            num_buckets: 32,
+            max_distance: 128,
+            eps: 1e-6,
+            gated: false,
+        }
+    }
+    /// `google/flan-t5-large` (gated GELU feed-forward).
+    pub fn flan_t5_large() -> T5Config {
+        T5Config {
+            d_ff: 2816,
+            gated: true,
+            ..T5Config::t5_large()
+        }
+    }
+
+    /// Multiply-adds ×2 of one encoder pass over `l` tokens (batch 1).
+    pub fn flops(&self, l: usize) -> f64 {
+        let (d, inner, ff) = (self.d_model as f64, self.inner() as f64, self.d_ff as f64);
+        let l = l as f64;
+        let ffn = if self.gated { 3.0 } else { 2.0 } * 2.0 * l * d * ff;
+        self.num_layers as f64
+            * (2.0 * l * d * 3.0 * inner + 4.0 * l * l * inner + 2.0 * l * inner * d + ffn)
+    }
+}
+
+impl T5Encoder {
+    /// An encoder of `config` with random weights (normal, std 1/√fan_in, drawn on the device by
+    /// the engine's counter-based RNG), for benchmarks at real sizes without a download.
+    pub fn random(ctx: &Context, config: T5Config, seed: u64) -> Result<T5Encoder> {
+        let c = &config;
+        let (d, inner, ff) = (c.d_model, c.inner(), c.d_ff);
+        let mut rec = ctx.recorder("t5 random init");
+        let mut stream = 0u64;
+        let mut weight = |rec: &mut Recorder, shape: &[usize], std: f32| -> Result<Tensor> {
+            stream += 1;
+            let n = ops::normal(rec, shape, seed, stream, 0)?;
+            Ok(ops::scale(rec, &n, std, 0.0)?)
+        };
+        let ones = |n: usize| ctx.upload_f32(&[n], &vec![1.0; n]);
+        let mut layers = Vec::with_capacity(c.num_layers);
+        for _ in 0..c.num_layers {
+            let ffn = if c.gated {
+                FeedForward::Gated {
+                    wi01: weight(&mut rec, &[2 * ff, d], (d as f32).powf(-0.5))?,
+                    wo: weight(&mut rec, &[d, ff], (ff as f32).powf(-0.5))?,
+                }
+            } else {
+                FeedForward::Relu {
+                    wi: weight(&mut rec, &[ff, d], (d as f32).powf(-0.5))?,
+                    wo: weight(&mut rec, &[d, ff], (ff as f32).powf(-0.5))?,
+                }
+            };
+            layers.push(Layer {
+                ln0: ones(d)?,
+                wqkv: weight(&mut rec, &[3 * inner, d], (d as f32).powf(-0.5))?,
+                wo: weight(&mut rec, &[d, inner], (inner as f32).powf(-0.5))?,
+                ln1: ones(d)?,
+                ff: ffn,
+            });
+            // keep the recorder's uniform arena and kept buffers bounded
+            if rec.dispatches() > 200 {
+                std::mem::replace(&mut rec, ctx.recorder("t5 random init")).submit();
+            }
+        }
+        rec.submit();
+        let embed = engine::rng::normal(seed, 0, 0, c.vocab_size * d);
+        let rel_bias = engine::rng::normal(seed, 1 << 32, 0, c.num_buckets * c.num_heads);
+        Ok(T5Encoder {
+            config,
+            ctx: ctx.clone(),
+            embed,
+            rel_bias,
+            layers,
+            final_norm: ones(d)?,
+            fingerprint: seed,
+        })
+    }
+}

@@ -15,6 +15,8 @@ pub enum TokenizerError {
 
 pub struct T5Tokenizer {
     inner: tokenizers::Tokenizer,
+    /// Digest of the tokenizer.json bytes (for feature caches).
+    pub fingerprint: u64,
 }
 
 /// Ids (EOS included) and the vocabulary pieces they name.
@@ -26,11 +28,16 @@ pub struct Encoded {
 
 impl T5Tokenizer {
     pub fn from_file(path: &Path) -> Result<T5Tokenizer, TokenizerError> {
-        let inner = tokenizers::Tokenizer::from_file(path).map_err(|e| TokenizerError::Load {
+        let load = |m: String| TokenizerError::Load {
             path: path.display().to_string(),
-            message: e.to_string(),
-        })?;
-        Ok(T5Tokenizer { inner })
+            message: m,
+        };
+        let bytes = std::fs::read(path).map_err(|e| load(e.to_string()))?;
+        let inner = tokenizers::Tokenizer::from_bytes(&bytes).map_err(|e| load(e.to_string()))?;
+        Ok(T5Tokenizer {
+            inner,
+            fingerprint: crate::checkpoint::digest(0x9e37_79b9, &bytes),
+        })
     }
 
     /// `tokenizer.json` in a model folder.

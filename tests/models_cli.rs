@@ -1,0 +1,150 @@
+//! `paravla tokenize` and `paravla encode-text` end to end against the Hugging Face fixtures.
+
+use std::path::PathBuf;
+use std::process::Command;
+
+fn fixtures() -> PathBuf {
+    std::env::var_os("PARAVLA_SHARED")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared"))
+        .join("fixtures/models")
+}
+
+fn paravla(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_paravla"))
+        .args(args)
+        .output()
+        .unwrap()
+}
+
+#[test]
+fn tokenize_json_matches_the_fixture() {
+    let tj = fixtures().join("tokenizer/tokenizer.json");
+    let o = paravla(&[
+        "tokenize",
+        "--tokenizer",
+        tj.to_str().unwrap(),
+        "--text",
+        "Put the bowl on the stove.",
+        "--json",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(
+        v["ids"],
+        serde_json::json!([171, 9, 3, 49, 6, 3, 82, 10, 1])
+    );
+    assert_eq!(v["tokens"][0], "▁Pu");
+}
+
+#[test]
+fn encode_text_from_input_ids_matches_hugging_face() {
+    let dir = fixtures().join("t5_gated");
+    let bytes = std::fs::read(dir.join("io.safetensors")).unwrap();
+    let io = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+    let l = io.tensor("input_ids").unwrap().shape()[1];
+    let i64s = |n: &str| -> Vec<i64> {
+        io.tensor(n)
+            .unwrap()
+            .data()
+            .chunks_exact(8)
+            .map(|c| i64::from_le_bytes(c.try_into().unwrap()))
+            .collect()
+    };
+    let (ids, mask) = (i64s("input_ids"), i64s("attention_mask"));
+    let tmp = std::env::temp_dir().join(format!("paravla-enc-{}", std::process::id()));
+    std::fs::create_dir_all(&tmp).unwrap();
+    let inp = tmp.join("ids.json");
+    std::fs::write(&inp, serde_json::to_string(&serde_json::json!({"input_ids": ids.chunks(l).collect::<Vec<_>>(), "attention_mask": mask.chunks(l).collect::<Vec<_>>()})).unwrap()).unwrap();
+    let out = tmp.join("out.safetensors");
+    let o = paravla(&[
+        "encode-text",
+        "--encoder",
+        dir.to_str().unwrap(),
+        "--input-ids",
+        inp.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let ob = std::fs::read(&out).unwrap();
+    let st = safetensors::SafeTensors::deserialize(&ob).unwrap();
+    let got: Vec<f32> = st
+        .tensor("last_hidden_state")
+        .unwrap()
+        .data()
+        .chunks_exact(4)
+        .map(|c| f32::from_le_bytes(c.try_into().unwrap()))
+        .collect();
+    let want: Vec<f32> = io
+        .tensor("last_hidden_state")
+        .unwrap()
+        .data()
+        .chunks_exact(4)
+        .map(|c| f32::from_le_bytes(c.try_into().unwrap()))
+        .collect();
+    assert_eq!(
+        st.tensor("last_hidden_state").unwrap().shape(),
+        io.tensor("last_hidden_state").unwrap().shape()
+    );
+    let d = 64;
+    let scale = want.iter().fold(0f32, |m, v| m.max(v.abs()));
+    for (r, &m) in mask.iter().enumerate() {
+        if m == 1 {
+            for k in 0..d {
+                assert!(
+                    (got[r * d + k] - want[r * d + k]).abs() <= 1e-4 * scale,
+                    "row {r}"
+                );
+            }
+        }
+    }
+    assert_eq!(
+        st.tensor("attention_mask").unwrap().dtype(),
+        safetensors::Dtype::I64
+    );
+
+    // out-of-range ids and empty texts are refused with a clear message
+    std::fs::write(&inp, r#"{"input_ids": [[5, 999, 1]]}"#).unwrap();
+    let o = paravla(&[
+        "encode-text",
+        "--encoder",
+        dir.to_str().unwrap(),
+        "--input-ids",
+        inp.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(
+        !o.status.success()
+            && String::from_utf8_lossy(&o.stderr).contains("token id 999 at position 1")
+    );
+    let tok = fixtures().join("tokenizer/tokenizer.json");
+    let o = paravla(&[
+        "encode-text",
+        "--encoder",
+        dir.to_str().unwrap(),
+        "--tokenizer",
+        tok.to_str().unwrap(),
+        "--text",
+        " ",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(
+        !o.status.success() && String::from_utf8_lossy(&o.stderr).contains("empty"),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    // a missing tensor is named with its folder
+    let o = paravla(&[
+        "encode-text",
+        "--encoder",
+        fixtures().join("dinov2").to_str().unwrap(),
+        "--input-ids",
+        inp.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("dinov2"));
+}
