@@ -105,7 +105,25 @@ struct KernelArgs {
     json: bool,
 }
 
+/// The Vulkan loader and Mesa print warnings without a runtime directory (headless machines,
+/// CI): give the process a private one when none is set.
+fn ensure_runtime_dir() {
+    let ok = std::env::var_os("XDG_RUNTIME_DIR").is_some_and(|d| std::path::Path::new(&d).is_dir());
+    if !ok {
+        let dir = std::env::temp_dir().join(format!("paravla-xdg-{}", std::process::id()));
+        if std::fs::create_dir_all(&dir).is_ok() {
+            #[cfg(unix)]
+            {
+                use std::os::unix::fs::PermissionsExt;
+                let _ = std::fs::set_permissions(&dir, std::fs::Permissions::from_mode(0o700));
+            }
+            std::env::set_var("XDG_RUNTIME_DIR", &dir);
+        }
+    }
+}
+
 fn main() -> Result<()> {
+    ensure_runtime_dir();
     match Cli::parse().command {
         Command::Info(a) => info(a),
         Command::Bench(BenchCommand::Kernels(a)) => bench_kernels(a),

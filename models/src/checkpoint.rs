@@ -193,6 +193,13 @@ impl Checkpoint {
         Ok(ctx.upload_bytes(&shape, dtype.unwrap_or(DType::F32), &bytes)?)
     }
 
+    /// A tensor decoded to f32 with its stored shape.
+    pub fn f32s_shape(&self, name: &str) -> Result<(Vec<f32>, Vec<usize>)> {
+        let (v, _) = self.view(name)?;
+        let shape = v.shape().to_vec();
+        Ok((self.f32s(name, &shape)?, shape))
+    }
+
     /// A tensor decoded to f32 on the CPU (embedding tables gathered on the host).
     pub fn f32s(&self, name: &str, shape: &[usize]) -> Result<Vec<f32>> {
         let (v, _) = self.view(name)?;

@@ -3,7 +3,9 @@
 //! and ParaVLA are the next issues.
 
 pub mod checkpoint;
+pub mod dinov2;
 pub mod policy;
+pub mod resample;
 pub mod t5;
 pub mod text_cache;
 pub mod tokenizer;

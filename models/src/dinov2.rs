@@ -1,0 +1,393 @@
+//! DINOv2 vision encoder (../shared/spec/models.md §3), exact to Hugging Face `Dinov2Model` and
+//! `Dinov2WithRegistersModel` (transformers 4.53.3):
+//!
+//! ```text
+//! E = conv14x14(img) (im2col + matmul);  x = [cls; E] + pos;  with registers: [cls, regs, E]
+//! per layer:  x += λ1 ⊙ Attn(LN1(x)) · Wo + bo      (qkv fused, scale 1/√hd)
+//!             x += λ2 ⊙ fc2(gelu_erf(fc1(LN2(x))))  (giant: SwiGLU weights_in / weights_out)
+//! y = LN(x); pooler = y[:, 0]
+//! ```
+//! The position table is interpolated from the checkpoint's grid to the input's once per input
+//! size: plain bicubic (A = −0.75) for `Dinov2Model`, antialiased bicubic for
+//! `Dinov2WithRegistersModel`, as each HF class does.
+
+use std::cell::RefCell;
+use std::collections::HashMap;
+use std::path::Path;
+
+use engine::ops::{self, Activation, Attention, Epilogue, View};
+use engine::{Context, Recorder, Tensor};
+
+use crate::checkpoint::{Checkpoint, CheckpointError, Result};
+use crate::resample;
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum PosInterpolation {
+    /// `interpolate(size, mode="bicubic", align_corners=False)` (Dinov2Model, transformers ≥ 4.45).
+    Bicubic,
+    /// The same with `antialias=True` (Dinov2WithRegistersModel).
+    BicubicAntialias,
+}
+
+#[derive(Clone, Debug, PartialEq)]
+pub struct Dinov2Config {
+    pub hidden: usize,
+    pub layers: usize,
+    pub heads: usize,
+    pub mlp_hidden: usize,
+    pub patch: usize,
+    pub channels: usize,
+    /// Side of the checkpoint's position grid (image_size / patch).
+    pub grid: usize,
+    pub registers: usize,
+    pub eps: f32,
+    pub swiglu: bool,
+    pub interpolation: PosInterpolation,
+}
+
+enum Mlp {
+    Gelu {
+        fc1: (Tensor, Tensor),
+        fc2: (Tensor, Tensor),
+    },
+    SwiGlu {
+        w_in: (Tensor, Tensor),
+        w_out: (Tensor, Tensor),
+    },
+}
+
+struct Layer {
+    norm1: (Tensor, Tensor),
+    qkv: (Tensor, Tensor),
+    out: (Tensor, Tensor),
+    ls1: Tensor,
+    norm2: (Tensor, Tensor),
+    mlp: Mlp,
+    ls2: Tensor,
+}
+
+pub struct Dinov2 {
+    pub config: Dinov2Config,
+    ctx: Context,
+    patch_w: Tensor,
+    patch_b: Tensor,
+    cls: Vec<f32>,
+    registers: Vec<f32>,
+    /// (1 + grid², hidden) as stored.
+    pos: Vec<f32>,
+    layers: Vec<Layer>,
+    norm: (Tensor, Tensor),
+    /// Interpolated position tables per (grid h, grid w), on the host.
+    pos_cache: RefCell<HashMap<(usize, usize), std::rc::Rc<Vec<f32>>>>,
+}
+
+impl Dinov2 {
+    pub fn load(ctx: &Context, folder: &Path) -> Result<Dinov2> {
+        let ck = Checkpoint::open(folder)?;
+        let v = ck.config()?;
+        let folder_s = folder.display().to_string();
+        let field = |k: &str| -> Result<usize> {
+            v[k].as_u64()
+                .map(|x| x as usize)
+                .ok_or_else(|| CheckpointError::File {
+                    path: format!("{folder_s}/config.json"),
+                    message: format!("missing integer field `{k}`"),
+                })
+        };
+        let hidden = field("hidden_size")?;
+        let patch = field("patch_size")?;
+        let with_registers = v["model_type"].as_str() == Some("dinov2_with_registers")
+            || ck.has("embeddings.register_tokens");
+        let swiglu = v["use_swiglu_ffn"].as_bool().unwrap_or(false)
+            || ck.has("encoder.layer.0.mlp.weights_in.weight");
+        let mlp_ratio = v["mlp_ratio"].as_f64().unwrap_or(4.0);
+        let mlp_hidden = if swiglu {
+            // HF Dinov2SwiGLUFFN: hidden = int(hidden·ratio·2/3) rounded up to a multiple of 8
+            (((hidden as f64 * mlp_ratio) as usize * 2 / 3) + 7) / 8 * 8
+        } else {
+            (hidden as f64 * mlp_ratio) as usize
+        };
+        let n_pos = ck.f32s_shape("embeddings.position_embeddings")?.1[1];
+        let grid = ((n_pos - 1) as f64).sqrt().round() as usize;
+        if grid * grid + 1 != n_pos {
+            return Err(CheckpointError::File {
+                path: folder_s.clone(),
+                message: format!("position_embeddings has {n_pos} rows, not 1 + a square grid"),
+            });
+        }
+        let cfg = Dinov2Config {
+            hidden,
+            layers: field("num_hidden_layers")?,
+            heads: field("num_attention_heads")?,
+            mlp_hidden,
+            patch,
+            channels: v["num_channels"].as_u64().unwrap_or(3) as usize,
+            grid,
+            registers: if with_registers {
+                v["num_register_tokens"].as_u64().unwrap_or(4) as usize
+            } else {
+                0
+            },
+            eps: v["layer_norm_eps"].as_f64().unwrap_or(1e-6) as f32,
+            swiglu,
+            interpolation: if with_registers {
+                PosInterpolation::BicubicAntialias
+            } else {
+                PosInterpolation::Bicubic
+            },
+        };
+        let d = hidden;
+        let wb = |name: &str, out: usize, inp: usize| -> Result<(Tensor, Tensor)> {
+            Ok((
+                ck.tensor(ctx, &format!("{name}.weight"), &[out, inp])?,
+                ck.tensor(ctx, &format!("{name}.bias"), &[out])?,
+            ))
+        };
+        let norm = |name: &str| -> Result<(Tensor, Tensor)> {
+            Ok((
+                ck.tensor(ctx, &format!("{name}.weight"), &[d])?,
+                ck.tensor(ctx, &format!("{name}.bias"), &[d])?,
+            ))
+        };
+        let mut layers = Vec::with_capacity(cfg.layers);
+        for l in 0..cfg.layers {
+            let p = |s: &str| format!("encoder.layer.{l}.{s}");
+            let att = |w: &str, kind: &str| p(&format!("attention.attention.{w}.{kind}"));
+            let qkv_w = ck.concat_rows(
+                ctx,
+                &[
+                    att("query", "weight"),
+                    att("key", "weight"),
+                    att("value", "weight"),
+                ],
+                &[d],
+            )?;
+            let qkv_b = ck.concat_rows(
+                ctx,
+                &[
+                    att("query", "bias"),
+                    att("key", "bias"),
+                    att("value", "bias"),
+                ],
+                &[],
+            )?;
+            let mlp = if swiglu {
+                Mlp::SwiGlu {
+                    w_in: wb(&p("mlp.weights_in"), 2 * cfg.mlp_hidden, d)?,
+                    w_out: wb(&p("mlp.weights_out"), d, cfg.mlp_hidden)?,
+                }
+            } else {
+                Mlp::Gelu {
+                    fc1: wb(&p("mlp.fc1"), cfg.mlp_hidden, d)?,
+                    fc2: wb(&p("mlp.fc2"), d, cfg.mlp_hidden)?,
+                }
+            };
+            layers.push(Layer {
+                norm1: norm(&p("norm1"))?,
+                qkv: (qkv_w, qkv_b),
+                out: wb(&p("attention.output.dense"), d, d)?,
+                ls1: ck.tensor(ctx, &p("layer_scale1.lambda1"), &[d])?,
+                norm2: norm(&p("norm2"))?,
+                mlp,
+                ls2: ck.tensor(ctx, &p("layer_scale2.lambda1"), &[d])?,
+            });
+        }
+        let registers = if cfg.registers > 0 {
+            ck.f32s("embeddings.register_tokens", &[1, cfg.registers, d])?
+        } else {
+            vec![]
+        };
+        Ok(Dinov2 {
+            patch_w: ck.tensor(
+                ctx,
+                "embeddings.patch_embeddings.projection.weight",
+                &[d, cfg.channels, patch, patch],
+            )?,
+            patch_b: ck.tensor(ctx, "embeddings.patch_embeddings.projection.bias", &[d])?,
+            cls: ck.f32s("embeddings.cls_token", &[1, 1, d])?,
+            registers,
+            pos: ck.f32s("embeddings.position_embeddings", &[1, n_pos, d])?,
+            layers,
+            norm: norm("layernorm")?,
+            config: cfg,
+            ctx: ctx.clone(),
+            pos_cache: RefCell::new(HashMap::new()),
+        })
+    }
+
+    /// The position table for a (gh, gw) patch grid: (1 + gh·gw, hidden), CLS row first.
+    pub fn position_table(&self, gh: usize, gw: usize) -> std::rc::Rc<Vec<f32>> {
+        if let Some(t) = self.pos_cache.borrow().get(&(gh, gw)) {
+            return t.clone();
+        }
+        let (g, d) = (self.config.grid, self.config.hidden);
+        let table = if gh == g && gw == g {
+            self.pos.clone()
+        } else {
+            let (rows, cols) = match self.config.interpolation {
+                PosInterpolation::Bicubic => (resample::bicubic(g, gh), resample::bicubic(g, gw)),
+                PosInterpolation::BicubicAntialias => (
+                    resample::bicubic_antialias(g, gh),
+                    resample::bicubic_antialias(g, gw),
+                ),
+            };
+            let mut out = vec![0f32; (1 + gh * gw) * d];
+            out[..d].copy_from_slice(&self.pos[..d]);
+            for c in 0..d {
+                let plane: Vec<f64> = (0..g * g)
+                    .map(|i| self.pos[(1 + i) * d + c] as f64)
+                    .collect();
+                let r = resample::resample_plane(&plane, g, &rows, &cols);
+                for (i, v) in r.into_iter().enumerate() {
+                    out[(1 + i) * d + c] = v as f32;
+                }
+            }
+            out
+        };
+        let t = std::rc::Rc::new(table);
+        self.pos_cache.borrow_mut().insert((gh, gw), t.clone());
+        t
+    }
+
+    /// Records the encoder for `pixels` (B, C, H, W) f32 (already normalised). Returns
+    /// `last_hidden_state` (B, 1 + R + N, D) and, with `keep_hidden`, HF's hidden states
+    /// (embeddings, then each layer's output before the final norm).
+    pub fn forward(
+        &self,
+        rec: &mut Recorder,
+        pixels: &Tensor,
+        keep_hidden: bool,
+    ) -> Result<(Tensor, Vec<Tensor>)> {
+        let c = &self.config;
+        let (b, h, w) = match pixels.shape() {
+            [b, ch, h, w] if *ch == c.channels => (*b, *h, *w),
+            s => {
+                return Err(CheckpointError::File {
+                    path: "pixel_values".into(),
+                    message: format!("shape {s:?} is not (B, {}, H, W)", c.channels),
+                })
+            }
+        };
+        if h % c.patch != 0 || w % c.patch != 0 {
+            return Err(CheckpointError::File {
+                path: "pixel_values".into(),
+                message: format!(
+                    "size {h}x{w} is not divisible by the patch size {}",
+                    c.patch
+                ),
+            });
+        }
+        let (gh, gw, d) = (h / c.patch, w / c.patch, c.hidden);
+        let n = gh * gw;
+        let pos = self.position_table(gh, gw);
+        let patches = ops::patch_embed(rec, pixels, &self.patch_w, Some(&self.patch_b))?; // (B, N, D)
+        let pos_patches = self.ctx.upload_f32(&[n, d], &pos[d..])?;
+        let patches = ops::add(rec, &patches, &pos_patches)?;
+        // CLS (+ its position) and the registers (no position), per image, from the host
+        let lead = 1 + c.registers;
+        let mut head = Vec::with_capacity(b * lead * d);
+        for _ in 0..b {
+            head.extend(self.cls.iter().zip(&pos[..d]).map(|(a, p)| a + p));
+            head.extend_from_slice(&self.registers);
+        }
+        let head = self.ctx.upload_f32(&[b, lead, d], &head)?;
+        let mut x = ops::concat(rec, &[&head, &patches], 1)?; // (B, lead + N, D)
+        let t = lead + n;
+        let mut hidden = Vec::new();
+        if keep_hidden {
+            hidden.push(x.clone());
+        }
+        let hd = d / c.heads;
+        for l in &self.layers {
+            let hn = ops::layer_norm(rec, &x, &l.norm1.0, &l.norm1.1, c.eps)?;
+            let qkv = ops::linear(rec, &hn, &l.qkv.0, Some(&l.qkv.1), Epilogue::default())?;
+            let q = View {
+                tensor: &qkv,
+                offset: 0,
+                row_stride: 3 * d,
+                batch_stride: t * 3 * d,
+            };
+            let spec = Attention {
+                batch: b,
+                lq: t,
+                lk: t,
+                heads: c.heads,
+                head_dim: hd,
+                q,
+                k: View { offset: d, ..q },
+                v: View { offset: 2 * d, ..q },
+                scale: 1.0 / (hd as f32).sqrt(),
+                bias: None,
+                key_mask: None,
+                causal: false,
+            };
+            let a = ops::attention(rec, &spec)?;
+            x = ops::linear(
+                rec,
+                &a,
+                &l.out.0,
+                Some(&l.out.1),
+                Epilogue {
+                    scale: Some(&l.ls1),
+                    residual: Some(&x),
+                    ..Default::default()
+                },
+            )?;
+            let hn = ops::layer_norm(rec, &x, &l.norm2.0, &l.norm2.1, c.eps)?;
+            x = match &l.mlp {
+                Mlp::Gelu { fc1, fc2 } => {
+                    let f = ops::linear(
+                        rec,
+                        &hn,
+                        &fc1.0,
+                        Some(&fc1.1),
+                        Epilogue::act(Activation::Gelu),
+                    )?;
+                    ops::linear(
+                        rec,
+                        &f,
+                        &fc2.0,
+                        Some(&fc2.1),
+                        Epilogue {
+                            scale: Some(&l.ls2),
+                            residual: Some(&x),
+                            ..Default::default()
+                        },
+                    )?
+                }
+                Mlp::SwiGlu { w_in, w_out } => {
+                    let g = ops::linear(rec, &hn, &w_in.0, Some(&w_in.1), Epilogue::default())?;
+                    let f = ops::gated(rec, &g, Activation::Silu)?;
+                    ops::linear(
+                        rec,
+                        &f,
+                        &w_out.0,
+                        Some(&w_out.1),
+                        Epilogue {
+                            scale: Some(&l.ls2),
+                            residual: Some(&x),
+                            ..Default::default()
+                        },
+                    )?
+                }
+            };
+            if keep_hidden {
+                hidden.push(x.clone());
+            }
+        }
+        let y = ops::layer_norm(rec, &x, &self.norm.0, &self.norm.1, c.eps)?;
+        Ok((y, hidden))
+    }
+
+    /// `last_hidden_state` (B, T, D) and `pooler_output` (B, D) on the host, one submit.
+    pub fn encode(&self, pixels: &Tensor) -> Result<(Vec<f32>, Vec<f32>)> {
+        let mut rec = self.ctx.recorder("dinov2");
+        let (y, _) = self.forward(&mut rec, pixels, false)?;
+        let r = rec.read(&y);
+        rec.submit();
+        let y = r.wait()?;
+        let (t, d) = (y.len() / pixels.shape()[0], self.config.hidden);
+        let pooler = y.chunks(t).flat_map(|img| img[..d].to_vec()).collect();
+        Ok((y, pooler))
+    }
+}
