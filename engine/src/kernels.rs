@@ -19,12 +19,13 @@ pub enum Family {
     Patch,
     Layout,
     Rng,
+    Image,
 }
 
 const COMMON: &str = include_str!("../../shaders/common.wgsl");
 
 impl Family {
-    pub const ALL: [Family; 9] = [
+    pub const ALL: [Family; 10] = [
         Family::Matmul,
         Family::Attention,
         Family::Norm,
@@ -34,6 +35,7 @@ impl Family {
         Family::Patch,
         Family::Layout,
         Family::Rng,
+        Family::Image,
     ];
 
     pub fn file(self) -> &'static str {
@@ -47,6 +49,7 @@ impl Family {
             Family::Patch => "patch.wgsl",
             Family::Layout => "layout.wgsl",
             Family::Rng => "rng.wgsl",
+            Family::Image => "image.wgsl",
         }
     }
 
@@ -61,6 +64,7 @@ impl Family {
             Family::Patch => include_str!("../../shaders/patch.wgsl"),
             Family::Layout => include_str!("../../shaders/layout.wgsl"),
             Family::Rng => include_str!("../../shaders/rng.wgsl"),
+            Family::Image => include_str!("../../shaders/image.wgsl"),
         }
     }
 
@@ -134,6 +138,11 @@ pub(crate) const COPY_STRIDED: KernelDef = KernelDef {
     family: Family::Layout,
     entry: "copy_strided",
     bindings: &[U, R, W],
+};
+pub(crate) const RESAMPLE_NORMALIZE: KernelDef = KernelDef {
+    family: Family::Image,
+    entry: "resample_normalize",
+    bindings: &[U, R, R, R, W],
 };
 pub(crate) const NORMAL: KernelDef = KernelDef {
     family: Family::Rng,

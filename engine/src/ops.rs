@@ -1354,3 +1354,133 @@ pub fn normal(
     normal_into(rec, seed, stream, offset, &y)?;
     Ok(y)
 }
+
+/// A resampling taps table on the device: for each of `out` output indices, `k` pairs
+/// (input index, weight); unused pairs have weight 0.
+#[derive(Clone, Debug)]
+pub struct Taps {
+    pub out: usize,
+    pub k: usize,
+    pub table: Tensor,
+}
+
+/// Packs taps `[(index, weight)]` per output into `k`-wide pairs (k = the widest row, at least
+/// `min_k`).
+pub fn pack_taps(taps: &[Vec<(usize, f64)>], min_k: usize) -> (usize, Vec<f32>) {
+    let k = taps
+        .iter()
+        .map(Vec::len)
+        .max()
+        .unwrap_or(1)
+        .max(min_k)
+        .max(1);
+    let mut data = vec![0f32; taps.len() * k * 2];
+    for (o, row) in taps.iter().enumerate() {
+        for (j, &(i, w)) in row.iter().enumerate() {
+            data[(o * k + j) * 2] = i as f32;
+            data[(o * k + j) * 2 + 1] = w as f32;
+        }
+    }
+    (k, data)
+}
+
+impl crate::Context {
+    /// Uploads a taps table for [`resample_normalize`], at least `min_k` pairs wide (row and
+    /// column tables of one call must share k).
+    pub fn upload_taps(&self, taps: &[Vec<(usize, f64)>], min_k: usize) -> Result<Taps> {
+        let (k, data) = pack_taps(taps, min_k);
+        Ok(Taps {
+            out: taps.len(),
+            k,
+            table: self.upload_f32(&[taps.len(), k, 2], &data)?,
+        })
+    }
+
+    /// RGB8 frames (B, H, W, 3) as bytes, stored four per u32 word.
+    pub fn upload_rgb8(&self, b: usize, h: usize, w: usize, bytes: &[u8]) -> Result<Tensor> {
+        if bytes.len() != b * h * w * 3 {
+            return Err(shape_err(
+                "upload_rgb8",
+                format!("{} bytes for ({b}, {h}, {w}, 3) frames", bytes.len()),
+            ));
+        }
+        let mut padded = bytes.to_vec();
+        padded.resize(bytes.len().div_ceil(4) * 4, 0);
+        self.upload_bytes(&[padded.len() / 4], DType::U32, &padded)
+    }
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, Pod, Zeroable)]
+struct ImageParams {
+    b: u32,
+    h: u32,
+    w: u32,
+    k: u32,
+    oh: u32,
+    ow: u32,
+    _p0: u32,
+    _p1: u32,
+    mean: [f32; 4],
+    inv_std: [f32; 4],
+}
+
+/// Resamples RGB8 frames (B, H, W, 3) with `rows`/`cols` taps and normalises:
+/// `(x/255 − mean[c]) / std[c]`, written (B, 3, OH, OW) f32.
+#[allow(clippy::too_many_arguments)]
+pub fn resample_normalize(
+    rec: &mut Recorder,
+    frames: &Tensor,
+    b: usize,
+    h: usize,
+    w: usize,
+    rows: &Taps,
+    cols: &Taps,
+    mean: [f32; 3],
+    std: [f32; 3],
+) -> Result<Tensor> {
+    const OP: &str = "resample_normalize";
+    if frames.dtype() != DType::U32 || frames.len() * 4 < b * h * w * 3 {
+        return Err(shape_err(
+            OP,
+            format!("frames must hold ({b}, {h}, {w}, 3) bytes (Context::upload_rgb8)"),
+        ));
+    }
+    if rows.k != cols.k {
+        return Err(shape_err(
+            OP,
+            format!(
+                "row taps k = {} differ from column taps k = {}",
+                rows.k, cols.k
+            ),
+        ));
+    }
+    let y = rec
+        .context()
+        .empty(&[b, 3, rows.out, cols.out], DType::F32)?;
+    let p = ImageParams {
+        b: b as u32,
+        h: h as u32,
+        w: w as u32,
+        k: rows.k as u32,
+        oh: rows.out as u32,
+        ow: cols.out as u32,
+        _p0: 0,
+        _p1: 0,
+        mean: [mean[0], mean[1], mean[2], 0.0],
+        inv_std: [1.0 / std[0], 1.0 / std[1], 1.0 / std[2], 0.0],
+    };
+    rec.dispatch(
+        &kernels::RESAMPLE_NORMALIZE,
+        &[],
+        bytemuck::bytes_of(&p),
+        &[
+            Arg::T(frames),
+            Arg::T(&rows.table),
+            Arg::T(&cols.table),
+            Arg::T(&y),
+        ],
+        grid(y.len().div_ceil(256)),
+    )?;
+    Ok(y)
+}

@@ -346,3 +346,37 @@ pub fn concat(xs: &[(&[f32], &[usize])], dim: usize) -> Vec<f32> {
         })
         .collect()
 }
+
+/// Twin of `ops::resample_normalize`: frames (B, H, W, 3) u8 → (B, 3, OH, OW).
+#[allow(clippy::too_many_arguments)]
+pub fn resample_normalize(
+    frames: &[u8],
+    b: usize,
+    h: usize,
+    w: usize,
+    rows: &[Vec<(usize, f64)>],
+    cols: &[Vec<(usize, f64)>],
+    mean: [f32; 3],
+    std: [f32; 3],
+) -> Vec<f32> {
+    let _ = h;
+    let (oh, ow) = (rows.len(), cols.len());
+    let mut y = vec![0f32; b * 3 * oh * ow];
+    for bi in 0..b {
+        for c in 0..3 {
+            for oy in 0..oh {
+                for ox in 0..ow {
+                    let mut acc = 0f64;
+                    for &(ri, rw) in &rows[oy] {
+                        for &(ci, cw) in &cols[ox] {
+                            acc += rw * cw * frames[((bi * h + ri) * w + ci) * 3 + c] as f64;
+                        }
+                    }
+                    y[((bi * 3 + c) * oh + oy) * ow + ox] =
+                        ((acc / 255.0 - mean[c] as f64) / std[c] as f64) as f32;
+                }
+            }
+        }
+    }
+    y
+}

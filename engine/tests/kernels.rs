@@ -863,3 +863,51 @@ fn gpu_noise_is_bit_identical_to_cpu_twin() {
         assert_eq!(diff, 0, "seed {seed} stream {stream} offset {offset}: {diff} of {n} values differ in bits (first: {:?} vs {:?})", got.first(), want.first());
     }
 }
+
+#[test]
+fn resample_normalize_matches_reference_on_odd_shapes() {
+    use rand::Rng;
+    let c = ctx();
+    for (i, &(b, h, w, oh, ow)) in [
+        (1, 1, 1, 1, 1),
+        (2, 7, 65, 5, 33),
+        (3, 65, 7, 130, 9),
+        (1, 257, 33, 224, 65),
+    ]
+    .iter()
+    .enumerate()
+    {
+        let mut r = rng(300 + i as u64);
+        let frames: Vec<u8> = (0..b * h * w * 3)
+            .map(|_| r.random_range(0..=255u32) as u8)
+            .collect();
+        // random taps of varying width (the widest sets k; others are padded with zero weights)
+        let taps = |r: &mut rand::rngs::StdRng, out: usize, inp: usize| -> Vec<Vec<(usize, f64)>> {
+            (0..out)
+                .map(|_| {
+                    (0..r.random_range(1..=4))
+                        .map(|_| (r.random_range(0..inp), r.random_range(-0.5..1.5)))
+                        .collect()
+                })
+                .collect()
+        };
+        let (rows, cols) = (taps(&mut r, oh, h), taps(&mut r, ow, w));
+        let k = rows.iter().chain(&cols).map(Vec::len).max().unwrap();
+        let (mean, std) = ([0.485, 0.456, 0.406], [0.229, 0.224, 0.225]);
+        let ft = c.upload_rgb8(b, h, w, &frames).unwrap();
+        let (rt, ct) = (
+            c.upload_taps(&rows, k).unwrap(),
+            c.upload_taps(&cols, k).unwrap(),
+        );
+        let mut rec = c.recorder("resample");
+        let y = ops::resample_normalize(&mut rec, &ft, b, h, w, &rt, &ct, mean, std).unwrap();
+        rec.submit();
+        let want = cpu::resample_normalize(&frames, b, h, w, &rows, &cols, mean, std);
+        assert_close(
+            &read(&y),
+            &want,
+            TOL,
+            &format!("resample {b}x{h}x{w} -> {oh}x{ow}"),
+        );
+    }
+}

@@ -5,6 +5,7 @@
 pub mod checkpoint;
 pub mod dinov2;
 pub mod policy;
+pub mod preprocess;
 pub mod resample;
 pub mod t5;
 pub mod text_cache;
