@@ -39,6 +39,8 @@ enum Command {
     EncodeText(models_cli::EncodeTextArgs),
     /// T5 token ids (EOS included) and pieces of a text.
     Tokenize(models_cli::TokenizeArgs),
+    /// DINOv2 features of images (PNG, preprocessed on the GPU) or pixel tensors.
+    EncodeImage(models_cli::EncodeImageArgs),
 }
 
 #[derive(Args)]
@@ -76,6 +78,8 @@ enum BenchCommand {
     Kernels(KernelArgs),
     /// T5-large encode time for 1..64 tokens (random weights, real configuration).
     T5(models_cli::BenchT5Args),
+    /// DINOv2-L time per image at 224 for several batch sizes (random weights).
+    Dinov2(models_cli::BenchDinoArgs),
 }
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -133,6 +137,8 @@ fn main() -> Result<()> {
         Command::EncodeText(a) => models_cli::encode_text(a),
         Command::Tokenize(a) => models_cli::tokenize(a),
         Command::Bench(BenchCommand::T5(a)) => models_cli::bench_t5(a),
+        Command::Bench(BenchCommand::Dinov2(a)) => models_cli::bench_dinov2(a),
+        Command::EncodeImage(a) => models_cli::encode_image(a),
     }
 }
 

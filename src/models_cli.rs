@@ -231,3 +231,189 @@ pub fn bench_t5(a: BenchT5Args) -> Result<()> {
     }
     Ok(())
 }
+
+#[derive(Args)]
+pub struct EncodeImageArgs {
+    /// Hugging Face DINOv2 folder (Dinov2Model or Dinov2WithRegistersModel).
+    #[arg(long)]
+    encoder: PathBuf,
+    /// safetensors with `pixel_values` (B, 3, H, W) f32, already normalised.
+    #[arg(long, conflicts_with = "image")]
+    pixels: Option<PathBuf>,
+    /// RGB PNG images of one size (a batch), preprocessed on the GPU.
+    #[arg(long, num_args = 1..)]
+    image: Vec<PathBuf>,
+    /// Resize filter for --image: bilinear, bilinear-aa, bicubic, bicubic-aa, resize256-crop224.
+    #[arg(long, default_value = "bilinear")]
+    resize: String,
+    #[arg(long, default_value_t = 224)]
+    size: usize,
+    /// Output safetensors: last_hidden_state (B, T, D), pooler_output (B, D).
+    #[arg(long)]
+    out: PathBuf,
+    #[command(flatten)]
+    device: DeviceArgs,
+}
+
+fn read_png(path: &PathBuf) -> Result<(usize, usize, Vec<u8>)> {
+    let f = std::fs::File::open(path).with_context(|| format!("opening {}", path.display()))?;
+    let mut reader = png::Decoder::new(std::io::BufReader::new(f))
+        .read_info()
+        .with_context(|| format!("{} is not a readable PNG", path.display()))?;
+    let mut buf = vec![0; reader.output_buffer_size().context("image too large")?];
+    let info = reader
+        .next_frame(&mut buf)
+        .with_context(|| format!("decoding {}", path.display()))?;
+    if info.bit_depth != png::BitDepth::Eight || info.color_type != png::ColorType::Rgb {
+        bail!(
+            "{}: {:?} {:?}, expected 8-bit RGB (3 channels)",
+            path.display(),
+            info.color_type,
+            info.bit_depth
+        );
+    }
+    buf.truncate(info.buffer_size());
+    Ok((info.height as usize, info.width as usize, buf))
+}
+
+pub fn encode_image(a: EncodeImageArgs) -> Result<()> {
+    let ctx = a.device.context()?;
+    let m = models::dinov2::Dinov2::load(&ctx, &a.encoder)?;
+    let pixels = match (&a.pixels, a.image.is_empty()) {
+        (Some(p), _) => {
+            let bytes = std::fs::read(p).with_context(|| format!("reading {}", p.display()))?;
+            let st = safetensors::SafeTensors::deserialize(&bytes)
+                .with_context(|| format!("{} is not safetensors", p.display()))?;
+            let t = st
+                .tensor("pixel_values")
+                .with_context(|| format!("{}: no `pixel_values`", p.display()))?;
+            if t.dtype() != safetensors::Dtype::F32 {
+                bail!(
+                    "{}: pixel_values must be F32, got {:?}",
+                    p.display(),
+                    t.dtype()
+                );
+            }
+            ctx.upload_view("pixel_values", &t)?
+        }
+        (None, false) => {
+            let imgs = a.image.iter().map(read_png).collect::<Result<Vec<_>>>()?;
+            let (h, w) = (imgs[0].0, imgs[0].1);
+            if let Some((i, _)) = imgs
+                .iter()
+                .enumerate()
+                .find(|(_, im)| (im.0, im.1) != (h, w))
+            {
+                bail!(
+                    "{} is {}x{}, the first image is {h}x{w}: a batch needs one size",
+                    a.image[i].display(),
+                    imgs[i].0,
+                    imgs[i].1
+                );
+            }
+            let bytes: Vec<u8> = imgs.iter().flat_map(|im| im.2.iter().copied()).collect();
+            let resize = models::preprocess::Resize::parse(&a.resize)
+                .with_context(|| format!("unknown --resize `{}`", a.resize))?;
+            let pre = models::preprocess::Preprocess::new(&ctx, resize, a.size);
+            let frames = ctx.upload_rgb8(imgs.len(), h, w, &bytes)?;
+            let mut rec = ctx.recorder("preprocess");
+            let px = pre.record(&mut rec, &frames, imgs.len(), h, w)?;
+            rec.submit();
+            px
+        }
+        (None, true) => bail!("give --pixels FILE.safetensors or --image A.png ..."),
+    };
+    let (y, pooler) = m.encode(&pixels)?;
+    let (b, d) = (pixels.shape()[0], m.config.hidden);
+    let t = y.len() / (b * d);
+    let yb: Vec<u8> = y.iter().flat_map(|v| v.to_le_bytes()).collect();
+    let pb: Vec<u8> = pooler.iter().flat_map(|v| v.to_le_bytes()).collect();
+    use safetensors::{tensor::TensorView, Dtype};
+    let tensors = [
+        (
+            "last_hidden_state",
+            TensorView::new(Dtype::F32, vec![b, t, d], &yb)?,
+        ),
+        (
+            "pooler_output",
+            TensorView::new(Dtype::F32, vec![b, d], &pb)?,
+        ),
+    ];
+    safetensors::serialize_to_file(tensors, None, &a.out)
+        .with_context(|| format!("writing {}", a.out.display()))?;
+    eprintln!(
+        "encoded {b} image(s) -> {} ({b}, {t}, {d})",
+        a.out.display()
+    );
+    Ok(())
+}
+
+#[derive(Args)]
+pub struct BenchDinoArgs {
+    /// Images per forward (both cameras of N environments = 2N).
+    #[arg(long, default_value = "1,2,8", value_delimiter = ',')]
+    batch: Vec<usize>,
+    #[arg(long, default_value_t = 224)]
+    size: usize,
+    #[arg(long)]
+    json: bool,
+    #[command(flatten)]
+    device: DeviceArgs,
+}
+
+pub fn bench_dinov2(a: BenchDinoArgs) -> Result<()> {
+    let ctx = a.device.context()?;
+    let cfg = models::dinov2::Dinov2Config::large();
+    let m = models::dinov2::Dinov2::random(&ctx, cfg.clone(), 7)?;
+    let info = ctx.adapter_info().clone();
+    if !a.json {
+        println!(
+            "dinov2-large (random weights) at {0}x{0} on {1} ({2:?})",
+            a.size, info.name, info.backend
+        );
+        println!(
+            "{:>6} {:>12} {:>12} {:>9} {:>6}",
+            "batch", "ms/forward", "ms/image", "GFLOP/s", "disp"
+        );
+    }
+    let mut rows = Vec::new();
+    let mut warmed = false;
+    for &b in &a.batch {
+        let n = b * 3 * a.size * a.size;
+        let px = ctx.upload_f32(
+            &[b, 3, a.size, a.size],
+            &engine::rng::normal(1, b as u64, 0, n),
+        )?;
+        if !warmed {
+            m.encode(&px)?;
+            warmed = true;
+        }
+        let mut rec = ctx.recorder("dinov2 bench");
+        let (y, _) = m.forward(&mut rec, &px, false)?;
+        let r = rec.read(&y);
+        let t = Instant::now();
+        let sub = rec.submit();
+        r.wait()?;
+        let s = t.elapsed().as_secs_f64();
+        let flop = cfg.flops(a.size, a.size) * b as f64;
+        if !a.json {
+            println!(
+                "{b:>6} {:>12.1} {:>12.1} {:>9.2} {:>6}",
+                s * 1e3,
+                s * 1e3 / b as f64,
+                flop / s * 1e-9,
+                sub.dispatches
+            );
+        }
+        rows.push(json!({"batch": b, "ms": s * 1e3, "ms_per_image": s * 1e3 / b as f64, "gflop": flop * 1e-9, "gflops": flop / s * 1e-9, "dispatches": sub.dispatches}));
+    }
+    if a.json {
+        println!(
+            "{}",
+            serde_json::to_string_pretty(
+                &json!({"model": "dinov2-large", "size": a.size, "adapter": info.name, "results": rows})
+            )?
+        );
+    }
+    Ok(())
+}

@@ -148,3 +148,113 @@ fn encode_text_from_input_ids_matches_hugging_face() {
     ]);
     assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("dinov2"));
 }
+
+#[test]
+fn encode_image_from_pixels_and_pngs() {
+    let dir = fixtures().join("dinov2");
+    let tmp = std::env::temp_dir().join(format!("paravla-img-{}", std::process::id()));
+    std::fs::create_dir_all(&tmp).unwrap();
+    let out = tmp.join("out.safetensors");
+    // --pixels: the fixture's normalised inputs give HF's outputs
+    let pix = dir.join("io.safetensors");
+    let o = paravla(&[
+        "encode-image",
+        "--encoder",
+        dir.to_str().unwrap(),
+        "--pixels",
+        pix.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let ob = std::fs::read(&out).unwrap();
+    let st = safetensors::SafeTensors::deserialize(&ob).unwrap();
+    let ib = std::fs::read(&pix).unwrap();
+    let io = safetensors::SafeTensors::deserialize(&ib).unwrap();
+    let f = |s: &safetensors::SafeTensors, n: &str| -> Vec<f32> {
+        s.tensor(n)
+            .unwrap()
+            .data()
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes(c.try_into().unwrap()))
+            .collect()
+    };
+    let (got, want) = (f(&st, "pooler_output"), f(&io, "pooler_output"));
+    let scale = want.iter().fold(0f32, |m, v| m.max(v.abs()));
+    assert!(got
+        .iter()
+        .zip(&want)
+        .all(|(a, b)| (a - b).abs() <= 1e-4 * scale));
+
+    // --image: two 224² RGB PNGs written here
+    let png_path = |i: usize| tmp.join(format!("im{i}.png"));
+    for i in 0..2 {
+        let data: Vec<u8> = (0..224 * 224 * 3)
+            .map(|k| ((k * (7 + i)) % 251) as u8)
+            .collect();
+        let mut enc = png::Encoder::new(
+            std::io::BufWriter::new(std::fs::File::create(png_path(i)).unwrap()),
+            224,
+            224,
+        );
+        enc.set_color(png::ColorType::Rgb);
+        enc.set_depth(png::BitDepth::Eight);
+        enc.write_header().unwrap().write_image_data(&data).unwrap();
+    }
+    let o = paravla(&[
+        "encode-image",
+        "--encoder",
+        dir.to_str().unwrap(),
+        "--image",
+        png_path(0).to_str().unwrap(),
+        png_path(1).to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let ob = std::fs::read(&out).unwrap();
+    let st = safetensors::SafeTensors::deserialize(&ob).unwrap();
+    assert_eq!(
+        st.tensor("last_hidden_state").unwrap().shape(),
+        &[2, 257, 48]
+    );
+
+    // an RGBA image and an unreadable file are refused, naming the file
+    let rgba = tmp.join("rgba.png");
+    let mut enc = png::Encoder::new(
+        std::io::BufWriter::new(std::fs::File::create(&rgba).unwrap()),
+        14,
+        14,
+    );
+    enc.set_color(png::ColorType::Rgba);
+    enc.set_depth(png::BitDepth::Eight);
+    enc.write_header()
+        .unwrap()
+        .write_image_data(&[9u8; 14 * 14 * 4])
+        .unwrap();
+    let o = paravla(&[
+        "encode-image",
+        "--encoder",
+        dir.to_str().unwrap(),
+        "--image",
+        rgba.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !o.status.success() && e.contains("rgba.png") && e.contains("3 channels"),
+        "{e}"
+    );
+    std::fs::write(tmp.join("junk.png"), b"not a png").unwrap();
+    let o = paravla(&[
+        "encode-image",
+        "--encoder",
+        dir.to_str().unwrap(),
+        "--image",
+        tmp.join("junk.png").to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("junk.png"));
+}

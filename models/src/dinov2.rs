@@ -391,3 +391,102 @@ impl Dinov2 {
         Ok((y, pooler))
     }
 }
+
+impl Dinov2Config {
+    /// `facebook/dinov2-large`.
+    pub fn large() -> Dinov2Config {
+        Dinov2Config {
+            hidden: 1024,
+            layers: 24,
+            heads: 16,
+            mlp_hidden: 4096,
+            patch: 14,
+            channels: 3,
+            grid: 37,
+            registers: 0,
+            eps: 1e-6,
+            swiglu: false,
+            interpolation: PosInterpolation::Bicubic,
+        }
+    }
+
+    /// Multiply-adds ×2 of one image at (h, w).
+    pub fn flops(&self, h: usize, w: usize) -> f64 {
+        let n = (h / self.patch) * (w / self.patch);
+        let t = (1 + self.registers + n) as f64;
+        let d = self.hidden as f64;
+        let mlp = if self.swiglu { 3.0 } else { 2.0 } * 2.0 * t * d * self.mlp_hidden as f64;
+        let patch = 2.0 * n as f64 * (self.channels * self.patch * self.patch) as f64 * d;
+        patch
+            + self.layers as f64 * (2.0 * t * d * 3.0 * d + 4.0 * t * t * d + 2.0 * t * d * d + mlp)
+    }
+}
+
+impl Dinov2 {
+    /// A model of `config` with random weights drawn on the device (benchmarks at real size).
+    pub fn random(ctx: &Context, config: Dinov2Config, seed: u64) -> Result<Dinov2> {
+        let c = config.clone();
+        let d = c.hidden;
+        let mut rec = ctx.recorder("dinov2 random init");
+        let mut stream = 0u64;
+        let mut weight = |rec: &mut Recorder, shape: &[usize], std: f32| -> Result<Tensor> {
+            stream += 1;
+            let n = ops::normal(rec, shape, seed, stream, 0)?;
+            Ok(ops::scale(rec, &n, std, 0.0)?)
+        };
+        let filled = |n: usize, v: f32| ctx.upload_f32(&[n], &vec![v; n]);
+        let mut layers = Vec::with_capacity(c.layers);
+        for _ in 0..c.layers {
+            layers.push(Layer {
+                norm1: (filled(d, 1.0)?, filled(d, 0.0)?),
+                qkv: (
+                    weight(&mut rec, &[3 * d, d], (d as f32).powf(-0.5))?,
+                    filled(3 * d, 0.01)?,
+                ),
+                out: (
+                    weight(&mut rec, &[d, d], (d as f32).powf(-0.5))?,
+                    filled(d, 0.0)?,
+                ),
+                ls1: filled(d, 1.0)?,
+                norm2: (filled(d, 1.0)?, filled(d, 0.0)?),
+                mlp: Mlp::Gelu {
+                    fc1: (
+                        weight(&mut rec, &[c.mlp_hidden, d], (d as f32).powf(-0.5))?,
+                        filled(c.mlp_hidden, 0.0)?,
+                    ),
+                    fc2: (
+                        weight(
+                            &mut rec,
+                            &[d, c.mlp_hidden],
+                            (c.mlp_hidden as f32).powf(-0.5),
+                        )?,
+                        filled(d, 0.0)?,
+                    ),
+                },
+                ls2: filled(d, 1.0)?,
+            });
+            if rec.dispatches() > 200 {
+                std::mem::replace(&mut rec, ctx.recorder("dinov2 random init")).submit();
+            }
+        }
+        let kdim = c.channels * c.patch * c.patch;
+        let patch_w = weight(
+            &mut rec,
+            &[d, c.channels, c.patch, c.patch],
+            (kdim as f32).powf(-0.5),
+        )?;
+        rec.submit();
+        Ok(Dinov2 {
+            patch_w,
+            patch_b: filled(d, 0.0)?,
+            cls: engine::rng::normal(seed, 1 << 40, 0, d),
+            registers: engine::rng::normal(seed, 1 << 41, 0, c.registers * d),
+            pos: engine::rng::normal(seed, 1 << 42, 0, (1 + c.grid * c.grid) * d),
+            layers,
+            norm: (filled(d, 1.0)?, filled(d, 0.0)?),
+            config: c,
+            ctx: ctx.clone(),
+            pos_cache: RefCell::new(HashMap::new()),
+        })
+    }
+}
