@@ -221,13 +221,42 @@ pub fn bench_t5(a: BenchT5Args) -> Result<()> {
         }
         rows.push(json!({"tokens": l, "ms": s * 1e3, "gflop": flop * 1e-9, "gflops": flop / s * 1e-9, "dispatches": sub.dispatches, "submits": 1}));
     }
+    // padding check at this size: a padded batch of (12, 5) tokens equals each sequence alone
+    let a12: Vec<u32> = (0..12).map(|i| (i * 101 % cfg.vocab_size) as u32).collect();
+    let a5: Vec<u32> = (0..5)
+        .map(|i| (i * 53 % cfg.vocab_size + 7) as u32)
+        .collect();
+    let padded = enc.encode(&TokenBatch::pad(&[a12.clone(), a5.clone()]))?;
+    let d = cfg.d_model;
+    let mut worst = 0f32;
+    for (s, seq) in [a12, a5].iter().enumerate() {
+        let alone = enc.encode(&TokenBatch {
+            ids: vec![seq.clone()],
+            mask: vec![vec![1; seq.len()]],
+        })?;
+        let scale = alone.iter().fold(0f32, |m, v| m.max(v.abs()));
+        let got = &padded[s * 12 * d..(s * 12 + seq.len()) * d];
+        worst = worst.max(
+            alone
+                .iter()
+                .zip(got)
+                .map(|(x, y)| (x - y).abs())
+                .fold(0f32, f32::max)
+                / scale,
+        );
+    }
     if a.json {
         println!(
             "{}",
             serde_json::to_string_pretty(
-                &json!({"config": a.config, "adapter": info.name, "backend": format!("{:?}", info.backend), "weight_bytes": enc.weight_bytes(), "embedding_bytes_host": cfg.vocab_size * cfg.d_model * 4, "results": rows})
+                &json!({"config": a.config, "adapter": info.name, "backend": format!("{:?}", info.backend), "weight_bytes": enc.weight_bytes(), "embedding_bytes_host": cfg.vocab_size * cfg.d_model * 4, "results": rows, "padded_vs_unpadded_max_rel_err": worst})
             )?
         );
+    } else {
+        println!("padded batch (12, 5 tokens) vs each sequence alone: max rel err {worst:.2e}");
+    }
+    if worst > 1e-5 {
+        bail!("padded and unpadded outputs differ by {worst:e} (> 1e-5)");
     }
     Ok(())
 }

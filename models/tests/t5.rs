@@ -198,3 +198,49 @@ fn bad_inputs_are_named() {
         .to_string();
     assert!(missing.contains("DenseReluDense"), "{missing}");
 }
+
+#[test]
+fn sharded_checkpoints_load_like_single_files() {
+    // split the fixture into two shards + model.safetensors.index.json
+    let src = fixtures().join("t5_gated");
+    let tmp = std::env::temp_dir().join(format!("paravla-shards-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&tmp);
+    std::fs::create_dir_all(&tmp).unwrap();
+    std::fs::copy(src.join("config.json"), tmp.join("config.json")).unwrap();
+    let bytes = std::fs::read(src.join("model.safetensors")).unwrap();
+    let st = SafeTensors::deserialize(&bytes).unwrap();
+    let mut names: Vec<String> = st.names().into_iter().map(String::from).collect();
+    names.sort();
+    let mut map = serde_json::Map::new();
+    for (part, chunk) in names.chunks(names.len().div_ceil(2)).enumerate() {
+        let file = format!("model-0000{}-of-00002.safetensors", part + 1);
+        let views: Vec<(String, safetensors::tensor::TensorView)> = chunk
+            .iter()
+            .map(|n| (n.clone(), st.tensor(n).unwrap()))
+            .collect();
+        safetensors::serialize_to_file(views, None, &tmp.join(&file)).unwrap();
+        for n in chunk {
+            map.insert(n.clone(), serde_json::Value::String(file.clone()));
+        }
+    }
+    std::fs::write(
+        tmp.join("model.safetensors.index.json"),
+        serde_json::to_string(&serde_json::json!({"weight_map": map})).unwrap(),
+    )
+    .unwrap();
+    let single = T5Encoder::load(ctx(), &src).unwrap();
+    let sharded = T5Encoder::load(ctx(), &tmp).unwrap();
+    assert_eq!(
+        sharded.fingerprint, single.fingerprint,
+        "same weights, same fingerprint"
+    );
+    let batch = TokenBatch {
+        ids: vec![vec![5, 17, 300, 1]],
+        mask: vec![vec![1; 4]],
+    };
+    assert_eq!(
+        sharded.encode(&batch).unwrap(),
+        single.encode(&batch).unwrap()
+    );
+    let _ = std::fs::remove_dir_all(&tmp);
+}
