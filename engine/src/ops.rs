@@ -1343,6 +1343,18 @@ pub fn normal_into(
     )
 }
 
+/// Random weights `std · N(0, 1)` of stream `(seed, stream)` (initialisations for benchmarks).
+pub fn randn(
+    rec: &mut Recorder,
+    shape: &[usize],
+    seed: u64,
+    stream: u64,
+    std: f32,
+) -> Result<Tensor> {
+    let n = normal(rec, shape, seed, stream, 0)?;
+    scale(rec, &n, std, 0.0)
+}
+
 pub fn normal(
     rec: &mut Recorder,
     shape: &[usize],

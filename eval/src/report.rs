@@ -140,10 +140,11 @@ impl Default for ReportOptions {
     }
 }
 
+/// Each record's outcome with its episode's axis and cell.
 fn outcomes(
     records: &[Record],
     episodes: &HashMap<String, Episode>,
-) -> Result<Vec<(Outcome, String)>> {
+) -> Result<Vec<(Outcome, String, String)>> {
     records
         .iter()
         .map(|r| {
@@ -161,26 +162,6 @@ fn outcomes(
                     task_id: e.task_id,
                 },
                 e.axis.clone(),
-            ))
-        })
-        .collect()
-}
-
-fn outcomes_cells(
-    records: &[Record],
-    episodes: &HashMap<String, Episode>,
-) -> Result<Vec<(Outcome, String)>> {
-    records
-        .iter()
-        .map(|r| {
-            let e = &episodes[&r.key];
-            Ok((
-                Outcome {
-                    success: r.success,
-                    s_k: e.s_k,
-                    s_t: e.s_t,
-                    task_id: e.task_id,
-                },
                 e.cell.clone(),
             ))
         })
@@ -225,7 +206,7 @@ pub fn build(
         }
     }
     let oa = outcomes(records, episodes)?;
-    let all: Vec<Outcome> = oa.iter().map(|(o, _)| o.clone()).collect();
+    let all: Vec<Outcome> = oa.iter().map(|(o, _, _)| o.clone()).collect();
     let mut v = group(&all, &alphas);
     let boot = metrics::bootstrap95(&all, opts.bootstrap_draws, opts.bootstrap_seed, |s| {
         Some(metrics::success_rate(s))
@@ -236,20 +217,20 @@ pub fn build(
     });
     v["pride_bootstrap95"] = pboot.map(|(a, b)| json!([a, b])).unwrap_or(Value::Null);
     let mut by_axis = Map::new();
-    let mut axes: Vec<String> = oa.iter().map(|(_, a)| a.clone()).collect();
+    let mut axes: Vec<String> = oa.iter().map(|(_, a, _)| a.clone()).collect();
     axes.sort();
     axes.dedup();
     for ax in axes {
         let g: Vec<Outcome> = oa
             .iter()
-            .filter(|(_, a)| *a == ax)
-            .map(|(o, _)| o.clone())
+            .filter(|(_, a, _)| *a == ax)
+            .map(|(o, _, _)| o.clone())
             .collect();
         by_axis.insert(ax, group(&g, &alphas));
     }
     v["by_axis"] = Value::Object(by_axis);
     let mut by_cell = BTreeMap::new();
-    for (o, cell) in outcomes_cells(records, episodes)? {
+    for (o, _, cell) in oa.iter().cloned() {
         by_cell.entry(cell).or_insert_with(Vec::new).push(o);
     }
     v["by_cell"] = json!(by_cell

@@ -431,8 +431,7 @@ impl Dinov2 {
         let mut stream = 0u64;
         let mut weight = |rec: &mut Recorder, shape: &[usize], std: f32| -> Result<Tensor> {
             stream += 1;
-            let n = ops::normal(rec, shape, seed, stream, 0)?;
-            Ok(ops::scale(rec, &n, std, 0.0)?)
+            Ok(ops::randn(rec, shape, seed, stream, std)?)
         };
         let filled = |n: usize, v: f32| ctx.upload_f32(&[n], &vec![v; n]);
         let mut layers = Vec::with_capacity(c.layers);

@@ -2,27 +2,12 @@
 //! bicubic position interpolation) and Dinov2WithRegistersModel (antialiased), 224×224 inputs
 //! that need interpolation; every hidden state and the outputs within 1e-4 of max |ref|.
 
-use std::path::PathBuf;
+mod common;
+use common::{f32s, fixtures};
 
 use engine::{Context, ContextOptions};
 use models::dinov2::{Dinov2, PosInterpolation};
 use safetensors::SafeTensors;
-
-fn fixtures() -> PathBuf {
-    std::env::var_os("PARAVLA_SHARED")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared"))
-        .join("fixtures/models")
-}
-
-fn f32s(st: &SafeTensors, n: &str) -> Vec<f32> {
-    st.tensor(n)
-        .unwrap()
-        .data()
-        .chunks_exact(4)
-        .map(|c| f32::from_le_bytes(c.try_into().unwrap()))
-        .collect()
-}
 
 fn rel(got: &[f32], want: &[f32]) -> f32 {
     assert_eq!(got.len(), want.len());

@@ -2,17 +2,13 @@
 //! compared with Hugging Face's f32 outputs at the looser bound half-precision weights allow
 //! (bf16: 8 mantissa bits → 3e-2 of max |ref|; f16: 1e-2).
 
-use std::path::{Path, PathBuf};
+mod common;
+use common::{f32s, fixtures};
+
+use std::path::Path;
 
 use engine::{Context, ContextOptions};
 use safetensors::SafeTensors;
-
-fn fixtures() -> PathBuf {
-    std::env::var_os("PARAVLA_SHARED")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared"))
-        .join("fixtures/models")
-}
 
 /// Copies a fixture folder with every f32 tensor converted to `half` (bf16 or f16).
 fn convert(src: &Path, dst: &Path, bf16: bool) {
@@ -54,15 +50,6 @@ fn convert(src: &Path, dst: &Path, bf16: bool) {
         })
         .collect();
     safetensors::serialize_to_file(views, None, &dst.join("model.safetensors")).unwrap();
-}
-
-fn f32s(st: &SafeTensors, n: &str) -> Vec<f32> {
-    st.tensor(n)
-        .unwrap()
-        .data()
-        .chunks_exact(4)
-        .map(|c| f32::from_le_bytes(c.try_into().unwrap()))
-        .collect()
 }
 
 fn rel(got: &[f32], want: &[f32], rows_ok: impl Fn(usize) -> bool, d: usize) -> f32 {

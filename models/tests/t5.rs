@@ -2,7 +2,9 @@
 //! fixtures in ../shared/fixtures/models (t5_relu: v1.0 ReLU FFN; t5_gated: v1.1/flan gated
 //! GELU): every hidden state and `last_hidden_state` within 1e-4 of max |ref| on valid rows.
 
-use std::path::PathBuf;
+mod common;
+use common::{f32s, fixtures, i64s};
+
 use std::sync::OnceLock;
 
 use engine::{Context, ContextOptions};
@@ -12,31 +14,6 @@ use safetensors::SafeTensors;
 fn ctx() -> &'static Context {
     static C: OnceLock<Context> = OnceLock::new();
     C.get_or_init(|| Context::new(&ContextOptions::default()).unwrap())
-}
-
-fn fixtures() -> PathBuf {
-    std::env::var_os("PARAVLA_SHARED")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared"))
-        .join("fixtures/models")
-}
-
-fn f32s(st: &SafeTensors, n: &str) -> Vec<f32> {
-    st.tensor(n)
-        .unwrap()
-        .data()
-        .chunks_exact(4)
-        .map(|c| f32::from_le_bytes(c.try_into().unwrap()))
-        .collect()
-}
-
-fn i64s(st: &SafeTensors, n: &str) -> Vec<i64> {
-    st.tensor(n)
-        .unwrap()
-        .data()
-        .chunks_exact(8)
-        .map(|c| i64::from_le_bytes(c.try_into().unwrap()))
-        .collect()
 }
 
 /// max |got − want| over rows whose mask is 1, relative to max |want| there.

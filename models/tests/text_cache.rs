@@ -1,19 +1,15 @@
 //! The text feature cache returns stored features only for the same checkpoint, tokenizer and
 //! text.
 
-use std::path::{Path, PathBuf};
+mod common;
+use common::fixtures;
+
+use std::path::Path;
 
 use engine::{Context, ContextOptions};
 use models::t5::T5Encoder;
 use models::text_cache::TextFeatureCache;
 use models::tokenizer::T5Tokenizer;
-
-fn fixtures() -> PathBuf {
-    std::env::var_os("PARAVLA_SHARED")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared"))
-        .join("fixtures/models")
-}
 
 fn copy_dir(from: &Path, to: &Path) {
     std::fs::create_dir_all(to).unwrap();

@@ -7,30 +7,19 @@ use serde::Deserialize;
 
 use crate::error::{data_err, Error, Result};
 
-/// Official libero_goal order (benchmark `task_orders[0]`), as folder names `<id>_<name>`.
-const TASK_DIRS: [&str; 10] = [
-    "0_open_the_middle_drawer_of_the_cabinet",
-    "1_put_the_bowl_on_the_stove",
-    "2_put_the_wine_bottle_on_top_of_the_cabinet",
-    "3_open_the_top_drawer_and_put_the_bowl_inside",
-    "4_put_the_bowl_on_top_of_the_cabinet",
-    "5_push_the_plate_to_the_front_of_the_stove",
-    "6_put_the_cream_cheese_in_the_bowl",
-    "7_turn_on_the_stove",
-    "8_put_the_bowl_on_the_plate",
-    "9_put_the_wine_bottle_on_the_rack",
-];
-
+/// The vendored task files in LIBERO-Goal's official order (benchmark `task_orders[0]`), folders
+/// `<id>_<name>`.
 macro_rules! task_files {
     ($($dir:literal),*) => {
-        [$((
+        const TASK_DIRS: [&str; 10] = [$($dir),*];
+        const TASK_FILES: [(&str, &str); 10] = [$((
             include_str!(concat!("../data/libero_goal/tasks/", $dir, "/task.json")),
             include_str!(concat!("../data/libero_goal/tasks/", $dir, "/init_states.json")),
-        )),*]
+        )),*];
     };
 }
 
-const TASK_FILES: [(&str, &str); 10] = task_files!(
+task_files!(
     "0_open_the_middle_drawer_of_the_cabinet",
     "1_put_the_bowl_on_the_stove",
     "2_put_the_wine_bottle_on_top_of_the_cabinet",

@@ -1,19 +1,9 @@
 //! Batched worlds are independent and deterministic: 1 or 8 threads, and a world inside a batch
 //! or alone, give bit-identical trajectories.
 
-use std::path::PathBuf;
+mod common;
 
-use sim::{Batch, Scene, World};
-
-fn scene() -> Scene {
-    let shared = std::env::var_os("PARAVLA_SHARED")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared"));
-    let assets = std::env::var_os(sim::scene::ASSETS_ENV)
-        .map(PathBuf::from)
-        .unwrap_or_else(|| shared.join("libero/scene/assets"));
-    Scene::load(&assets).unwrap()
-}
+use sim::{Batch, World};
 
 fn actions(steps: usize, envs: usize) -> Vec<Vec<[f64; 7]>> {
     let mut x: u32 = 12345;
@@ -28,7 +18,7 @@ fn actions(steps: usize, envs: usize) -> Vec<Vec<[f64; 7]>> {
 
 #[test]
 fn batches_are_bit_identical_across_thread_counts_and_sizes() {
-    let scene = scene();
+    let scene = common::load_scene();
     let task = &scene.tasks[6];
     let (envs, steps) = (8, 12);
     let acts = actions(steps, envs);

@@ -3,39 +3,18 @@
 //! fixture poses must match robosuite's states and 8-d observations to 1e-5 on every row, and
 //! its success flags exactly; every predicate case must give LIBERO's answer.
 
-use std::path::PathBuf;
 use std::sync::OnceLock;
 
-use safetensors::SafeTensors;
-use sim::tasks::{BodyPose, FixturePoses, STATE_LEN};
-use sim::{Scene, World};
+mod common;
+use common::{f64s, fixtures, shared};
 
-fn shared() -> PathBuf {
-    std::env::var_os("PARAVLA_SHARED")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared"))
-}
+use safetensors::SafeTensors;
+use sim::tasks::STATE_LEN;
+use sim::{Scene, World};
 
 fn scene() -> &'static Scene {
     static S: OnceLock<Scene> = OnceLock::new();
-    S.get_or_init(|| {
-        let assets = std::env::var_os(sim::scene::ASSETS_ENV)
-            .map(PathBuf::from)
-            .unwrap_or_else(|| shared().join("libero/scene/assets"));
-        Scene::load(&assets).expect("LIBERO assets (set PARAVLA_LIBERO_ASSETS)")
-    })
-}
-
-fn f64s(st: &SafeTensors, name: &str) -> (Vec<f64>, Vec<usize>) {
-    let t = st.tensor(name).unwrap_or_else(|_| panic!("tensor {name}"));
-    assert_eq!(t.dtype(), safetensors::Dtype::F64, "{name}");
-    (
-        t.data()
-            .chunks_exact(8)
-            .map(|c| f64::from_le_bytes(c.try_into().unwrap()))
-            .collect(),
-        t.shape().to_vec(),
-    )
+    S.get_or_init(common::load_scene)
 }
 
 fn u8s(st: &SafeTensors, name: &str) -> Vec<u8> {
@@ -48,28 +27,6 @@ fn i64s(st: &SafeTensors, name: &str) -> Vec<i64> {
         .data()
         .chunks_exact(8)
         .map(|c| i64::from_le_bytes(c.try_into().unwrap()))
-        .collect()
-}
-
-const FIXTURE_BODIES: [&str; 3] = [
-    "wooden_cabinet_1_main",
-    "flat_stove_1_main",
-    "wine_rack_1_main",
-];
-
-fn fixtures(pos: &[f64], quat: &[f64]) -> FixturePoses {
-    FIXTURE_BODIES
-        .iter()
-        .enumerate()
-        .map(|(i, b)| {
-            (
-                b.to_string(),
-                BodyPose {
-                    pos: pos[3 * i..3 * i + 3].try_into().unwrap(),
-                    quat_wxyz: quat[4 * i..4 * i + 4].try_into().unwrap(),
-                },
-            )
-        })
         .collect()
 }
 
@@ -100,14 +57,15 @@ fn replay_rows(file: &str, max_rows: usize) -> Replay {
     )
     .unwrap();
     let task = &scene().tasks[side["task_id"].as_u64().unwrap() as usize];
-    let (states, _) = f64s(&st, "states");
-    let (obs8, _) = f64s(&st, "obs8");
-    let (actions, ashape) = f64s(&st, "actions");
-    let (init, _) = f64s(&st, "init_state");
+    let states = f64s(&st, "states");
+    let obs8 = f64s(&st, "obs8");
+    let actions = f64s(&st, "actions");
+    let ashape = [actions.len() / 7];
+    let init = f64s(&st, "init_state");
     let success = u8s(&st, "success");
     let fx = fixtures(
-        &f64s(&st, "fixture_body_pos").0,
-        &f64s(&st, "fixture_body_quat_wxyz").0,
+        &f64s(&st, "fixture_body_pos"),
+        &f64s(&st, "fixture_body_quat_wxyz"),
     );
     let mut w = World::new(scene(), task).unwrap();
     let init: [f64; STATE_LEN] = init.try_into().unwrap();
@@ -232,11 +190,11 @@ fn arm_pick_place_episode_matches_robosuite() {
 fn every_predicate_case_gives_liberos_answer() {
     let bytes = std::fs::read(shared().join("libero/reference/predicates.safetensors")).unwrap();
     let st = SafeTensors::deserialize(&bytes).unwrap();
-    let (states, _) = f64s(&st, "states");
+    let states = f64s(&st, "states");
     let want = u8s(&st, "check_success");
     let tasks = i64s(&st, "task_id");
-    let (fpos, _) = f64s(&st, "fixture_body_pos");
-    let (fquat, _) = f64s(&st, "fixture_body_quat_wxyz");
+    let fpos = f64s(&st, "fixture_body_pos");
+    let fquat = f64s(&st, "fixture_body_quat_wxyz");
     let mut wrong = vec![];
     for i in 0..want.len() {
         let task = &scene().tasks[tasks[i] as usize];
@@ -263,71 +221,6 @@ fn every_predicate_case_gives_liberos_answer() {
 }
 
 #[test]
-#[ignore]
-fn diagnose() {
-    let file = std::env::var("DIAG_FILE").unwrap_or("traj_task3_init0.safetensors".into());
-    let bytes = std::fs::read(shared().join("libero/reference").join(&file)).unwrap();
-    let st = SafeTensors::deserialize(&bytes).unwrap();
-    let side: serde_json::Value = serde_json::from_str(
-        &std::fs::read_to_string(
-            shared()
-                .join("libero/reference")
-                .join(file.replace(".safetensors", ".json")),
-        )
-        .unwrap(),
-    )
-    .unwrap();
-    let task = &scene().tasks[side["task_id"].as_u64().unwrap() as usize];
-    let (states, _) = f64s(&st, "states");
-    let (ctrl, _) = f64s(&st, "ctrl");
-    let (actions, ashape) = f64s(&st, "actions");
-    let (init, _) = f64s(&st, "init_state");
-    let fx = fixtures(
-        &f64s(&st, "fixture_body_pos").0,
-        &f64s(&st, "fixture_body_quat_wxyz").0,
-    );
-    let mut w = World::new(scene(), task).unwrap();
-    w.reset(scene(), task, &init.try_into().unwrap(), &fx)
-        .unwrap();
-    for j in 0..ashape[0] {
-        let a: [f64; 7] = actions[j * 7..j * 7 + 7].try_into().unwrap();
-        w.step(&a);
-        let s = w.state();
-        let row = &states[(j + 1) * STATE_LEN..(j + 2) * STATE_LEN];
-        let (mut qi, mut qe, mut vi, mut ve) = (0, 0.0, 0, 0.0);
-        for k in 1..42 {
-            let e = (s[k] - row[k]).abs();
-            if e > qe {
-                qe = e;
-                qi = k - 1;
-            }
-        }
-        for k in 42..79 {
-            let e = (s[k] - row[k]).abs();
-            if e > ve {
-                ve = e;
-                vi = k - 42;
-            }
-        }
-        let c = w.ctrl();
-        let ce = c
-            .iter()
-            .zip(&ctrl[j * 9..j * 9 + 9])
-            .map(|(a, b)| (a - b).abs())
-            .fold(0.0, f64::max);
-        eprintln!(
-            "row {:3}: qpos err {:.2e} @{:2}  qvel err {:.2e} @{:2}  ctrl err {:.2e}",
-            j + 1,
-            qe,
-            qi,
-            ve,
-            vi,
-            ce
-        );
-    }
-}
-
-#[test]
 fn captured_frame_configuration_is_robosutes_observation_time() {
     // robosuite renders observations after substep 24 with the kinematics of the qpos after
     // substep 23; the reference records that qpos for every step.
@@ -335,12 +228,13 @@ fn captured_frame_configuration_is_robosutes_observation_time() {
     let bytes = std::fs::read(shared().join("libero/reference").join(file)).unwrap();
     let st = SafeTensors::deserialize(&bytes).unwrap();
     let task = &scene().tasks[3];
-    let (q23, _) = f64s(&st, "qpos_after_substep23");
-    let (actions, ashape) = f64s(&st, "actions");
-    let (init, _) = f64s(&st, "init_state");
+    let q23 = f64s(&st, "qpos_after_substep23");
+    let actions = f64s(&st, "actions");
+    let ashape = [actions.len() / 7];
+    let init = f64s(&st, "init_state");
     let fx = fixtures(
-        &f64s(&st, "fixture_body_pos").0,
-        &f64s(&st, "fixture_body_quat_wxyz").0,
+        &f64s(&st, "fixture_body_pos"),
+        &f64s(&st, "fixture_body_quat_wxyz"),
     );
     let mut w = World::new(scene(), task).unwrap();
     w.reset(scene(), task, &init.try_into().unwrap(), &fx)

@@ -1,34 +1,17 @@
 //! Rendered frames against robosuite's (../shared/libero/reference/img{0,1}): mean absolute
 //! difference at most 1/255 per channel, at 224² and 256², for both cameras.
 
-use std::path::PathBuf;
+mod common;
+use common::{f64s, fixtures, shared};
 
 use safetensors::SafeTensors;
 use sim::render::{Camera, Renderer};
-use sim::tasks::{BodyPose, FixturePoses, STATE_LEN};
-use sim::{Scene, World};
-
-fn shared() -> PathBuf {
-    std::env::var_os("PARAVLA_SHARED")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared"))
-}
-
-fn f64s(st: &SafeTensors, name: &str) -> Vec<f64> {
-    st.tensor(name)
-        .unwrap()
-        .data()
-        .chunks_exact(8)
-        .map(|c| f64::from_le_bytes(c.try_into().unwrap()))
-        .collect()
-}
+use sim::tasks::STATE_LEN;
+use sim::World;
 
 #[test]
 fn frames_match_robosuite() {
-    let assets = std::env::var_os(sim::scene::ASSETS_ENV)
-        .map(PathBuf::from)
-        .unwrap_or_else(|| shared().join("libero/scene/assets"));
-    let scene = Scene::load(&assets).unwrap();
+    let scene = common::load_scene();
     let mut renderers: Vec<Renderer> = [224, 256]
         .iter()
         .map(|&s| Renderer::new(&scene, s).unwrap())
@@ -42,23 +25,7 @@ fn frames_match_robosuite() {
             f64s(&st, "fixture_body_pos"),
             f64s(&st, "fixture_body_quat_wxyz"),
         );
-        let fx: FixturePoses = [
-            "wooden_cabinet_1_main",
-            "flat_stove_1_main",
-            "wine_rack_1_main",
-        ]
-        .iter()
-        .enumerate()
-        .map(|(i, b)| {
-            (
-                b.to_string(),
-                BodyPose {
-                    pos: pos[3 * i..3 * i + 3].try_into().unwrap(),
-                    quat_wxyz: quat[4 * i..4 * i + 4].try_into().unwrap(),
-                },
-            )
-        })
-        .collect();
+        let fx = fixtures(&pos, &quat);
         let t = &scene.tasks[task];
         let mut w = World::new(&scene, t).unwrap();
         w.success_of(&state, &fx).unwrap();
