@@ -516,6 +516,8 @@ struct AttentionParams {
 }
 
 pub const MAX_HEAD_DIM: usize = 256;
+/// Query rows per attention workgroup (`QT` in shaders/attention.wgsl).
+const ATTENTION_QUERY_TILE: usize = 4;
 
 pub fn attention_into(rec: &mut Recorder, s: &Attention<'_>, out: View<'_>) -> Result<()> {
     const OP: &str = "attention";
@@ -619,7 +621,11 @@ pub fn attention_into(rec: &mut Recorder, s: &Attention<'_>, out: View<'_>) -> R
             opt(s.key_mask),
             Arg::T(out.tensor),
         ],
-        [u32_of(OP, "lq", s.lq)?, s.heads as u32, s.batch as u32],
+        [
+            u32_of(OP, "lq", s.lq.div_ceil(ATTENTION_QUERY_TILE))?,
+            s.heads as u32,
+            s.batch as u32,
+        ],
     )
 }
 
