@@ -274,7 +274,7 @@ fn report_reproduces_the_official_figures_from_the_cli() {
 fn ctrl_c_stops_cleanly_with_finished_episodes_saved() {
     let d = tmp("sigint");
     let out = d.join("r.jsonl");
-    let mut child = cmd(&[
+    let child = cmd(&[
         "eval",
         "--suite",
         "libero-goal",
