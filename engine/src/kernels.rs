@@ -102,7 +102,12 @@ pub(crate) const ATTENTION: KernelDef = KernelDef {
 pub(crate) const NORM: KernelDef = KernelDef {
     family: Family::Norm,
     entry: "norm",
-    bindings: &[U, R, R, R, W],
+    bindings: &[U, R, R, R, W, R],
+};
+pub(crate) const NORM_MODULATED: KernelDef = KernelDef {
+    family: Family::Norm,
+    entry: "norm_modulated",
+    bindings: &[U, R, R, R, W, R],
 };
 pub(crate) const SOFTMAX: KernelDef = KernelDef {
     family: Family::Softmax,

@@ -672,6 +672,10 @@ struct NormParams {
     x_offset: u32,
     y_offset: u32,
     eps: f32,
+    group: u32,
+    mod_rs: u32,
+    shift_offset: u32,
+    scale_offset: u32,
     _p0: u32,
 }
 
@@ -725,6 +729,10 @@ pub fn norm_into(
         x_offset: 0,
         y_offset: 0,
         eps,
+        group: 1,
+        mod_rs: 0,
+        shift_offset: 0,
+        scale_offset: 0,
         _p0: 0,
     };
     let wdt = w.map(|t| t.dtype()).unwrap_or(DType::F32);
@@ -737,9 +745,67 @@ pub fn norm_into(
             opt(w.filter(|_| needs_w)),
             opt(bias.filter(|_| needs_b)),
             Arg::T(y),
+            Arg::Unused,
         ],
         grid(rows),
     )
+}
+
+/// adaLN: `y = LN(x)·(1 + scale) + shift` without affine weights, one modulation row per
+/// `group` rows of x (e.g. the 16 action tokens of one environment). In `modulation`, row g
+/// holds shift at `shift_col..shift_col + D` and scale at `scale_col..scale_col + D`.
+pub fn modulated_layer_norm(
+    rec: &mut Recorder,
+    x: &Tensor,
+    modulation: &Tensor,
+    group: usize,
+    shift_col: usize,
+    scale_col: usize,
+    eps: f32,
+) -> Result<Tensor> {
+    const OP: &str = "modulated_layer_norm";
+    need_f32(OP, "x", x)?;
+    need_f32(OP, "modulation", modulation)?;
+    let (rows, d) = (x.rows(), x.cols());
+    let mod_rs = modulation.cols();
+    if group == 0 || rows % group != 0 {
+        return Err(shape_err(
+            OP,
+            format!("{rows} rows are not whole groups of {group}"),
+        ));
+    }
+    if modulation.rows() != rows / group || shift_col + d > mod_rs || scale_col + d > mod_rs {
+        return Err(shape_err(OP, format!("modulation {:?} does not hold {} rows of shift/scale at columns {shift_col}/{scale_col} (+{d})", modulation.shape(), rows / group)));
+    }
+    let y = rec.context().empty(x.shape(), DType::F32)?;
+    let p = NormParams {
+        rows: rows as u32,
+        d: d as u32,
+        x_rs: d as u32,
+        y_rs: d as u32,
+        x_offset: 0,
+        y_offset: 0,
+        eps,
+        group: group as u32,
+        mod_rs: mod_rs as u32,
+        shift_offset: shift_col as u32,
+        scale_offset: scale_col as u32,
+        _p0: 0,
+    };
+    rec.dispatch(
+        &kernels::NORM_MODULATED,
+        &[],
+        bytemuck::bytes_of(&p),
+        &[
+            Arg::T(x),
+            Arg::Unused,
+            Arg::Unused,
+            Arg::T(&y),
+            Arg::T(modulation),
+        ],
+        grid(rows),
+    )?;
+    Ok(y)
 }
 
 pub fn norm(

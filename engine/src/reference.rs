@@ -380,3 +380,30 @@ pub fn resample_normalize(
     }
     y
 }
+
+/// Twin of `ops::modulated_layer_norm`.
+pub fn modulated_layer_norm(
+    x: &[f32],
+    d: usize,
+    modulation: &[f32],
+    mod_cols: usize,
+    group: usize,
+    shift_col: usize,
+    scale_col: usize,
+    eps: f32,
+) -> Vec<f32> {
+    let plain = norm(x, d, NormKind::LayerNormPlain, None, None, eps);
+    plain
+        .chunks_exact(d)
+        .enumerate()
+        .flat_map(|(r, row)| {
+            let m = &modulation[(r / group) * mod_cols..(r / group + 1) * mod_cols];
+            row.iter()
+                .enumerate()
+                .map(move |(j, &v)| {
+                    (v as f64 * (1.0 + m[scale_col + j] as f64) + m[shift_col + j] as f64) as f32
+                })
+                .collect::<Vec<_>>()
+        })
+        .collect()
+}

@@ -911,3 +911,44 @@ fn resample_normalize_matches_reference_on_odd_shapes() {
         );
     }
 }
+
+#[test]
+fn modulated_layer_norm_matches_reference() {
+    let c = ctx();
+    for (i, &(groups, group, d)) in [(1, 1, 1), (3, 16, 65), (2, 7, 257), (5, 1, 384)]
+        .iter()
+        .enumerate()
+    {
+        let mut r = rng(400 + i as u64);
+        let rows = groups * group;
+        let x: Vec<f32> = rand_vec(&mut r, rows * d, 2.0)
+            .iter()
+            .map(|v| v + 0.3)
+            .collect();
+        // modulation rows as a batched conditioning GEMM writes them: [.., shift, scale, gate, ..]
+        let cols = 4 * d + 3;
+        let m = rand_vec(&mut r, groups * cols, 0.8);
+        let (xt, mt) = (
+            c.upload_f32(&[rows, d], &x).unwrap(),
+            c.upload_f32(&[groups, cols], &m).unwrap(),
+        );
+        let mut rec = c.recorder("adaln");
+        let y =
+            ops::modulated_layer_norm(&mut rec, &xt, &mt, group, 3 + d, 3 + 2 * d, 1e-6).unwrap();
+        rec.submit();
+        let want = cpu::modulated_layer_norm(&x, d, &m, cols, group, 3 + d, 3 + 2 * d, 1e-6);
+        assert_close(
+            &read(&y),
+            &want,
+            TOL,
+            &format!("adaLN {groups}x{group}x{d}"),
+        );
+    }
+    let xt = c.upload_f32(&[6, 4], &[1.0; 24]).unwrap();
+    let mt = c.upload_f32(&[2, 8], &[0.5; 16]).unwrap();
+    let mut rec = c.recorder("adaln err");
+    assert!(ops::modulated_layer_norm(&mut rec, &xt, &mt, 4, 0, 4, 1e-6)
+        .unwrap_err()
+        .to_string()
+        .contains("whole groups"));
+}
