@@ -56,13 +56,14 @@ fn a_chain_of_ops_is_one_submit_with_counted_dispatches() {
 
 #[test]
 fn pipelines_are_compiled_once() {
-    let c = ctx();
+    // its own context: parallel tests compile pipelines into the shared one
+    let c = &engine::Context::new(&Default::default()).unwrap();
     let x = c.upload_f32(&[3, 5], &[0.5; 15]).unwrap();
     let run = || {
         let mut rec = c.recorder("cache");
         let y = ops::softmax(&mut rec, &x, 1.3).unwrap();
         rec.submit();
-        read(&y)
+        c.read_f32(&y).unwrap()
     };
     run();
     let n = c.pipeline_count();
