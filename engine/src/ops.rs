@@ -679,6 +679,21 @@ struct NormParams {
     _p0: u32,
 }
 
+impl NormParams {
+    /// Contiguous (rows, d), no modulation.
+    fn rows(rows: usize, d: usize, eps: f32) -> Self {
+        NormParams {
+            rows: rows as u32,
+            d: d as u32,
+            x_rs: d as u32,
+            y_rs: d as u32,
+            eps,
+            group: 1,
+            ..Zeroable::zeroed()
+        }
+    }
+}
+
 pub fn norm_into(
     rec: &mut Recorder,
     x: &Tensor,
@@ -721,20 +736,7 @@ pub fn norm_into(
         }
     }
     let rows = x.rows();
-    let p = NormParams {
-        rows: rows as u32,
-        d: d as u32,
-        x_rs: d as u32,
-        y_rs: d as u32,
-        x_offset: 0,
-        y_offset: 0,
-        eps,
-        group: 1,
-        mod_rs: 0,
-        shift_offset: 0,
-        scale_offset: 0,
-        _p0: 0,
-    };
+    let p = NormParams::rows(rows, d, eps);
     let wdt = w.map(|t| t.dtype()).unwrap_or(DType::F32);
     rec.dispatch(
         &kernels::NORM,
@@ -779,18 +781,11 @@ pub fn modulated_layer_norm(
     }
     let y = rec.context().empty(x.shape(), DType::F32)?;
     let p = NormParams {
-        rows: rows as u32,
-        d: d as u32,
-        x_rs: d as u32,
-        y_rs: d as u32,
-        x_offset: 0,
-        y_offset: 0,
-        eps,
         group: group as u32,
         mod_rs: mod_rs as u32,
         shift_offset: shift_col as u32,
         scale_offset: scale_col as u32,
-        _p0: 0,
+        ..NormParams::rows(rows, d, eps)
     };
     rec.dispatch(
         &kernels::NORM_MODULATED,
