@@ -316,3 +316,60 @@ fn ctrl_c_stops_cleanly_with_finished_episodes_saved() {
         serde_json::from_str::<serde_json::Value>(l).unwrap();
     }
 }
+
+#[test]
+fn scripted_expert_succeeds_on_task_6_in_both_suites() {
+    let d = tmp("scripted");
+    for suite in ["libero-goal", "libero-para"] {
+        let out = d.join(format!("{suite}.jsonl"));
+        let o = cmd(&[
+            "eval",
+            "--suite",
+            suite,
+            "--task",
+            "6",
+            "--limit",
+            "4",
+            "--policy",
+            "scripted",
+            "--out",
+            out.to_str().unwrap(),
+        ])
+        .output()
+        .unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let lines: Vec<serde_json::Value> = std::fs::read_to_string(&out)
+            .unwrap()
+            .lines()
+            .map(|l| serde_json::from_str(l).unwrap())
+            .collect();
+        assert_eq!(lines.len(), 4);
+        assert!(
+            lines
+                .iter()
+                .all(|l| l["success"] == true && l["policy"] == "scripted"),
+            "{suite}: {lines:?}"
+        );
+    }
+    // tasks without a program are refused by name
+    let o = cmd(&[
+        "eval",
+        "--suite",
+        "libero-goal",
+        "--task",
+        "2",
+        "--limit",
+        "1",
+        "--policy",
+        "scripted",
+        "--out",
+        d.join("x.jsonl").to_str().unwrap(),
+    ])
+    .output()
+    .unwrap();
+    assert!(
+        !o.status.success()
+            && String::from_utf8_lossy(&o.stderr)
+                .contains("no scripted program for LIBERO-Goal task 2")
+    );
+}

@@ -11,3 +11,4 @@ pub use episodes::{Episode, Filter, Suite};
 pub use error::{Error, Result};
 pub mod policies;
 pub mod runner;
+pub mod scripted;

@@ -121,8 +121,11 @@ pub fn builtin(spec: &str) -> Result<Box<dyn Policy>> {
     if spec == "noop" {
         return Ok(Box::new(Noop));
     }
+    if spec == "scripted" {
+        return Ok(Box::new(crate::scripted::Scripted::default()));
+    }
     if let Some(file) = spec.strip_prefix("replay:") {
         return Ok(Box::new(Replay::from_file(Path::new(file))?));
     }
-    Err(Error::Invalid(format!("unknown policy `{spec}` (noop, replay:FILE; trained checkpoints arrive with the ParaVLA issue)")))
+    Err(Error::Invalid(format!("unknown policy `{spec}` (noop, scripted, replay:FILE; trained checkpoints arrive with the ParaVLA issue)")))
 }

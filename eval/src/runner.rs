@@ -179,6 +179,7 @@ pub fn run(
     })?;
     let mut batch = Batch::new(scene, first_task, n, cfg.threads)?;
     let frame_size = policy.frame_size();
+    let wants_privileged = policy.privileged();
     let mut renderer = match frame_size {
         Some(s) => Some(Renderer::new(scene, s)?),
         None => None,
@@ -258,6 +259,19 @@ pub fn run(
                     instruction: ep.instruction.clone(),
                     state: s.last.obs,
                     frames,
+                    privileged: wants_privileged.then(|| {
+                        let w = &batch.worlds()[i];
+                        let task = &scene.tasks[ep.task_id];
+                        let objects = task
+                            .objects
+                            .iter()
+                            .filter_map(|(n, o)| w.position(&o.root_body).map(|p| (n.clone(), p)));
+                        let sites = task
+                            .sites
+                            .keys()
+                            .filter_map(|n| w.position(n).map(|p| (n.clone(), p)));
+                        objects.chain(sites).collect()
+                    }),
                 });
             }
             let chunks = policy.act(&obs).map_err(|e| Error::Policy {

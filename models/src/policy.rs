@@ -29,6 +29,9 @@ pub struct Observation {
     pub state: [f64; 8],
     /// Present when [`Policy::frame_size`] asks for frames.
     pub frames: Option<Frames>,
+    /// Simulator ground truth for scripted experts (when [`Policy::privileged`] is true):
+    /// world positions of the task's objects (root bodies) and sites, by name.
+    pub privileged: Option<std::collections::BTreeMap<String, [f64; 3]>>,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -44,6 +47,10 @@ pub trait Policy {
     /// Frame size the policy reads; frames are rendered only when this is Some.
     fn frame_size(&self) -> Option<usize> {
         None
+    }
+    /// Whether the policy reads simulator ground truth ([`Observation::privileged`]).
+    fn privileged(&self) -> bool {
+        false
     }
     /// A new episode starts in slot `env`.
     fn reset(&mut self, _env: usize, _episode_key: &str) {}

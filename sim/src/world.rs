@@ -323,6 +323,18 @@ impl World {
         }
     }
 
+    /// World position of a body or site by name (current kinematics), if it exists.
+    pub fn position(&self, name: &str) -> Option<[f64; 3]> {
+        let m = self.data.model().ffi();
+        let d = self.data.ffi();
+        if let Ok(b) = mj::id(m, mujoco_rs::mujoco_c::mjtObj::mjOBJ_BODY, name) {
+            return Some(mj::vec3(d.xpos, b));
+        }
+        mj::id(m, mujoco_rs::mujoco_c::mjtObj::mjOBJ_SITE, name)
+            .ok()
+            .map(|s| mj::vec3(d.site_xpos, s))
+    }
+
     /// The configuration the last step captured for frames, if any.
     pub fn frame_qpos(&self) -> Option<&[f64]> {
         self.frame_qpos.as_deref()

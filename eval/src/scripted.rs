@@ -1,0 +1,167 @@
+//! A privileged-state scripted expert for LIBERO-Goal: it reads object and site positions from
+//! the simulator (never images) and drives the end effector through waypoints with the same
+//! 7-d delta actions a learned policy outputs: `a[:3] = clip((waypoint − eef)/0.05, −1, 1)`,
+//! no rotation (the controller keeps the reset orientation, gripper down), gripper ±1.
+//! It ignores the instruction, so paraphrases cannot change what it does.
+//!
+//! Tasks without a program yet are refused, naming the task.
+
+use std::collections::{BTreeMap, HashMap};
+
+use models::{Action, Observation, Policy, PolicyError};
+
+#[derive(Clone, Copy, Debug)]
+enum Target {
+    /// (x, y) of an object or site, absolute z.
+    Above(&'static str, f64),
+    /// Stay at the current position (for gripper actions).
+    Hold,
+}
+
+#[derive(Clone, Copy, Debug)]
+struct Waypoint {
+    target: Target,
+    grip: f64,
+    /// Advance when within this distance (m) …
+    tol: f64,
+    /// … or after this many steps.
+    max_steps: usize,
+}
+
+const fn wp(target: Target, grip: f64, tol: f64, max_steps: usize) -> Waypoint {
+    Waypoint {
+        target,
+        grip,
+        tol,
+        max_steps,
+    }
+}
+
+const OPEN: f64 = -1.0;
+const CLOSED: f64 = 1.0;
+
+/// Waypoint programs by LIBERO-Goal task id.
+fn program(task: usize) -> Option<&'static [Waypoint]> {
+    use Target::*;
+    const CHEESE_IN_BOWL: &[Waypoint] = &[
+        wp(Above("cream_cheese_1", 1.0), OPEN, 0.01, 60),
+        wp(Above("cream_cheese_1", 0.915), OPEN, 0.005, 40),
+        wp(Hold, CLOSED, 0.0, 10),
+        wp(Above("cream_cheese_1", 1.05), CLOSED, 0.01, 40),
+        wp(Above("akita_black_bowl_1", 1.05), CLOSED, 0.01, 60),
+        wp(Above("akita_black_bowl_1", 0.975), CLOSED, 0.005, 40),
+        wp(Hold, OPEN, 0.0, 10),
+        wp(Above("akita_black_bowl_1", 1.10), OPEN, 0.01, 1000),
+    ];
+    match task {
+        6 => Some(CHEESE_IN_BOWL),
+        _ => None,
+    }
+}
+
+struct EnvState {
+    phase: usize,
+    steps: usize,
+    /// Where Hold holds (the end effector when the phase began).
+    anchor: Option<[f64; 3]>,
+    /// (x, y) of the phase's object, fixed when the phase begins (a grasped object moves).
+    xy: Option<[f64; 2]>,
+}
+
+#[derive(Default)]
+pub struct Scripted {
+    envs: HashMap<usize, EnvState>,
+}
+
+impl Scripted {
+    pub fn supported(task: usize) -> bool {
+        program(task).is_some()
+    }
+}
+
+fn target_of(
+    t: Target,
+    priv_: &BTreeMap<String, [f64; 3]>,
+    st: &mut EnvState,
+    eef: [f64; 3],
+) -> Result<[f64; 3], String> {
+    match t {
+        Target::Hold => Ok(*st.anchor.get_or_insert(eef)),
+        Target::Above(name, z) => {
+            let xy = match st.xy {
+                Some(xy) => xy,
+                None => {
+                    let p = priv_
+                        .get(name)
+                        .ok_or_else(|| format!("no position for `{name}` in the observation"))?;
+                    *st.xy.insert([p[0], p[1]])
+                }
+            };
+            Ok([xy[0], xy[1], z])
+        }
+    }
+}
+
+impl Policy for Scripted {
+    fn id(&self) -> String {
+        "scripted".into()
+    }
+    fn privileged(&self) -> bool {
+        true
+    }
+    fn reset(&mut self, env: usize, _episode_key: &str) {
+        self.envs.insert(
+            env,
+            EnvState {
+                phase: 0,
+                steps: 0,
+                anchor: None,
+                xy: None,
+            },
+        );
+    }
+    fn act(&mut self, obs: &[Observation]) -> Result<Vec<Vec<Action>>, PolicyError> {
+        obs.iter()
+            .map(|o| {
+                let prog = program(o.task_id).ok_or_else(|| {
+                    PolicyError(format!(
+                        "no scripted program for LIBERO-Goal task {} yet",
+                        o.task_id
+                    ))
+                })?;
+                let priv_ = o
+                    .privileged
+                    .as_ref()
+                    .ok_or_else(|| PolicyError("scripted needs privileged observations".into()))?;
+                let st = self.envs.entry(o.env).or_insert(EnvState {
+                    phase: 0,
+                    steps: 0,
+                    anchor: None,
+                    xy: None,
+                });
+                let eef = [o.state[0], o.state[1], o.state[2]];
+                loop {
+                    let w = prog[st.phase.min(prog.len() - 1)];
+                    let target = target_of(w.target, priv_, st, eef).map_err(PolicyError)?;
+                    let err = ((0..3).map(|k| (target[k] - eef[k]).powi(2)).sum::<f64>()).sqrt();
+                    let done = st.phase + 1 < prog.len()
+                        && (st.steps >= w.max_steps || (w.tol > 0.0 && err < w.tol));
+                    if done {
+                        st.phase += 1;
+                        st.steps = 0;
+                        st.anchor = None;
+                        st.xy = None;
+                        continue;
+                    }
+                    st.steps += 1;
+                    let mut a = [0.0; 7];
+                    for k in 0..3 {
+                        a[k] = ((target[k] - eef[k]) / 0.05).clamp(-1.0, 1.0);
+                    }
+                    a[6] = w.grip;
+                    return Ok(vec![a]);
+                }
+            })
+            .collect()
+    }
+}
