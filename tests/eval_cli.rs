@@ -351,6 +351,28 @@ fn scripted_expert_succeeds_on_task_6_in_both_suites() {
             "{suite}: {lines:?}"
         );
     }
+    // the bowl programs (rim grasp)
+    let out = d.join("bowl.jsonl");
+    let o = cmd(&[
+        "eval",
+        "--suite",
+        "libero-goal",
+        "--task",
+        "8",
+        "--limit",
+        "2",
+        "--policy",
+        "scripted",
+        "--out",
+        out.to_str().unwrap(),
+    ])
+    .output()
+    .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(std::fs::read_to_string(&out)
+        .unwrap()
+        .lines()
+        .all(|l| l.contains("\"success\":true")));
     // tasks without a program are refused by name
     let o = cmd(&[
         "eval",

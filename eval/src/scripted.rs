@@ -14,6 +14,8 @@ use models::{Action, Observation, Policy, PolicyError};
 enum Target {
     /// (x, y) of an object or site, absolute z.
     Above(&'static str, f64),
+    /// (x + dx, y + dy) of an object or site, absolute z.
+    Offset(&'static str, f64, f64, f64),
     /// Stay at the current position (for gripper actions).
     Hold,
 }
@@ -53,8 +55,43 @@ fn program(task: usize) -> Option<&'static [Waypoint]> {
         wp(Hold, OPEN, 0.0, 10),
         wp(Above("akita_black_bowl_1", 1.10), OPEN, 0.01, 1000),
     ];
+    // The bowl is wider than the gripper opens: grasp its rim 6 cm off centre along +y (the
+    // fingers close along y in the reset orientation), carry at 1.07 m, release 5 cm lower.
+    macro_rules! bowl_to {
+        ($dest:literal) => {
+            &[
+                wp(
+                    Offset("akita_black_bowl_1", 0.0, 0.06, 1.02),
+                    OPEN,
+                    0.01,
+                    60,
+                ),
+                wp(
+                    Offset("akita_black_bowl_1", 0.0, 0.06, 0.93),
+                    OPEN,
+                    0.005,
+                    40,
+                ),
+                wp(Hold, CLOSED, 0.0, 12),
+                wp(
+                    Offset("akita_black_bowl_1", 0.0, 0.06, 1.07),
+                    CLOSED,
+                    0.01,
+                    40,
+                ),
+                wp(Offset($dest, 0.0, 0.06, 1.07), CLOSED, 0.01, 80),
+                wp(Offset($dest, 0.0, 0.06, 0.98), CLOSED, 0.005, 40),
+                wp(Hold, OPEN, 0.0, 10),
+                wp(Offset($dest, 0.0, 0.06, 1.10), OPEN, 0.01, 1000),
+            ]
+        };
+    }
+    const BOWL_ON_STOVE: &[Waypoint] = bowl_to!("flat_stove_1_cook_region");
+    const BOWL_ON_PLATE: &[Waypoint] = bowl_to!("plate_1");
     match task {
         6 => Some(CHEESE_IN_BOWL),
+        1 => Some(BOWL_ON_STOVE),
+        8 => Some(BOWL_ON_PLATE),
         _ => None,
     }
 }
@@ -87,7 +124,8 @@ fn target_of(
 ) -> Result<[f64; 3], String> {
     match t {
         Target::Hold => Ok(*st.anchor.get_or_insert(eef)),
-        Target::Above(name, z) => {
+        Target::Above(name, z) => target_of(Target::Offset(name, 0.0, 0.0, z), priv_, st, eef),
+        Target::Offset(name, dx, dy, z) => {
             let xy = match st.xy {
                 Some(xy) => xy,
                 None => {
@@ -97,7 +135,7 @@ fn target_of(
                     *st.xy.insert([p[0], p[1]])
                 }
             };
-            Ok([xy[0], xy[1], z])
+            Ok([xy[0] + dx, xy[1] + dy, z])
         }
     }
 }
