@@ -1,9 +1,8 @@
 #!/usr/bin/env bash
-# Sets up a fresh machine, builds paravla and runs its main job: an evaluation on LIBERO-Para
-# (every 64th episode: 64 spread over all axes and tasks; extra `paravla eval` options are
-# passed on)
-# followed by its report. The policy is the built-in `noop` until trained checkpoints and the
-# scripted expert land (see the issues). Results go to out/, and a rerun resumes.
+# Sets up a fresh machine, builds paravla and runs its main job: a LIBERO-Para evaluation of the
+# privileged scripted expert on the paraphrases of "put the bowl on the plate" (every 8th of
+# them; extra `paravla eval` options are passed on) followed by its report. Trained checkpoints
+# replace the expert when the ParaVLA issue lands. Results go to out/, and a rerun resumes.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
@@ -12,5 +11,5 @@ source scripts/env.sh
 cargo build --release --locked
 mkdir -p out
 ./target/release/paravla info
-./target/release/paravla eval --suite libero-para --policy noop --shard 0/64 --out out/libero-para-noop.jsonl "$@"
-./target/release/paravla report out/libero-para-noop.jsonl --format md
+./target/release/paravla eval --suite libero-para --policy scripted --task 8 --shard 0/8 --out out/libero-para-scripted-task8.jsonl "$@"
+./target/release/paravla report out/libero-para-scripted-task8.jsonl --format md
