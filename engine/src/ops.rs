@@ -629,6 +629,47 @@ pub fn attention_into(rec: &mut Recorder, s: &Attention<'_>, out: View<'_>) -> R
     )
 }
 
+/// Self-attention over a fused projection `qkv` (B, L, 3·H·hd) laid out [Q | K | V] per row
+/// (one GEMM against concatenated weights): returns (B, L, H·hd).
+#[allow(clippy::too_many_arguments)]
+pub fn fused_self_attention(
+    rec: &mut Recorder,
+    qkv: &Tensor,
+    batch: usize,
+    l: usize,
+    heads: usize,
+    head_dim: usize,
+    scale: f32,
+    bias: Option<&Tensor>,
+    key_mask: Option<&Tensor>,
+) -> Result<Tensor> {
+    let inner = heads * head_dim;
+    let q = View {
+        tensor: qkv,
+        offset: 0,
+        row_stride: 3 * inner,
+        batch_stride: l * 3 * inner,
+    };
+    let spec = Attention {
+        batch,
+        lq: l,
+        lk: l,
+        heads,
+        head_dim,
+        q,
+        k: View { offset: inner, ..q },
+        v: View {
+            offset: 2 * inner,
+            ..q
+        },
+        scale,
+        bias,
+        key_mask,
+        causal: false,
+    };
+    attention(rec, &spec)
+}
+
 /// Attention with a freshly allocated output (B, Lq, H·hd).
 pub fn attention(rec: &mut Recorder, s: &Attention<'_>) -> Result<Tensor> {
     let out = rec

@@ -15,7 +15,7 @@ use std::cell::RefCell;
 use std::collections::HashMap;
 use std::path::Path;
 
-use engine::ops::{self, Activation, Attention, Epilogue, View};
+use engine::ops::{self, Activation, Epilogue};
 use engine::{Context, Recorder, Tensor};
 
 use crate::checkpoint::{Checkpoint, CheckpointError, Result};
@@ -301,27 +301,17 @@ impl Dinov2 {
         for l in &self.layers {
             let hn = ops::layer_norm(rec, &x, &l.norm1.0, &l.norm1.1, c.eps)?;
             let qkv = ops::linear(rec, &hn, &l.qkv.0, Some(&l.qkv.1), Epilogue::default())?;
-            let q = View {
-                tensor: &qkv,
-                offset: 0,
-                row_stride: 3 * d,
-                batch_stride: t * 3 * d,
-            };
-            let spec = Attention {
-                batch: b,
-                lq: t,
-                lk: t,
-                heads: c.heads,
-                head_dim: hd,
-                q,
-                k: View { offset: d, ..q },
-                v: View { offset: 2 * d, ..q },
-                scale: 1.0 / (hd as f32).sqrt(),
-                bias: None,
-                key_mask: None,
-                causal: false,
-            };
-            let a = ops::attention(rec, &spec)?;
+            let a = ops::fused_self_attention(
+                rec,
+                &qkv,
+                b,
+                t,
+                c.heads,
+                hd,
+                1.0 / (hd as f32).sqrt(),
+                None,
+                None,
+            )?;
             x = ops::linear(
                 rec,
                 &a,

@@ -14,7 +14,7 @@
 
 use std::path::Path;
 
-use engine::ops::{self, Activation, Attention, Epilogue, View};
+use engine::ops::{self, Activation, Epilogue};
 use engine::{Context, DType, Recorder, Tensor};
 
 use crate::checkpoint::{Checkpoint, CheckpointError, Result};
@@ -271,7 +271,7 @@ impl T5Encoder {
     ) -> Result<(Tensor, Vec<Tensor>)> {
         self.check(batch)?;
         let c = &self.config;
-        let (bsz, l, d, inner) = (batch.ids.len(), batch.len(), c.d_model, c.inner());
+        let (bsz, l, d) = (batch.ids.len(), batch.len(), c.d_model);
         let mut x_host = Vec::with_capacity(bsz * l * d);
         for ids in &batch.ids {
             for &id in ids {
@@ -291,30 +291,17 @@ impl T5Encoder {
         for layer in &self.layers {
             let h = ops::rms_norm(rec, &x, &layer.ln0, c.eps)?;
             let qkv = ops::linear(rec, &h, &layer.wqkv, None, Epilogue::default())?;
-            let q = View {
-                tensor: &qkv,
-                offset: 0,
-                row_stride: 3 * inner,
-                batch_stride: l * 3 * inner,
-            };
-            let spec = Attention {
-                batch: bsz,
-                lq: l,
-                lk: l,
-                heads: c.num_heads,
-                head_dim: c.d_kv,
-                q,
-                k: View { offset: inner, ..q },
-                v: View {
-                    offset: 2 * inner,
-                    ..q
-                },
-                scale: 1.0,
-                bias: Some(&bias),
-                key_mask: Some(&mask),
-                causal: false,
-            };
-            let a = ops::attention(rec, &spec)?;
+            let a = ops::fused_self_attention(
+                rec,
+                &qkv,
+                bsz,
+                l,
+                c.num_heads,
+                c.d_kv,
+                1.0,
+                Some(&bias),
+                Some(&mask),
+            )?;
             x = ops::linear(rec, &a, &layer.wo, None, Epilogue::residual(&x))?;
             let h = ops::rms_norm(rec, &x, &layer.ln1, c.eps)?;
             x = match &layer.ff {
