@@ -29,6 +29,15 @@ fn tmp(name: &str) -> PathBuf {
     d
 }
 
+/// Every line of a results file as JSON.
+fn read_jsonl(p: &Path) -> Vec<serde_json::Value> {
+    std::fs::read_to_string(p)
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect()
+}
+
 /// Records without the wall time, as a set.
 fn records(p: &Path) -> BTreeSet<String> {
     std::fs::read_to_string(p)
@@ -60,11 +69,7 @@ fn noop_on_twenty_libero_para_episodes_end_to_end() {
     .output()
     .unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let lines: Vec<serde_json::Value> = std::fs::read_to_string(&out)
-        .unwrap()
-        .lines()
-        .map(|l| serde_json::from_str(l).unwrap())
-        .collect();
+    let lines: Vec<serde_json::Value> = read_jsonl(&out);
     assert_eq!(lines.len(), 20);
     for l in &lines {
         assert_eq!(
@@ -194,11 +199,7 @@ fn replayed_robosuite_pick_and_place_is_judged_a_success() {
     .output()
     .unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let lines: Vec<serde_json::Value> = std::fs::read_to_string(&out)
-        .unwrap()
-        .lines()
-        .map(|l| serde_json::from_str(l).unwrap())
-        .collect();
+    let lines: Vec<serde_json::Value> = read_jsonl(&out);
     let ep0 = lines
         .iter()
         .find(|l| l["episode_key"] == "put_the_cream_cheese_in_the_bowl_init0")
@@ -338,11 +339,7 @@ fn scripted_expert_succeeds_on_task_6_in_both_suites() {
         .output()
         .unwrap();
         assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-        let lines: Vec<serde_json::Value> = std::fs::read_to_string(&out)
-            .unwrap()
-            .lines()
-            .map(|l| serde_json::from_str(l).unwrap())
-            .collect();
+        let lines: Vec<serde_json::Value> = read_jsonl(&out);
         assert_eq!(lines.len(), 4);
         assert!(
             lines
