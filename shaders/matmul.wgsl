@@ -1,21 +1,23 @@
 // Batched matmul with fused epilogue, register-blocked 4x4 outputs per invocation, no workgroup
 // memory (on lavapipe barriers cost more than they save; see ../shared/notes/platform.md).
 //
-//   NT (TRANS_W = 0): Y[b] = act(alpha * X[b] · W[b]ᵀ + bias) * scale + R[b]   (nn.Linear, W (N, K))
-//   NN (TRANS_W = 1): Y[b] = act(alpha * X[b] · W[b]  + bias) * scale + R[b]   (W (K, N), e.g. P·V)
+//   NT (TRANS_W = 0): Y[b] = act(alpha * X[b] · W[b]ᵀ + bias) * scale * gate + R[b]   (nn.Linear, W (N, K))
+//   NN (TRANS_W = 1): Y[b] = act(alpha * X[b] · W[b]  + bias) * scale * gate + R[b]   (W (K, N), e.g. P·V)
 //
 // x:     (B, M, K) f32 at x_offset, row stride x_rs, batch stride x_bs
 // w:     (B, N, K) or (B, K, N) words of W_DTYPE at w_offset, row stride w_rs, batch stride w_bs (0: shared)
 // bias:  (N,) words of B_DTYPE          (read only if HAS_BIAS)
 // scale: (N,) words of B_DTYPE          (read only if HAS_SCALE; LayerScale)
+// gate:  (M / g_group, N) f32 at g_offset, row stride g_rs: row `row / g_group` (read only if
+//        HAS_GATE; adaLN-zero gates, one row per environment)
 // res:   (B, M, N) f32, row stride r_rs, batch stride r_bs (read only if HAS_RES)
 // y:     (B, M, N) f32 at y_offset, row stride y_rs, batch stride y_bs
 
 struct Params {
     m: u32, n: u32, k: u32, alpha: f32,
-    x_offset: u32, x_rs: u32, x_bs: u32, _p0: u32,
-    w_offset: u32, w_rs: u32, w_bs: u32, _p1: u32,
-    y_offset: u32, y_rs: u32, y_bs: u32, _p2: u32,
+    x_offset: u32, x_rs: u32, x_bs: u32, g_offset: u32,
+    w_offset: u32, w_rs: u32, w_bs: u32, g_rs: u32,
+    y_offset: u32, y_rs: u32, y_bs: u32, g_group: u32,
     r_offset: u32, r_rs: u32, r_bs: u32, _p3: u32,
 }
 
@@ -26,6 +28,7 @@ override ACT: u32 = 0u;
 override HAS_BIAS: bool = false;
 override HAS_SCALE: bool = false;
 override HAS_RES: bool = false;
+override HAS_GATE: bool = false;
 override WG_X: u32 = 8u;
 override WG_Y: u32 = 8u;
 
@@ -36,6 +39,7 @@ override WG_Y: u32 = 8u;
 @group(0) @binding(4) var<storage, read> scale: array<u32>;
 @group(0) @binding(5) var<storage, read> res: array<f32>;
 @group(0) @binding(6) var<storage, read_write> y: array<f32>;
+@group(0) @binding(7) var<storage, read> gate: array<f32>;
 
 fn load_w(i: u32) -> f32 {
     return decode(w[word_index(i, W_DTYPE)], i, W_DTYPE);
@@ -89,6 +93,7 @@ fn matmul(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) l
             if (HAS_BIAS) { v = v + decode(bias[word_index(col, B_DTYPE)], col, B_DTYPE); }
             v = activate(v, ACT);
             if (HAS_SCALE) { v = v * decode(scale[word_index(col, B_DTYPE)], col, B_DTYPE); }
+            if (HAS_GATE) { v = v * gate[P.g_offset + (row / P.g_group) * P.g_rs + col]; }
             if (HAS_RES) { v = v + res[P.r_offset + b * P.r_bs + row * P.r_rs + col]; }
             y[P.y_offset + b * P.y_bs + row * P.y_rs + col] = v;
         }

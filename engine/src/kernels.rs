@@ -92,7 +92,7 @@ use Slot::{Read as R, ReadWrite as W, Uniform as U};
 pub(crate) const MATMUL: KernelDef = KernelDef {
     family: Family::Matmul,
     entry: "matmul",
-    bindings: &[U, R, R, R, R, R, W],
+    bindings: &[U, R, R, R, R, R, W, R],
 };
 pub(crate) const ATTENTION: KernelDef = KernelDef {
     family: Family::Attention,

@@ -155,8 +155,20 @@ pub struct Matmul<'a> {
     pub bias: Option<&'a Tensor>,
     pub scale: Option<&'a Tensor>,
     pub residual: Option<View<'a>>,
+    /// Per-row-group factor before the residual (adaLN-zero gate).
+    pub gate: Option<Gate<'a>>,
     pub act: Activation,
     pub alpha: f32,
+}
+
+/// Gate rows inside an f32 tensor: output row r (of every batch) is multiplied by the row
+/// `r / group` starting at `offset + (r / group)·row_stride` (N values).
+#[derive(Clone, Copy, Debug)]
+pub struct Gate<'a> {
+    pub tensor: &'a Tensor,
+    pub offset: usize,
+    pub row_stride: usize,
+    pub group: usize,
 }
 
 #[repr(C)]
@@ -169,15 +181,15 @@ struct MatmulParams {
     x_offset: u32,
     x_rs: u32,
     x_bs: u32,
-    _p0: u32,
+    g_offset: u32,
     w_offset: u32,
     w_rs: u32,
     w_bs: u32,
-    _p1: u32,
+    g_rs: u32,
     y_offset: u32,
     y_rs: u32,
     y_bs: u32,
-    _p2: u32,
+    g_group: u32,
     r_offset: u32,
     r_rs: u32,
     r_bs: u32,
@@ -217,6 +229,25 @@ pub fn matmul_into(rec: &mut Recorder, s: &Matmul<'_>, y: View<'_>) -> Result<()
         need_f32(OP, "residual", r.tensor)?;
         r.check(OP, "residual", s.batch, s.m, s.n)?;
     }
+    if let Some(g) = &s.gate {
+        need_f32(OP, "gate", g.tensor)?;
+        if g.group == 0 {
+            return Err(shape_err(OP, "gate group must be at least 1"));
+        }
+        let last = g.offset + (s.m - 1) / g.group * g.row_stride + s.n - 1;
+        if s.m > 0 && s.n > 0 && last >= g.tensor.len() {
+            return Err(shape_err(
+                OP,
+                format!(
+                    "gate rows (offset {}, stride {}, group {}) reach element {last} of {:?}",
+                    g.offset,
+                    g.row_stride,
+                    g.group,
+                    g.tensor.shape()
+                ),
+            ));
+        }
+    }
     let w_bs = if s.batch == 1 { 0 } else { s.w.batch_stride };
     let res = s.residual.unwrap_or(View {
         tensor: y.tensor,
@@ -241,6 +272,9 @@ pub fn matmul_into(rec: &mut Recorder, s: &Matmul<'_>, y: View<'_>) -> Result<()
         r_offset: u32_of(OP, "residual offset", res.offset)?,
         r_rs: u32_of(OP, "residual row stride", res.row_stride)?,
         r_bs: u32_of(OP, "residual batch stride", res.batch_stride)?,
+        g_offset: u32_of(OP, "gate offset", s.gate.map_or(0, |g| g.offset))?,
+        g_rs: u32_of(OP, "gate row stride", s.gate.map_or(0, |g| g.row_stride))?,
+        g_group: u32_of(OP, "gate group", s.gate.map_or(1, |g| g.group))?,
         ..Zeroable::zeroed()
     };
     let overrides = [
@@ -251,6 +285,7 @@ pub fn matmul_into(rec: &mut Recorder, s: &Matmul<'_>, y: View<'_>) -> Result<()
         ("HAS_BIAS", b(s.bias.is_some())),
         ("HAS_SCALE", b(s.scale.is_some())),
         ("HAS_RES", b(s.residual.is_some())),
+        ("HAS_GATE", b(s.gate.is_some())),
         ("WG_X", MM_WG as f64),
         ("WG_Y", MM_WG as f64),
     ];
@@ -271,6 +306,7 @@ pub fn matmul_into(rec: &mut Recorder, s: &Matmul<'_>, y: View<'_>) -> Result<()
             opt(s.scale),
             opt(s.residual.map(|r| r.tensor)),
             Arg::T(y.tensor),
+            opt(s.gate.map(|g| g.tensor)),
         ],
         groups,
     )
@@ -405,6 +441,7 @@ pub fn linear_into(
             row_stride: n,
             ..mat(r)
         }),
+        gate: None,
         act: epi.act,
         alpha: epi.alpha,
     };
@@ -453,6 +490,7 @@ fn bmm(rec: &mut Recorder, a: &Tensor, w: &Tensor, transposed: bool) -> Result<T
         bias: None,
         scale: None,
         residual: None,
+        gate: None,
         act: Activation::Identity,
         alpha: 1.0,
     };
@@ -794,13 +832,33 @@ pub fn norm_into(
     )
 }
 
+/// Rows of adaLN modulation inside an f32 tensor: row g starts at `offset + g·row_stride`
+/// (e.g. the rows of one integration step in a (B, steps, width) conditioning output).
+#[derive(Clone, Copy, Debug)]
+pub struct ModRows<'a> {
+    pub tensor: &'a Tensor,
+    pub offset: usize,
+    pub row_stride: usize,
+}
+
+impl<'a> ModRows<'a> {
+    /// Row g = row g of a contiguous (G, width) tensor.
+    pub fn contiguous(t: &'a Tensor) -> Self {
+        ModRows {
+            tensor: t,
+            offset: 0,
+            row_stride: t.cols(),
+        }
+    }
+}
+
 /// adaLN: `y = LN(x)·(1 + scale) + shift` without affine weights, one modulation row per
-/// `group` rows of x (e.g. the 16 action tokens of one environment). In `modulation`, row g
-/// holds shift at `shift_col..shift_col + D` and scale at `scale_col..scale_col + D`.
+/// `group` rows of x (e.g. the 16 action tokens of one environment). In modulation row g, shift
+/// is at columns `shift_col..shift_col + D` and scale at `scale_col..scale_col + D`.
 pub fn modulated_layer_norm(
     rec: &mut Recorder,
     x: &Tensor,
-    modulation: &Tensor,
+    modulation: ModRows<'_>,
     group: usize,
     shift_col: usize,
     scale_col: usize,
@@ -808,24 +866,26 @@ pub fn modulated_layer_norm(
 ) -> Result<Tensor> {
     const OP: &str = "modulated_layer_norm";
     need_f32(OP, "x", x)?;
-    need_f32(OP, "modulation", modulation)?;
+    need_f32(OP, "modulation", modulation.tensor)?;
     let (rows, d) = (x.rows(), x.cols());
-    let mod_rs = modulation.cols();
     if group == 0 || rows % group != 0 {
         return Err(shape_err(
             OP,
             format!("{rows} rows are not whole groups of {group}"),
         ));
     }
-    if modulation.rows() != rows / group || shift_col + d > mod_rs || scale_col + d > mod_rs {
-        return Err(shape_err(OP, format!("modulation {:?} does not hold {} rows of shift/scale at columns {shift_col}/{scale_col} (+{d})", modulation.shape(), rows / group)));
+    let groups = rows / group;
+    let last =
+        modulation.offset + (groups - 1) * modulation.row_stride + shift_col.max(scale_col) + d - 1;
+    if last >= modulation.tensor.len() {
+        return Err(shape_err(OP, format!("modulation {:?} does not hold {groups} rows of shift/scale at columns {shift_col}/{scale_col} (+{d}) from offset {} with stride {}", modulation.tensor.shape(), modulation.offset, modulation.row_stride)));
     }
     let y = rec.context().empty(x.shape(), DType::F32)?;
     let p = NormParams {
         group: group as u32,
-        mod_rs: mod_rs as u32,
-        shift_offset: shift_col as u32,
-        scale_offset: scale_col as u32,
+        mod_rs: u32_of(OP, "modulation row stride", modulation.row_stride)?,
+        shift_offset: u32_of(OP, "shift offset", modulation.offset + shift_col)?,
+        scale_offset: u32_of(OP, "scale offset", modulation.offset + scale_col)?,
         ..NormParams::rows(rows, d, eps)
     };
     rec.dispatch(
@@ -837,7 +897,7 @@ pub fn modulated_layer_norm(
             Arg::Unused,
             Arg::Unused,
             Arg::T(&y),
-            Arg::T(modulation),
+            Arg::T(modulation.tensor),
         ],
         grid(rows),
     )?;

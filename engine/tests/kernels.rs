@@ -4,7 +4,7 @@
 mod common;
 use common::*;
 
-use engine::ops::{self, Activation, Attention, Epilogue, Matmul, NormKind, View};
+use engine::ops::{self, Activation, Attention, Epilogue, Gate, Matmul, ModRows, NormKind, View};
 use engine::reference::{self as cpu, Mat};
 use engine::{DType, Tensor};
 
@@ -148,6 +148,7 @@ fn batched_nn_and_strided_views() {
         bias: None,
         scale: None,
         residual: None,
+        gate: None,
         act: Activation::Identity,
         alpha: 0.5,
     };
@@ -166,6 +167,7 @@ fn batched_nn_and_strided_views() {
         bias: None,
         scale: None,
         residual: None,
+        gate: None,
         act: Activation::Identity,
         alpha: 1.0,
     };
@@ -933,8 +935,16 @@ fn modulated_layer_norm_matches_reference() {
             c.upload_f32(&[groups, cols], &m).unwrap(),
         );
         let mut rec = c.recorder("adaln");
-        let y =
-            ops::modulated_layer_norm(&mut rec, &xt, &mt, group, 3 + d, 3 + 2 * d, 1e-6).unwrap();
+        let y = ops::modulated_layer_norm(
+            &mut rec,
+            &xt,
+            ModRows::contiguous(&mt),
+            group,
+            3 + d,
+            3 + 2 * d,
+            1e-6,
+        )
+        .unwrap();
         rec.submit();
         let want = cpu::modulated_layer_norm(&x, d, &m, cols, group, 3 + d, 3 + 2 * d, 1e-6);
         assert_close(
@@ -947,8 +957,119 @@ fn modulated_layer_norm_matches_reference() {
     let xt = c.upload_f32(&[6, 4], &[1.0; 24]).unwrap();
     let mt = c.upload_f32(&[2, 8], &[0.5; 16]).unwrap();
     let mut rec = c.recorder("adaln err");
-    assert!(ops::modulated_layer_norm(&mut rec, &xt, &mt, 4, 0, 4, 1e-6)
-        .unwrap_err()
-        .to_string()
-        .contains("whole groups"));
+    assert!(
+        ops::modulated_layer_norm(&mut rec, &xt, ModRows::contiguous(&mt), 4, 0, 4, 1e-6)
+            .unwrap_err()
+            .to_string()
+            .contains("whole groups")
+    );
+}
+
+#[test]
+fn matmul_gate_rows_per_group() {
+    // adaLN-zero: Y = (X·Wᵀ + b)·gate[row / group] + R, gate rows strided inside a wider
+    // conditioning tensor (one row per environment, at a column offset).
+    let c = ctx();
+    for (i, &(groups, group, n, k)) in [
+        (1, 1, 1, 1),
+        (3, 16, 65, 33),
+        (2, 7, 257, 7),
+        (5, 1, 24, 129),
+    ]
+    .iter()
+    .enumerate()
+    {
+        let mut r = rng(500 + i as u64);
+        let m = groups * group;
+        let x = rand_vec(&mut r, m * k, 1.0);
+        let w = rand_vec(&mut r, n * k, 0.5);
+        let bias = rand_vec(&mut r, n, 0.5);
+        let res = rand_vec(&mut r, m * n, 2.0);
+        let (stride, off) = (3 * n + 5, n + 2);
+        let g = rand_vec(&mut r, groups * stride, 1.5);
+        let (xt, wt, bt, rt, gt) = (
+            c.upload_f32(&[m, k], &x).unwrap(),
+            c.upload_f32(&[n, k], &w).unwrap(),
+            c.upload_f32(&[n], &bias).unwrap(),
+            c.upload_f32(&[m, n], &res).unwrap(),
+            c.upload_f32(&[groups, stride], &g).unwrap(),
+        );
+        let y = poisoned(&[m, n]);
+        let spec = Matmul {
+            batch: 1,
+            m,
+            n,
+            k,
+            x: View::contiguous(&xt),
+            w: View::contiguous(&wt),
+            w_transposed: false,
+            bias: Some(&bt),
+            scale: None,
+            residual: Some(View::contiguous(&rt)),
+            gate: Some(Gate {
+                tensor: &gt,
+                offset: off,
+                row_stride: stride,
+                group,
+            }),
+            act: Activation::Identity,
+            alpha: 1.0,
+        };
+        let mut rec = c.recorder("gate");
+        ops::matmul_into(&mut rec, &spec, View::contiguous(&y)).unwrap();
+        rec.submit();
+        let core = cpu::linear(&x, m, k, &w, n, Some(&bias), Activation::Identity);
+        let want: Vec<f32> = (0..m * n)
+            .map(|e| {
+                let (row, col) = (e / n, e % n);
+                (core[e] as f64 * g[off + (row / group) * stride + col] as f64 + res[e] as f64)
+                    as f32
+            })
+            .collect();
+        assert_close(
+            &read(&y),
+            &want,
+            TOL,
+            &format!("gate {groups}x{group} n {n} k {k}"),
+        );
+    }
+}
+
+#[test]
+fn modulated_layer_norm_reads_strided_rows() {
+    // the modulation rows of integration step s inside a (G, steps, width) tensor
+    let c = ctx();
+    let (groups, group, d, steps, s) = (3, 16, 65, 5, 3);
+    let width = 3 * d + 1;
+    let mut r = rng(510);
+    let x = rand_vec(&mut r, groups * group * d, 2.0);
+    let m = rand_vec(&mut r, groups * steps * width, 0.8);
+    let (xt, mt) = (
+        c.upload_f32(&[groups * group, d], &x).unwrap(),
+        c.upload_f32(&[groups, steps, width], &m).unwrap(),
+    );
+    let rows = ModRows {
+        tensor: &mt,
+        offset: s * width,
+        row_stride: steps * width,
+    };
+    let mut rec = c.recorder("adaln strided");
+    let y = ops::modulated_layer_norm(&mut rec, &xt, rows, group, 1, 1 + d, 1e-6).unwrap();
+    rec.submit();
+    let picked: Vec<f32> = (0..groups)
+        .flat_map(|g| m[(g * steps + s) * width..(g * steps + s + 1) * width].to_vec())
+        .collect();
+    let want = cpu::modulated_layer_norm(&x, d, &picked, width, group, 1, 1 + d, 1e-6);
+    assert_close(&read(&y), &want, TOL, "adaLN strided rows");
+    let mut rec = c.recorder("adaln strided err");
+    let past = ModRows {
+        offset: (s + 2) * width,
+        ..rows
+    };
+    assert!(
+        ops::modulated_layer_norm(&mut rec, &xt, past, group, 1, 1 + d, 1e-6)
+            .unwrap_err()
+            .to_string()
+            .contains("does not hold")
+    );
 }
