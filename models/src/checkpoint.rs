@@ -111,6 +111,34 @@ impl Checkpoint {
         })
     }
 
+    /// A checkpoint held in memory (random-initialised models, tests): `tensors` as f32.
+    pub fn from_tensors(label: &str, tensors: &[NamedTensor]) -> Result<Checkpoint> {
+        let bytes = serialize(tensors, DType::F32, label)?;
+        let path = PathBuf::from(label);
+        let mut index = BTreeMap::new();
+        let mut fingerprint = 0x6a09_e667_f3bc_c908u64;
+        let mut sorted: Vec<&NamedTensor> = tensors.iter().collect();
+        sorted.sort_by(|a, b| a.name.cmp(&b.name));
+        for t in sorted {
+            fingerprint = digest(
+                digest(fingerprint, t.name.as_bytes()),
+                bytemuck::cast_slice(&t.data),
+            );
+            index.insert(t.name.clone(), 0);
+        }
+        Ok(Checkpoint {
+            folder: path.clone(),
+            files: vec![(path, bytes)],
+            index,
+            fingerprint,
+        })
+    }
+
+    /// Stored shape of a tensor, if present.
+    pub fn shape(&self, name: &str) -> Option<Vec<usize>> {
+        self.view(name).ok().map(|(v, _)| v.shape().to_vec())
+    }
+
     pub fn config(&self) -> Result<serde_json::Value> {
         let p = self.folder.join("config.json");
         serde_json::from_str(&std::fs::read_to_string(&p).map_err(|e| file_err(&p, e))?)
@@ -220,4 +248,49 @@ fn to_dtype(name: &str, d: safetensors::Dtype, folder: &Path) -> Result<DType> {
             format!("tensor `{name}` has dtype {other:?} (F32, F16 or BF16 expected)"),
         )),
     }
+}
+
+/// A named f32 tensor to write or hold in memory.
+#[derive(Clone, Debug)]
+pub struct NamedTensor {
+    pub name: String,
+    pub shape: Vec<usize>,
+    pub data: Vec<f32>,
+}
+
+/// safetensors bytes of `tensors`, stored as `dtype` (f32, f16 or bf16, round to nearest even).
+pub fn serialize(tensors: &[NamedTensor], dtype: DType, label: &str) -> Result<Vec<u8>> {
+    let encoded: Vec<(String, Vec<usize>, Vec<u8>)> = tensors
+        .iter()
+        .map(|t| {
+            let bytes: Vec<u8> = match dtype {
+                DType::F16 => t
+                    .data
+                    .iter()
+                    .flat_map(|v| half::f16::from_f32(*v).to_le_bytes())
+                    .collect(),
+                DType::BF16 => t
+                    .data
+                    .iter()
+                    .flat_map(|v| half::bf16::from_f32(*v).to_le_bytes())
+                    .collect(),
+                _ => bytemuck::cast_slice(&t.data).to_vec(),
+            };
+            (t.name.clone(), t.shape.clone(), bytes)
+        })
+        .collect();
+    let st_dtype = match dtype {
+        DType::F16 => safetensors::Dtype::F16,
+        DType::BF16 => safetensors::Dtype::BF16,
+        _ => safetensors::Dtype::F32,
+    };
+    let views: Vec<(String, safetensors::tensor::TensorView<'_>)> = encoded
+        .iter()
+        .map(|(n, s, b)| {
+            safetensors::tensor::TensorView::new(st_dtype, s.clone(), b)
+                .map(|v| (n.clone(), v))
+                .map_err(|e| file_err(Path::new(label), format!("tensor `{n}`: {e}")))
+        })
+        .collect::<Result<_>>()?;
+    safetensors::serialize(views, None).map_err(|e| file_err(Path::new(label), e))
 }

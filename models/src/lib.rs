@@ -4,6 +4,7 @@
 
 pub mod checkpoint;
 pub mod dinov2;
+pub mod expert;
 pub mod flow;
 pub mod policy;
 pub mod preprocess;
