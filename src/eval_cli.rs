@@ -16,7 +16,7 @@ pub struct EvalArgs {
     /// libero-goal (10 tasks × 50 init states) or libero-para (4,092 paraphrases).
     #[arg(long, default_value = "libero-para")]
     suite: String,
-    /// noop, replay:FILE (trained checkpoints arrive with the ParaVLA issue).
+    /// noop, scripted, replay:FILE, or a ParaVLA checkpoint folder.
     #[arg(long, default_value = "noop")]
     policy: String,
     /// Results file (JSON lines, appended; an existing file is resumed).
@@ -107,7 +107,16 @@ pub fn eval(a: EvalArgs) -> Result<()> {
     if eps.is_empty() {
         bail!("no episodes match the filters");
     }
-    let mut policy = eval::policies::builtin(&a.policy)?;
+    let mut policy = if std::path::Path::new(&a.policy).is_dir() {
+        let ctx = crate::DeviceArgs {
+            backend: a.backend.clone(),
+            adapter: None,
+        }
+        .context()?;
+        crate::policy_cli::load_policy(std::path::Path::new(&a.policy), &ctx)?
+    } else {
+        eval::policies::builtin(&a.policy)?
+    };
     let stop = Arc::new(AtomicBool::new(false));
     {
         let stop = stop.clone();

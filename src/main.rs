@@ -8,6 +8,7 @@ use serde_json::json;
 
 mod eval_cli;
 mod models_cli;
+mod policy_cli;
 mod sim_cli;
 
 #[derive(Parser)]
@@ -41,6 +42,11 @@ enum Command {
     Tokenize(models_cli::TokenizeArgs),
     /// DINOv2 features of images (PNG, preprocessed on the GPU) or pixel tensors.
     EncodeImage(models_cli::EncodeImageArgs),
+    /// Writes a random-initialised checkpoint.
+    #[command(subcommand)]
+    Init(policy_cli::InitCommand),
+    /// One batched policy call: observations (safetensors) → action chunks (safetensors).
+    Act(policy_cli::ActArgs),
 }
 
 #[derive(Args)]
@@ -80,10 +86,13 @@ enum BenchCommand {
     T5(models_cli::BenchT5Args),
     /// DINOv2-L time per image at 224 for several batch sizes (random weights).
     Dinov2(models_cli::BenchDinoArgs),
+    /// ParaVLA control steps (DINOv2-L + the expert's 20 Euler steps) at paper sizes: ms per
+    /// step split into DINOv2, expert and overhead, dispatches, submits, GFLOP/s.
+    Policy(policy_cli::BenchPolicyArgs),
 }
 
 #[derive(Clone, Copy, ValueEnum)]
-enum WeightDtype {
+pub enum WeightDtype {
     F32,
     F16,
     Bf16,
@@ -138,6 +147,9 @@ fn main() -> Result<()> {
         Command::Tokenize(a) => models_cli::tokenize(a),
         Command::Bench(BenchCommand::T5(a)) => models_cli::bench_t5(a),
         Command::Bench(BenchCommand::Dinov2(a)) => models_cli::bench_dinov2(a),
+        Command::Bench(BenchCommand::Policy(a)) => policy_cli::bench_policy(a),
+        Command::Init(c) => policy_cli::init(c),
+        Command::Act(a) => policy_cli::act(a),
         Command::EncodeImage(a) => models_cli::encode_image(a),
     }
 }

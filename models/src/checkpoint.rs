@@ -294,3 +294,25 @@ pub fn serialize(tensors: &[NamedTensor], dtype: DType, label: &str) -> Result<V
         .collect::<Result<_>>()?;
     safetensors::serialize(views, None).map_err(|e| file_err(Path::new(label), e))
 }
+
+/// Writes a Hugging Face style folder: `config.json` and `model.safetensors` (as `dtype`).
+pub fn write_folder(
+    dir: &Path,
+    config: &serde_json::Value,
+    tensors: &[NamedTensor],
+    dtype: DType,
+) -> Result<()> {
+    std::fs::create_dir_all(dir).map_err(|e| file_err(dir, e))?;
+    let cfg = dir.join("config.json");
+    std::fs::write(
+        &cfg,
+        serde_json::to_string_pretty(config).expect("json") + "\n",
+    )
+    .map_err(|e| file_err(&cfg, e))?;
+    let st = dir.join("model.safetensors");
+    let bytes = serialize(tensors, dtype, &st.display().to_string())?;
+    // written beside and renamed, so an interrupted init never leaves a torn checkpoint
+    let tmp = dir.join("model.safetensors.partial");
+    std::fs::write(&tmp, bytes).map_err(|e| file_err(&tmp, e))?;
+    std::fs::rename(&tmp, &st).map_err(|e| file_err(&st, e))
+}

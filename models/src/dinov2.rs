@@ -79,6 +79,8 @@ pub struct Dinov2 {
     norm: (Tensor, Tensor),
     /// Interpolated position tables per (grid h, grid w), on the host.
     pos_cache: RefCell<HashMap<(usize, usize), std::rc::Rc<Vec<f32>>>>,
+    /// Overrides the device's binding limit that decides the sub-batch size (tests).
+    pub binding_limit: Option<u64>,
 }
 
 impl Dinov2 {
@@ -212,6 +214,7 @@ impl Dinov2 {
             config: cfg,
             ctx: ctx.clone(),
             pos_cache: RefCell::new(HashMap::new()),
+            binding_limit: None,
         })
     }
 
@@ -279,6 +282,34 @@ impl Dinov2 {
         }
         let (gh, gw, d) = (h / c.patch, w / c.patch, c.hidden);
         let n = gh * gw;
+        // the widest activation (MLP hidden or fused QKV) of one image must fit a binding:
+        // larger batches run as several sub-batches in the same recording
+        let widest = (c.mlp_hidden * if c.swiglu { 2 } else { 1 }).max(3 * d);
+        let per_image = ((1 + c.registers + n) * widest * 4) as u64;
+        let lim = self.ctx.limits();
+        let limit = self
+            .binding_limit
+            .unwrap_or((lim.max_storage_buffer_binding_size as u64).min(lim.max_buffer_size));
+        let fit = (limit / per_image).max(1) as usize;
+        if b > fit {
+            let mut outs = Vec::new();
+            let mut hidden: Vec<Vec<Tensor>> = Vec::new();
+            for start in (0..b).step_by(fit) {
+                let len = fit.min(b - start);
+                let part = ops::slice(rec, pixels, 0, start, len)?;
+                let (y, hs) = self.forward(rec, &part, keep_hidden)?;
+                outs.push(y);
+                hidden.push(hs);
+            }
+            let refs: Vec<&Tensor> = outs.iter().collect();
+            let y = ops::concat(rec, &refs, 0)?;
+            let mut joined = Vec::new();
+            for i in 0..hidden.first().map_or(0, Vec::len) {
+                let refs: Vec<&Tensor> = hidden.iter().map(|h| &h[i]).collect();
+                joined.push(ops::concat(rec, &refs, 0)?);
+            }
+            return Ok((y, joined));
+        }
         let pos = self.position_table(gh, gw);
         let patches = ops::patch_embed(rec, pixels, &self.patch_w, Some(&self.patch_b))?; // (B, N, D)
         let pos_patches = self.ctx.upload_f32(&[n, d], &pos[d..])?;
@@ -367,6 +398,21 @@ impl Dinov2 {
         }
         let y = ops::layer_norm(rec, &x, &self.norm.0, &self.norm.1, c.eps)?;
         Ok((y, hidden))
+    }
+
+    /// Bytes of weights on the device.
+    pub fn weight_bytes(&self) -> u64 {
+        let pair = |p: &(Tensor, Tensor)| p.0.bytes() + p.1.bytes();
+        let mut b = self.patch_w.bytes() + self.patch_b.bytes() + pair(&self.norm);
+        for l in &self.layers {
+            b += pair(&l.norm1) + pair(&l.qkv) + pair(&l.out) + pair(&l.norm2);
+            b += l.ls1.bytes() + l.ls2.bytes();
+            b += match &l.mlp {
+                Mlp::Gelu { fc1, fc2 } => pair(fc1) + pair(fc2),
+                Mlp::SwiGlu { w_in, w_out } => pair(w_in) + pair(w_out),
+            };
+        }
+        b
     }
 
     /// `last_hidden_state` (B, T, D) and `pooler_output` (B, D) on the host, one submit.
@@ -476,6 +522,105 @@ impl Dinov2 {
             config: c,
             ctx: ctx.clone(),
             pos_cache: RefCell::new(HashMap::new()),
+            binding_limit: None,
         })
+    }
+}
+
+impl Dinov2Config {
+    /// A Hugging Face `config.json` for this encoder (`Dinov2Model`, GELU MLP).
+    pub fn hf_config(&self) -> serde_json::Value {
+        serde_json::json!({
+            "architectures": ["Dinov2Model"],
+            "model_type": "dinov2",
+            "hidden_size": self.hidden,
+            "num_hidden_layers": self.layers,
+            "num_attention_heads": self.heads,
+            "mlp_ratio": self.mlp_hidden / self.hidden,
+            "patch_size": self.patch,
+            "image_size": self.grid * self.patch,
+            "num_channels": self.channels,
+            "layer_norm_eps": self.eps,
+            "hidden_act": "gelu",
+            "use_swiglu_ffn": false,
+            "layerscale_value": 1.0,
+            "qkv_bias": true,
+        })
+    }
+
+    /// Random `Dinov2Model` weights under Hugging Face's names (host Philox: weights
+    /// N(0, 1/fan_in), biases N(0, 0.02²), norm weights 1 + N(0, 0.1²), LayerScale 1 + N(0, 0.1²),
+    /// CLS and positions N(0, 1)).
+    pub fn hf_random_tensors(&self, seed: u64) -> Vec<crate::checkpoint::NamedTensor> {
+        assert!(
+            !self.swiglu && self.registers == 0,
+            "plain Dinov2Model only"
+        );
+        let (d, f) = (self.hidden, self.mlp_hidden);
+        let mut out = Vec::new();
+        let mut stream = 0u64;
+        let mut push = |name: String, shape: Vec<usize>, std: f32, mean: f32| {
+            stream += 1;
+            let n = shape.iter().product();
+            let data = engine::rng::normal(seed, stream, 0, n)
+                .into_iter()
+                .map(|v| mean + std * v)
+                .collect();
+            out.push(crate::checkpoint::NamedTensor { name, shape, data });
+        };
+        let inv = |n: usize| (n as f32).powf(-0.5);
+        let kdim = self.channels * self.patch * self.patch;
+        push(
+            "embeddings.patch_embeddings.projection.weight".into(),
+            vec![d, self.channels, self.patch, self.patch],
+            inv(kdim),
+            0.0,
+        );
+        push(
+            "embeddings.patch_embeddings.projection.bias".into(),
+            vec![d],
+            0.02,
+            0.0,
+        );
+        push("embeddings.cls_token".into(), vec![1, 1, d], 1.0, 0.0);
+        push("embeddings.mask_token".into(), vec![1, d], 0.02, 0.0);
+        push(
+            "embeddings.position_embeddings".into(),
+            vec![1, 1 + self.grid * self.grid, d],
+            1.0,
+            0.0,
+        );
+        for l in 0..self.layers {
+            let p = |s: &str| format!("encoder.layer.{l}.{s}");
+            for w in ["query", "key", "value"] {
+                push(
+                    p(&format!("attention.attention.{w}.weight")),
+                    vec![d, d],
+                    inv(d),
+                    0.0,
+                );
+                push(
+                    p(&format!("attention.attention.{w}.bias")),
+                    vec![d],
+                    0.02,
+                    0.0,
+                );
+            }
+            push(p("attention.output.dense.weight"), vec![d, d], inv(d), 0.0);
+            push(p("attention.output.dense.bias"), vec![d], 0.02, 0.0);
+            for n in ["norm1", "norm2"] {
+                push(p(&format!("{n}.weight")), vec![d], 0.1, 1.0);
+                push(p(&format!("{n}.bias")), vec![d], 0.02, 0.0);
+            }
+            push(p("layer_scale1.lambda1"), vec![d], 0.1, 1.0);
+            push(p("layer_scale2.lambda1"), vec![d], 0.1, 1.0);
+            push(p("mlp.fc1.weight"), vec![f, d], inv(d), 0.0);
+            push(p("mlp.fc1.bias"), vec![f], 0.02, 0.0);
+            push(p("mlp.fc2.weight"), vec![d, f], inv(f), 0.0);
+            push(p("mlp.fc2.bias"), vec![d], 0.02, 0.0);
+        }
+        push("layernorm.weight".into(), vec![d], 0.1, 1.0);
+        push("layernorm.bias".into(), vec![d], 0.02, 0.0);
+        out
     }
 }

@@ -13,10 +13,11 @@
 //! `mod(n) = n·(1 + scale) + shift` with gate g for adaptive sub-layers, the affine LN and g = 1
 //! otherwise. Noise is at t = 1 and Euler runs from 1 to 0 (pi0/SmolVLA convention, §4.1).
 //!
-//! The K/V of every block are one GEMM against the blocks' K/V weights stacked as rows
-//! (layout per token: `[K_0 | V_0 | K_1 | V_1 | …]`), and the modulation of all blocks and
-//! all integration steps is one GEMM against the stacked `ada` weights (layout per (env, step):
-//! `[block 0: (shift, scale, gate) per adaptive sub-layer | … | final (shift, scale)]`).
+//! Each block's K and V are one GEMM against its K/V weights stacked as rows (layout per token
+//! `[K | V]`), and each block's modulation for all integration steps is one GEMM over the
+//! (env, step) rows (layout per row: `(shift, scale, gate)` per adaptive sub-layer in the order
+//! sa, cv, ct, mlp). Per block rather than one GEMM for all blocks: Config B's stacked `ada`
+//! weights (411 MB in f32) exceed a 128 MiB storage binding.
 
 use std::cell::RefCell;
 use std::collections::HashMap;
@@ -97,17 +98,13 @@ impl ExpertConfig {
         self.blocks * self.block_mod_width() + 2 * self.width
     }
 
-    /// Column of sub-layer `s`'s shift inside block `l`'s modulation, if `s` is adaptive.
-    pub fn mod_col(&self, l: usize, s: usize) -> Option<usize> {
+    /// Column of sub-layer `s`'s shift inside a block's modulation row, if `s` is adaptive.
+    pub fn mod_col(&self, s: usize) -> Option<usize> {
         if !self.adaptive[s] {
             return None;
         }
         let j = self.adaptive[..s].iter().filter(|a| **a).count();
-        Some(l * self.block_mod_width() + j * 3 * self.width)
-    }
-
-    pub fn final_mod_col(&self) -> usize {
-        self.blocks * self.block_mod_width()
+        Some(j * 3 * self.width)
     }
 
     /// Every tensor of the expert with its shape, in the names of models.md §6.2.
@@ -310,12 +307,18 @@ struct Block {
     ct_o: Linear,
     fc1: Linear,
     fc2: Linear,
+    /// K and V weights stacked as rows: (2d, d).
+    cv_kv: Linear,
+    ct_kv: Linear,
+    /// (3·n·d, d) for the n adaptive sub-layers.
+    ada: Option<Linear>,
 }
 
-/// Keys and values of the text or visual tokens for every block, `(B, L, blocks·2d)` with the
-/// batch stride 0 when one set is shared by the whole batch, and a key mask when padded.
+/// Keys and values of the text or visual tokens, per block `(B, L, 2d)` laid out `[K | V]` per
+/// token, with the batch stride 0 when one set is shared by the whole batch, and a key mask
+/// when padded.
 pub struct KeyValues {
-    pub kv: Tensor,
+    pub kv: Vec<Tensor>,
     pub len: usize,
     pub batch_stride: usize,
     pub mask: Option<Tensor>,
@@ -353,6 +356,25 @@ pub enum TextInput<'a> {
     },
 }
 
+/// Modulation rows for every (env, step): per block (B, n_t, 3·n·d), final norm (B, n_t, 2d).
+struct Modulation {
+    blocks: Vec<Option<Tensor>>,
+    fin: Tensor,
+    nt: usize,
+}
+
+impl Modulation {
+    /// The rows of integration step k (one per environment).
+    fn rows(t: &Tensor, k: usize, nt: usize) -> ModRows<'_> {
+        let w = t.cols();
+        ModRows {
+            tensor: t,
+            offset: k * w,
+            row_stride: nt * w,
+        }
+    }
+}
+
 pub struct Expert {
     pub config: ExpertConfig,
     ctx: Context,
@@ -368,11 +390,7 @@ pub struct Expert {
     in_proj: Linear,
     pos_embed: Tensor,
     blocks: Vec<Block>,
-    /// K/V weights of every block stacked: rows `[K_0; V_0; K_1; V_1; …]`.
-    cv_kv: Linear,
-    ct_kv: Linear,
-    /// ada weights of every block and the final norm stacked (mod_width rows).
-    ada: Linear,
+    final_ada: Linear,
     head: Linear,
     /// cam_embed repeated per token, per visual token count.
     cam_tables: RefCell<HashMap<usize, Tensor>>,
@@ -428,8 +446,23 @@ impl Expert {
                 let b = ck.tensor(ctx, &p(&format!("{s}.bias")), &[n])?;
                 Ok(Linear { w, b })
             };
+            let kv = |att: &str| -> Result<Linear> {
+                let names = |w: &str| vec![p(&format!("{att}.k.{w}")), p(&format!("{att}.v.{w}"))];
+                Ok(Linear {
+                    w: ck.concat_rows(ctx, &names("weight"), &[d])?,
+                    b: ck.concat_rows(ctx, &names("bias"), &[])?,
+                })
+            };
+            let ada = if c.n_adaptive() > 0 {
+                Some(lin("ada", c.block_mod_width(), d)?)
+            } else {
+                None
+            };
             blocks.push(Block {
                 norms,
+                cv_kv: kv("cv")?,
+                ct_kv: kv("ct")?,
+                ada,
                 sa_qkv,
                 sa_o: lin("sa.o", d, d)?,
                 cv_q: lin("cv.q", d, d)?,
@@ -440,40 +473,7 @@ impl Expert {
                 fc2: lin("mlp.fc2", d, c.mlp_hidden)?,
             });
         }
-        let stacked = |names: Vec<String>, row: &[usize]| ck.concat_rows(ctx, &names, row);
-        let kv_names = |att: &str, w: &str| -> Vec<String> {
-            (0..c.blocks)
-                .flat_map(|l| {
-                    [
-                        format!("blocks.{l}.{att}.k.{w}"),
-                        format!("blocks.{l}.{att}.v.{w}"),
-                    ]
-                })
-                .collect()
-        };
-        let cv_kv = Linear {
-            w: stacked(kv_names("cv", "weight"), &[d])?,
-            b: stacked(kv_names("cv", "bias"), &[])?,
-        };
-        let ct_kv = Linear {
-            w: stacked(kv_names("ct", "weight"), &[d])?,
-            b: stacked(kv_names("ct", "bias"), &[])?,
-        };
-        let ada_names = |w: &str| -> Vec<String> {
-            let mut v: Vec<String> = if c.n_adaptive() > 0 {
-                (0..c.blocks)
-                    .map(|l| format!("blocks.{l}.ada.{w}"))
-                    .collect()
-            } else {
-                vec![]
-            };
-            v.push(format!("final.ada.{w}"));
-            v
-        };
-        let ada = Linear {
-            w: stacked(ada_names("weight"), &[d])?,
-            b: stacked(ada_names("bias"), &[])?,
-        };
+        let final_ada = lin("final.ada", 2 * d, d)?;
         let (pos, _) = ck.f32s_shape("act.pos_embed")?;
         let pos_embed = ctx.upload_f32(&[c.chunk, d], &pos)?;
         let vis_norm = (
@@ -499,9 +499,7 @@ impl Expert {
             in_proj,
             pos_embed,
             blocks,
-            cv_kv,
-            ct_kv,
-            ada,
+            final_ada,
             head,
             cam_tables: RefCell::new(HashMap::new()),
             time_tables: RefCell::new(HashMap::new()),
@@ -521,9 +519,7 @@ impl Expert {
             &e.time_fc1,
             &e.time_fc2,
             &e.in_proj,
-            &e.cv_kv,
-            &e.ct_kv,
-            &e.ada,
+            &e.final_ada,
             &e.head,
         ] {
             bytes += lins(l);
@@ -538,9 +534,12 @@ impl Expert {
                 &blk.ct_o,
                 &blk.fc1,
                 &blk.fc2,
+                &blk.cv_kv,
+                &blk.ct_kv,
             ] {
                 bytes += lins(l);
             }
+            bytes += blk.ada.as_ref().map_or(0, lins);
             for (w, b) in blk.norms.iter().flatten() {
                 bytes += w.bytes() + b.bytes();
             }
@@ -601,24 +600,31 @@ impl Expert {
             Some(&self.vis_proj.b),
             Epilogue::default(),
         )?;
-        let kv = ops::linear(
-            rec,
-            &v,
-            &self.cv_kv.w,
-            Some(&self.cv_kv.b),
-            Epilogue::default(),
-        )?;
-        let width = 2 * c.blocks * c.width;
+        let kv = self
+            .blocks
+            .iter()
+            .map(|blk| {
+                let kv = ops::linear(
+                    rec,
+                    &v,
+                    &blk.cv_kv.w,
+                    Some(&blk.cv_kv.b),
+                    Epilogue::default(),
+                )?;
+                Ok(kv.reshape(&[b, nv, 2 * c.width])?)
+            })
+            .collect::<Result<Vec<_>>>()?;
         Ok(KeyValues {
-            kv: kv.reshape(&[b, nv, width])?,
+            kv,
             len: nv,
-            batch_stride: nv * width,
+            batch_stride: nv * 2 * c.width,
             mask: None,
         })
     }
 
-    /// Keys and values of every block for text features `t5` (B, L, txt_dim): (B, L, blocks·2d).
-    pub fn text_kv(&self, rec: &mut Recorder, t5: &Tensor) -> Result<Tensor> {
+    /// Keys and values of every block for text features `t5` (.., L, txt_dim): per block
+    /// (.., L, 2d), `[K | V]` per token.
+    pub fn text_kv(&self, rec: &mut Recorder, t5: &Tensor) -> Result<Vec<Tensor>> {
         let c = &self.config;
         if t5.cols() != c.txt_dim {
             return Err(CheckpointError::File {
@@ -634,68 +640,90 @@ impl Expert {
             Some(&self.txt_proj.b),
             Epilogue::default(),
         )?;
-        Ok(ops::linear(
-            rec,
-            &t,
-            &self.ct_kv.w,
-            Some(&self.ct_kv.b),
-            Epilogue::default(),
-        )?)
+        self.blocks
+            .iter()
+            .map(|blk| {
+                Ok(ops::linear(
+                    rec,
+                    &t,
+                    &blk.ct_kv.w,
+                    Some(&blk.ct_kv.b),
+                    Epilogue::default(),
+                )?)
+            })
+            .collect()
     }
 
-    /// The text K/V of a batch from each environment's cached (L_b, blocks·2d) tensor. With
-    /// `shared` (every environment has the same instruction) the one tensor serves the whole
-    /// batch; otherwise the rows are copied into a zero-padded (B, L_max, ·) tensor with a key
-    /// mask (padding keys are skipped, so the result equals the unpadded attention).
+    /// The text K/V of a batch from each environment's cached per-block (L_b, 2d) tensors
+    /// ([`Expert::text_kv`]). With `shared` (every environment has the same instruction) one set
+    /// serves the whole batch; otherwise the rows are copied into zero-padded (B, L_max, 2d)
+    /// tensors with a key mask (padding keys are skipped, so the result equals the unpadded
+    /// attention).
     pub fn batch_text(
         &self,
         rec: &mut Recorder,
-        kvs: &[&Tensor],
+        kvs: &[&[Tensor]],
         shared: bool,
     ) -> Result<KeyValues> {
-        let width = 2 * self.config.blocks * self.config.width;
+        let c = &self.config;
+        let width = 2 * c.width;
         for kv in kvs {
-            if kv.cols() != width {
+            if kv.len() != c.blocks
+                || kv
+                    .iter()
+                    .any(|t| t.cols() != width || t.rows() != kv[0].rows())
+            {
                 return Err(CheckpointError::File {
                     path: "text keys/values".into(),
-                    message: format!("shape {:?} does not end in {width}", kv.shape()),
+                    message: format!(
+                        "{} tensors {:?}, expected {} blocks of (L, {width})",
+                        kv.len(),
+                        kv.first().map(|t| t.shape().to_vec()),
+                        c.blocks
+                    ),
                 });
             }
         }
         if shared || kvs.len() == 1 {
             return Ok(KeyValues {
-                kv: kvs[0].clone(),
-                len: kvs[0].rows(),
+                kv: kvs[0].to_vec(),
+                len: kvs[0][0].rows(),
                 batch_stride: 0,
                 mask: None,
             });
         }
         let b = kvs.len();
-        let lmax = kvs.iter().map(|t| t.rows()).max().unwrap_or(1);
-        let kv = self
-            .ctx
-            .upload_f32(&[b, lmax, width], &vec![0.0; b * lmax * width])?;
+        let lmax = kvs.iter().map(|t| t[0].rows()).max().unwrap_or(1);
         let mut mask = vec![0u32; b * lmax];
         for (i, t) in kvs.iter().enumerate() {
-            let l = t.rows();
-            mask[i * lmax..i * lmax + l].iter_mut().for_each(|m| *m = 1);
-            ops::copy_strided_into(
-                rec,
-                t,
-                ops::Strided {
-                    offset: 0,
-                    strides: [0, 0, width, 1],
-                },
-                &kv,
-                ops::Strided {
-                    offset: i * lmax * width,
-                    strides: [0, 0, width, 1],
-                },
-                [1, 1, l, width],
-            )?;
+            mask[i * lmax..i * lmax + t[0].rows()].fill(1);
+        }
+        let mut out = Vec::with_capacity(c.blocks);
+        for l in 0..c.blocks {
+            let kv = self
+                .ctx
+                .upload_f32(&[b, lmax, width], &vec![0.0; b * lmax * width])?;
+            for (i, t) in kvs.iter().enumerate() {
+                let rows = t[l].rows();
+                ops::copy_strided_into(
+                    rec,
+                    &t[l],
+                    ops::Strided {
+                        offset: 0,
+                        strides: [0, 0, width, 1],
+                    },
+                    &kv,
+                    ops::Strided {
+                        offset: i * lmax * width,
+                        strides: [0, 0, width, 1],
+                    },
+                    [1, 1, rows, width],
+                )?;
+            }
+            out.push(kv);
         }
         Ok(KeyValues {
-            kv,
+            kv: out,
             len: lmax,
             batch_stride: lmax * width,
             mask: Some(self.ctx.upload_u32(&[b, lmax], &mask)?),
@@ -741,7 +769,7 @@ impl Expert {
 
     /// Modulation rows (B, n_t, mod_width) for the normalised states (B, S) and the time
     /// embeddings `e_t` (n_t, d): `ada(SiLU(e_t + state.fc2(SiLU(state.fc1(s)))))`.
-    fn modulation(&self, rec: &mut Recorder, state: &Tensor, e_t: &Tensor) -> Result<Tensor> {
+    fn modulation(&self, rec: &mut Recorder, state: &Tensor, e_t: &Tensor) -> Result<Modulation> {
         let c = &self.config;
         let (b, d, nt) = (state.rows(), c.width, e_t.rows());
         let h = ops::linear(
@@ -783,14 +811,24 @@ impl Expert {
         };
         ops::matmul_into(rec, &spec, View::contiguous(&pre))?;
         let cond = ops::activation(rec, &pre, Activation::Silu)?;
-        let m = ops::linear(
+        let blocks = self
+            .blocks
+            .iter()
+            .map(|blk| {
+                blk.ada
+                    .as_ref()
+                    .map(|a| ops::linear(rec, &cond, &a.w, Some(&a.b), Epilogue::default()))
+                    .transpose()
+            })
+            .collect::<engine::Result<Vec<_>>>()?;
+        let fin = ops::linear(
             rec,
             &cond,
-            &self.ada.w,
-            Some(&self.ada.b),
+            &self.final_ada.w,
+            Some(&self.final_ada.b),
             Epilogue::default(),
         )?;
-        Ok(m.reshape(&[b, nt, c.mod_width()])?)
+        Ok(Modulation { blocks, fin, nt })
     }
 
     fn norm_in(
@@ -798,17 +836,16 @@ impl Expert {
         rec: &mut Recorder,
         x: &Tensor,
         blk: &Block,
-        l: usize,
         s: usize,
-        m: ModRows<'_>,
+        m: Option<ModRows<'_>>,
     ) -> Result<Tensor> {
         let c = &self.config;
-        Ok(match (&blk.norms[s], c.mod_col(l, s)) {
-            (Some((w, b)), _) => ops::layer_norm(rec, x, w, b, c.eps)?,
-            (None, Some(col)) => {
+        Ok(match (&blk.norms[s], c.mod_col(s), m) {
+            (Some((w, b)), _, _) => ops::layer_norm(rec, x, w, b, c.eps)?,
+            (None, Some(col), Some(m)) => {
                 ops::modulated_layer_norm(rec, x, m, c.chunk, col, col + c.width, c.eps)?
             }
-            (None, None) => unreachable!("a sub-layer is adaptive or has a norm"),
+            _ => unreachable!("a sub-layer is adaptive or has a norm"),
         })
     }
 
@@ -820,9 +857,8 @@ impl Expert {
         a: &Tensor,
         lin: &Linear,
         x: &Tensor,
-        l: usize,
         s: usize,
-        m: ModRows<'_>,
+        m: Option<ModRows<'_>>,
     ) -> Result<Tensor> {
         let c = &self.config;
         let rows = x.rows();
@@ -840,7 +876,7 @@ impl Expert {
             bias: Some(&lin.b),
             scale: None,
             residual: Some(View::contiguous(x)),
-            gate: c.mod_col(l, s).map(|col| Gate {
+            gate: c.mod_col(s).zip(m).map(|(col, m)| Gate {
                 tensor: m.tensor,
                 offset: m.offset + col + 2 * c.width,
                 row_stride: m.row_stride,
@@ -865,9 +901,9 @@ impl Expert {
         let (d, hd) = (c.width, c.head_dim());
         let q = q.reshape(&[b, c.chunk, d])?;
         let k = View {
-            tensor: &kv.kv,
-            offset: 2 * l * d,
-            row_stride: 2 * c.blocks * d,
+            tensor: &kv.kv[l],
+            offset: 0,
+            row_stride: 2 * d,
             batch_stride: kv.batch_stride,
         };
         Ok(ops::attention(
@@ -880,10 +916,7 @@ impl Expert {
                 head_dim: hd,
                 q: View::contiguous(&q),
                 k,
-                v: View {
-                    offset: 2 * l * d + d,
-                    ..k
-                },
+                v: View { offset: d, ..k },
                 scale: 1.0 / (hd as f32).sqrt(),
                 bias: None,
                 key_mask: kv.mask.as_ref(),
@@ -892,12 +925,14 @@ impl Expert {
         )?)
     }
 
-    /// One Euler step: `x (B, C, A) → x + dt·v(x, t)` with modulation rows `m` of this step.
+    /// One Euler step: `x (B, C, A) → x + dt·v(x, t_k)`, modulation rows of step k in `mods`.
+    #[allow(clippy::too_many_arguments)]
     fn euler_step(
         &self,
         rec: &mut Recorder,
         x: &Tensor,
-        m: ModRows<'_>,
+        mods: &Modulation,
+        k: usize,
         vis: &KeyValues,
         txt: &KeyValues,
         dt: &Tensor,
@@ -939,9 +974,11 @@ impl Expert {
                 batch_stride: cc * d,
             },
         )?;
+        let nt = mods.nt;
         for (l, blk) in self.blocks.iter().enumerate() {
+            let m = mods.blocks[l].as_ref().map(|t| Modulation::rows(t, k, nt));
             // self-attention over the chunk's tokens (bidirectional)
-            let n = self.norm_in(rec, &h, blk, l, 0, m)?;
+            let n = self.norm_in(rec, &h, blk, 0, m)?;
             let qkv = ops::linear(
                 rec,
                 &n,
@@ -960,19 +997,19 @@ impl Expert {
                 None,
                 None,
             )?;
-            h = self.gated_residual(rec, &a, &blk.sa_o, &h, l, 0, m)?;
+            h = self.gated_residual(rec, &a, &blk.sa_o, &h, 0, m)?;
             // visual cross-attention
-            let n = self.norm_in(rec, &h, blk, l, 1, m)?;
+            let n = self.norm_in(rec, &h, blk, 1, m)?;
             let q = ops::linear(rec, &n, &blk.cv_q.w, Some(&blk.cv_q.b), Epilogue::default())?;
             let a = self.cross_attention(rec, &q, vis, l, b)?;
-            h = self.gated_residual(rec, &a, &blk.cv_o, &h, l, 1, m)?;
+            h = self.gated_residual(rec, &a, &blk.cv_o, &h, 1, m)?;
             // text cross-attention
-            let n = self.norm_in(rec, &h, blk, l, 2, m)?;
+            let n = self.norm_in(rec, &h, blk, 2, m)?;
             let q = ops::linear(rec, &n, &blk.ct_q.w, Some(&blk.ct_q.b), Epilogue::default())?;
             let a = self.cross_attention(rec, &q, txt, l, b)?;
-            h = self.gated_residual(rec, &a, &blk.ct_o, &h, l, 2, m)?;
+            h = self.gated_residual(rec, &a, &blk.ct_o, &h, 2, m)?;
             // MLP
-            let n = self.norm_in(rec, &h, blk, l, 3, m)?;
+            let n = self.norm_in(rec, &h, blk, 3, m)?;
             let f = ops::linear(
                 rec,
                 &n,
@@ -980,10 +1017,10 @@ impl Expert {
                 Some(&blk.fc1.b),
                 Epilogue::act(Activation::GeluTanh),
             )?;
-            h = self.gated_residual(rec, &f, &blk.fc2, &h, l, 3, m)?;
+            h = self.gated_residual(rec, &f, &blk.fc2, &h, 3, m)?;
         }
-        let col = c.final_mod_col();
-        let n = ops::modulated_layer_norm(rec, &h, m, cc, col, col + d, c.eps)?;
+        let fm = Modulation::rows(&mods.fin, k, nt);
+        let n = ops::modulated_layer_norm(rec, &h, fm, cc, 0, d, c.eps)?;
         // x + dt·(n·headᵀ + b): dt as a gate row shared by every row
         let y = self.ctx.empty(x.shape(), DType::F32)?;
         let spec = Matmul {
@@ -1060,13 +1097,12 @@ impl Expert {
             &vec![(-1.0 / steps as f64) as f32; c.action_dim],
         )?;
         let times = flow::euler_times(steps);
-        let mw = c.mod_width();
         let text_kv = |rec: &mut Recorder| -> Result<Option<KeyValues>> {
             Ok(match &text {
                 TextInput::Cached(_) => None,
                 TextInput::Features { t5, len, mask } => {
                     let kv = self.text_kv(rec, t5)?;
-                    let width = 2 * c.blocks * c.width;
+                    let width = 2 * c.width;
                     Some(KeyValues {
                         batch_stride: if t5.shape()[0] == 1 { 0 } else { len * width },
                         kv,
@@ -1101,17 +1137,9 @@ impl Expert {
                 let e_t = self.time_embedding(rec, &[*t])?;
                 Some(self.modulation(rec, state, &e_t)?)
             };
-            let m = match (&all_mod, &step_mod) {
-                (Some(all), _) => ModRows {
-                    tensor: all,
-                    offset: k * mw,
-                    row_stride: times.len() * mw,
-                },
-                (None, Some(one)) => ModRows {
-                    tensor: one,
-                    offset: 0,
-                    row_stride: mw,
-                },
+            let (mods, mk) = match (&all_mod, &step_mod) {
+                (Some(all), _) => (all, k),
+                (None, Some(one)) => (one, 0),
                 _ => unreachable!(),
             };
             let vkv = step_vis.as_ref().or(vis_kv.as_ref()).unwrap();
@@ -1120,7 +1148,7 @@ impl Expert {
                 (TextInput::Cached(kv), None) => *kv,
                 _ => unreachable!(),
             };
-            x = self.euler_step(rec, &x, m, vkv, tkv, &dt)?;
+            x = self.euler_step(rec, &x, mods, mk, vkv, tkv, &dt)?;
         }
         vis_kv.take();
         txt_kv.take();

@@ -6,6 +6,7 @@ pub mod checkpoint;
 pub mod dinov2;
 pub mod expert;
 pub mod flow;
+pub mod paravla;
 pub mod policy;
 pub mod preprocess;
 pub mod resample;

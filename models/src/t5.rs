@@ -440,3 +440,98 @@ impl T5Encoder {
         })
     }
 }
+
+impl T5Config {
+    /// A Hugging Face `config.json` for this encoder.
+    pub fn hf_config(&self) -> serde_json::Value {
+        serde_json::json!({
+            "architectures": ["T5EncoderModel"],
+            "model_type": "t5",
+            "d_model": self.d_model,
+            "d_kv": self.d_kv,
+            "num_heads": self.num_heads,
+            "d_ff": self.d_ff,
+            "num_layers": self.num_layers,
+            "vocab_size": self.vocab_size,
+            "relative_attention_num_buckets": self.num_buckets,
+            "relative_attention_max_distance": self.max_distance,
+            "layer_norm_epsilon": self.eps,
+            "feed_forward_proj": if self.gated { "gated-gelu" } else { "relu" },
+            "is_gated_act": self.gated,
+        })
+    }
+
+    /// Random encoder weights under Hugging Face's names (host Philox; weights N(0, 1/fan_in),
+    /// norm weights 1 + N(0, 0.1²), embeddings and position bias N(0, 1)), so a small T5 can be
+    /// written as a standard folder.
+    pub fn hf_random_tensors(&self, seed: u64) -> Vec<crate::checkpoint::NamedTensor> {
+        let (d, inner, ff) = (self.d_model, self.inner(), self.d_ff);
+        let mut out = Vec::new();
+        let mut stream = 0u64;
+        let mut push = |name: String, shape: Vec<usize>, std: f32, mean: f32| {
+            stream += 1;
+            let n = shape.iter().product();
+            let data = engine::rng::normal(seed, stream, 0, n)
+                .into_iter()
+                .map(|v| mean + std * v)
+                .collect();
+            out.push(crate::checkpoint::NamedTensor { name, shape, data });
+        };
+        push("shared.weight".into(), vec![self.vocab_size, d], 1.0, 0.0);
+        push(
+            "encoder.block.0.layer.0.SelfAttention.relative_attention_bias.weight".into(),
+            vec![self.num_buckets, self.num_heads],
+            0.5,
+            0.0,
+        );
+        let inv = |n: usize| (n as f32).powf(-0.5);
+        for l in 0..self.num_layers {
+            let p = |s: &str| format!("encoder.block.{l}.{s}");
+            for w in ["q", "k", "v"] {
+                push(
+                    p(&format!("layer.0.SelfAttention.{w}.weight")),
+                    vec![inner, d],
+                    inv(d),
+                    0.0,
+                );
+            }
+            push(
+                p("layer.0.SelfAttention.o.weight"),
+                vec![d, inner],
+                inv(inner),
+                0.0,
+            );
+            push(p("layer.0.layer_norm.weight"), vec![d], 0.1, 1.0);
+            if self.gated {
+                push(
+                    p("layer.1.DenseReluDense.wi_0.weight"),
+                    vec![ff, d],
+                    inv(d),
+                    0.0,
+                );
+                push(
+                    p("layer.1.DenseReluDense.wi_1.weight"),
+                    vec![ff, d],
+                    inv(d),
+                    0.0,
+                );
+            } else {
+                push(
+                    p("layer.1.DenseReluDense.wi.weight"),
+                    vec![ff, d],
+                    inv(d),
+                    0.0,
+                );
+            }
+            push(
+                p("layer.1.DenseReluDense.wo.weight"),
+                vec![d, ff],
+                inv(ff),
+                0.0,
+            );
+            push(p("layer.1.layer_norm.weight"), vec![d], 0.1, 1.0);
+        }
+        push("encoder.final_layer_norm.weight".into(), vec![d], 0.1, 1.0);
+        out
+    }
+}

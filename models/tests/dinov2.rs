@@ -25,7 +25,7 @@ fn rel(got: &[f32], want: &[f32]) -> f32 {
 fn check(name: &str, interp: PosInterpolation, tokens: usize) {
     let ctx = Context::new(&ContextOptions::default()).unwrap();
     let dir = fixtures().join(name);
-    let m = Dinov2::load(&ctx, &dir).unwrap();
+    let mut m = Dinov2::load(&ctx, &dir).unwrap();
     assert_eq!(m.config.interpolation, interp);
     let bytes = std::fs::read(dir.join("io.safetensors")).unwrap();
     let io = SafeTensors::deserialize(&bytes).unwrap();
@@ -57,6 +57,27 @@ fn check(name: &str, interp: PosInterpolation, tokens: usize) {
     let e = rel(&got[m.config.layers + 1], &f32s(&io, "last_hidden_state"));
     eprintln!("{name} last_hidden_state: {e:.2e}");
     assert!(e <= 1e-4);
+    // a batch above the binding limit runs as sub-batches with identical results
+    m.binding_limit = Some((tokens * 4 * m.config.hidden * 4) as u64);
+    let mut rec = ctx.recorder("dinov2 sub-batches");
+    let (y1, hidden1) = m.forward(&mut rec, &px, true).unwrap();
+    let reads: Vec<_> = hidden1
+        .iter()
+        .chain(std::iter::once(&y1))
+        .map(|t| rec.read(t))
+        .collect();
+    let split = rec.submit();
+    // one image per pass: every layer recorded twice, plus the slices and concatenations
+    assert!(
+        split.dispatches > 2 * (sub.dispatches - 2),
+        "{} vs {}",
+        split.dispatches,
+        sub.dispatches
+    );
+    for (k, r) in reads.into_iter().enumerate() {
+        assert_eq!(r.wait().unwrap(), got[k], "{name}: sub-batched output {k}");
+    }
+    m.binding_limit = None;
     let (_, pooler) = m.encode(&px).unwrap();
     assert!(rel(&pooler, &f32s(&io, "pooler_output")) <= 1e-4);
 }

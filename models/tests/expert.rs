@@ -70,7 +70,7 @@ fn gpu_sample(e: &Expert, x: &Inputs, tv: usize, steps: usize, caching: Caching)
         .unwrap();
     let mut rec = ctx.recorder("expert test");
     let out = if caching.text {
-        let kvs: Vec<Tensor> = x
+        let kvs: Vec<Vec<Tensor>> = x
             .texts
             .iter()
             .map(|t| {
@@ -80,7 +80,7 @@ fn gpu_sample(e: &Expert, x: &Inputs, tv: usize, steps: usize, caching: Caching)
                 e.text_kv(&mut rec, &tt).unwrap()
             })
             .collect();
-        let refs: Vec<&Tensor> = kvs.iter().collect();
+        let refs: Vec<&[Tensor]> = kvs.iter().map(Vec::as_slice).collect();
         let kv = e.batch_text(&mut rec, &refs, false).unwrap();
         e.sample(
             &mut rec,

@@ -1,0 +1,155 @@
+//! The whole ParaVLA policy on a tiny random checkpoint written by `paravla::init`: submits per
+//! control step, reproducible noise, batch independence, temporal ensembling, clear errors.
+
+mod common;
+
+use std::path::PathBuf;
+
+use engine::{Context, ContextOptions, DType};
+use models::paravla::{self, InitOptions, ParaVla, Preset};
+use models::{Frames, Observation, Policy};
+
+fn ctx() -> &'static Context {
+    static C: std::sync::OnceLock<Context> = std::sync::OnceLock::new();
+    C.get_or_init(|| Context::new(&ContextOptions::default()).unwrap())
+}
+
+fn tiny_checkpoint(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("paravla-policy-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    paravla::init(
+        &dir,
+        &InitOptions {
+            preset: Preset::Tiny,
+            seed: 5,
+            t5: None,
+            dinov2: None,
+            tokenizer: Some(common::fixtures().join("tokenizer/tokenizer.json")),
+            dtype: DType::F32,
+            ada_std: 0.2,
+        },
+    )
+    .unwrap();
+    dir
+}
+
+fn frame(seed: u64) -> Vec<u8> {
+    engine::rng::normal(seed, 3, 0, 224 * 224 * 3)
+        .iter()
+        .map(|v| (128.0 + 60.0 * v).clamp(0.0, 255.0) as u8)
+        .collect()
+}
+
+fn obs(env: usize, seed: u64, step: u64, text: &str) -> Observation {
+    Observation {
+        env,
+        episode_seed: seed,
+        step,
+        task_id: 0,
+        instruction: text.into(),
+        state: [0.1, -0.2, 1.0, 3.0, 0.1, -0.1, 0.04, -0.04].map(|v| v + env as f64 * 0.01),
+        frames: Some(Frames {
+            size: 224,
+            agentview: frame(seed * 2 + step),
+            wrist: frame(seed * 2 + step + 1),
+        }),
+        privileged: None,
+    }
+}
+
+const TEXTS: [&str; 3] = [
+    "put the bowl on the plate",
+    "open the middle drawer of the cabinet",
+    "put the wine bottle on top of the cabinet",
+];
+
+#[test]
+fn one_submit_per_control_step_and_reproducible_chunks() {
+    let dir = tiny_checkpoint("submits");
+    let mut p = ParaVla::load(ctx(), &dir).unwrap();
+    let batch: Vec<Observation> = (0..8)
+        .map(|e| obs(e, 100 + e as u64, 0, TEXTS[e % 3]))
+        .collect();
+    let a = p.chunks(&batch).unwrap();
+    assert_eq!(p.last_submits, 2, "text encoding + one control step");
+    println!("dispatches per control step: {}", p.last_dispatches);
+    assert_eq!((a.len(), a[0].len(), a[0][0].len()), (8, 16, 7));
+    let b = p.chunks(&batch).unwrap();
+    assert_eq!(p.last_submits, 1, "cached text: one submit");
+    assert_eq!(a, b, "same seeds, same chunks");
+    // a fresh process-equivalent (new policy) gives the same bits
+    let mut q = ParaVla::load(ctx(), &dir).unwrap();
+    assert_eq!(q.chunks(&batch).unwrap(), a);
+    // environment 5 alone equals environment 5 inside the batch of 8
+    let alone = q.chunks(&batch[5..6]).unwrap();
+    assert_eq!(alone[0], a[5]);
+    // the noise depends on (episode seed, step): a different step changes the chunk
+    let later = q.chunks(&[obs(5, 105, 8, TEXTS[2])]).unwrap();
+    assert_ne!(later[0], a[5]);
+    // chunks differ between environments (frames, states and texts reach the actions)
+    assert_ne!(a[0], a[3]);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn executed_actions_are_temporally_ensembled() {
+    let dir = tiny_checkpoint("te");
+    let mut p = ParaVla::load(ctx(), &dir).unwrap();
+    let c0 = p.chunks(&[obs(0, 9, 0, TEXTS[0])]).unwrap().remove(0);
+    let c1 = p.chunks(&[obs(0, 9, 8, TEXTS[0])]).unwrap().remove(0);
+    p.reset(0, "episode");
+    let first = p.act(&[obs(0, 9, 0, TEXTS[0])]).unwrap().remove(0);
+    let second = p.act(&[obs(0, 9, 8, TEXTS[0])]).unwrap().remove(0);
+    assert_eq!(first.len(), 8);
+    let w_old = 1.0 / (1.0 + (-0.9f64).exp()); // 0.71095, ACT oldest-first
+    for k in 0..8 {
+        for j in 0..7 {
+            assert_eq!(first[k][j], c0[k][j]);
+            let want = w_old * c0[8 + k][j] + (1.0 - w_old) * c1[k][j];
+            assert!((second[k][j] - want).abs() < 1e-12, "step {k} dim {j}");
+        }
+    }
+    // a reset forgets the previous chunk
+    p.reset(0, "next");
+    let again = p.act(&[obs(0, 9, 8, TEXTS[0])]).unwrap().remove(0);
+    assert_eq!(again[0].to_vec(), c1[0]);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn bad_inputs_are_named() {
+    let dir = tiny_checkpoint("errors");
+    let mut p = ParaVla::load(ctx(), &dir).unwrap();
+    let mut o = obs(3, 1, 0, TEXTS[0]);
+    o.frames = None;
+    let e = p.act(&[o]).unwrap_err().to_string();
+    assert!(e.contains("environment 3") && e.contains("frames"), "{e}");
+    let mut o = obs(0, 1, 0, TEXTS[0]);
+    o.frames.as_mut().unwrap().size = 256;
+    assert!(p.act(&[o]).unwrap_err().to_string().contains("256"));
+    let e = p.act(&[obs(0, 1, 0, "  ")]).unwrap_err().to_string();
+    assert!(e.contains("empty"), "{e}");
+    // a config naming another model type
+    let cfg = dir.join("config.json");
+    let text = std::fs::read_to_string(&cfg).unwrap();
+    std::fs::write(&cfg, text.replace("\"paravla\"", "\"smolvla\"")).unwrap();
+    let e = ParaVla::load(ctx(), &dir).err().unwrap().to_string();
+    assert!(e.contains("config.json") && e.contains("model_type"), "{e}");
+    // init refuses to overwrite
+    let e = paravla::init(
+        &dir,
+        &InitOptions {
+            preset: Preset::Tiny,
+            seed: 1,
+            t5: None,
+            dinov2: None,
+            tokenizer: None,
+            dtype: DType::F32,
+            ada_std: 0.0,
+        },
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(e.contains("refusing"), "{e}");
+    let _ = std::fs::remove_dir_all(&dir);
+}

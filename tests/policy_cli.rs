@@ -1,0 +1,213 @@
+//! `paravla init paravla`, `paravla act` and `paravla eval --policy DIR` on a tiny random
+//! ParaVLA checkpoint.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+fn shared() -> PathBuf {
+    std::env::var_os("PARAVLA_SHARED")
+        .map(Into::into)
+        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared"))
+}
+
+fn paravla(args: &[&str]) -> Output {
+    let o = Command::new(env!("CARGO_BIN_EXE_paravla"))
+        .args(args)
+        .output()
+        .unwrap();
+    o
+}
+
+fn ok(o: &Output) -> String {
+    assert!(
+        o.status.success(),
+        "stdout:\n{}\nstderr:\n{}",
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    );
+    String::from_utf8_lossy(&o.stdout).into_owned()
+}
+
+fn tmp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("paravla-policy-cli-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+fn init_tiny(d: &Path) -> PathBuf {
+    let ck = d.join("ck");
+    let tok = shared().join("fixtures/models/tokenizer/tokenizer.json");
+    ok(&paravla(&[
+        "init",
+        "paravla",
+        "--config",
+        "tiny",
+        "--out",
+        ck.to_str().unwrap(),
+        "--tokenizer",
+        tok.to_str().unwrap(),
+        "--ada-std",
+        "0.2",
+        "--seed",
+        "3",
+    ]));
+    ck
+}
+
+fn write_obs(path: &Path, b: usize, state_rows: usize) {
+    let state: Vec<f32> = (0..state_rows * 8)
+        .map(|i| (i as f32 * 0.37).sin())
+        .collect();
+    let px: Vec<u8> = (0..b * 224 * 224 * 3)
+        .map(|i| (i * 7 % 251) as u8)
+        .collect();
+    let px2: Vec<u8> = px.iter().map(|v| 255 - v).collect();
+    let seeds: Vec<i64> = (0..b as i64).map(|i| 40 + i).collect();
+    let st_bytes = bytemuck::cast_slice(&state).to_vec();
+    let seed_bytes = bytemuck::cast_slice(&seeds).to_vec();
+    use safetensors::tensor::TensorView;
+    use safetensors::Dtype;
+    let views = vec![
+        (
+            "state",
+            TensorView::new(Dtype::F32, vec![state_rows, 8], &st_bytes).unwrap(),
+        ),
+        (
+            "agentview",
+            TensorView::new(Dtype::U8, vec![b, 224, 224, 3], &px).unwrap(),
+        ),
+        (
+            "wrist",
+            TensorView::new(Dtype::U8, vec![b, 224, 224, 3], &px2).unwrap(),
+        ),
+        (
+            "episode_seed",
+            TensorView::new(Dtype::I64, vec![b], &seed_bytes).unwrap(),
+        ),
+    ];
+    let texts: Vec<&str> = [
+        "put the bowl on the plate",
+        "open the middle drawer of the cabinet",
+    ]
+    .into_iter()
+    .cycle()
+    .take(b)
+    .collect();
+    let meta: HashMap<String, String> = [(
+        "instructions".to_string(),
+        serde_json::to_string(&texts).unwrap(),
+    )]
+    .into();
+    safetensors::serialize_to_file(views, Some(meta), path).unwrap();
+}
+
+fn f32s(path: &Path, name: &str) -> (Vec<usize>, Vec<f32>) {
+    let bytes = std::fs::read(path).unwrap();
+    let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+    let t = st.tensor(name).unwrap();
+    (t.shape().to_vec(), bytemuck::pod_collect_to_vec(t.data()))
+}
+
+#[test]
+fn init_then_act_writes_reproducible_chunks() {
+    let d = tmp("act");
+    let ck = init_tiny(&d);
+    assert!(
+        ck.join("model.safetensors").is_file() && ck.join("text_encoder/config.json").is_file()
+    );
+    // a second init into the same folder is refused
+    let again = paravla(&[
+        "init",
+        "paravla",
+        "--config",
+        "tiny",
+        "--out",
+        ck.to_str().unwrap(),
+    ]);
+    assert!(!again.status.success());
+    assert!(String::from_utf8_lossy(&again.stderr).contains("refusing"));
+    let obs = d.join("obs.safetensors");
+    write_obs(&obs, 2, 2);
+    let run = |out: &Path| {
+        let s = ok(&paravla(&[
+            "act",
+            "--policy",
+            ck.to_str().unwrap(),
+            "--obs",
+            obs.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ]));
+        assert!(s.contains("1 submit") || s.contains("2 submit"), "{s}");
+    };
+    let (o1, o2) = (d.join("a1.safetensors"), d.join("a2.safetensors"));
+    run(&o1);
+    run(&o2);
+    let (shape, chunk) = f32s(&o1, "chunk");
+    assert_eq!(shape, [2, 16, 7]);
+    assert!(chunk.iter().all(|v| v.is_finite()));
+    assert_eq!(chunk, f32s(&o2, "chunk").1, "same seeds, same chunks");
+    let (ashape, actions) = f32s(&o1, "actions");
+    assert_eq!(ashape, [2, 8, 7]);
+    for e in 0..2 {
+        assert_eq!(actions[e * 56..(e + 1) * 56], chunk[e * 112..e * 112 + 56]);
+    }
+    assert_ne!(chunk[..112], chunk[112..]);
+    // a malformed observation file names the tensor
+    write_obs(&obs, 2, 3);
+    let bad = paravla(&[
+        "act",
+        "--policy",
+        ck.to_str().unwrap(),
+        "--obs",
+        obs.to_str().unwrap(),
+        "--out",
+        o1.to_str().unwrap(),
+    ]);
+    assert!(!bad.status.success());
+    let err = String::from_utf8_lossy(&bad.stderr);
+    assert!(err.contains("`state`") && err.contains("[3, 8]"), "{err}");
+    let _ = std::fs::remove_dir_all(&d);
+}
+
+#[test]
+fn eval_runs_a_checkpoint_folder() {
+    let d = tmp("eval");
+    let ck = init_tiny(&d);
+    let out = d.join("r.jsonl");
+    let assets = std::env::var("PARAVLA_LIBERO_ASSETS")
+        .unwrap_or_else(|_| shared().join("libero/scene/assets").display().to_string());
+    ok(&paravla(&[
+        "eval",
+        "--suite",
+        "libero-goal",
+        "--task",
+        "8",
+        "--limit",
+        "2",
+        "--envs",
+        "2",
+        "--max-steps",
+        "16",
+        "--policy",
+        ck.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--assets",
+        &assets,
+        "--quiet",
+    ]));
+    let lines: Vec<serde_json::Value> = std::fs::read_to_string(&out)
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(lines.len(), 2);
+    for l in &lines {
+        assert_eq!(l["policy"], ck.display().to_string());
+        assert_eq!(l["steps"], 16);
+    }
+    let _ = std::fs::remove_dir_all(&d);
+}
