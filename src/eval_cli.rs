@@ -247,3 +247,126 @@ pub fn report_cmd(a: ReportArgs) -> Result<()> {
     }
     Ok(())
 }
+
+#[derive(clap::Subcommand)]
+pub enum DemosCommand {
+    /// Runs the scripted expert on LIBERO-Goal init states and writes every successful episode
+    /// (both camera frames, 8-d state, 7-d action per step) as one safetensors file; failures
+    /// are counted in meta.json, not saved. Resumes where it stopped.
+    Record(DemosRecordArgs),
+}
+
+#[derive(Args)]
+pub struct DemosRecordArgs {
+    /// `all` or comma-separated LIBERO-Goal task ids (with `all`, tasks without a scripted
+    /// program are skipped and named).
+    #[arg(long, default_value = "all")]
+    tasks: String,
+    /// Init states 0..N of each task.
+    #[arg(long, default_value_t = 50)]
+    episodes_per_task: usize,
+    #[arg(long)]
+    out: PathBuf,
+    /// Frame size of both cameras (224 or 256).
+    #[arg(long, default_value_t = 224)]
+    size: usize,
+    #[arg(long, default_value_t = 8)]
+    envs: usize,
+    #[arg(long, default_value_t = 0)]
+    threads: usize,
+    #[arg(long, default_value_t = 7)]
+    seed: u64,
+    #[arg(long, default_value_t = 300)]
+    max_steps: usize,
+    #[arg(long)]
+    assets: Option<PathBuf>,
+    #[arg(long)]
+    quiet: bool,
+}
+
+pub fn demos(c: DemosCommand) -> Result<()> {
+    let DemosCommand::Record(a) = c;
+    let scene = sim::Scene::load(
+        &a.assets
+            .clone()
+            .unwrap_or_else(sim::scene::default_assets_dir),
+    )?;
+    let all: Vec<usize> = (0..scene.tasks.len()).collect();
+    let tasks: Vec<usize> = if a.tasks == "all" {
+        let (ok, skip): (Vec<usize>, Vec<usize>) = all
+            .into_iter()
+            .partition(|t| eval::scripted::Scripted::supported(*t));
+        if !skip.is_empty() {
+            eprintln!("no scripted program yet for tasks {skip:?}: skipped");
+        }
+        ok
+    } else {
+        a.tasks
+            .split(',')
+            .map(|t| {
+                let t: usize = t
+                    .trim()
+                    .parse()
+                    .with_context(|| format!("--tasks: {t:?} is not a task id"))?;
+                if t >= scene.tasks.len() {
+                    bail!("--tasks: no task {t} (0..{})", scene.tasks.len());
+                }
+                if !eval::scripted::Scripted::supported(t) {
+                    bail!(
+                        "--tasks: no scripted program for task {t} ({}) yet",
+                        scene.tasks[t].name
+                    );
+                }
+                Ok(t)
+            })
+            .collect::<Result<_>>()?
+    };
+    let eps: Vec<episodes::Episode> = episodes::libero_goal(&scene.tasks)
+        .into_iter()
+        .filter(|e| tasks.contains(&e.task_id) && e.init_state < a.episodes_per_task)
+        .collect();
+    if eps.is_empty() {
+        bail!("no episodes to record");
+    }
+    let stop = Arc::new(AtomicBool::new(false));
+    {
+        let stop = stop.clone();
+        ctrlc::set_handler(move || stop.store(true, Ordering::SeqCst))
+            .context("installing the Ctrl-C handler")?;
+    }
+    let bar = if a.quiet {
+        indicatif::ProgressBar::hidden()
+    } else {
+        indicatif::ProgressBar::new(eps.len() as u64)
+    };
+    let cfg = RunConfig {
+        envs: a.envs,
+        threads: a.threads,
+        base_seed: a.seed,
+        wait_steps: 10,
+        max_steps: a.max_steps,
+        results: a.out.join("results.jsonl"),
+    };
+    let mut policy = eval::scripted::Scripted::default();
+    let s = eval::demos::record(
+        &scene,
+        &mut policy,
+        &eps,
+        &a.out,
+        a.size,
+        &cfg,
+        &stop,
+        |p| bar.set_position(p.finished as u64),
+    )?;
+    bar.finish_and_clear();
+    for (t, c) in &s.per_task {
+        println!(
+            "task {t} ({}): {} attempted, {} saved, {} failed",
+            scene.tasks[*t].name, c.attempted, c.saved, c.failed
+        );
+    }
+    if s.run.stopped {
+        eprintln!("stopped by Ctrl-C; rerun the same command to resume");
+    }
+    Ok(())
+}

@@ -47,6 +47,9 @@ enum Command {
     Init(policy_cli::InitCommand),
     /// One batched policy call: observations (safetensors) → action chunks (safetensors).
     Act(policy_cli::ActArgs),
+    /// Demonstrations from the scripted expert.
+    #[command(subcommand)]
+    Demos(eval_cli::DemosCommand),
 }
 
 #[derive(Args)]
@@ -150,6 +153,7 @@ fn main() -> Result<()> {
         Command::Bench(BenchCommand::Policy(a)) => policy_cli::bench_policy(a),
         Command::Init(c) => policy_cli::init(c),
         Command::Act(a) => policy_cli::act(a),
+        Command::Demos(c) => eval_cli::demos(c),
         Command::EncodeImage(a) => models_cli::encode_image(a),
     }
 }

@@ -64,9 +64,13 @@ impl AssetArgs {
 
 #[derive(Args)]
 pub struct ReplayArgs {
+    /// A recorded demonstration (`paravla demos record`): its task, init state, fixture poses,
+    /// wait steps and actions; checks that the replay reproduces its states and its success.
+    #[arg(long, conflicts_with_all = ["task", "actions", "state", "init_state"])]
+    demo: Option<PathBuf>,
     /// Task id (0..9) or name.
-    #[arg(long)]
-    task: String,
+    #[arg(long, required_unless_present = "demo")]
+    task: Option<String>,
     /// Row K of the task's init states.
     #[arg(long, conflicts_with = "state")]
     init_state: Option<usize>,
@@ -77,10 +81,11 @@ pub struct ReplayArgs {
     #[arg(long)]
     fixture_episode: Option<usize>,
     /// A JSON file [[7 floats], ...].
-    #[arg(long)]
-    actions: PathBuf,
-    #[arg(long)]
-    out: PathBuf,
+    #[arg(long, required_unless_present = "demo")]
+    actions: Option<PathBuf>,
+    /// States, observations and success per step (JSON).
+    #[arg(long, required_unless_present = "demo")]
+    out: Option<PathBuf>,
     #[command(flatten)]
     assets: AssetArgs,
 }
@@ -159,9 +164,11 @@ fn row(w: &World, obs: &[f64; 8], success: bool) -> Value {
 
 pub fn run(cmd: SimCommand) -> Result<()> {
     match cmd {
+        SimCommand::Replay(a) if a.demo.is_some() => replay_demo(&a)?,
         SimCommand::Replay(a) => {
             let scene = a.assets.scene()?;
-            let task = scene.task(&a.task)?;
+            let task = scene.task(a.task.as_deref().unwrap())?;
+            let actions_path = a.actions.clone().unwrap();
             let state: [f64; STATE_LEN] = match (&a.state, a.init_state) {
                 (Some(p), _) => numbers(&read_json(p)?, &p.display().to_string())?,
                 (None, Some(k)) => *task.init_states.get(k).with_context(|| {
@@ -173,14 +180,14 @@ pub fn run(cmd: SimCommand) -> Result<()> {
                 (None, None) => bail!("give --init-state K or --state FILE.json"),
             };
             let e = a.fixture_episode.or(a.init_state).unwrap_or(0);
-            let actions_v = read_json(&a.actions)?;
-            let list = actions_v
-                .as_array()
-                .with_context(|| format!("{}: expected [[7 floats], ...]", a.actions.display()))?;
+            let actions_v = read_json(&actions_path)?;
+            let list = actions_v.as_array().with_context(|| {
+                format!("{}: expected [[7 floats], ...]", actions_path.display())
+            })?;
             let actions = list
                 .iter()
                 .enumerate()
-                .map(|(i, v)| numbers::<7>(v, &format!("{} row {i}", a.actions.display())))
+                .map(|(i, v)| numbers::<7>(v, &format!("{} row {i}", actions_path.display())))
                 .collect::<Result<Vec<_>>>()?;
             let mut w = World::new(&scene, task)?;
             let first = w.reset(&scene, task, &state, fixture(&scene, e)?)?;
@@ -189,8 +196,9 @@ pub fn run(cmd: SimCommand) -> Result<()> {
                 let out = w.step(act);
                 rows.push(row(&w, &out.obs, out.success));
             }
-            std::fs::write(&a.out, serde_json::to_string(&rows)?)
-                .with_context(|| format!("writing {}", a.out.display()))?;
+            let out = a.out.as_ref().unwrap();
+            std::fs::write(out, serde_json::to_string(&rows)?)
+                .with_context(|| format!("writing {}", out.display()))?;
             eprintln!(
                 "{} steps of task {} ({}); success at the end: {}",
                 actions.len(),
@@ -306,6 +314,70 @@ pub fn run(cmd: SimCommand) -> Result<()> {
                 a.out.display()
             );
         }
+    }
+    Ok(())
+}
+
+/// Replays a recorded demonstration from its start (init state, fixture poses, wait steps) and
+/// checks every step's 8-d state and the final success against the recording.
+fn replay_demo(a: &ReplayArgs) -> Result<()> {
+    let path = a.demo.as_ref().unwrap();
+    let demo = eval::demos::read_demo(path)?;
+    let scene = a.assets.scene()?;
+    let task = scene
+        .tasks
+        .get(demo.task_id)
+        .with_context(|| format!("{}: no task {}", path.display(), demo.task_id))?;
+    let state = task.init_states.get(demo.init_state).with_context(|| {
+        format!(
+            "{}: init state {} is out of range",
+            path.display(),
+            demo.init_state
+        )
+    })?;
+    let mut w = World::new(&scene, task)?;
+    let mut out = w.reset(&scene, task, state, fixture(&scene, demo.fixture_episode)?)?;
+    let mut rows = vec![row(&w, &out.obs, out.success)];
+    for _ in 0..demo.wait_steps {
+        out = w.step(&eval::policies::NOOP_ACTION);
+        rows.push(row(&w, &out.obs, out.success));
+    }
+    let mut max_err = 0f64;
+    let mut first_success = None;
+    for (t, act) in demo.action.iter().enumerate() {
+        for k in 0..8 {
+            max_err = max_err.max((out.obs[k] as f32 as f64 - demo.state[t][k] as f64).abs());
+        }
+        out = w.step(act);
+        rows.push(row(&w, &out.obs, out.success));
+        if out.success && first_success.is_none() {
+            first_success = Some(t + 1);
+        }
+    }
+    if let Some(o) = &a.out {
+        std::fs::write(o, serde_json::to_string(&rows)?)
+            .with_context(|| format!("writing {}", o.display()))?;
+    }
+    println!(
+        "{}: task {} ({}), {} steps; max |state − recorded| {max_err:.2e}; success at the end: {} (first at policy step {:?})",
+        path.display(),
+        task.id,
+        task.name,
+        demo.action.len(),
+        out.success,
+        first_success
+    );
+    if !out.success {
+        bail!(
+            "{}: the replay does not reproduce the recorded success",
+            path.display()
+        );
+    }
+    if max_err > 0.0 {
+        bail!(
+            "{}: the replayed states differ from the recording by {max_err:e}",
+            path.display()
+        );
     }
     Ok(())
 }

@@ -2,6 +2,7 @@
 //! resumable JSONL results, the benchmark's metrics and reports.
 //! Spec: ../shared/spec/eval.md.
 
+pub mod demos;
 pub mod episodes;
 pub mod error;
 pub mod metrics;

@@ -127,5 +127,7 @@ pub fn builtin(spec: &str) -> Result<Box<dyn Policy>> {
     if let Some(file) = spec.strip_prefix("replay:") {
         return Ok(Box::new(Replay::from_file(Path::new(file))?));
     }
-    Err(Error::Invalid(format!("unknown policy `{spec}` (noop, scripted, replay:FILE; trained checkpoints arrive with the ParaVLA issue)")))
+    Err(Error::Invalid(format!(
+        "unknown policy `{spec}` (noop, scripted, replay:FILE, or a ParaVLA checkpoint folder)"
+    )))
 }

@@ -1,0 +1,345 @@
+//! Demonstration recording: a policy queried every step (the scripted expert) runs LIBERO-Goal
+//! episodes through the evaluator, and every successful episode is written as one
+//! self-contained safetensors file (a chunk of the dataset); failures are counted, not saved.
+//!
+//! ```text
+//! DIR/meta.json                   format, layout, per-task counts (attempted, saved, failed)
+//! DIR/index.jsonl                 one line per saved episode: file, key, task, instruction, steps
+//! DIR/episodes/<key>.safetensors  agentview U8 (T, S, S, 3), wrist U8 (T, S, S, 3),
+//!                                 state F32 (T, 8), action F64 (T, 7); metadata: task_id,
+//!                                 instruction, init_state, fixture_episode, wait_steps, key
+//! DIR/results.jsonl               the evaluator's results (resumable)
+//! ```
+//! Step t holds the observation the policy saw and the action it took; frames are in the
+//! policy's orientation (rotated 180°, as openpi and lerobot feed LIBERO policies), top row
+//! first. The episode starts from the task's init state with the openpi fixture poses of
+//! `fixture_episode`, after `wait_steps` steps of `[0, 0, 0, 0, 0, 0, −1]`; replaying the
+//! actions from there (`paravla sim replay --demo FILE`) reproduces the episode exactly.
+//! One episode per file maps directly onto LeRobot-style layouts (episode index, frame index).
+
+use std::collections::{BTreeMap, HashMap};
+use std::path::{Path, PathBuf};
+use std::sync::atomic::AtomicBool;
+
+use models::{Action, Observation, Policy, PolicyError};
+use safetensors::tensor::TensorView;
+use safetensors::Dtype;
+use sim::Scene;
+
+use crate::error::{file_err, Error, Result};
+use crate::runner::{self, RunConfig, RunSummary};
+use crate::Episode;
+
+pub const FORMAT: &str = "paravla-demos/1";
+
+#[derive(Default)]
+struct Buffer {
+    key: String,
+    agentview: Vec<u8>,
+    wrist: Vec<u8>,
+    state: Vec<f32>,
+    action: Vec<f64>,
+    steps: usize,
+}
+
+/// Wraps a policy, keeping every step's observation and action per environment slot; a slot's
+/// episode is written to `partial/` when the slot starts its next one.
+pub struct DemoRecorder<'a> {
+    inner: &'a mut dyn Policy,
+    size: usize,
+    dir: PathBuf,
+    episodes: HashMap<String, Episode>,
+    wait_steps: usize,
+    slots: HashMap<usize, Buffer>,
+    error: Option<String>,
+}
+
+fn write_episode(path: &Path, b: &Buffer, ep: &Episode, size: usize, wait: usize) -> Result<()> {
+    let t = b.steps;
+    let state: Vec<u8> = bytemuck::cast_slice(&b.state).to_vec();
+    let action: Vec<u8> = bytemuck::cast_slice(&b.action).to_vec();
+    fn view<'b>(
+        path: &Path,
+        d: Dtype,
+        shape: Vec<usize>,
+        data: &'b [u8],
+    ) -> Result<TensorView<'b>> {
+        TensorView::new(d, shape, data).map_err(|e| file_err(path.display(), e))
+    }
+    let tensors = vec![
+        (
+            "agentview",
+            view(path, Dtype::U8, vec![t, size, size, 3], &b.agentview)?,
+        ),
+        (
+            "wrist",
+            view(path, Dtype::U8, vec![t, size, size, 3], &b.wrist)?,
+        ),
+        ("state", view(path, Dtype::F32, vec![t, 8], &state)?),
+        ("action", view(path, Dtype::F64, vec![t, 7], &action)?),
+    ];
+    let meta: HashMap<String, String> = [
+        ("format", FORMAT.to_string()),
+        ("key", ep.key.clone()),
+        ("task_id", ep.task_id.to_string()),
+        ("instruction", ep.instruction.clone()),
+        ("init_state", ep.init_state.to_string()),
+        ("fixture_episode", ep.fixture_episode.to_string()),
+        ("wait_steps", wait.to_string()),
+        ("control_hz", "20".to_string()),
+    ]
+    .into_iter()
+    .map(|(k, v)| (k.to_string(), v))
+    .collect();
+    let tmp = path.with_extension("safetensors.tmp");
+    safetensors::serialize_to_file(tensors, Some(meta), &tmp)
+        .map_err(|e| file_err(tmp.display(), e))?;
+    std::fs::rename(&tmp, path).map_err(|e| file_err(path.display(), e))
+}
+
+impl DemoRecorder<'_> {
+    fn flush(&mut self, env: usize) -> Result<()> {
+        if let Some(b) = self.slots.remove(&env) {
+            if b.steps > 0 {
+                let ep = &self.episodes[&b.key];
+                let path = self
+                    .dir
+                    .join("partial")
+                    .join(format!("{}.safetensors", b.key));
+                write_episode(&path, &b, ep, self.size, self.wait_steps)?;
+            }
+        }
+        Ok(())
+    }
+}
+
+impl Policy for DemoRecorder<'_> {
+    fn id(&self) -> String {
+        self.inner.id()
+    }
+    fn frame_size(&self) -> Option<usize> {
+        Some(self.size)
+    }
+    fn privileged(&self) -> bool {
+        self.inner.privileged()
+    }
+    fn reset(&mut self, env: usize, key: &str) {
+        if let Err(e) = self.flush(env) {
+            self.error.get_or_insert(e.to_string());
+        }
+        self.slots.insert(
+            env,
+            Buffer {
+                key: key.to_string(),
+                ..Default::default()
+            },
+        );
+        self.inner.reset(env, key);
+    }
+    fn act(&mut self, obs: &[Observation]) -> std::result::Result<Vec<Vec<Action>>, PolicyError> {
+        if let Some(e) = &self.error {
+            return Err(PolicyError(e.clone()));
+        }
+        let chunks = self.inner.act(obs)?;
+        for (o, c) in obs.iter().zip(&chunks) {
+            if c.len() != 1 {
+                return Err(PolicyError(format!(
+                    "demonstrations need a policy queried every step; {} returned {} actions",
+                    self.inner.id(),
+                    c.len()
+                )));
+            }
+            let f = o
+                .frames
+                .as_ref()
+                .ok_or_else(|| PolicyError("no frames in the observation".into()))?;
+            let b = self.slots.entry(o.env).or_default();
+            b.agentview.extend_from_slice(&f.agentview);
+            b.wrist.extend_from_slice(&f.wrist);
+            b.state.extend(o.state.iter().map(|v| *v as f32));
+            b.action.extend_from_slice(&c[0]);
+            b.steps += 1;
+        }
+        Ok(chunks)
+    }
+}
+
+#[derive(Clone, Debug, Default, serde::Serialize)]
+pub struct TaskCount {
+    pub attempted: usize,
+    pub saved: usize,
+    pub failed: usize,
+}
+
+pub struct DemoSummary {
+    pub run: RunSummary,
+    pub per_task: BTreeMap<usize, TaskCount>,
+}
+
+/// Records `episodes` with `policy` into `dir` (resumes: finished episodes are kept).
+pub fn record(
+    scene: &Scene,
+    policy: &mut dyn Policy,
+    episodes: &[Episode],
+    dir: &Path,
+    size: usize,
+    cfg: &RunConfig,
+    stop: &AtomicBool,
+    progress: impl FnMut(runner::Progress),
+) -> Result<DemoSummary> {
+    for sub in ["partial", "episodes"] {
+        std::fs::create_dir_all(dir.join(sub)).map_err(|e| file_err(dir.join(sub).display(), e))?;
+    }
+    let policy_id = policy.id();
+    let mut rec = DemoRecorder {
+        inner: policy,
+        size,
+        dir: dir.to_path_buf(),
+        episodes: episodes
+            .iter()
+            .map(|e| (e.key.clone(), e.clone()))
+            .collect(),
+        wait_steps: cfg.wait_steps,
+        slots: HashMap::new(),
+        error: None,
+    };
+    let cfg = RunConfig {
+        results: dir.join("results.jsonl"),
+        ..cfg.clone()
+    };
+    let run = runner::run(scene, &mut rec, episodes, &cfg, stop, progress)?;
+    let slots: Vec<usize> = rec.slots.keys().copied().collect();
+    for env in slots {
+        rec.flush(env)?;
+    }
+    if let Some(e) = rec.error {
+        return Err(Error::Invalid(e));
+    }
+    // keep successes, drop failures; the results file is the record of what was attempted
+    let results = crate::report::read_results(&cfg.results)?;
+    let by_key: HashMap<&str, &Episode> = episodes.iter().map(|e| (e.key.as_str(), e)).collect();
+    let mut per_task: BTreeMap<usize, TaskCount> = BTreeMap::new();
+    let mut index = Vec::new();
+    for r in &results {
+        let Some(ep) = by_key.get(r.key.as_str()) else {
+            continue;
+        };
+        let c = per_task.entry(ep.task_id).or_default();
+        c.attempted += 1;
+        let name = format!("{}.safetensors", r.key);
+        let (partial, saved) = (
+            dir.join("partial").join(&name),
+            dir.join("episodes").join(&name),
+        );
+        if r.success {
+            if partial.exists() {
+                std::fs::rename(&partial, &saved).map_err(|e| file_err(saved.display(), e))?;
+            }
+            if saved.exists() {
+                c.saved += 1;
+                index.push(serde_json::json!({
+                    "file": format!("episodes/{name}"), "key": r.key, "task_id": ep.task_id,
+                    "instruction": ep.instruction, "init_state": ep.init_state,
+                    "fixture_episode": ep.fixture_episode,
+                }));
+            }
+        } else {
+            c.failed += 1;
+            let _ = std::fs::remove_file(&partial);
+        }
+    }
+    // nothing left in partial/ once every attempted episode is sorted
+    let _ = std::fs::remove_dir(dir.join("partial"));
+    let mut lines = String::new();
+    for l in &index {
+        lines.push_str(&l.to_string());
+        lines.push('\n');
+    }
+    let ip = dir.join("index.jsonl");
+    std::fs::write(&ip, lines).map_err(|e| file_err(ip.display(), e))?;
+    let meta = serde_json::json!({
+        "format": FORMAT,
+        "policy": policy_id,
+        "image_size": size,
+        "cameras": ["agentview", "wrist"],
+        "orientation": "policy view: rendered frames rotated 180° (openpi/lerobot), top row first",
+        "state": "eef_pos(3), axis_angle(3), gripper_qpos(2)",
+        "action": "delta eef [dx, dy, dz, rx, ry, rz] in [-1, 1], gripper (< 0 opens)",
+        "control_hz": 20,
+        "wait_steps": cfg.wait_steps,
+        "per_task": per_task,
+    });
+    let mp = dir.join("meta.json");
+    std::fs::write(
+        &mp,
+        serde_json::to_string_pretty(&meta).expect("json") + "\n",
+    )
+    .map_err(|e| file_err(mp.display(), e))?;
+    Ok(DemoSummary { run, per_task })
+}
+
+/// A recorded episode read back.
+pub struct Demo {
+    pub task_id: usize,
+    pub init_state: usize,
+    pub fixture_episode: usize,
+    pub wait_steps: usize,
+    pub instruction: String,
+    pub state: Vec<[f32; 8]>,
+    pub action: Vec<Action>,
+}
+
+pub fn read_demo(path: &Path) -> Result<Demo> {
+    let name = path.display().to_string();
+    let bytes = std::fs::read(path).map_err(|e| file_err(&name, e))?;
+    let (_, header) =
+        safetensors::SafeTensors::read_metadata(&bytes).map_err(|e| file_err(&name, e))?;
+    let meta = header.metadata().clone().unwrap_or_default();
+    let field = |k: &str| -> Result<String> {
+        meta.get(k)
+            .cloned()
+            .ok_or_else(|| file_err(&name, format!("metadata `{k}` is missing")))
+    };
+    let num = |k: &str| -> Result<usize> {
+        field(k)?
+            .parse()
+            .map_err(|_| file_err(&name, format!("metadata `{k}` is not an integer")))
+    };
+    if field("format")? != FORMAT {
+        return Err(file_err(&name, format!("not a {FORMAT} file")));
+    }
+    let st = safetensors::SafeTensors::deserialize(&bytes).map_err(|e| file_err(&name, e))?;
+    let get = |n: &str, d: Dtype, cols: usize| -> Result<Vec<u8>> {
+        let t = st
+            .tensor(n)
+            .map_err(|_| file_err(&name, format!("tensor `{n}` is missing")))?;
+        if t.dtype() != d || t.shape().len() != 2 || t.shape()[1] != cols {
+            return Err(file_err(
+                &name,
+                format!(
+                    "tensor `{n}` is {:?} {:?}, expected {d:?} [T, {cols}]",
+                    t.dtype(),
+                    t.shape()
+                ),
+            ));
+        }
+        Ok(t.data().to_vec())
+    };
+    let state: Vec<f32> = bytemuck::pod_collect_to_vec(&get("state", Dtype::F32, 8)?);
+    let action: Vec<f64> = bytemuck::pod_collect_to_vec(&get("action", Dtype::F64, 7)?);
+    Ok(Demo {
+        task_id: num("task_id")?,
+        init_state: num("init_state")?,
+        fixture_episode: num("fixture_episode")?,
+        wait_steps: num("wait_steps")?,
+        instruction: field("instruction")?,
+        state: state
+            .chunks_exact(8)
+            .map(|c| c.try_into().unwrap())
+            .collect(),
+        action: action
+            .chunks_exact(7)
+            .map(|c| c.try_into().unwrap())
+            .collect(),
+    })
+}

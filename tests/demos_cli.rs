@@ -1,0 +1,156 @@
+//! `paravla demos record` and `paravla sim replay --demo`: a recorded scripted episode replays
+//! to the same states and success; failures are counted and not saved.
+
+use std::path::PathBuf;
+use std::process::{Command, Output};
+
+fn shared() -> PathBuf {
+    std::env::var_os("PARAVLA_SHARED")
+        .map(Into::into)
+        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared"))
+}
+
+fn paravla(args: &[&str]) -> Output {
+    let assets = std::env::var("PARAVLA_LIBERO_ASSETS")
+        .unwrap_or_else(|_| shared().join("libero/scene/assets").display().to_string());
+    Command::new(env!("CARGO_BIN_EXE_paravla"))
+        .args(args)
+        .args(["--assets", &assets])
+        .output()
+        .unwrap()
+}
+
+fn text(o: &Output) -> String {
+    format!(
+        "{}{}",
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    )
+}
+
+fn tmp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("paravla-demos-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    d
+}
+
+#[test]
+fn a_recorded_demonstration_replays_to_its_success() {
+    let d = tmp("ok");
+    let o = paravla(&[
+        "demos",
+        "record",
+        "--tasks",
+        "6",
+        "--episodes-per-task",
+        "1",
+        "--envs",
+        "1",
+        "--out",
+        d.to_str().unwrap(),
+        "--quiet",
+    ]);
+    assert!(o.status.success(), "{}", text(&o));
+    assert!(
+        text(&o).contains("1 attempted, 1 saved, 0 failed"),
+        "{}",
+        text(&o)
+    );
+    let meta: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(d.join("meta.json")).unwrap()).unwrap();
+    assert_eq!(meta["per_task"]["6"]["saved"], 1);
+    let file = d.join("episodes/put_the_cream_cheese_in_the_bowl_init0.safetensors");
+    let bytes = std::fs::read(&file).unwrap();
+    let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+    let t = st.tensor("action").unwrap().shape()[0];
+    assert!(t > 20 && t < 300);
+    assert_eq!(st.tensor("agentview").unwrap().shape(), [t, 224, 224, 3]);
+    assert_eq!(st.tensor("wrist").unwrap().shape(), [t, 224, 224, 3]);
+    assert_eq!(st.tensor("state").unwrap().shape(), [t, 8]);
+    // frames are real renders, not blank
+    let av = st.tensor("agentview").unwrap().data();
+    let (lo, hi) = av
+        .iter()
+        .fold((255u8, 0u8), |(l, h), v| (l.min(*v), h.max(*v)));
+    assert!(hi - lo > 100);
+    let r = paravla(&["sim", "replay", "--demo", file.to_str().unwrap()]);
+    assert!(r.status.success(), "{}", text(&r));
+    assert!(
+        text(&r).contains("max |state − recorded| 0.00e0"),
+        "{}",
+        text(&r)
+    );
+    assert!(
+        text(&r).contains(&format!("first at policy step Some({t})")),
+        "{}",
+        text(&r)
+    );
+    // a tampered demonstration does not replay to its recording
+    let (_, header) = safetensors::SafeTensors::read_metadata(&bytes).unwrap();
+    let meta = header.metadata().clone().unwrap();
+    let mut action: Vec<f64> = bytemuck::pod_collect_to_vec(st.tensor("action").unwrap().data());
+    for a in action.iter_mut().step_by(7) {
+        *a = -*a;
+    }
+    let ab = bytemuck::cast_slice(&action).to_vec();
+    let views: Vec<(String, safetensors::tensor::TensorView<'_>)> = st
+        .tensors()
+        .into_iter()
+        .map(|(n, v)| {
+            if n == "action" {
+                (
+                    n,
+                    safetensors::tensor::TensorView::new(v.dtype(), v.shape().to_vec(), &ab)
+                        .unwrap(),
+                )
+            } else {
+                (n, v)
+            }
+        })
+        .collect();
+    let bad = d.join("tampered.safetensors");
+    safetensors::serialize_to_file(views, Some(meta), &bad).unwrap();
+    let r = paravla(&["sim", "replay", "--demo", bad.to_str().unwrap()]);
+    assert!(!r.status.success(), "{}", text(&r));
+    let _ = std::fs::remove_dir_all(&d);
+}
+
+#[test]
+fn failed_episodes_are_counted_not_saved() {
+    let d = tmp("fail");
+    let o = paravla(&[
+        "demos",
+        "record",
+        "--tasks",
+        "8",
+        "--episodes-per-task",
+        "2",
+        "--envs",
+        "2",
+        "--max-steps",
+        "15",
+        "--out",
+        d.to_str().unwrap(),
+        "--quiet",
+    ]);
+    assert!(o.status.success(), "{}", text(&o));
+    assert!(
+        text(&o).contains("2 attempted, 0 saved, 2 failed"),
+        "{}",
+        text(&o)
+    );
+    assert_eq!(std::fs::read_dir(d.join("episodes")).unwrap().count(), 0);
+    assert_eq!(std::fs::read_to_string(d.join("index.jsonl")).unwrap(), "");
+    // an unsupported task is refused by name
+    let o = paravla(&[
+        "demos",
+        "record",
+        "--tasks",
+        "5",
+        "--out",
+        d.to_str().unwrap(),
+    ]);
+    assert!(!o.status.success());
+    assert!(text(&o).contains("push_the_plate"), "{}", text(&o));
+    let _ = std::fs::remove_dir_all(&d);
+}
