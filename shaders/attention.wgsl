@@ -28,7 +28,7 @@ override CAUSAL: bool = false;
 const WG: u32 = 64u;
 const QT: u32 = 4u;         // query rows per workgroup
 const MAX_HD: u32 = 256u;
-const PER_THREAD: u32 = 4u; // MAX_HD / WG output dims per invocation
+const NOUT: u32 = 16u;      // QT * MAX_HD / WG outputs per invocation at most
 const MASKED: f32 = -3.0e38;
 
 @group(0) @binding(0) var<uniform> P: Params;
@@ -40,9 +40,12 @@ const MASKED: f32 = -3.0e38;
 @group(0) @binding(6) var<storage, read_write> o: array<f32>;
 
 var<workgroup> q_s: array<f32, 1024>; // QT * MAX_HD
-var<workgroup> s_s: array<f32, 256>;  // QT * WG
-var<workgroup> p_s: array<f32, 256>;
+var<workgroup> p_s: array<f32, 256>;  // QT * WG: scores, then probabilities
+var<workgroup> m_s: array<f32, 256>;  // QT * WG: tree reduction of the tile's row maxima
 
+// Each invocation scores one key of the tile for all QT rows; the row maxima come from a tree
+// reduction; then the QT·hd outputs are spread over the invocations (output e = t + c·WG is
+// row e / hd, dim e % hd), so every invocation accumulates P·V whatever hd is.
 @compute @workgroup_size(WG, 1, 1)
 fn attention(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) t: u32) {
     let i0 = wid.x * QT;
@@ -58,7 +61,8 @@ fn attention(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_in
 
     var m = array<f32, QT>(MASKED, MASKED, MASKED, MASKED);
     var l = array<f32, QT>(0.0, 0.0, 0.0, 0.0);
-    var acc: array<array<f32, PER_THREAD>, QT>;
+    var acc: array<f32, NOUT>;
+    let nout = (QT * hd + WG - 1u) / WG;
     let kb = P.k_offset + b * P.k_bs + h * hd;
     let vb = P.v_offset + b * P.v_bs + h * hd;
 
@@ -74,63 +78,83 @@ fn attention(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_in
                 for (var r = 0u; r < QT; r = r + 1u) { dots[r] = fma(q_s[r * MAX_HD + d], kv, dots[r]); }
             }
         }
+        var sc = array<f32, QT>(MASKED, MASKED, MASKED, MASKED);
         for (var r = 0u; r < QT; r = r + 1u) {
             let i = i0 + r;
             var visible = key_ok && i < P.lq;
             if (CAUSAL && visible) { visible = i32(j) <= i32(i) + P.causal_offset; }
-            var s = MASKED;
             if (visible) {
-                s = P.scale * dots[r];
-                if (HAS_BIAS) { s = s + bias[b * P.bias_bs + (h * P.lq + i) * P.lk + j]; }
+                sc[r] = P.scale * dots[r];
+                if (HAS_BIAS) { sc[r] = sc[r] + bias[b * P.bias_bs + (h * P.lq + i) * P.lk + j]; }
             }
-            s_s[r * WG + t] = s;
+            m_s[r * WG + t] = sc[r];
         }
         workgroupBarrier();
-
-        let count = min(WG, P.lk - j0);
+        for (var stride = WG / 2u; stride > 0u; stride = stride >> 1u) {
+            if (t < stride) {
+                for (var r = 0u; r < QT; r = r + 1u) {
+                    m_s[r * WG + t] = max(m_s[r * WG + t], m_s[r * WG + t + stride]);
+                }
+            }
+            workgroupBarrier();
+        }
         var m_new = array<f32, QT>(MASKED, MASKED, MASKED, MASKED);
         for (var r = 0u; r < QT; r = r + 1u) {
-            var cmax = MASKED;
-            for (var u = 0u; u < count; u = u + 1u) { cmax = max(cmax, s_s[r * WG + u]); }
-            m_new[r] = max(m[r], cmax);
-            let s = s_s[r * WG + t];
-            p_s[r * WG + t] = select(0.0, exp(s - m_new[r]), s > MASKED);
+            m_new[r] = max(m[r], m_s[r * WG]);
+            p_s[r * WG + t] = select(0.0, exp(sc[r] - m_new[r]), sc[r] > MASKED);
         }
         workgroupBarrier();
 
+        // rescale the running sums, then accumulate this tile: l holds this invocation's share
+        // of the softmax denominators (its own keys; summed over invocations at the end), acc
+        // its own outputs
+        let count = min(WG, P.lk - j0);
+        var corr = array<f32, QT>(1.0, 1.0, 1.0, 1.0);
         for (var r = 0u; r < QT; r = r + 1u) {
             if (m_new[r] > MASKED) {
-                let corr = select(0.0, exp(m[r] - m_new[r]), m[r] > MASKED);
-                l[r] = l[r] * corr;
-                for (var rr = 0u; rr < PER_THREAD; rr = rr + 1u) { acc[r][rr] = acc[r][rr] * corr; }
+                corr[r] = select(0.0, exp(m[r] - m_new[r]), m[r] > MASKED);
+                m[r] = m_new[r];
+            }
+            l[r] = fma(l[r], corr[r], p_s[r * WG + t]);
+        }
+        for (var c = 0u; c < nout; c = c + 1u) {
+            let e = t + c * WG;
+            if (e < QT * hd) {
+                let r = e / hd;
+                let d = e % hd;
+                var a = acc[c] * corr[r];
+                for (var u = 0u; u < count; u = u + 1u) {
+                    a = fma(p_s[r * WG + u], v[vb + (j0 + u) * P.v_rs + d], a);
+                }
+                acc[c] = a;
             }
         }
-        for (var u = 0u; u < count; u = u + 1u) {
-            let vr = vb + (j0 + u) * P.v_rs;
-            var vv = array<f32, PER_THREAD>(0.0, 0.0, 0.0, 0.0);
-            for (var rr = 0u; rr < PER_THREAD; rr = rr + 1u) {
-                let d = t + rr * WG;
-                if (d < hd) { vv[rr] = v[vr + d]; }
-            }
-            for (var r = 0u; r < QT; r = r + 1u) {
-                let p = p_s[r * WG + u];
-                l[r] = l[r] + p;
-                for (var rr = 0u; rr < PER_THREAD; rr = rr + 1u) { acc[r][rr] = fma(p, vv[rr], acc[r][rr]); }
-            }
-        }
-        for (var r = 0u; r < QT; r = r + 1u) {
-            if (m_new[r] > MASKED) { m[r] = m_new[r]; }
-        }
+        workgroupBarrier(); // p_s and m_s are rewritten by the next tile
     }
 
-    for (var r = 0u; r < QT; r = r + 1u) {
-        let i = i0 + r;
-        if (i >= P.lq) { break; }
-        let ob = P.o_offset + b * P.o_bs + i * P.o_rs + h * hd;
-        let inv = select(0.0, 1.0 / l[r], l[r] > 0.0);
-        for (var rr = 0u; rr < PER_THREAD; rr = rr + 1u) {
-            let d = t + rr * WG;
-            if (d < hd) { o[ob + d] = acc[r][rr] * inv; }
+    // softmax denominators: tree sum of the invocations' shares
+    for (var r = 0u; r < QT; r = r + 1u) { m_s[r * WG + t] = l[r]; }
+    workgroupBarrier();
+    for (var stride = WG / 2u; stride > 0u; stride = stride >> 1u) {
+        if (t < stride) {
+            for (var r = 0u; r < QT; r = r + 1u) {
+                m_s[r * WG + t] = m_s[r * WG + t] + m_s[r * WG + t + stride];
+            }
+        }
+        workgroupBarrier();
+    }
+    for (var r = 0u; r < QT; r = r + 1u) { l[r] = m_s[r * WG]; }
+
+    for (var c = 0u; c < nout; c = c + 1u) {
+        let e = t + c * WG;
+        if (e < QT * hd) {
+            let r = e / hd;
+            let d = e % hd;
+            let i = i0 + r;
+            if (i < P.lq) {
+                let ob = P.o_offset + b * P.o_bs + i * P.o_rs + h * hd;
+                o[ob + d] = acc[c] * select(0.0, 1.0 / l[r], l[r] > 0.0);
+            }
         }
     }
 }

@@ -196,7 +196,7 @@ struct MatmulParams {
     _p3: u32,
 }
 
-const MM_WG: usize = 8; // 8x8 invocations, 4x4 outputs each: a 32x32 tile
+const MM_WG: usize = 8; // 8x8 invocations, 4x4 outputs each: a 32x32 tile (16x64 when M <= 16)
 
 pub fn matmul_into(rec: &mut Recorder, s: &Matmul<'_>, y: View<'_>) -> Result<()> {
     const OP: &str = "matmul";
@@ -277,6 +277,12 @@ pub fn matmul_into(rec: &mut Recorder, s: &Matmul<'_>, y: View<'_>) -> Result<()
         g_group: u32_of(OP, "gate group", s.gate.map_or(1, |g| g.group))?,
         ..Zeroable::zeroed()
     };
+    // skinny products (the expert's 16 action tokens): a 16 x 64 tile keeps every invocation busy
+    let (wg_x, wg_y) = if s.m <= 16 {
+        (2 * MM_WG, MM_WG / 2)
+    } else {
+        (MM_WG, MM_WG)
+    };
     let overrides = [
         ("W_DTYPE", s.w.tensor.dtype().code() as f64),
         ("B_DTYPE", aux_dtype.code() as f64),
@@ -286,13 +292,12 @@ pub fn matmul_into(rec: &mut Recorder, s: &Matmul<'_>, y: View<'_>) -> Result<()
         ("HAS_SCALE", b(s.scale.is_some())),
         ("HAS_RES", b(s.residual.is_some())),
         ("HAS_GATE", b(s.gate.is_some())),
-        ("WG_X", MM_WG as f64),
-        ("WG_Y", MM_WG as f64),
+        ("WG_X", wg_x as f64),
+        ("WG_Y", wg_y as f64),
     ];
-    let tile = 4 * MM_WG;
     let groups = [
-        s.n.div_ceil(tile) as u32,
-        s.m.div_ceil(tile) as u32,
+        s.n.div_ceil(4 * wg_x) as u32,
+        s.m.div_ceil(4 * wg_y) as u32,
         s.batch as u32,
     ];
     rec.dispatch(
