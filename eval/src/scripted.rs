@@ -86,10 +86,51 @@ fn program(task: usize) -> Option<&'static [Waypoint]> {
             ]
         };
     }
+    // The knob sits at the stove's origin and turns about z (on at ≥ 0.5 rad). Push its fin
+    // counter-clockwise with the closed gripper twice: one end along +y on the +x side (about
+    // 0.4 rad before the gripper stalls on the fin's end), then the other end along −y on the −x
+    // side.
+    const TURN_ON_STOVE: &[Waypoint] = &[
+        wp(Offset("flat_stove_1", 0.035, -0.07, 1.05), CLOSED, 0.01, 80),
+        wp(Offset("flat_stove_1", 0.035, -0.07, 0.935), CLOSED, 0.005, 40),
+        wp(Offset("flat_stove_1", 0.035, 0.07, 0.935), CLOSED, 0.005, 45),
+        wp(Offset("flat_stove_1", 0.035, 0.02, 1.0), CLOSED, 0.01, 30),
+        wp(Offset("flat_stove_1", -0.035, 0.07, 1.0), CLOSED, 0.01, 40),
+        wp(Offset("flat_stove_1", -0.035, 0.07, 0.935), CLOSED, 0.005, 30),
+        wp(Offset("flat_stove_1", -0.035, -0.07, 0.935), CLOSED, 0.005, 50),
+        wp(Offset("flat_stove_1", -0.035, -0.07, 1.05), CLOSED, 0.01, 1000),
+    ];
+    // Drawer handles: bars along x, 10.2 cm in front of the cabinet origin (+y in the world, the
+    // cabinet is turned 180°); the drawers slide out along +y (open below −0.14 of −0.16).
+    // Pinch the bar from above (the fingers close along y) and pull 18 cm.
+    macro_rules! open_drawer {
+        ($z:literal) => {
+            [
+                wp(Offset("wooden_cabinet_1", 0.003, 0.102, 1.17), OPEN, 0.01, 80),
+                wp(Offset("wooden_cabinet_1", 0.003, 0.102, $z), OPEN, 0.005, 50),
+                wp(Hold, CLOSED, 0.0, 15),
+                wp(Offset("wooden_cabinet_1", 0.003, 0.28, $z), CLOSED, 0.01, 120),
+                wp(Hold, OPEN, 0.0, 10),
+            ]
+        };
+    }
+    const OPEN_MIDDLE_DRAWER: &[Waypoint] = &{
+        let d = open_drawer!(1.012);
+        [
+            d[0],
+            d[1],
+            d[2],
+            d[3],
+            d[4],
+            wp(Offset("wooden_cabinet_1", 0.003, 0.30, 1.17), OPEN, 0.01, 1000),
+        ]
+    };
     const BOWL_ON_STOVE: &[Waypoint] = bowl_to!("flat_stove_1_cook_region");
     const BOWL_ON_PLATE: &[Waypoint] = bowl_to!("plate_1");
     match task {
+        0 => Some(OPEN_MIDDLE_DRAWER),
         6 => Some(CHEESE_IN_BOWL),
+        7 => Some(TURN_ON_STOVE),
         1 => Some(BOWL_ON_STOVE),
         8 => Some(BOWL_ON_PLATE),
         _ => None,
