@@ -125,6 +125,16 @@ fn program(task: usize) -> Option<&'static [Waypoint]> {
             wp(Offset("wooden_cabinet_1", 0.003, 0.30, 1.17), OPEN, 0.01, 1000),
         ]
     };
+    const BOWL_ON_CABINET: &[Waypoint] = &[
+        wp(Offset("akita_black_bowl_1", 0.0, 0.06, 1.02), OPEN, 0.01, 60),
+        wp(Offset("akita_black_bowl_1", 0.0, 0.06, 0.93), OPEN, 0.005, 40),
+        wp(Hold, CLOSED, 0.0, 12),
+        wp(Offset("akita_black_bowl_1", 0.0, 0.06, 1.25), CLOSED, 0.01, 60),
+        wp(Offset("wooden_cabinet_1_top_side", 0.0, 0.06, 1.25), CLOSED, 0.01, 100),
+        wp(Offset("wooden_cabinet_1_top_side", 0.0, 0.06, 1.19), CLOSED, 0.005, 40),
+        wp(Hold, OPEN, 0.0, 10),
+        wp(Offset("wooden_cabinet_1_top_side", 0.0, 0.06, 1.30), OPEN, 0.01, 1000),
+    ];
     const BOWL_ON_STOVE: &[Waypoint] = bowl_to!("flat_stove_1_cook_region");
     const BOWL_ON_PLATE: &[Waypoint] = bowl_to!("plate_1");
     match task {
@@ -132,6 +142,7 @@ fn program(task: usize) -> Option<&'static [Waypoint]> {
         6 => Some(CHEESE_IN_BOWL),
         7 => Some(TURN_ON_STOVE),
         1 => Some(BOWL_ON_STOVE),
+        4 => Some(BOWL_ON_CABINET),
         8 => Some(BOWL_ON_PLATE),
         _ => None,
     }
