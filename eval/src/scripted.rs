@@ -135,6 +135,24 @@ fn program(task: usize) -> Option<&'static [Waypoint]> {
         wp(Hold, OPEN, 0.0, 10),
         wp(Offset("wooden_cabinet_1_top_side", 0.0, 0.06, 1.30), OPEN, 0.01, 1000),
     ];
+    // The wine bottle is 16 cm tall: grasp its 1 cm neck 11.5 cm above the base (the palm then
+    // clears the cork), carry it upright, release with the base 1 cm above the destination.
+    macro_rules! bottle_to {
+        ($dest:literal, $release:literal) => {
+            &[
+                wp(Above("wine_bottle_1", 1.12), OPEN, 0.01, 60),
+                wp(Above("wine_bottle_1", 1.015), OPEN, 0.005, 40),
+                wp(Hold, CLOSED, 0.0, 12),
+                wp(Above("wine_bottle_1", 1.36), CLOSED, 0.01, 60),
+                wp(Above($dest, 1.36), CLOSED, 0.01, 100),
+                wp(Above($dest, $release), CLOSED, 0.005, 40),
+                wp(Hold, OPEN, 0.0, 10),
+                wp(Above($dest, 1.40), OPEN, 0.01, 1000),
+            ]
+        };
+    }
+    const BOTTLE_ON_CABINET: &[Waypoint] = bottle_to!("wooden_cabinet_1_top_side", 1.25);
+    const BOTTLE_ON_RACK: &[Waypoint] = bottle_to!("wine_rack_1_top_region", 1.26);
     const BOWL_ON_STOVE: &[Waypoint] = bowl_to!("flat_stove_1_cook_region");
     const BOWL_ON_PLATE: &[Waypoint] = bowl_to!("plate_1");
     match task {
@@ -142,7 +160,9 @@ fn program(task: usize) -> Option<&'static [Waypoint]> {
         6 => Some(CHEESE_IN_BOWL),
         7 => Some(TURN_ON_STOVE),
         1 => Some(BOWL_ON_STOVE),
+        2 => Some(BOTTLE_ON_CABINET),
         4 => Some(BOWL_ON_CABINET),
+        9 => Some(BOTTLE_ON_RACK),
         8 => Some(BOWL_ON_PLATE),
         _ => None,
     }
