@@ -40,6 +40,9 @@ const fn wp(target: Target, grip: f64, tol: f64, max_steps: usize) -> Waypoint {
 }
 
 const OPEN: f64 = -1.0;
+/// Fingertip target for pushing the plate: below its floor (0.906), so the compliant controller
+/// keeps the closed fingers pressed inside the dish (0.905 rides over the rim half the time).
+const PLATE_Z: f64 = 0.898;
 const CLOSED: f64 = 1.0;
 
 /// Waypoint programs by LIBERO-Goal task id.
@@ -92,13 +95,38 @@ fn program(task: usize) -> Option<&'static [Waypoint]> {
     // side.
     const TURN_ON_STOVE: &[Waypoint] = &[
         wp(Offset("flat_stove_1", 0.035, -0.07, 1.05), CLOSED, 0.01, 80),
-        wp(Offset("flat_stove_1", 0.035, -0.07, 0.935), CLOSED, 0.005, 40),
-        wp(Offset("flat_stove_1", 0.035, 0.07, 0.935), CLOSED, 0.005, 45),
+        wp(
+            Offset("flat_stove_1", 0.035, -0.07, 0.935),
+            CLOSED,
+            0.005,
+            40,
+        ),
+        wp(
+            Offset("flat_stove_1", 0.035, 0.07, 0.935),
+            CLOSED,
+            0.005,
+            45,
+        ),
         wp(Offset("flat_stove_1", 0.035, 0.02, 1.0), CLOSED, 0.01, 30),
         wp(Offset("flat_stove_1", -0.035, 0.07, 1.0), CLOSED, 0.01, 40),
-        wp(Offset("flat_stove_1", -0.035, 0.07, 0.935), CLOSED, 0.005, 30),
-        wp(Offset("flat_stove_1", -0.035, -0.07, 0.935), CLOSED, 0.005, 50),
-        wp(Offset("flat_stove_1", -0.035, -0.07, 1.05), CLOSED, 0.01, 1000),
+        wp(
+            Offset("flat_stove_1", -0.035, 0.07, 0.935),
+            CLOSED,
+            0.005,
+            30,
+        ),
+        wp(
+            Offset("flat_stove_1", -0.035, -0.07, 0.935),
+            CLOSED,
+            0.005,
+            50,
+        ),
+        wp(
+            Offset("flat_stove_1", -0.035, -0.07, 1.05),
+            CLOSED,
+            0.01,
+            1000,
+        ),
     ];
     // Drawer handles: bars along x, 10.2 cm in front of the cabinet origin (+y in the world, the
     // cabinet is turned 180°); the drawers slide out along +y (open below −0.14 of −0.16).
@@ -106,10 +134,25 @@ fn program(task: usize) -> Option<&'static [Waypoint]> {
     macro_rules! open_drawer {
         ($z:literal) => {
             [
-                wp(Offset("wooden_cabinet_1", 0.003, 0.102, 1.17), OPEN, 0.01, 80),
-                wp(Offset("wooden_cabinet_1", 0.003, 0.102, $z), OPEN, 0.005, 50),
+                wp(
+                    Offset("wooden_cabinet_1", 0.003, 0.102, 1.17),
+                    OPEN,
+                    0.01,
+                    80,
+                ),
+                wp(
+                    Offset("wooden_cabinet_1", 0.003, 0.102, $z),
+                    OPEN,
+                    0.005,
+                    50,
+                ),
                 wp(Hold, CLOSED, 0.0, 15),
-                wp(Offset("wooden_cabinet_1", 0.003, 0.28, $z), CLOSED, 0.01, 120),
+                wp(
+                    Offset("wooden_cabinet_1", 0.003, 0.28, $z),
+                    CLOSED,
+                    0.01,
+                    120,
+                ),
                 wp(Hold, OPEN, 0.0, 10),
             ]
         };
@@ -122,18 +165,53 @@ fn program(task: usize) -> Option<&'static [Waypoint]> {
             d[2],
             d[3],
             d[4],
-            wp(Offset("wooden_cabinet_1", 0.003, 0.30, 1.17), OPEN, 0.01, 1000),
+            wp(
+                Offset("wooden_cabinet_1", 0.003, 0.30, 1.17),
+                OPEN,
+                0.01,
+                1000,
+            ),
         ]
     };
     const BOWL_ON_CABINET: &[Waypoint] = &[
-        wp(Offset("akita_black_bowl_1", 0.0, 0.06, 1.02), OPEN, 0.01, 60),
-        wp(Offset("akita_black_bowl_1", 0.0, 0.06, 0.93), OPEN, 0.005, 40),
+        wp(
+            Offset("akita_black_bowl_1", 0.0, 0.06, 1.02),
+            OPEN,
+            0.01,
+            60,
+        ),
+        wp(
+            Offset("akita_black_bowl_1", 0.0, 0.06, 0.93),
+            OPEN,
+            0.005,
+            40,
+        ),
         wp(Hold, CLOSED, 0.0, 12),
-        wp(Offset("akita_black_bowl_1", 0.0, 0.06, 1.25), CLOSED, 0.01, 60),
-        wp(Offset("wooden_cabinet_1_top_side", 0.0, 0.06, 1.25), CLOSED, 0.01, 100),
-        wp(Offset("wooden_cabinet_1_top_side", 0.0, 0.06, 1.19), CLOSED, 0.005, 40),
+        wp(
+            Offset("akita_black_bowl_1", 0.0, 0.06, 1.25),
+            CLOSED,
+            0.01,
+            60,
+        ),
+        wp(
+            Offset("wooden_cabinet_1_top_side", 0.0, 0.06, 1.25),
+            CLOSED,
+            0.01,
+            100,
+        ),
+        wp(
+            Offset("wooden_cabinet_1_top_side", 0.0, 0.06, 1.19),
+            CLOSED,
+            0.005,
+            40,
+        ),
         wp(Hold, OPEN, 0.0, 10),
-        wp(Offset("wooden_cabinet_1_top_side", 0.0, 0.06, 1.30), OPEN, 0.01, 1000),
+        wp(
+            Offset("wooden_cabinet_1_top_side", 0.0, 0.06, 1.30),
+            OPEN,
+            0.01,
+            1000,
+        ),
     ];
     // The wine bottle is 16 cm tall: grasp its 1 cm neck 11.5 cm above the base (the palm then
     // clears the cork), carry it upright, release with the base 1 cm above the destination.
@@ -153,6 +231,26 @@ fn program(task: usize) -> Option<&'static [Waypoint]> {
     }
     const BOTTLE_ON_CABINET: &[Waypoint] = bottle_to!("wooden_cabinet_1_top_side", 1.25);
     const BOTTLE_ON_RACK: &[Waypoint] = bottle_to!("wine_rack_1_top_region", 1.26);
+    // Push the plate (13 cm across, 11 g, a 2 cm rim) from inside: the hand is too wide to push
+    // from behind (the cabinet is in the way), so lower the closed fingers onto the plate's
+    // floor at its centre and move towards the stove's front region; the fingers meet the rim
+    // ahead and push it along. Aim 3 cm past the region (success is checked every step).
+    const PUSH_PLATE: &[Waypoint] = &[
+        wp(Above("plate_1", 1.05), CLOSED, 0.01, 80),
+        wp(Above("plate_1", PLATE_Z), CLOSED, 0.005, 40),
+        wp(
+            Offset("main_table_stove_front_region", -0.027, 0.072, PLATE_Z),
+            CLOSED,
+            0.005,
+            150,
+        ),
+        wp(
+            Offset("main_table_stove_front_region", -0.027, 0.072, 1.05),
+            CLOSED,
+            0.01,
+            1000,
+        ),
+    ];
     const BOWL_ON_STOVE: &[Waypoint] = bowl_to!("flat_stove_1_cook_region");
     const BOWL_ON_PLATE: &[Waypoint] = bowl_to!("plate_1");
     match task {
@@ -162,6 +260,7 @@ fn program(task: usize) -> Option<&'static [Waypoint]> {
         1 => Some(BOWL_ON_STOVE),
         2 => Some(BOTTLE_ON_CABINET),
         4 => Some(BOWL_ON_CABINET),
+        5 => Some(PUSH_PLATE),
         9 => Some(BOTTLE_ON_RACK),
         8 => Some(BOWL_ON_PLATE),
         _ => None,
