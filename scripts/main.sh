@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
 # Sets up a fresh machine, builds paravla and runs its main job: a LIBERO-Para evaluation of the
-# privileged scripted expert on the paraphrases of "put the bowl on the plate" (every 8th of
-# them; extra `paravla eval` options are passed on) followed by its report. Trained checkpoints
-# replace the expert when the ParaVLA issue lands. Results go to out/, and a rerun resumes.
+# privileged scripted expert on every 32nd paraphrase of the eight LIBERO-Goal tasks it has
+# programs for (extra `paravla eval` options are passed on), then its report. A ParaVLA
+# checkpoint folder replaces the expert with `--policy DIR` (none can be downloaded here).
+# Results go to out/, and a rerun resumes.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
@@ -11,5 +12,5 @@ source scripts/env.sh
 cargo build --release --locked
 mkdir -p out
 ./target/release/paravla info
-./target/release/paravla eval --suite libero-para --policy scripted --task 8 --shard 0/8 --out out/libero-para-scripted-task8.jsonl "$@"
-./target/release/paravla report out/libero-para-scripted-task8.jsonl --format md
+./target/release/paravla eval --suite libero-para --policy scripted --task 1,2,4,5,6,7,8,9 --shard 0/32 --out out/libero-para-scripted.jsonl "$@"
+./target/release/paravla report out/libero-para-scripted.jsonl --format md

@@ -22,9 +22,9 @@ pub struct EvalArgs {
     /// Results file (JSON lines, appended; an existing file is resumed).
     #[arg(long, default_value = "results.jsonl")]
     out: PathBuf,
-    /// Only this LIBERO-Goal task id.
-    #[arg(long)]
-    task: Option<usize>,
+    /// Only these LIBERO-Goal task ids (comma-separated).
+    #[arg(long, value_delimiter = ',')]
+    task: Vec<usize>,
     /// Only this axis (act, obj, comp; canonical for libero-goal).
     #[arg(long)]
     axis: Option<String>,
@@ -97,7 +97,7 @@ pub fn eval(a: EvalArgs) -> Result<()> {
         Suite::LiberoPara => episodes::libero_para()?,
     };
     let filter = Filter {
-        task: a.task,
+        tasks: a.task.clone(),
         axis: a.axis.clone(),
         cell: a.cell.clone(),
         limit: a.limit,

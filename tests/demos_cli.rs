@@ -146,11 +146,11 @@ fn failed_episodes_are_counted_not_saved() {
         "demos",
         "record",
         "--tasks",
-        "5",
+        "0",
         "--out",
         d.to_str().unwrap(),
     ]);
     assert!(!o.status.success());
-    assert!(text(&o).contains("push_the_plate"), "{}", text(&o));
+    assert!(text(&o).contains("open_the_middle_drawer"), "{}", text(&o));
     let _ = std::fs::remove_dir_all(&d);
 }

@@ -376,7 +376,7 @@ fn scripted_expert_succeeds_on_task_6_in_both_suites() {
         "--suite",
         "libero-goal",
         "--task",
-        "2",
+        "0",
         "--limit",
         "1",
         "--policy",
@@ -389,6 +389,6 @@ fn scripted_expert_succeeds_on_task_6_in_both_suites() {
     assert!(
         !o.status.success()
             && String::from_utf8_lossy(&o.stderr)
-                .contains("no scripted program for LIBERO-Goal task 2")
+                .contains("no scripted program for LIBERO-Goal task 0")
     );
 }

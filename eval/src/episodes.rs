@@ -127,7 +127,8 @@ pub fn libero_para() -> Result<Vec<Episode>> {
 /// Episode selection; all set fields must match.
 #[derive(Clone, Debug, Default)]
 pub struct Filter {
-    pub task: Option<usize>,
+    /// LIBERO-Goal task ids (empty: all).
+    pub tasks: Vec<usize>,
     pub axis: Option<String>,
     pub cell: Option<String>,
     pub limit: Option<usize>,
@@ -139,7 +140,7 @@ impl Filter {
     pub fn apply(&self, episodes: Vec<Episode>) -> Vec<Episode> {
         let mut out: Vec<Episode> = episodes
             .into_iter()
-            .filter(|e| self.task.is_none_or(|t| e.task_id == t))
+            .filter(|e| self.tasks.is_empty() || self.tasks.contains(&e.task_id))
             .filter(|e| self.axis.as_ref().is_none_or(|a| &e.axis == a))
             .filter(|e| self.cell.as_ref().is_none_or(|c| &e.cell == c))
             .collect();

@@ -4,7 +4,9 @@
 //! no rotation (the controller keeps the reset orientation, gripper down), gripper ±1.
 //! It ignores the instruction, so paraphrases cannot change what it does.
 //!
-//! Tasks without a program yet are refused, naming the task.
+//! Programs exist for tasks 1, 2, 4, 5, 6, 7, 8 and 9; the two drawer tasks (0, 3) are refused,
+//! naming the task: with the hand's reset orientation its 20 cm width meets the cabinet front
+//! before the fingers reach a handle (it needs a yaw turn, or a partly opened gripper).
 
 use std::collections::{BTreeMap, HashMap};
 
