@@ -161,6 +161,27 @@ pub struct Matmul<'a> {
     pub alpha: f32,
 }
 
+impl<'a> Matmul<'a> {
+    /// `X[b]·W[b]ᵀ` with no epilogue; set the other fields with struct update syntax.
+    pub fn nt(batch: usize, m: usize, n: usize, k: usize, x: View<'a>, w: View<'a>) -> Self {
+        Matmul {
+            batch,
+            m,
+            n,
+            k,
+            x,
+            w,
+            w_transposed: false,
+            bias: None,
+            scale: None,
+            residual: None,
+            gate: None,
+            act: Activation::Identity,
+            alpha: 1.0,
+        }
+    }
+}
+
 /// Gate rows inside an f32 tensor: output row r (of every batch) is multiplied by the row
 /// `r / group` starting at `offset + (r / group)·row_stride` (N values).
 #[derive(Clone, Copy, Debug)]

@@ -47,50 +47,79 @@ const OPEN: f64 = -1.0;
 const PLATE_Z: f64 = 0.898;
 const CLOSED: f64 = 1.0;
 
+/// Pick `obj` (grasped `dy` off its origin along y) and place it on `dest`:
+/// `at` = [approach, grasp, lift] heights over the object, `to` = [carry, release, clear]
+/// heights over the destination (absolute z, m).
+const fn pick_place(
+    obj: &'static str,
+    dy: f64,
+    at: [f64; 3],
+    dest: &'static str,
+    to: [f64; 3],
+) -> [Waypoint; 8] {
+    use Target::*;
+    [
+        wp(Offset(obj, 0.0, dy, at[0]), OPEN, 0.01, 60),
+        wp(Offset(obj, 0.0, dy, at[1]), OPEN, 0.005, 40),
+        wp(Hold, CLOSED, 0.0, 12),
+        wp(Offset(obj, 0.0, dy, at[2]), CLOSED, 0.01, 60),
+        wp(Offset(dest, 0.0, dy, to[0]), CLOSED, 0.01, 100),
+        wp(Offset(dest, 0.0, dy, to[1]), CLOSED, 0.005, 40),
+        wp(Hold, OPEN, 0.0, 10),
+        wp(Offset(dest, 0.0, dy, to[2]), OPEN, 0.01, 1000),
+    ]
+}
+
 /// Waypoint programs by LIBERO-Goal task id.
 fn program(task: usize) -> Option<&'static [Waypoint]> {
     use Target::*;
-    const CHEESE_IN_BOWL: &[Waypoint] = &[
-        wp(Above("cream_cheese_1", 1.0), OPEN, 0.01, 60),
-        wp(Above("cream_cheese_1", 0.915), OPEN, 0.005, 40),
-        wp(Hold, CLOSED, 0.0, 10),
-        wp(Above("cream_cheese_1", 1.05), CLOSED, 0.01, 40),
-        wp(Above("akita_black_bowl_1", 1.05), CLOSED, 0.01, 60),
-        wp(Above("akita_black_bowl_1", 0.975), CLOSED, 0.005, 40),
-        wp(Hold, OPEN, 0.0, 10),
-        wp(Above("akita_black_bowl_1", 1.10), OPEN, 0.01, 1000),
-    ];
+    const CHEESE_IN_BOWL: &[Waypoint] = &pick_place(
+        "cream_cheese_1",
+        0.0,
+        [1.0, 0.915, 1.05],
+        "akita_black_bowl_1",
+        [1.05, 0.975, 1.10],
+    );
     // The bowl is wider than the gripper opens: grasp its rim 6 cm off centre along +y (the
-    // fingers close along y in the reset orientation), carry at 1.07 m, release 5 cm lower.
-    macro_rules! bowl_to {
-        ($dest:literal) => {
-            &[
-                wp(
-                    Offset("akita_black_bowl_1", 0.0, 0.06, 1.02),
-                    OPEN,
-                    0.01,
-                    60,
-                ),
-                wp(
-                    Offset("akita_black_bowl_1", 0.0, 0.06, 0.93),
-                    OPEN,
-                    0.005,
-                    40,
-                ),
-                wp(Hold, CLOSED, 0.0, 12),
-                wp(
-                    Offset("akita_black_bowl_1", 0.0, 0.06, 1.07),
-                    CLOSED,
-                    0.01,
-                    40,
-                ),
-                wp(Offset($dest, 0.0, 0.06, 1.07), CLOSED, 0.01, 80),
-                wp(Offset($dest, 0.0, 0.06, 0.98), CLOSED, 0.005, 40),
-                wp(Hold, OPEN, 0.0, 10),
-                wp(Offset($dest, 0.0, 0.06, 1.10), OPEN, 0.01, 1000),
-            ]
-        };
-    }
+    // fingers close along y in the reset orientation), release 9 cm above the bowl's origin.
+    const BOWL_ON_STOVE: &[Waypoint] = &pick_place(
+        "akita_black_bowl_1",
+        0.06,
+        [1.02, 0.93, 1.07],
+        "flat_stove_1_cook_region",
+        [1.07, 0.98, 1.10],
+    );
+    const BOWL_ON_PLATE: &[Waypoint] = &pick_place(
+        "akita_black_bowl_1",
+        0.06,
+        [1.02, 0.93, 1.07],
+        "plate_1",
+        [1.07, 0.98, 1.10],
+    );
+    // Onto the cabinet (top at 1.127 m): carry high enough that the bowl clears it.
+    const BOWL_ON_CABINET: &[Waypoint] = &pick_place(
+        "akita_black_bowl_1",
+        0.06,
+        [1.02, 0.93, 1.25],
+        "wooden_cabinet_1_top_side",
+        [1.25, 1.19, 1.30],
+    );
+    // The wine bottle is 16 cm tall: grasp its 1 cm neck 11.5 cm above the base (the palm then
+    // clears the cork), carry it upright, release with the base 1 cm above the destination.
+    const BOTTLE_ON_CABINET: &[Waypoint] = &pick_place(
+        "wine_bottle_1",
+        0.0,
+        [1.12, 1.015, 1.36],
+        "wooden_cabinet_1_top_side",
+        [1.36, 1.25, 1.40],
+    );
+    const BOTTLE_ON_RACK: &[Waypoint] = &pick_place(
+        "wine_bottle_1",
+        0.0,
+        [1.12, 1.015, 1.36],
+        "wine_rack_1_top_region",
+        [1.36, 1.26, 1.40],
+    );
     // The knob sits at the stove's origin and turns about z (on at ≥ 0.5 rad). Push its fin
     // counter-clockwise with the closed gripper twice: one end along +y on the +x side (about
     // 0.4 rad before the gripper stalls on the fin's end), then the other end along −y on the −x
@@ -130,109 +159,6 @@ fn program(task: usize) -> Option<&'static [Waypoint]> {
             1000,
         ),
     ];
-    // Drawer handles: bars along x, 10.2 cm in front of the cabinet origin (+y in the world, the
-    // cabinet is turned 180°); the drawers slide out along +y (open below −0.14 of −0.16).
-    // Pinch the bar from above (the fingers close along y) and pull 18 cm.
-    macro_rules! open_drawer {
-        ($z:literal) => {
-            [
-                wp(
-                    Offset("wooden_cabinet_1", 0.003, 0.102, 1.17),
-                    OPEN,
-                    0.01,
-                    80,
-                ),
-                wp(
-                    Offset("wooden_cabinet_1", 0.003, 0.102, $z),
-                    OPEN,
-                    0.005,
-                    50,
-                ),
-                wp(Hold, CLOSED, 0.0, 15),
-                wp(
-                    Offset("wooden_cabinet_1", 0.003, 0.28, $z),
-                    CLOSED,
-                    0.01,
-                    120,
-                ),
-                wp(Hold, OPEN, 0.0, 10),
-            ]
-        };
-    }
-    const OPEN_MIDDLE_DRAWER: &[Waypoint] = &{
-        let d = open_drawer!(1.012);
-        [
-            d[0],
-            d[1],
-            d[2],
-            d[3],
-            d[4],
-            wp(
-                Offset("wooden_cabinet_1", 0.003, 0.30, 1.17),
-                OPEN,
-                0.01,
-                1000,
-            ),
-        ]
-    };
-    const BOWL_ON_CABINET: &[Waypoint] = &[
-        wp(
-            Offset("akita_black_bowl_1", 0.0, 0.06, 1.02),
-            OPEN,
-            0.01,
-            60,
-        ),
-        wp(
-            Offset("akita_black_bowl_1", 0.0, 0.06, 0.93),
-            OPEN,
-            0.005,
-            40,
-        ),
-        wp(Hold, CLOSED, 0.0, 12),
-        wp(
-            Offset("akita_black_bowl_1", 0.0, 0.06, 1.25),
-            CLOSED,
-            0.01,
-            60,
-        ),
-        wp(
-            Offset("wooden_cabinet_1_top_side", 0.0, 0.06, 1.25),
-            CLOSED,
-            0.01,
-            100,
-        ),
-        wp(
-            Offset("wooden_cabinet_1_top_side", 0.0, 0.06, 1.19),
-            CLOSED,
-            0.005,
-            40,
-        ),
-        wp(Hold, OPEN, 0.0, 10),
-        wp(
-            Offset("wooden_cabinet_1_top_side", 0.0, 0.06, 1.30),
-            OPEN,
-            0.01,
-            1000,
-        ),
-    ];
-    // The wine bottle is 16 cm tall: grasp its 1 cm neck 11.5 cm above the base (the palm then
-    // clears the cork), carry it upright, release with the base 1 cm above the destination.
-    macro_rules! bottle_to {
-        ($dest:literal, $release:literal) => {
-            &[
-                wp(Above("wine_bottle_1", 1.12), OPEN, 0.01, 60),
-                wp(Above("wine_bottle_1", 1.015), OPEN, 0.005, 40),
-                wp(Hold, CLOSED, 0.0, 12),
-                wp(Above("wine_bottle_1", 1.36), CLOSED, 0.01, 60),
-                wp(Above($dest, 1.36), CLOSED, 0.01, 100),
-                wp(Above($dest, $release), CLOSED, 0.005, 40),
-                wp(Hold, OPEN, 0.0, 10),
-                wp(Above($dest, 1.40), OPEN, 0.01, 1000),
-            ]
-        };
-    }
-    const BOTTLE_ON_CABINET: &[Waypoint] = bottle_to!("wooden_cabinet_1_top_side", 1.25);
-    const BOTTLE_ON_RACK: &[Waypoint] = bottle_to!("wine_rack_1_top_region", 1.26);
     // Push the plate (13 cm across, 11 g, a 2 cm rim) from inside: the hand is too wide to push
     // from behind (the cabinet is in the way), so lower the closed fingers onto the plate's
     // floor at its centre and move towards the stove's front region; the fingers meet the rim
@@ -253,18 +179,15 @@ fn program(task: usize) -> Option<&'static [Waypoint]> {
             1000,
         ),
     ];
-    const BOWL_ON_STOVE: &[Waypoint] = bowl_to!("flat_stove_1_cook_region");
-    const BOWL_ON_PLATE: &[Waypoint] = bowl_to!("plate_1");
     match task {
-        0 => Some(OPEN_MIDDLE_DRAWER),
-        6 => Some(CHEESE_IN_BOWL),
-        7 => Some(TURN_ON_STOVE),
         1 => Some(BOWL_ON_STOVE),
         2 => Some(BOTTLE_ON_CABINET),
         4 => Some(BOWL_ON_CABINET),
         5 => Some(PUSH_PLATE),
-        9 => Some(BOTTLE_ON_RACK),
+        6 => Some(CHEESE_IN_BOWL),
+        7 => Some(TURN_ON_STOVE),
         8 => Some(BOWL_ON_PLATE),
+        9 => Some(BOTTLE_ON_RACK),
         _ => None,
     }
 }

@@ -782,32 +782,29 @@ impl Expert {
         // e_s broadcast over the n_t rows of each environment (x row stride 0), plus e_t
         let pre = self.ctx.empty(&[b, nt, d], DType::F32)?;
         let spec = Matmul {
-            batch: b,
-            m: nt,
-            n: d,
-            k: d,
-            x: View {
-                tensor: &h,
-                offset: 0,
-                row_stride: 0,
-                batch_stride: d,
-            },
-            w: View {
-                batch_stride: 0,
-                ..View::contiguous(&self.state_fc2.w)
-            },
-            w_transposed: false,
             bias: Some(&self.state_fc2.b),
-            scale: None,
             residual: Some(View {
                 tensor: e_t,
                 offset: 0,
                 row_stride: d,
                 batch_stride: 0,
             }),
-            gate: None,
-            act: Activation::Identity,
-            alpha: 1.0,
+            ..Matmul::nt(
+                b,
+                nt,
+                d,
+                d,
+                View {
+                    tensor: &h,
+                    offset: 0,
+                    row_stride: 0,
+                    batch_stride: d,
+                },
+                View {
+                    batch_stride: 0,
+                    ..View::contiguous(&self.state_fc2.w)
+                },
+            )
         };
         ops::matmul_into(rec, &spec, View::contiguous(&pre))?;
         let cond = ops::activation(rec, &pre, Activation::Silu)?;
@@ -866,15 +863,7 @@ impl Expert {
         let a = a.reshape(&[rows, k])?;
         let y = self.ctx.empty(x.shape(), DType::F32)?;
         let spec = Matmul {
-            batch: 1,
-            m: rows,
-            n,
-            k,
-            x: View::contiguous(&a),
-            w: View::contiguous(&lin.w),
-            w_transposed: false,
             bias: Some(&lin.b),
-            scale: None,
             residual: Some(View::contiguous(x)),
             gate: c.mod_col(s).zip(m).map(|(col, m)| Gate {
                 tensor: m.tensor,
@@ -882,8 +871,14 @@ impl Expert {
                 row_stride: m.row_stride,
                 group: c.chunk,
             }),
-            act: Activation::Identity,
-            alpha: 1.0,
+            ..Matmul::nt(
+                1,
+                rows,
+                n,
+                k,
+                View::contiguous(&a),
+                View::contiguous(&lin.w),
+            )
         };
         ops::matmul_into(rec, &spec, View::contiguous(&y))?;
         Ok(y)
@@ -942,27 +937,24 @@ impl Expert {
         // X = x·in_projᵀ + b + pos_embed (pos_embed broadcast over environments)
         let mut h = self.ctx.empty(&[b * cc, d], DType::F32)?;
         let spec = Matmul {
-            batch: b,
-            m: cc,
-            n: d,
-            k: c.action_dim,
-            x: View::contiguous(x),
-            w: View {
-                batch_stride: 0,
-                ..View::contiguous(&self.in_proj.w)
-            },
-            w_transposed: false,
             bias: Some(&self.in_proj.b),
-            scale: None,
             residual: Some(View {
                 tensor: &self.pos_embed,
                 offset: 0,
                 row_stride: d,
                 batch_stride: 0,
             }),
-            gate: None,
-            act: Activation::Identity,
-            alpha: 1.0,
+            ..Matmul::nt(
+                b,
+                cc,
+                d,
+                c.action_dim,
+                View::contiguous(x),
+                View {
+                    batch_stride: 0,
+                    ..View::contiguous(&self.in_proj.w)
+                },
+            )
         };
         ops::matmul_into(
             rec,
@@ -1024,15 +1016,7 @@ impl Expert {
         // x + dt·(n·headᵀ + b): dt as a gate row shared by every row
         let y = self.ctx.empty(x.shape(), DType::F32)?;
         let spec = Matmul {
-            batch: 1,
-            m: b * cc,
-            n: c.action_dim,
-            k: d,
-            x: View::contiguous(&n),
-            w: View::contiguous(&self.head.w),
-            w_transposed: false,
             bias: Some(&self.head.b),
-            scale: None,
             residual: Some(View {
                 row_stride: c.action_dim,
                 ..View::contiguous(x)
@@ -1043,8 +1027,14 @@ impl Expert {
                 row_stride: 0,
                 group: 1,
             }),
-            act: Activation::Identity,
-            alpha: 1.0,
+            ..Matmul::nt(
+                1,
+                b * cc,
+                c.action_dim,
+                d,
+                View::contiguous(&n),
+                View::contiguous(&self.head.w),
+            )
         };
         ops::matmul_into(
             rec,
