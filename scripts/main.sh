@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Sets up a fresh machine, builds paravla and runs its main job: a LIBERO-Para evaluation of the
-# privileged scripted expert on every 32nd paraphrase of the eight LIBERO-Goal tasks it has
-# programs for (extra `paravla eval` options are passed on), then its report. A ParaVLA
+# privileged scripted expert on every 32nd paraphrase of the ten LIBERO-Goal tasks (extra
+# `paravla eval` options are passed on), then its report. A ParaVLA
 # checkpoint folder replaces the expert with `--policy DIR` (none can be downloaded here).
 # Results go to out/, and a rerun resumes.
 set -euo pipefail
@@ -12,5 +12,5 @@ source scripts/env.sh
 cargo build --release --locked
 mkdir -p out
 ./target/release/paravla info
-./target/release/paravla eval --suite libero-para --policy scripted --task 1,2,4,5,6,7,8,9 --shard 0/32 --out out/libero-para-scripted.jsonl "$@"
+./target/release/paravla eval --suite libero-para --policy scripted --shard 0/32 --out out/libero-para-scripted.jsonl "$@"
 ./target/release/paravla report out/libero-para-scripted.jsonl --format md

@@ -258,8 +258,7 @@ pub enum DemosCommand {
 
 #[derive(Args)]
 pub struct DemosRecordArgs {
-    /// `all` or comma-separated LIBERO-Goal task ids (with `all`, tasks without a scripted
-    /// program are skipped and named).
+    /// `all` or comma-separated LIBERO-Goal task ids.
     #[arg(long, default_value = "all")]
     tasks: String,
     /// Init states 0..N of each task.

@@ -141,16 +141,16 @@ fn failed_episodes_are_counted_not_saved() {
     );
     assert_eq!(std::fs::read_dir(d.join("episodes")).unwrap().count(), 0);
     assert_eq!(std::fs::read_to_string(d.join("index.jsonl")).unwrap(), "");
-    // an unsupported task is refused by name
+    // an unknown task is refused by name
     let o = paravla(&[
         "demos",
         "record",
         "--tasks",
-        "0",
+        "12",
         "--out",
         d.to_str().unwrap(),
     ]);
     assert!(!o.status.success());
-    assert!(text(&o).contains("open_the_middle_drawer"), "{}", text(&o));
+    assert!(text(&o).contains("no task 12"), "{}", text(&o));
     let _ = std::fs::remove_dir_all(&d);
 }

@@ -370,7 +370,8 @@ fn scripted_expert_succeeds_on_task_6_in_both_suites() {
         .unwrap()
         .lines()
         .all(|l| l.contains("\"success\":true")));
-    // tasks without a program are refused by name
+    // the drawer program (the hand pitched horizontal, closed-loop orientation)
+    let out = d.join("drawer.jsonl");
     let o = cmd(&[
         "eval",
         "--suite",
@@ -382,13 +383,12 @@ fn scripted_expert_succeeds_on_task_6_in_both_suites() {
         "--policy",
         "scripted",
         "--out",
-        d.join("x.jsonl").to_str().unwrap(),
+        out.to_str().unwrap(),
     ])
     .output()
     .unwrap();
-    assert!(
-        !o.status.success()
-            && String::from_utf8_lossy(&o.stderr)
-                .contains("no scripted program for LIBERO-Goal task 0")
-    );
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(std::fs::read_to_string(&out)
+        .unwrap()
+        .contains("\"success\":true"));
 }

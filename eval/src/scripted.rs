@@ -4,11 +4,13 @@
 //! no rotation (the controller keeps the reset orientation, gripper down), gripper ±1.
 //! It ignores the instruction, so paraphrases cannot change what it does.
 //!
-//! Programs exist for tasks 1, 2, 4, 5, 6, 7, 8 and 9; the two drawer tasks (0, 3) are refused,
-//! naming the task: with the hand's reset orientation its 20 cm width meets the cabinet front
-//! before the fingers reach a handle (it needs a yaw turn, or a partly opened gripper).
+//! Every LIBERO-Goal task has a program. Most keep the reset orientation (no rotation action);
+//! the drawer programs servo the hand's orientation (pitched horizontal to pinch a handle, then
+//! back down), closed loop on the state's axis-angle. An unknown task id is refused by name.
 
 use std::collections::{BTreeMap, HashMap};
+
+use std::f64::consts::FRAC_PI_2;
 
 use models::{Action, Observation, Policy, PolicyError};
 
@@ -30,6 +32,30 @@ struct Waypoint {
     tol: f64,
     /// … or after this many steps.
     max_steps: usize,
+    /// Hand orientation to servo to: (pitch about world x, then yaw about world z) from the
+    /// reset orientation (gripper down, fingers closing along y); None sends no rotation (the
+    /// controller holds its orientation goal).
+    ori: Option<(f64, f64)>,
+}
+
+/// The waypoint with the hand turned by `pitch` rad about world x (−π/2: fingers horizontal,
+/// pointing to −y, closing vertically).
+const fn pitched(w: Waypoint, pitch: f64) -> Waypoint {
+    Waypoint {
+        ori: Some((pitch, 0.0)),
+        ..w
+    }
+}
+
+/// The rotation action towards `rot_z(yaw)·rot_x(pitch)·R0`, R0 = rot_x(π) (robosuite's
+/// OSC_POSE applies `R(0.5·a)·R_current`, so a = rotvec(R_goal·R_currentᵀ)/0.5, clipped).
+fn rotation_action(axis_angle: [f64; 3], (pitch, yaw): (f64, f64)) -> [f64; 3] {
+    use nalgebra::{Rotation3, Vector3};
+    let cur = Rotation3::from_scaled_axis(Vector3::from(axis_angle));
+    let goal = Rotation3::from_axis_angle(&Vector3::z_axis(), yaw)
+        * Rotation3::from_axis_angle(&Vector3::x_axis(), pitch + std::f64::consts::PI);
+    let e = (goal * cur.inverse()).scaled_axis();
+    [e.x, e.y, e.z].map(|v| (v / 0.5).clamp(-1.0, 1.0))
 }
 
 const fn wp(target: Target, grip: f64, tol: f64, max_steps: usize) -> Waypoint {
@@ -38,6 +64,7 @@ const fn wp(target: Target, grip: f64, tol: f64, max_steps: usize) -> Waypoint {
         grip,
         tol,
         max_steps,
+        ori: None,
     }
 }
 
@@ -67,6 +94,27 @@ const fn pick_place(
         wp(Offset(dest, 0.0, dy, to[1]), CLOSED, 0.005, 40),
         wp(Hold, OPEN, 0.0, 10),
         wp(Offset(dest, 0.0, dy, to[2]), OPEN, 0.01, 1000),
+    ]
+}
+
+/// Open a drawer whose handle bar is at height `z`: the bars run along x, 10.2 cm in front of
+/// the cabinet origin (+y in the world: the cabinet is turned 180°), and the drawers slide out
+/// along +y (open below −0.14 of −0.16). With the hand down its 20 cm width meets the cabinet,
+/// so pitch it horizontal (fingers pointing −y, closing vertically), pinch the bar from the
+/// front and pull it `pull` m (the drawer counts as open beyond 0.14).
+const fn open_drawer(z: f64, pull: f64) -> [Waypoint; 7] {
+    use Target::*;
+    const P: f64 = -FRAC_PI_2;
+    const CAB: &str = "wooden_cabinet_1";
+    [
+        pitched(wp(Offset(CAB, 0.003, 0.25, z + 0.085), OPEN, 0.01, 80), P),
+        pitched(wp(Offset(CAB, 0.003, 0.25, z), OPEN, 0.01, 60), P),
+        pitched(wp(Offset(CAB, 0.003, 0.095, z), OPEN, 0.005, 60), P),
+        pitched(wp(Hold, CLOSED, 0.0, 15), P),
+        // the drawer stops after 16 cm, with the bar at 0.26
+        pitched(wp(Offset(CAB, 0.003, 0.1 + pull, z), CLOSED, 0.01, 60), P),
+        pitched(wp(Hold, OPEN, 0.0, 10), P),
+        pitched(wp(Offset(CAB, 0.003, 0.32, z + 0.085), OPEN, 0.01, 1000), P),
     ]
 }
 
@@ -179,7 +227,55 @@ fn program(task: usize) -> Option<&'static [Waypoint]> {
             1000,
         ),
     ];
+    const OPEN_MIDDLE_DRAWER: &[Waypoint] = &open_drawer(1.015, 0.155);
+    // Open the top drawer (its handle is 7 cm higher), turn the hand back down, then put the
+    // bowl into the drawer's region (the region moves out with the drawer).
+    // The bowl stands where the opened top drawer's front would meet the hand above it: first
+    // slide the bowl 6 cm along +y (closed fingers inside it), then open the drawer, turn the
+    // hand back down and put the bowl into the drawer's region (which moved out with it).
+    const TOP_DRAWER_AND_BOWL: &[Waypoint] = &{
+        let d = open_drawer(1.089, 0.155);
+        let p = pick_place(
+            "akita_black_bowl_1",
+            0.06,
+            [1.02, 0.93, 1.25],
+            "wooden_cabinet_1_top_region",
+            [1.25, 1.14, 1.25],
+        );
+        const BOWL: &str = "akita_black_bowl_1";
+        [
+            wp(Offset(BOWL, 0.0, -0.02, 1.0), CLOSED, 0.01, 40),
+            wp(Offset(BOWL, 0.0, -0.02, 0.905), CLOSED, 0.005, 30),
+            wp(Offset(BOWL, 0.0, 0.07, 0.905), CLOSED, 0.005, 30),
+            wp(Offset(BOWL, 0.0, 0.04, 1.05), CLOSED, 0.01, 20),
+            d[0],
+            d[1],
+            d[2],
+            d[3],
+            d[4],
+            d[5],
+            pitched(
+                wp(
+                    Offset("wooden_cabinet_1", 0.003, 0.33, 1.22),
+                    OPEN,
+                    0.02,
+                    30,
+                ),
+                0.0,
+            ),
+            pitched(p[0], 0.0),
+            pitched(p[1], 0.0),
+            pitched(p[2], 0.0),
+            pitched(p[3], 0.0),
+            pitched(p[4], 0.0),
+            pitched(p[5], 0.0),
+            pitched(p[6], 0.0),
+            pitched(p[7], 0.0),
+        ]
+    };
     match task {
+        0 => Some(OPEN_MIDDLE_DRAWER),
+        3 => Some(TOP_DRAWER_AND_BOWL),
         1 => Some(BOWL_ON_STOVE),
         2 => Some(BOTTLE_ON_CABINET),
         4 => Some(BOWL_ON_CABINET),
@@ -292,10 +388,61 @@ impl Policy for Scripted {
                     for k in 0..3 {
                         a[k] = ((target[k] - eef[k]) / 0.05).clamp(-1.0, 1.0);
                     }
+                    if let Some(p) = w.ori {
+                        let r = rotation_action([o.state[3], o.state[4], o.state[5]], p);
+                        a[3..6].copy_from_slice(&r);
+                    }
                     a[6] = w.grip;
                     return Ok(vec![a]);
                 }
             })
             .collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_libero_goal_task_has_a_program_and_others_are_refused() {
+        assert!((0..10).all(Scripted::supported));
+        let mut p = Scripted::default();
+        let o = Observation {
+            env: 0,
+            episode_seed: 0,
+            step: 0,
+            task_id: 10,
+            instruction: String::new(),
+            state: [0.0; 8],
+            frames: None,
+            privileged: Some(BTreeMap::new()),
+        };
+        let e = p.act(&[o]).unwrap_err().to_string();
+        assert!(
+            e.contains("no scripted program for LIBERO-Goal task 10"),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn rotation_action_turns_towards_the_goal() {
+        // at the reset orientation (rot_x(π)) a pitch of −π/2 is a rotation about −x, clipped
+        let a = rotation_action([std::f64::consts::PI, 0.0, 0.0], (-FRAC_PI_2, 0.0));
+        assert!(
+            (a[0] + 1.0).abs() < 1e-12 && a[1].abs() < 1e-9 && a[2].abs() < 1e-9,
+            "{a:?}"
+        );
+        // at the goal: no rotation
+        let g = [std::f64::consts::FRAC_PI_2, 0.0, 0.0];
+        assert!(rotation_action(g, (-FRAC_PI_2, 0.0))
+            .iter()
+            .all(|v| v.abs() < 1e-12));
+        // small errors are proportional: 0.1 rad off → 0.2
+        let a = rotation_action(
+            [std::f64::consts::FRAC_PI_2 + 0.1, 0.0, 0.0],
+            (-FRAC_PI_2, 0.0),
+        );
+        assert!((a[0] + 0.2).abs() < 1e-9, "{a:?}");
     }
 }
