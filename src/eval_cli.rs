@@ -69,6 +69,10 @@ pub struct ReportArgs {
     /// Results of another run to compare with (paired by episode and seed).
     #[arg(long, num_args = 1..)]
     baseline: Vec<PathBuf>,
+    /// Canonical LIBERO-Goal results: adds the paraphrase drop (each LIBERO-Para episode against
+    /// the canonical episode of its task and init state).
+    #[arg(long, num_args = 1..)]
+    canonical: Vec<PathBuf>,
     /// PRIDE α values besides 0, 0.25, 0.5, 0.75, 1.
     #[arg(long)]
     alpha: Vec<f64>,
@@ -233,7 +237,10 @@ pub fn report_cmd(a: ReportArgs) -> Result<()> {
         bootstrap_draws: a.bootstrap,
         bootstrap_seed: a.bootstrap_seed,
     };
-    let v = report::build(&recs, &idx, base.as_deref(), &opts)?;
+    let mut v = report::build(&recs, &idx, base.as_deref(), &opts)?;
+    if !a.canonical.is_empty() {
+        v["paraphrase_drop"] = report::paraphrase_drop(&recs, &idx, &read_all(&a.canonical)?)?;
+    }
     match a.format.as_str() {
         "json" => println!("{}", serde_json::to_string_pretty(&v)?),
         "md" | "markdown" => print!("{}", report::markdown(&v)),

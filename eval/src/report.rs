@@ -323,6 +323,17 @@ pub fn markdown(v: &Value) -> String {
             pct(&b[1])
         ));
     }
+    if v["paraphrase_drop"].is_object() {
+        let d = &v["paraphrase_drop"];
+        s.push_str(&format!(
+            "\nParaphrase drop vs the canonical episode of the same task and init state ({} episodes): canonical {}, paraphrased {}, drop {} points; outcomes agree in {}\n",
+            d["n"],
+            pct(&d["canonical_sr"]),
+            pct(&d["paraphrased_sr"]),
+            pct(&d["drop"]),
+            d["agreeing"]
+        ));
+    }
     if v["mcnemar"].is_object() {
         let m = &v["mcnemar"];
         s.push_str(&format!(
@@ -335,6 +346,73 @@ pub fn markdown(v: &Value) -> String {
         ));
     }
     s
+}
+
+/// The paraphrase drop: each LIBERO-Para episode against the canonical LIBERO-Goal episode of
+/// the same task and init state (from `canonical` results). Returns, over the paraphrase
+/// episodes that have a canonical counterpart, the canonical SR, the paraphrased SR, their
+/// difference in points (canonical − paraphrased), and how many outcomes agree; also per task.
+pub fn paraphrase_drop(
+    records: &[Record],
+    episodes: &HashMap<String, Episode>,
+    canonical: &[Record],
+) -> Result<Value> {
+    let mut canon: HashMap<(usize, usize), (usize, usize)> = HashMap::new();
+    for r in canonical {
+        if let Some(e) = episodes
+            .get(&r.key)
+            .filter(|e| e.suite == crate::Suite::LiberoGoal)
+        {
+            let c = canon.entry((e.task_id, e.init_state)).or_default();
+            c.0 += r.success as usize;
+            c.1 += 1;
+        }
+    }
+    // per task: (n, paraphrased successes, canonical successes, agreeing outcomes)
+    let mut by_task: BTreeMap<usize, [f64; 4]> = BTreeMap::new();
+    for r in records {
+        let Some(e) = episodes
+            .get(&r.key)
+            .filter(|e| e.suite == crate::Suite::LiberoPara)
+        else {
+            continue;
+        };
+        let Some(&(cs, cn)) = canon.get(&(e.task_id, e.init_state)) else {
+            continue;
+        };
+        let c = cs as f64 / cn as f64; // canonical success rate at this init state
+        let t = by_task.entry(e.task_id).or_default();
+        t[0] += 1.0;
+        t[1] += r.success as u8 as f64;
+        t[2] += c;
+        t[3] += if (c >= 0.5) == r.success { 1.0 } else { 0.0 };
+    }
+    if by_task.is_empty() {
+        return Err(Error::Invalid(
+            "no LIBERO-Para episode has a canonical LIBERO-Goal result at its task and init state"
+                .into(),
+        ));
+    }
+    let summary = |v: [f64; 4]| {
+        json!({
+            "n": v[0] as usize,
+            "canonical_sr": 100.0 * v[2] / v[0],
+            "paraphrased_sr": 100.0 * v[1] / v[0],
+            "drop": 100.0 * (v[2] - v[1]) / v[0],
+            "agreeing": v[3] as usize,
+        })
+    };
+    let mut total = [0.0; 4];
+    let mut per = serde_json::Map::new();
+    for (t, v) in &by_task {
+        for k in 0..4 {
+            total[k] += v[k];
+        }
+        per.insert(t.to_string(), summary(*v));
+    }
+    let mut out = summary(total);
+    out["by_task"] = Value::Object(per);
+    Ok(out)
 }
 
 /// SVG plots: success rate per axis, and PRIDE against α.
@@ -370,4 +448,76 @@ pub fn svg_plots(v: &Value) -> (String, String) {
     }
     line.push_str(&format!("\"/>\n<text x=\"{pad}\" y=\"{}\">α = 0</text><text x=\"{}\" y=\"{}\">α = 1</text>\n</svg>\n", h - pad + 15.0, w - pad - 30.0, h - pad + 15.0));
     (bars, line)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::Suite;
+
+    fn ep(key: &str, suite: Suite, task_id: usize, init_state: usize) -> (String, Episode) {
+        let e = Episode {
+            key: key.into(),
+            suite,
+            axis: "act".into(),
+            cell: "x".into(),
+            task_id,
+            instruction: "i".into(),
+            init_state,
+            fixture_episode: init_state,
+            s_k: 1.0,
+            s_t: 1.0,
+        };
+        (key.into(), e)
+    }
+
+    fn rec(key: &str, success: bool) -> Record {
+        Record {
+            key: key.into(),
+            seed: Some(1),
+            success,
+        }
+    }
+
+    #[test]
+    fn paraphrase_drop_compares_with_the_canonical_episode_of_the_same_init_state() {
+        let idx: HashMap<String, Episode> = [
+            ep("t0_init0", Suite::LiberoGoal, 0, 0),
+            ep("t0_init1", Suite::LiberoGoal, 0, 1),
+            ep("t1_init0", Suite::LiberoGoal, 1, 0),
+            ep("p0a", Suite::LiberoPara, 0, 0),
+            ep("p0b", Suite::LiberoPara, 0, 0),
+            ep("p0c", Suite::LiberoPara, 0, 0),
+            ep("p1a", Suite::LiberoPara, 1, 0),
+            ep("p1b", Suite::LiberoPara, 1, 0),
+            ep("p2a", Suite::LiberoPara, 2, 0),
+        ]
+        .into_iter()
+        .collect();
+        // canonical: task 0 succeeds at init 0 (fails at init 1, which no paraphrase uses),
+        // task 1 fails at init 0; task 2 has no canonical result
+        let canonical = [
+            rec("t0_init0", true),
+            rec("t0_init1", false),
+            rec("t1_init0", false),
+        ];
+        let para = [
+            rec("p0a", true),
+            rec("p0b", false),
+            rec("p0c", false),
+            rec("p1a", false),
+            rec("p1b", false),
+            rec("p2a", true),
+        ];
+        let d = paraphrase_drop(&para, &idx, &canonical).unwrap();
+        // 5 matched episodes: canonical 3/5, paraphrased 1/5, outcomes agree in p0a, p1a, p1b
+        assert_eq!(d["n"], 5);
+        assert!((d["canonical_sr"].as_f64().unwrap() - 60.0).abs() < 1e-9);
+        assert!((d["paraphrased_sr"].as_f64().unwrap() - 20.0).abs() < 1e-9);
+        assert!((d["drop"].as_f64().unwrap() - 40.0).abs() < 1e-9);
+        assert_eq!(d["agreeing"], 3);
+        assert_eq!(d["by_task"]["1"]["drop"].as_f64().unwrap(), 0.0);
+        assert!(d["by_task"].get("2").is_none());
+        assert!(paraphrase_drop(&para, &idx, &[]).is_err());
+    }
 }
