@@ -506,19 +506,8 @@ fn bmm(rec: &mut Recorder, a: &Tensor, w: &Tensor, transposed: bool) -> Result<T
         wv.batch_stride = 0;
     }
     let spec = Matmul {
-        batch: bt,
-        m,
-        n,
-        k,
-        x: View::contiguous(a),
-        w: wv,
         w_transposed: transposed,
-        bias: None,
-        scale: None,
-        residual: None,
-        gate: None,
-        act: Activation::Identity,
-        alpha: 1.0,
+        ..Matmul::nt(bt, m, n, k, View::contiguous(a), wv)
     };
     matmul_into(rec, &spec, View::contiguous(&y))?;
     Ok(y)
