@@ -274,7 +274,7 @@ pub struct BenchPolicyArgs {
     /// Skip the untimed warm-up run (software adapters, where one step takes minutes).
     #[arg(long)]
     no_warmup: bool,
-    /// Storage dtype of the expert's and DINOv2's linear weights.
+    /// Storage dtype of the expert's weights (the random DINOv2-L is f32).
     #[arg(long, value_enum, default_value = "f32")]
     dtype: WeightDtype,
     #[arg(long)]
