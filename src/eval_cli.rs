@@ -121,23 +121,7 @@ pub fn eval(a: EvalArgs) -> Result<()> {
     } else {
         eval::policies::builtin(&a.policy)?
     };
-    let stop = Arc::new(AtomicBool::new(false));
-    {
-        let stop = stop.clone();
-        ctrlc::set_handler(move || stop.store(true, Ordering::SeqCst))
-            .context("installing the Ctrl-C handler")?;
-    }
-    let bar = if a.quiet {
-        indicatif::ProgressBar::hidden()
-    } else {
-        indicatif::ProgressBar::new(eps.len() as u64)
-    };
-    bar.set_style(
-        indicatif::ProgressStyle::with_template(
-            "{bar:40} {pos}/{len} episodes  {per_sec}  ETA {eta}  {msg}",
-        )
-        .expect("a valid template"),
-    );
+    let (stop, bar) = stop_and_progress(eps.len(), a.quiet)?;
     let cfg = RunConfig {
         envs: a.envs,
         threads: a.threads,
@@ -334,17 +318,7 @@ pub fn demos(c: DemosCommand) -> Result<()> {
     if eps.is_empty() {
         bail!("no episodes to record");
     }
-    let stop = Arc::new(AtomicBool::new(false));
-    {
-        let stop = stop.clone();
-        ctrlc::set_handler(move || stop.store(true, Ordering::SeqCst))
-            .context("installing the Ctrl-C handler")?;
-    }
-    let bar = if a.quiet {
-        indicatif::ProgressBar::hidden()
-    } else {
-        indicatif::ProgressBar::new(eps.len() as u64)
-    };
+    let (stop, bar) = stop_and_progress(eps.len(), a.quiet)?;
     let cfg = RunConfig {
         envs: a.envs,
         threads: a.threads,
@@ -375,4 +349,29 @@ pub fn demos(c: DemosCommand) -> Result<()> {
         eprintln!("stopped by Ctrl-C; rerun the same command to resume");
     }
     Ok(())
+}
+
+/// A flag Ctrl-C sets (the runner stops cleanly between steps) and an episode progress bar.
+fn stop_and_progress(
+    episodes: usize,
+    quiet: bool,
+) -> Result<(Arc<AtomicBool>, indicatif::ProgressBar)> {
+    let stop = Arc::new(AtomicBool::new(false));
+    {
+        let stop = stop.clone();
+        ctrlc::set_handler(move || stop.store(true, Ordering::SeqCst))
+            .context("installing the Ctrl-C handler")?;
+    }
+    let bar = if quiet {
+        indicatif::ProgressBar::hidden()
+    } else {
+        indicatif::ProgressBar::new(episodes as u64)
+    };
+    bar.set_style(
+        indicatif::ProgressStyle::with_template(
+            "{bar:40} {pos}/{len} episodes  {per_sec}  ETA {eta}  {msg}",
+        )
+        .expect("a valid template"),
+    );
+    Ok((stop, bar))
 }

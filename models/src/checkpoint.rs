@@ -316,3 +316,30 @@ pub fn write_folder(
     std::fs::write(&tmp, bytes).map_err(|e| file_err(&tmp, e))?;
     std::fs::rename(&tmp, &st).map_err(|e| file_err(&st, e))
 }
+
+/// Random tensors drawn one Philox stream each (stream 1, 2, … in push order), for writing
+/// random-initialised checkpoints under a model's own names.
+pub struct RandomTensors {
+    seed: u64,
+    pub tensors: Vec<NamedTensor>,
+}
+
+impl RandomTensors {
+    pub fn new(seed: u64) -> Self {
+        RandomTensors {
+            seed,
+            tensors: Vec::new(),
+        }
+    }
+
+    /// Appends `name` with entries `mean + std·N(0, 1)`.
+    pub fn push(&mut self, name: String, shape: Vec<usize>, std: f32, mean: f32) {
+        let stream = self.tensors.len() as u64 + 1;
+        let n = shape.iter().product();
+        let data = engine::rng::normal(self.seed, stream, 0, n)
+            .into_iter()
+            .map(|v| mean + std * v)
+            .collect();
+        self.tensors.push(NamedTensor { name, shape, data });
+    }
+}

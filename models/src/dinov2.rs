@@ -557,17 +557,9 @@ impl Dinov2Config {
             "plain Dinov2Model only"
         );
         let (d, f) = (self.hidden, self.mlp_hidden);
-        let mut out = Vec::new();
-        let mut stream = 0u64;
-        let mut push = |name: String, shape: Vec<usize>, std: f32, mean: f32| {
-            stream += 1;
-            let n = shape.iter().product();
-            let data = engine::rng::normal(seed, stream, 0, n)
-                .into_iter()
-                .map(|v| mean + std * v)
-                .collect();
-            out.push(crate::checkpoint::NamedTensor { name, shape, data });
-        };
+        let mut r = crate::checkpoint::RandomTensors::new(seed);
+        let mut push =
+            |name: String, shape: Vec<usize>, std: f32, mean: f32| r.push(name, shape, std, mean);
         let inv = |n: usize| (n as f32).powf(-0.5);
         let kdim = self.channels * self.patch * self.patch;
         push(
@@ -621,6 +613,6 @@ impl Dinov2Config {
         }
         push("layernorm.weight".into(), vec![d], 0.1, 1.0);
         push("layernorm.bias".into(), vec![d], 0.02, 0.0);
-        out
+        r.tensors
     }
 }

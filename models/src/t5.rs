@@ -466,17 +466,9 @@ impl T5Config {
     /// written as a standard folder.
     pub fn hf_random_tensors(&self, seed: u64) -> Vec<crate::checkpoint::NamedTensor> {
         let (d, inner, ff) = (self.d_model, self.inner(), self.d_ff);
-        let mut out = Vec::new();
-        let mut stream = 0u64;
-        let mut push = |name: String, shape: Vec<usize>, std: f32, mean: f32| {
-            stream += 1;
-            let n = shape.iter().product();
-            let data = engine::rng::normal(seed, stream, 0, n)
-                .into_iter()
-                .map(|v| mean + std * v)
-                .collect();
-            out.push(crate::checkpoint::NamedTensor { name, shape, data });
-        };
+        let mut r = crate::checkpoint::RandomTensors::new(seed);
+        let mut push =
+            |name: String, shape: Vec<usize>, std: f32, mean: f32| r.push(name, shape, std, mean);
         push("shared.weight".into(), vec![self.vocab_size, d], 1.0, 0.0);
         push(
             "encoder.block.0.layer.0.SelfAttention.relative_attention_bias.weight".into(),
@@ -532,6 +524,6 @@ impl T5Config {
             push(p("layer.1.layer_norm.weight"), vec![d], 0.1, 1.0);
         }
         push("encoder.final_layer_norm.weight".into(), vec![d], 0.1, 1.0);
-        out
+        r.tensors
     }
 }
