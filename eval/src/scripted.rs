@@ -47,6 +47,11 @@ const fn pitched(w: Waypoint, pitch: f64) -> Waypoint {
     }
 }
 
+/// The waypoint as a via point: passed within 3 cm (the long task 3 needs the steps).
+const fn loose(w: Waypoint) -> Waypoint {
+    Waypoint { tol: 0.03, ..w }
+}
+
 /// The rotation action towards `rot_z(yaw)·rot_x(pitch)·R0`, R0 = rot_x(π) (robosuite's
 /// OSC_POSE applies `R(0.5·a)·R_current`, so a = rotvec(R_goal·R_currentᵀ)/0.5, clipped).
 fn rotation_action(axis_angle: [f64; 3], (pitch, yaw): (f64, f64)) -> [f64; 3] {
@@ -244,11 +249,11 @@ fn program(task: usize) -> Option<&'static [Waypoint]> {
         );
         const BOWL: &str = "akita_black_bowl_1";
         [
-            wp(Offset(BOWL, 0.0, -0.02, 1.0), CLOSED, 0.01, 40),
+            loose(wp(Offset(BOWL, 0.0, -0.02, 1.0), CLOSED, 0.01, 40)),
             wp(Offset(BOWL, 0.0, -0.02, 0.905), CLOSED, 0.005, 30),
             wp(Offset(BOWL, 0.0, 0.07, 0.905), CLOSED, 0.005, 30),
-            wp(Offset(BOWL, 0.0, 0.04, 1.05), CLOSED, 0.01, 20),
-            d[0],
+            loose(wp(Offset(BOWL, 0.0, 0.04, 1.05), CLOSED, 0.01, 20)),
+            loose(d[0]),
             d[1],
             d[2],
             d[3],
@@ -263,11 +268,11 @@ fn program(task: usize) -> Option<&'static [Waypoint]> {
                 ),
                 0.0,
             ),
-            pitched(p[0], 0.0),
+            pitched(loose(p[0]), 0.0),
             pitched(p[1], 0.0),
             pitched(p[2], 0.0),
-            pitched(p[3], 0.0),
-            pitched(p[4], 0.0),
+            pitched(loose(p[3]), 0.0),
+            pitched(loose(p[4]), 0.0),
             pitched(p[5], 0.0),
             pitched(p[6], 0.0),
             pitched(p[7], 0.0),
