@@ -177,6 +177,7 @@ pub struct DemoSummary {
 }
 
 /// Records `episodes` with `policy` into `dir` (resumes: finished episodes are kept).
+#[allow(clippy::too_many_arguments)]
 pub fn record(
     scene: &Scene,
     policy: &mut dyn Policy,
