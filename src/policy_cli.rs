@@ -256,7 +256,7 @@ pub fn act(a: ActArgs) -> Result<()> {
 
 #[derive(Args)]
 pub struct BenchPolicyArgs {
-    /// paper-a or paper-b (random weights, real sizes: DINOv2-L + the expert).
+    /// paper-a or paper-b (random weights, real sizes: DINOv2-L + the expert), or tiny.
     #[arg(long, default_value = "paper-a")]
     config: String,
     /// Environments per control step.
@@ -300,16 +300,29 @@ fn run(rec: Recorder, out: &Tensor) -> Result<(f64, u32)> {
 }
 
 pub fn bench_policy(a: BenchPolicyArgs) -> Result<()> {
-    let ec = match a.config.as_str() {
-        "paper-a" => ExpertConfig::paper_a(),
-        "paper-b" => ExpertConfig::paper_b(),
-        o => bail!("--config {o:?}: paper-a or paper-b"),
+    let (ec, dino_cfg) = match a.config.as_str() {
+        "paper-a" => (ExpertConfig::paper_a(), Dinov2Config::large()),
+        "paper-b" => (ExpertConfig::paper_b(), Dinov2Config::large()),
+        // the tiny checkpoint's sizes (`paravla init paravla --config tiny`): a quick check
+        "tiny" => {
+            let e = Preset::Tiny.expert();
+            let d = Dinov2Config {
+                hidden: e.vis_dim,
+                layers: 2,
+                heads: 4,
+                mlp_hidden: 4 * e.vis_dim,
+                grid: 16,
+                ..Dinov2Config::large()
+            };
+            (e, d)
+        }
+        o => bail!("--config {o:?}: paper-a, paper-b or tiny"),
     };
     let ctx = a.device.context()?;
     let info = ctx.adapter_info().clone();
     let dtype = dtype_of(a.dtype);
     let t0 = Instant::now();
-    let dino = Dinov2::random(&ctx, Dinov2Config::large(), 7)?;
+    let dino = Dinov2::random(&ctx, dino_cfg.clone(), 7)?;
     let ck = Checkpoint::from_tensors("random expert", &ec.random_tensors(3, 0.02, 0.02))?;
     let ck = if dtype == DType::F32 {
         ck
@@ -345,7 +358,7 @@ pub fn bench_policy(a: BenchPolicyArgs) -> Result<()> {
     let setup = t0.elapsed().as_secs_f64();
     let tokens = 2 * 257;
     let (once, per_step) = ec.flops(tokens, a.text_tokens, a.steps);
-    let dino_flop = 2.0 * Dinov2Config::large().flops(224, 224);
+    let dino_flop = 2.0 * dino_cfg.flops(224, 224);
     let weight_bytes = dino.weight_bytes() + expert.weight_bytes();
     if !a.json {
         println!(
@@ -353,7 +366,7 @@ pub fn bench_policy(a: BenchPolicyArgs) -> Result<()> {
             a.config, dtype, info.name, info.backend, a.steps, a.text_tokens, setup
         );
         println!(
-            "weights: DINOv2-L {:.1} MB + expert {:.1} MB ({:.2}M parameters)",
+            "weights: DINOv2 {:.1} MB + expert {:.1} MB ({:.2}M parameters)",
             dino.weight_bytes() as f64 / 1e6,
             expert.weight_bytes() as f64 / 1e6,
             ec.params() as f64 / 1e6
@@ -400,7 +413,7 @@ pub fn bench_policy(a: BenchPolicyArgs) -> Result<()> {
             let f = ctx.upload_rgb8(2 * b, 224, 224, &frames)?;
             let px = pre.record(&mut rec, &f, 2 * b, 224, 224)?;
             let (vis, _) = dino.forward(&mut rec, &px, false)?;
-            let vis = vis.reshape(&[b, tokens, 1024])?;
+            let vis = vis.reshape(&[b, tokens, ec.vis_dim])?;
             let noise = ctx.upload_f32(&[b, ec.chunk, ec.action_dim], &noise_host)?;
             let x = expert.sample(
                 &mut rec,
@@ -422,7 +435,7 @@ pub fn bench_policy(a: BenchPolicyArgs) -> Result<()> {
             let td = Instant::now();
             let (_, _) = run(rec, &vis)?;
             let dt = td.elapsed().as_secs_f64();
-            let vis = vis.reshape(&[b, tokens, 1024])?;
+            let vis = vis.reshape(&[b, tokens, ec.vis_dim])?;
             let te = Instant::now();
             let mut rec = ctx.recorder("expert only");
             let x = expert.sample(

@@ -211,3 +211,28 @@ fn eval_runs_a_checkpoint_folder() {
     }
     let _ = std::fs::remove_dir_all(&d);
 }
+
+#[test]
+fn bench_policy_reports_one_submit_per_control_step() {
+    let o = paravla(&[
+        "bench", "policy", "--config", "tiny", "--batch", "1,2", "--steps", "3", "--repeat", "1",
+        "--json",
+    ]);
+    let v: serde_json::Value = serde_json::from_str(&ok(&o)).unwrap();
+    let f = &v["flop_per_env"];
+    let per_env = f["dinov2"].as_f64().unwrap()
+        + f["expert_once"].as_f64().unwrap()
+        + 3.0 * f["expert_per_step"].as_f64().unwrap();
+    let rows = v["results"].as_array().unwrap();
+    assert_eq!(rows.len(), 2);
+    for r in rows {
+        let b = r["batch"].as_f64().unwrap();
+        assert_eq!(r["submits"], 1);
+        // 3 Euler steps of 2 blocks cannot take fewer than 3·2·15 dispatches
+        assert!(r["dispatches"].as_u64().unwrap() > 90, "{r}");
+        assert!(r["ms_per_step"].as_f64().unwrap() > 0.0);
+        assert!((r["gflop"].as_f64().unwrap() - b * per_env * 1e-9).abs() < 1e-9);
+    }
+    // the same recording for any batch size: dispatch counts do not grow with environments
+    assert_eq!(rows[0]["dispatches"], rows[1]["dispatches"]);
+}
