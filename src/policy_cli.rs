@@ -9,7 +9,7 @@ use clap::{Args, Subcommand};
 use engine::{Context, DType, Recorder, Tensor};
 use models::checkpoint::Checkpoint;
 use models::dinov2::{Dinov2, Dinov2Config};
-use models::expert::{Caching, Expert, ExpertConfig, TextInput};
+use models::expert::{Caching, Expert, ExpertConfig, KeyValues, TextInput};
 use models::paravla::{self, InitOptions, ParaVla, Preset};
 use models::preprocess::{Preprocess, Resize};
 use models::{Frames, Observation, Policy};
@@ -404,50 +404,49 @@ pub fn bench_policy(a: BenchPolicyArgs) -> Result<()> {
         let mut record_t = Vec::new();
         let mut disp = 0;
         let skip = usize::from(!a.no_warmup);
+        let f = ctx.upload_rgb8(2 * b, 224, 224, &frames)?;
+        let noise = ctx.upload_f32(&[b, ec.chunk, ec.action_dim], &noise_host)?;
+        // preprocessing and DINOv2 on both cameras: (B, 2·257, vis_dim)
+        let record_dino = |rec: &mut Recorder| -> Result<Tensor> {
+            let px = pre.record(rec, &f, 2 * b, 224, 224)?;
+            let (vis, _) = dino.forward(rec, &px, false)?;
+            Ok(vis)
+        };
+        let record_expert =
+            |rec: &mut Recorder, vis: &Tensor, text: &KeyValues| -> Result<Tensor> {
+                let vis = vis.reshape(&[b, tokens, ec.vis_dim])?;
+                Ok(expert.sample(
+                    rec,
+                    &noise,
+                    &vis,
+                    TextInput::Cached(text),
+                    &state,
+                    a.steps,
+                    Caching::default(),
+                )?)
+            };
         for rep in 0..a.repeat.max(1) + skip {
             // the whole control step as the policy records it: upload, preprocess, DINOv2,
             // expert (20 steps), read-back; one submit
             let t = Instant::now();
             let mut rec = ctx.recorder("control step");
             let text = expert.batch_text(&mut rec, &kvs, true)?;
-            let f = ctx.upload_rgb8(2 * b, 224, 224, &frames)?;
-            let px = pre.record(&mut rec, &f, 2 * b, 224, 224)?;
-            let (vis, _) = dino.forward(&mut rec, &px, false)?;
-            let vis = vis.reshape(&[b, tokens, ec.vis_dim])?;
-            let noise = ctx.upload_f32(&[b, ec.chunk, ec.action_dim], &noise_host)?;
-            let x = expert.sample(
-                &mut rec,
-                &noise,
-                &vis,
-                TextInput::Cached(&text),
-                &state,
-                a.steps,
-                Caching::default(),
-            )?;
+            let vis = record_dino(&mut rec)?;
+            let x = record_expert(&mut rec, &vis, &text)?;
             let recorded = t.elapsed().as_secs_f64();
             let (_, n) = run(rec, &x)?;
             let total = t.elapsed().as_secs_f64();
             disp = n;
             // DINOv2 alone (preprocess included), then the expert alone on its output
             let mut rec = ctx.recorder("dinov2 only");
-            let px = pre.record(&mut rec, &f, 2 * b, 224, 224)?;
-            let (vis, _) = dino.forward(&mut rec, &px, false)?;
+            let vis = record_dino(&mut rec)?;
             let td = Instant::now();
-            let (_, _) = run(rec, &vis)?;
+            run(rec, &vis)?;
             let dt = td.elapsed().as_secs_f64();
-            let vis = vis.reshape(&[b, tokens, ec.vis_dim])?;
             let te = Instant::now();
             let mut rec = ctx.recorder("expert only");
-            let x = expert.sample(
-                &mut rec,
-                &noise,
-                &vis,
-                TextInput::Cached(&text),
-                &state,
-                a.steps,
-                Caching::default(),
-            )?;
-            let (_, _) = run(rec, &x)?;
+            let x = record_expert(&mut rec, &vis, &text)?;
+            run(rec, &x)?;
             let et = te.elapsed().as_secs_f64();
             if rep >= skip {
                 full.push(total);

@@ -318,29 +318,35 @@ fn ctrl_c_stops_cleanly_with_finished_episodes_saved() {
     }
 }
 
+/// Runs the scripted expert on the first `limit` episodes of `task` in `suite`; the records.
+fn scripted_run(d: &Path, suite: &str, task: &str, limit: usize) -> Vec<serde_json::Value> {
+    let out = d.join(format!("{suite}-{task}.jsonl"));
+    let o = cmd(&[
+        "eval",
+        "--suite",
+        suite,
+        "--task",
+        task,
+        "--limit",
+        &limit.to_string(),
+        "--policy",
+        "scripted",
+        "--out",
+        out.to_str().unwrap(),
+    ])
+    .output()
+    .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let lines = read_jsonl(&out);
+    assert_eq!(lines.len(), limit);
+    lines
+}
+
 #[test]
 fn scripted_expert_succeeds_on_task_6_in_both_suites() {
     let d = tmp("scripted");
     for suite in ["libero-goal", "libero-para"] {
-        let out = d.join(format!("{suite}.jsonl"));
-        let o = cmd(&[
-            "eval",
-            "--suite",
-            suite,
-            "--task",
-            "6",
-            "--limit",
-            "4",
-            "--policy",
-            "scripted",
-            "--out",
-            out.to_str().unwrap(),
-        ])
-        .output()
-        .unwrap();
-        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-        let lines: Vec<serde_json::Value> = read_jsonl(&out);
-        assert_eq!(lines.len(), 4);
+        let lines = scripted_run(&d, suite, "6", 4);
         assert!(
             lines
                 .iter()
@@ -348,47 +354,13 @@ fn scripted_expert_succeeds_on_task_6_in_both_suites() {
             "{suite}: {lines:?}"
         );
     }
-    // the bowl programs (rim grasp)
-    let out = d.join("bowl.jsonl");
-    let o = cmd(&[
-        "eval",
-        "--suite",
-        "libero-goal",
-        "--task",
-        "8",
-        "--limit",
-        "2",
-        "--policy",
-        "scripted",
-        "--out",
-        out.to_str().unwrap(),
-    ])
-    .output()
-    .unwrap();
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    assert!(std::fs::read_to_string(&out)
-        .unwrap()
-        .lines()
-        .all(|l| l.contains("\"success\":true")));
-    // the drawer program (the hand pitched horizontal, closed-loop orientation)
-    let out = d.join("drawer.jsonl");
-    let o = cmd(&[
-        "eval",
-        "--suite",
-        "libero-goal",
-        "--task",
-        "0",
-        "--limit",
-        "1",
-        "--policy",
-        "scripted",
-        "--out",
-        out.to_str().unwrap(),
-    ])
-    .output()
-    .unwrap();
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    assert!(std::fs::read_to_string(&out)
-        .unwrap()
-        .contains("\"success\":true"));
+    // the bowl programs (rim grasp), and the drawer program (the hand pitched horizontal,
+    // closed-loop orientation)
+    for (task, limit) in [("8", 2), ("0", 1)] {
+        let lines = scripted_run(&d, "libero-goal", task, limit);
+        assert!(
+            lines.iter().all(|l| l["success"] == true),
+            "task {task}: {lines:?}"
+        );
+    }
 }
