@@ -404,11 +404,10 @@ pub fn bench_policy(a: BenchPolicyArgs) -> Result<()> {
         let mut record_t = Vec::new();
         let mut disp = 0;
         let skip = usize::from(!a.no_warmup);
-        let f = ctx.upload_rgb8(2 * b, 224, 224, &frames)?;
         let noise = ctx.upload_f32(&[b, ec.chunk, ec.action_dim], &noise_host)?;
         // preprocessing and DINOv2 on both cameras: (B, 2·257, vis_dim)
-        let record_dino = |rec: &mut Recorder| -> Result<Tensor> {
-            let px = pre.record(rec, &f, 2 * b, 224, 224)?;
+        let record_dino = |rec: &mut Recorder, f: &Tensor| -> Result<Tensor> {
+            let px = pre.record(rec, f, 2 * b, 224, 224)?;
             let (vis, _) = dino.forward(rec, &px, false)?;
             Ok(vis)
         };
@@ -431,7 +430,9 @@ pub fn bench_policy(a: BenchPolicyArgs) -> Result<()> {
             let t = Instant::now();
             let mut rec = ctx.recorder("control step");
             let text = expert.batch_text(&mut rec, &kvs, true)?;
-            let vis = record_dino(&mut rec)?;
+            // the frame upload is part of a control step
+            let f = ctx.upload_rgb8(2 * b, 224, 224, &frames)?;
+            let vis = record_dino(&mut rec, &f)?;
             let x = record_expert(&mut rec, &vis, &text)?;
             let recorded = t.elapsed().as_secs_f64();
             let (_, n) = run(rec, &x)?;
@@ -439,7 +440,7 @@ pub fn bench_policy(a: BenchPolicyArgs) -> Result<()> {
             disp = n;
             // DINOv2 alone (preprocess included), then the expert alone on its output
             let mut rec = ctx.recorder("dinov2 only");
-            let vis = record_dino(&mut rec)?;
+            let vis = record_dino(&mut rec, &f)?;
             let td = Instant::now();
             run(rec, &vis)?;
             let dt = td.elapsed().as_secs_f64();
