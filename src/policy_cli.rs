@@ -404,26 +404,28 @@ pub fn bench_policy(a: BenchPolicyArgs) -> Result<()> {
         let mut record_t = Vec::new();
         let mut disp = 0;
         let skip = usize::from(!a.no_warmup);
-        let noise = ctx.upload_f32(&[b, ec.chunk, ec.action_dim], &noise_host)?;
         // preprocessing and DINOv2 on both cameras: (B, 2·257, vis_dim)
         let record_dino = |rec: &mut Recorder, f: &Tensor| -> Result<Tensor> {
             let px = pre.record(rec, f, 2 * b, 224, 224)?;
             let (vis, _) = dino.forward(rec, &px, false)?;
             Ok(vis)
         };
-        let record_expert =
-            |rec: &mut Recorder, vis: &Tensor, text: &KeyValues| -> Result<Tensor> {
-                let vis = vis.reshape(&[b, tokens, ec.vis_dim])?;
-                Ok(expert.sample(
-                    rec,
-                    &noise,
-                    &vis,
-                    TextInput::Cached(text),
-                    &state,
-                    a.steps,
-                    Caching::default(),
-                )?)
-            };
+        let record_expert = |rec: &mut Recorder,
+                             vis: &Tensor,
+                             text: &KeyValues,
+                             noise: &Tensor|
+         -> Result<Tensor> {
+            let vis = vis.reshape(&[b, tokens, ec.vis_dim])?;
+            Ok(expert.sample(
+                rec,
+                noise,
+                &vis,
+                TextInput::Cached(text),
+                &state,
+                a.steps,
+                Caching::default(),
+            )?)
+        };
         for rep in 0..a.repeat.max(1) + skip {
             // the whole control step as the policy records it: upload, preprocess, DINOv2,
             // expert (20 steps), read-back; one submit
@@ -433,7 +435,8 @@ pub fn bench_policy(a: BenchPolicyArgs) -> Result<()> {
             // the frame upload is part of a control step
             let f = ctx.upload_rgb8(2 * b, 224, 224, &frames)?;
             let vis = record_dino(&mut rec, &f)?;
-            let x = record_expert(&mut rec, &vis, &text)?;
+            let noise = ctx.upload_f32(&[b, ec.chunk, ec.action_dim], &noise_host)?;
+            let x = record_expert(&mut rec, &vis, &text, &noise)?;
             let recorded = t.elapsed().as_secs_f64();
             let (_, n) = run(rec, &x)?;
             let total = t.elapsed().as_secs_f64();
@@ -446,7 +449,7 @@ pub fn bench_policy(a: BenchPolicyArgs) -> Result<()> {
             let dt = td.elapsed().as_secs_f64();
             let te = Instant::now();
             let mut rec = ctx.recorder("expert only");
-            let x = record_expert(&mut rec, &vis, &text)?;
+            let x = record_expert(&mut rec, &vis, &text, &noise)?;
             run(rec, &x)?;
             let et = te.elapsed().as_secs_f64();
             if rep >= skip {
