@@ -11,16 +11,19 @@ struct Params { n: u32, b_len: u32, alpha: f32, beta: f32, }
 override ACT: u32 = 0u;
 override OP: u32 = 0u;
 
+// Invocations per workgroup, set by the Rust side (one element each).
+override WG: u32;
+
 @group(0) @binding(0) var<uniform> P: Params;
 @group(0) @binding(1) var<storage, read> a: array<f32>;
 @group(0) @binding(2) var<storage, read> b: array<f32>;
 @group(0) @binding(3) var<storage, read_write> y: array<f32>;
 
 fn index(wid: vec3<u32>, nwg: vec3<u32>, t: u32) -> u32 {
-    return linear_workgroup(wid, nwg) * 256u + t;
+    return linear_workgroup(wid, nwg) * WG + t;
 }
 
-@compute @workgroup_size(256, 1, 1)
+@compute @workgroup_size(WG, 1, 1)
 fn unary(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
          @builtin(local_invocation_index) t: u32) {
     let i = index(wid, nwg, t);
@@ -28,7 +31,7 @@ fn unary(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: ve
     y[i] = activate(fma(P.alpha, a[i], P.beta), ACT);
 }
 
-@compute @workgroup_size(256, 1, 1)
+@compute @workgroup_size(WG, 1, 1)
 fn binary(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
           @builtin(local_invocation_index) t: u32) {
     let i = index(wid, nwg, t);
@@ -38,7 +41,7 @@ fn binary(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: v
 }
 
 // Here n = R * F and b_len = F.
-@compute @workgroup_size(256, 1, 1)
+@compute @workgroup_size(WG, 1, 1)
 fn gated(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
          @builtin(local_invocation_index) t: u32) {
     let i = index(wid, nwg, t);

@@ -12,6 +12,9 @@ struct Params {
     inv_std: vec4<f32>,
 }
 
+// Invocations per workgroup, set by the Rust side (one element each).
+override WG: u32;
+
 @group(0) @binding(0) var<uniform> P: Params;
 @group(0) @binding(1) var<storage, read> frames: array<u32>;
 @group(0) @binding(2) var<storage, read> rows: array<f32>;
@@ -22,10 +25,10 @@ fn byte_at(i: u32) -> f32 {
     return f32((frames[i >> 2u] >> ((i & 3u) * 8u)) & 0xffu);
 }
 
-@compute @workgroup_size(256, 1, 1)
+@compute @workgroup_size(WG, 1, 1)
 fn resample_normalize(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
                       @builtin(local_invocation_index) t: u32) {
-    let i = linear_workgroup(wid, nwg) * 256u + t;
+    let i = linear_workgroup(wid, nwg) * WG + t;
     let plane = P.oh * P.ow;
     if (i >= P.b * 3u * plane) { return; }
     let ox = i % P.ow;

@@ -10,14 +10,17 @@ struct Params {
     x_offset: u32, y_offset: u32, n: u32, _p0: u32,
 }
 
+// Invocations per workgroup, set by the Rust side (one element each).
+override WG: u32;
+
 @group(0) @binding(0) var<uniform> P: Params;
 @group(0) @binding(1) var<storage, read> x: array<f32>;
 @group(0) @binding(2) var<storage, read_write> y: array<f32>;
 
-@compute @workgroup_size(256, 1, 1)
+@compute @workgroup_size(WG, 1, 1)
 fn copy_strided(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
                 @builtin(local_invocation_index) t: u32) {
-    let i = linear_workgroup(wid, nwg) * 256u + t;
+    let i = linear_workgroup(wid, nwg) * WG + t;
     if (i >= P.n) { return; }
     let i3 = i % P.s3;
     let i2 = (i / P.s3) % P.s2;

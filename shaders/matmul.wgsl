@@ -29,8 +29,11 @@ override HAS_BIAS: bool = false;
 override HAS_SCALE: bool = false;
 override HAS_RES: bool = false;
 override HAS_GATE: bool = false;
-override WG_X: u32 = 8u;
-override WG_Y: u32 = 8u;
+// Workgroup shape, set by the Rust side (8x8, or 16x4 for skinny M).
+override WG_X: u32;
+override WG_Y: u32;
+// Outputs per invocation along rows and columns (the 4x4 register block below).
+const TILE: u32 = 4u;
 
 @group(0) @binding(0) var<uniform> P: Params;
 @group(0) @binding(1) var<storage, read> x: array<f32>;
@@ -47,8 +50,8 @@ fn load_w(i: u32) -> f32 {
 
 @compute @workgroup_size(WG_X, WG_Y, 1)
 fn matmul(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>) {
-    let row0 = (wid.y * WG_Y + lid.y) * 4u;
-    let col0 = (wid.x * WG_X + lid.x) * 4u;
+    let row0 = (wid.y * WG_Y + lid.y) * TILE;
+    let col0 = (wid.x * WG_X + lid.x) * TILE;
     if (row0 >= P.m || col0 >= P.n) { return; }
     let b = wid.z;
 

@@ -5,14 +5,17 @@
 
 struct Params { batch: u32, c: u32, h: u32, w: u32, p: u32, gh: u32, gw: u32, _p0: u32, }
 
+// Invocations per workgroup, set by the Rust side (one element each).
+override WG: u32;
+
 @group(0) @binding(0) var<uniform> P: Params;
 @group(0) @binding(1) var<storage, read> img: array<f32>;
 @group(0) @binding(2) var<storage, read_write> y: array<f32>;
 
-@compute @workgroup_size(256, 1, 1)
+@compute @workgroup_size(WG, 1, 1)
 fn im2col(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
           @builtin(local_invocation_index) t: u32) {
-    let i = linear_workgroup(wid, nwg) * 256u + t;
+    let i = linear_workgroup(wid, nwg) * WG + t;
     let pp = P.p * P.p;
     let kdim = P.c * pp;
     let tokens = P.gh * P.gw;

@@ -16,6 +16,9 @@ struct Params {
     seed_lo: u32, seed_hi: u32, stream_lo: u32, stream_hi: u32,
 }
 
+// Philox blocks per workgroup (one per invocation), set by the Rust side.
+override WG: u32;
+
 @group(0) @binding(0) var<uniform> P: Params;
 @group(0) @binding(1) var<storage, read_write> y: array<f32>;
 
@@ -109,13 +112,13 @@ fn box_muller(x0: u32, x1: u32) -> vec2<f32> {
     return vec2<f32>(sealed(radius, cs.x), sealed(radius, cs.y));
 }
 
-@compute @workgroup_size(64, 1, 1)
+@compute @workgroup_size(WG, 1, 1)
 fn normal(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
           @builtin(local_invocation_index) t: u32) {
     // One invocation per Philox block touched by [offset, offset + n).
     let first_lane = P.offset_lo & 3u;
     let blocks = (first_lane + P.n + 3u) / 4u;
-    let bi = linear_workgroup(wid, nwg) * 64u + t;
+    let bi = linear_workgroup(wid, nwg) * WG + t;
     if (bi >= blocks) { return; }
     // block = offset / 4 + bi as a 64-bit counter
     let base_lo = (P.offset_lo >> 2u) | (P.offset_hi << 30u);

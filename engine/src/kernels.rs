@@ -1,7 +1,17 @@
 //! Kernel registry and pipeline cache: each WGSL family is compiled once per context, each
 //! (entry point, override constants) pipeline once.
+//!
+//! One source for every parameter layout: a kernel is declared once on the Rust side as a
+//! [`Kernel<P>`] (its family, entry point, binding slots, the `#[repr(C)]` parameter struct `P`,
+//! the WGSL `const`s the Rust side relies on and the `override`s it may set), and
+//! [`check_kernel`] compares that declaration with the WGSL through naga's reflection: the
+//! uniform struct's size, every binding's address space and access mode, the constants' values
+//! and the override names. The check runs over every registered kernel in
+//! [`validate_all_shaders`] (a test) and on each family's first compile in a debug build, so a
+//! mismatch fails loudly instead of reading the wrong field.
 
 use std::collections::HashMap;
+use std::marker::PhantomData;
 use std::sync::{Arc, Mutex};
 
 use crate::context::Context;
@@ -74,86 +84,179 @@ impl Family {
     }
 }
 
+/// How a binding is declared: `var<uniform>`, `var<storage, read>`, `var<storage, read_write>`.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub(crate) enum Slot {
+pub enum Slot {
     Uniform,
     Read,
     ReadWrite,
 }
 
-/// An entry point and its binding layout (binding i = `bindings[i]`, group 0).
-pub(crate) struct KernelDef {
+/// An entry point as the Rust side sees it (binding i = `bindings[i]`, group 0; binding 0 is
+/// the uniform parameter block of `params_size` bytes).
+#[derive(Debug)]
+pub struct KernelDef {
     pub family: Family,
     pub entry: &'static str,
     pub bindings: &'static [Slot],
+    pub params_size: usize,
+    /// WGSL `const`s whose values the Rust side relies on (tile sizes, limits).
+    pub constants: &'static [(&'static str, u32)],
+    /// WGSL `override`s the Rust side sets; an override without a default must be listed.
+    pub overrides: &'static [&'static str],
 }
 
-use Slot::{Read as R, ReadWrite as W, Uniform as U};
-pub(crate) const MATMUL: KernelDef = KernelDef {
-    family: Family::Matmul,
-    entry: "matmul",
-    bindings: &[U, R, R, R, R, R, W, R],
-};
-pub(crate) const ATTENTION: KernelDef = KernelDef {
-    family: Family::Attention,
-    entry: "attention",
-    bindings: &[U, R, R, R, R, R, W],
-};
-pub(crate) const NORM: KernelDef = KernelDef {
-    family: Family::Norm,
-    entry: "norm",
-    bindings: &[U, R, R, R, W, R],
-};
-pub(crate) const NORM_MODULATED: KernelDef = KernelDef {
-    family: Family::Norm,
-    entry: "norm_modulated",
-    bindings: &[U, R, R, R, W, R],
-};
-pub(crate) const SOFTMAX: KernelDef = KernelDef {
-    family: Family::Softmax,
-    entry: "softmax",
-    bindings: &[U, R, W],
-};
-pub(crate) const UNARY: KernelDef = KernelDef {
-    family: Family::Elementwise,
-    entry: "unary",
-    bindings: &[U, R, R, W],
-};
-pub(crate) const BINARY: KernelDef = KernelDef {
-    family: Family::Elementwise,
-    entry: "binary",
-    bindings: &[U, R, R, W],
-};
-pub(crate) const GATED: KernelDef = KernelDef {
-    family: Family::Elementwise,
-    entry: "gated",
-    bindings: &[U, R, R, W],
-};
-pub(crate) const EMBEDDING: KernelDef = KernelDef {
-    family: Family::Embed,
-    entry: "embedding",
-    bindings: &[U, R, R, W],
-};
-pub(crate) const IM2COL: KernelDef = KernelDef {
-    family: Family::Patch,
-    entry: "im2col",
-    bindings: &[U, R, W],
-};
-pub(crate) const COPY_STRIDED: KernelDef = KernelDef {
-    family: Family::Layout,
-    entry: "copy_strided",
-    bindings: &[U, R, W],
-};
-pub(crate) const RESAMPLE_NORMALIZE: KernelDef = KernelDef {
-    family: Family::Image,
-    entry: "resample_normalize",
-    bindings: &[U, R, R, R, W],
-};
-pub(crate) const NORMAL: KernelDef = KernelDef {
-    family: Family::Rng,
-    entry: "normal",
-    bindings: &[U, W],
-};
+/// A kernel whose parameter block is the `#[repr(C)]` struct `P`: [`crate::Recorder`] only
+/// dispatches it with a `P`, and [`check_kernel`] holds `P`'s size against the WGSL struct.
+pub struct Kernel<P> {
+    pub def: KernelDef,
+    _params: PhantomData<fn(P)>,
+}
+
+impl<P: bytemuck::Pod> Kernel<P> {
+    pub const fn new(
+        family: Family,
+        entry: &'static str,
+        bindings: &'static [Slot],
+        constants: &'static [(&'static str, u32)],
+        overrides: &'static [&'static str],
+    ) -> Self {
+        Kernel {
+            def: KernelDef {
+                family,
+                entry,
+                bindings,
+                params_size: std::mem::size_of::<P>(),
+                constants,
+                overrides,
+            },
+            _params: PhantomData,
+        }
+    }
+}
+
+/// Every kernel the ops dispatch, family by family.
+pub fn registry() -> Vec<&'static KernelDef> {
+    use crate::ops::*;
+    [
+        matmul::KERNELS,
+        attention::KERNELS,
+        norm::KERNELS,
+        softmax::KERNELS,
+        elementwise::KERNELS,
+        embed::KERNELS,
+        patch::KERNELS,
+        layout::KERNELS,
+        rng::KERNELS,
+        image::KERNELS,
+    ]
+    .concat()
+}
+
+fn literal_u32(module: &naga::Module, e: naga::Handle<naga::Expression>) -> Option<u32> {
+    match module.global_expressions[e] {
+        naga::Expression::Literal(naga::Literal::U32(v)) => Some(v),
+        naga::Expression::Literal(naga::Literal::I32(v)) => u32::try_from(v).ok(),
+        naga::Expression::Literal(naga::Literal::AbstractInt(v)) => u32::try_from(v).ok(),
+        _ => None,
+    }
+}
+
+/// Compares a kernel declaration with the WGSL `source` it runs: entry point, the uniform
+/// struct's size, each binding's address space and access, constants and overrides.
+pub fn check_kernel(source: &str, k: &KernelDef) -> std::result::Result<(), String> {
+    let what = format!("{}::{}", k.family.file(), k.entry);
+    let module = naga::front::wgsl::parse_str(source)
+        .map_err(|e| format!("{what}: {}", e.emit_to_string(source)))?;
+    if !module.entry_points.iter().any(|e| e.name == k.entry) {
+        return Err(format!("{what}: no entry point `{}` in the WGSL", k.entry));
+    }
+    let mut layouter = naga::proc::Layouter::default();
+    layouter
+        .update(module.to_ctx())
+        .map_err(|e| format!("{what}: layout: {e}"))?;
+    let mut seen = vec![false; k.bindings.len()];
+    for (_, g) in module.global_variables.iter() {
+        let Some(rb) = &g.binding else { continue };
+        let name = g.name.as_deref().unwrap_or("?");
+        let i = rb.binding as usize;
+        let slot = (rb.group == 0).then(|| k.bindings.get(i)).flatten();
+        let Some(&slot) = slot else {
+            return Err(format!(
+                "{what}: WGSL binding @group({}) @binding({i}) `{name}` is not declared on the Rust side ({} slots)",
+                rb.group,
+                k.bindings.len()
+            ));
+        };
+        seen[i] = true;
+        let wgsl = match g.space {
+            naga::AddressSpace::Uniform => Slot::Uniform,
+            naga::AddressSpace::Storage { access }
+                if access.contains(naga::StorageAccess::STORE) =>
+            {
+                Slot::ReadWrite
+            }
+            naga::AddressSpace::Storage { .. } => Slot::Read,
+            other => return Err(format!("{what}: binding {i} `{name}` is in {other:?}")),
+        };
+        if wgsl != slot {
+            return Err(format!(
+                "{what}: binding {i} `{name}` is {wgsl:?} in the WGSL, {slot:?} on the Rust side"
+            ));
+        }
+        if slot == Slot::Uniform {
+            let size = layouter[g.ty].size as usize;
+            if size != k.params_size {
+                return Err(format!(
+                    "{what}: the uniform struct `{name}` is {size} bytes in the WGSL, the Rust parameter struct {} bytes",
+                    k.params_size
+                ));
+            }
+        }
+    }
+    if let Some(i) = seen.iter().position(|s| !s) {
+        return Err(format!(
+            "{what}: the Rust side declares binding {i} ({:?}), the WGSL has none",
+            k.bindings[i]
+        ));
+    }
+    for &(name, want) in k.constants {
+        let c = module
+            .constants
+            .iter()
+            .find(|(_, c)| c.name.as_deref() == Some(name))
+            .map(|(_, c)| c)
+            .ok_or_else(|| {
+                format!("{what}: the Rust side relies on `const {name}`, the WGSL has none")
+            })?;
+        let got = literal_u32(&module, c.init);
+        if got != Some(want) {
+            return Err(format!(
+                "{what}: `const {name}` is {got:?} in the WGSL, {want} on the Rust side"
+            ));
+        }
+    }
+    for &name in k.overrides {
+        if !module
+            .overrides
+            .iter()
+            .any(|(_, o)| o.name.as_deref() == Some(name))
+        {
+            return Err(format!(
+                "{what}: the Rust side sets `override {name}`, the WGSL has none"
+            ));
+        }
+    }
+    for (_, o) in module.overrides.iter() {
+        let name = o.name.as_deref().unwrap_or("?");
+        if o.init.is_none() && !k.overrides.contains(&name) {
+            return Err(format!(
+                "{what}: `override {name}` has no default and the Rust side does not set it"
+            ));
+        }
+    }
+    Ok(())
+}
 
 pub(crate) struct Pipeline {
     pub pipeline: wgpu::ComputePipeline,
@@ -178,12 +281,62 @@ fn gpu_error(what: String, scope: wgpu::ErrorScopeGuard) -> Result<()> {
     }
 }
 
+fn layout_entry(i: usize, s: Slot) -> wgpu::BindGroupLayoutEntry {
+    let ty = match s {
+        Slot::Uniform => wgpu::BufferBindingType::Uniform,
+        Slot::Read | Slot::ReadWrite => wgpu::BufferBindingType::Storage {
+            read_only: s == Slot::Read,
+        },
+    };
+    wgpu::BindGroupLayoutEntry {
+        binding: i as u32,
+        visibility: wgpu::ShaderStages::COMPUTE,
+        ty: wgpu::BindingType::Buffer {
+            ty,
+            has_dynamic_offset: false,
+            min_binding_size: None,
+        },
+        count: None,
+    }
+}
+
 impl Context {
+    fn module(&self, family: Family) -> Result<wgpu::ShaderModule> {
+        let mut modules = self.inner.kernels.modules.lock().unwrap();
+        if let Some(m) = modules.get(&family) {
+            return Ok(m.clone());
+        }
+        let source = family.source();
+        if cfg!(debug_assertions) {
+            for k in registry().into_iter().filter(|k| k.family == family) {
+                check_kernel(&source, k).map_err(|message| Error::Gpu {
+                    what: format!("shaders/{}", family.file()),
+                    message,
+                })?;
+            }
+        }
+        let device = self.device();
+        let scope = device.push_error_scope(wgpu::ErrorFilter::Validation);
+        let m = device.create_shader_module(wgpu::ShaderModuleDescriptor {
+            label: Some(family.file()),
+            source: wgpu::ShaderSource::Wgsl(source.into()),
+        });
+        gpu_error(format!("shaders/{}", family.file()), scope)?;
+        modules.insert(family, m.clone());
+        Ok(m)
+    }
+
     pub(crate) fn pipeline(
         &self,
         k: &KernelDef,
         overrides: &[(&'static str, f64)],
     ) -> Result<Arc<Pipeline>> {
+        debug_assert!(
+            overrides.iter().all(|(n, _)| k.overrides.contains(n)),
+            "{}: override outside {:?}",
+            k.entry,
+            k.overrides
+        );
         let key: Key = (
             k.family,
             k.entry,
@@ -193,46 +346,13 @@ impl Context {
         if let Some(p) = cache.pipelines.lock().unwrap().get(&key) {
             return Ok(p.clone());
         }
+        let module = self.module(k.family)?;
         let device = self.device();
-        let module = {
-            let mut modules = cache.modules.lock().unwrap();
-            match modules.get(&k.family) {
-                Some(m) => m.clone(),
-                None => {
-                    let scope = device.push_error_scope(wgpu::ErrorFilter::Validation);
-                    let m = device.create_shader_module(wgpu::ShaderModuleDescriptor {
-                        label: Some(k.family.file()),
-                        source: wgpu::ShaderSource::Wgsl(k.family.source().into()),
-                    });
-                    gpu_error(format!("shaders/{}", k.family.file()), scope)?;
-                    modules.insert(k.family, m.clone());
-                    m
-                }
-            }
-        };
         let entries: Vec<wgpu::BindGroupLayoutEntry> = k
             .bindings
             .iter()
             .enumerate()
-            .map(|(i, s)| wgpu::BindGroupLayoutEntry {
-                binding: i as u32,
-                visibility: wgpu::ShaderStages::COMPUTE,
-                ty: match s {
-                    Slot::Uniform => wgpu::BindingType::Buffer {
-                        ty: wgpu::BufferBindingType::Uniform,
-                        has_dynamic_offset: false,
-                        min_binding_size: None,
-                    },
-                    Slot::Read | Slot::ReadWrite => wgpu::BindingType::Buffer {
-                        ty: wgpu::BufferBindingType::Storage {
-                            read_only: *s == Slot::Read,
-                        },
-                        has_dynamic_offset: false,
-                        min_binding_size: None,
-                    },
-                },
-                count: None,
-            })
+            .map(|(i, s)| layout_entry(i, *s))
             .collect();
         let scope = device.push_error_scope(wgpu::ErrorFilter::Validation);
         let layout = device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
@@ -276,7 +396,8 @@ impl Context {
 pub const REQUIRED_CAPABILITIES: naga::valid::Capabilities =
     naga::valid::Capabilities::SHADER_FLOAT16_IN_FLOAT32;
 
-/// Validates every shader family with naga alone (no adapter needed).
+/// Validates every shader family with naga alone (no adapter needed), and every registered
+/// kernel's Rust declaration against its WGSL ([`check_kernel`]).
 pub fn validate_all_shaders() -> std::result::Result<(), String> {
     for f in Family::ALL {
         let src = f.source();
@@ -286,5 +407,113 @@ pub fn validate_all_shaders() -> std::result::Result<(), String> {
             .validate(&module)
             .map_err(|e| format!("{}: {}", f.file(), e.emit_to_string(&src)))?;
     }
+    for k in registry() {
+        check_kernel(&k.family.source(), k)?;
+    }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use bytemuck::{Pod, Zeroable};
+    use Slot::{Read as R, ReadWrite as W, Uniform as U};
+
+    /// A test-only kernel: its WGSL and the Rust declaration that matches it.
+    const SRC: &str = "
+        struct Params { n: u32, scale: f32, _p0: u32, _p1: u32, }
+        const TILE: u32 = 4u;
+        override WG: u32;
+        override ACT: u32 = 0u;
+        @group(0) @binding(0) var<uniform> P: Params;
+        @group(0) @binding(1) var<storage, read> x: array<f32>;
+        @group(0) @binding(2) var<storage, read_write> y: array<f32>;
+        @compute @workgroup_size(WG, 1, 1)
+        fn probe(@builtin(global_invocation_id) g: vec3<u32>) {
+            if (g.x < P.n) { y[g.x] = P.scale * x[g.x] * f32(TILE + ACT); }
+        }";
+
+    #[repr(C)]
+    #[derive(Clone, Copy, Pod, Zeroable)]
+    struct Params {
+        n: u32,
+        scale: f32,
+        _p0: u32,
+        _p1: u32,
+    }
+
+    /// The same struct with its padding forgotten: 8 bytes instead of 16.
+    #[repr(C)]
+    #[derive(Clone, Copy, Pod, Zeroable)]
+    struct ShortParams {
+        n: u32,
+        scale: f32,
+    }
+
+    fn def<P: Pod>(
+        bindings: &'static [Slot],
+        constants: &'static [(&'static str, u32)],
+        overrides: &'static [&'static str],
+    ) -> KernelDef {
+        Kernel::<P>::new(Family::Elementwise, "probe", bindings, constants, overrides).def
+    }
+
+    #[test]
+    fn a_matching_declaration_passes() {
+        check_kernel(
+            SRC,
+            &def::<Params>(&[U, R, W], &[("TILE", 4)], &["WG", "ACT"]),
+        )
+        .unwrap();
+    }
+
+    #[test]
+    fn planted_mismatches_are_reported() {
+        let cases: Vec<(KernelDef, &str)> = vec![
+            (
+                def::<ShortParams>(&[U, R, W], &[], &["WG"]),
+                "is 16 bytes in the WGSL, the Rust parameter struct 8 bytes",
+            ),
+            (
+                def::<Params>(&[U, R, R], &[], &["WG"]),
+                "binding 2 `y` is ReadWrite in the WGSL, Read on the Rust side",
+            ),
+            (
+                def::<Params>(&[U, W, W], &[], &["WG"]),
+                "binding 1 `x` is Read in the WGSL, ReadWrite on the Rust side",
+            ),
+            (
+                def::<Params>(&[U, R], &[], &["WG"]),
+                "`y` is not declared on the Rust side",
+            ),
+            (
+                def::<Params>(&[U, R, W, R], &[], &["WG"]),
+                "declares binding 3 (Read), the WGSL has none",
+            ),
+            (
+                def::<Params>(&[U, R, W], &[("TILE", 8)], &["WG"]),
+                "`const TILE` is Some(4) in the WGSL, 8 on the Rust side",
+            ),
+            (
+                def::<Params>(&[U, R, W], &[("QT", 4)], &["WG"]),
+                "relies on `const QT`, the WGSL has none",
+            ),
+            (
+                def::<Params>(&[U, R, W], &[], &[]),
+                "`override WG` has no default and the Rust side does not set it",
+            ),
+            (
+                def::<Params>(&[U, R, W], &[], &["WG", "HAS_BIAS"]),
+                "sets `override HAS_BIAS`, the WGSL has none",
+            ),
+        ];
+        for (k, want) in cases {
+            let err = check_kernel(SRC, &k).expect_err(want);
+            assert!(err.contains(want), "{err}\nwanted: {want}");
+        }
+        let k = Kernel::<Params>::new(Family::Elementwise, "absent", &[U, R, W], &[], &["WG"]).def;
+        assert!(check_kernel(SRC, &k)
+            .unwrap_err()
+            .contains("no entry point `absent`"));
+    }
 }

@@ -28,7 +28,7 @@ pub mod tensor;
 
 pub use context::{list_adapters, BackendChoice, Context, ContextOptions};
 pub use error::{Error, Result};
-pub use kernels::{validate_all_shaders, Family};
+pub use kernels::{check_kernel, validate_all_shaders, Family};
 pub use recorder::{Readback, Recorder, Submitted};
 pub use tensor::{DType, Tensor};
 pub mod bench;

@@ -6,7 +6,7 @@ use std::sync::{Arc, Mutex};
 
 use crate::context::Context;
 use crate::error::{Error, Result};
-use crate::kernels::{KernelDef, Slot};
+use crate::kernels::{Kernel, Slot};
 use crate::pool::PooledBuffer;
 use crate::tensor::{decode_to_f32, DType, Tensor};
 
@@ -175,14 +175,18 @@ impl Recorder {
         (self.params.len() - 1, offset as u64)
     }
 
-    pub(crate) fn dispatch(
+    /// Records one dispatch of `kernel` with its parameter block, override constants and
+    /// buffers (binding i + 1 = `args[i]`).
+    pub(crate) fn dispatch<P: bytemuck::Pod>(
         &mut self,
-        k: &KernelDef,
+        kernel: &Kernel<P>,
         overrides: &[(&'static str, f64)],
-        params: &[u8],
+        params: &P,
         args: &[Arg<'_>],
         groups: [u32; 3],
     ) -> Result<()> {
+        let k = &kernel.def;
+        let params = bytemuck::bytes_of(params);
         debug_assert_eq!(
             args.len() + 1,
             k.bindings.len(),

@@ -99,6 +99,7 @@ fn matmul_epilogue_scale_residual_alpha() {
         scale: Some(&st),
         residual: Some(&rt),
         alpha: 0.125,
+        ..Default::default()
     };
     ops::linear_into(&mut rec, &xt, &wt, Some(&bt), epi, &y).unwrap();
     rec.submit();

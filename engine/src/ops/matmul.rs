@@ -1,0 +1,522 @@
+//! Batched matmul with a fused epilogue (shaders/matmul.wgsl): `nn.Linear`, NT and NN batched
+//! products over strided views, with bias, activation, LayerScale, per-row-group gate and
+//! residual applied before the single store.
+
+use bytemuck::{Pod, Zeroable};
+
+use super::{flag, need_f32, need_float, opt, u32_of, Activation, View};
+use crate::error::{shape_err, Result};
+use crate::kernels::{Family, Kernel, KernelDef, Slot::*};
+use crate::recorder::{Arg, Recorder};
+use crate::tensor::{DType, Tensor};
+
+/// `Y[b] = act(alpha·X[b]·op(W[b]) + bias)·scale + R[b]`, op(W) = Wᵀ (NT, `nn.Linear`) or W (NN).
+#[derive(Clone, Copy, Debug)]
+pub struct Matmul<'a> {
+    pub batch: usize,
+    pub m: usize,
+    pub n: usize,
+    pub k: usize,
+    pub x: View<'a>,
+    /// (N, K) rows when `w_transposed` is false, (K, N) rows otherwise.
+    pub w: View<'a>,
+    pub w_transposed: bool,
+    pub bias: Option<&'a Tensor>,
+    pub scale: Option<&'a Tensor>,
+    pub residual: Option<View<'a>>,
+    /// Per-row-group factor before the residual (adaLN-zero gate).
+    pub gate: Option<Gate<'a>>,
+    pub act: Activation,
+    pub alpha: f32,
+}
+
+impl<'a> Matmul<'a> {
+    /// `X[b]·W[b]ᵀ` with no epilogue; set the other fields with struct update syntax.
+    pub fn nt(batch: usize, m: usize, n: usize, k: usize, x: View<'a>, w: View<'a>) -> Self {
+        Matmul {
+            batch,
+            m,
+            n,
+            k,
+            x,
+            w,
+            w_transposed: false,
+            bias: None,
+            scale: None,
+            residual: None,
+            gate: None,
+            act: Activation::Identity,
+            alpha: 1.0,
+        }
+    }
+}
+
+/// Gate rows inside an f32 tensor: output row r (of every batch) is multiplied by the row
+/// `r / group` starting at `offset + (r / group)·row_stride` (N values).
+#[derive(Clone, Copy, Debug)]
+pub struct Gate<'a> {
+    pub tensor: &'a Tensor,
+    pub offset: usize,
+    pub row_stride: usize,
+    pub group: usize,
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, Pod, Zeroable)]
+struct MatmulParams {
+    m: u32,
+    n: u32,
+    k: u32,
+    alpha: f32,
+    x_offset: u32,
+    x_rs: u32,
+    x_bs: u32,
+    g_offset: u32,
+    w_offset: u32,
+    w_rs: u32,
+    w_bs: u32,
+    g_rs: u32,
+    y_offset: u32,
+    y_rs: u32,
+    y_bs: u32,
+    g_group: u32,
+    r_offset: u32,
+    r_rs: u32,
+    r_bs: u32,
+    _p3: u32,
+}
+
+/// Outputs per invocation along each axis (`const TILE` in shaders/matmul.wgsl: 4x4 registers).
+const TILE: usize = 4;
+/// Invocations per workgroup side: 8x8 invocations of 4x4 outputs, a 32x32 tile (16x64 when
+/// M <= 16); the `WG_X`/`WG_Y` overrides.
+const MM_WG: usize = 8;
+
+const MATMUL: Kernel<MatmulParams> = Kernel::new(
+    Family::Matmul,
+    "matmul",
+    &[Uniform, Read, Read, Read, Read, Read, ReadWrite, Read],
+    &[("TILE", TILE as u32)],
+    &[
+        "W_DTYPE",
+        "B_DTYPE",
+        "TRANS_W",
+        "ACT",
+        "HAS_BIAS",
+        "HAS_SCALE",
+        "HAS_RES",
+        "HAS_GATE",
+        "WG_X",
+        "WG_Y",
+    ],
+);
+pub(crate) const KERNELS: &[&KernelDef] = &[&MATMUL.def];
+
+pub fn matmul_into(rec: &mut Recorder, s: &Matmul<'_>, y: View<'_>) -> Result<()> {
+    const OP: &str = "matmul";
+    need_f32(OP, "x", s.x.tensor)?;
+    need_float(OP, "w", s.w.tensor)?;
+    need_f32(OP, "y", y.tensor)?;
+    s.x.check(OP, "x", s.batch, s.m, s.k)?;
+    if s.w_transposed {
+        s.w.check(OP, "w (K, N)", s.batch, s.k, s.n)?;
+    } else {
+        s.w.check(OP, "w (N, K)", s.batch, s.n, s.k)?;
+    }
+    y.check(OP, "y", s.batch, s.m, s.n)?;
+    let aux_dtype = s.bias.or(s.scale).map(|t| t.dtype()).unwrap_or(DType::F32);
+    for (name, t) in [("bias", s.bias), ("scale", s.scale)] {
+        if let Some(t) = t {
+            need_float(OP, name, t)?;
+            if t.len() != s.n {
+                return Err(shape_err(
+                    OP,
+                    format!("{name} has {} elements, N = {}", t.len(), s.n),
+                ));
+            }
+            if t.dtype() != aux_dtype {
+                return Err(shape_err(OP, "bias and scale must share a dtype"));
+            }
+        }
+    }
+    if let Some(r) = &s.residual {
+        need_f32(OP, "residual", r.tensor)?;
+        r.check(OP, "residual", s.batch, s.m, s.n)?;
+    }
+    if let Some(g) = &s.gate {
+        need_f32(OP, "gate", g.tensor)?;
+        if g.group == 0 {
+            return Err(shape_err(OP, "gate group must be at least 1"));
+        }
+        let last = g.offset + (s.m - 1) / g.group * g.row_stride + s.n - 1;
+        if s.m > 0 && s.n > 0 && last >= g.tensor.len() {
+            return Err(shape_err(
+                OP,
+                format!(
+                    "gate rows (offset {}, stride {}, group {}) reach element {last} of {:?}",
+                    g.offset,
+                    g.row_stride,
+                    g.group,
+                    g.tensor.shape()
+                ),
+            ));
+        }
+    }
+    let w_bs = if s.batch == 1 { 0 } else { s.w.batch_stride };
+    let res = s.residual.unwrap_or(View {
+        tensor: y.tensor,
+        offset: 0,
+        row_stride: 0,
+        batch_stride: 0,
+    });
+    let p = MatmulParams {
+        m: u32_of(OP, "m", s.m)?,
+        n: u32_of(OP, "n", s.n)?,
+        k: u32_of(OP, "k", s.k)?,
+        alpha: s.alpha,
+        x_offset: u32_of(OP, "x offset", s.x.offset)?,
+        x_rs: u32_of(OP, "x row stride", s.x.row_stride)?,
+        x_bs: u32_of(OP, "x batch stride", s.x.batch_stride)?,
+        w_offset: u32_of(OP, "w offset", s.w.offset)?,
+        w_rs: u32_of(OP, "w row stride", s.w.row_stride)?,
+        w_bs: u32_of(OP, "w batch stride", w_bs)?,
+        y_offset: u32_of(OP, "y offset", y.offset)?,
+        y_rs: u32_of(OP, "y row stride", y.row_stride)?,
+        y_bs: u32_of(OP, "y batch stride", y.batch_stride)?,
+        r_offset: u32_of(OP, "residual offset", res.offset)?,
+        r_rs: u32_of(OP, "residual row stride", res.row_stride)?,
+        r_bs: u32_of(OP, "residual batch stride", res.batch_stride)?,
+        g_offset: u32_of(OP, "gate offset", s.gate.map_or(0, |g| g.offset))?,
+        g_rs: u32_of(OP, "gate row stride", s.gate.map_or(0, |g| g.row_stride))?,
+        g_group: u32_of(OP, "gate group", s.gate.map_or(1, |g| g.group))?,
+        ..Zeroable::zeroed()
+    };
+    // skinny products (the expert's 16 action tokens): a 16 x 64 tile keeps every invocation busy
+    let (wg_x, wg_y) = if s.m <= 16 {
+        (2 * MM_WG, MM_WG / 2)
+    } else {
+        (MM_WG, MM_WG)
+    };
+    let overrides = [
+        ("W_DTYPE", s.w.tensor.dtype().code() as f64),
+        ("B_DTYPE", aux_dtype.code() as f64),
+        ("TRANS_W", flag(s.w_transposed)),
+        ("ACT", s.act.code() as f64),
+        ("HAS_BIAS", flag(s.bias.is_some())),
+        ("HAS_SCALE", flag(s.scale.is_some())),
+        ("HAS_RES", flag(s.residual.is_some())),
+        ("HAS_GATE", flag(s.gate.is_some())),
+        ("WG_X", wg_x as f64),
+        ("WG_Y", wg_y as f64),
+    ];
+    let groups = [
+        s.n.div_ceil(TILE * wg_x) as u32,
+        s.m.div_ceil(TILE * wg_y) as u32,
+        s.batch as u32,
+    ];
+    rec.dispatch(
+        &MATMUL,
+        &overrides,
+        &p,
+        &[
+            Arg::T(s.x.tensor),
+            Arg::T(s.w.tensor),
+            opt(s.bias),
+            opt(s.scale),
+            opt(s.residual.map(|r| r.tensor)),
+            Arg::T(y.tensor),
+            opt(s.gate.map(|g| g.tensor)),
+        ],
+        groups,
+    )
+}
+
+/// Options fused into a linear layer's epilogue.
+#[derive(Clone, Copy, Debug)]
+pub struct Epilogue<'a> {
+    pub act: Activation,
+    /// Per-output-column factor after the activation (LayerScale).
+    pub scale: Option<&'a Tensor>,
+    /// Per-row-group factor before the residual (adaLN-zero gate).
+    pub gate: Option<Gate<'a>>,
+    /// Added last, same shape as the output (residual stream).
+    pub residual: Option<&'a Tensor>,
+    pub alpha: f32,
+}
+
+impl Default for Epilogue<'_> {
+    fn default() -> Self {
+        Epilogue {
+            act: Activation::Identity,
+            scale: None,
+            gate: None,
+            residual: None,
+            alpha: 1.0,
+        }
+    }
+}
+
+impl<'a> Epilogue<'a> {
+    pub fn act(act: Activation) -> Self {
+        Epilogue {
+            act,
+            ..Default::default()
+        }
+    }
+    pub fn residual(r: &'a Tensor) -> Self {
+        Epilogue {
+            residual: Some(r),
+            ..Default::default()
+        }
+    }
+}
+
+/// `nn.Linear`: x (.., K) · w (N, K)ᵀ + bias (N) → (.., N), with a fused epilogue.
+pub fn linear(
+    rec: &mut Recorder,
+    x: &Tensor,
+    w: &Tensor,
+    bias: Option<&Tensor>,
+    epi: Epilogue<'_>,
+) -> Result<Tensor> {
+    if w.shape().len() != 2 {
+        return Err(shape_err(
+            "linear",
+            format!("weight must be (N, K), got {:?}", w.shape()),
+        ));
+    }
+    let mut shape = x.shape().to_vec();
+    *shape
+        .last_mut()
+        .ok_or_else(|| shape_err("linear", "x is a scalar"))? = w.shape()[0];
+    let y = rec.context().empty(&shape, DType::F32)?;
+    linear_into(rec, x, w, bias, epi, &y)?;
+    Ok(y)
+}
+
+pub fn linear_into(
+    rec: &mut Recorder,
+    x: &Tensor,
+    w: &Tensor,
+    bias: Option<&Tensor>,
+    epi: Epilogue<'_>,
+    y: &Tensor,
+) -> Result<()> {
+    let (n, k) = match w.shape() {
+        [n, k] => (*n, *k),
+        s => {
+            return Err(shape_err(
+                "linear",
+                format!("weight must be (N, K), got {s:?}"),
+            ))
+        }
+    };
+    if x.cols() != k {
+        return Err(shape_err(
+            "linear",
+            format!(
+                "x {:?} has K = {}, weight {:?} expects {k}",
+                x.shape(),
+                x.cols(),
+                w.shape()
+            ),
+        ));
+    }
+    let m = x.rows();
+    if y.len() != m * n {
+        return Err(shape_err(
+            "linear",
+            format!("output {:?} does not hold ({m}, {n})", y.shape()),
+        ));
+    }
+    if let Some(r) = epi.residual {
+        if r.len() != m * n {
+            return Err(shape_err(
+                "linear",
+                format!("residual {:?} does not match output ({m}, {n})", r.shape()),
+            ));
+        }
+    }
+    let mat = |t| View {
+        tensor: t,
+        offset: 0,
+        row_stride: 0,
+        batch_stride: 0,
+    };
+    let spec = Matmul {
+        batch: 1,
+        m,
+        n,
+        k,
+        x: View {
+            row_stride: k,
+            ..mat(x)
+        },
+        w: View {
+            row_stride: k,
+            ..mat(w)
+        },
+        w_transposed: false,
+        bias,
+        scale: epi.scale,
+        residual: epi.residual.map(|r| View {
+            row_stride: n,
+            ..mat(r)
+        }),
+        gate: epi.gate,
+        act: epi.act,
+        alpha: epi.alpha,
+    };
+    matmul_into(
+        rec,
+        &spec,
+        View {
+            row_stride: n,
+            ..mat(y)
+        },
+    )
+}
+
+fn bmm(rec: &mut Recorder, a: &Tensor, w: &Tensor, transposed: bool) -> Result<Tensor> {
+    let op = "bmm";
+    let (bt, m, k) = match a.shape() {
+        [bt, m, k] => (*bt, *m, *k),
+        s => return Err(shape_err(op, format!("a must be (B, M, K), got {s:?}"))),
+    };
+    let (wb, n) = match (w.shape(), transposed) {
+        ([wb, kk, n], true) if *kk == k => (*wb, *n),
+        ([wb, n, kk], false) if *kk == k => (*wb, *n),
+        (s, _) => {
+            return Err(shape_err(
+                op,
+                format!("b {s:?} does not match a {:?}", a.shape()),
+            ))
+        }
+    };
+    if wb != bt && wb != 1 {
+        return Err(shape_err(op, format!("batch {bt} vs {wb}")));
+    }
+    let y = rec.context().empty(&[bt, m, n], DType::F32)?;
+    let mut wv = View::contiguous(w);
+    if wb == 1 {
+        wv.batch_stride = 0;
+    }
+    let spec = Matmul {
+        w_transposed: transposed,
+        ..Matmul::nt(bt, m, n, k, View::contiguous(a), wv)
+    };
+    matmul_into(rec, &spec, View::contiguous(&y))?;
+    Ok(y)
+}
+
+/// Batched `a (B, M, K) · b (B, N, K)ᵀ → (B, M, N)` (b may have batch 1, shared).
+pub fn bmm_nt(rec: &mut Recorder, a: &Tensor, b: &Tensor) -> Result<Tensor> {
+    bmm(rec, a, b, false)
+}
+
+/// Batched `a (B, M, K) · b (B, K, N) → (B, M, N)` (b may have batch 1, shared).
+pub fn bmm_nn(rec: &mut Recorder, a: &Tensor, b: &Tensor) -> Result<Tensor> {
+    bmm(rec, a, b, true)
+}
+
+/// CPU twins in f64.
+pub mod cpu {
+    use super::super::elementwise::cpu::activate;
+    use super::Activation;
+
+    /// One operand of [`matmul`]: element (b, r, c) at `offset + b·batch_stride + r·row_stride + c`.
+    #[derive(Clone, Copy, Debug)]
+    pub struct Mat<'a> {
+        pub data: &'a [f32],
+        pub offset: usize,
+        pub row_stride: usize,
+        pub batch_stride: usize,
+    }
+
+    impl<'a> Mat<'a> {
+        pub fn new(data: &'a [f32], row_stride: usize, batch_stride: usize) -> Self {
+            Mat {
+                data,
+                offset: 0,
+                row_stride,
+                batch_stride,
+            }
+        }
+        fn at(&self, b: usize, r: usize, c: usize) -> f64 {
+            self.data[self.offset + b * self.batch_stride + r * self.row_stride + c] as f64
+        }
+    }
+
+    /// Twin of `ops::matmul_into`; returns Y as contiguous (batch, m, n).
+    #[allow(clippy::too_many_arguments)]
+    pub fn matmul(
+        batch: usize,
+        m: usize,
+        n: usize,
+        k: usize,
+        x: Mat<'_>,
+        w: Mat<'_>,
+        w_transposed: bool,
+        bias: Option<&[f32]>,
+        scale: Option<&[f32]>,
+        residual: Option<Mat<'_>>,
+        act: Activation,
+        alpha: f32,
+    ) -> Vec<f32> {
+        let mut y = vec![0f32; batch * m * n];
+        for b in 0..batch {
+            for i in 0..m {
+                for j in 0..n {
+                    let mut acc = 0f64;
+                    for kk in 0..k {
+                        let wv = if w_transposed {
+                            w.at(b, kk, j)
+                        } else {
+                            w.at(b, j, kk)
+                        };
+                        acc += x.at(b, i, kk) * wv;
+                    }
+                    let mut v = alpha as f64 * acc;
+                    if let Some(bb) = bias {
+                        v += bb[j] as f64;
+                    }
+                    v = activate(v, act);
+                    if let Some(s) = scale {
+                        v *= s[j] as f64;
+                    }
+                    if let Some(r) = &residual {
+                        v += r.at(b, i, j);
+                    }
+                    y[(b * m + i) * n + j] = v as f32;
+                }
+            }
+        }
+        y
+    }
+
+    /// `nn.Linear` on contiguous rows: x (m, k), w (n, k) → (m, n).
+    pub fn linear(
+        x: &[f32],
+        m: usize,
+        k: usize,
+        w: &[f32],
+        n: usize,
+        bias: Option<&[f32]>,
+        act: Activation,
+    ) -> Vec<f32> {
+        matmul(
+            1,
+            m,
+            n,
+            k,
+            Mat::new(x, k, 0),
+            Mat::new(w, k, 0),
+            false,
+            bias,
+            None,
+            None,
+            act,
+            1.0,
+        )
+    }
+}
