@@ -16,7 +16,7 @@ pub struct EvalArgs {
     /// libero-goal (10 tasks × 50 init states) or libero-para (4,092 paraphrases).
     #[arg(long, default_value = "libero-para")]
     suite: String,
-    /// noop, scripted, replay:FILE, or a ParaVLA checkpoint folder.
+    /// noop, scripted, replay:FILE, or a checkpoint folder.
     #[arg(long, default_value = "noop")]
     policy: String,
     /// Results file (JSON lines, appended; an existing file is resumed).
@@ -50,9 +50,9 @@ pub struct EvalArgs {
     max_steps: usize,
     #[arg(long, default_value_t = 10)]
     wait_steps: usize,
-    /// wgpu backend for model policies (auto, vulkan, metal, dx12, gl); built-in policies need none.
-    #[arg(long, default_value = "auto")]
-    backend: String,
+    /// The GPU of model policies (built-in policies need none).
+    #[command(flatten)]
+    device: crate::DeviceArgs,
     /// LIBERO asset folder (default $PARAVLA_LIBERO_ASSETS or third_party/libero-assets).
     #[arg(long)]
     assets: Option<PathBuf>,
@@ -90,7 +90,7 @@ pub struct ReportArgs {
 
 pub fn eval(a: EvalArgs) -> Result<()> {
     let suite = Suite::parse(&a.suite)?;
-    let _backend: engine::BackendChoice = a.backend.parse()?;
+    let policies = crate::policies(&a.device)?;
     let scene = sim::Scene::load(
         &a.assets
             .clone()
@@ -111,16 +111,7 @@ pub fn eval(a: EvalArgs) -> Result<()> {
     if eps.is_empty() {
         bail!("no episodes match the filters");
     }
-    let mut policy = if std::path::Path::new(&a.policy).is_dir() {
-        let ctx = crate::DeviceArgs {
-            backend: a.backend.clone(),
-            adapter: None,
-        }
-        .context()?;
-        crate::policy_cli::load_policy(std::path::Path::new(&a.policy), &ctx)?
-    } else {
-        eval::policies::builtin(&a.policy)?
-    };
+    let mut policy = policies.load(&a.policy)?;
     let (stop, bar) = stop_and_progress(eps.len(), a.quiet)?;
     let cfg = RunConfig {
         envs: a.envs,

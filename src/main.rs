@@ -63,13 +63,25 @@ pub struct DeviceArgs {
 }
 
 impl DeviceArgs {
-    pub fn context(&self) -> Result<Context> {
-        let backend: BackendChoice = self.backend.parse()?;
-        Ok(Context::new(&ContextOptions {
-            backend,
+    pub fn options(&self) -> Result<ContextOptions> {
+        Ok(ContextOptions {
+            backend: self.backend.parse()?,
             adapter_name: self.adapter.clone(),
-        })?)
+        })
     }
+
+    pub fn context(&self) -> Result<Context> {
+        Ok(Context::new(&self.options()?)?)
+    }
+}
+
+/// The one policy factory of every command: the built-in policies and checkpoint folders (on
+/// `device`, opened only when a folder is loaded).
+pub fn policies(device: &DeviceArgs) -> Result<policy::Factory> {
+    let mut f = policy::Factory::default();
+    eval::policies::register(&mut f);
+    models::register(&mut f, device.options()?);
+    Ok(f)
 }
 
 #[derive(Args)]

@@ -6,13 +6,13 @@ use std::time::Instant;
 
 use anyhow::{bail, Context as _, Result};
 use clap::{Args, Subcommand};
-use engine::{Context, DType, Recorder, Tensor};
+use engine::{DType, Recorder, Tensor};
 use models::checkpoint::Checkpoint;
 use models::dinov2::{Dinov2, Dinov2Config};
 use models::expert::{Caching, Expert, ExpertConfig, KeyValues, TextInput};
 use models::paravla::{self, InitOptions, ParaVla, Preset};
 use models::preprocess::{Preprocess, Resize};
-use models::{Frames, Observation, Policy};
+use models::{Frames, Observation};
 use safetensors::SafeTensors;
 use serde_json::json;
 
@@ -499,9 +499,4 @@ pub fn bench_policy(a: BenchPolicyArgs) -> Result<()> {
         );
     }
     Ok(())
-}
-
-/// A model policy for `paravla eval --policy DIR`.
-pub fn load_policy(dir: &std::path::Path, ctx: &Context) -> Result<Box<dyn Policy>> {
-    Ok(Box::new(ParaVla::load(ctx, dir)?))
 }

@@ -339,7 +339,7 @@ fn replay_demo(a: &ReplayArgs) -> Result<()> {
     let mut out = w.reset(&scene, task, state, fixture(&scene, demo.fixture_episode)?)?;
     let mut rows = vec![row(&w, &out.obs, out.success)];
     for _ in 0..demo.wait_steps {
-        out = w.step(&eval::policies::NOOP_ACTION);
+        out = w.step(&sim::WAIT_ACTION);
         rows.push(row(&w, &out.obs, out.success));
     }
     let mut max_err = 0f64;

@@ -21,7 +21,7 @@ use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::AtomicBool;
 
-use models::{Action, Observation, Policy, PolicyError};
+use policy::{Action, Observation, Policy, PolicyError};
 use safetensors::tensor::TensorView;
 use safetensors::Dtype;
 use sim::Scene;

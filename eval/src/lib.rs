@@ -7,6 +7,7 @@ pub mod episodes;
 pub mod error;
 pub mod metrics;
 pub mod report;
+pub mod results;
 
 pub use episodes::{Episode, Filter, Suite};
 pub use error::{Error, Result};

@@ -1,16 +1,18 @@
 //! Built-in policies that need no trained weights, so the pipeline is testable end to end:
-//! `noop` (LIBERO's wait action, never succeeds unless physics does it) and `replay:FILE`
-//! (recorded actions: one list for every episode, or a map episode key → list).
+//! `noop` (LIBERO's wait action, never succeeds unless physics does it), `scripted` (the
+//! privileged expert of [`crate::scripted`]) and `replay:FILE` (recorded actions: one list for
+//! every episode, or a map episode key → list), registered with the policy factory by
+//! [`register`].
 
 use std::collections::HashMap;
 use std::path::Path;
 
-use models::{Action, Observation, Policy, PolicyError};
+use policy::{Action, Factory, Observation, Policy, PolicyError};
 use serde_json::Value;
+use sim::WAIT_ACTION;
 
 use crate::error::{file_err, Error, Result};
 
-pub const NOOP_ACTION: Action = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0];
 const NOOP_CHUNK: usize = 8;
 
 pub struct Noop;
@@ -20,7 +22,7 @@ impl Policy for Noop {
         "noop".into()
     }
     fn act(&mut self, obs: &[Observation]) -> std::result::Result<Vec<Vec<Action>>, PolicyError> {
-        Ok(obs.iter().map(|_| vec![NOOP_ACTION; NOOP_CHUNK]).collect())
+        Ok(obs.iter().map(|_| vec![WAIT_ACTION; NOOP_CHUNK]).collect())
     }
 }
 
@@ -109,25 +111,26 @@ impl Policy for Replay {
                     *at = end;
                     chunk
                 } else {
-                    vec![NOOP_ACTION; NOOP_CHUNK]
+                    vec![WAIT_ACTION; NOOP_CHUNK]
                 }
             })
             .collect())
     }
 }
 
-/// `noop` or `replay:FILE`.
-pub fn builtin(spec: &str) -> Result<Box<dyn Policy>> {
-    if spec == "noop" {
-        return Ok(Box::new(Noop));
-    }
-    if spec == "scripted" {
-        return Ok(Box::new(crate::scripted::Scripted::default()));
-    }
-    if let Some(file) = spec.strip_prefix("replay:") {
-        return Ok(Box::new(Replay::from_file(Path::new(file))?));
-    }
-    Err(Error::Invalid(format!(
-        "unknown policy `{spec}` (noop, scripted, replay:FILE, or a ParaVLA checkpoint folder)"
-    )))
+/// Registers `noop`, `scripted` and `replay:FILE` with a policy factory.
+pub fn register(f: &mut Factory) {
+    f.name("noop", Box::new(|_| Ok(Box::new(Noop))))
+        .name(
+            "scripted",
+            Box::new(|_| Ok(Box::new(crate::scripted::Scripted::default()))),
+        )
+        .prefix(
+            "replay:",
+            "replay:FILE",
+            Box::new(|file| {
+                let r = Replay::from_file(Path::new(file)).map_err(PolicyError::new)?;
+                Ok(Box::new(r))
+            }),
+        );
 }

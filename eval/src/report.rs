@@ -35,31 +35,14 @@ pub fn read_results(path: &Path) -> Result<Vec<Record>> {
     let first = text.lines().find(|l| !l.trim().is_empty()).unwrap_or("");
     let mut out = Vec::new();
     if first.trim_start().starts_with('{') {
-        for (i, line) in text.lines().enumerate() {
-            if line.trim().is_empty() {
-                continue;
-            }
-            let v: Value = match serde_json::from_str(line) {
-                Ok(v) => v,
-                // a run killed mid-write leaves a partial last line; it is not an episode
-                Err(_) if i + 1 == text.lines().count() && !text.ends_with('\n') => break,
-                Err(e) => return Err(file_err(&name, format!("line {}: {e}", i + 1))),
-            };
-            let key = v["episode_key"]
-                .as_str()
-                .ok_or_else(|| file_err(&name, format!("line {}: no `episode_key`", i + 1)))?;
-            let success = v["success"].as_bool().ok_or_else(|| {
-                file_err(
-                    &name,
-                    format!("line {}: `success` must be true or false", i + 1),
-                )
-            })?;
-            out.push(Record {
-                key: key.to_string(),
-                seed: v["seed"].as_u64(),
-                success,
-            });
-        }
+        out = crate::results::read(path)?
+            .into_iter()
+            .map(|r| Record {
+                key: r.episode_key,
+                seed: Some(r.seed),
+                success: r.success,
+            })
+            .collect();
     } else {
         let mut rdr = csv::Reader::from_reader(text.as_bytes());
         let headers = rdr.headers().map_err(|e| file_err(&name, e))?.clone();

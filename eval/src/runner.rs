@@ -4,24 +4,20 @@
 //! a `sim::Batch`; environments that need actions are served by one batched policy call, and
 //! each policy chunk is executed whole (its length is the replanning horizon).
 //!
-//! Results: one JSON line per finished episode, appended and flushed as it ends. A restart
-//! skips the (episode, seed) pairs already in the file, and drops a partial last line left by
-//! a kill, so an interrupted run completes to the same set of records.
+//! What the policy sees is assembled on the simulator side ([`sim::Observer`]); results go to
+//! a [`ResultsFile`], one record per finished episode, so a restart resumes.
 
-use std::collections::{HashSet, VecDeque};
-use std::fs::{File, OpenOptions};
-use std::io::Write;
-use std::path::{Path, PathBuf};
+use std::collections::VecDeque;
+use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
 
-use models::{Action, Frames, Observation, Policy};
-use serde_json::json;
-use sim::render::{rotate_180, Camera, Renderer};
-use sim::{Batch, Scene, StepOutput, WAIT_ACTION};
+use policy::{Action, Frames, Observation, Policy};
+use sim::{Batch, Observer, Scene, StepOutput, WAIT_ACTION};
 
 use crate::episodes::Episode;
-use crate::error::{file_err, Error, Result};
+use crate::error::{Error, Result};
+use crate::results::{EpisodeRecord, ResultsFile};
 
 #[derive(Clone, Debug)]
 pub struct RunConfig {
@@ -46,80 +42,6 @@ pub fn episode_seed(base: u64, key: &str) -> u64 {
     z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
     z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
     z ^ (z >> 31)
-}
-
-/// The results file: the keys already done, then appends.
-pub struct ResultsFile {
-    file: File,
-    path: PathBuf,
-    done: HashSet<(String, u64)>,
-}
-
-impl ResultsFile {
-    pub fn open(path: &Path) -> Result<ResultsFile> {
-        let name = path.display().to_string();
-        let mut done = HashSet::new();
-        if path.exists() {
-            let text = std::fs::read_to_string(path).map_err(|e| file_err(&name, e))?;
-            let complete = match text.rfind('\n') {
-                Some(i) => i + 1,
-                None => 0,
-            };
-            if complete < text.len() {
-                // a partial record from a killed run: drop it
-                let f = OpenOptions::new()
-                    .write(true)
-                    .open(path)
-                    .map_err(|e| file_err(&name, e))?;
-                f.set_len(complete as u64).map_err(|e| file_err(&name, e))?;
-            }
-            for (i, line) in text[..complete].lines().enumerate() {
-                if line.trim().is_empty() {
-                    continue;
-                }
-                let v: serde_json::Value = serde_json::from_str(line)
-                    .map_err(|e| file_err(&name, format!("line {}: {e}", i + 1)))?;
-                let (Some(k), Some(s)) = (v["episode_key"].as_str(), v["seed"].as_u64()) else {
-                    return Err(file_err(
-                        &name,
-                        format!("line {}: no episode_key/seed", i + 1),
-                    ));
-                };
-                done.insert((k.to_string(), s));
-            }
-        }
-        let file = OpenOptions::new()
-            .create(true)
-            .append(true)
-            .open(path)
-            .map_err(|e| file_err(&name, e))?;
-        Ok(ResultsFile {
-            file,
-            path: path.to_path_buf(),
-            done,
-        })
-    }
-
-    pub fn is_done(&self, key: &str, seed: u64) -> bool {
-        self.done.contains(&(key.to_string(), seed))
-    }
-
-    pub fn len(&self) -> usize {
-        self.done.len()
-    }
-
-    pub fn is_empty(&self) -> bool {
-        self.done.is_empty()
-    }
-
-    fn append(&mut self, record: &serde_json::Value) -> Result<()> {
-        let mut line = serde_json::to_string(record).expect("a JSON value serialises");
-        line.push('\n');
-        self.file
-            .write_all(line.as_bytes())
-            .and_then(|_| self.file.flush())
-            .map_err(|e| file_err(self.path.display(), e))
-    }
 }
 
 /// What the caller's progress display receives after each finished episode.
@@ -171,19 +93,13 @@ pub fn run(
         return Ok(summary);
     }
     let n = cfg.envs.clamp(1, pending.len());
-    let first_task = scene.tasks.get(pending[0].0.task_id).ok_or_else(|| {
-        Error::Invalid(format!(
-            "task {} of {}",
-            pending[0].0.task_id, pending[0].0.key
-        ))
-    })?;
-    let mut batch = Batch::new(scene, first_task, n, cfg.threads)?;
-    let frame_size = policy.frame_size();
-    let wants_privileged = policy.privileged();
-    let mut renderer = match frame_size {
-        Some(s) => Some(Renderer::new(scene, s)?),
-        None => None,
+    let start = |ep: &Episode| {
+        scene
+            .episode_start(ep.task_id, ep.init_state, ep.fixture_episode)
+            .map_err(|e| Error::Invalid(format!("episode {}: {e}", ep.key)))
     };
+    let mut batch = Batch::new(scene, start(pending[0].0)?.task, n, cfg.threads)?;
+    let mut observer = Observer::new(scene, policy.frame_size(), policy.privileged())?;
     let policy_id = policy.id();
     let mut slots: Vec<Option<Slot>> = (0..n).map(|_| None).collect();
     let mut next = 0;
@@ -195,22 +111,8 @@ pub fn run(
         for (i, slot) in slots.iter_mut().enumerate() {
             if slot.is_none() && next < pending.len() {
                 let (ep, seed) = pending[next];
-                let task = scene.tasks.get(ep.task_id).ok_or_else(|| {
-                    Error::Invalid(format!("episode {}: no task {}", ep.key, ep.task_id))
-                })?;
-                let state = task.init_states.get(ep.init_state).ok_or_else(|| {
-                    Error::Invalid(format!(
-                        "episode {}: no init state {}",
-                        ep.key, ep.init_state
-                    ))
-                })?;
-                let fx = scene.fixtures.get(ep.fixture_episode).ok_or_else(|| {
-                    Error::Invalid(format!(
-                        "episode {}: no fixture episode {}",
-                        ep.key, ep.fixture_episode
-                    ))
-                })?;
-                let last = batch.reset(i, scene, task, state, fx)?;
+                let st = start(ep)?;
+                let last = batch.reset(i, scene, st.task, st.state, st.fixtures)?;
                 policy.reset(i, &ep.key);
                 *slot = Some(Slot {
                     ep: next,
@@ -240,38 +142,21 @@ pub fn run(
             for &i in &need {
                 let s = slots[i].as_ref().unwrap();
                 let ep = pending[s.ep].0;
-                let frames = match (&mut renderer, frame_size) {
-                    (Some(r), Some(size)) => {
-                        let w = batch.world_mut(i);
-                        Some(Frames {
-                            size,
-                            agentview: rotate_180(&r.render(w, Camera::AgentView)?, size),
-                            wrist: rotate_180(&r.render(w, Camera::EyeInHand)?, size),
-                        })
-                    }
-                    _ => None,
-                };
+                let seen =
+                    observer.observe(batch.world_mut(i), &scene.tasks[ep.task_id], s.last.obs)?;
                 obs.push(Observation {
                     env: i,
                     episode_seed: s.seed,
                     step: s.steps as u64,
                     task_id: ep.task_id,
                     instruction: ep.instruction.clone(),
-                    state: s.last.obs,
-                    frames,
-                    privileged: wants_privileged.then(|| {
-                        let w = &batch.worlds()[i];
-                        let task = &scene.tasks[ep.task_id];
-                        let objects = task
-                            .objects
-                            .iter()
-                            .filter_map(|(n, o)| w.position(&o.root_body).map(|p| (n.clone(), p)));
-                        let sites = task
-                            .sites
-                            .keys()
-                            .filter_map(|n| w.position(n).map(|p| (n.clone(), p)));
-                        objects.chain(sites).collect()
+                    state: seen.state,
+                    frames: seen.frames.map(|f| Frames {
+                        size: f.size,
+                        agentview: f.agentview,
+                        wrist: f.wrist,
                     }),
+                    privileged: seen.privileged,
                 });
             }
             let chunks = policy.act(&obs).map_err(|e| Error::Policy {
@@ -304,9 +189,9 @@ pub fn run(
                     actions[i] = s.queue.pop_front().unwrap();
                     policy_step[i] = true;
                 }
-                // frames for the next policy call come from this step's observation time
-                if frame_size.is_some() && s.wait_left == 0 && s.queue.is_empty() {
-                    batch.world_mut(i).capture_frame_state();
+                // the next policy call reads this step's observation
+                if s.wait_left == 0 && s.queue.is_empty() {
+                    observer.before_step(batch.world_mut(i));
                 }
             }
         }
@@ -321,11 +206,17 @@ pub fn run(
             if outs[i].success || s.steps >= cfg.max_steps {
                 let ep = pending[s.ep].0;
                 let success = outs[i].success;
-                results.append(&json!({
-                    "episode_key": ep.key, "suite": ep.suite.name(), "task_id": ep.task_id, "seed": s.seed,
-                    "success": success, "steps": s.steps, "instruction": ep.instruction, "policy": policy_id,
-                    "wall_time_s": s.t0.elapsed().as_secs_f64(),
-                }))?;
+                results.append(&EpisodeRecord {
+                    episode_key: ep.key.clone(),
+                    instruction: ep.instruction.clone(),
+                    policy: policy_id.clone(),
+                    seed: s.seed,
+                    steps: s.steps,
+                    success,
+                    suite: ep.suite.name().to_string(),
+                    task_id: ep.task_id,
+                    wall_time_s: s.t0.elapsed().as_secs_f64(),
+                })?;
                 summary.ran += 1;
                 summary.successes += success as usize;
                 slots[i] = None;

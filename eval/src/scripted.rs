@@ -12,7 +12,7 @@ use std::collections::{BTreeMap, HashMap};
 
 use std::f64::consts::FRAC_PI_2;
 
-use models::{Action, Observation, Policy, PolicyError};
+use policy::{Action, Observation, Policy, PolicyError};
 
 #[derive(Clone, Copy, Debug)]
 enum Target {

@@ -7,11 +7,12 @@ pub mod dinov2;
 pub mod expert;
 pub mod flow;
 pub mod paravla;
-pub mod policy;
 pub mod preprocess;
+pub mod registry;
 pub mod resample;
 pub mod t5;
 pub mod text_cache;
 pub mod tokenizer;
 
 pub use policy::{Action, Frames, Observation, Policy, PolicyError};
+pub use registry::{load_policy, register};

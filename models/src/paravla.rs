@@ -20,10 +20,10 @@ use crate::checkpoint::{self, Checkpoint, CheckpointError, NamedTensor, Result};
 use crate::dinov2::{Dinov2, Dinov2Config};
 use crate::expert::{Caching, Expert, ExpertConfig, KeyValues, TextInput};
 use crate::flow::TemporalEnsembler;
-use crate::policy::{Action, Observation, Policy, PolicyError};
 use crate::preprocess::{Preprocess, Resize};
 use crate::t5::{T5Config, T5Encoder, TokenBatch};
 use crate::tokenizer::T5Tokenizer;
+use policy::{Action, Observation, Policy, PolicyError};
 
 pub const FORMAT_VERSION: u64 = 1;
 

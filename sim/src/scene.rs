@@ -7,9 +7,9 @@ use mujoco_rs::mujoco_c::{mj_forward, mjtObj};
 use mujoco_rs::prelude::{MjData, MjModel};
 
 use crate::controller::{read_arm_state, ArmIds, ArmState, Scratch};
-use crate::error::{Error, Result};
+use crate::error::{data_err, Error, Result};
 use crate::mj;
-use crate::tasks::{self, FixturePoses, Task, MODEL_XML};
+use crate::tasks::{self, FixturePoses, Task, MODEL_XML, STATE_LEN};
 
 /// Environment variable naming the LIBERO asset folder (the one holding `libero/` and
 /// `robosuite/`).
@@ -34,6 +34,14 @@ pub fn referenced_assets() -> Vec<String> {
     out.sort();
     out.dedup();
     out
+}
+
+/// Where an episode starts: its task, init state and fixture poses ([`Scene::episode_start`]).
+#[derive(Clone, Copy, Debug)]
+pub struct EpisodeStart<'a> {
+    pub task: &'a Task,
+    pub state: &'a [f64; STATE_LEN],
+    pub fixtures: &'a FixturePoses,
 }
 
 pub struct Scene {
@@ -157,6 +165,43 @@ impl Scene {
 
     pub fn task(&self, key: &str) -> Result<&Task> {
         tasks::find_task(&self.tasks, key)
+    }
+
+    /// The start of a LIBERO episode: task `task_id`, row `init_state` of its init states and the
+    /// openpi fixture poses of episode `fixture_episode`, each checked against its range.
+    pub fn episode_start(
+        &self,
+        task_id: usize,
+        init_state: usize,
+        fixture_episode: usize,
+    ) -> Result<EpisodeStart<'_>> {
+        let task = self
+            .tasks
+            .get(task_id)
+            .ok_or_else(|| Error::UnknownTask(task_id.to_string()))?;
+        let state = task.init_states.get(init_state).ok_or_else(|| {
+            data_err(
+                format!("task {task_id}"),
+                format!(
+                    "init state {init_state} is out of range (0..{})",
+                    task.init_states.len()
+                ),
+            )
+        })?;
+        let fixtures = self.fixtures.get(fixture_episode).ok_or_else(|| {
+            data_err(
+                "fixture poses",
+                format!(
+                    "fixture episode {fixture_episode} is out of range (0..{})",
+                    self.fixtures.len()
+                ),
+            )
+        })?;
+        Ok(EpisodeStart {
+            task,
+            state,
+            fixtures,
+        })
     }
 
     pub fn nq(&self) -> usize {

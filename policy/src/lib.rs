@@ -1,5 +1,11 @@
-//! The interface between policies and the evaluator: plain data, no simulator types, so models
-//! stay independent of MuJoCo.
+//! The interface between policies and whatever drives them (the evaluator, `paravla act`, a
+//! server): plain data and one trait, so models stay independent of MuJoCo and the evaluator of
+//! the GPU stack. [`Factory`] turns a policy spec (`noop`, `replay:FILE`, a checkpoint folder)
+//! into a policy through the loaders the crates that implement policies register.
+
+mod factory;
+
+pub use factory::{Factory, Loader};
 
 /// A 7-d LIBERO action `[dx, dy, dz, rx, ry, rz, gripper]` in [-1, 1] (delta end-effector pose;
 /// gripper < 0 opens).
@@ -13,6 +19,10 @@ pub struct Frames {
     pub agentview: Vec<u8>,
     pub wrist: Vec<u8>,
 }
+
+/// Simulator ground truth for scripted experts: world positions of the task's objects (root
+/// bodies) and sites, by name.
+pub type Privileged = std::collections::BTreeMap<String, [f64; 3]>;
 
 /// What a policy sees of one environment when it is asked for actions.
 #[derive(Clone, Debug)]
@@ -29,18 +39,23 @@ pub struct Observation {
     pub state: [f64; 8],
     /// Present when [`Policy::frame_size`] asks for frames.
     pub frames: Option<Frames>,
-    /// Simulator ground truth for scripted experts (when [`Policy::privileged`] is true):
-    /// world positions of the task's objects (root bodies) and sites, by name.
-    pub privileged: Option<std::collections::BTreeMap<String, [f64; 3]>>,
+    /// Present when [`Policy::privileged`] is true.
+    pub privileged: Option<Privileged>,
 }
 
 #[derive(Debug, thiserror::Error)]
 #[error("{0}")]
 pub struct PolicyError(pub String);
 
-/// A policy evaluated by `eval::runner`: one batched call returns an action chunk per
-/// observation; the runner executes the whole chunk before asking that environment again, so
-/// the chunk length is the replanning horizon.
+impl PolicyError {
+    pub fn new(message: impl std::fmt::Display) -> Self {
+        PolicyError(message.to_string())
+    }
+}
+
+/// A policy evaluated by the runner: one batched call returns an action chunk per observation;
+/// the runner executes the whole chunk before asking that environment again, so the chunk
+/// length is the replanning horizon.
 pub trait Policy {
     /// Identifier written into results (`noop`, `replay:FILE`, a checkpoint path).
     fn id(&self) -> String;

@@ -1,0 +1,46 @@
+//! Checkpoint folders as policies: the folder's `config.json` names its `model_type`, which
+//! picks the model that loads it. [`register`] adds this to the policy factory every command
+//! uses.
+
+use std::path::Path;
+
+use engine::{Context, ContextOptions};
+use policy::{Factory, Policy, PolicyError};
+
+use crate::checkpoint::{CheckpointError, Result};
+use crate::paravla::ParaVla;
+
+/// The model types a checkpoint folder may hold.
+pub const MODEL_TYPES: &[&str] = &["paravla"];
+
+/// Loads the policy a checkpoint folder holds.
+pub fn load_policy(ctx: &Context, dir: &Path) -> Result<Box<dyn Policy>> {
+    let cfg = dir.join("config.json");
+    // an unreadable config is reported by the model's own loader, which names the field
+    let model_type = std::fs::read_to_string(&cfg)
+        .ok()
+        .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
+        .and_then(|v| v["model_type"].as_str().map(String::from));
+    match model_type.as_deref() {
+        Some("paravla") | None => Ok(Box::new(ParaVla::load(ctx, dir)?)),
+        Some(other) => Err(CheckpointError::File {
+            path: cfg.display().to_string(),
+            message: format!(
+                "`model_type` {other:?} is not a model this build runs ({})",
+                MODEL_TYPES.join(", ")
+            ),
+        }),
+    }
+}
+
+/// Registers checkpoint folders with a policy factory; the GPU context is opened with
+/// `device` when the first folder is loaded (built-in policies need none).
+pub fn register(f: &mut Factory, device: ContextOptions) {
+    f.folder(
+        "a ParaVLA checkpoint folder",
+        Box::new(move |dir| {
+            let ctx = Context::new(&device).map_err(PolicyError::new)?;
+            load_policy(&ctx, Path::new(dir)).map_err(PolicyError::new)
+        }),
+    );
+}
