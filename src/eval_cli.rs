@@ -1,6 +1,5 @@
 //! `paravla eval` and `paravla report`.
 
-use std::collections::HashMap;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
@@ -142,43 +141,18 @@ pub fn eval(a: EvalArgs) -> Result<()> {
         }
     );
     if !summary.stopped {
-        let recs = report::read_results(&a.out)?;
-        let keys: std::collections::HashSet<&str> = eps.iter().map(|e| e.key.as_str()).collect();
-        let mine: Vec<_> = recs
-            .into_iter()
-            .filter(|r| keys.contains(r.key.as_str()))
-            .collect();
-        let v = report::build(
-            &mine,
-            &index(&scene),
-            None,
-            &ReportOptions {
-                bootstrap_draws: 0,
-                ..Default::default()
-            },
-        )?;
+        let r = report::of_run(&a.out, &eps)?;
         eprintln!(
             "SR {:.1}% of {}{}",
-            v["sr"].as_f64().unwrap_or(f64::NAN),
-            v["n"],
-            v["pride"]["0.5"]["rounded"]
-                .as_f64()
-                .map(|p| format!(", PRIDE(0.5) {p:.1}"))
+            r.all.sr,
+            r.all.n,
+            r.all
+                .pride_at(0.5)
+                .map(|p| format!(", PRIDE(0.5) {:.1}", p.rounded))
                 .unwrap_or_default()
         );
     }
     Ok(())
-}
-
-fn index(scene: &sim::Scene) -> HashMap<String, eval::Episode> {
-    let mut m: HashMap<String, eval::Episode> = episodes::libero_goal(&scene.tasks)
-        .into_iter()
-        .map(|e| (e.key.clone(), e))
-        .collect();
-    if let Ok(p) = episodes::libero_para() {
-        m.extend(p.into_iter().map(|e| (e.key.clone(), e)));
-    }
-    m
 }
 
 fn read_all(files: &[PathBuf]) -> Result<Vec<report::Record>> {
@@ -191,16 +165,7 @@ fn read_all(files: &[PathBuf]) -> Result<Vec<report::Record>> {
 
 pub fn report_cmd(a: ReportArgs) -> Result<()> {
     // LIBERO-Goal keys need the task list only (no assets): the vendored task files suffice
-    let tasks = sim::tasks::tasks()?;
-    let mut idx: HashMap<String, eval::Episode> = episodes::libero_goal(&tasks)
-        .into_iter()
-        .map(|e| (e.key.clone(), e))
-        .collect();
-    idx.extend(
-        episodes::libero_para()?
-            .into_iter()
-            .map(|e| (e.key.clone(), e)),
-    );
+    let idx = episodes::index(&sim::tasks::tasks()?)?;
     let recs = read_all(&a.results)?;
     let base = if a.baseline.is_empty() {
         None
@@ -214,10 +179,14 @@ pub fn report_cmd(a: ReportArgs) -> Result<()> {
     };
     let mut v = report::build(&recs, &idx, base.as_deref(), &opts)?;
     if !a.canonical.is_empty() {
-        v["paraphrase_drop"] = report::paraphrase_drop(&recs, &idx, &read_all(&a.canonical)?)?;
+        v.paraphrase_drop = Some(report::paraphrase_drop(
+            &recs,
+            &idx,
+            &read_all(&a.canonical)?,
+        )?);
     }
     match a.format.as_str() {
-        "json" => println!("{}", serde_json::to_string_pretty(&v)?),
+        "json" => println!("{}", serde_json::to_string_pretty(&v.to_json())?),
         "md" | "markdown" => print!("{}", report::markdown(&v)),
         f => bail!("unknown --format `{f}` (json or md)"),
     }

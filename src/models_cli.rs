@@ -1,11 +1,10 @@
-//! `paravla encode-text`, `paravla tokenize`, `paravla bench t5`.
+//! `paravla encode-text`, `paravla tokenize`, `paravla encode-image`.
 
 use std::path::PathBuf;
-use std::time::Instant;
 
 use anyhow::{bail, Context as _, Result};
 use clap::Args;
-use models::t5::{T5Config, T5Encoder, TokenBatch};
+use models::t5::{T5Encoder, TokenBatch};
 use models::tokenizer::T5Tokenizer;
 use serde_json::json;
 
@@ -40,20 +39,6 @@ pub struct TokenizeArgs {
     text: String,
     #[arg(long)]
     json: bool,
-}
-
-#[derive(Args)]
-pub struct BenchT5Args {
-    /// t5-large (ReLU) or flan-t5-large (gated GELU); random weights, real configuration.
-    #[arg(long, default_value = "t5-large")]
-    config: String,
-    /// Instruction lengths in tokens.
-    #[arg(long, default_value = "1,8,16,32,64", value_delimiter = ',')]
-    lengths: Vec<usize>,
-    #[arg(long)]
-    json: bool,
-    #[command(flatten)]
-    device: DeviceArgs,
 }
 
 fn ids_from_json(path: &PathBuf) -> Result<TokenBatch> {
@@ -166,97 +151,6 @@ pub fn tokenize(a: TokenizeArgs) -> Result<()> {
         for (id, t) in e.ids.iter().zip(&e.tokens) {
             println!("{id:>6}  {t}");
         }
-    }
-    Ok(())
-}
-
-pub fn bench_t5(a: BenchT5Args) -> Result<()> {
-    let ctx = a.device.context()?;
-    let cfg = match a.config.as_str() {
-        "t5-large" => T5Config::t5_large(),
-        "flan-t5-large" => T5Config::flan_t5_large(),
-        c => bail!("unknown --config `{c}` (t5-large or flan-t5-large)"),
-    };
-    let t0 = Instant::now();
-    let enc = T5Encoder::random(&ctx, cfg.clone(), 7)?;
-    let init_s = t0.elapsed().as_secs_f64();
-    let info = ctx.adapter_info().clone();
-    if !a.json {
-        println!("{} on {} ({:?}): {:.2} GB of f32 weights on the device (+ {:.0} MB embedding table on the host), random init {init_s:.1} s", a.config, info.name, info.backend, enc.weight_bytes() as f64 * 1e-9, (cfg.vocab_size * cfg.d_model * 4) as f64 * 1e-6);
-        println!(
-            "{:>7} {:>10} {:>10} {:>9} {:>8}",
-            "tokens", "ms", "GFLOP", "GFLOP/s", "disp"
-        );
-    }
-    let mut rows = Vec::new();
-    let mut warmed = false;
-    for &l in &a.lengths {
-        if l == 0 {
-            bail!("lengths must be at least 1");
-        }
-        let batch = TokenBatch {
-            ids: vec![(0..l).map(|i| (i * 37 % cfg.vocab_size) as u32).collect()],
-            mask: vec![vec![1; l]],
-        };
-        if !warmed {
-            enc.encode(&batch)?; // compiles the pipelines
-            warmed = true;
-        }
-        let mut rec = ctx.recorder("t5 bench");
-        let (y, _) = enc.forward(&mut rec, &batch, false)?;
-        let r = rec.read(&y);
-        let t = Instant::now();
-        let sub = rec.submit();
-        r.wait()?;
-        let s = t.elapsed().as_secs_f64();
-        let flop = cfg.flops(l);
-        if !a.json {
-            println!(
-                "{l:>7} {:>10.2} {:>10.2} {:>9.2} {:>8}",
-                s * 1e3,
-                flop * 1e-9,
-                flop / s * 1e-9,
-                sub.dispatches
-            );
-        }
-        rows.push(json!({"tokens": l, "ms": s * 1e3, "gflop": flop * 1e-9, "gflops": flop / s * 1e-9, "dispatches": sub.dispatches, "submits": 1}));
-    }
-    // padding check at this size: a padded batch of (12, 5) tokens equals each sequence alone
-    let a12: Vec<u32> = (0..12).map(|i| (i * 101 % cfg.vocab_size) as u32).collect();
-    let a5: Vec<u32> = (0..5)
-        .map(|i| (i * 53 % cfg.vocab_size + 7) as u32)
-        .collect();
-    let padded = enc.encode(&TokenBatch::pad(&[a12.clone(), a5.clone()]))?;
-    let d = cfg.d_model;
-    let mut worst = 0f32;
-    for (s, seq) in [a12, a5].iter().enumerate() {
-        let alone = enc.encode(&TokenBatch {
-            ids: vec![seq.clone()],
-            mask: vec![vec![1; seq.len()]],
-        })?;
-        let scale = alone.iter().fold(0f32, |m, v| m.max(v.abs()));
-        let got = &padded[s * 12 * d..(s * 12 + seq.len()) * d];
-        worst = worst.max(
-            alone
-                .iter()
-                .zip(got)
-                .map(|(x, y)| (x - y).abs())
-                .fold(0f32, f32::max)
-                / scale,
-        );
-    }
-    if a.json {
-        println!(
-            "{}",
-            serde_json::to_string_pretty(
-                &json!({"config": a.config, "adapter": info.name, "backend": format!("{:?}", info.backend), "weight_bytes": enc.weight_bytes(), "embedding_bytes_host": cfg.vocab_size * cfg.d_model * 4, "results": rows, "padded_vs_unpadded_max_rel_err": worst})
-            )?
-        );
-    } else {
-        println!("padded batch (12, 5 tokens) vs each sequence alone: max rel err {worst:.2e}");
-    }
-    if worst > 1e-5 {
-        bail!("padded and unpadded outputs differ by {worst:e} (> 1e-5)");
     }
     Ok(())
 }
@@ -374,75 +268,5 @@ pub fn encode_image(a: EncodeImageArgs) -> Result<()> {
         "encoded {b} image(s) -> {} ({b}, {t}, {d})",
         a.out.display()
     );
-    Ok(())
-}
-
-#[derive(Args)]
-pub struct BenchDinoArgs {
-    /// Images per forward (both cameras of N environments = 2N).
-    #[arg(long, default_value = "1,2,8", value_delimiter = ',')]
-    batch: Vec<usize>,
-    #[arg(long, default_value_t = 224)]
-    size: usize,
-    #[arg(long)]
-    json: bool,
-    #[command(flatten)]
-    device: DeviceArgs,
-}
-
-pub fn bench_dinov2(a: BenchDinoArgs) -> Result<()> {
-    let ctx = a.device.context()?;
-    let cfg = models::dinov2::Dinov2Config::large();
-    let m = models::dinov2::Dinov2::random(&ctx, cfg.clone(), 7)?;
-    let info = ctx.adapter_info().clone();
-    if !a.json {
-        println!(
-            "dinov2-large (random weights) at {0}x{0} on {1} ({2:?})",
-            a.size, info.name, info.backend
-        );
-        println!(
-            "{:>6} {:>12} {:>12} {:>9} {:>6}",
-            "batch", "ms/forward", "ms/image", "GFLOP/s", "disp"
-        );
-    }
-    let mut rows = Vec::new();
-    let mut warmed = false;
-    for &b in &a.batch {
-        let n = b * 3 * a.size * a.size;
-        let px = ctx.upload_f32(
-            &[b, 3, a.size, a.size],
-            &engine::rng::normal(1, b as u64, 0, n),
-        )?;
-        if !warmed {
-            m.encode(&px)?;
-            warmed = true;
-        }
-        let mut rec = ctx.recorder("dinov2 bench");
-        let (y, _) = m.forward(&mut rec, &px, false)?;
-        let r = rec.read(&y);
-        let t = Instant::now();
-        let sub = rec.submit();
-        r.wait()?;
-        let s = t.elapsed().as_secs_f64();
-        let flop = cfg.flops(a.size, a.size) * b as f64;
-        if !a.json {
-            println!(
-                "{b:>6} {:>12.1} {:>12.1} {:>9.2} {:>6}",
-                s * 1e3,
-                s * 1e3 / b as f64,
-                flop / s * 1e-9,
-                sub.dispatches
-            );
-        }
-        rows.push(json!({"batch": b, "ms": s * 1e3, "ms_per_image": s * 1e3 / b as f64, "gflop": flop * 1e-9, "gflops": flop / s * 1e-9, "dispatches": sub.dispatches}));
-    }
-    if a.json {
-        println!(
-            "{}",
-            serde_json::to_string_pretty(
-                &json!({"model": "dinov2-large", "size": a.size, "adapter": info.name, "results": rows})
-            )?
-        );
-    }
     Ok(())
 }

@@ -149,17 +149,13 @@ fn numbers<const N: usize>(v: &Value, what: &str) -> Result<[f64; N]> {
     Ok(out)
 }
 
-fn fixture<'a>(scene: &'a Scene, e: usize) -> Result<&'a sim::FixturePoses> {
+fn fixture(scene: &Scene, e: usize) -> Result<&sim::FixturePoses> {
     scene.fixtures.get(e).with_context(|| {
         format!(
             "fixture episode {e} is out of range (0..{})",
             scene.fixtures.len()
         )
     })
-}
-
-fn row(w: &World, obs: &[f64; 8], success: bool) -> Value {
-    json!({"state": w.state().to_vec(), "obs": obs.to_vec(), "success": success})
 }
 
 pub fn run(cmd: SimCommand) -> Result<()> {
@@ -191,10 +187,10 @@ pub fn run(cmd: SimCommand) -> Result<()> {
                 .collect::<Result<Vec<_>>>()?;
             let mut w = World::new(&scene, task)?;
             let first = w.reset(&scene, task, &state, fixture(&scene, e)?)?;
-            let mut rows = vec![row(&w, &first.obs, first.success)];
+            let mut rows = vec![w.row(&first)];
             for act in &actions {
                 let out = w.step(act);
-                rows.push(row(&w, &out.obs, out.success));
+                rows.push(w.row(&out));
             }
             let out = a.out.as_ref().unwrap();
             std::fs::write(out, serde_json::to_string(&rows)?)
@@ -204,7 +200,7 @@ pub fn run(cmd: SimCommand) -> Result<()> {
                 actions.len(),
                 task.id,
                 task.name,
-                rows.last().unwrap()["success"]
+                rows.last().unwrap().success
             );
         }
         SimCommand::Success(a) => {
@@ -322,61 +318,32 @@ pub fn run(cmd: SimCommand) -> Result<()> {
 /// checks every step's 8-d state and the final success against the recording.
 fn replay_demo(a: &ReplayArgs) -> Result<()> {
     let path = a.demo.as_ref().unwrap();
-    let demo = eval::demos::read_demo(path)?;
-    let scene = a.assets.scene()?;
-    let task = scene
-        .tasks
-        .get(demo.task_id)
-        .with_context(|| format!("{}: no task {}", path.display(), demo.task_id))?;
-    let state = task.init_states.get(demo.init_state).with_context(|| {
-        format!(
-            "{}: init state {} is out of range",
-            path.display(),
-            demo.init_state
-        )
-    })?;
-    let mut w = World::new(&scene, task)?;
-    let mut out = w.reset(&scene, task, state, fixture(&scene, demo.fixture_episode)?)?;
-    let mut rows = vec![row(&w, &out.obs, out.success)];
-    for _ in 0..demo.wait_steps {
-        out = w.step(&sim::WAIT_ACTION);
-        rows.push(row(&w, &out.obs, out.success));
-    }
-    let mut max_err = 0f64;
-    let mut first_success = None;
-    for (t, act) in demo.action.iter().enumerate() {
-        for k in 0..8 {
-            max_err = max_err.max((out.obs[k] as f32 as f64 - demo.state[t][k] as f64).abs());
-        }
-        out = w.step(act);
-        rows.push(row(&w, &out.obs, out.success));
-        if out.success && first_success.is_none() {
-            first_success = Some(t + 1);
-        }
-    }
+    let r = eval::demos::replay(&a.assets.scene()?, path)?;
     if let Some(o) = &a.out {
-        std::fs::write(o, serde_json::to_string(&rows)?)
+        std::fs::write(o, serde_json::to_string(&r.rows)?)
             .with_context(|| format!("writing {}", o.display()))?;
     }
     println!(
-        "{}: task {} ({}), {} steps; max |state − recorded| {max_err:.2e}; success at the end: {} (first at policy step {:?})",
+        "{}: task {} ({}), {} steps; max |state − recorded| {:.2e}; success at the end: {} (first at policy step {:?})",
         path.display(),
-        task.id,
-        task.name,
-        demo.action.len(),
-        out.success,
-        first_success
+        r.demo.task_id,
+        r.task_name,
+        r.demo.action.len(),
+        r.max_state_err,
+        r.success,
+        r.first_success
     );
-    if !out.success {
+    if !r.success {
         bail!(
             "{}: the replay does not reproduce the recorded success",
             path.display()
         );
     }
-    if max_err > 0.0 {
+    if !r.is_exact() {
         bail!(
-            "{}: the replayed states differ from the recording by {max_err:e}",
-            path.display()
+            "{}: the replayed states differ from the recording by {:e}",
+            path.display(),
+            r.max_state_err
         );
     }
     Ok(())

@@ -392,3 +392,57 @@ pub fn time_cpu(case: &BenchCase, threads: usize, min_seconds: f64) -> f64 {
     }
     t0.elapsed().as_secs_f64() / reps as f64
 }
+
+/// One case measured on the GPU and on the CPU reference, side by side.
+#[derive(Clone, Debug)]
+pub struct KernelRow {
+    pub case: BenchCase,
+    pub flop: f64,
+    pub bytes: f64,
+    pub gpu: GpuTiming,
+    pub cpu_seconds: f64,
+}
+
+impl KernelRow {
+    /// GPU seconds per op: timestamps where the device has them, else wall clock.
+    pub fn gpu_seconds(&self) -> f64 {
+        self.gpu.gpu_seconds.unwrap_or(self.gpu.seconds)
+    }
+    pub fn gpu_gflops(&self) -> f64 {
+        self.flop / self.gpu_seconds() * 1e-9
+    }
+    pub fn gpu_gbps(&self) -> f64 {
+        self.bytes / self.gpu_seconds() * 1e-9
+    }
+    pub fn cpu_gflops(&self) -> f64 {
+        self.flop / self.cpu_seconds * 1e-9
+    }
+    /// > 1 when the GPU is faster.
+    pub fn gpu_over_cpu(&self) -> f64 {
+        self.cpu_seconds / self.gpu_seconds()
+    }
+}
+
+/// Measures `case` on the GPU (linear weights stored as `wdtype`) and on the CPU reference
+/// with `threads` threads, each for about `min_seconds`.
+pub fn measure(
+    ctx: &Context,
+    case: &BenchCase,
+    wdtype: DType,
+    threads: usize,
+    min_seconds: f64,
+) -> Result<KernelRow> {
+    let gpu = time_gpu(ctx, case, wdtype, min_seconds)?;
+    let cpu_seconds = time_cpu(case, threads, min_seconds);
+    let wbytes = match case.op {
+        BenchOp::Linear { .. } => wdtype,
+        BenchOp::Attention { .. } => DType::F32,
+    };
+    Ok(KernelRow {
+        case: case.clone(),
+        flop: case.flops(),
+        bytes: case.bytes(wbytes),
+        gpu,
+        cpu_seconds,
+    })
+}

@@ -203,7 +203,7 @@ impl Recorder {
         if groups.contains(&0) {
             return Ok(());
         }
-        let max_binding = self.ctx.limits().max_storage_buffer_binding_size as u64;
+        let max_binding = self.ctx.limits().max_storage_buffer_binding_size;
         for (i, a) in args.iter().enumerate() {
             if let Arg::T(t) = a {
                 if t.bytes() > max_binding {

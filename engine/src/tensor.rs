@@ -202,7 +202,7 @@ impl Context {
                 })
             }
         };
-        let limit = self.limits().max_storage_buffer_binding_size as u64;
+        let limit = self.limits().max_storage_buffer_binding_size;
         let bytes = view.data().len() as u64;
         if bytes > limit {
             return Err(Error::Tensor {

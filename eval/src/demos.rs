@@ -24,7 +24,7 @@ use std::sync::atomic::AtomicBool;
 use policy::{Action, Observation, Policy, PolicyError};
 use safetensors::tensor::TensorView;
 use safetensors::Dtype;
-use sim::Scene;
+use sim::{ReplayRow, Scene, World, WAIT_ACTION};
 
 use crate::error::{file_err, Error, Result};
 use crate::runner::{self, RunConfig, RunSummary};
@@ -217,17 +217,17 @@ pub fn record(
         return Err(Error::Invalid(e));
     }
     // keep successes, drop failures; the results file is the record of what was attempted
-    let results = crate::report::read_results(&cfg.results)?;
+    let results = crate::results::read(&cfg.results)?;
     let by_key: HashMap<&str, &Episode> = episodes.iter().map(|e| (e.key.as_str(), e)).collect();
     let mut per_task: BTreeMap<usize, TaskCount> = BTreeMap::new();
     let mut index = Vec::new();
     for r in &results {
-        let Some(ep) = by_key.get(r.key.as_str()) else {
+        let Some(ep) = by_key.get(r.episode_key.as_str()) else {
             continue;
         };
         let c = per_task.entry(ep.task_id).or_default();
         c.attempted += 1;
-        let name = format!("{}.safetensors", r.key);
+        let name = format!("{}.safetensors", r.episode_key);
         let (partial, saved) = (
             dir.join("partial").join(&name),
             dir.join("episodes").join(&name),
@@ -239,7 +239,7 @@ pub fn record(
             if saved.exists() {
                 c.saved += 1;
                 index.push(serde_json::json!({
-                    "file": format!("episodes/{name}"), "key": r.key, "task_id": ep.task_id,
+                    "file": format!("episodes/{name}"), "key": r.episode_key, "task_id": ep.task_id,
                     "instruction": ep.instruction, "init_state": ep.init_state,
                     "fixture_episode": ep.fixture_episode,
                 }));
@@ -342,5 +342,62 @@ pub fn read_demo(path: &Path) -> Result<Demo> {
             .chunks_exact(7)
             .map(|c| c.try_into().unwrap())
             .collect(),
+    })
+}
+
+/// A demonstration replayed from its start: every row, the largest difference between a
+/// replayed 8-d state and the recorded one, and the success.
+pub struct DemoReplay {
+    pub demo: Demo,
+    pub task_name: String,
+    /// The reset, the wait steps, then one row per recorded action.
+    pub rows: Vec<ReplayRow>,
+    pub max_state_err: f64,
+    pub success: bool,
+    /// Policy step (1-based) of the first success.
+    pub first_success: Option<usize>,
+}
+
+impl DemoReplay {
+    /// A replay is exact when it reproduces every recorded state and the success.
+    pub fn is_exact(&self) -> bool {
+        self.success && self.max_state_err == 0.0
+    }
+}
+
+/// Replays a recorded demonstration from its init state, fixture poses and wait steps,
+/// comparing each step's 8-d state (as f32, as recorded) with the recording.
+pub fn replay(scene: &Scene, path: &Path) -> Result<DemoReplay> {
+    let demo = read_demo(path)?;
+    let start = scene
+        .episode_start(demo.task_id, demo.init_state, demo.fixture_episode)
+        .map_err(|e| file_err(path.display(), e))?;
+    let mut w = World::new(scene, start.task)?;
+    let mut out = w.reset(scene, start.task, start.state, start.fixtures)?;
+    let mut rows = vec![w.row(&out)];
+    for _ in 0..demo.wait_steps {
+        out = w.step(&WAIT_ACTION);
+        rows.push(w.row(&out));
+    }
+    let mut max_state_err = 0f64;
+    let mut first_success = None;
+    for (t, act) in demo.action.iter().enumerate() {
+        for k in 0..8 {
+            max_state_err =
+                max_state_err.max((out.obs[k] as f32 as f64 - demo.state[t][k] as f64).abs());
+        }
+        out = w.step(act);
+        rows.push(w.row(&out));
+        if out.success && first_success.is_none() {
+            first_success = Some(t + 1);
+        }
+    }
+    Ok(DemoReplay {
+        task_name: start.task.name.clone(),
+        demo,
+        rows,
+        max_state_err,
+        success: out.success,
+        first_success,
     })
 }

@@ -5,6 +5,8 @@
 //! Task-index pitfall (../shared/spec/eval.md §3): LIBERO-Para's `eval_id` is the alphabetical
 //! index of the LIBERO-Goal BDDL names; `task_id` here is always the upstream LIBERO-Goal id.
 
+use std::collections::HashMap;
+
 use serde::Deserialize;
 
 use crate::error::{file_err, Error, Result};
@@ -122,6 +124,15 @@ pub fn libero_para() -> Result<Vec<Episode>> {
         });
     }
     Ok(out)
+}
+
+/// Every LIBERO-Goal and LIBERO-Para episode by key (what reports look records up in).
+pub fn index(tasks: &[sim::Task]) -> Result<HashMap<String, Episode>> {
+    Ok(libero_goal(tasks)
+        .into_iter()
+        .chain(libero_para()?)
+        .map(|e| (e.key.clone(), e))
+        .collect())
 }
 
 /// Episode selection; all set fields must match.

@@ -42,7 +42,8 @@ fn reproduces_the_official_xiaomi_seed7_metrics() {
             ..Default::default()
         },
     )
-    .unwrap();
+    .unwrap()
+    .to_json();
     let want: serde_json::Value = serde_json::from_str(
         &std::fs::read_to_string(dir.join("xiaomi_seed7_reference_metrics.json")).unwrap(),
     )
@@ -159,7 +160,8 @@ fn baseline_comparison_pairs_by_episode_and_seed() {
             ..Default::default()
         },
     )
-    .unwrap();
+    .unwrap()
+    .to_json();
     // this succeeds on evens, the baseline on multiples of 4: b = 10, c = 0
     assert_eq!(v["mcnemar"]["b"], 10);
     assert_eq!(v["mcnemar"]["c"], 0);

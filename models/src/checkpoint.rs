@@ -7,30 +7,11 @@ use std::path::{Path, PathBuf};
 use engine::{Context, DType, Tensor};
 use safetensors::SafeTensors;
 
-#[derive(Debug, thiserror::Error)]
-pub enum CheckpointError {
-    #[error("{path}: {message}")]
-    File { path: String, message: String },
-    #[error("{folder}: tensor `{name}` is missing")]
-    Missing { folder: String, name: String },
-    #[error("{folder}: tensor `{name}` has shape {got:?}, expected {want:?}")]
-    Shape {
-        folder: String,
-        name: String,
-        got: Vec<usize>,
-        want: Vec<usize>,
-    },
-    #[error(transparent)]
-    Engine(#[from] engine::Error),
-}
+use crate::error::file_err as file_error;
+pub use crate::error::{Error, Result};
 
-pub type Result<T> = std::result::Result<T, CheckpointError>;
-
-fn file_err(path: &Path, m: impl std::fmt::Display) -> CheckpointError {
-    CheckpointError::File {
-        path: path.display().to_string(),
-        message: m.to_string(),
-    }
+fn file_err(path: &Path, m: impl std::fmt::Display) -> Error {
+    file_error(path.display(), m)
 }
 
 /// The safetensors files of a folder, read into memory, with a name → file index.
@@ -86,22 +67,30 @@ impl Checkpoint {
                 "no model.safetensors or model.safetensors.index.json",
             ));
         };
-        let mut files = Vec::new();
+        let files = names
+            .into_iter()
+            .map(|p| {
+                let bytes = std::fs::read(&p).map_err(|e| file_err(&p, e))?;
+                Ok((p, bytes))
+            })
+            .collect::<Result<Vec<_>>>()?;
+        Checkpoint::from_files(folder, files)
+    }
+
+    /// A checkpoint of safetensors files held in memory, indexed by tensor name, with the
+    /// fingerprint of every (name, bytes) in name order per file.
+    fn from_files(folder: &Path, files: Vec<(PathBuf, Vec<u8>)>) -> Result<Checkpoint> {
         let mut index = BTreeMap::new();
         let mut fingerprint = 0x6a09_e667_f3bc_c908u64;
-        for (i, p) in names.into_iter().enumerate() {
-            let bytes = std::fs::read(&p).map_err(|e| file_err(&p, e))?;
-            {
-                let st = SafeTensors::deserialize(&bytes).map_err(|e| file_err(&p, e))?;
-                let mut tnames: Vec<String> = st.names().into_iter().map(String::from).collect();
-                tnames.sort();
-                for n in tnames {
-                    let t = st.tensor(&n).map_err(|e| file_err(&p, e))?;
-                    fingerprint = digest(digest(fingerprint, n.as_bytes()), t.data());
-                    index.insert(n, i);
-                }
+        for (i, (p, bytes)) in files.iter().enumerate() {
+            let st = SafeTensors::deserialize(bytes).map_err(|e| file_err(p, e))?;
+            let mut tnames: Vec<String> = st.names().into_iter().map(String::from).collect();
+            tnames.sort();
+            for n in tnames {
+                let t = st.tensor(&n).map_err(|e| file_err(p, e))?;
+                fingerprint = digest(digest(fingerprint, n.as_bytes()), t.data());
+                index.insert(n, i);
             }
-            files.push((p, bytes));
         }
         Ok(Checkpoint {
             folder: folder.to_path_buf(),
@@ -113,25 +102,18 @@ impl Checkpoint {
 
     /// A checkpoint held in memory (random-initialised models, tests): `tensors` as f32.
     pub fn from_tensors(label: &str, tensors: &[NamedTensor]) -> Result<Checkpoint> {
-        let bytes = serialize(tensors, DType::F32, label)?;
+        Checkpoint::from_tensors_as(label, tensors, DType::F32)
+    }
+
+    /// A checkpoint held in memory with `tensors` stored as `dtype` (f32, f16 or bf16).
+    pub fn from_tensors_as(
+        label: &str,
+        tensors: &[NamedTensor],
+        dtype: DType,
+    ) -> Result<Checkpoint> {
+        let bytes = serialize(tensors, dtype, label)?;
         let path = PathBuf::from(label);
-        let mut index = BTreeMap::new();
-        let mut fingerprint = 0x6a09_e667_f3bc_c908u64;
-        let mut sorted: Vec<&NamedTensor> = tensors.iter().collect();
-        sorted.sort_by(|a, b| a.name.cmp(&b.name));
-        for t in sorted {
-            fingerprint = digest(
-                digest(fingerprint, t.name.as_bytes()),
-                bytemuck::cast_slice(&t.data),
-            );
-            index.insert(t.name.clone(), 0);
-        }
-        Ok(Checkpoint {
-            folder: path.clone(),
-            files: vec![(path, bytes)],
-            index,
-            fingerprint,
-        })
+        Checkpoint::from_files(&path, vec![(path.clone(), bytes)])
     }
 
     /// Stored shape of a tensor, if present.
@@ -154,13 +136,10 @@ impl Checkpoint {
     }
 
     fn view(&self, name: &str) -> Result<(safetensors::tensor::TensorView<'_>, &Path)> {
-        let i = *self
-            .index
-            .get(name)
-            .ok_or_else(|| CheckpointError::Missing {
-                folder: self.folder.display().to_string(),
-                name: name.into(),
-            })?;
+        let i = *self.index.get(name).ok_or_else(|| Error::Missing {
+            folder: self.folder.display().to_string(),
+            name: name.into(),
+        })?;
         let (p, bytes) = &self.files[i];
         let st = SafeTensors::deserialize(bytes).map_err(|e| file_err(p, e))?;
         let v = st.tensor(name).map_err(|e| file_err(p, e))?;
@@ -169,7 +148,7 @@ impl Checkpoint {
 
     fn check_shape(&self, name: &str, got: &[usize], want: &[usize]) -> Result<()> {
         if got != want {
-            return Err(CheckpointError::Shape {
+            return Err(Error::Shape {
                 folder: self.folder.display().to_string(),
                 name: name.into(),
                 got: got.to_vec(),
@@ -207,7 +186,7 @@ impl Checkpoint {
             }
             dtype = Some(d);
             if v.shape().len() != 1 + row_shape.len() || v.shape()[1..] != *row_shape {
-                return Err(CheckpointError::Shape {
+                return Err(Error::Shape {
                     folder: self.folder.display().to_string(),
                     name: n.clone(),
                     got: v.shape().to_vec(),
@@ -317,29 +296,31 @@ pub fn write_folder(
     std::fs::rename(&tmp, &st).map_err(|e| file_err(&st, e))
 }
 
-/// Random tensors drawn one Philox stream each (stream 1, 2, … in push order), for writing
-/// random-initialised checkpoints under a model's own names.
-pub struct RandomTensors {
-    seed: u64,
-    pub tensors: Vec<NamedTensor>,
+/// Where layers read their weights: a checkpoint, and the device its tensors are uploaded to
+/// (in their stored dtype).
+#[derive(Clone, Copy)]
+pub struct Weights<'a> {
+    pub ck: &'a Checkpoint,
+    pub ctx: &'a Context,
 }
 
-impl RandomTensors {
-    pub fn new(seed: u64) -> Self {
-        RandomTensors {
-            seed,
-            tensors: Vec::new(),
-        }
+impl<'a> Weights<'a> {
+    pub fn new(ctx: &'a Context, ck: &'a Checkpoint) -> Self {
+        Weights { ck, ctx }
     }
 
-    /// Appends `name` with entries `mean + std·N(0, 1)`.
-    pub fn push(&mut self, name: String, shape: Vec<usize>, std: f32, mean: f32) {
-        let stream = self.tensors.len() as u64 + 1;
-        let n = shape.iter().product();
-        let data = engine::rng::normal(self.seed, stream, 0, n)
-            .into_iter()
-            .map(|v| mean + std * v)
-            .collect();
-        self.tensors.push(NamedTensor { name, shape, data });
+    /// A tensor on the device, shape checked.
+    pub fn tensor(&self, name: &str, shape: &[usize]) -> Result<Tensor> {
+        self.ck.tensor(self.ctx, name, shape)
+    }
+
+    /// Tensors stacked along dim 0 into one on the device (fused projections).
+    pub fn fused(&self, names: &[String], row_shape: &[usize]) -> Result<Tensor> {
+        self.ck.concat_rows(self.ctx, names, row_shape)
+    }
+
+    /// A tensor decoded to f32 on the host, shape checked (tables gathered on the host).
+    pub fn host(&self, name: &str, shape: &[usize]) -> Result<Vec<f32>> {
+        self.ck.f32s(name, shape)
     }
 }

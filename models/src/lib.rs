@@ -1,18 +1,24 @@
-//! ParaVLA and GSR model layer on `engine`: checkpoint loading, the T5 text encoder and its
-//! tokenizer, and the `Policy` interface the evaluator drives. DINOv2, the flow-matching expert
-//! and ParaVLA are the next issues.
+//! ParaVLA and GSR models on `engine` (docs/models/): checkpoint loading, a layer vocabulary
+//! ([`nn`]), the T5 text encoder and its tokenizer, DINOv2 with GPU preprocessing, the
+//! flow-matching action expert, ParaVLA as a [`policy::Policy`], random-initialised models for
+//! benchmarks, and the model benchmarks.
 
+pub mod bench;
 pub mod checkpoint;
 pub mod dinov2;
+pub mod error;
 pub mod expert;
 pub mod flow;
+pub mod nn;
 pub mod paravla;
 pub mod preprocess;
+pub mod random;
 pub mod registry;
 pub mod resample;
 pub mod t5;
 pub mod text_cache;
 pub mod tokenizer;
 
+pub use error::{Error, Result};
 pub use policy::{Action, Frames, Observation, Policy, PolicyError};
 pub use registry::{load_policy, register};

@@ -29,15 +29,27 @@ pub enum Resize {
 }
 
 impl Resize {
+    /// The filter's name in configurations and on the command line.
+    pub fn name(self) -> &'static str {
+        match self {
+            Resize::Bilinear => "bilinear",
+            Resize::BilinearAntialias => "bilinear-aa",
+            Resize::Bicubic => "bicubic",
+            Resize::BicubicAntialias => "bicubic-aa",
+            Resize::HfResize256Crop224 => "resize256-crop224",
+        }
+    }
+
+    pub const ALL: [Resize; 5] = [
+        Resize::Bilinear,
+        Resize::BilinearAntialias,
+        Resize::Bicubic,
+        Resize::BicubicAntialias,
+        Resize::HfResize256Crop224,
+    ];
+
     pub fn parse(s: &str) -> Option<Resize> {
-        Some(match s {
-            "bilinear" => Resize::Bilinear,
-            "bilinear-aa" => Resize::BilinearAntialias,
-            "bicubic" => Resize::Bicubic,
-            "bicubic-aa" => Resize::BicubicAntialias,
-            "resize256-crop224" => Resize::HfResize256Crop224,
-            _ => return None,
-        })
+        Resize::ALL.into_iter().find(|r| r.name() == s)
     }
 }
 

@@ -7,7 +7,7 @@ use std::path::Path;
 use engine::{Context, ContextOptions};
 use policy::{Factory, Policy, PolicyError};
 
-use crate::checkpoint::{CheckpointError, Result};
+use crate::error::{file_err, Result};
 use crate::paravla::ParaVla;
 
 /// The model types a checkpoint folder may hold.
@@ -23,13 +23,13 @@ pub fn load_policy(ctx: &Context, dir: &Path) -> Result<Box<dyn Policy>> {
         .and_then(|v| v["model_type"].as_str().map(String::from));
     match model_type.as_deref() {
         Some("paravla") | None => Ok(Box::new(ParaVla::load(ctx, dir)?)),
-        Some(other) => Err(CheckpointError::File {
-            path: cfg.display().to_string(),
-            message: format!(
+        Some(other) => Err(file_err(
+            cfg.display(),
+            format!(
                 "`model_type` {other:?} is not a model this build runs ({})",
                 MODEL_TYPES.join(", ")
             ),
-        }),
+        )),
     }
 }
 

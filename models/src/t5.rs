@@ -1,12 +1,10 @@
-//! The frozen T5 text encoder (../shared/spec/models.md §2), exact to Hugging Face
-//! `T5EncoderModel`:
+//! The frozen T5 text encoder, exact to Hugging Face `T5EncoderModel` (docs/models/t5.md):
 //!
 //! ```text
-//! x = E[ids]                                   (CPU gather, no √d scaling)
+//! x = E[ids]                                   (host gather, no √d scaling)
 //! B[h,i,j] = R[bucket(j − i), h]               (layer 0's table, shared by every layer)
-//! per layer:  h = RMS(x);  x += Attn(h·Wq, h·Wk, h·Wv; scale 1, bias B, key mask)·Wo
-//!             h = RMS(x);  x += relu(h·Wi)·Wo            (v1.0)
-//!                     or   x += (gelu_new(h·Wi0) ⊙ h·Wi1)·Wo   (v1.1 / flan)
+//! per layer:  x += SelfAttn(RMS(x); scale 1, bias B, key mask)
+//!             x += FF(RMS(x))      FF = relu(h·Wi)·Wo  (v1.0)  or  (gelu_new(h·Wi0) ⊙ h·Wi1)·Wo
 //! y = RMS(x)
 //! ```
 //! The feed-forward type is decided from the tensor names (`wi` vs `wi_0`/`wi_1`), not from
@@ -14,12 +12,15 @@
 
 use std::path::Path;
 
-use engine::ops::{self, Activation, Epilogue};
+use engine::ops::{Activation, Epilogue};
 use engine::{Context, DType, Recorder, Tensor};
+use serde::Deserialize;
 
-use crate::checkpoint::{Checkpoint, CheckpointError, Result};
+use crate::checkpoint::{Checkpoint, Weights};
+use crate::error::{input_err, parse_config, Error, Result};
+use crate::nn::{Attention, LayerNorm, Linear, Mlp};
 
-#[derive(Clone, Debug, PartialEq)]
+#[derive(Clone, Debug, PartialEq, Deserialize)]
 pub struct T5Config {
     pub d_model: usize,
     pub d_kv: usize,
@@ -27,49 +28,78 @@ pub struct T5Config {
     pub d_ff: usize,
     pub num_layers: usize,
     pub vocab_size: usize,
+    #[serde(rename = "relative_attention_num_buckets", default = "default_buckets")]
     pub num_buckets: usize,
+    #[serde(
+        rename = "relative_attention_max_distance",
+        default = "default_distance"
+    )]
     pub max_distance: usize,
+    #[serde(rename = "layer_norm_epsilon", default = "default_eps")]
     pub eps: f32,
+    /// Gated-GELU feed-forward (v1.1, flan) rather than ReLU (v1.0): from the tensor names.
+    #[serde(skip)]
     pub gated: bool,
 }
 
-impl T5Config {
-    fn from_json(v: &serde_json::Value, ckpt: &Checkpoint) -> Result<T5Config> {
-        let folder = ckpt.folder.display().to_string();
-        let field = |k: &str| -> Result<usize> {
-            v[k].as_u64()
-                .map(|x| x as usize)
-                .ok_or_else(|| CheckpointError::File {
-                    path: format!("{folder}/config.json"),
-                    message: format!("missing integer field `{k}`"),
-                })
-        };
-        let gated = if ckpt.has("encoder.block.0.layer.1.DenseReluDense.wi_0.weight") {
-            true
-        } else if ckpt.has("encoder.block.0.layer.1.DenseReluDense.wi.weight") {
-            false
-        } else {
-            return Err(CheckpointError::Missing {
-                folder,
-                name: "encoder.block.0.layer.1.DenseReluDense.wi.weight (or wi_0/wi_1)".into(),
-            });
-        };
-        Ok(T5Config {
-            d_model: field("d_model")?,
-            d_kv: field("d_kv")?,
-            num_heads: field("num_heads")?,
-            d_ff: field("d_ff")?,
-            num_layers: field("num_layers")?,
-            vocab_size: field("vocab_size")?,
-            num_buckets: v["relative_attention_num_buckets"].as_u64().unwrap_or(32) as usize,
-            max_distance: v["relative_attention_max_distance"].as_u64().unwrap_or(128) as usize,
-            eps: v["layer_norm_epsilon"].as_f64().unwrap_or(1e-6) as f32,
-            gated,
-        })
-    }
+fn default_buckets() -> usize {
+    32
+}
+fn default_distance() -> usize {
+    128
+}
+fn default_eps() -> f32 {
+    1e-6
+}
 
+impl T5Config {
     pub fn inner(&self) -> usize {
         self.num_heads * self.d_kv
+    }
+
+    /// `google-t5/t5-large` (v1.0, ReLU feed-forward).
+    pub fn t5_large() -> T5Config {
+        T5Config {
+            d_model: 1024,
+            d_kv: 64,
+            num_heads: 16,
+            d_ff: 4096,
+            num_layers: 24,
+            vocab_size: 32128,
+            num_buckets: 32,
+            max_distance: 128,
+            eps: 1e-6,
+            gated: false,
+        }
+    }
+
+    /// `google/flan-t5-large` (gated GELU feed-forward).
+    pub fn flan_t5_large() -> T5Config {
+        T5Config {
+            d_ff: 2816,
+            gated: true,
+            ..T5Config::t5_large()
+        }
+    }
+
+    /// The named presets: `t5-large`, `flan-t5-large`.
+    pub fn preset(name: &str) -> Option<T5Config> {
+        match name {
+            "t5-large" => Some(T5Config::t5_large()),
+            "flan-t5-large" => Some(T5Config::flan_t5_large()),
+            _ => None,
+        }
+    }
+
+    pub const PRESETS: &'static str = "t5-large, flan-t5-large";
+
+    /// Multiply-adds ×2 of one encoder pass over `l` tokens (batch 1).
+    pub fn flops(&self, l: usize) -> f64 {
+        let (d, inner, ff) = (self.d_model as f64, self.inner() as f64, self.d_ff as f64);
+        let l = l as f64;
+        let ffn = if self.gated { 3.0 } else { 2.0 } * 2.0 * l * d * ff;
+        self.num_layers as f64
+            * (2.0 * l * d * 3.0 * inner + 4.0 * l * l * inner + 2.0 * l * inner * d + ffn)
     }
 }
 
@@ -90,29 +120,23 @@ pub fn relative_position_bucket(rel: i64, num_buckets: usize, max_distance: usiz
     ret as usize
 }
 
-enum FeedForward {
-    Relu { wi: Tensor, wo: Tensor },
-    Gated { wi01: Tensor, wo: Tensor },
-}
-
-struct Layer {
-    ln0: Tensor,
-    wqkv: Tensor,
-    wo: Tensor,
-    ln1: Tensor,
-    ff: FeedForward,
+pub(crate) struct Layer {
+    pub ln0: LayerNorm,
+    pub attn: Attention,
+    pub ln1: LayerNorm,
+    pub ff: Mlp,
 }
 
 pub struct T5Encoder {
     pub config: T5Config,
-    ctx: Context,
+    pub(crate) ctx: Context,
     /// Embedding table on the host: t5-large's (131.6 MB in f32) exceeds a 128 MiB binding,
     /// and the gather runs once per instruction.
-    embed: Vec<f32>,
+    pub(crate) embed: Vec<f32>,
     /// Layer 0's relative attention bias, (buckets, heads).
-    rel_bias: Vec<f32>,
-    layers: Vec<Layer>,
-    final_norm: Tensor,
+    pub(crate) rel_bias: Vec<f32>,
+    pub(crate) layers: Vec<Layer>,
+    pub(crate) final_norm: LayerNorm,
     /// Digest of the weights (for feature caches).
     pub fingerprint: u64,
 }
@@ -152,61 +176,79 @@ impl TokenBatch {
     }
 }
 
+const GATED_WI: &str = "encoder.block.0.layer.1.DenseReluDense.wi_0.weight";
+const RELU_WI: &str = "encoder.block.0.layer.1.DenseReluDense.wi.weight";
+
 impl T5Encoder {
     /// Loads the encoder of a Hugging Face T5 folder (decoder tensors are ignored).
     pub fn load(ctx: &Context, folder: &Path) -> Result<T5Encoder> {
-        let ckpt = Checkpoint::open(folder)?;
-        let cfg = T5Config::from_json(&ckpt.config()?, &ckpt)?;
+        let ck = Checkpoint::open(folder)?;
+        let gated = match (ck.has(GATED_WI), ck.has(RELU_WI)) {
+            (true, _) => true,
+            (false, true) => false,
+            _ => {
+                return Err(Error::Missing {
+                    folder: folder.display().to_string(),
+                    name: format!("{RELU_WI} (or wi_0/wi_1)"),
+                })
+            }
+        };
+        let cfg = T5Config {
+            gated,
+            ..parse_config(&folder.join("config.json"), ck.config()?)?
+        };
+        let w = Weights::new(ctx, &ck);
         let (d, inner, ff) = (cfg.d_model, cfg.inner(), cfg.d_ff);
-        let embed_name = if ckpt.has("shared.weight") {
+        let embed_name = if ck.has("shared.weight") {
             "shared.weight"
         } else {
             "encoder.embed_tokens.weight"
         };
-        let embed = ckpt.f32s(embed_name, &[cfg.vocab_size, d])?;
-        let rel_bias = ckpt.f32s(
-            "encoder.block.0.layer.0.SelfAttention.relative_attention_bias.weight",
-            &[cfg.num_buckets, cfg.num_heads],
-        )?;
         let mut layers = Vec::with_capacity(cfg.num_layers);
         for l in 0..cfg.num_layers {
             let p = |s: &str| format!("encoder.block.{l}.{s}");
-            let sa = |w: &str| p(&format!("layer.0.SelfAttention.{w}.weight"));
-            let ffn = if cfg.gated {
-                FeedForward::Gated {
-                    wi01: ckpt.concat_rows(
-                        ctx,
-                        &[
-                            p("layer.1.DenseReluDense.wi_0.weight"),
-                            p("layer.1.DenseReluDense.wi_1.weight"),
-                        ],
-                        &[d],
-                    )?,
-                    wo: ckpt.tensor(ctx, &p("layer.1.DenseReluDense.wo.weight"), &[d, ff])?,
+            let sa = |x: &str| p(&format!("layer.0.SelfAttention.{x}"));
+            let dense = |x: &str| p(&format!("layer.1.DenseReluDense.{x}"));
+            let wo = Linear::load_no_bias(&w, &dense("wo"), d, ff)?;
+            let ff = if gated {
+                Mlp::Gated {
+                    up: Linear::fused(&w, &[dense("wi_0"), dense("wi_1")], d, false)?,
+                    down: wo,
+                    act: Activation::GeluTanh,
                 }
             } else {
-                FeedForward::Relu {
-                    wi: ckpt.tensor(ctx, &p("layer.1.DenseReluDense.wi.weight"), &[ff, d])?,
-                    wo: ckpt.tensor(ctx, &p("layer.1.DenseReluDense.wo.weight"), &[d, ff])?,
+                Mlp::Plain {
+                    fc1: Linear::load_no_bias(&w, &dense("wi"), ff, d)?,
+                    fc2: wo,
+                    act: Activation::Relu,
                 }
             };
             layers.push(Layer {
-                ln0: ckpt.tensor(ctx, &p("layer.0.layer_norm.weight"), &[d])?,
-                wqkv: ckpt.concat_rows(ctx, &[sa("q"), sa("k"), sa("v")], &[d])?,
-                wo: ckpt.tensor(ctx, &sa("o"), &[d, inner])?,
-                ln1: ckpt.tensor(ctx, &p("layer.1.layer_norm.weight"), &[d])?,
-                ff: ffn,
+                ln0: LayerNorm::t5_rms(&w, &p("layer.0.layer_norm.weight"), d, cfg.eps)?,
+                attn: Attention {
+                    q: Linear::fused(&w, &[sa("q"), sa("k"), sa("v")], d, false)?,
+                    kv: None,
+                    o: Linear::load_no_bias(&w, &sa("o"), d, inner)?,
+                    heads: cfg.num_heads,
+                    head_dim: cfg.d_kv,
+                    // T5 folds 1/√d_kv into its initialisation
+                    scale: 1.0,
+                },
+                ln1: LayerNorm::t5_rms(&w, &p("layer.1.layer_norm.weight"), d, cfg.eps)?,
+                ff,
             });
         }
-        let final_norm = ckpt.tensor(ctx, "encoder.final_layer_norm.weight", &[d])?;
         Ok(T5Encoder {
+            embed: w.host(embed_name, &[cfg.vocab_size, d])?,
+            rel_bias: w.host(
+                "encoder.block.0.layer.0.SelfAttention.relative_attention_bias.weight",
+                &[cfg.num_buckets, cfg.num_heads],
+            )?,
+            layers,
+            final_norm: LayerNorm::t5_rms(&w, "encoder.final_layer_norm.weight", d, cfg.eps)?,
             config: cfg,
             ctx: ctx.clone(),
-            embed,
-            rel_bias,
-            layers,
-            final_norm,
-            fingerprint: ckpt.fingerprint,
+            fingerprint: ck.fingerprint,
         })
     }
 
@@ -230,10 +272,7 @@ impl T5Encoder {
     }
 
     fn check(&self, batch: &TokenBatch) -> Result<()> {
-        let bad = |m: String| CheckpointError::File {
-            path: self.ctx.adapter_info().name.clone(),
-            message: m,
-        };
+        let bad = |m: String| input_err("token ids", m);
         if batch.ids.is_empty() || batch.is_empty() {
             return Err(bad(
                 "empty token batch (encode at least one token, e.g. EOS)".into(),
@@ -273,10 +312,8 @@ impl T5Encoder {
         let c = &self.config;
         let (bsz, l, d) = (batch.ids.len(), batch.len(), c.d_model);
         let mut x_host = Vec::with_capacity(bsz * l * d);
-        for ids in &batch.ids {
-            for &id in ids {
-                x_host.extend_from_slice(&self.embed[id as usize * d..(id as usize + 1) * d]);
-            }
+        for &id in batch.ids.iter().flatten() {
+            x_host.extend_from_slice(&self.embed[id as usize * d..(id as usize + 1) * d]);
         }
         let mut x = self.ctx.upload_f32(&[bsz, l, d], &x_host)?;
         let bias = self
@@ -289,37 +326,23 @@ impl T5Encoder {
             hidden.push(x.clone());
         }
         for layer in &self.layers {
-            let h = ops::rms_norm(rec, &x, &layer.ln0, c.eps)?;
-            let qkv = ops::linear(rec, &h, &layer.wqkv, None, Epilogue::default())?;
-            let a = ops::fused_self_attention(
+            let h = layer.ln0.forward(rec, &x)?;
+            x = layer.attn.self_attention(
                 rec,
-                &qkv,
+                &h,
                 bsz,
                 l,
-                c.num_heads,
-                c.d_kv,
-                1.0,
                 Some(&bias),
                 Some(&mask),
+                Epilogue::residual(&x),
             )?;
-            x = ops::linear(rec, &a, &layer.wo, None, Epilogue::residual(&x))?;
-            let h = ops::rms_norm(rec, &x, &layer.ln1, c.eps)?;
-            x = match &layer.ff {
-                FeedForward::Relu { wi, wo } => {
-                    let f = ops::linear(rec, &h, wi, None, Epilogue::act(Activation::Relu))?;
-                    ops::linear(rec, &f, wo, None, Epilogue::residual(&x))?
-                }
-                FeedForward::Gated { wi01, wo } => {
-                    let g = ops::linear(rec, &h, wi01, None, Epilogue::default())?;
-                    let f = ops::gated(rec, &g, Activation::GeluTanh)?;
-                    ops::linear(rec, &f, wo, None, Epilogue::residual(&x))?
-                }
-            };
+            let h = layer.ln1.forward(rec, &x)?;
+            x = layer.ff.forward(rec, &h, Epilogue::residual(&x))?;
             if keep_hidden {
                 hidden.push(x.clone());
             }
         }
-        let y = ops::rms_norm(rec, &x, &self.final_norm, c.eps)?;
+        let y = self.final_norm.forward(rec, &x)?;
         Ok((y, hidden))
     }
 
@@ -334,13 +357,9 @@ impl T5Encoder {
 
     /// Bytes of weights on the device.
     pub fn weight_bytes(&self) -> u64 {
-        let ff = |f: &FeedForward| match f {
-            FeedForward::Relu { wi, wo } => wi.bytes() + wo.bytes(),
-            FeedForward::Gated { wi01, wo } => wi01.bytes() + wo.bytes(),
-        };
         self.layers
             .iter()
-            .map(|l| l.ln0.bytes() + l.wqkv.bytes() + l.wo.bytes() + l.ln1.bytes() + ff(&l.ff))
+            .map(|l| l.ln0.bytes() + l.attn.bytes() + l.ln1.bytes() + l.ff.bytes())
             .sum::<u64>()
             + self.final_norm.bytes()
     }
@@ -348,182 +367,7 @@ impl T5Encoder {
     pub fn weight_dtype(&self) -> DType {
         self.layers
             .first()
-            .map(|l| l.wqkv.dtype())
+            .map(|l| l.attn.q.w.dtype())
             .unwrap_or(DType::F32)
-    }
-}
-
-impl T5Config {
-    /// `google-t5/t5-large` (v1.0, ReLU feed-forward).
-    pub fn t5_large() -> T5Config {
-        T5Config {
-            d_model: 1024,
-            d_kv: 64,
-            num_heads: 16,
-            d_ff: 4096,
-            num_layers: 24,
-            vocab_size: 32128,
-            num_buckets: 32,
-            max_distance: 128,
-            eps: 1e-6,
-            gated: false,
-        }
-    }
-    /// `google/flan-t5-large` (gated GELU feed-forward).
-    pub fn flan_t5_large() -> T5Config {
-        T5Config {
-            d_ff: 2816,
-            gated: true,
-            ..T5Config::t5_large()
-        }
-    }
-
-    /// Multiply-adds ×2 of one encoder pass over `l` tokens (batch 1).
-    pub fn flops(&self, l: usize) -> f64 {
-        let (d, inner, ff) = (self.d_model as f64, self.inner() as f64, self.d_ff as f64);
-        let l = l as f64;
-        let ffn = if self.gated { 3.0 } else { 2.0 } * 2.0 * l * d * ff;
-        self.num_layers as f64
-            * (2.0 * l * d * 3.0 * inner + 4.0 * l * l * inner + 2.0 * l * inner * d + ffn)
-    }
-}
-
-impl T5Encoder {
-    /// An encoder of `config` with random weights (normal, std 1/√fan_in, drawn on the device by
-    /// the engine's counter-based RNG), for benchmarks at real sizes without a download.
-    pub fn random(ctx: &Context, config: T5Config, seed: u64) -> Result<T5Encoder> {
-        let c = &config;
-        let (d, inner, ff) = (c.d_model, c.inner(), c.d_ff);
-        let mut rec = ctx.recorder("t5 random init");
-        let mut stream = 0u64;
-        let mut weight = |rec: &mut Recorder, shape: &[usize], std: f32| -> Result<Tensor> {
-            stream += 1;
-            Ok(ops::randn(rec, shape, seed, stream, std)?)
-        };
-        let ones = |n: usize| ctx.upload_f32(&[n], &vec![1.0; n]);
-        let mut layers = Vec::with_capacity(c.num_layers);
-        for _ in 0..c.num_layers {
-            let ffn = if c.gated {
-                FeedForward::Gated {
-                    wi01: weight(&mut rec, &[2 * ff, d], (d as f32).powf(-0.5))?,
-                    wo: weight(&mut rec, &[d, ff], (ff as f32).powf(-0.5))?,
-                }
-            } else {
-                FeedForward::Relu {
-                    wi: weight(&mut rec, &[ff, d], (d as f32).powf(-0.5))?,
-                    wo: weight(&mut rec, &[d, ff], (ff as f32).powf(-0.5))?,
-                }
-            };
-            layers.push(Layer {
-                ln0: ones(d)?,
-                wqkv: weight(&mut rec, &[3 * inner, d], (d as f32).powf(-0.5))?,
-                wo: weight(&mut rec, &[d, inner], (inner as f32).powf(-0.5))?,
-                ln1: ones(d)?,
-                ff: ffn,
-            });
-            // keep the recorder's uniform arena and kept buffers bounded
-            if rec.dispatches() > 200 {
-                std::mem::replace(&mut rec, ctx.recorder("t5 random init")).submit();
-            }
-        }
-        rec.submit();
-        let embed = engine::rng::normal(seed, 0, 0, c.vocab_size * d);
-        let rel_bias = engine::rng::normal(seed, 1 << 32, 0, c.num_buckets * c.num_heads);
-        Ok(T5Encoder {
-            config,
-            ctx: ctx.clone(),
-            embed,
-            rel_bias,
-            layers,
-            final_norm: ones(d)?,
-            fingerprint: seed,
-        })
-    }
-}
-
-impl T5Config {
-    /// A Hugging Face `config.json` for this encoder.
-    pub fn hf_config(&self) -> serde_json::Value {
-        serde_json::json!({
-            "architectures": ["T5EncoderModel"],
-            "model_type": "t5",
-            "d_model": self.d_model,
-            "d_kv": self.d_kv,
-            "num_heads": self.num_heads,
-            "d_ff": self.d_ff,
-            "num_layers": self.num_layers,
-            "vocab_size": self.vocab_size,
-            "relative_attention_num_buckets": self.num_buckets,
-            "relative_attention_max_distance": self.max_distance,
-            "layer_norm_epsilon": self.eps,
-            "feed_forward_proj": if self.gated { "gated-gelu" } else { "relu" },
-            "is_gated_act": self.gated,
-        })
-    }
-
-    /// Random encoder weights under Hugging Face's names (host Philox; weights N(0, 1/fan_in),
-    /// norm weights 1 + N(0, 0.1²), embeddings and position bias N(0, 1)), so a small T5 can be
-    /// written as a standard folder.
-    pub fn hf_random_tensors(&self, seed: u64) -> Vec<crate::checkpoint::NamedTensor> {
-        let (d, inner, ff) = (self.d_model, self.inner(), self.d_ff);
-        let mut r = crate::checkpoint::RandomTensors::new(seed);
-        let mut push =
-            |name: String, shape: Vec<usize>, std: f32, mean: f32| r.push(name, shape, std, mean);
-        push("shared.weight".into(), vec![self.vocab_size, d], 1.0, 0.0);
-        push(
-            "encoder.block.0.layer.0.SelfAttention.relative_attention_bias.weight".into(),
-            vec![self.num_buckets, self.num_heads],
-            0.5,
-            0.0,
-        );
-        let inv = |n: usize| (n as f32).powf(-0.5);
-        for l in 0..self.num_layers {
-            let p = |s: &str| format!("encoder.block.{l}.{s}");
-            for w in ["q", "k", "v"] {
-                push(
-                    p(&format!("layer.0.SelfAttention.{w}.weight")),
-                    vec![inner, d],
-                    inv(d),
-                    0.0,
-                );
-            }
-            push(
-                p("layer.0.SelfAttention.o.weight"),
-                vec![d, inner],
-                inv(inner),
-                0.0,
-            );
-            push(p("layer.0.layer_norm.weight"), vec![d], 0.1, 1.0);
-            if self.gated {
-                push(
-                    p("layer.1.DenseReluDense.wi_0.weight"),
-                    vec![ff, d],
-                    inv(d),
-                    0.0,
-                );
-                push(
-                    p("layer.1.DenseReluDense.wi_1.weight"),
-                    vec![ff, d],
-                    inv(d),
-                    0.0,
-                );
-            } else {
-                push(
-                    p("layer.1.DenseReluDense.wi.weight"),
-                    vec![ff, d],
-                    inv(d),
-                    0.0,
-                );
-            }
-            push(
-                p("layer.1.DenseReluDense.wo.weight"),
-                vec![d, ff],
-                inv(ff),
-                0.0,
-            );
-            push(p("layer.1.layer_norm.weight"), vec![d], 0.1, 1.0);
-        }
-        push("encoder.final_layer_norm.weight".into(), vec![d], 0.1, 1.0);
-        r.tensors
     }
 }

@@ -28,7 +28,7 @@ pub enum CacheError {
     #[error("{0}")]
     Tokenizer(#[from] crate::tokenizer::TokenizerError),
     #[error("{0}")]
-    Encoder(#[from] crate::checkpoint::CheckpointError),
+    Encoder(#[from] crate::Error),
     #[error("{path}: {message}")]
     File { path: String, message: String },
 }

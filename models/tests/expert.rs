@@ -116,7 +116,11 @@ fn gpu_sample(e: &Expert, x: &Inputs, tv: usize, steps: usize, caching: Caching)
 }
 
 fn checkpoint(c: &ExpertConfig, seed: u64) -> Checkpoint {
-    Checkpoint::from_tensors("random expert", &c.random_tensors(seed, 0.1, 0.3)).unwrap()
+    Checkpoint::from_tensors(
+        "random expert",
+        &models::random::expert_tensors(c, seed, 0.1, 0.3),
+    )
+    .unwrap()
 }
 
 #[test]
@@ -259,7 +263,7 @@ fn paper_configurations_have_the_spec_parameter_counts() {
 #[test]
 fn a_wrong_tensor_is_named() {
     let c = small([true; 4]);
-    let mut t = c.random_tensors(1, 0.1, 0.1);
+    let mut t = models::random::expert_tensors(&c, 1, 0.1, 0.1);
     let i = t
         .iter()
         .position(|x| x.name == "blocks.1.cv.v.weight")

@@ -21,4 +21,4 @@ pub use error::{Error, Result};
 pub use observe::{Observer, PolicyFrames, WorldObservation};
 pub use scene::{EpisodeStart, Scene};
 pub use tasks::{FixturePoses, Task};
-pub use world::{Obs8, StepOutput, World, WAIT_ACTION};
+pub use world::{Obs8, ReplayRow, StepOutput, World, WAIT_ACTION};

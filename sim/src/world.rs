@@ -39,6 +39,16 @@ pub struct StepOutput {
     pub success: bool,
 }
 
+/// One row of a replay: the full state after a step, its 8-d observation and the goal
+/// (fields in the order they are written).
+#[derive(Clone, Debug, PartialEq, serde::Serialize)]
+pub struct ReplayRow {
+    pub obs: Obs8,
+    /// `[time, qpos(41), qvel(37)]`.
+    pub state: Vec<f64>,
+    pub success: bool,
+}
+
 /// openpi `_quat2axisangle` on an (x, y, z, w) quaternion.
 pub fn quat2axisangle(q_xyzw: [f64; 4]) -> [f64; 3] {
     let w = q_xyzw[3].clamp(-1.0, 1.0);
@@ -343,6 +353,15 @@ impl World {
     pub(crate) fn model_site_alpha(&self, site: usize) -> f32 {
         // SAFETY: site ids come from this model; site_rgba has 4 floats per site.
         unsafe { *self.data.model().ffi().site_rgba.add(4 * site + 3) }
+    }
+
+    /// The replay row after a step that gave `out`.
+    pub fn row(&self, out: &StepOutput) -> ReplayRow {
+        ReplayRow {
+            obs: out.obs,
+            state: self.state().to_vec(),
+            success: out.success,
+        }
     }
 
     /// Render-only: robosuite hides sites by negative alpha.

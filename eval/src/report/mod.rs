@@ -1,15 +1,20 @@
 //! Reports over result files: SR, Wilson intervals, PRIDE at several α (unrounded and with the
-//! official 1-decimal rounding), a task-stratified bootstrap, per-axis and per-task breakdowns,
-//! the exact McNemar test against a baseline, Markdown and SVG plots.
+//! official 1-decimal rounding), a task-stratified bootstrap, per-axis, per-cell and per-task
+//! breakdowns, the exact McNemar test against a baseline, and the paraphrase drop against
+//! canonical results ([`Report`]); Markdown and SVG renderings in [`render`]. The metrics are
+//! defined in docs/metrics.md.
 
 use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
 
-use serde_json::{json, Map, Value};
+use serde::Serialize;
 
 use crate::episodes::Episode;
 use crate::error::{file_err, Error, Result};
 use crate::metrics::{self, Outcome};
+
+mod render;
+pub use render::{markdown, svg_plots};
 
 /// One finished episode read from a results file.
 #[derive(Clone, Debug, PartialEq)]
@@ -100,6 +105,110 @@ pub fn pool(files: &[(String, Vec<Record>)]) -> Result<Vec<Record>> {
     Ok(out)
 }
 
+/// PRIDE(α) of a group, unrounded and with the official 1-decimal rounding.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct Pride {
+    pub value: f64,
+    pub rounded: f64,
+}
+
+/// The figures of one group of episodes (percentages 0–100).
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct Group {
+    pub n: usize,
+    pub successes: usize,
+    pub sr: f64,
+    pub sr_rounded: f64,
+    pub wilson95: [f64; 2],
+    /// By α (`"0.5"`); None when the group has no paraphrase weights (canonical episodes).
+    pub pride: Option<BTreeMap<String, Pride>>,
+}
+
+impl Group {
+    fn of(o: &[Outcome], alphas: &[f64]) -> Group {
+        let successes = o.iter().filter(|x| x.success).count();
+        let (lo, hi) = metrics::wilson95(successes, o.len());
+        let pride: BTreeMap<String, Pride> = alphas
+            .iter()
+            .filter_map(|&a| {
+                metrics::pride(o, a).map(|v| {
+                    let p = Pride {
+                        value: v,
+                        rounded: metrics::round1(v),
+                    };
+                    (alpha_key(a), p)
+                })
+            })
+            .collect();
+        let sr = metrics::success_rate(o);
+        Group {
+            n: o.len(),
+            successes,
+            sr,
+            sr_rounded: metrics::round1(sr),
+            wilson95: [lo, hi],
+            pride: (!pride.is_empty()).then_some(pride),
+        }
+    }
+
+    /// PRIDE at α, if the group has it.
+    pub fn pride_at(&self, alpha: f64) -> Option<&Pride> {
+        self.pride.as_ref()?.get(&alpha_key(alpha))
+    }
+}
+
+/// Exact McNemar test of paired outcomes against a baseline: b = this run succeeds where the
+/// baseline fails, c = the reverse.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct McNemar {
+    pub b: usize,
+    pub c: usize,
+    pub p: f64,
+    pub pairs: usize,
+}
+
+/// The paraphrase drop (see [`paraphrase_drop`]), overall and per task.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct ParaphraseDrop {
+    pub n: usize,
+    pub canonical_sr: f64,
+    pub paraphrased_sr: f64,
+    /// Canonical − paraphrased, in points.
+    pub drop: f64,
+    pub agreeing: usize,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub by_task: Option<BTreeMap<String, ParaphraseDrop>>,
+}
+
+/// A report over results; [`Report::to_json`] gives the field names of the evaluation issue.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct Report {
+    #[serde(flatten)]
+    pub all: Group,
+    /// Task-stratified bootstrap 95% interval of SR, of PRIDE(0.5).
+    pub bootstrap95: Option<[f64; 2]>,
+    pub pride_bootstrap95: Option<[f64; 2]>,
+    pub by_axis: BTreeMap<String, Group>,
+    pub by_cell: BTreeMap<String, Group>,
+    pub by_task: BTreeMap<String, Group>,
+    /// (α, PRIDE(α)) over [0, 1].
+    pub alpha_sweep: Vec<(f64, Option<f64>)>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub mcnemar: Option<McNemar>,
+    /// SR of this run − SR of the baseline over the paired episodes, in points.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub sr_diff: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub paraphrase_drop: Option<ParaphraseDrop>,
+}
+
+impl Report {
+    /// As JSON with every object's keys in sorted order.
+    pub fn to_json(&self) -> serde_json::Value {
+        serde_json::to_value(self).expect("a report serialises")
+    }
+}
+
 fn alpha_key(a: f64) -> String {
     format!("{a}")
 }
@@ -123,7 +232,6 @@ impl Default for ReportOptions {
     }
 }
 
-/// Each record's outcome with its episode's axis and cell.
 fn outcomes(
     records: &[Record],
     episodes: &HashMap<String, Episode>,
@@ -151,31 +259,14 @@ fn outcomes(
         .collect()
 }
 
-fn group(o: &[Outcome], alphas: &[f64]) -> Value {
-    let s = o.iter().filter(|x| x.success).count();
-    let (lo, hi) = metrics::wilson95(s, o.len());
-    let mut pride = Map::new();
-    for &a in alphas {
-        if let Some(v) = metrics::pride(o, a) {
-            pride.insert(
-                alpha_key(a),
-                json!({"value": v, "rounded": metrics::round1(v)}),
-            );
-        }
-    }
-    json!({
-        "n": o.len(), "successes": s, "sr": metrics::success_rate(o), "sr_rounded": metrics::round1(metrics::success_rate(o)),
-        "wilson95": [lo, hi], "pride": if pride.is_empty() { Value::Null } else { Value::Object(pride) },
-    })
-}
-
-/// The report as JSON (field names of the evaluation issue; percentages 0-100).
+/// The report of `records` (with their episodes' axes, cells and weights), compared with a
+/// baseline's records when given.
 pub fn build(
     records: &[Record],
     episodes: &HashMap<String, Episode>,
     baseline: Option<&[Record]>,
     opts: &ReportOptions,
-) -> Result<Value> {
+) -> Result<Report> {
     if records.is_empty() {
         return Err(Error::Invalid("no episodes in the results".into()));
     }
@@ -190,48 +281,32 @@ pub fn build(
     }
     let oa = outcomes(records, episodes)?;
     let all: Vec<Outcome> = oa.iter().map(|(o, _, _)| o.clone()).collect();
-    let mut v = group(&all, &alphas);
-    let boot = metrics::bootstrap95(&all, opts.bootstrap_draws, opts.bootstrap_seed, |s| {
-        Some(metrics::success_rate(s))
-    });
-    v["bootstrap95"] = boot.map(|(a, b)| json!([a, b])).unwrap_or(Value::Null);
-    let pboot = metrics::bootstrap95(&all, opts.bootstrap_draws, opts.bootstrap_seed, |s| {
-        metrics::pride(s, 0.5)
-    });
-    v["pride_bootstrap95"] = pboot.map(|(a, b)| json!([a, b])).unwrap_or(Value::Null);
-    let mut by_axis = Map::new();
-    let mut axes: Vec<String> = oa.iter().map(|(_, a, _)| a.clone()).collect();
-    axes.sort();
-    axes.dedup();
-    for ax in axes {
-        let g: Vec<Outcome> = oa
-            .iter()
-            .filter(|(_, a, _)| *a == ax)
-            .map(|(o, _, _)| o.clone())
-            .collect();
-        by_axis.insert(ax, group(&g, &alphas));
-    }
-    v["by_axis"] = Value::Object(by_axis);
-    let mut by_cell = BTreeMap::new();
-    for (o, _, cell) in oa.iter().cloned() {
-        by_cell.entry(cell).or_insert_with(Vec::new).push(o);
-    }
-    v["by_cell"] = json!(by_cell
-        .iter()
-        .map(|(k, g)| (k.clone(), group(g, &alphas)))
-        .collect::<BTreeMap<_, _>>());
-    let mut by_task = BTreeMap::new();
-    for t in 0..10 {
-        let g: Vec<Outcome> = all.iter().filter(|o| o.task_id == t).cloned().collect();
-        if !g.is_empty() {
-            by_task.insert(t.to_string(), group(&g, &alphas));
+    let by = |key: &dyn Fn(&(Outcome, String, String)) -> String| {
+        let mut groups: BTreeMap<String, Vec<Outcome>> = BTreeMap::new();
+        for x in &oa {
+            groups.entry(key(x)).or_default().push(x.0.clone());
         }
-    }
-    v["by_task"] = json!(by_task);
-    v["alpha_sweep"] = json!(metrics::alpha_sweep(&all)
-        .into_iter()
-        .map(|(a, p)| json!([a, p]))
-        .collect::<Vec<_>>());
+        groups
+            .into_iter()
+            .map(|(k, g)| (k, Group::of(&g, &alphas)))
+            .collect::<BTreeMap<_, _>>()
+    };
+    let boot = |stat: &dyn Fn(&[Outcome]) -> Option<f64>| {
+        metrics::bootstrap95(&all, opts.bootstrap_draws, opts.bootstrap_seed, stat)
+            .map(|(a, b)| [a, b])
+    };
+    let mut report = Report {
+        all: Group::of(&all, &alphas),
+        bootstrap95: boot(&|s| Some(metrics::success_rate(s))),
+        pride_bootstrap95: boot(&|s| metrics::pride(s, 0.5)),
+        by_axis: by(&|x| x.1.clone()),
+        by_cell: by(&|x| x.2.clone()),
+        by_task: by(&|x| x.0.task_id.to_string()),
+        alpha_sweep: metrics::alpha_sweep(&all),
+        mcnemar: None,
+        sr_diff: None,
+        paraphrase_drop: None,
+    };
     if let Some(base) = baseline {
         let idx: HashMap<(&str, Option<u64>), bool> = base
             .iter()
@@ -258,77 +333,33 @@ pub fn build(
                 "the baseline shares no (episode, seed) with the results".into(),
             ));
         }
-        v["mcnemar"] = json!({"b": b, "c": c, "p": metrics::mcnemar_exact(b, c), "pairs": n});
-        v["sr_diff"] = json!(100.0 * (s_this as f64 - s_base as f64) / n as f64);
+        report.mcnemar = Some(McNemar {
+            b,
+            c,
+            p: metrics::mcnemar_exact(b, c),
+            pairs: n,
+        });
+        report.sr_diff = Some(100.0 * (s_this as f64 - s_base as f64) / n as f64);
     }
-    Ok(v)
+    Ok(report)
 }
 
-fn pct(v: &Value) -> String {
-    v.as_f64()
-        .map(|x| format!("{x:.1}"))
-        .unwrap_or_else(|| "–".into())
-}
-
-/// A Markdown summary of [`build`]'s JSON.
-pub fn markdown(v: &Value) -> String {
-    let mut s = String::new();
-    let p = |g: &Value| pct(&g["pride"]["0.5"]["value"]);
-    s.push_str(
-        "| group | n | successes | SR | Wilson 95% | PRIDE(0.5) |\n|---|---|---|---|---|---|\n",
-    );
-    let row = |name: &str, g: &Value| {
-        format!(
-            "| {name} | {} | {} | {} | [{}, {}] | {} |\n",
-            g["n"],
-            g["successes"],
-            pct(&g["sr"]),
-            pct(&g["wilson95"][0]),
-            pct(&g["wilson95"][1]),
-            p(g)
-        )
+/// The report of a run: the records of `results` that belong to the run's `episodes`, without
+/// the bootstrap (the summary `paravla eval` prints when a run completes).
+pub fn of_run(results: &Path, episodes: &[Episode]) -> Result<Report> {
+    let idx: HashMap<String, Episode> = episodes
+        .iter()
+        .map(|e| (e.key.clone(), e.clone()))
+        .collect();
+    let mine: Vec<Record> = read_results(results)?
+        .into_iter()
+        .filter(|r| idx.contains_key(&r.key))
+        .collect();
+    let opts = ReportOptions {
+        bootstrap_draws: 0,
+        ..Default::default()
     };
-    s.push_str(&row("all", v));
-    if let Some(m) = v["by_axis"].as_object() {
-        for (k, g) in m {
-            s.push_str(&row(k, g));
-        }
-    }
-    if let Some(m) = v["by_task"].as_object() {
-        for (k, g) in m {
-            s.push_str(&row(&format!("task {k}"), g));
-        }
-    }
-    if let Some(b) = v["bootstrap95"].as_array() {
-        s.push_str(&format!(
-            "\nTask-stratified bootstrap 95% of SR: [{}, {}]\n",
-            pct(&b[0]),
-            pct(&b[1])
-        ));
-    }
-    if v["paraphrase_drop"].is_object() {
-        let d = &v["paraphrase_drop"];
-        s.push_str(&format!(
-            "\nParaphrase drop vs the canonical episode of the same task and init state ({} episodes): canonical {}, paraphrased {}, drop {} points; outcomes agree in {}\n",
-            d["n"],
-            pct(&d["canonical_sr"]),
-            pct(&d["paraphrased_sr"]),
-            pct(&d["drop"]),
-            d["agreeing"]
-        ));
-    }
-    if v["mcnemar"].is_object() {
-        let m = &v["mcnemar"];
-        s.push_str(&format!(
-            "\nvs baseline: SR diff {} points over {} pairs; McNemar b = {}, c = {}, p = {:.4}\n",
-            pct(&v["sr_diff"]),
-            m["pairs"],
-            m["b"],
-            m["c"],
-            m["p"].as_f64().unwrap_or(f64::NAN)
-        ));
-    }
-    s
+    build(&mine, &idx, None, &opts)
 }
 
 /// The paraphrase drop: each LIBERO-Para episode against the canonical LIBERO-Goal episode of
@@ -339,7 +370,7 @@ pub fn paraphrase_drop(
     records: &[Record],
     episodes: &HashMap<String, Episode>,
     canonical: &[Record],
-) -> Result<Value> {
+) -> Result<ParaphraseDrop> {
     let mut canon: HashMap<(usize, usize), (usize, usize)> = HashMap::new();
     for r in canonical {
         if let Some(e) = episodes
@@ -376,61 +407,29 @@ pub fn paraphrase_drop(
                 .into(),
         ));
     }
-    let summary = |v: [f64; 4]| {
-        json!({
-            "n": v[0] as usize,
-            "canonical_sr": 100.0 * v[2] / v[0],
-            "paraphrased_sr": 100.0 * v[1] / v[0],
-            "drop": 100.0 * (v[2] - v[1]) / v[0],
-            "agreeing": v[3] as usize,
-        })
+    let summary = |v: [f64; 4]| ParaphraseDrop {
+        n: v[0] as usize,
+        canonical_sr: 100.0 * v[2] / v[0],
+        paraphrased_sr: 100.0 * v[1] / v[0],
+        drop: 100.0 * (v[2] - v[1]) / v[0],
+        agreeing: v[3] as usize,
+        by_task: None,
     };
     let mut total = [0.0; 4];
-    let mut per = serde_json::Map::new();
-    for (t, v) in &by_task {
+    for v in by_task.values() {
         for k in 0..4 {
             total[k] += v[k];
         }
-        per.insert(t.to_string(), summary(*v));
     }
-    let mut out = summary(total);
-    out["by_task"] = Value::Object(per);
-    Ok(out)
-}
-
-/// SVG plots: success rate per axis, and PRIDE against α.
-pub fn svg_plots(v: &Value) -> (String, String) {
-    let (w, h, pad) = (480.0, 300.0, 40.0);
-    let mut bars = format!("<svg xmlns=\"http://www.w3.org/2000/svg\" width=\"{w}\" height=\"{h}\" font-family=\"sans-serif\" font-size=\"12\">\n<text x=\"{pad}\" y=\"20\">Success rate per axis (%)</text>\n");
-    let groups: Vec<(String, f64)> = v["by_axis"]
-        .as_object()
-        .map(|m| {
-            m.iter()
-                .map(|(k, g)| (k.clone(), g["sr"].as_f64().unwrap_or(0.0)))
-                .collect()
-        })
-        .unwrap_or_default();
-    let bw = (w - 2.0 * pad) / groups.len().max(1) as f64;
-    for (i, (k, sr)) in groups.iter().enumerate() {
-        let bh = (h - 2.0 * pad) * sr / 100.0;
-        let x = pad + i as f64 * bw + bw * 0.15;
-        bars.push_str(&format!("<rect x=\"{x:.1}\" y=\"{:.1}\" width=\"{:.1}\" height=\"{bh:.1}\" fill=\"#4a78b5\"/>\n<text x=\"{x:.1}\" y=\"{:.1}\">{k} {sr:.1}</text>\n", h - pad - bh, bw * 0.7, h - pad + 15.0));
-    }
-    bars.push_str("</svg>\n");
-    let mut line = format!("<svg xmlns=\"http://www.w3.org/2000/svg\" width=\"{w}\" height=\"{h}\" font-family=\"sans-serif\" font-size=\"12\">\n<text x=\"{pad}\" y=\"20\">PRIDE against α (%)</text>\n<polyline fill=\"none\" stroke=\"#b54a4a\" stroke-width=\"2\" points=\"");
-    if let Some(sweep) = v["alpha_sweep"].as_array() {
-        for p in sweep {
-            if let (Some(a), Some(val)) = (p[0].as_f64(), p[1].as_f64()) {
-                line.push_str(&format!(
-                    "{:.1},{:.1} ",
-                    pad + a * (w - 2.0 * pad),
-                    h - pad - (h - 2.0 * pad) * val / 100.0
-                ));
-            }
-        }
-    }
-    line.push_str(&format!("\"/>\n<text x=\"{pad}\" y=\"{}\">α = 0</text><text x=\"{}\" y=\"{}\">α = 1</text>\n</svg>\n", h - pad + 15.0, w - pad - 30.0, h - pad + 15.0));
-    (bars, line)
+    Ok(ParaphraseDrop {
+        by_task: Some(
+            by_task
+                .iter()
+                .map(|(t, v)| (t.to_string(), summary(*v)))
+                .collect(),
+        ),
+        ..summary(total)
+    })
 }
 
 #[cfg(test)]
@@ -494,13 +493,14 @@ mod tests {
         ];
         let d = paraphrase_drop(&para, &idx, &canonical).unwrap();
         // 5 matched episodes: canonical 3/5, paraphrased 1/5, outcomes agree in p0a, p1a, p1b
-        assert_eq!(d["n"], 5);
-        assert!((d["canonical_sr"].as_f64().unwrap() - 60.0).abs() < 1e-9);
-        assert!((d["paraphrased_sr"].as_f64().unwrap() - 20.0).abs() < 1e-9);
-        assert!((d["drop"].as_f64().unwrap() - 40.0).abs() < 1e-9);
-        assert_eq!(d["agreeing"], 3);
-        assert_eq!(d["by_task"]["1"]["drop"].as_f64().unwrap(), 0.0);
-        assert!(d["by_task"].get("2").is_none());
+        assert_eq!(d.n, 5);
+        assert!((d.canonical_sr - 60.0).abs() < 1e-9);
+        assert!((d.paraphrased_sr - 20.0).abs() < 1e-9);
+        assert!((d.drop - 40.0).abs() < 1e-9);
+        assert_eq!(d.agreeing, 3);
+        let by_task = d.by_task.as_ref().unwrap();
+        assert_eq!(by_task["1"].drop, 0.0);
+        assert!(!by_task.contains_key("2"));
         assert!(paraphrase_drop(&para, &idx, &[]).is_err());
     }
 }

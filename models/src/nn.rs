@@ -1,0 +1,338 @@
+//! The layer vocabulary the models are written in: each layer holds its weights on the device,
+//! loads them from a checkpoint under a name prefix, records its forward into a [`Recorder`]
+//! (one fused GEMM where the engine allows it) and reports its weight bytes. Equations:
+//! docs/models/layers.md.
+//!
+//! The output projection of every residual sub-layer takes an [`Epilogue`]: the residual
+//! stream, LayerScale and adaLN-zero gates are applied inside its GEMM, never as extra passes.
+
+use engine::ops::{
+    self, Activation, Attention as AttentionSpec, Epilogue, Gate, ModRows, NormKind, View,
+};
+use engine::{Recorder, Tensor};
+
+use crate::checkpoint::{Result, Weights};
+
+/// `nn.Linear`: `y = x·Wᵀ + b`, W (N, K).
+pub struct Linear {
+    pub w: Tensor,
+    pub b: Option<Tensor>,
+}
+
+impl Linear {
+    /// `{prefix}.weight` (n, k) and `{prefix}.bias` (n).
+    pub fn load(w: &Weights, prefix: &str, n: usize, k: usize) -> Result<Linear> {
+        Ok(Linear {
+            w: w.tensor(&format!("{prefix}.weight"), &[n, k])?,
+            b: Some(w.tensor(&format!("{prefix}.bias"), &[n])?),
+        })
+    }
+
+    /// `{prefix}.weight` (n, k), no bias.
+    pub fn load_no_bias(w: &Weights, prefix: &str, n: usize, k: usize) -> Result<Linear> {
+        Ok(Linear {
+            w: w.tensor(&format!("{prefix}.weight"), &[n, k])?,
+            b: None,
+        })
+    }
+
+    /// Several layers reading the same input, stacked as output rows so they run as one GEMM
+    /// (fused Q/K/V, K/V); their outputs sit side by side in each output row.
+    pub fn fused(w: &Weights, prefixes: &[String], k: usize, bias: bool) -> Result<Linear> {
+        let names = |kind: &str| -> Vec<String> {
+            prefixes.iter().map(|p| format!("{p}.{kind}")).collect()
+        };
+        Ok(Linear {
+            w: w.fused(&names("weight"), &[k])?,
+            b: bias.then(|| w.fused(&names("bias"), &[])).transpose()?,
+        })
+    }
+
+    pub fn out_features(&self) -> usize {
+        self.w.shape()[0]
+    }
+
+    pub fn forward(&self, rec: &mut Recorder, x: &Tensor, epi: Epilogue<'_>) -> Result<Tensor> {
+        Ok(ops::linear(rec, x, &self.w, self.b.as_ref(), epi)?)
+    }
+
+    pub fn bytes(&self) -> u64 {
+        self.w.bytes() + self.b.as_ref().map_or(0, Tensor::bytes)
+    }
+}
+
+/// A row normalisation: PyTorch LayerNorm (affine or not), T5 RMSNorm or Gemma RMSNorm.
+pub struct LayerNorm {
+    pub kind: NormKind,
+    pub w: Option<Tensor>,
+    pub b: Option<Tensor>,
+    pub eps: f32,
+}
+
+impl LayerNorm {
+    /// `nn.LayerNorm`: `{prefix}.weight` and `{prefix}.bias` (d).
+    pub fn load(w: &Weights, prefix: &str, d: usize, eps: f32) -> Result<LayerNorm> {
+        Ok(LayerNorm {
+            kind: NormKind::LayerNorm,
+            w: Some(w.tensor(&format!("{prefix}.weight"), &[d])?),
+            b: Some(w.tensor(&format!("{prefix}.bias"), &[d])?),
+            eps,
+        })
+    }
+
+    /// `T5LayerNorm` (RMS, no mean, no bias): the weight `name` (d).
+    pub fn t5_rms(w: &Weights, name: &str, d: usize, eps: f32) -> Result<LayerNorm> {
+        Ok(LayerNorm {
+            kind: NormKind::T5Rms,
+            w: Some(w.tensor(name, &[d])?),
+            b: None,
+            eps,
+        })
+    }
+
+    /// Gemma RMSNorm (`(1 + w)` scaling): the weight `name` (d).
+    pub fn gemma_rms(w: &Weights, name: &str, d: usize, eps: f32) -> Result<LayerNorm> {
+        Ok(LayerNorm {
+            kind: NormKind::GemmaRms,
+            w: Some(w.tensor(name, &[d])?),
+            b: None,
+            eps,
+        })
+    }
+
+    pub fn forward(&self, rec: &mut Recorder, x: &Tensor) -> Result<Tensor> {
+        Ok(ops::norm(
+            rec,
+            x,
+            self.kind,
+            self.w.as_ref(),
+            self.b.as_ref(),
+            self.eps,
+        )?)
+    }
+
+    pub fn bytes(&self) -> u64 {
+        [&self.w, &self.b]
+            .iter()
+            .map(|t| t.as_ref().map_or(0, Tensor::bytes))
+            .sum()
+    }
+}
+
+/// adaLN (DiT): `LN(x)·(1 + scale) + shift` without affine weights, and the gate of the
+/// sub-layer's residual, all read from modulation rows (one per group of `group` rows of x):
+/// shift at column `col`, scale at `col + width`, gate at `col + 2·width`.
+#[derive(Clone, Copy, Debug)]
+pub struct AdaLn {
+    pub col: usize,
+    pub width: usize,
+    pub group: usize,
+    pub eps: f32,
+}
+
+impl AdaLn {
+    pub fn forward(&self, rec: &mut Recorder, x: &Tensor, m: ModRows<'_>) -> Result<Tensor> {
+        let (shift, scale) = (self.col, self.col + self.width);
+        Ok(ops::modulated_layer_norm(
+            rec, x, m, self.group, shift, scale, self.eps,
+        )?)
+    }
+
+    /// The gate rows, for the epilogue of the sub-layer's output projection.
+    pub fn gate<'a>(&self, m: ModRows<'a>) -> Gate<'a> {
+        Gate {
+            tensor: m.tensor,
+            offset: m.offset + self.col + 2 * self.width,
+            row_stride: m.row_stride,
+            group: self.group,
+        }
+    }
+}
+
+/// The normalisation in front of a residual sub-layer: an affine LayerNorm (the residual is
+/// ungated) or adaLN (gated by its modulation).
+pub enum PreNorm {
+    Affine(LayerNorm),
+    Adaptive(AdaLn),
+}
+
+impl PreNorm {
+    /// `m` is required for an adaptive norm.
+    pub fn forward(
+        &self,
+        rec: &mut Recorder,
+        x: &Tensor,
+        m: Option<ModRows<'_>>,
+    ) -> Result<Tensor> {
+        match (self, m) {
+            (PreNorm::Affine(n), _) => n.forward(rec, x),
+            (PreNorm::Adaptive(a), Some(m)) => a.forward(rec, x, m),
+            (PreNorm::Adaptive(_), None) => unreachable!("an adaptive norm needs modulation rows"),
+        }
+    }
+
+    pub fn gate<'a>(&self, m: Option<ModRows<'a>>) -> Option<Gate<'a>> {
+        match self {
+            PreNorm::Affine(_) => None,
+            PreNorm::Adaptive(a) => m.map(|m| a.gate(m)),
+        }
+    }
+
+    pub fn bytes(&self) -> u64 {
+        match self {
+            PreNorm::Affine(n) => n.bytes(),
+            PreNorm::Adaptive(_) => 0,
+        }
+    }
+}
+
+/// Keys and values a cross-attention reads: (B or 1, L, 2·H·hd) laid out `[K | V]` per token,
+/// batch stride 0 when one set serves the whole batch, and a (B, L) key mask when padded.
+#[derive(Clone, Copy, Debug)]
+pub struct Memory<'a> {
+    pub kv: &'a Tensor,
+    pub len: usize,
+    pub batch_stride: usize,
+    pub mask: Option<&'a Tensor>,
+}
+
+/// Multi-head attention with its projections. Self-attention: `q` projects Q, K and V at once
+/// (stacked rows) and `kv` is None. Cross-attention: `q` projects Q, and `kv` (K and V stacked)
+/// turns the attended tokens into a [`Memory`] once, for every query that reads them.
+pub struct Attention {
+    pub q: Linear,
+    pub kv: Option<Linear>,
+    pub o: Linear,
+    pub heads: usize,
+    pub head_dim: usize,
+    pub scale: f32,
+}
+
+impl Attention {
+    pub fn inner(&self) -> usize {
+        self.heads * self.head_dim
+    }
+
+    /// `o(softmax(scale·QKᵀ + bias)·V)` over the `len` tokens of each of `batch` sequences in
+    /// `x` (B·len rows); `bias` (B or 1, H, L, L), `mask` (B, L). The output projection ends in
+    /// `out` (residual, LayerScale, gate).
+    #[allow(clippy::too_many_arguments)]
+    pub fn self_attention(
+        &self,
+        rec: &mut Recorder,
+        x: &Tensor,
+        batch: usize,
+        len: usize,
+        bias: Option<&Tensor>,
+        mask: Option<&Tensor>,
+        out: Epilogue<'_>,
+    ) -> Result<Tensor> {
+        let qkv = self.q.forward(rec, x, Epilogue::default())?;
+        let a = ops::fused_self_attention(
+            rec,
+            &qkv,
+            batch,
+            len,
+            self.heads,
+            self.head_dim,
+            self.scale,
+            bias,
+            mask,
+        )?;
+        self.o.forward(rec, &a, out)
+    }
+
+    /// The keys and values of `source` (.., L, D_source) for [`Attention::cross_attention`].
+    pub fn keys_values(&self, rec: &mut Recorder, source: &Tensor) -> Result<Tensor> {
+        let kv = self
+            .kv
+            .as_ref()
+            .expect("a cross-attention has K/V projections");
+        kv.forward(rec, source, Epilogue::default())
+    }
+
+    /// `o(softmax(scale·Q·Kᵀ)·V)` of the `lq` query tokens of each of `batch` sequences in `x`
+    /// against `memory`, the output projection ending in `out`.
+    pub fn cross_attention(
+        &self,
+        rec: &mut Recorder,
+        x: &Tensor,
+        batch: usize,
+        lq: usize,
+        memory: Memory<'_>,
+        out: Epilogue<'_>,
+    ) -> Result<Tensor> {
+        let inner = self.inner();
+        let q = self.q.forward(rec, x, Epilogue::default())?;
+        let q = q.reshape(&[batch, lq, inner])?;
+        let k = View {
+            tensor: memory.kv,
+            offset: 0,
+            row_stride: 2 * inner,
+            batch_stride: memory.batch_stride,
+        };
+        let a = ops::attention(
+            rec,
+            &AttentionSpec {
+                batch,
+                lq,
+                lk: memory.len,
+                heads: self.heads,
+                head_dim: self.head_dim,
+                q: View::contiguous(&q),
+                k,
+                v: View { offset: inner, ..k },
+                scale: self.scale,
+                bias: None,
+                key_mask: memory.mask,
+                causal: false,
+            },
+        )?;
+        self.o.forward(rec, &a, out)
+    }
+
+    pub fn bytes(&self) -> u64 {
+        self.q.bytes() + self.kv.as_ref().map_or(0, Linear::bytes) + self.o.bytes()
+    }
+}
+
+/// A feed-forward block.
+pub enum Mlp {
+    /// `fc2(act(fc1(x)))`.
+    Plain {
+        fc1: Linear,
+        fc2: Linear,
+        act: Activation,
+    },
+    /// `down(act(x·W_gateᵀ) ⊙ x·W_upᵀ)`, gate and up stacked as one GEMM `up` of 2F outputs
+    /// (T5 gated-GELU, SwiGLU).
+    Gated {
+        up: Linear,
+        down: Linear,
+        act: Activation,
+    },
+}
+
+impl Mlp {
+    /// The output projection ends in `out`.
+    pub fn forward(&self, rec: &mut Recorder, x: &Tensor, out: Epilogue<'_>) -> Result<Tensor> {
+        match self {
+            Mlp::Plain { fc1, fc2, act } => {
+                let h = fc1.forward(rec, x, Epilogue::act(*act))?;
+                fc2.forward(rec, &h, out)
+            }
+            Mlp::Gated { up, down, act } => {
+                let g = up.forward(rec, x, Epilogue::default())?;
+                let h = ops::gated(rec, &g, *act)?;
+                down.forward(rec, &h, out)
+            }
+        }
+    }
+
+    pub fn bytes(&self) -> u64 {
+        match self {
+            Mlp::Plain { fc1, fc2, .. } => fc1.bytes() + fc2.bytes(),
+            Mlp::Gated { up, down, .. } => up.bytes() + down.bytes(),
+        }
+    }
+}

@@ -1,0 +1,206 @@
+//! `paravla init paravla`: random-initialised ParaVLA checkpoints at the paper's sizes (over
+//! Hugging Face encoder folders or random encoder presets), or a tiny one with small random
+//! encoders written beside it, for tests and demonstrations.
+
+use std::path::{Path, PathBuf};
+
+use engine::DType;
+
+use super::{EncoderSource, Ensembling, Normalization, ParaVlaConfig};
+use crate::checkpoint;
+use crate::dinov2::Dinov2Config;
+use crate::error::{file_err, Result};
+use crate::expert::ExpertConfig;
+use crate::preprocess::Resize;
+use crate::random;
+use crate::t5::T5Config;
+use crate::tokenizer::T5Tokenizer;
+
+/// Preset sizes for `paravla init paravla`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Preset {
+    /// Config A (d = 384) over t5-large and dinov2-large.
+    PaperA,
+    /// Config B (d = 1024).
+    PaperB,
+    /// A small model with small random encoders written beside it (tests, demos).
+    Tiny,
+}
+
+impl Preset {
+    pub fn parse(s: &str) -> Option<Preset> {
+        Some(match s {
+            "paper-a" => Preset::PaperA,
+            "paper-b" => Preset::PaperB,
+            "tiny" => Preset::Tiny,
+            _ => return None,
+        })
+    }
+
+    pub fn expert(self) -> ExpertConfig {
+        match self {
+            Preset::PaperA => ExpertConfig::paper_a(),
+            Preset::PaperB => ExpertConfig::paper_b(),
+            Preset::Tiny => ExpertConfig {
+                width: 64,
+                heads: 4,
+                blocks: 2,
+                mlp_hidden: 256,
+                vis_dim: 48,
+                txt_dim: 64,
+                ..ExpertConfig::paper_a()
+            },
+        }
+    }
+
+    /// The vision encoder the preset runs: DINOv2-L, or the tiny checkpoint's small one.
+    pub fn dinov2(self) -> Dinov2Config {
+        match self {
+            Preset::PaperA | Preset::PaperB => Dinov2Config::large(),
+            Preset::Tiny => {
+                let e = self.expert();
+                Dinov2Config {
+                    hidden: e.vis_dim,
+                    layers: 2,
+                    heads: 4,
+                    mlp_hidden: 4 * e.vis_dim,
+                    grid: 16,
+                    ..Dinov2Config::large()
+                }
+            }
+        }
+    }
+
+    /// The text encoder the preset runs (the tiny one over a `vocab`-token tokenizer).
+    pub fn t5(self, vocab: usize) -> T5Config {
+        match self {
+            Preset::PaperA | Preset::PaperB => T5Config::t5_large(),
+            Preset::Tiny => T5Config {
+                d_model: self.expert().txt_dim,
+                d_kv: 16,
+                num_heads: 4,
+                d_ff: 128,
+                num_layers: 2,
+                vocab_size: vocab,
+                ..T5Config::t5_large()
+            },
+        }
+    }
+}
+
+pub struct InitOptions {
+    pub preset: Preset,
+    pub seed: u64,
+    /// Hugging Face folders for the encoders (paper presets; random presets otherwise).
+    pub t5: Option<PathBuf>,
+    pub dinov2: Option<PathBuf>,
+    /// tokenizer.json copied into the checkpoint.
+    pub tokenizer: Option<PathBuf>,
+    pub dtype: DType,
+    /// Std of the adaLN weights: 0 is adaLN-zero (training init); > 0 makes every block act.
+    pub ada_std: f32,
+}
+
+/// The feature width a Hugging Face encoder folder's config.json gives in `field`.
+fn width_of(folder: &Path, field: &str) -> Result<usize> {
+    let p = folder.join("config.json");
+    let text = std::fs::read_to_string(&p).map_err(|e| file_err(p.display(), e))?;
+    let v: serde_json::Value = serde_json::from_str(&text).map_err(|e| file_err(p.display(), e))?;
+    v[field]
+        .as_u64()
+        .map(|x| x as usize)
+        .ok_or_else(|| file_err(p.display(), format!("missing integer field `{field}`")))
+}
+
+/// Writes a random-initialised ParaVLA checkpoint into `dir` (created; an existing
+/// config.json is not overwritten).
+pub fn init(dir: &Path, o: &InitOptions) -> Result<ParaVlaConfig> {
+    let cfg_path = dir.join("config.json");
+    if cfg_path.exists() {
+        return Err(file_err(
+            cfg_path.display(),
+            "exists; refusing to overwrite a checkpoint",
+        ));
+    }
+    std::fs::create_dir_all(dir).map_err(|e| file_err(dir.display(), e))?;
+    let mut ec = o.preset.expert();
+    let mut tokenizer = None;
+    if let Some(t) = &o.tokenizer {
+        let dst = dir.join("tokenizer.json");
+        std::fs::copy(t, &dst).map_err(|e| file_err(t.display(), e))?;
+        tokenizer = Some(PathBuf::from("tokenizer.json"));
+    }
+    let folder = |p: &str| EncoderSource::Folder { path: p.into() };
+    let (text_encoder, vision_encoder) = if o.preset == Preset::Tiny {
+        let vocab = match &o.tokenizer {
+            Some(t) => T5Tokenizer::from_file(t)
+                .map_err(|e| file_err(t.display(), e))?
+                .vocab_size(),
+            None => 32128,
+        };
+        let t5 = o.preset.t5(vocab);
+        checkpoint::write_folder(
+            &dir.join("text_encoder"),
+            &random::t5_hf_config(&t5),
+            &random::t5_tensors(&t5, o.seed ^ 0x75),
+            o.dtype,
+        )?;
+        let dino = o.preset.dinov2();
+        checkpoint::write_folder(
+            &dir.join("vision_encoder"),
+            &random::dinov2_hf_config(&dino),
+            &random::dinov2_tensors(&dino, o.seed ^ 0xd2),
+            o.dtype,
+        )?;
+        (folder("text_encoder"), folder("vision_encoder"))
+    } else {
+        let t = match &o.t5 {
+            Some(p) => {
+                ec.txt_dim = width_of(p, "d_model")?;
+                EncoderSource::Folder { path: p.clone() }
+            }
+            None => EncoderSource::Random {
+                preset: "t5-large".into(),
+                seed: o.seed ^ 0x75,
+            },
+        };
+        let v = match &o.dinov2 {
+            Some(p) => {
+                ec.vis_dim = width_of(p, "hidden_size")?;
+                EncoderSource::Folder { path: p.clone() }
+            }
+            None => EncoderSource::Random {
+                preset: "dinov2-large".into(),
+                seed: o.seed ^ 0xd2,
+            },
+        };
+        (t, v)
+    };
+    let config = ParaVlaConfig {
+        heads: ec.heads,
+        eps: ec.eps,
+        flow_steps: 20,
+        execute: 8,
+        ensembling: Ensembling::default(),
+        image_size: 224,
+        resize: Resize::Bilinear,
+        text_encoder,
+        vision_encoder,
+        tokenizer,
+    };
+    let mut tensors = random::expert_tensors(&ec, o.seed, 0.02, o.ada_std);
+    tensors.extend(Normalization::identity(ec.state_dim, ec.action_dim).tensors());
+    // model.safetensors first: config.json marks a complete checkpoint
+    let tmp_dir = dir.join(".weights");
+    checkpoint::write_folder(&tmp_dir, &serde_json::json!({}), &tensors, o.dtype)?;
+    let dst = dir.join("model.safetensors");
+    std::fs::rename(tmp_dir.join("model.safetensors"), &dst)
+        .map_err(|e| file_err(dst.display(), e))?;
+    let _ = std::fs::remove_dir_all(&tmp_dir);
+    std::fs::write(
+        &cfg_path,
+        serde_json::to_string_pretty(&config.to_json()).expect("json") + "\n",
+    )
+    .map_err(|e| file_err(cfg_path.display(), e))?;
+    Ok(config)
+}

@@ -1,0 +1,423 @@
+//! ParaVLA (docs/models/paravla.md): frozen T5 on the instruction (once per task, cached), a
+//! shared DINOv2 on both cameras (once per control step), and the flow-matching expert that
+//! fuses them (20 Euler steps over a 16-action chunk), with ACT temporal ensembling of the
+//! executed actions.
+//!
+//! One control step (every environment of the batch) is recorded as one submit: frame
+//! preprocessing, DINOv2, the visual K/V, the conditioning of every integration step, the 20
+//! Euler steps and the read-back. A new instruction costs one more submit (T5 and its K/V),
+//! once per process.
+//!
+//! Checkpoint folder (docs/paravla-checkpoint.md): `config.json` (`model_type: "paravla"`) and
+//! `model.safetensors` with the expert's tensors and the normalisation statistics; the encoders
+//! are Hugging Face folders named by the config (or random presets for benchmarks).
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+use engine::{Context, Tensor};
+use policy::{Action, Observation, Policy, PolicyError};
+
+use crate::checkpoint::{Checkpoint, NamedTensor};
+use crate::dinov2::{Dinov2, Dinov2Config};
+use crate::error::{file_err, input_err, Result};
+use crate::expert::{Caching, Expert, KeyValues, TextInput};
+use crate::flow::TemporalEnsembler;
+use crate::preprocess::Preprocess;
+use crate::t5::{T5Config, T5Encoder, TokenBatch};
+use crate::tokenizer::T5Tokenizer;
+
+pub mod act_file;
+pub mod config;
+pub mod init;
+
+pub use config::{EncoderSource, Ensembling, ParaVlaConfig, FORMAT_VERSION};
+pub use init::{init, InitOptions, Preset};
+
+/// Mean/std normalisation of states and actions (`normalization.{state,action}.{mean,std}`).
+#[derive(Clone, Debug)]
+pub struct Normalization {
+    pub state_mean: Vec<f32>,
+    pub state_std: Vec<f32>,
+    pub action_mean: Vec<f32>,
+    pub action_std: Vec<f32>,
+}
+
+impl Normalization {
+    pub fn identity(state_dim: usize, action_dim: usize) -> Normalization {
+        Normalization {
+            state_mean: vec![0.0; state_dim],
+            state_std: vec![1.0; state_dim],
+            action_mean: vec![0.0; action_dim],
+            action_std: vec![1.0; action_dim],
+        }
+    }
+
+    pub(crate) fn tensors(&self) -> Vec<NamedTensor> {
+        let t = |n: &str, v: &[f32]| NamedTensor {
+            name: format!("normalization.{n}"),
+            shape: vec![v.len()],
+            data: v.to_vec(),
+        };
+        vec![
+            t("state.mean", &self.state_mean),
+            t("state.std", &self.state_std),
+            t("action.mean", &self.action_mean),
+            t("action.std", &self.action_std),
+        ]
+    }
+
+    fn load(ck: &Checkpoint, s: usize, a: usize) -> Result<Normalization> {
+        let n = Normalization {
+            state_mean: ck.f32s("normalization.state.mean", &[s])?,
+            state_std: ck.f32s("normalization.state.std", &[s])?,
+            action_mean: ck.f32s("normalization.action.mean", &[a])?,
+            action_std: ck.f32s("normalization.action.std", &[a])?,
+        };
+        for (name, v) in [("state.std", &n.state_std), ("action.std", &n.action_std)] {
+            if let Some(x) = v.iter().find(|x| !(**x > 0.0 && x.is_finite())) {
+                return Err(file_err(
+                    ck.folder.display(),
+                    format!("tensor `normalization.{name}` holds {x}; every std must be > 0"),
+                ));
+            }
+        }
+        Ok(n)
+    }
+
+    pub fn state(&self, s: &[f64]) -> Vec<f32> {
+        s.iter()
+            .enumerate()
+            .map(|(i, v)| ((*v - self.state_mean[i] as f64) / self.state_std[i] as f64) as f32)
+            .collect()
+    }
+
+    pub fn action(&self, a: &[f32]) -> Vec<f64> {
+        a.iter()
+            .enumerate()
+            .map(|(i, v)| *v as f64 * self.action_std[i] as f64 + self.action_mean[i] as f64)
+            .collect()
+    }
+}
+
+/// Seed of the flow noise of one control step: the episode seed and the policy step, through
+/// the engine's counter-based Philox (stream = step), so any backend and batch reproduces it.
+pub fn flow_noise(episode_seed: u64, step: u64, n: usize) -> Vec<f32> {
+    engine::rng::normal(episode_seed, step, 0, n)
+}
+
+pub struct ParaVla {
+    pub config: ParaVlaConfig,
+    pub folder: PathBuf,
+    ctx: Context,
+    pub t5: T5Encoder,
+    tokenizer: Option<T5Tokenizer>,
+    pub dinov2: Dinov2,
+    pub expert: Expert,
+    pub normalization: Normalization,
+    preprocess: Preprocess,
+    pub caching: Caching,
+    /// Text K/V per instruction: per block (L, 2d).
+    text_kv: HashMap<String, Vec<Tensor>>,
+    /// The last batch's text K/V, reused while the batch's instructions do not change.
+    batch_text: Option<(Vec<String>, KeyValues)>,
+    ensemblers: Vec<TemporalEnsembler>,
+    /// Submits of the last `act` (control step, plus text encodings).
+    pub last_submits: usize,
+    pub last_dispatches: u32,
+}
+
+fn resolve(folder: &Path, p: &Path) -> PathBuf {
+    if p.is_absolute() {
+        p.to_path_buf()
+    } else {
+        folder.join(p)
+    }
+}
+
+fn unknown_preset(folder: &Path, field: &str, preset: &str, known: &str) -> crate::Error {
+    file_err(
+        folder.join("config.json").display(),
+        format!("{field} preset {preset:?} ({known})"),
+    )
+}
+
+fn load_t5(ctx: &Context, folder: &Path, src: &EncoderSource) -> Result<T5Encoder> {
+    match src {
+        EncoderSource::Folder { path } => T5Encoder::load(ctx, &resolve(folder, path)),
+        EncoderSource::Random { preset, seed } => {
+            let c = T5Config::preset(preset)
+                .ok_or_else(|| unknown_preset(folder, "text_encoder", preset, T5Config::PRESETS))?;
+            crate::random::t5_encoder(ctx, c, *seed)
+        }
+    }
+}
+
+fn load_dinov2(ctx: &Context, folder: &Path, src: &EncoderSource) -> Result<Dinov2> {
+    match src {
+        EncoderSource::Folder { path } => Dinov2::load(ctx, &resolve(folder, path)),
+        EncoderSource::Random { preset, seed } => {
+            let c = Dinov2Config::preset(preset).ok_or_else(|| {
+                unknown_preset(folder, "vision_encoder", preset, Dinov2Config::PRESETS)
+            })?;
+            crate::random::dinov2(ctx, c, *seed)
+        }
+    }
+}
+
+impl ParaVla {
+    pub fn load(ctx: &Context, folder: &Path) -> Result<ParaVla> {
+        let cfg_path = folder.join("config.json");
+        let text =
+            std::fs::read_to_string(&cfg_path).map_err(|e| file_err(cfg_path.display(), e))?;
+        let v: serde_json::Value =
+            serde_json::from_str(&text).map_err(|e| file_err(cfg_path.display(), e))?;
+        let config = ParaVlaConfig::from_json(&v, &cfg_path)?;
+        let ck = Checkpoint::open(folder)?;
+        let expert = Expert::load(ctx, &ck, config.heads, config.eps)?;
+        let ec = &expert.config;
+        let normalization = Normalization::load(&ck, ec.state_dim, ec.action_dim)?;
+        let t5 = load_t5(ctx, folder, &config.text_encoder)?;
+        let dinov2 = load_dinov2(ctx, folder, &config.vision_encoder)?;
+        if t5.config.d_model != ec.txt_dim {
+            return Err(file_err(
+                folder.display(),
+                format!(
+                    "text encoder width {} but `txt.proj.weight` expects {}",
+                    t5.config.d_model, ec.txt_dim
+                ),
+            ));
+        }
+        if dinov2.config.hidden != ec.vis_dim {
+            return Err(file_err(
+                folder.display(),
+                format!(
+                    "vision encoder width {} but `vis.cam_embed` expects {}",
+                    dinov2.config.hidden, ec.vis_dim
+                ),
+            ));
+        }
+        if ec.cameras != 2 {
+            return Err(file_err(
+                folder.display(),
+                format!("`vis.cam_embed` has {} cameras; LIBERO gives 2", ec.cameras),
+            ));
+        }
+        if config.execute > ec.chunk {
+            return Err(file_err(
+                cfg_path.display(),
+                format!(
+                    "`flow.execute` {} exceeds the chunk ({})",
+                    config.execute, ec.chunk
+                ),
+            ));
+        }
+        let tok_path = match (&config.tokenizer, &config.text_encoder) {
+            (Some(p), _) => Some(resolve(folder, p)),
+            (None, EncoderSource::Folder { path }) => {
+                Some(resolve(folder, path).join("tokenizer.json"))
+            }
+            (None, EncoderSource::Random { .. }) => None,
+        };
+        let tokenizer = match tok_path {
+            Some(p) if p.is_file() => {
+                Some(T5Tokenizer::from_file(&p).map_err(|e| file_err(p.display(), e))?)
+            }
+            Some(p) if config.tokenizer.is_some() => {
+                return Err(file_err(p.display(), "tokenizer file not found"));
+            }
+            _ => None,
+        };
+        let preprocess = Preprocess::new(ctx, config.resize, config.image_size);
+        Ok(ParaVla {
+            folder: folder.to_path_buf(),
+            ctx: ctx.clone(),
+            t5,
+            tokenizer,
+            dinov2,
+            expert,
+            normalization,
+            preprocess,
+            caching: Caching::default(),
+            text_kv: HashMap::new(),
+            batch_text: None,
+            ensemblers: Vec::new(),
+            last_submits: 0,
+            last_dispatches: 0,
+            config,
+        })
+    }
+
+    /// Encodes any instruction not seen before (T5 + text K/V, one submit for all of them).
+    fn ensure_text(&mut self, instructions: &[&str]) -> Result<usize> {
+        let mut new: Vec<&str> = instructions
+            .iter()
+            .copied()
+            .filter(|i| !self.text_kv.contains_key(*i))
+            .collect();
+        new.sort();
+        new.dedup();
+        if new.is_empty() {
+            return Ok(0);
+        }
+        let tok = self.tokenizer.as_ref().ok_or_else(|| {
+            file_err(
+                self.folder.display(),
+                "no tokenizer: set `tokenizer` in config.json (or give the text encoder folder a tokenizer.json)",
+            )
+        })?;
+        let mut rec = self.ctx.recorder("paravla text");
+        let mut out = Vec::new();
+        for text in &new {
+            let ids = tok
+                .encode_instruction(text)
+                .map_err(|e| input_err("instruction", e))?
+                .ids;
+            let (t, _) = self.t5.forward(&mut rec, &TokenBatch::pad(&[ids]), false)?;
+            let l = t.shape()[1];
+            let t = t.reshape(&[l, self.t5.config.d_model])?;
+            out.push((text.to_string(), self.expert.text_kv(&mut rec, &t)?));
+        }
+        rec.submit();
+        self.text_kv.extend(out);
+        Ok(1)
+    }
+
+    fn ensembler(&mut self, env: usize) -> &mut TemporalEnsembler {
+        while self.ensemblers.len() <= env {
+            let e = &self.config.ensembling;
+            let mut te = TemporalEnsembler::new(e.m, e.oldest_first);
+            te.ensemble_gripper = e.ensemble_gripper;
+            self.ensemblers.push(te);
+        }
+        &mut self.ensemblers[env]
+    }
+
+    /// One batched model call: the raw action chunks (B, C, A) in action units, before
+    /// ensembling (one submit, plus one per batch of new instructions).
+    pub fn chunks(&mut self, obs: &[Observation]) -> Result<Vec<Vec<Vec<f64>>>> {
+        let ec = self.expert.config.clone();
+        let b = obs.len();
+        if b == 0 {
+            return Ok(vec![]);
+        }
+        let instructions: Vec<&str> = obs.iter().map(|o| o.instruction.as_str()).collect();
+        let mut submits = self.ensure_text(&instructions)?;
+        let size = self.config.image_size;
+        let mut frames = Vec::with_capacity(2 * b * size * size * 3);
+        for o in obs {
+            let f = o.frames.as_ref().ok_or_else(|| {
+                input_err(
+                    "observation",
+                    format!("environment {} has no camera frames", o.env),
+                )
+            })?;
+            if f.size != size {
+                return Err(input_err(
+                    "observation",
+                    format!(
+                        "frames of environment {} are {}², the policy reads {size}²",
+                        o.env, f.size
+                    ),
+                ));
+            }
+            frames.extend_from_slice(&f.agentview);
+            frames.extend_from_slice(&f.wrist);
+        }
+        let state: Vec<f32> = obs
+            .iter()
+            .flat_map(|o| self.normalization.state(&o.state))
+            .collect();
+        let per = ec.chunk * ec.action_dim;
+        let noise: Vec<f32> = obs
+            .iter()
+            .flat_map(|o| flow_noise(o.episode_seed, o.step, per))
+            .collect();
+        let key: Vec<String> = instructions.iter().map(|s| s.to_string()).collect();
+        let mut rec = self.ctx.recorder("paravla control step");
+        if self
+            .batch_text
+            .as_ref()
+            .map(|(k, _)| k != &key)
+            .unwrap_or(true)
+        {
+            let kvs: Vec<&[Tensor]> = instructions
+                .iter()
+                .map(|i| self.text_kv[*i].as_slice())
+                .collect();
+            let shared = instructions.iter().all(|i| *i == instructions[0]);
+            let kv = self.expert.batch_text(&mut rec, &kvs, shared)?;
+            self.batch_text = Some((key, kv));
+        }
+        let frames_t = self.ctx.upload_rgb8(2 * b, size, size, &frames)?;
+        let pixels = self
+            .preprocess
+            .record(&mut rec, &frames_t, 2 * b, size, size)?;
+        let (vis, _) = self.dinov2.forward(&mut rec, &pixels, false)?;
+        let t = vis.shape()[1];
+        let vis = vis.reshape(&[b, 2 * t, self.dinov2.config.hidden])?;
+        let state_t = self.ctx.upload_f32(&[b, ec.state_dim], &state)?;
+        let noise_t = self.ctx.upload_f32(&[b, ec.chunk, ec.action_dim], &noise)?;
+        let text = &self.batch_text.as_ref().unwrap().1;
+        let x = self.expert.sample(
+            &mut rec,
+            &noise_t,
+            &vis,
+            TextInput::Cached(text),
+            &state_t,
+            self.config.flow_steps,
+            self.caching,
+        )?;
+        self.last_dispatches = rec.dispatches();
+        let r = rec.read(&x);
+        rec.submit();
+        submits += 1;
+        self.last_submits = submits;
+        let x = r.wait()?;
+        Ok(x.chunks_exact(per)
+            .map(|c| {
+                c.chunks_exact(ec.action_dim)
+                    .map(|a| self.normalization.action(a))
+                    .collect()
+            })
+            .collect())
+    }
+}
+
+impl Policy for ParaVla {
+    fn id(&self) -> String {
+        self.folder.display().to_string()
+    }
+
+    fn frame_size(&self) -> Option<usize> {
+        Some(self.config.image_size)
+    }
+
+    fn reset(&mut self, env: usize, _episode_key: &str) {
+        self.ensembler(env).reset();
+    }
+
+    fn act(&mut self, obs: &[Observation]) -> std::result::Result<Vec<Vec<Action>>, PolicyError> {
+        if self.expert.config.action_dim != 7 || self.expert.config.state_dim != 8 {
+            return Err(PolicyError(format!(
+                "{}: LIBERO needs 7-d actions and 8-d states, the expert has {} and {}",
+                self.folder.display(),
+                self.expert.config.action_dim,
+                self.expert.config.state_dim
+            )));
+        }
+        let chunks = self.chunks(obs).map_err(|e| PolicyError(e.to_string()))?;
+        let execute = self.config.execute;
+        Ok(obs
+            .iter()
+            .zip(chunks)
+            .map(|(o, chunk)| {
+                let chunk: Vec<[f64; 7]> = chunk
+                    .iter()
+                    .map(|a| std::array::from_fn(|i| a[i]))
+                    .collect();
+                self.ensembler(o.env).push(chunk, execute)
+            })
+            .collect())
+    }
+}

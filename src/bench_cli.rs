@@ -1,0 +1,337 @@
+//! `paravla bench kernels|t5|dinov2|policy`: the figures of `engine::bench` and
+//! `models::bench`, printed as tables or JSON.
+
+use anyhow::{bail, Context as _, Result};
+use clap::{Args, Subcommand};
+use engine::bench;
+use engine::DType;
+use models::bench::{Dinov2Bench, PolicyBench, PolicyBenchOptions, T5Bench, PADDING_TOLERANCE};
+use models::t5::T5Config;
+use serde_json::json;
+
+use crate::{DeviceArgs, WeightDtype};
+
+#[derive(Subcommand)]
+pub enum BenchCommand {
+    /// GFLOP/s and GB/s of the matmul and attention kernels at T5-large, DINOv2-L and expert
+    /// shapes, beside a CPU gemm reference measured in the same run.
+    Kernels(KernelArgs),
+    /// T5-large encode time for 1..64 tokens (random weights, real configuration).
+    T5(BenchT5Args),
+    /// DINOv2-L time per image at 224 for several batch sizes (random weights).
+    Dinov2(BenchDinoArgs),
+    /// ParaVLA control steps (DINOv2-L + the expert's 20 Euler steps) at paper sizes: ms per
+    /// step split into DINOv2, expert and overhead, dispatches, submits, GFLOP/s.
+    Policy(BenchPolicyArgs),
+}
+
+pub fn run(c: BenchCommand) -> Result<()> {
+    match c {
+        BenchCommand::Kernels(a) => kernels(a),
+        BenchCommand::T5(a) => t5(a),
+        BenchCommand::Dinov2(a) => dinov2(a),
+        BenchCommand::Policy(a) => policy(a),
+    }
+}
+
+#[derive(Args)]
+pub struct KernelArgs {
+    #[command(flatten)]
+    device: DeviceArgs,
+    /// Storage dtype of the linear layers' weights.
+    #[arg(long, value_enum, default_value = "f32")]
+    dtype: WeightDtype,
+    /// Seconds to spend measuring each case (GPU and CPU each).
+    #[arg(long, default_value_t = 0.5)]
+    min_time: f64,
+    /// Only cases whose model or name contains this.
+    #[arg(long)]
+    filter: Option<String>,
+    /// CPU reference threads (default: all cores).
+    #[arg(long)]
+    threads: Option<usize>,
+    #[arg(long)]
+    json: bool,
+}
+
+fn kernels(a: KernelArgs) -> Result<()> {
+    let ctx = a.device.context()?;
+    let wdtype: DType = a.dtype.into();
+    let threads = a.threads.unwrap_or_else(|| {
+        std::thread::available_parallelism()
+            .map(|n| n.get())
+            .unwrap_or(1)
+    });
+    let cases: Vec<_> = bench::transformer_cases()
+        .into_iter()
+        .filter(|c| {
+            a.filter
+                .as_ref()
+                .is_none_or(|f| c.model.contains(f.as_str()) || c.name.contains(f.as_str()))
+        })
+        .collect();
+    let info = ctx.adapter_info().clone();
+    if !a.json {
+        println!(
+            "adapter: {} ({:?}); weights {:?}; CPU reference: gemm crate on {threads} thread(s)",
+            info.name, info.backend, wdtype
+        );
+        println!(
+            "{:<9} {:<18} {:<22} {:>9} {:>9} {:>8} {:>6} {:>9} {:>9} {:>8}",
+            "model",
+            "kernel",
+            "shape",
+            "GPU ms",
+            "GFLOP/s",
+            "GB/s",
+            "disp",
+            "CPU ms",
+            "GFLOP/s",
+            "GPU/CPU"
+        );
+    }
+    let mut rows = Vec::new();
+    let mut total_dispatches = 0;
+    for case in &cases {
+        let r = bench::measure(&ctx, case, wdtype, threads, a.min_time)
+            .with_context(|| format!("{} {}", case.model, case.name))?;
+        total_dispatches += r.gpu.dispatches_per_op;
+        if !a.json {
+            println!(
+                "{:<9} {:<18} {:<22} {:>9.3} {:>9.2} {:>8.2} {:>6} {:>9.3} {:>9.2} {:>8.3}",
+                case.model,
+                case.name,
+                case.shape(),
+                r.gpu_seconds() * 1e3,
+                r.gpu_gflops(),
+                r.gpu_gbps(),
+                r.gpu.dispatches_per_op,
+                r.cpu_seconds * 1e3,
+                r.cpu_gflops(),
+                r.gpu_over_cpu()
+            );
+        }
+        rows.push(json!({
+            "model": case.model, "kernel": case.name, "shape": case.shape(),
+            "flop": r.flop, "bytes": r.bytes,
+            "gpu_wall_ms": r.gpu.seconds * 1e3, "gpu_timestamp_ms": r.gpu.gpu_seconds.map(|s| s * 1e3),
+            "gpu_gflops": r.gpu_gflops(), "gpu_gbps": r.gpu_gbps(),
+            "reps": r.gpu.reps, "dispatches_per_op": r.gpu.dispatches_per_op,
+            "cpu_ms": r.cpu_seconds * 1e3, "cpu_gflops": r.cpu_gflops(), "gpu_over_cpu": r.gpu_over_cpu(),
+        }));
+    }
+    if a.json {
+        let out = json!({
+            "adapter": info.name, "backend": format!("{:?}", info.backend), "weights": format!("{wdtype:?}"),
+            "cpu_reference": {"library": "gemm 0.19", "threads": threads},
+            "timing": "GPU: timestamp queries when available, else wall clock of one submit of `reps` ops; CPU: wall clock",
+            "cases": rows, "dispatches": total_dispatches,
+        });
+        println!("{}", serde_json::to_string_pretty(&out)?);
+    } else {
+        println!("GPU ms: GPU timestamps per op when the device has them, else wall clock; GPU/CPU > 1 means the GPU is faster.");
+        println!(
+            "dispatches: {total_dispatches} over {} cases (one per op)",
+            cases.len()
+        );
+    }
+    Ok(())
+}
+
+#[derive(Args)]
+pub struct BenchT5Args {
+    /// t5-large (ReLU) or flan-t5-large (gated GELU); random weights, real configuration.
+    #[arg(long, default_value = "t5-large")]
+    config: String,
+    /// Instruction lengths in tokens.
+    #[arg(long, default_value = "1,8,16,32,64", value_delimiter = ',')]
+    lengths: Vec<usize>,
+    #[arg(long)]
+    json: bool,
+    #[command(flatten)]
+    device: DeviceArgs,
+}
+
+fn t5(a: BenchT5Args) -> Result<()> {
+    let ctx = a.device.context()?;
+    let cfg = T5Config::preset(&a.config)
+        .with_context(|| format!("unknown --config `{}` ({})", a.config, T5Config::PRESETS))?;
+    let mut b = T5Bench::new(&ctx, &cfg)?;
+    let info = ctx.adapter_info().clone();
+    if !a.json {
+        println!("{} on {} ({:?}): {:.2} GB of f32 weights on the device (+ {:.0} MB embedding table on the host), random init {:.1} s", a.config, info.name, info.backend, b.weight_bytes() as f64 * 1e-9, b.embedding_bytes_host() as f64 * 1e-6, b.init_seconds);
+        println!(
+            "{:>7} {:>10} {:>10} {:>9} {:>8}",
+            "tokens", "ms", "GFLOP", "GFLOP/s", "disp"
+        );
+    }
+    let mut rows = Vec::new();
+    for &l in &a.lengths {
+        let r = b.encode(l)?;
+        if !a.json {
+            println!(
+                "{:>7} {:>10.2} {:>10.2} {:>9.2} {:>8}",
+                r.tokens, r.ms, r.gflop, r.gflops, r.dispatches
+            );
+        }
+        rows.push(r);
+    }
+    let worst = b.padding_error()?;
+    if a.json {
+        let v = json!({"config": a.config, "adapter": info.name, "backend": format!("{:?}", info.backend), "weight_bytes": b.weight_bytes(), "embedding_bytes_host": b.embedding_bytes_host(), "results": rows, "padded_vs_unpadded_max_rel_err": worst});
+        println!("{}", serde_json::to_string_pretty(&v)?);
+    } else {
+        println!("padded batch (12, 5 tokens) vs each sequence alone: max rel err {worst:.2e}");
+    }
+    if worst > PADDING_TOLERANCE {
+        bail!("padded and unpadded outputs differ by {worst:e} (> {PADDING_TOLERANCE:e})");
+    }
+    Ok(())
+}
+
+#[derive(Args)]
+pub struct BenchDinoArgs {
+    /// Images per forward (both cameras of N environments = 2N).
+    #[arg(long, default_value = "1,2,8", value_delimiter = ',')]
+    batch: Vec<usize>,
+    #[arg(long, default_value_t = 224)]
+    size: usize,
+    #[arg(long)]
+    json: bool,
+    #[command(flatten)]
+    device: DeviceArgs,
+}
+
+fn dinov2(a: BenchDinoArgs) -> Result<()> {
+    let ctx = a.device.context()?;
+    let mut b = Dinov2Bench::new(&ctx)?;
+    let info = ctx.adapter_info().clone();
+    if !a.json {
+        println!(
+            "dinov2-large (random weights) at {0}x{0} on {1} ({2:?})",
+            a.size, info.name, info.backend
+        );
+        println!(
+            "{:>6} {:>12} {:>12} {:>9} {:>6}",
+            "batch", "ms/forward", "ms/image", "GFLOP/s", "disp"
+        );
+    }
+    let mut rows = Vec::new();
+    for &n in &a.batch {
+        let r = b.forward(n, a.size)?;
+        if !a.json {
+            println!(
+                "{:>6} {:>12.1} {:>12.1} {:>9.2} {:>6}",
+                r.batch, r.ms, r.ms_per_image, r.gflops, r.dispatches
+            );
+        }
+        rows.push(r);
+    }
+    if a.json {
+        let v =
+            json!({"model": "dinov2-large", "size": a.size, "adapter": info.name, "results": rows});
+        println!("{}", serde_json::to_string_pretty(&v)?);
+    }
+    Ok(())
+}
+
+#[derive(Args)]
+pub struct BenchPolicyArgs {
+    /// paper-a or paper-b (random weights, real sizes: DINOv2-L + the expert), or tiny.
+    #[arg(long, default_value = "paper-a")]
+    config: String,
+    /// Environments per control step.
+    #[arg(long, default_value = "1,4,16", value_delimiter = ',')]
+    batch: Vec<usize>,
+    /// Euler steps.
+    #[arg(long, default_value_t = 20)]
+    steps: usize,
+    /// Text tokens (the worst case of docs/models/paravla.md is 64).
+    #[arg(long, default_value_t = 64)]
+    text_tokens: usize,
+    /// Timed repetitions per batch size (the median is reported).
+    #[arg(long, default_value_t = 3)]
+    repeat: usize,
+    /// Skip the untimed warm-up run (software adapters, where one step takes minutes).
+    #[arg(long)]
+    no_warmup: bool,
+    /// Storage dtype of the expert's weights (the random DINOv2-L is f32).
+    #[arg(long, value_enum, default_value = "f32")]
+    dtype: WeightDtype,
+    #[arg(long)]
+    json: bool,
+    #[command(flatten)]
+    device: DeviceArgs,
+}
+
+fn policy(a: BenchPolicyArgs) -> Result<()> {
+    let preset = crate::policy_cli::preset(&a.config)?;
+    let ctx = a.device.context()?;
+    let info = ctx.adapter_info().clone();
+    let dtype: DType = a.dtype.into();
+    let b = PolicyBench::new(
+        &ctx,
+        &PolicyBenchOptions {
+            preset,
+            steps: a.steps,
+            text_tokens: a.text_tokens,
+            repeat: a.repeat,
+            warmup: !a.no_warmup,
+            dtype,
+        },
+    )?;
+    let ec = &b.config;
+    if !a.json {
+        println!(
+            "ParaVLA {} (random weights, {:?}) on {} ({:?}); {} Euler steps, {} text tokens; setup {:.1} s",
+            a.config, dtype, info.name, info.backend, a.steps, a.text_tokens, b.setup_seconds
+        );
+        println!(
+            "weights: DINOv2 {:.1} MB + expert {:.1} MB ({:.2}M parameters)",
+            b.dinov2_weight_bytes() as f64 / 1e6,
+            b.expert_weight_bytes() as f64 / 1e6,
+            ec.params() as f64 / 1e6
+        );
+        println!(
+            "{:>5} {:>11} {:>10} {:>10} {:>10} {:>10} {:>8} {:>7} {:>8}",
+            "batch",
+            "ms/step",
+            "dinov2",
+            "expert",
+            "overhead",
+            "ms/env",
+            "GFLOP/s",
+            "submits",
+            "disp"
+        );
+    }
+    let mut rows = Vec::new();
+    for &n in &a.batch {
+        let r = b.control_step(n)?;
+        if !a.json {
+            println!(
+                "{:>5} {:>11.1} {:>10.1} {:>10.1} {:>10.1} {:>10.1} {:>8.2} {:>7} {:>8}",
+                r.batch,
+                r.ms_per_step,
+                r.dinov2_ms,
+                r.expert_ms,
+                r.overhead_ms,
+                r.ms_per_env,
+                r.gflops,
+                r.submits,
+                r.dispatches
+            );
+        }
+        rows.push(r);
+    }
+    if a.json {
+        let v = json!({
+            "config": a.config, "adapter": info.name, "backend": format!("{:?}", info.backend),
+            "dtype": format!("{dtype:?}"), "steps": a.steps, "text_tokens": a.text_tokens,
+            "weight_bytes": b.dinov2_weight_bytes() + b.expert_weight_bytes(),
+            "expert_params": ec.params(), "flop_per_env": b.flop_per_env, "results": rows,
+        });
+        println!("{}", serde_json::to_string_pretty(&v)?);
+    }
+    Ok(())
+}
