@@ -7,3 +7,5 @@ source scripts/env.sh
 [ -d "$PARAVLA_LIBERO_ASSETS" ] || bash scripts/setup_libero_assets.sh "$PARAVLA_LIBERO_ASSETS"
 cargo fmt --all -- --check
 cargo test --workspace --all-targets --locked
+# the conformance suite on every adapter the machine has (lavapipe under Vulkan and GL here)
+bash scripts/conformance.sh

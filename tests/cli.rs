@@ -1,22 +1,11 @@
 //! The `paravla` binary end to end.
 
-use std::process::Command;
-
-fn paravla(args: &[&str]) -> (bool, String, String) {
-    let out = Command::new(env!("CARGO_BIN_EXE_paravla"))
-        .args(args)
-        .output()
-        .expect("run paravla");
-    (
-        out.status.success(),
-        String::from_utf8_lossy(&out.stdout).into_owned(),
-        String::from_utf8_lossy(&out.stderr).into_owned(),
-    )
-}
+mod common;
+use common::{assets, run, shared};
 
 #[test]
 fn info_reports_the_vulkan_adapter_as_json() {
-    let (ok, out, err) = paravla(&["info", "--json"]);
+    let (ok, out, err) = run(&["info", "--json"]);
     assert!(ok, "{err}");
     let v: serde_json::Value = serde_json::from_str(&out).unwrap();
     let want = std::env::var("PARAVLA_EXPECT_BACKEND").unwrap_or_else(|_| "vulkan".into());
@@ -33,7 +22,7 @@ fn info_reports_the_vulkan_adapter_as_json() {
 
 #[test]
 fn bench_kernels_prints_gpu_and_cpu_figures() {
-    let (ok, out, err) = paravla(&[
+    let (ok, out, err) = run(&[
         "bench",
         "kernels",
         "--filter",
@@ -61,21 +50,13 @@ fn bench_kernels_prints_gpu_and_cpu_figures() {
 
 #[test]
 fn unknown_backend_is_a_clear_error() {
-    let (ok, _, err) = paravla(&["info", "--backend", "cuda"]);
+    let (ok, _, err) = run(&["info", "--backend", "cuda"]);
     assert!(!ok);
     assert!(err.contains("unknown backend `cuda`"), "{err}");
 }
 
-fn shared() -> std::path::PathBuf {
-    std::env::var_os("PARAVLA_SHARED")
-        .map(Into::into)
-        .unwrap_or_else(|| std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared"))
-}
-
 fn assets_args() -> Vec<String> {
-    let a = std::env::var("PARAVLA_LIBERO_ASSETS")
-        .unwrap_or_else(|_| shared().join("libero/scene/assets").display().to_string());
-    vec!["--assets".into(), a]
+    vec!["--assets".into(), assets()]
 }
 
 #[test]
@@ -110,7 +91,7 @@ fn sim_replay_writes_one_row_per_step() {
     args.push("--out".into());
     args.push(out.display().to_string());
     args.extend(assets_args());
-    let (ok, _, err) = paravla(&args.iter().map(|s| s.as_str()).collect::<Vec<_>>());
+    let (ok, _, err) = run(&args.iter().map(|s| s.as_str()).collect::<Vec<_>>());
     assert!(ok, "{err}");
     let rows: Vec<serde_json::Value> =
         serde_json::from_str(&std::fs::read_to_string(&out).unwrap()).unwrap();
@@ -124,7 +105,7 @@ fn sim_replay_writes_one_row_per_step() {
     assert_ne!(rows[10]["obs"], rows[12]["obs"]);
     // bad actions are refused with the file and row named
     std::fs::write(&actions, "[[0,0,0,0,0,0,-1],[1,2]]").unwrap();
-    let (ok, _, err) = paravla(&args.iter().map(|s| s.as_str()).collect::<Vec<_>>());
+    let (ok, _, err) = run(&args.iter().map(|s| s.as_str()).collect::<Vec<_>>());
     assert!(
         !ok && err.contains("row 1") && err.contains("expected 7"),
         "{err}"
@@ -175,7 +156,7 @@ fn sim_success_reproduces_liberos_predicate_answers() {
             file.display().to_string(),
         ];
         args.extend(assets_args());
-        let (ok, out, err) = paravla(&args.iter().map(|s| s.as_str()).collect::<Vec<_>>());
+        let (ok, out, err) = run(&args.iter().map(|s| s.as_str()).collect::<Vec<_>>());
         assert!(ok, "{err}");
         let got: Vec<bool> = serde_json::from_str(&out).unwrap();
         let expect: Vec<bool> = rows.iter().map(|&i| want[i] == 1).collect();
@@ -204,7 +185,7 @@ fn sim_render_writes_a_png_of_the_requested_size() {
     .collect();
     args.push(out.display().to_string());
     args.extend(assets_args());
-    let (ok, _, err) = paravla(&args.iter().map(|s| s.as_str()).collect::<Vec<_>>());
+    let (ok, _, err) = run(&args.iter().map(|s| s.as_str()).collect::<Vec<_>>());
     assert!(ok, "{err}");
     let dec = png::Decoder::new(std::io::BufReader::new(std::fs::File::open(&out).unwrap()));
     let mut reader = dec.read_info().unwrap();
@@ -219,6 +200,6 @@ fn sim_render_writes_a_png_of_the_requested_size() {
     let mut bad = args.clone();
     let i = bad.iter().position(|a| a == "robot0_eye_in_hand").unwrap();
     bad[i] = "frontcam".into();
-    let (ok, _, err) = paravla(&bad.iter().map(|s| s.as_str()).collect::<Vec<_>>());
+    let (ok, _, err) = run(&bad.iter().map(|s| s.as_str()).collect::<Vec<_>>());
     assert!(!ok && err.contains("unknown camera `frontcam`"), "{err}");
 }

@@ -1,43 +1,13 @@
 //! `paravla demos record` and `paravla sim replay --demo`: a recorded scripted episode replays
 //! to the same states and success; failures are counted and not saved.
 
-use std::path::PathBuf;
-use std::process::{Command, Output};
-
-fn shared() -> PathBuf {
-    std::env::var_os("PARAVLA_SHARED")
-        .map(Into::into)
-        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared"))
-}
-
-fn paravla(args: &[&str]) -> Output {
-    let assets = std::env::var("PARAVLA_LIBERO_ASSETS")
-        .unwrap_or_else(|_| shared().join("libero/scene/assets").display().to_string());
-    Command::new(env!("CARGO_BIN_EXE_paravla"))
-        .args(args)
-        .args(["--assets", &assets])
-        .output()
-        .unwrap()
-}
-
-fn text(o: &Output) -> String {
-    format!(
-        "{}{}",
-        String::from_utf8_lossy(&o.stdout),
-        String::from_utf8_lossy(&o.stderr)
-    )
-}
-
-fn tmp(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("paravla-demos-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    d
-}
+mod common;
+use common::{in_scene, text, tmp};
 
 #[test]
 fn a_recorded_demonstration_replays_to_its_success() {
     let d = tmp("ok");
-    let o = paravla(&[
+    let o = in_scene(&[
         "demos",
         "record",
         "--tasks",
@@ -73,7 +43,7 @@ fn a_recorded_demonstration_replays_to_its_success() {
         .iter()
         .fold((255u8, 0u8), |(l, h), v| (l.min(*v), h.max(*v)));
     assert!(hi - lo > 100);
-    let r = paravla(&["sim", "replay", "--demo", file.to_str().unwrap()]);
+    let r = in_scene(&["sim", "replay", "--demo", file.to_str().unwrap()]);
     assert!(r.status.success(), "{}", text(&r));
     assert!(
         text(&r).contains("max |state − recorded| 0.00e0"),
@@ -110,7 +80,7 @@ fn a_recorded_demonstration_replays_to_its_success() {
         .collect();
     let bad = d.join("tampered.safetensors");
     safetensors::serialize_to_file(views, Some(meta), &bad).unwrap();
-    let r = paravla(&["sim", "replay", "--demo", bad.to_str().unwrap()]);
+    let r = in_scene(&["sim", "replay", "--demo", bad.to_str().unwrap()]);
     assert!(!r.status.success(), "{}", text(&r));
     let _ = std::fs::remove_dir_all(&d);
 }
@@ -118,7 +88,7 @@ fn a_recorded_demonstration_replays_to_its_success() {
 #[test]
 fn failed_episodes_are_counted_not_saved() {
     let d = tmp("fail");
-    let o = paravla(&[
+    let o = in_scene(&[
         "demos",
         "record",
         "--tasks",
@@ -142,7 +112,7 @@ fn failed_episodes_are_counted_not_saved() {
     assert_eq!(std::fs::read_dir(d.join("episodes")).unwrap().count(), 0);
     assert_eq!(std::fs::read_to_string(d.join("index.jsonl")).unwrap(), "");
     // an unknown task is refused by name
-    let o = paravla(&[
+    let o = in_scene(&[
         "demos",
         "record",
         "--tasks",

@@ -1,33 +1,12 @@
 //! `paravla eval` and `paravla report` end to end.
 
 use std::collections::BTreeSet;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::Command;
+
+mod common;
+use common::{paravla, quiet_in_scene as cmd, shared, tmp};
 use std::time::{Duration, Instant};
-
-fn shared() -> PathBuf {
-    std::env::var_os("PARAVLA_SHARED")
-        .map(Into::into)
-        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared"))
-}
-
-fn assets() -> String {
-    std::env::var("PARAVLA_LIBERO_ASSETS")
-        .unwrap_or_else(|_| shared().join("libero/scene/assets").display().to_string())
-}
-
-fn cmd(args: &[&str]) -> Command {
-    let mut c = Command::new(env!("CARGO_BIN_EXE_paravla"));
-    c.args(args).args(["--assets", &assets(), "--quiet"]);
-    c
-}
-
-fn tmp(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("paravla-eval-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
-}
 
 /// Every line of a results file as JSON.
 fn read_jsonl(p: &Path) -> Vec<serde_json::Value> {
@@ -81,10 +60,7 @@ fn noop_on_twenty_libero_para_episodes_end_to_end() {
         assert!(l["seed"].as_u64().is_some() && l["instruction"].as_str().is_some());
     }
     // the report reads the file
-    let r = Command::new(env!("CARGO_BIN_EXE_paravla"))
-        .args(["report", out.to_str().unwrap(), "--bootstrap", "100"])
-        .output()
-        .unwrap();
+    let r = paravla(&["report", out.to_str().unwrap(), "--bootstrap", "100"]);
     assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
     let v: serde_json::Value = serde_json::from_slice(&r.stdout).unwrap();
     assert_eq!(v["n"], 20);
@@ -218,19 +194,16 @@ fn replayed_robosuite_pick_and_place_is_judged_a_success() {
 fn report_reproduces_the_official_figures_from_the_cli() {
     let csv = shared().join("libero-para/reference/xiaomi_seed7_outcomes.csv");
     let d = tmp("report");
-    let o = Command::new(env!("CARGO_BIN_EXE_paravla"))
-        .args([
-            "report",
-            csv.to_str().unwrap(),
-            "--alpha",
-            "0.3",
-            "--bootstrap",
-            "500",
-            "--plots",
-            d.to_str().unwrap(),
-        ])
-        .output()
-        .unwrap();
+    let o = paravla(&[
+        "report",
+        csv.to_str().unwrap(),
+        "--alpha",
+        "0.3",
+        "--bootstrap",
+        "500",
+        "--plots",
+        d.to_str().unwrap(),
+    ]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
     let want: serde_json::Value = serde_json::from_str(
@@ -254,19 +227,16 @@ fn report_reproduces_the_official_figures_from_the_cli() {
     assert!(v["bootstrap95"][0].as_f64().unwrap() < v["sr"].as_f64().unwrap());
     assert!(d.join("sr_per_axis.svg").exists() && d.join("pride_vs_alpha.svg").exists());
     // the same run as its own baseline: no discordant pairs
-    let o = Command::new(env!("CARGO_BIN_EXE_paravla"))
-        .args([
-            "report",
-            csv.to_str().unwrap(),
-            "--baseline",
-            csv.to_str().unwrap(),
-            "--bootstrap",
-            "0",
-            "--format",
-            "md",
-        ])
-        .output()
-        .unwrap();
+    let o = paravla(&[
+        "report",
+        csv.to_str().unwrap(),
+        "--baseline",
+        csv.to_str().unwrap(),
+        "--bootstrap",
+        "0",
+        "--format",
+        "md",
+    ]);
     assert!(o.status.success());
     assert!(String::from_utf8_lossy(&o.stdout).contains("b = 0, c = 0, p = 1.0000"));
 }

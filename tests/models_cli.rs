@@ -1,21 +1,7 @@
 //! `paravla tokenize` and `paravla encode-text` end to end against the Hugging Face fixtures.
 
-use std::path::PathBuf;
-use std::process::Command;
-
-fn fixtures() -> PathBuf {
-    std::env::var_os("PARAVLA_SHARED")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared"))
-        .join("fixtures/models")
-}
-
-fn paravla(args: &[&str]) -> std::process::Output {
-    Command::new(env!("CARGO_BIN_EXE_paravla"))
-        .args(args)
-        .output()
-        .unwrap()
-}
+mod common;
+use common::{fixtures, paravla};
 
 #[test]
 fn tokenize_json_matches_the_fixture() {

@@ -3,38 +3,9 @@
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
 
-fn shared() -> PathBuf {
-    std::env::var_os("PARAVLA_SHARED")
-        .map(Into::into)
-        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared"))
-}
-
-fn paravla(args: &[&str]) -> Output {
-    let o = Command::new(env!("CARGO_BIN_EXE_paravla"))
-        .args(args)
-        .output()
-        .unwrap();
-    o
-}
-
-fn ok(o: &Output) -> String {
-    assert!(
-        o.status.success(),
-        "stdout:\n{}\nstderr:\n{}",
-        String::from_utf8_lossy(&o.stdout),
-        String::from_utf8_lossy(&o.stderr)
-    );
-    String::from_utf8_lossy(&o.stdout).into_owned()
-}
-
-fn tmp(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("paravla-policy-cli-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
-}
+mod common;
+use common::{ok, paravla, shared, tmp};
 
 fn init_tiny(d: &Path) -> PathBuf {
     let ck = d.join("ck");

@@ -1,8 +1,7 @@
 //! Every kernel against its CPU twin (engine::reference) on random odd shapes, outputs poisoned
 //! with NaN before the run. f32 tolerance: 1e-5 of max |ref|.
 
-mod common;
-use common::*;
+use testkit::*;
 
 use engine::ops::{self, Activation, Attention, Epilogue, Gate, Matmul, ModRows, NormKind, View};
 use engine::reference::{self as cpu, Mat};
@@ -56,209 +55,217 @@ fn linear_case(m: usize, n: usize, k: usize, act: Activation, seed: u64) {
 
 #[test]
 fn linear_matches_reference_on_odd_shapes() {
-    let shapes = [
-        (1, 1, 1),
-        (7, 65, 33),
-        (65, 7, 257),
-        (257, 65, 129),
-        (33, 257, 7),
-        (1, 257, 65),
-    ];
-    for (i, &(m, n, k)) in shapes.iter().enumerate() {
-        for (j, act) in ACTS.iter().enumerate() {
-            if (i + j) % 2 == 0 || m * n * k < 10_000 {
-                linear_case(m, n, k, *act, (i * 10 + j) as u64);
+    on_each_adapter(|| {
+        let shapes = [
+            (1, 1, 1),
+            (7, 65, 33),
+            (65, 7, 257),
+            (257, 65, 129),
+            (33, 257, 7),
+            (1, 257, 65),
+        ];
+        for (i, &(m, n, k)) in shapes.iter().enumerate() {
+            for (j, act) in ACTS.iter().enumerate() {
+                if (i + j) % 2 == 0 || m * n * k < 10_000 {
+                    linear_case(m, n, k, *act, (i * 10 + j) as u64);
+                }
             }
         }
-    }
+    });
 }
 
 #[test]
 fn matmul_epilogue_scale_residual_alpha() {
-    let (m, n, k) = (65, 33, 129);
-    let mut r = rng(11);
-    let c = ctx();
-    let x = rand_vec(&mut r, m * k, 1.0);
-    let w = rand_vec(&mut r, n * k, 0.5);
-    let bias = rand_vec(&mut r, n, 0.5);
-    let scale = rand_vec(&mut r, n, 2.0);
-    let res = rand_vec(&mut r, m * n, 3.0);
-    let (xt, wt) = (
-        c.upload_f32(&[m, k], &x).unwrap(),
-        c.upload_f32(&[n, k], &w).unwrap(),
-    );
-    let (bt, st, rt) = (
-        c.upload_f32(&[n], &bias).unwrap(),
-        c.upload_f32(&[n], &scale).unwrap(),
-        c.upload_f32(&[m, n], &res).unwrap(),
-    );
-    let y = poisoned(&[m, n]);
-    let mut rec = c.recorder("epilogue");
-    let epi = Epilogue {
-        act: Activation::Gelu,
-        scale: Some(&st),
-        residual: Some(&rt),
-        alpha: 0.125,
-        ..Default::default()
-    };
-    ops::linear_into(&mut rec, &xt, &wt, Some(&bt), epi, &y).unwrap();
-    rec.submit();
-    let want = cpu::matmul(
-        1,
-        m,
-        n,
-        k,
-        Mat::new(&x, k, 0),
-        Mat::new(&w, k, 0),
-        false,
-        Some(&bias),
-        Some(&scale),
-        Some(Mat::new(&res, n, 0)),
-        Activation::Gelu,
-        0.125,
-    );
-    assert_close(&read(&y), &want, TOL, "layerscale + residual");
+    on_each_adapter(|| {
+        let (m, n, k) = (65, 33, 129);
+        let mut r = rng(11);
+        let c = ctx();
+        let x = rand_vec(&mut r, m * k, 1.0);
+        let w = rand_vec(&mut r, n * k, 0.5);
+        let bias = rand_vec(&mut r, n, 0.5);
+        let scale = rand_vec(&mut r, n, 2.0);
+        let res = rand_vec(&mut r, m * n, 3.0);
+        let (xt, wt) = (
+            c.upload_f32(&[m, k], &x).unwrap(),
+            c.upload_f32(&[n, k], &w).unwrap(),
+        );
+        let (bt, st, rt) = (
+            c.upload_f32(&[n], &bias).unwrap(),
+            c.upload_f32(&[n], &scale).unwrap(),
+            c.upload_f32(&[m, n], &res).unwrap(),
+        );
+        let y = poisoned(&[m, n]);
+        let mut rec = c.recorder("epilogue");
+        let epi = Epilogue {
+            act: Activation::Gelu,
+            scale: Some(&st),
+            residual: Some(&rt),
+            alpha: 0.125,
+            ..Default::default()
+        };
+        ops::linear_into(&mut rec, &xt, &wt, Some(&bt), epi, &y).unwrap();
+        rec.submit();
+        let want = cpu::matmul(
+            1,
+            m,
+            n,
+            k,
+            Mat::new(&x, k, 0),
+            Mat::new(&w, k, 0),
+            false,
+            Some(&bias),
+            Some(&scale),
+            Some(Mat::new(&res, n, 0)),
+            Activation::Gelu,
+            0.125,
+        );
+        assert_close(&read(&y), &want, TOL, "layerscale + residual");
+    });
 }
 
 #[test]
 fn batched_nn_and_strided_views() {
-    // Q and K as column slices of one fused (B, L, 3D) tensor, scores = Q·Kᵀ batched (NT), then
-    // an NN product with a (B, L, N) right operand; written into columns of a wider output.
-    let (bt, l, d, n) = (3, 65, 24, 7);
-    let mut r = rng(12);
-    let c = ctx();
-    let qkv = rand_vec(&mut r, bt * l * 3 * d, 1.0);
-    let qkv_t = c.upload_f32(&[bt, l, 3 * d], &qkv).unwrap();
-    let scores = poisoned(&[bt, l, l]);
-    let mut rec = c.recorder("strided");
-    let q = View {
-        tensor: &qkv_t,
-        offset: 0,
-        row_stride: 3 * d,
-        batch_stride: l * 3 * d,
-    };
-    let k = View { offset: d, ..q };
-    let spec = Matmul {
-        batch: bt,
-        m: l,
-        n: l,
-        k: d,
-        x: q,
-        w: k,
-        w_transposed: false,
-        bias: None,
-        scale: None,
-        residual: None,
-        gate: None,
-        act: Activation::Identity,
-        alpha: 0.5,
-    };
-    ops::matmul_into(&mut rec, &spec, View::contiguous(&scores)).unwrap();
-    let right = rand_vec(&mut r, bt * l * n, 1.0);
-    let right_t = c.upload_f32(&[bt, l, n], &right).unwrap();
-    let wide = poisoned(&[bt, l, n + 5]);
-    let spec2 = Matmul {
-        batch: bt,
-        m: l,
-        n,
-        k: l,
-        x: View::contiguous(&scores),
-        w: View::contiguous(&right_t),
-        w_transposed: true,
-        bias: None,
-        scale: None,
-        residual: None,
-        gate: None,
-        act: Activation::Identity,
-        alpha: 1.0,
-    };
-    ops::matmul_into(
-        &mut rec,
-        &spec2,
-        View {
-            tensor: &wide,
-            offset: 5,
-            row_stride: n + 5,
-            batch_stride: l * (n + 5),
-        },
-    )
-    .unwrap();
-    rec.submit();
-    let qm = Mat {
-        data: &qkv,
-        offset: 0,
-        row_stride: 3 * d,
-        batch_stride: l * 3 * d,
-    };
-    let km = Mat { offset: d, ..qm };
-    let want_s = cpu::matmul(
-        bt,
-        l,
-        l,
-        d,
-        qm,
-        km,
-        false,
-        None,
-        None,
-        None,
-        Activation::Identity,
-        0.5,
-    );
-    assert_close(&read(&scores), &want_s, TOL, "strided Q·Kᵀ");
-    let want_o = cpu::matmul(
-        bt,
-        l,
-        n,
-        l,
-        Mat::new(&want_s, l, l * l),
-        Mat::new(&right, n, l * n),
-        true,
-        None,
-        None,
-        None,
-        Activation::Identity,
-        1.0,
-    );
-    let got = read(&wide);
-    let got_o: Vec<f32> = got
-        .chunks_exact(n + 5)
-        .flat_map(|row| row[5..].to_vec())
-        .collect();
-    assert_close(&got_o, &want_o, TOL, "NN into column slice");
-    // the 5 columns left of the slice were not touched
-    assert!(got
-        .chunks_exact(n + 5)
-        .all(|row| row[..5].iter().all(|v| v.is_nan())));
+    on_each_adapter(|| {
+        // Q and K as column slices of one fused (B, L, 3D) tensor, scores = Q·Kᵀ batched (NT), then
+        // an NN product with a (B, L, N) right operand; written into columns of a wider output.
+        let (bt, l, d, n) = (3, 65, 24, 7);
+        let mut r = rng(12);
+        let c = ctx();
+        let qkv = rand_vec(&mut r, bt * l * 3 * d, 1.0);
+        let qkv_t = c.upload_f32(&[bt, l, 3 * d], &qkv).unwrap();
+        let scores = poisoned(&[bt, l, l]);
+        let mut rec = c.recorder("strided");
+        let q = View {
+            tensor: &qkv_t,
+            offset: 0,
+            row_stride: 3 * d,
+            batch_stride: l * 3 * d,
+        };
+        let k = View { offset: d, ..q };
+        let spec = Matmul {
+            batch: bt,
+            m: l,
+            n: l,
+            k: d,
+            x: q,
+            w: k,
+            w_transposed: false,
+            bias: None,
+            scale: None,
+            residual: None,
+            gate: None,
+            act: Activation::Identity,
+            alpha: 0.5,
+        };
+        ops::matmul_into(&mut rec, &spec, View::contiguous(&scores)).unwrap();
+        let right = rand_vec(&mut r, bt * l * n, 1.0);
+        let right_t = c.upload_f32(&[bt, l, n], &right).unwrap();
+        let wide = poisoned(&[bt, l, n + 5]);
+        let spec2 = Matmul {
+            batch: bt,
+            m: l,
+            n,
+            k: l,
+            x: View::contiguous(&scores),
+            w: View::contiguous(&right_t),
+            w_transposed: true,
+            bias: None,
+            scale: None,
+            residual: None,
+            gate: None,
+            act: Activation::Identity,
+            alpha: 1.0,
+        };
+        ops::matmul_into(
+            &mut rec,
+            &spec2,
+            View {
+                tensor: &wide,
+                offset: 5,
+                row_stride: n + 5,
+                batch_stride: l * (n + 5),
+            },
+        )
+        .unwrap();
+        rec.submit();
+        let qm = Mat {
+            data: &qkv,
+            offset: 0,
+            row_stride: 3 * d,
+            batch_stride: l * 3 * d,
+        };
+        let km = Mat { offset: d, ..qm };
+        let want_s = cpu::matmul(
+            bt,
+            l,
+            l,
+            d,
+            qm,
+            km,
+            false,
+            None,
+            None,
+            None,
+            Activation::Identity,
+            0.5,
+        );
+        assert_close(&read(&scores), &want_s, TOL, "strided Q·Kᵀ");
+        let want_o = cpu::matmul(
+            bt,
+            l,
+            n,
+            l,
+            Mat::new(&want_s, l, l * l),
+            Mat::new(&right, n, l * n),
+            true,
+            None,
+            None,
+            None,
+            Activation::Identity,
+            1.0,
+        );
+        let got = read(&wide);
+        let got_o: Vec<f32> = got
+            .chunks_exact(n + 5)
+            .flat_map(|row| row[5..].to_vec())
+            .collect();
+        assert_close(&got_o, &want_o, TOL, "NN into column slice");
+        // the 5 columns left of the slice were not touched
+        assert!(got
+            .chunks_exact(n + 5)
+            .all(|row| row[..5].iter().all(|v| v.is_nan())));
+    });
 }
 
 #[test]
 fn bmm_with_shared_right_operand() {
-    let (bt, m, n, k) = (4, 7, 65, 33);
-    let mut r = rng(13);
-    let c = ctx();
-    let a = rand_vec(&mut r, bt * m * k, 1.0);
-    let w = rand_vec(&mut r, n * k, 1.0);
-    let at = c.upload_f32(&[bt, m, k], &a).unwrap();
-    let wt = c.upload_f32(&[1, n, k], &w).unwrap();
-    let mut rec = c.recorder("bmm");
-    let y = ops::bmm_nt(&mut rec, &at, &wt).unwrap();
-    rec.submit();
-    let want = cpu::matmul(
-        bt,
-        m,
-        n,
-        k,
-        Mat::new(&a, k, m * k),
-        Mat::new(&w, k, 0),
-        false,
-        None,
-        None,
-        None,
-        Activation::Identity,
-        1.0,
-    );
-    assert_close(&read(&y), &want, TOL, "bmm_nt shared");
+    on_each_adapter(|| {
+        let (bt, m, n, k) = (4, 7, 65, 33);
+        let mut r = rng(13);
+        let c = ctx();
+        let a = rand_vec(&mut r, bt * m * k, 1.0);
+        let w = rand_vec(&mut r, n * k, 1.0);
+        let at = c.upload_f32(&[bt, m, k], &a).unwrap();
+        let wt = c.upload_f32(&[1, n, k], &w).unwrap();
+        let mut rec = c.recorder("bmm");
+        let y = ops::bmm_nt(&mut rec, &at, &wt).unwrap();
+        rec.submit();
+        let want = cpu::matmul(
+            bt,
+            m,
+            n,
+            k,
+            Mat::new(&a, k, m * k),
+            Mat::new(&w, k, 0),
+            false,
+            None,
+            None,
+            None,
+            Activation::Identity,
+            1.0,
+        );
+        assert_close(&read(&y), &want, TOL, "bmm_nt shared");
+    });
 }
 
 fn to_half(dtype: DType, w: &[f32]) -> (Tensor, Vec<f32>) {
@@ -284,46 +291,48 @@ fn to_half(dtype: DType, w: &[f32]) -> (Tensor, Vec<f32>) {
 
 #[test]
 fn half_precision_weights() {
-    // Against the decoded weights the error is accumulation only (1e-5); against the original
-    // f32 weights the stated bound is 2e-3 for f16 and 1.6e-2 for bf16 (8 mantissa bits).
-    for (dtype, loose) in [(DType::F16, 2e-3), (DType::BF16, 1.6e-2)] {
-        for &(m, n, k) in &[(7, 65, 33), (65, 257, 129), (1, 7, 257)] {
-            let mut r = rng(14 + m as u64);
-            let c = ctx();
-            let x = rand_vec(&mut r, m * k, 1.0);
-            let w = rand_vec(&mut r, n * k, 0.5);
-            let bias = rand_vec(&mut r, n, 0.5);
-            let (wt, wd) = to_half(dtype, &w);
-            let (bt, bd) = to_half(dtype, &bias);
-            let wt = wt.reshape(&[n, k]).unwrap();
-            let xt = c.upload_f32(&[m, k], &x).unwrap();
-            let y = poisoned(&[m, n]);
-            let mut rec = c.recorder("half");
-            ops::linear_into(
-                &mut rec,
-                &xt,
-                &wt,
-                Some(&bt),
-                Epilogue::act(Activation::Silu),
-                &y,
-            )
-            .unwrap();
-            rec.submit();
-            let got = read(&y);
-            assert_close(
-                &got,
-                &cpu::linear(&x, m, k, &wd, n, Some(&bd), Activation::Silu),
-                TOL,
-                &format!("{dtype:?} decoded {m}x{n}x{k}"),
-            );
-            assert_close(
-                &got,
-                &cpu::linear(&x, m, k, &w, n, Some(&bias), Activation::Silu),
-                loose,
-                &format!("{dtype:?} vs f32 {m}x{n}x{k}"),
-            );
+    on_each_adapter(|| {
+        // Against the decoded weights the error is accumulation only (1e-5); against the original
+        // f32 weights the stated bound is 2e-3 for f16 and 1.6e-2 for bf16 (8 mantissa bits).
+        for (dtype, loose) in [(DType::F16, 2e-3), (DType::BF16, 1.6e-2)] {
+            for &(m, n, k) in &[(7, 65, 33), (65, 257, 129), (1, 7, 257)] {
+                let mut r = rng(14 + m as u64);
+                let c = ctx();
+                let x = rand_vec(&mut r, m * k, 1.0);
+                let w = rand_vec(&mut r, n * k, 0.5);
+                let bias = rand_vec(&mut r, n, 0.5);
+                let (wt, wd) = to_half(dtype, &w);
+                let (bt, bd) = to_half(dtype, &bias);
+                let wt = wt.reshape(&[n, k]).unwrap();
+                let xt = c.upload_f32(&[m, k], &x).unwrap();
+                let y = poisoned(&[m, n]);
+                let mut rec = c.recorder("half");
+                ops::linear_into(
+                    &mut rec,
+                    &xt,
+                    &wt,
+                    Some(&bt),
+                    Epilogue::act(Activation::Silu),
+                    &y,
+                )
+                .unwrap();
+                rec.submit();
+                let got = read(&y);
+                assert_close(
+                    &got,
+                    &cpu::linear(&x, m, k, &wd, n, Some(&bd), Activation::Silu),
+                    TOL,
+                    &format!("{dtype:?} decoded {m}x{n}x{k}"),
+                );
+                assert_close(
+                    &got,
+                    &cpu::linear(&x, m, k, &w, n, Some(&bias), Activation::Silu),
+                    loose,
+                    &format!("{dtype:?} vs f32 {m}x{n}x{k}"),
+                );
+            }
         }
-    }
+    });
 }
 
 struct AttnCase {
@@ -416,661 +425,690 @@ fn attention_case(cs: &AttnCase, seed: u64) {
 
 #[test]
 fn attention_self_cross_bias_mask_causal() {
-    let cases = [
-        AttnCase {
-            batch: 1,
-            lq: 1,
-            lk: 1,
-            heads: 1,
-            hd: 1,
-            bias: false,
-            mask: false,
-            causal: false,
-        },
-        AttnCase {
-            batch: 2,
-            lq: 7,
-            lk: 65,
-            heads: 3,
-            hd: 24,
-            bias: false,
-            mask: false,
-            causal: false,
-        },
-        AttnCase {
-            batch: 2,
-            lq: 65,
-            lk: 65,
-            heads: 2,
-            hd: 64,
-            bias: true,
-            mask: true,
-            causal: false,
-        },
-        AttnCase {
-            batch: 1,
-            lq: 7,
-            lk: 257,
-            heads: 2,
-            hd: 65,
-            bias: false,
-            mask: true,
-            causal: false,
-        },
-        AttnCase {
-            batch: 3,
-            lq: 33,
-            lk: 33,
-            heads: 1,
-            hd: 7,
-            bias: true,
-            mask: false,
-            causal: true,
-        },
-        AttnCase {
-            batch: 1,
-            lq: 16,
-            lk: 70,
-            heads: 2,
-            hd: 256,
-            bias: false,
-            mask: false,
-            causal: true,
-        },
-        AttnCase {
-            batch: 1,
-            lq: 5,
-            lk: 129,
-            heads: 4,
-            hd: 129,
-            bias: true,
-            mask: true,
-            causal: true,
-        },
-    ];
-    for (i, cs) in cases.iter().enumerate() {
-        attention_case(cs, 100 + i as u64);
-    }
+    on_each_adapter(|| {
+        let cases = [
+            AttnCase {
+                batch: 1,
+                lq: 1,
+                lk: 1,
+                heads: 1,
+                hd: 1,
+                bias: false,
+                mask: false,
+                causal: false,
+            },
+            AttnCase {
+                batch: 2,
+                lq: 7,
+                lk: 65,
+                heads: 3,
+                hd: 24,
+                bias: false,
+                mask: false,
+                causal: false,
+            },
+            AttnCase {
+                batch: 2,
+                lq: 65,
+                lk: 65,
+                heads: 2,
+                hd: 64,
+                bias: true,
+                mask: true,
+                causal: false,
+            },
+            AttnCase {
+                batch: 1,
+                lq: 7,
+                lk: 257,
+                heads: 2,
+                hd: 65,
+                bias: false,
+                mask: true,
+                causal: false,
+            },
+            AttnCase {
+                batch: 3,
+                lq: 33,
+                lk: 33,
+                heads: 1,
+                hd: 7,
+                bias: true,
+                mask: false,
+                causal: true,
+            },
+            AttnCase {
+                batch: 1,
+                lq: 16,
+                lk: 70,
+                heads: 2,
+                hd: 256,
+                bias: false,
+                mask: false,
+                causal: true,
+            },
+            AttnCase {
+                batch: 1,
+                lq: 5,
+                lk: 129,
+                heads: 4,
+                hd: 129,
+                bias: true,
+                mask: true,
+                causal: true,
+            },
+        ];
+        for (i, cs) in cases.iter().enumerate() {
+            attention_case(cs, 100 + i as u64);
+        }
+    });
 }
 
 #[test]
 fn attention_reads_fused_qkv_columns() {
-    let (batch, l, heads, hd) = (2, 17, 3, 8);
-    let w = heads * hd;
-    let mut r = rng(20);
-    let c = ctx();
-    let qkv = rand_vec(&mut r, batch * l * 3 * w, 1.0);
-    let t = c.upload_f32(&[batch, l, 3 * w], &qkv).unwrap();
-    let q = View {
-        tensor: &t,
-        offset: 0,
-        row_stride: 3 * w,
-        batch_stride: l * 3 * w,
-    };
-    let spec = Attention {
-        batch,
-        lq: l,
-        lk: l,
-        heads,
-        head_dim: hd,
-        q,
-        k: View { offset: w, ..q },
-        v: View { offset: 2 * w, ..q },
-        scale: 0.3,
-        bias: None,
-        key_mask: None,
-        causal: false,
-    };
-    let out = poisoned(&[batch, l, w]);
-    let mut rec = c.recorder("fused");
-    ops::attention_into(&mut rec, &spec, View::contiguous(&out)).unwrap();
-    rec.submit();
-    let split = |part: usize| -> Vec<f32> {
-        qkv.chunks_exact(3 * w)
-            .flat_map(|row| row[part * w..(part + 1) * w].to_vec())
-            .collect()
-    };
-    let want = cpu::attention(
-        &split(0),
-        &split(1),
-        &split(2),
-        batch,
-        l,
-        l,
-        heads,
-        hd,
-        0.3,
-        None,
-        None,
-        false,
-    );
-    assert_close(&read(&out), &want, TOL, "fused qkv");
+    on_each_adapter(|| {
+        let (batch, l, heads, hd) = (2, 17, 3, 8);
+        let w = heads * hd;
+        let mut r = rng(20);
+        let c = ctx();
+        let qkv = rand_vec(&mut r, batch * l * 3 * w, 1.0);
+        let t = c.upload_f32(&[batch, l, 3 * w], &qkv).unwrap();
+        let q = View {
+            tensor: &t,
+            offset: 0,
+            row_stride: 3 * w,
+            batch_stride: l * 3 * w,
+        };
+        let spec = Attention {
+            batch,
+            lq: l,
+            lk: l,
+            heads,
+            head_dim: hd,
+            q,
+            k: View { offset: w, ..q },
+            v: View { offset: 2 * w, ..q },
+            scale: 0.3,
+            bias: None,
+            key_mask: None,
+            causal: false,
+        };
+        let out = poisoned(&[batch, l, w]);
+        let mut rec = c.recorder("fused");
+        ops::attention_into(&mut rec, &spec, View::contiguous(&out)).unwrap();
+        rec.submit();
+        let split = |part: usize| -> Vec<f32> {
+            qkv.chunks_exact(3 * w)
+                .flat_map(|row| row[part * w..(part + 1) * w].to_vec())
+                .collect()
+        };
+        let want = cpu::attention(
+            &split(0),
+            &split(1),
+            &split(2),
+            batch,
+            l,
+            l,
+            heads,
+            hd,
+            0.3,
+            None,
+            None,
+            false,
+        );
+        assert_close(&read(&out), &want, TOL, "fused qkv");
+    });
 }
 
 #[test]
 fn norms_match_reference() {
-    let c = ctx();
-    let kinds = [
-        NormKind::LayerNorm,
-        NormKind::T5Rms,
-        NormKind::GemmaRms,
-        NormKind::LayerNormPlain,
-    ];
-    let mut seed = 30;
-    for &(rows, d) in &[(1, 1), (7, 65), (65, 257), (3, 1024), (257, 7)] {
-        for kind in kinds {
-            seed += 1;
-            let mut r = rng(seed);
-            // offset rows so the mean matters
-            let x: Vec<f32> = rand_vec(&mut r, rows * d, 2.0)
-                .iter()
-                .map(|v| v + 0.7)
-                .collect();
-            let w = rand_vec(&mut r, d, 1.5);
-            let b = rand_vec(&mut r, d, 0.5);
-            let (xt, wt, bt) = (
-                c.upload_f32(&[rows, d], &x).unwrap(),
-                c.upload_f32(&[d], &w).unwrap(),
-                c.upload_f32(&[d], &b).unwrap(),
-            );
-            let y = poisoned(&[rows, d]);
-            let mut rec = c.recorder("norm");
-            ops::norm_into(&mut rec, &xt, kind, Some(&wt), Some(&bt), 1e-6, &y).unwrap();
-            rec.submit();
-            let want = cpu::norm(&x, d, kind, Some(&w), Some(&b), 1e-6);
-            assert_close(&read(&y), &want, TOL, &format!("{kind:?} {rows}x{d}"));
+    on_each_adapter(|| {
+        let c = ctx();
+        let kinds = [
+            NormKind::LayerNorm,
+            NormKind::T5Rms,
+            NormKind::GemmaRms,
+            NormKind::LayerNormPlain,
+        ];
+        let mut seed = 30;
+        for &(rows, d) in &[(1, 1), (7, 65), (65, 257), (3, 1024), (257, 7)] {
+            for kind in kinds {
+                seed += 1;
+                let mut r = rng(seed);
+                // offset rows so the mean matters
+                let x: Vec<f32> = rand_vec(&mut r, rows * d, 2.0)
+                    .iter()
+                    .map(|v| v + 0.7)
+                    .collect();
+                let w = rand_vec(&mut r, d, 1.5);
+                let b = rand_vec(&mut r, d, 0.5);
+                let (xt, wt, bt) = (
+                    c.upload_f32(&[rows, d], &x).unwrap(),
+                    c.upload_f32(&[d], &w).unwrap(),
+                    c.upload_f32(&[d], &b).unwrap(),
+                );
+                let y = poisoned(&[rows, d]);
+                let mut rec = c.recorder("norm");
+                ops::norm_into(&mut rec, &xt, kind, Some(&wt), Some(&bt), 1e-6, &y).unwrap();
+                rec.submit();
+                let want = cpu::norm(&x, d, kind, Some(&w), Some(&b), 1e-6);
+                assert_close(&read(&y), &want, TOL, &format!("{kind:?} {rows}x{d}"));
+            }
         }
-    }
-    // bf16 norm weights
-    let mut r = rng(39);
-    let (rows, d) = (7, 65);
-    let x = rand_vec(&mut r, rows * d, 2.0);
-    let w = rand_vec(&mut r, d, 1.5);
-    let b = rand_vec(&mut r, d, 0.5);
-    let (wt, wd) = to_half(DType::BF16, &w);
-    let (bt, bd) = to_half(DType::BF16, &b);
-    let xt = c.upload_f32(&[rows, d], &x).unwrap();
-    let y = poisoned(&[rows, d]);
-    let mut rec = c.recorder("norm bf16");
-    ops::norm_into(
-        &mut rec,
-        &xt,
-        NormKind::LayerNorm,
-        Some(&wt),
-        Some(&bt),
-        1e-5,
-        &y,
-    )
-    .unwrap();
-    rec.submit();
-    assert_close(
-        &read(&y),
-        &cpu::norm(&x, d, NormKind::LayerNorm, Some(&wd), Some(&bd), 1e-5),
-        TOL,
-        "bf16 LayerNorm",
-    );
+        // bf16 norm weights
+        let mut r = rng(39);
+        let (rows, d) = (7, 65);
+        let x = rand_vec(&mut r, rows * d, 2.0);
+        let w = rand_vec(&mut r, d, 1.5);
+        let b = rand_vec(&mut r, d, 0.5);
+        let (wt, wd) = to_half(DType::BF16, &w);
+        let (bt, bd) = to_half(DType::BF16, &b);
+        let xt = c.upload_f32(&[rows, d], &x).unwrap();
+        let y = poisoned(&[rows, d]);
+        let mut rec = c.recorder("norm bf16");
+        ops::norm_into(
+            &mut rec,
+            &xt,
+            NormKind::LayerNorm,
+            Some(&wt),
+            Some(&bt),
+            1e-5,
+            &y,
+        )
+        .unwrap();
+        rec.submit();
+        assert_close(
+            &read(&y),
+            &cpu::norm(&x, d, NormKind::LayerNorm, Some(&wd), Some(&bd), 1e-5),
+            TOL,
+            "bf16 LayerNorm",
+        );
+    });
 }
 
 #[test]
 fn row_kernels_launch_more_than_65535_workgroups() {
-    // 70,001 rows: one workgroup per row needs the 2-D workgroup grid.
-    let (rows, d) = (70_001, 3);
-    let mut r = rng(40);
-    let c = ctx();
-    let x = rand_vec(&mut r, rows * d, 3.0);
-    let xt = c.upload_f32(&[rows, d], &x).unwrap();
-    let y = poisoned(&[rows, d]);
-    let mut rec = c.recorder("softmax rows");
-    ops::softmax_into(&mut rec, &xt, 1.0, &y).unwrap();
-    rec.submit();
-    assert_close(
-        &read(&y),
-        &cpu::softmax(&x, d, 1.0),
-        TOL,
-        "softmax 70001 rows",
-    );
+    on_each_adapter(|| {
+        // 70,001 rows: one workgroup per row needs the 2-D workgroup grid.
+        let (rows, d) = (70_001, 3);
+        let mut r = rng(40);
+        let c = ctx();
+        let x = rand_vec(&mut r, rows * d, 3.0);
+        let xt = c.upload_f32(&[rows, d], &x).unwrap();
+        let y = poisoned(&[rows, d]);
+        let mut rec = c.recorder("softmax rows");
+        ops::softmax_into(&mut rec, &xt, 1.0, &y).unwrap();
+        rec.submit();
+        assert_close(
+            &read(&y),
+            &cpu::softmax(&x, d, 1.0),
+            TOL,
+            "softmax 70001 rows",
+        );
+    });
 }
 
 #[test]
 fn softmax_matches_reference() {
-    let c = ctx();
-    for (i, &(rows, d)) in [(1, 1), (7, 65), (65, 257), (2, 1030)].iter().enumerate() {
-        let mut r = rng(50 + i as u64);
-        let x = rand_vec(&mut r, rows * d, 8.0);
-        let xt = c.upload_f32(&[rows, d], &x).unwrap();
-        let y = poisoned(&[rows, d]);
-        let mut rec = c.recorder("softmax");
-        ops::softmax_into(&mut rec, &xt, 0.5, &y).unwrap();
-        rec.submit();
-        assert_close(
-            &read(&y),
-            &cpu::softmax(&x, d, 0.5),
-            TOL,
-            &format!("softmax {rows}x{d}"),
-        );
-    }
+    on_each_adapter(|| {
+        let c = ctx();
+        for (i, &(rows, d)) in [(1, 1), (7, 65), (65, 257), (2, 1030)].iter().enumerate() {
+            let mut r = rng(50 + i as u64);
+            let x = rand_vec(&mut r, rows * d, 8.0);
+            let xt = c.upload_f32(&[rows, d], &x).unwrap();
+            let y = poisoned(&[rows, d]);
+            let mut rec = c.recorder("softmax");
+            ops::softmax_into(&mut rec, &xt, 0.5, &y).unwrap();
+            rec.submit();
+            assert_close(
+                &read(&y),
+                &cpu::softmax(&x, d, 0.5),
+                TOL,
+                &format!("softmax {rows}x{d}"),
+            );
+        }
+    });
 }
 
 #[test]
 fn elementwise_unary_binary_gated() {
-    let c = ctx();
-    for (i, &n) in [1usize, 7, 65, 257, 100_003].iter().enumerate() {
-        let mut r = rng(60 + i as u64);
-        let a = rand_vec(&mut r, n, 6.0);
-        let at = c.upload_f32(&[n], &a).unwrap();
-        for act in ACTS {
-            let y = poisoned(&[n]);
-            let mut rec = c.recorder("unary");
-            ops::unary_into(&mut rec, &at, act, 1.5, -0.25, &y).unwrap();
+    on_each_adapter(|| {
+        let c = ctx();
+        for (i, &n) in [1usize, 7, 65, 257, 100_003].iter().enumerate() {
+            let mut r = rng(60 + i as u64);
+            let a = rand_vec(&mut r, n, 6.0);
+            let at = c.upload_f32(&[n], &a).unwrap();
+            for act in ACTS {
+                let y = poisoned(&[n]);
+                let mut rec = c.recorder("unary");
+                ops::unary_into(&mut rec, &at, act, 1.5, -0.25, &y).unwrap();
+                rec.submit();
+                assert_close(
+                    &read(&y),
+                    &cpu::unary(&a, act, 1.5, -0.25),
+                    TOL,
+                    &format!("unary {act:?} n={n}"),
+                );
+            }
+            let period = if n % 7 == 0 { 7 } else { n };
+            let b = rand_vec(&mut r, period, 2.0);
+            let bt = c.upload_f32(&[period], &b).unwrap();
+            for (op, mul) in [(ops::BinaryOp::Add, false), (ops::BinaryOp::Mul, true)] {
+                let y = poisoned(&[n]);
+                let mut rec = c.recorder("binary");
+                ops::binary_into(&mut rec, &at, &bt, op, &y).unwrap();
+                rec.submit();
+                assert_close(
+                    &read(&y),
+                    &cpu::binary(&a, &b, mul),
+                    TOL,
+                    &format!("{op:?} n={n} period {period}"),
+                );
+            }
+        }
+        let (rows, f) = (7, 65);
+        let mut r = rng(69);
+        let x = rand_vec(&mut r, rows * 2 * f, 3.0);
+        let xt = c.upload_f32(&[rows, 2 * f], &x).unwrap();
+        for act in [Activation::GeluTanh, Activation::Silu] {
+            let mut rec = c.recorder("gated");
+            let y = ops::gated(&mut rec, &xt, act).unwrap();
             rec.submit();
+            assert_eq!(y.shape(), &[rows, f]);
             assert_close(
                 &read(&y),
-                &cpu::unary(&a, act, 1.5, -0.25),
+                &cpu::gated(&x, f, act),
                 TOL,
-                &format!("unary {act:?} n={n}"),
+                &format!("gated {act:?}"),
             );
         }
-        let period = if n % 7 == 0 { 7 } else { n };
-        let b = rand_vec(&mut r, period, 2.0);
-        let bt = c.upload_f32(&[period], &b).unwrap();
-        for (op, mul) in [(ops::BinaryOp::Add, false), (ops::BinaryOp::Mul, true)] {
-            let y = poisoned(&[n]);
-            let mut rec = c.recorder("binary");
-            ops::binary_into(&mut rec, &at, &bt, op, &y).unwrap();
-            rec.submit();
-            assert_close(
-                &read(&y),
-                &cpu::binary(&a, &b, mul),
-                TOL,
-                &format!("{op:?} n={n} period {period}"),
-            );
-        }
-    }
-    let (rows, f) = (7, 65);
-    let mut r = rng(69);
-    let x = rand_vec(&mut r, rows * 2 * f, 3.0);
-    let xt = c.upload_f32(&[rows, 2 * f], &x).unwrap();
-    for act in [Activation::GeluTanh, Activation::Silu] {
-        let mut rec = c.recorder("gated");
-        let y = ops::gated(&mut rec, &xt, act).unwrap();
-        rec.submit();
-        assert_eq!(y.shape(), &[rows, f]);
-        assert_close(
-            &read(&y),
-            &cpu::gated(&x, f, act),
-            TOL,
-            &format!("gated {act:?}"),
-        );
-    }
+    });
 }
 
 #[test]
 fn embedding_gather_all_dtypes() {
-    let c = ctx();
-    let (vocab, d) = (257, 65);
-    let mut r = rng(70);
-    let table = rand_vec(&mut r, vocab * d, 1.0);
-    let ids: Vec<u32> = vec![0, 256, 7, 7, 128, 1, 255];
-    for dtype in [DType::F32, DType::F16, DType::BF16] {
-        let (t, decoded) = match dtype {
-            DType::F32 => (c.upload_f32(&[vocab, d], &table).unwrap(), table.clone()),
-            _ => {
-                let (t, dec) = to_half(dtype, &table);
-                (t.reshape(&[vocab, d]).unwrap(), dec)
-            }
-        };
-        let mut rec = c.recorder("embed");
-        let y = ops::embedding(&mut rec, &ids, &t).unwrap();
-        rec.submit();
-        assert_close(
-            &read(&y),
-            &cpu::embedding(&ids, &decoded, d),
-            0.0,
-            &format!("embedding {dtype:?}"),
+    on_each_adapter(|| {
+        let c = ctx();
+        let (vocab, d) = (257, 65);
+        let mut r = rng(70);
+        let table = rand_vec(&mut r, vocab * d, 1.0);
+        let ids: Vec<u32> = vec![0, 256, 7, 7, 128, 1, 255];
+        for dtype in [DType::F32, DType::F16, DType::BF16] {
+            let (t, decoded) = match dtype {
+                DType::F32 => (c.upload_f32(&[vocab, d], &table).unwrap(), table.clone()),
+                _ => {
+                    let (t, dec) = to_half(dtype, &table);
+                    (t.reshape(&[vocab, d]).unwrap(), dec)
+                }
+            };
+            let mut rec = c.recorder("embed");
+            let y = ops::embedding(&mut rec, &ids, &t).unwrap();
+            rec.submit();
+            assert_close(
+                &read(&y),
+                &cpu::embedding(&ids, &decoded, d),
+                0.0,
+                &format!("embedding {dtype:?}"),
+            );
+        }
+        let t = c.upload_f32(&[vocab, d], &table).unwrap();
+        let mut rec = c.recorder("embed oob");
+        let err = ops::embedding(&mut rec, &[3, 257], &t)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("token id 257 at position 1") && err.contains("257"),
+            "{err}"
         );
-    }
-    let t = c.upload_f32(&[vocab, d], &table).unwrap();
-    let mut rec = c.recorder("embed oob");
-    let err = ops::embedding(&mut rec, &[3, 257], &t)
-        .unwrap_err()
-        .to_string();
-    assert!(
-        err.contains("token id 257 at position 1") && err.contains("257"),
-        "{err}"
-    );
+    });
 }
 
 #[test]
 fn patch_embedding_equals_direct_convolution() {
-    // Independent reference: a direct Conv2d (kernel = stride = p) loop, not im2col.
-    let c = ctx();
-    let (bt, ch, h, w, p, d) = (2, 3, 28, 42, 14, 65);
-    let mut r = rng(80);
-    let img = rand_vec(&mut r, bt * ch * h * w, 1.0);
-    let wt = rand_vec(&mut r, d * ch * p * p, 0.1);
-    let bias = rand_vec(&mut r, d, 0.5);
-    let (gh, gw) = (h / p, w / p);
-    let mut want = vec![0f32; bt * gh * gw * d];
-    for b in 0..bt {
-        for gy in 0..gh {
-            for gx in 0..gw {
-                for o in 0..d {
-                    let mut acc = bias[o] as f64;
-                    for ci in 0..ch {
-                        for ky in 0..p {
-                            for kx in 0..p {
-                                acc += img[((b * ch + ci) * h + gy * p + ky) * w + gx * p + kx]
-                                    as f64
-                                    * wt[((o * ch + ci) * p + ky) * p + kx] as f64;
+    on_each_adapter(|| {
+        // Independent reference: a direct Conv2d (kernel = stride = p) loop, not im2col.
+        let c = ctx();
+        let (bt, ch, h, w, p, d) = (2, 3, 28, 42, 14, 65);
+        let mut r = rng(80);
+        let img = rand_vec(&mut r, bt * ch * h * w, 1.0);
+        let wt = rand_vec(&mut r, d * ch * p * p, 0.1);
+        let bias = rand_vec(&mut r, d, 0.5);
+        let (gh, gw) = (h / p, w / p);
+        let mut want = vec![0f32; bt * gh * gw * d];
+        for b in 0..bt {
+            for gy in 0..gh {
+                for gx in 0..gw {
+                    for o in 0..d {
+                        let mut acc = bias[o] as f64;
+                        for ci in 0..ch {
+                            for ky in 0..p {
+                                for kx in 0..p {
+                                    acc += img[((b * ch + ci) * h + gy * p + ky) * w + gx * p + kx]
+                                        as f64
+                                        * wt[((o * ch + ci) * p + ky) * p + kx] as f64;
+                                }
                             }
                         }
+                        want[((b * gh + gy) * gw + gx) * d + o] = acc as f32;
                     }
-                    want[((b * gh + gy) * gw + gx) * d + o] = acc as f32;
                 }
             }
         }
-    }
-    let it = c.upload_f32(&[bt, ch, h, w], &img).unwrap();
-    let wtt = c.upload_f32(&[d, ch, p, p], &wt).unwrap();
-    let btt = c.upload_f32(&[d], &bias).unwrap();
-    let mut rec = c.recorder("patch");
-    let y = ops::patch_embed(&mut rec, &it, &wtt, Some(&btt)).unwrap();
-    let cols = ops::im2col(&mut rec, &it, p).unwrap();
-    rec.submit();
-    assert_eq!(y.shape(), &[bt, gh * gw, d]);
-    assert_close(&read(&y), &want, TOL, "patch embed");
-    assert_close(
-        &read(&cols),
-        &cpu::im2col(&img, bt, ch, h, w, p),
-        0.0,
-        "im2col",
-    );
-    let mut rec = c.recorder("patch err");
-    let bad = c
-        .upload_f32(&[1, 3, 15, 14], &vec![1.0; 3 * 15 * 14])
-        .unwrap();
-    let err = ops::patch_embed(&mut rec, &bad, &wtt, Some(&btt))
-        .unwrap_err()
-        .to_string();
-    assert!(err.contains("not divisible by the patch size 14"), "{err}");
+        let it = c.upload_f32(&[bt, ch, h, w], &img).unwrap();
+        let wtt = c.upload_f32(&[d, ch, p, p], &wt).unwrap();
+        let btt = c.upload_f32(&[d], &bias).unwrap();
+        let mut rec = c.recorder("patch");
+        let y = ops::patch_embed(&mut rec, &it, &wtt, Some(&btt)).unwrap();
+        let cols = ops::im2col(&mut rec, &it, p).unwrap();
+        rec.submit();
+        assert_eq!(y.shape(), &[bt, gh * gw, d]);
+        assert_close(&read(&y), &want, TOL, "patch embed");
+        assert_close(
+            &read(&cols),
+            &cpu::im2col(&img, bt, ch, h, w, p),
+            0.0,
+            "im2col",
+        );
+        let mut rec = c.recorder("patch err");
+        let bad = c
+            .upload_f32(&[1, 3, 15, 14], &vec![1.0; 3 * 15 * 14])
+            .unwrap();
+        let err = ops::patch_embed(&mut rec, &bad, &wtt, Some(&btt))
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("not divisible by the patch size 14"), "{err}");
+    });
 }
 
 #[test]
 fn transpose_slice_concat() {
-    let c = ctx();
-    let shape = [2, 7, 5, 3];
-    let mut r = rng(90);
-    let x = rand_vec(&mut r, shape.iter().product(), 1.0);
-    let xt = c.upload_f32(&shape, &x).unwrap();
-    let mut rec = c.recorder("layout");
-    let perms: [&[usize]; 3] = [&[0, 2, 1, 3], &[3, 2, 1, 0], &[1, 0, 3, 2]];
-    let outs: Vec<_> = perms
-        .iter()
-        .map(|p| ops::transpose(&mut rec, &xt, p).unwrap())
-        .collect();
-    let sl = ops::slice(&mut rec, &xt, 1, 2, 4).unwrap();
-    let y = c
-        .upload_f32(&[2, 3, 5, 3], &rand_vec(&mut r, 90, 1.0))
-        .unwrap();
-    let cat = ops::concat(&mut rec, &[&xt, &y], 1).unwrap();
-    let m2 = c
-        .upload_f32(&[7, 65], &rand_vec(&mut r, 7 * 65, 1.0))
-        .unwrap();
-    let t2 = ops::transpose(&mut rec, &m2, &[1, 0]).unwrap();
-    rec.submit();
-    for (p, o) in perms.iter().zip(&outs) {
+    on_each_adapter(|| {
+        let c = ctx();
+        let shape = [2, 7, 5, 3];
+        let mut r = rng(90);
+        let x = rand_vec(&mut r, shape.iter().product(), 1.0);
+        let xt = c.upload_f32(&shape, &x).unwrap();
+        let mut rec = c.recorder("layout");
+        let perms: [&[usize]; 3] = [&[0, 2, 1, 3], &[3, 2, 1, 0], &[1, 0, 3, 2]];
+        let outs: Vec<_> = perms
+            .iter()
+            .map(|p| ops::transpose(&mut rec, &xt, p).unwrap())
+            .collect();
+        let sl = ops::slice(&mut rec, &xt, 1, 2, 4).unwrap();
+        let y = c
+            .upload_f32(&[2, 3, 5, 3], &rand_vec(&mut r, 90, 1.0))
+            .unwrap();
+        let cat = ops::concat(&mut rec, &[&xt, &y], 1).unwrap();
+        let m2 = c
+            .upload_f32(&[7, 65], &rand_vec(&mut r, 7 * 65, 1.0))
+            .unwrap();
+        let t2 = ops::transpose(&mut rec, &m2, &[1, 0]).unwrap();
+        rec.submit();
+        for (p, o) in perms.iter().zip(&outs) {
+            assert_close(
+                &read(o),
+                &cpu::transpose(&x, &shape, p),
+                0.0,
+                &format!("transpose {p:?}"),
+            );
+        }
+        assert_eq!(sl.shape(), &[2, 4, 5, 3]);
+        assert_close(&read(&sl), &cpu::slice(&x, &shape, 1, 2, 4), 0.0, "slice");
+        let yv = read(&y);
         assert_close(
-            &read(o),
-            &cpu::transpose(&x, &shape, p),
+            &read(&cat),
+            &cpu::concat(&[(&x, &shape), (&yv, &[2, 3, 5, 3])], 1),
             0.0,
-            &format!("transpose {p:?}"),
+            "concat",
         );
-    }
-    assert_eq!(sl.shape(), &[2, 4, 5, 3]);
-    assert_close(&read(&sl), &cpu::slice(&x, &shape, 1, 2, 4), 0.0, "slice");
-    let yv = read(&y);
-    assert_close(
-        &read(&cat),
-        &cpu::concat(&[(&x, &shape), (&yv, &[2, 3, 5, 3])], 1),
-        0.0,
-        "concat",
-    );
-    let m2v = read(&m2);
-    assert_close(
-        &read(&t2),
-        &cpu::transpose(&m2v, &[7, 65], &[1, 0]),
-        0.0,
-        "2-D transpose",
-    );
+        let m2v = read(&m2);
+        assert_close(
+            &read(&t2),
+            &cpu::transpose(&m2v, &[7, 65], &[1, 0]),
+            0.0,
+            "2-D transpose",
+        );
+    });
 }
 
 #[test]
 fn gpu_noise_is_bit_identical_to_cpu_twin() {
-    let c = ctx();
-    for &(seed, stream, offset, n) in &[
-        (7u64, 0u64, 0u64, 100_003usize),
-        (u64::MAX, 1 << 40, 5, 1),
-        (123, 9, (1 << 33) + 3, 4099),
-    ] {
-        let y = poisoned(&[n]);
-        let mut rec = c.recorder("rng");
-        ops::normal_into(&mut rec, seed, stream, offset, &y).unwrap();
-        rec.submit();
-        let got = read(&y);
-        let want = engine::rng::normal(seed, stream, offset, n);
-        let diff = got
-            .iter()
-            .zip(&want)
-            .filter(|(g, w)| g.to_bits() != w.to_bits())
-            .count();
-        assert_eq!(diff, 0, "seed {seed} stream {stream} offset {offset}: {diff} of {n} values differ in bits (first: {:?} vs {:?})", got.first(), want.first());
-    }
+    on_each_adapter(|| {
+        let c = ctx();
+        for &(seed, stream, offset, n) in &[
+            (7u64, 0u64, 0u64, 100_003usize),
+            (u64::MAX, 1 << 40, 5, 1),
+            (123, 9, (1 << 33) + 3, 4099),
+        ] {
+            let y = poisoned(&[n]);
+            let mut rec = c.recorder("rng");
+            ops::normal_into(&mut rec, seed, stream, offset, &y).unwrap();
+            rec.submit();
+            let got = read(&y);
+            let want = engine::rng::normal(seed, stream, offset, n);
+            let diff = got
+                .iter()
+                .zip(&want)
+                .filter(|(g, w)| g.to_bits() != w.to_bits())
+                .count();
+            assert_eq!(diff, 0, "seed {seed} stream {stream} offset {offset}: {diff} of {n} values differ in bits (first: {:?} vs {:?})", got.first(), want.first());
+        }
+    });
 }
 
 #[test]
 fn resample_normalize_matches_reference_on_odd_shapes() {
-    use rand::Rng;
-    let c = ctx();
-    for (i, &(b, h, w, oh, ow)) in [
-        (1, 1, 1, 1, 1),
-        (2, 7, 65, 5, 33),
-        (3, 65, 7, 130, 9),
-        (1, 257, 33, 224, 65),
-    ]
-    .iter()
-    .enumerate()
-    {
-        let mut r = rng(300 + i as u64);
-        let frames: Vec<u8> = (0..b * h * w * 3)
-            .map(|_| r.random_range(0..=255u32) as u8)
-            .collect();
-        // random taps of varying width (the widest sets k; others are padded with zero weights)
-        let taps = |r: &mut rand::rngs::StdRng, out: usize, inp: usize| -> Vec<Vec<(usize, f64)>> {
-            (0..out)
-                .map(|_| {
-                    (0..r.random_range(1..=4))
-                        .map(|_| (r.random_range(0..inp), r.random_range(-0.5..1.5)))
+    on_each_adapter(|| {
+        use rand::Rng;
+        let c = ctx();
+        for (i, &(b, h, w, oh, ow)) in [
+            (1, 1, 1, 1, 1),
+            (2, 7, 65, 5, 33),
+            (3, 65, 7, 130, 9),
+            (1, 257, 33, 224, 65),
+        ]
+        .iter()
+        .enumerate()
+        {
+            let mut r = rng(300 + i as u64);
+            let frames: Vec<u8> = (0..b * h * w * 3)
+                .map(|_| r.random_range(0..=255u32) as u8)
+                .collect();
+            // random taps of varying width (the widest sets k; others are padded with zero weights)
+            let taps =
+                |r: &mut rand::rngs::StdRng, out: usize, inp: usize| -> Vec<Vec<(usize, f64)>> {
+                    (0..out)
+                        .map(|_| {
+                            (0..r.random_range(1..=4))
+                                .map(|_| (r.random_range(0..inp), r.random_range(-0.5..1.5)))
+                                .collect()
+                        })
                         .collect()
-                })
-                .collect()
-        };
-        let (rows, cols) = (taps(&mut r, oh, h), taps(&mut r, ow, w));
-        let k = rows.iter().chain(&cols).map(Vec::len).max().unwrap();
-        let (mean, std) = ([0.485, 0.456, 0.406], [0.229, 0.224, 0.225]);
-        let ft = c.upload_rgb8(b, h, w, &frames).unwrap();
-        let (rt, ct) = (
-            c.upload_taps(&rows, k).unwrap(),
-            c.upload_taps(&cols, k).unwrap(),
-        );
-        let mut rec = c.recorder("resample");
-        let y = ops::resample_normalize(&mut rec, &ft, b, h, w, &rt, &ct, mean, std).unwrap();
-        rec.submit();
-        let want = cpu::resample_normalize(&frames, b, h, w, &rows, &cols, mean, std);
-        assert_close(
-            &read(&y),
-            &want,
-            TOL,
-            &format!("resample {b}x{h}x{w} -> {oh}x{ow}"),
-        );
-    }
+                };
+            let (rows, cols) = (taps(&mut r, oh, h), taps(&mut r, ow, w));
+            let k = rows.iter().chain(&cols).map(Vec::len).max().unwrap();
+            let (mean, std) = ([0.485, 0.456, 0.406], [0.229, 0.224, 0.225]);
+            let ft = c.upload_rgb8(b, h, w, &frames).unwrap();
+            let (rt, ct) = (
+                c.upload_taps(&rows, k).unwrap(),
+                c.upload_taps(&cols, k).unwrap(),
+            );
+            let mut rec = c.recorder("resample");
+            let y = ops::resample_normalize(&mut rec, &ft, b, h, w, &rt, &ct, mean, std).unwrap();
+            rec.submit();
+            let want = cpu::resample_normalize(&frames, b, h, w, &rows, &cols, mean, std);
+            assert_close(
+                &read(&y),
+                &want,
+                TOL,
+                &format!("resample {b}x{h}x{w} -> {oh}x{ow}"),
+            );
+        }
+    });
 }
 
 #[test]
 fn modulated_layer_norm_matches_reference() {
-    let c = ctx();
-    for (i, &(groups, group, d)) in [(1, 1, 1), (3, 16, 65), (2, 7, 257), (5, 1, 384)]
-        .iter()
-        .enumerate()
-    {
-        let mut r = rng(400 + i as u64);
-        let rows = groups * group;
-        let x: Vec<f32> = rand_vec(&mut r, rows * d, 2.0)
+    on_each_adapter(|| {
+        let c = ctx();
+        for (i, &(groups, group, d)) in [(1, 1, 1), (3, 16, 65), (2, 7, 257), (5, 1, 384)]
             .iter()
-            .map(|v| v + 0.3)
-            .collect();
-        // modulation rows as a batched conditioning GEMM writes them: [.., shift, scale, gate, ..]
-        let cols = 4 * d + 3;
-        let m = rand_vec(&mut r, groups * cols, 0.8);
-        let (xt, mt) = (
-            c.upload_f32(&[rows, d], &x).unwrap(),
-            c.upload_f32(&[groups, cols], &m).unwrap(),
+            .enumerate()
+        {
+            let mut r = rng(400 + i as u64);
+            let rows = groups * group;
+            let x: Vec<f32> = rand_vec(&mut r, rows * d, 2.0)
+                .iter()
+                .map(|v| v + 0.3)
+                .collect();
+            // modulation rows as a batched conditioning GEMM writes them: [.., shift, scale, gate, ..]
+            let cols = 4 * d + 3;
+            let m = rand_vec(&mut r, groups * cols, 0.8);
+            let (xt, mt) = (
+                c.upload_f32(&[rows, d], &x).unwrap(),
+                c.upload_f32(&[groups, cols], &m).unwrap(),
+            );
+            let mut rec = c.recorder("adaln");
+            let y = ops::modulated_layer_norm(
+                &mut rec,
+                &xt,
+                ModRows::contiguous(&mt),
+                group,
+                3 + d,
+                3 + 2 * d,
+                1e-6,
+            )
+            .unwrap();
+            rec.submit();
+            let want = cpu::modulated_layer_norm(&x, d, &m, cols, group, 3 + d, 3 + 2 * d, 1e-6);
+            assert_close(
+                &read(&y),
+                &want,
+                TOL,
+                &format!("adaLN {groups}x{group}x{d}"),
+            );
+        }
+        let xt = c.upload_f32(&[6, 4], &[1.0; 24]).unwrap();
+        let mt = c.upload_f32(&[2, 8], &[0.5; 16]).unwrap();
+        let mut rec = c.recorder("adaln err");
+        assert!(
+            ops::modulated_layer_norm(&mut rec, &xt, ModRows::contiguous(&mt), 4, 0, 4, 1e-6)
+                .unwrap_err()
+                .to_string()
+                .contains("whole groups")
         );
-        let mut rec = c.recorder("adaln");
-        let y = ops::modulated_layer_norm(
-            &mut rec,
-            &xt,
-            ModRows::contiguous(&mt),
-            group,
-            3 + d,
-            3 + 2 * d,
-            1e-6,
-        )
-        .unwrap();
-        rec.submit();
-        let want = cpu::modulated_layer_norm(&x, d, &m, cols, group, 3 + d, 3 + 2 * d, 1e-6);
-        assert_close(
-            &read(&y),
-            &want,
-            TOL,
-            &format!("adaLN {groups}x{group}x{d}"),
-        );
-    }
-    let xt = c.upload_f32(&[6, 4], &[1.0; 24]).unwrap();
-    let mt = c.upload_f32(&[2, 8], &[0.5; 16]).unwrap();
-    let mut rec = c.recorder("adaln err");
-    assert!(
-        ops::modulated_layer_norm(&mut rec, &xt, ModRows::contiguous(&mt), 4, 0, 4, 1e-6)
-            .unwrap_err()
-            .to_string()
-            .contains("whole groups")
-    );
+    });
 }
 
 #[test]
 fn matmul_gate_rows_per_group() {
-    // adaLN-zero: Y = (X·Wᵀ + b)·gate[row / group] + R, gate rows strided inside a wider
-    // conditioning tensor (one row per environment, at a column offset).
-    let c = ctx();
-    for (i, &(groups, group, n, k)) in [
-        (1, 1, 1, 1),
-        (3, 16, 65, 33),
-        (2, 7, 257, 7),
-        (5, 1, 24, 129),
-    ]
-    .iter()
-    .enumerate()
-    {
-        let mut r = rng(500 + i as u64);
-        let m = groups * group;
-        let x = rand_vec(&mut r, m * k, 1.0);
-        let w = rand_vec(&mut r, n * k, 0.5);
-        let bias = rand_vec(&mut r, n, 0.5);
-        let res = rand_vec(&mut r, m * n, 2.0);
-        let (stride, off) = (3 * n + 5, n + 2);
-        let g = rand_vec(&mut r, groups * stride, 1.5);
-        let (xt, wt, bt, rt, gt) = (
-            c.upload_f32(&[m, k], &x).unwrap(),
-            c.upload_f32(&[n, k], &w).unwrap(),
-            c.upload_f32(&[n], &bias).unwrap(),
-            c.upload_f32(&[m, n], &res).unwrap(),
-            c.upload_f32(&[groups, stride], &g).unwrap(),
-        );
-        let y = poisoned(&[m, n]);
-        let spec = Matmul {
-            batch: 1,
-            m,
-            n,
-            k,
-            x: View::contiguous(&xt),
-            w: View::contiguous(&wt),
-            w_transposed: false,
-            bias: Some(&bt),
-            scale: None,
-            residual: Some(View::contiguous(&rt)),
-            gate: Some(Gate {
-                tensor: &gt,
-                offset: off,
-                row_stride: stride,
-                group,
-            }),
-            act: Activation::Identity,
-            alpha: 1.0,
-        };
-        let mut rec = c.recorder("gate");
-        ops::matmul_into(&mut rec, &spec, View::contiguous(&y)).unwrap();
-        rec.submit();
-        let core = cpu::linear(&x, m, k, &w, n, Some(&bias), Activation::Identity);
-        let want: Vec<f32> = (0..m * n)
-            .map(|e| {
-                let (row, col) = (e / n, e % n);
-                (core[e] as f64 * g[off + (row / group) * stride + col] as f64 + res[e] as f64)
-                    as f32
-            })
-            .collect();
-        assert_close(
-            &read(&y),
-            &want,
-            TOL,
-            &format!("gate {groups}x{group} n {n} k {k}"),
-        );
-    }
+    on_each_adapter(|| {
+        // adaLN-zero: Y = (X·Wᵀ + b)·gate[row / group] + R, gate rows strided inside a wider
+        // conditioning tensor (one row per environment, at a column offset).
+        let c = ctx();
+        for (i, &(groups, group, n, k)) in [
+            (1, 1, 1, 1),
+            (3, 16, 65, 33),
+            (2, 7, 257, 7),
+            (5, 1, 24, 129),
+        ]
+        .iter()
+        .enumerate()
+        {
+            let mut r = rng(500 + i as u64);
+            let m = groups * group;
+            let x = rand_vec(&mut r, m * k, 1.0);
+            let w = rand_vec(&mut r, n * k, 0.5);
+            let bias = rand_vec(&mut r, n, 0.5);
+            let res = rand_vec(&mut r, m * n, 2.0);
+            let (stride, off) = (3 * n + 5, n + 2);
+            let g = rand_vec(&mut r, groups * stride, 1.5);
+            let (xt, wt, bt, rt, gt) = (
+                c.upload_f32(&[m, k], &x).unwrap(),
+                c.upload_f32(&[n, k], &w).unwrap(),
+                c.upload_f32(&[n], &bias).unwrap(),
+                c.upload_f32(&[m, n], &res).unwrap(),
+                c.upload_f32(&[groups, stride], &g).unwrap(),
+            );
+            let y = poisoned(&[m, n]);
+            let spec = Matmul {
+                batch: 1,
+                m,
+                n,
+                k,
+                x: View::contiguous(&xt),
+                w: View::contiguous(&wt),
+                w_transposed: false,
+                bias: Some(&bt),
+                scale: None,
+                residual: Some(View::contiguous(&rt)),
+                gate: Some(Gate {
+                    tensor: &gt,
+                    offset: off,
+                    row_stride: stride,
+                    group,
+                }),
+                act: Activation::Identity,
+                alpha: 1.0,
+            };
+            let mut rec = c.recorder("gate");
+            ops::matmul_into(&mut rec, &spec, View::contiguous(&y)).unwrap();
+            rec.submit();
+            let core = cpu::linear(&x, m, k, &w, n, Some(&bias), Activation::Identity);
+            let want: Vec<f32> = (0..m * n)
+                .map(|e| {
+                    let (row, col) = (e / n, e % n);
+                    (core[e] as f64 * g[off + (row / group) * stride + col] as f64 + res[e] as f64)
+                        as f32
+                })
+                .collect();
+            assert_close(
+                &read(&y),
+                &want,
+                TOL,
+                &format!("gate {groups}x{group} n {n} k {k}"),
+            );
+        }
+    });
 }
 
 #[test]
 fn modulated_layer_norm_reads_strided_rows() {
-    // the modulation rows of integration step s inside a (G, steps, width) tensor
-    let c = ctx();
-    let (groups, group, d, steps, s) = (3, 16, 65, 5, 3);
-    let width = 3 * d + 1;
-    let mut r = rng(510);
-    let x = rand_vec(&mut r, groups * group * d, 2.0);
-    let m = rand_vec(&mut r, groups * steps * width, 0.8);
-    let (xt, mt) = (
-        c.upload_f32(&[groups * group, d], &x).unwrap(),
-        c.upload_f32(&[groups, steps, width], &m).unwrap(),
-    );
-    let rows = ModRows {
-        tensor: &mt,
-        offset: s * width,
-        row_stride: steps * width,
-    };
-    let mut rec = c.recorder("adaln strided");
-    let y = ops::modulated_layer_norm(&mut rec, &xt, rows, group, 1, 1 + d, 1e-6).unwrap();
-    rec.submit();
-    let picked: Vec<f32> = (0..groups)
-        .flat_map(|g| m[(g * steps + s) * width..(g * steps + s + 1) * width].to_vec())
-        .collect();
-    let want = cpu::modulated_layer_norm(&x, d, &picked, width, group, 1, 1 + d, 1e-6);
-    assert_close(&read(&y), &want, TOL, "adaLN strided rows");
-    let mut rec = c.recorder("adaln strided err");
-    let past = ModRows {
-        offset: (s + 2) * width,
-        ..rows
-    };
-    assert!(
-        ops::modulated_layer_norm(&mut rec, &xt, past, group, 1, 1 + d, 1e-6)
-            .unwrap_err()
-            .to_string()
-            .contains("does not hold")
-    );
+    on_each_adapter(|| {
+        // the modulation rows of integration step s inside a (G, steps, width) tensor
+        let c = ctx();
+        let (groups, group, d, steps, s) = (3, 16, 65, 5, 3);
+        let width = 3 * d + 1;
+        let mut r = rng(510);
+        let x = rand_vec(&mut r, groups * group * d, 2.0);
+        let m = rand_vec(&mut r, groups * steps * width, 0.8);
+        let (xt, mt) = (
+            c.upload_f32(&[groups * group, d], &x).unwrap(),
+            c.upload_f32(&[groups, steps, width], &m).unwrap(),
+        );
+        let rows = ModRows {
+            tensor: &mt,
+            offset: s * width,
+            row_stride: steps * width,
+        };
+        let mut rec = c.recorder("adaln strided");
+        let y = ops::modulated_layer_norm(&mut rec, &xt, rows, group, 1, 1 + d, 1e-6).unwrap();
+        rec.submit();
+        let picked: Vec<f32> = (0..groups)
+            .flat_map(|g| m[(g * steps + s) * width..(g * steps + s + 1) * width].to_vec())
+            .collect();
+        let want = cpu::modulated_layer_norm(&x, d, &picked, width, group, 1, 1 + d, 1e-6);
+        assert_close(&read(&y), &want, TOL, "adaLN strided rows");
+        let mut rec = c.recorder("adaln strided err");
+        let past = ModRows {
+            offset: (s + 2) * width,
+            ..rows
+        };
+        assert!(
+            ops::modulated_layer_norm(&mut rec, &xt, past, group, 1, 1 + d, 1e-6)
+                .unwrap_err()
+                .to_string()
+                .contains("does not hold")
+        );
+    });
 }

@@ -2,16 +2,10 @@
 //! (../shared/libero-para/reference), and statsmodels for Wilson and McNemar.
 
 use std::collections::HashMap;
-use std::path::PathBuf;
 
 use eval::metrics;
 use eval::report::{self, ReportOptions};
-
-fn shared() -> PathBuf {
-    std::env::var_os("PARAVLA_SHARED")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared"))
-}
+use testkit::shared;
 
 fn para_index() -> HashMap<String, eval::Episode> {
     eval::episodes::libero_para()

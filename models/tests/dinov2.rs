@@ -2,10 +2,9 @@
 //! bicubic position interpolation) and Dinov2WithRegistersModel (antialiased), 224×224 inputs
 //! that need interpolation; every hidden state and the outputs within 1e-4 of max |ref|.
 
-mod common;
-use common::{f32s, fixtures};
+use testkit::fixtures;
+use testkit::st::f32s;
 
-use engine::{Context, ContextOptions};
 use models::dinov2::{Dinov2, PosInterpolation};
 use safetensors::SafeTensors;
 
@@ -23,7 +22,7 @@ fn rel(got: &[f32], want: &[f32]) -> f32 {
 }
 
 fn check(name: &str, interp: PosInterpolation, tokens: usize) {
-    let ctx = Context::new(&ContextOptions::default()).unwrap();
+    let ctx = testkit::ctx();
     let dir = fixtures().join(name);
     let mut m = Dinov2::load(&ctx, &dir).unwrap();
     assert_eq!(m.config.interpolation, interp);
@@ -84,35 +83,41 @@ fn check(name: &str, interp: PosInterpolation, tokens: usize) {
 
 #[test]
 fn dinov2_matches_hugging_face() {
-    check("dinov2", PosInterpolation::Bicubic, 257);
+    testkit::on_each_adapter(|| {
+        check("dinov2", PosInterpolation::Bicubic, 257);
+    });
 }
 
 #[test]
 fn dinov2_with_registers_matches_hugging_face() {
-    check("dinov2_reg", PosInterpolation::BicubicAntialias, 261);
+    testkit::on_each_adapter(|| {
+        check("dinov2_reg", PosInterpolation::BicubicAntialias, 261);
+    });
 }
 
 #[test]
 fn bad_pixel_shapes_are_refused() {
-    let ctx = Context::new(&ContextOptions::default()).unwrap();
-    let m = Dinov2::load(&ctx, &fixtures().join("dinov2")).unwrap();
-    let bad = ctx
-        .upload_f32(&[1, 3, 220, 224], &vec![0.5; 3 * 220 * 224])
-        .unwrap();
-    let mut rec = ctx.recorder("bad");
-    assert!(m
-        .forward(&mut rec, &bad, false)
-        .err()
-        .unwrap()
-        .to_string()
-        .contains("not divisible by the patch size 14"));
-    let bad = ctx
-        .upload_f32(&[1, 4, 224, 224], &vec![0.5; 4 * 224 * 224])
-        .unwrap();
-    assert!(m
-        .forward(&mut rec, &bad, false)
-        .err()
-        .unwrap()
-        .to_string()
-        .contains("(B, 3, H, W)"));
+    testkit::on_each_adapter(|| {
+        let ctx = testkit::ctx();
+        let m = Dinov2::load(&ctx, &fixtures().join("dinov2")).unwrap();
+        let bad = ctx
+            .upload_f32(&[1, 3, 220, 224], &vec![0.5; 3 * 220 * 224])
+            .unwrap();
+        let mut rec = ctx.recorder("bad");
+        assert!(m
+            .forward(&mut rec, &bad, false)
+            .err()
+            .unwrap()
+            .to_string()
+            .contains("not divisible by the patch size 14"));
+        let bad = ctx
+            .upload_f32(&[1, 4, 224, 224], &vec![0.5; 4 * 224 * 224])
+            .unwrap();
+        assert!(m
+            .forward(&mut rec, &bad, false)
+            .err()
+            .unwrap()
+            .to_string()
+            .contains("(B, 3, H, W)"));
+    });
 }

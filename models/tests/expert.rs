@@ -1,16 +1,11 @@
 //! The flow-matching expert against its f64 CPU reference (models.md §6.3) on small odd
 //! configurations, the exactness of its caches, and batch independence.
 
-mod common;
-
-use engine::{Context, ContextOptions, Tensor};
+use engine::Tensor;
 use models::checkpoint::{Checkpoint, NamedTensor};
 use models::expert::{reference::HostExpert, Caching, Expert, ExpertConfig, TextInput};
 
-fn ctx() -> &'static Context {
-    static C: std::sync::OnceLock<Context> = std::sync::OnceLock::new();
-    C.get_or_init(|| Context::new(&ContextOptions::default()).unwrap())
-}
+use testkit::ctx;
 
 fn small(adaptive: [bool; 4]) -> ExpertConfig {
     ExpertConfig {
@@ -125,173 +120,183 @@ fn checkpoint(c: &ExpertConfig, seed: u64) -> Checkpoint {
 
 #[test]
 fn expert_matches_the_cpu_reference() {
-    for (i, adaptive) in [[true, false, false, true], [true; 4]].iter().enumerate() {
-        let c = small(*adaptive);
-        let ck = checkpoint(&c, 30 + i as u64);
-        let e = Expert::load(ctx(), &ck, c.heads, c.eps).unwrap();
-        assert_eq!(e.config, c);
-        let host = HostExpert::new(&ck, c.heads, c.eps).unwrap();
-        let (tv, steps) = (7, 4);
-        let x = inputs(&c, 3, tv, &[3, 5, 1], 40 + i as u64);
-        let got = gpu_sample(&e, &x, tv, steps, Caching::default());
-        let per_vis = c.cameras * tv * c.vis_dim;
-        let (per_act, mut want) = (c.chunk * c.action_dim, vec![]);
-        for b in 0..3 {
-            want.extend(host.sample(
-                &x.vis[b * per_vis..(b + 1) * per_vis],
-                &x.texts[b],
-                &x.state[b * c.state_dim..(b + 1) * c.state_dim],
-                &x.noise[b * per_act..(b + 1) * per_act],
-                steps,
-            ));
+    testkit::on_each_adapter(|| {
+        for (i, adaptive) in [[true, false, false, true], [true; 4]].iter().enumerate() {
+            let c = small(*adaptive);
+            let ck = checkpoint(&c, 30 + i as u64);
+            let e = Expert::load(ctx(), &ck, c.heads, c.eps).unwrap();
+            assert_eq!(e.config, c);
+            let host = HostExpert::new(&ck, c.heads, c.eps).unwrap();
+            let (tv, steps) = (7, 4);
+            let x = inputs(&c, 3, tv, &[3, 5, 1], 40 + i as u64);
+            let got = gpu_sample(&e, &x, tv, steps, Caching::default());
+            let per_vis = c.cameras * tv * c.vis_dim;
+            let (per_act, mut want) = (c.chunk * c.action_dim, vec![]);
+            for b in 0..3 {
+                want.extend(host.sample(
+                    &x.vis[b * per_vis..(b + 1) * per_vis],
+                    &x.texts[b],
+                    &x.state[b * c.state_dim..(b + 1) * c.state_dim],
+                    &x.noise[b * per_act..(b + 1) * per_act],
+                    steps,
+                ));
+            }
+            let scale = want.iter().fold(0f64, |m, v| m.max(v.abs()));
+            let err = got
+                .iter()
+                .zip(&want)
+                .fold(0f64, |m, (g, w)| m.max((*g as f64 - w).abs()));
+            println!("adaptive {adaptive:?}: max |err| {err:.3e}, max |ref| {scale:.3}");
+            assert!(scale > 0.1, "a degenerate reference ({scale})");
+            assert!(
+                err <= 1e-4 * scale,
+                "GPU vs CPU reference: {err} > 1e-4 × {scale}"
+            );
+            // the noise must have moved: a chunk equal to the noise means the blocks did nothing
+            let moved = got
+                .iter()
+                .zip(&x.noise)
+                .fold(0f32, |m, (a, b)| m.max((a - b).abs()));
+            assert!(moved > 0.1);
         }
-        let scale = want.iter().fold(0f64, |m, v| m.max(v.abs()));
-        let err = got
-            .iter()
-            .zip(&want)
-            .fold(0f64, |m, (g, w)| m.max((*g as f64 - w).abs()));
-        println!("adaptive {adaptive:?}: max |err| {err:.3e}, max |ref| {scale:.3}");
-        assert!(scale > 0.1, "a degenerate reference ({scale})");
-        assert!(
-            err <= 1e-4 * scale,
-            "GPU vs CPU reference: {err} > 1e-4 × {scale}"
-        );
-        // the noise must have moved: a chunk equal to the noise means the blocks did nothing
-        let moved = got
-            .iter()
-            .zip(&x.noise)
-            .fold(0f32, |m, (a, b)| m.max((a - b).abs()));
-        assert!(moved > 0.1);
-    }
+    });
 }
 
 #[test]
 fn caches_are_exact() {
-    let c = small([true; 4]);
-    let ck = checkpoint(&c, 50);
-    let e = Expert::load(ctx(), &ck, c.heads, c.eps).unwrap();
-    let (tv, steps) = (7, 3);
-    let x = inputs(&c, 2, tv, &[4, 2], 51);
-    let cached = gpu_sample(&e, &x, tv, steps, Caching::default());
-    let none = Caching {
-        text: false,
-        visual: false,
-        time: false,
-    };
-    for caching in [
-        none,
-        Caching {
+    testkit::on_each_adapter(|| {
+        let c = small([true; 4]);
+        let ck = checkpoint(&c, 50);
+        let e = Expert::load(ctx(), &ck, c.heads, c.eps).unwrap();
+        let (tv, steps) = (7, 3);
+        let x = inputs(&c, 2, tv, &[4, 2], 51);
+        let cached = gpu_sample(&e, &x, tv, steps, Caching::default());
+        let none = Caching {
             text: false,
-            ..Caching::default()
-        },
-        Caching {
             visual: false,
-            ..Caching::default()
-        },
-        Caching {
             time: false,
-            ..Caching::default()
-        },
-    ] {
-        let got = gpu_sample(&e, &x, tv, steps, caching);
-        let scale = cached.iter().fold(0f32, |m, v| m.max(v.abs()));
-        let err = got
-            .iter()
-            .zip(&cached)
-            .fold(0f32, |m, (a, b)| m.max((a - b).abs()));
-        assert!(err <= 1e-5 * scale, "{caching:?}: {err}");
-    }
+        };
+        for caching in [
+            none,
+            Caching {
+                text: false,
+                ..Caching::default()
+            },
+            Caching {
+                visual: false,
+                ..Caching::default()
+            },
+            Caching {
+                time: false,
+                ..Caching::default()
+            },
+        ] {
+            let got = gpu_sample(&e, &x, tv, steps, caching);
+            let scale = cached.iter().fold(0f32, |m, v| m.max(v.abs()));
+            let err = got
+                .iter()
+                .zip(&cached)
+                .fold(0f32, |m, (a, b)| m.max((a - b).abs()));
+            assert!(err <= 1e-5 * scale, "{caching:?}: {err}");
+        }
+    });
 }
 
 #[test]
 fn an_environment_gets_the_same_chunk_alone_or_in_a_batch() {
-    let c = small([true, false, false, true]);
-    let ck = checkpoint(&c, 60);
-    let e = Expert::load(ctx(), &ck, c.heads, c.eps).unwrap();
-    let (tv, steps) = (7, 3);
-    let lens = [3, 6, 2, 3, 1, 5, 4, 3];
-    let batch = inputs(&c, 8, tv, &lens, 61);
-    let all = gpu_sample(&e, &batch, tv, steps, Caching::default());
-    let (pv, pa) = (c.cameras * tv * c.vis_dim, c.chunk * c.action_dim);
-    for b in [0usize, 5, 7] {
-        let one = Inputs {
-            vis: batch.vis[b * pv..(b + 1) * pv].to_vec(),
-            texts: vec![batch.texts[b].clone()],
-            state: batch.state[b * c.state_dim..(b + 1) * c.state_dim].to_vec(),
-            noise: batch.noise[b * pa..(b + 1) * pa].to_vec(),
-        };
-        let alone = gpu_sample(&e, &one, tv, steps, Caching::default());
-        assert_eq!(alone, all[b * pa..(b + 1) * pa], "environment {b}");
-    }
+    testkit::on_each_adapter(|| {
+        let c = small([true, false, false, true]);
+        let ck = checkpoint(&c, 60);
+        let e = Expert::load(ctx(), &ck, c.heads, c.eps).unwrap();
+        let (tv, steps) = (7, 3);
+        let lens = [3, 6, 2, 3, 1, 5, 4, 3];
+        let batch = inputs(&c, 8, tv, &lens, 61);
+        let all = gpu_sample(&e, &batch, tv, steps, Caching::default());
+        let (pv, pa) = (c.cameras * tv * c.vis_dim, c.chunk * c.action_dim);
+        for b in [0usize, 5, 7] {
+            let one = Inputs {
+                vis: batch.vis[b * pv..(b + 1) * pv].to_vec(),
+                texts: vec![batch.texts[b].clone()],
+                state: batch.state[b * c.state_dim..(b + 1) * c.state_dim].to_vec(),
+                noise: batch.noise[b * pa..(b + 1) * pa].to_vec(),
+            };
+            let alone = gpu_sample(&e, &one, tv, steps, Caching::default());
+            assert_eq!(alone, all[b * pa..(b + 1) * pa], "environment {b}");
+        }
+    });
 }
 
 #[test]
 fn paper_configurations_have_the_spec_parameter_counts() {
-    // models.md §6.2: Config A expert 32.31M, Config B 276.1M; per-step weights (§8) 19.1M / 135.5M
-    let a = ExpertConfig::paper_a();
-    let b = ExpertConfig::paper_b();
-    println!(
-        "A {} ({} per step), B {} ({} per step)",
-        a.params(),
-        a.per_step_params(),
-        b.params(),
-        b.per_step_params()
-    );
-    assert!(
-        (a.params() as f64 / 1e6 - 32.31).abs() < 0.01,
-        "{}",
-        a.params()
-    );
-    assert!(
-        (b.params() as f64 / 1e6 - 276.1).abs() < 0.1,
-        "{}",
-        b.params()
-    );
-    // §8 rounds the per-step weights generously (19.1M / 135.5M); ours are within 2%
-    assert!((a.per_step_params() as f64 / 19.1e6 - 1.0).abs() < 0.02);
-    assert!((b.per_step_params() as f64 / 135.5e6 - 1.0).abs() < 0.02);
-    // FLOP per control step (§8): A once 3.2 G + 20 × 0.74 G, B 20.6 G + 20 × 4.81 G
-    let (once, step) = a.flops(514, 64, 20);
-    assert!((once / 1e9 - 3.2).abs() < 0.1 && (step / 1e9 - 0.74).abs() < 0.02);
-    let (once, step) = b.flops(514, 64, 20);
-    println!("B once {:.2} G, per step {:.3} G", once / 1e9, step / 1e9);
-    // §8 splits B differently (its 20.6 G + 20 × 4.81 G counts the modulation GEMM per step);
-    // the totals agree within 2% (116.9 G)
-    assert!(((once + 20.0 * step) / 116.9e9 - 1.0).abs() < 0.02);
+    testkit::on_each_adapter(|| {
+        // models.md §6.2: Config A expert 32.31M, Config B 276.1M; per-step weights (§8) 19.1M / 135.5M
+        let a = ExpertConfig::paper_a();
+        let b = ExpertConfig::paper_b();
+        println!(
+            "A {} ({} per step), B {} ({} per step)",
+            a.params(),
+            a.per_step_params(),
+            b.params(),
+            b.per_step_params()
+        );
+        assert!(
+            (a.params() as f64 / 1e6 - 32.31).abs() < 0.01,
+            "{}",
+            a.params()
+        );
+        assert!(
+            (b.params() as f64 / 1e6 - 276.1).abs() < 0.1,
+            "{}",
+            b.params()
+        );
+        // §8 rounds the per-step weights generously (19.1M / 135.5M); ours are within 2%
+        assert!((a.per_step_params() as f64 / 19.1e6 - 1.0).abs() < 0.02);
+        assert!((b.per_step_params() as f64 / 135.5e6 - 1.0).abs() < 0.02);
+        // FLOP per control step (§8): A once 3.2 G + 20 × 0.74 G, B 20.6 G + 20 × 4.81 G
+        let (once, step) = a.flops(514, 64, 20);
+        assert!((once / 1e9 - 3.2).abs() < 0.1 && (step / 1e9 - 0.74).abs() < 0.02);
+        let (once, step) = b.flops(514, 64, 20);
+        println!("B once {:.2} G, per step {:.3} G", once / 1e9, step / 1e9);
+        // §8 splits B differently (its 20.6 G + 20 × 4.81 G counts the modulation GEMM per step);
+        // the totals agree within 2% (116.9 G)
+        assert!(((once + 20.0 * step) / 116.9e9 - 1.0).abs() < 0.02);
+    });
 }
 
 #[test]
 fn a_wrong_tensor_is_named() {
-    let c = small([true; 4]);
-    let mut t = models::random::expert_tensors(&c, 1, 0.1, 0.1);
-    let i = t
-        .iter()
-        .position(|x| x.name == "blocks.1.cv.v.weight")
-        .unwrap();
-    t[i] = NamedTensor {
-        name: t[i].name.clone(),
-        shape: vec![c.width, c.width + 1],
-        data: vec![0.5; c.width * (c.width + 1)],
-    };
-    let ck = Checkpoint::from_tensors("bad", &t).unwrap();
-    let err = Expert::load(ctx(), &ck, c.heads, c.eps)
-        .err()
-        .unwrap()
-        .to_string();
-    assert!(
-        err.contains("blocks.1.cv.v.weight") && err.contains("[32, 33]"),
-        "{err}"
-    );
-    t[i] = NamedTensor {
-        name: t[i].name.clone(),
-        shape: vec![c.width, c.width],
-        data: vec![0.5; c.width * c.width],
-    };
-    t.retain(|x| x.name != "head.bias");
-    let ck = Checkpoint::from_tensors("bad", &t).unwrap();
-    let err = Expert::load(ctx(), &ck, c.heads, c.eps)
-        .err()
-        .unwrap()
-        .to_string();
-    assert!(err.contains("head.bias"), "{err}");
+    testkit::on_each_adapter(|| {
+        let c = small([true; 4]);
+        let mut t = models::random::expert_tensors(&c, 1, 0.1, 0.1);
+        let i = t
+            .iter()
+            .position(|x| x.name == "blocks.1.cv.v.weight")
+            .unwrap();
+        t[i] = NamedTensor {
+            name: t[i].name.clone(),
+            shape: vec![c.width, c.width + 1],
+            data: vec![0.5; c.width * (c.width + 1)],
+        };
+        let ck = Checkpoint::from_tensors("bad", &t).unwrap();
+        let err = Expert::load(ctx(), &ck, c.heads, c.eps)
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(
+            err.contains("blocks.1.cv.v.weight") && err.contains("[32, 33]"),
+            "{err}"
+        );
+        t[i] = NamedTensor {
+            name: t[i].name.clone(),
+            shape: vec![c.width, c.width],
+            data: vec![0.5; c.width * c.width],
+        };
+        t.retain(|x| x.name != "head.bias");
+        let ck = Checkpoint::from_tensors("bad", &t).unwrap();
+        let err = Expert::load(ctx(), &ck, c.heads, c.eps)
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(err.contains("head.bias"), "{err}");
+    });
 }

@@ -1,18 +1,13 @@
 //! The whole ParaVLA policy on a tiny random checkpoint written by `paravla::init`: submits per
 //! control step, reproducible noise, batch independence, temporal ensembling, clear errors.
 
-mod common;
-
 use std::path::PathBuf;
 
-use engine::{Context, ContextOptions, DType};
+use engine::DType;
 use models::paravla::{self, InitOptions, ParaVla, Preset};
 use models::{Frames, Observation, Policy};
 
-fn ctx() -> &'static Context {
-    static C: std::sync::OnceLock<Context> = std::sync::OnceLock::new();
-    C.get_or_init(|| Context::new(&ContextOptions::default()).unwrap())
-}
+use testkit::ctx;
 
 fn tiny_checkpoint(name: &str) -> PathBuf {
     let dir = std::env::temp_dir().join(format!("paravla-policy-{}-{name}", std::process::id()));
@@ -24,7 +19,7 @@ fn tiny_checkpoint(name: &str) -> PathBuf {
             seed: 5,
             t5: None,
             dinov2: None,
-            tokenizer: Some(common::fixtures().join("tokenizer/tokenizer.json")),
+            tokenizer: Some(testkit::fixtures().join("tokenizer/tokenizer.json")),
             dtype: DType::F32,
             ada_std: 0.2,
         },

@@ -2,19 +2,13 @@
 //! fixtures in ../shared/fixtures/models (t5_relu: v1.0 ReLU FFN; t5_gated: v1.1/flan gated
 //! GELU): every hidden state and `last_hidden_state` within 1e-4 of max |ref| on valid rows.
 
-mod common;
-use common::{f32s, fixtures, i64s};
+use testkit::fixtures;
+use testkit::st::{f32s, i64s};
 
-use std::sync::OnceLock;
-
-use engine::{Context, ContextOptions};
 use models::t5::{relative_position_bucket, T5Encoder, TokenBatch};
 use safetensors::SafeTensors;
 
-fn ctx() -> &'static Context {
-    static C: OnceLock<Context> = OnceLock::new();
-    C.get_or_init(|| Context::new(&ContextOptions::default()).unwrap())
-}
+use testkit::ctx;
 
 /// max |got − want| over rows whose mask is 1, relative to max |want| there.
 fn rel_err(got: &[f32], want: &[f32], mask: &[i64], d: usize) -> f32 {
@@ -125,99 +119,109 @@ fn check_fixture(name: &str) {
 
 #[test]
 fn t5_relu_matches_hugging_face() {
-    check_fixture("t5_relu");
+    testkit::on_each_adapter(|| {
+        check_fixture("t5_relu");
+    });
 }
 
 #[test]
 fn t5_gated_matches_hugging_face() {
-    check_fixture("t5_gated");
+    testkit::on_each_adapter(|| {
+        check_fixture("t5_gated");
+    });
 }
 
 #[test]
 fn bucket_table_matches_the_spec() {
-    // models.md §2.5: rel = j − i; 0 → 0; −1..−7 → 1..7; [−11,−8] → 8; ≤ −91 → 15;
-    // +1..+7 → 17..23; [8,11] → 24; [64,90] → 30; ≥ 91 → 31
-    let b = |r| relative_position_bucket(r, 32, 128);
-    assert_eq!(
-        (b(0), b(-1), b(-7), b(-8), b(-11), b(-12)),
-        (0, 1, 7, 8, 8, 9)
-    );
-    assert_eq!((b(-90), b(-91), b(-500)), (14, 15, 15));
-    assert_eq!((b(1), b(7), b(8), b(11), b(12)), (17, 23, 24, 24, 25));
-    assert_eq!((b(63), b(64), b(90), b(91), b(1000)), (29, 30, 30, 31, 31));
+    testkit::on_each_adapter(|| {
+        // models.md §2.5: rel = j − i; 0 → 0; −1..−7 → 1..7; [−11,−8] → 8; ≤ −91 → 15;
+        // +1..+7 → 17..23; [8,11] → 24; [64,90] → 30; ≥ 91 → 31
+        let b = |r| relative_position_bucket(r, 32, 128);
+        assert_eq!(
+            (b(0), b(-1), b(-7), b(-8), b(-11), b(-12)),
+            (0, 1, 7, 8, 8, 9)
+        );
+        assert_eq!((b(-90), b(-91), b(-500)), (14, 15, 15));
+        assert_eq!((b(1), b(7), b(8), b(11), b(12)), (17, 23, 24, 24, 25));
+        assert_eq!((b(63), b(64), b(90), b(91), b(1000)), (29, 30, 30, 31, 31));
+    });
 }
 
 #[test]
 fn bad_inputs_are_named() {
-    let enc = T5Encoder::load(ctx(), &fixtures().join("t5_relu")).unwrap();
-    let e = enc
-        .encode(&TokenBatch {
-            ids: vec![vec![5, 320, 1]],
-            mask: vec![vec![1, 1, 1]],
-        })
-        .unwrap_err()
-        .to_string();
-    assert!(
-        e.contains("token id 320 at position 1") && e.contains("vocabulary of 320"),
-        "{e}"
-    );
-    let e = enc
-        .encode(&TokenBatch {
-            ids: vec![vec![]],
-            mask: vec![vec![]],
-        })
-        .unwrap_err()
-        .to_string();
-    assert!(e.contains("empty"), "{e}");
-    let missing = T5Encoder::load(ctx(), &fixtures().join("dinov2"))
-        .err()
-        .unwrap()
-        .to_string();
-    assert!(missing.contains("DenseReluDense"), "{missing}");
+    testkit::on_each_adapter(|| {
+        let enc = T5Encoder::load(ctx(), &fixtures().join("t5_relu")).unwrap();
+        let e = enc
+            .encode(&TokenBatch {
+                ids: vec![vec![5, 320, 1]],
+                mask: vec![vec![1, 1, 1]],
+            })
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("token id 320 at position 1") && e.contains("vocabulary of 320"),
+            "{e}"
+        );
+        let e = enc
+            .encode(&TokenBatch {
+                ids: vec![vec![]],
+                mask: vec![vec![]],
+            })
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("empty"), "{e}");
+        let missing = T5Encoder::load(ctx(), &fixtures().join("dinov2"))
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(missing.contains("DenseReluDense"), "{missing}");
+    });
 }
 
 #[test]
 fn sharded_checkpoints_load_like_single_files() {
-    // split the fixture into two shards + model.safetensors.index.json
-    let src = fixtures().join("t5_gated");
-    let tmp = std::env::temp_dir().join(format!("paravla-shards-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&tmp);
-    std::fs::create_dir_all(&tmp).unwrap();
-    std::fs::copy(src.join("config.json"), tmp.join("config.json")).unwrap();
-    let bytes = std::fs::read(src.join("model.safetensors")).unwrap();
-    let st = SafeTensors::deserialize(&bytes).unwrap();
-    let mut names: Vec<String> = st.names().into_iter().map(String::from).collect();
-    names.sort();
-    let mut map = serde_json::Map::new();
-    for (part, chunk) in names.chunks(names.len().div_ceil(2)).enumerate() {
-        let file = format!("model-0000{}-of-00002.safetensors", part + 1);
-        let views: Vec<(String, safetensors::tensor::TensorView)> = chunk
-            .iter()
-            .map(|n| (n.clone(), st.tensor(n).unwrap()))
-            .collect();
-        safetensors::serialize_to_file(views, None, &tmp.join(&file)).unwrap();
-        for n in chunk {
-            map.insert(n.clone(), serde_json::Value::String(file.clone()));
+    testkit::on_each_adapter(|| {
+        // split the fixture into two shards + model.safetensors.index.json
+        let src = fixtures().join("t5_gated");
+        let tmp = std::env::temp_dir().join(format!("paravla-shards-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&tmp);
+        std::fs::create_dir_all(&tmp).unwrap();
+        std::fs::copy(src.join("config.json"), tmp.join("config.json")).unwrap();
+        let bytes = std::fs::read(src.join("model.safetensors")).unwrap();
+        let st = SafeTensors::deserialize(&bytes).unwrap();
+        let mut names: Vec<String> = st.names().into_iter().map(String::from).collect();
+        names.sort();
+        let mut map = serde_json::Map::new();
+        for (part, chunk) in names.chunks(names.len().div_ceil(2)).enumerate() {
+            let file = format!("model-0000{}-of-00002.safetensors", part + 1);
+            let views: Vec<(String, safetensors::tensor::TensorView)> = chunk
+                .iter()
+                .map(|n| (n.clone(), st.tensor(n).unwrap()))
+                .collect();
+            safetensors::serialize_to_file(views, None, &tmp.join(&file)).unwrap();
+            for n in chunk {
+                map.insert(n.clone(), serde_json::Value::String(file.clone()));
+            }
         }
-    }
-    std::fs::write(
-        tmp.join("model.safetensors.index.json"),
-        serde_json::to_string(&serde_json::json!({"weight_map": map})).unwrap(),
-    )
-    .unwrap();
-    let single = T5Encoder::load(ctx(), &src).unwrap();
-    let sharded = T5Encoder::load(ctx(), &tmp).unwrap();
-    assert_eq!(
-        sharded.fingerprint, single.fingerprint,
-        "same weights, same fingerprint"
-    );
-    let batch = TokenBatch {
-        ids: vec![vec![5, 17, 300, 1]],
-        mask: vec![vec![1; 4]],
-    };
-    assert_eq!(
-        sharded.encode(&batch).unwrap(),
-        single.encode(&batch).unwrap()
-    );
-    let _ = std::fs::remove_dir_all(&tmp);
+        std::fs::write(
+            tmp.join("model.safetensors.index.json"),
+            serde_json::to_string(&serde_json::json!({"weight_map": map})).unwrap(),
+        )
+        .unwrap();
+        let single = T5Encoder::load(ctx(), &src).unwrap();
+        let sharded = T5Encoder::load(ctx(), &tmp).unwrap();
+        assert_eq!(
+            sharded.fingerprint, single.fingerprint,
+            "same weights, same fingerprint"
+        );
+        let batch = TokenBatch {
+            ids: vec![vec![5, 17, 300, 1]],
+            mask: vec![vec![1; 4]],
+        };
+        assert_eq!(
+            sharded.encode(&batch).unwrap(),
+            single.encode(&batch).unwrap()
+        );
+        let _ = std::fs::remove_dir_all(&tmp);
+    });
 }

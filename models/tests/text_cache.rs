@@ -1,12 +1,10 @@
 //! The text feature cache returns stored features only for the same checkpoint, tokenizer and
 //! text.
 
-mod common;
-use common::fixtures;
+use testkit::fixtures;
 
 use std::path::Path;
 
-use engine::{Context, ContextOptions};
 use models::t5::T5Encoder;
 use models::text_cache::TextFeatureCache;
 use models::tokenizer::T5Tokenizer;
@@ -27,7 +25,7 @@ fn copy_dir(from: &Path, to: &Path) {
 
 #[test]
 fn cache_hits_only_for_the_same_checkpoint_tokenizer_and_text() {
-    let ctx = Context::new(&ContextOptions::default()).unwrap();
+    let ctx = testkit::ctx();
     let tmp = std::env::temp_dir().join(format!("paravla-cache-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&tmp);
     let enc = T5Encoder::load(&ctx, &fixtures().join("t5_relu")).unwrap();
@@ -105,7 +103,7 @@ fn cache_hits_only_for_the_same_checkpoint_tokenizer_and_text() {
 
 #[test]
 fn empty_instructions_are_refused() {
-    let ctx = Context::new(&ContextOptions::default()).unwrap();
+    let ctx = testkit::ctx();
     let enc = T5Encoder::load(&ctx, &fixtures().join("t5_relu")).unwrap();
     let tok = T5Tokenizer::from_folder(&fixtures().join("tokenizer")).unwrap();
     let mut c = TextFeatureCache::new(None).unwrap();

@@ -1,0 +1,129 @@
+//! GPU contexts on every selected adapter, and tensor helpers.
+
+use std::cell::Cell;
+use std::sync::OnceLock;
+
+use engine::{BackendChoice, Context, ContextOptions, Tensor};
+use rand::rngs::StdRng;
+use rand::{Rng, SeedableRng};
+
+/// The adapters the suites run on (`PARAVLA_TEST_ADAPTERS`), one context each, opened once
+/// per test binary (device creation is the slow part on lavapipe).
+pub fn adapters() -> &'static [Context] {
+    static ALL: OnceLock<Vec<Context>> = OnceLock::new();
+    ALL.get_or_init(|| {
+        let want = std::env::var("PARAVLA_TEST_ADAPTERS").unwrap_or_default();
+        if want.is_empty() {
+            return vec![Context::new(&ContextOptions::default())
+                .expect("a wgpu adapter (install mesa-vulkan-drivers)")];
+        }
+        // an adapter is "name (backend)": lavapipe is listed under Vulkan and GL
+        let picked: Vec<(String, BackendChoice)> = engine::list_adapters(BackendChoice::Auto)
+            .iter()
+            .map(|a| a.get_info())
+            .map(|i| {
+                let backend = format!("{:?}", i.backend).to_lowercase();
+                (format!("{} ({backend})", i.name), i.name, backend)
+            })
+            .filter(|(label, _, _)| {
+                want == "all"
+                    || want
+                        .split(',')
+                        .any(|w| label.to_lowercase().contains(&w.trim().to_lowercase()))
+            })
+            .map(|(_, name, backend)| (name, backend.parse().expect("a wgpu backend")))
+            .collect();
+        assert!(
+            !picked.is_empty(),
+            "PARAVLA_TEST_ADAPTERS={want} matches no adapter"
+        );
+        picked
+            .into_iter()
+            .map(|(name, backend)| {
+                let opts = ContextOptions {
+                    backend,
+                    adapter_name: Some(name.clone()),
+                };
+                Context::new(&opts).unwrap_or_else(|e| panic!("adapter {name} ({backend}): {e}"))
+            })
+            .collect()
+    })
+}
+
+thread_local! {
+    static CURRENT: Cell<usize> = const { Cell::new(0) };
+}
+
+/// The context of the adapter the running test is on (the first selected one outside
+/// [`on_each_adapter`]).
+pub fn ctx() -> &'static Context {
+    &adapters()[CURRENT.with(Cell::get)]
+}
+
+/// Runs `body` once on every selected adapter ([`ctx`] returns that adapter's context); a
+/// failure names the adapter.
+pub fn on_each_adapter(body: impl Fn()) {
+    for (i, c) in adapters().iter().enumerate() {
+        CURRENT.with(|cur| cur.set(i));
+        let name = c.adapter_info().name.clone();
+        println!("== on adapter {name} ({:?})", c.backend());
+        let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(&body));
+        CURRENT.with(|cur| cur.set(0));
+        if let Err(e) = r {
+            let msg = e
+                .downcast_ref::<String>()
+                .cloned()
+                .or_else(|| e.downcast_ref::<&str>().map(|s| s.to_string()))
+                .unwrap_or_default();
+            panic!("on adapter {name} ({:?}): {msg}", c.backend());
+        }
+    }
+}
+
+pub fn rng(seed: u64) -> StdRng {
+    StdRng::seed_from_u64(seed)
+}
+
+/// Uniform in [-scale, scale): never zeros.
+pub fn rand_vec(r: &mut StdRng, n: usize, scale: f32) -> Vec<f32> {
+    (0..n).map(|_| r.random_range(-scale..scale)).collect()
+}
+
+/// An f32 tensor filled with NaN, so an unwritten output cannot pass.
+pub fn poisoned(shape: &[usize]) -> Tensor {
+    let n: usize = shape.iter().product();
+    ctx().upload_f32(shape, &vec![f32::NAN; n]).unwrap()
+}
+
+pub fn read(t: &Tensor) -> Vec<f32> {
+    ctx().read_f32(t).unwrap()
+}
+
+/// max |got − want| ≤ tol · max(|want|, tiny), and no NaN anywhere.
+pub fn assert_close(got: &[f32], want: &[f32], tol: f32, what: &str) {
+    let rel = rel_err(got, want, what);
+    assert!(rel <= tol, "{what}: {rel:.3e} > {tol:.1e}");
+}
+
+/// max |got − want| relative to max |want|, asserting equal lengths and no NaN in `got`.
+pub fn rel_err(got: &[f32], want: &[f32], what: &str) -> f32 {
+    assert_eq!(got.len(), want.len(), "{what}: length");
+    let scale = want.iter().fold(0f32, |m, v| m.max(v.abs())).max(1e-30);
+    let mut worst = (0usize, 0f32);
+    for (i, (g, w)) in got.iter().zip(want).enumerate() {
+        assert!(!g.is_nan(), "{what}: NaN at {i} (output not written?)");
+        let e = (g - w).abs();
+        if e > worst.1 {
+            worst = (i, e);
+        }
+    }
+    let rel = worst.1 / scale;
+    if rel > 0.0 {
+        // printed with --nocapture: the parity figures of a run
+        println!(
+            "{what}: max error {:.3e} relative to max |ref| {scale:.3e} = {rel:.3e} at {} (got {}, want {})",
+            worst.1, worst.0, got[worst.0], want[worst.0]
+        );
+    }
+    rel
+}

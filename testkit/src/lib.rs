@@ -1,0 +1,59 @@
+//! paravla's test kit (dev-dependency only): what every test suite of the workspace shares
+//! (the GPU parts behind the `gpu` feature, so the evaluator's and simulator's suites build
+//! without wgpu).
+//!
+//! - **GPU contexts on every adapter.** [`ctx`] is the context of the adapter a test runs on;
+//!   [`on_each_adapter`] runs a test body once per adapter selected by `PARAVLA_TEST_ADAPTERS`
+//!   (unset: the default adapter only, as CI runs; `all`: every adapter wgpu lists, e.g.
+//!   lavapipe and the machine's GPU; or comma-separated name fragments), naming the adapter in a
+//!   failure. `scripts/conformance.sh` runs the kernel and model parity suites that way.
+//! - **Data paths**: [`shared`] (`../shared` or `PARAVLA_SHARED`), [`fixtures`], [`libero_assets`],
+//!   [`tmp`].
+//! - **Closeness**: [`assert_close`] (relative to max |ref|, NaN-poisoned outputs caught),
+//!   [`poisoned`], random inputs [`rng`] and [`rand_vec`].
+//! - **safetensors**: [`st`].
+//! - **The CLI**: [`Cli`] runs the `paravla` binary.
+
+use std::path::PathBuf;
+
+pub mod cli;
+#[cfg(feature = "gpu")]
+mod gpu;
+pub mod st;
+
+pub use cli::Cli;
+#[cfg(feature = "gpu")]
+pub use gpu::*;
+
+/// `../shared` beside the repository, or `PARAVLA_SHARED`.
+pub fn shared() -> PathBuf {
+    std::env::var_os("PARAVLA_SHARED")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared"))
+}
+
+/// The tiny Hugging Face checkpoints with their reference inputs and outputs.
+pub fn fixtures() -> PathBuf {
+    shared().join("fixtures/models")
+}
+
+/// The LIBERO meshes and textures: `PARAVLA_LIBERO_ASSETS`, else ../shared's copy.
+pub fn libero_assets() -> PathBuf {
+    std::env::var_os("PARAVLA_LIBERO_ASSETS")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| shared().join("libero/scene/assets"))
+}
+
+/// A fresh, empty directory for one test of this process.
+pub fn tmp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("paravla-test-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+/// A JSON file, parsed.
+pub fn json(path: &std::path::Path) -> serde_json::Value {
+    let text = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    serde_json::from_str(&text).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
+}
