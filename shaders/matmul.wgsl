@@ -1,5 +1,5 @@
 // Batched matmul with fused epilogue, register-blocked 4x4 outputs per invocation, no workgroup
-// memory (on lavapipe barriers cost more than they save; see ../shared/notes/platform.md).
+// memory (on lavapipe barriers cost more than they save; docs/kernels.md).
 //
 //   NT (TRANS_W = 0): Y[b] = act(alpha * X[b] · W[b]ᵀ + bias) * scale * gate + R[b]   (nn.Linear, W (N, K))
 //   NN (TRANS_W = 1): Y[b] = act(alpha * X[b] · W[b]  + bias) * scale * gate + R[b]   (W (K, N), e.g. P·V)

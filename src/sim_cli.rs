@@ -268,7 +268,7 @@ pub fn run(cmd: SimCommand) -> Result<()> {
                     )?
                 );
             } else {
-                println!("one control step = 25 MuJoCo substeps + OSC; robosuite/LIBERO on a 2-core VM: ~58 steps/s, 4.2 with two 224² cameras (../shared/spec/sim.md)");
+                println!("one control step = 25 MuJoCo substeps + OSC; robosuite/LIBERO on a 2-core VM: ~58 steps/s, 4.2 with two 224² cameras (docs/sim.md)");
             }
         }
         SimCommand::Render(a) => {

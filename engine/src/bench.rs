@@ -1,5 +1,5 @@
 //! Kernel benchmarks at the shapes T5-large, DINOv2-L and the ParaVLA expert use
-//! (../shared/spec/models.md section 8), each beside a CPU BLAS-class reference (the `gemm`
+//! (docs/models/paravla.md, "Cost"), each beside a CPU BLAS-class reference (the `gemm`
 //! crate, all cores) measured in the same run, so every figure is a ratio on one machine.
 
 use std::time::Instant;
@@ -62,7 +62,7 @@ const fn attn(
     }
 }
 
-/// The transformer shapes of models.md section 8: T5-large at L = 64, DINOv2-L on two 224²
+/// The transformer shapes of one ParaVLA control step: T5-large at L = 64, DINOv2-L on two 224²
 /// cameras (M = 514), the expert in config A (d = 384) and B (d = 1024) with 16 action tokens,
 /// 514 visual and 64 text keys.
 pub fn transformer_cases() -> Vec<BenchCase> {

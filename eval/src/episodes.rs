@@ -2,7 +2,7 @@
 //! LIBERO-Para (4,092 paraphrase episodes keyed by their BDDL stem, each from init state 0 of its
 //! task, fixture episode 0), vendored in data/libero_para_episodes.csv (LIBERO-Para, MIT).
 //!
-//! Task-index pitfall (../shared/spec/eval.md §3): LIBERO-Para's `eval_id` is the alphabetical
+//! Task-index pitfall (docs/metrics.md): LIBERO-Para's `eval_id` is the alphabetical
 //! index of the LIBERO-Goal BDDL names; `task_id` here is always the upstream LIBERO-Goal id.
 
 use std::collections::HashMap;
@@ -215,7 +215,7 @@ mod tests {
         let per_task: Vec<usize> = (0..10)
             .map(|t| eps.iter().filter(|e| e.task_id == t).count())
             .collect();
-        // eval.md §3 per eval_id [416, 410, 406, 386, 403, 410, 411, 413, 423, 414], mapped to
+        // LIBERO-Para's per-eval_id counts [416, 410, 406, 386, 403, 410, 411, 413, 423, 414], mapped to
         // upstream ids (eval 1 -> 3, 2 -> 5, 3 -> 8, 4 -> 1, 5 -> 4, 7 -> 9, 8 -> 2, 9 -> 7)
         assert_eq!(
             per_task,

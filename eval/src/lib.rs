@@ -1,6 +1,6 @@
 //! LIBERO-Goal and LIBERO-Para evaluation: episode sets, the batched policy–simulator runner,
 //! resumable JSONL results, the benchmark's metrics and reports.
-//! Spec: ../shared/spec/eval.md.
+//! Metrics: docs/metrics.md; results files: docs/results.md.
 
 pub mod demos;
 pub mod episodes;

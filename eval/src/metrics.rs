@@ -1,6 +1,6 @@
 //! The benchmark's metrics, exactly as the official LIBERO-Para code computes them
-//! (`analyze_results.py::compute_model_pride`, ../shared/spec/eval.md §2), plus standard
-//! statistics (§6). Percentages are 0-100.
+//! (`analyze_results.py::compute_model_pride`; docs/metrics.md), plus standard
+//! statistics. Percentages are 0-100.
 //!
 //!   PD_i(α)  = 1 − (α·S_K,i + (1−α)·S_T,i)
 //!   PRIDE(α) = 100 · Σ_i y_i·PD_i(α) / Σ_i PD_i(α)      (official: round(·, 1))

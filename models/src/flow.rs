@@ -1,5 +1,5 @@
-//! Flow-matching conventions shared by ParaVLA and the GSR heads (../shared/spec/models.md §4.1,
-//! §4.2, §7): the pi0/SmolVLA time convention (noise at t = 1, Euler from 1 to 0), openpi's
+//! Flow-matching conventions shared by ParaVLA and the GSR heads (docs/models/paravla.md,
+//! docs/models/expert.md): the pi0/SmolVLA time convention (noise at t = 1, Euler from 1 to 0), openpi's
 //! sinusoidal time embedding, and ACT-style temporal ensembling of action chunks.
 
 use std::collections::VecDeque;

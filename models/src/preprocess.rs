@@ -1,4 +1,4 @@
-//! Camera frames → normalised model input on the GPU (../shared/spec/models.md §3.3): RGB8 (H, W,
+//! Camera frames → normalised model input on the GPU (docs/models/dinov2.md, "Preprocessing"): RGB8 (H, W,
 //! 3) → resize → `(x/255 − mean)/std`, channel first. A policy configuration names the filter:
 //!
 //! * `bilinear` — `F.interpolate(bilinear, align_corners=False)`, lerobot's resize_with_pad path;

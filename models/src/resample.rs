@@ -1,6 +1,6 @@
 //! Separable 1-D resampling filters with PyTorch's exact semantics, as taps per output index.
-//! Used for DINOv2's position-embedding interpolation (../shared/spec/models.md §3.4) and image
-//! preprocessing (§3.3).
+//! Used for DINOv2's position-embedding interpolation and image preprocessing
+//! (docs/models/dinov2.md).
 
 /// `(input index, weight)` pairs for each output index.
 pub type Taps = Vec<Vec<(usize, f64)>>;
@@ -122,7 +122,7 @@ mod tests {
 
     #[test]
     fn bicubic_37_to_16_matches_the_spec_table() {
-        // models.md §3.4 (V1): out0 = {0: 0.326126, 1: 0.784904, 2: −0.111031};
+        // the bicubic table (37 → 16): out0 = {0: 0.326126, 1: 0.784904, 2: −0.111031};
         // out7 = {15: −0.015450, 16: 0.149040, 17: 0.949837, 18: −0.083427}
         let t = bicubic(37, 16);
         let get = |o: usize, i: usize| {
@@ -157,7 +157,7 @@ mod tests {
 
     #[test]
     fn bilinear_256_to_224_matches_the_spec() {
-        // §3.3: row 0 = {0: 0.928571, 1: 0.071429}, row 1 = {1: 0.785714, 2: 0.214286}
+        // bilinear 256 → 224: row 0 = {0: 0.928571, 1: 0.071429}, row 1 = {1: 0.785714, 2: 0.214286}
         let t = bilinear(256, 224);
         assert!(
             (t[0][0].1 - 0.928571).abs() < 1e-6

@@ -1,4 +1,4 @@
-//! The flow-matching expert against its f64 CPU reference (models.md §6.3) on small odd
+//! The flow-matching expert against its f64 CPU reference (docs/models/expert.md) on small odd
 //! configurations, the exactness of its caches, and batch independence.
 
 use engine::Tensor;
@@ -229,7 +229,7 @@ fn an_environment_gets_the_same_chunk_alone_or_in_a_batch() {
 #[test]
 fn paper_configurations_have_the_spec_parameter_counts() {
     testkit::on_each_adapter(|| {
-        // models.md §6.2: Config A expert 32.31M, Config B 276.1M; per-step weights (§8) 19.1M / 135.5M
+        // the spec (../shared/spec/models.md §6.2): Config A expert 32.31M, Config B 276.1M; per-step weights (§8) 19.1M / 135.5M
         let a = ExpertConfig::paper_a();
         let b = ExpertConfig::paper_b();
         println!(

@@ -134,7 +134,7 @@ fn t5_gated_matches_hugging_face() {
 #[test]
 fn bucket_table_matches_the_spec() {
     testkit::on_each_adapter(|| {
-        // models.md §2.5: rel = j − i; 0 → 0; −1..−7 → 1..7; [−11,−8] → 8; ≤ −91 → 15;
+        // docs/models/t5.md: rel = j − i; 0 → 0; −1..−7 → 1..7; [−11,−8] → 8; ≤ −91 → 15;
         // +1..+7 → 17..23; [8,11] → 24; [64,90] → 30; ≥ 91 → 31
         let b = |r| relative_position_bucket(r, 32, 128);
         assert_eq!(

@@ -1,5 +1,5 @@
 //! robosuite 1.4.1's OSC_POSE controller with LIBERO's parameters, and the Panda gripper ramp,
-//! reproducing every behaviour ../shared/spec/sim.md lists (section 2, "Quirks"):
+//! reproducing every behaviour docs/sim.md lists ("A control step"):
 //!
 //! * the controller caches the arm state at `update()` and refreshes it only when `new_update`
 //!   is set, which `run_controller` sets at its end; it is created at the reset pose

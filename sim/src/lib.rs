@@ -1,7 +1,8 @@
 //! LIBERO-Goal on MuJoCo 3.17 without Python: the scene (vendored MJCF, assets from a folder),
 //! robosuite's OSC_POSE controller with LIBERO's parameters and quirks, the 10 tasks with their
 //! init states, openpi fixture poses and success predicates, and batched worlds.
-//! Spec: ../shared/spec/sim.md; ground truth: ../shared/libero/reference.
+//! Described in docs/sim.md; the tests check it against robosuite's references
+//! (../shared/libero/reference).
 
 pub mod batch;
 pub mod bench;

@@ -29,7 +29,7 @@ pub struct ExpertConfig {
 }
 
 impl ExpertConfig {
-    /// Config A of models.md §6.1: d = 384, adaLN on {sa, mlp}, 32.3M parameters.
+    /// Config A (docs/models/expert.md): d = 384, adaLN on {sa, mlp}, 32.3M parameters.
     pub fn paper_a() -> ExpertConfig {
         ExpertConfig {
             width: 384,
@@ -84,7 +84,7 @@ impl ExpertConfig {
         Some(j * 3 * self.width)
     }
 
-    /// Every tensor of the expert with its shape, in the names of models.md §6.2.
+    /// Every tensor of the expert with its shape (docs/paravla-checkpoint.md).
     pub fn tensor_shapes(&self) -> Vec<(String, Vec<usize>)> {
         let (d, a) = (self.width, self.action_dim);
         let mut v: Vec<(String, Vec<usize>)> = vec![
