@@ -12,18 +12,29 @@
 // o:    (B, Lq, H, hd) f32 at o_offset, row stride o_rs, batch stride o_bs
 // CAUSAL: key j is visible from query i iff j <= i + causal_offset (causal_offset = Lk - Lq
 // aligns the last query with the last key).
+// stats: (B, H, Lq, 2) f32: [lse, delta] per query row. With HAS_LSE the forward writes
+//       lse = max + ln Σ exp(s − max) (the softmax statistics the backward reuses).
+//
+// Backward, with p = exp(s − lse) (0 for hidden keys), dO laid out as o, and the gradients
+// written into `grad` at the addressing of the input they belong to:
+//   attention_delta:  delta_i = Σ_d dO_i·o_i                              (stats[.., 1])
+//   attention_dq:     dq_i = scale · Σ_j p_ij (dO_i·v_j − delta_i) k_j
+//   attention_dk:     dk_j = scale · Σ_i p_ij (dO_i·v_j − delta_i) q_i
+//   attention_dv:     dv_j = Σ_i p_ij dO_i
+// With shared keys/values (k_bs = v_bs = 0) dk and dv sum over the `batch` sequences.
 
 struct Params {
     lq: u32, lk: u32, heads: u32, hd: u32,
     q_offset: u32, q_rs: u32, q_bs: u32, scale: f32,
     k_offset: u32, k_rs: u32, k_bs: u32, causal_offset: i32,
     v_offset: u32, v_rs: u32, v_bs: u32, bias_bs: u32,
-    o_offset: u32, o_rs: u32, o_bs: u32, _p0: u32,
+    o_offset: u32, o_rs: u32, o_bs: u32, batch: u32,
 }
 
 override HAS_BIAS: bool = false;
 override HAS_MASK: bool = false;
 override CAUSAL: bool = false;
+override HAS_LSE: bool = false;
 
 const WG: u32 = 64u;
 const QT: u32 = 4u;         // query rows per workgroup
@@ -38,6 +49,9 @@ const MASKED: f32 = -3.0e38;
 @group(0) @binding(4) var<storage, read> bias: array<f32>;
 @group(0) @binding(5) var<storage, read> mask: array<u32>;
 @group(0) @binding(6) var<storage, read_write> o: array<f32>;
+@group(0) @binding(7) var<storage, read_write> stats: array<f32>;
+@group(0) @binding(8) var<storage, read> dout: array<f32>;
+@group(0) @binding(9) var<storage, read_write> grad: array<f32>;
 
 var<workgroup> q_s: array<f32, 1024>; // QT * MAX_HD
 var<workgroup> p_s: array<f32, 256>;  // QT * WG: scores, then probabilities
@@ -144,6 +158,14 @@ fn attention(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_in
         workgroupBarrier();
     }
     for (var r = 0u; r < QT; r = r + 1u) { l[r] = m_s[r * WG]; }
+    if (HAS_LSE && t == 0u) {
+        for (var r = 0u; r < QT; r = r + 1u) {
+            let i = i0 + r;
+            if (i < P.lq) {
+                stats[((b * P.heads + h) * P.lq + i) * 2u] = select(MASKED, m[r] + log(l[r]), l[r] > 0.0);
+            }
+        }
+    }
 
     for (var c = 0u; c < nout; c = c + 1u) {
         let e = t + c * WG;
@@ -157,4 +179,115 @@ fn attention(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_in
             }
         }
     }
+}
+
+// ---- backward: one invocation per (row, head) ----
+
+fn visible(b: u32, i: u32, j: u32) -> bool {
+    if (HAS_MASK && mask[b * P.lk + j] == 0u) { return false; }
+    if (CAUSAL && i32(j) > i32(i) + P.causal_offset) { return false; }
+    return true;
+}
+
+// p_ij and its score gradient factor (dO_i·v_j − delta_i), for query i and key j of head h.
+fn prob(b: u32, h: u32, i: u32, j: u32) -> f32 {
+    let hd = P.hd;
+    let qb = P.q_offset + b * P.q_bs + i * P.q_rs + h * hd;
+    let kb = P.k_offset + b * P.k_bs + j * P.k_rs + h * hd;
+    var s = 0.0;
+    for (var d = 0u; d < hd; d = d + 1u) { s = fma(q[qb + d], k[kb + d], s); }
+    s = P.scale * s;
+    if (HAS_BIAS) { s = s + bias[b * P.bias_bs + (h * P.lq + i) * P.lk + j]; }
+    return exp(s - stats[((b * P.heads + h) * P.lq + i) * 2u]);
+}
+
+fn dscore(b: u32, h: u32, i: u32, j: u32) -> f32 {
+    let hd = P.hd;
+    let ob = P.o_offset + b * P.o_bs + i * P.o_rs + h * hd;
+    let vb = P.v_offset + b * P.v_bs + j * P.v_rs + h * hd;
+    var dp = 0.0;
+    for (var d = 0u; d < hd; d = d + 1u) { dp = fma(dout[ob + d], v[vb + d], dp); }
+    return dp - stats[((b * P.heads + h) * P.lq + i) * 2u + 1u];
+}
+
+// invocation (row, head) of `rows` rows per sequence, grid (rows·heads / WG, 1, B)
+fn row_head(wid: vec3<u32>, nwg: vec3<u32>, t: u32, rows: u32) -> vec2<u32> {
+    let e = linear_workgroup(vec3<u32>(wid.x, wid.y, 0u), nwg) * WG + t;
+    return vec2<u32>(e / P.heads, e % P.heads);
+}
+
+@compute @workgroup_size(WG, 1, 1)
+fn attention_delta(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+                   @builtin(local_invocation_index) t: u32) {
+    let rh = row_head(wid, nwg, t, P.lq);
+    let i = rh.x;
+    let h = rh.y;
+    let b = wid.z;
+    if (i >= P.lq) { return; }
+    let ob = P.o_offset + b * P.o_bs + i * P.o_rs + h * P.hd;
+    var s = 0.0;
+    for (var d = 0u; d < P.hd; d = d + 1u) { s = fma(dout[ob + d], o[ob + d], s); }
+    stats[((b * P.heads + h) * P.lq + i) * 2u + 1u] = s;
+}
+
+@compute @workgroup_size(WG, 1, 1)
+fn attention_dq(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+                @builtin(local_invocation_index) t: u32) {
+    let rh = row_head(wid, nwg, t, P.lq);
+    let i = rh.x;
+    let h = rh.y;
+    let b = wid.z;
+    if (i >= P.lq) { return; }
+    let hd = P.hd;
+    let gb = P.q_offset + b * P.q_bs + i * P.q_rs + h * hd;
+    for (var d = 0u; d < hd; d = d + 1u) { grad[gb + d] = 0.0; }
+    for (var j = 0u; j < P.lk; j = j + 1u) {
+        if (!visible(b, i, j)) { continue; }
+        let ds = prob(b, h, i, j) * dscore(b, h, i, j) * P.scale;
+        let kb = P.k_offset + b * P.k_bs + j * P.k_rs + h * hd;
+        for (var d = 0u; d < hd; d = d + 1u) { grad[gb + d] = fma(ds, k[kb + d], grad[gb + d]); }
+    }
+}
+
+// dk (DK = true) or dv of key row j: over the queries of sequence b, or of every sequence when
+// the keys are shared.
+fn key_grad(j: u32, h: u32, b: u32, dk: bool) {
+    let hd = P.hd;
+    var gb = P.v_offset + b * P.v_bs + j * P.v_rs + h * hd;
+    if (dk) { gb = P.k_offset + b * P.k_bs + j * P.k_rs + h * hd; }
+    for (var d = 0u; d < hd; d = d + 1u) { grad[gb + d] = 0.0; }
+    let shared_kv = P.k_bs == 0u && P.v_bs == 0u;
+    var b0 = b;
+    var b1 = b + 1u;
+    if (shared_kv) { b0 = 0u; b1 = P.batch; }
+    for (var bb = b0; bb < b1; bb = bb + 1u) {
+        for (var i = 0u; i < P.lq; i = i + 1u) {
+            if (!visible(bb, i, j)) { continue; }
+            let p = prob(bb, h, i, j);
+            if (dk) {
+                let ds = p * dscore(bb, h, i, j) * P.scale;
+                let qb = P.q_offset + bb * P.q_bs + i * P.q_rs + h * hd;
+                for (var d = 0u; d < hd; d = d + 1u) { grad[gb + d] = fma(ds, q[qb + d], grad[gb + d]); }
+            } else {
+                let ob = P.o_offset + bb * P.o_bs + i * P.o_rs + h * hd;
+                for (var d = 0u; d < hd; d = d + 1u) { grad[gb + d] = fma(p, dout[ob + d], grad[gb + d]); }
+            }
+        }
+    }
+}
+
+@compute @workgroup_size(WG, 1, 1)
+fn attention_dk(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+                @builtin(local_invocation_index) t: u32) {
+    let rh = row_head(wid, nwg, t, P.lk);
+    if (rh.x >= P.lk) { return; }
+    key_grad(rh.x, rh.y, wid.z, true);
+}
+
+@compute @workgroup_size(WG, 1, 1)
+fn attention_dv(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+                @builtin(local_invocation_index) t: u32) {
+    let rh = row_head(wid, nwg, t, P.lk);
+    if (rh.x >= P.lk) { return; }
+    key_grad(rh.x, rh.y, wid.z, false);
 }

@@ -43,6 +43,27 @@ fn activate(x: f32, act: u32) -> f32 {
     }
 }
 
+// d act(x) / dx for the same codes (the backward of an activation).
+fn activate_grad(x: f32, act: u32) -> f32 {
+    switch act {
+        case 1u: { return select(0.0, 1.0, x > 0.0); }
+        case 2u: {
+            // Φ(x) + x·φ(x)
+            return 0.5 * (1.0 + erf_f32(x * 0.70710678118654752)) + x * 0.39894228040143268 * exp(-0.5 * x * x);
+        }
+        case 3u: {
+            let u = 0.79788456080286536 * (x + 0.044715 * x * x * x);
+            let th = tanh_f32(u);
+            return 0.5 * (1.0 + th) + 0.5 * x * (1.0 - th * th) * 0.79788456080286536 * (1.0 + 0.134145 * x * x);
+        }
+        case 4u: {
+            let sg = 1.0 / (1.0 + exp(-x));
+            return sg * (1.0 + x * (1.0 - sg));
+        }
+        default: { return 1.0; }
+    }
+}
+
 // Workgroups of a dispatch laid out 2-D (x fastest) so more than 65535 can be launched.
 fn linear_workgroup(wid: vec3<u32>, nwg: vec3<u32>) -> u32 {
     return wid.x + wid.y * nwg.x;

@@ -3,10 +3,14 @@
 // unary:  y[i] = act(alpha * a[i] + beta)                       ACT: see common.wgsl
 // binary: y[i] = a[i] OP b[i % b_len]  (OP 0 add, 1 mul; b_len < n broadcasts b over rows)
 // gated:  y[r, j] = act(a[r, j]) * a[r, j + F]  for a (R, 2F), y (R, F)  (T5 gated-GELU, SwiGLU)
+// unary_grad: y[i] = b[i] * act'(a[i])        the backward of an activation: a the input, b dy
+// gate_rows:  y[r, j] = a[r, j] * b[g_offset + (r / group)·g_rs + j]   for a (R, b_len)
+//             (a row-group gate: the backward of an adaLN-zero gate)
+// fill:   y[i] = beta
 //
-// a: (n,) f32;  b: (b_len,) f32;  y: (n,) f32
+// a: (n,) f32;  b: (b_len,) f32 (gate_rows: any length);  y: (n,) f32
 
-struct Params { n: u32, b_len: u32, alpha: f32, beta: f32, }
+struct Params { n: u32, b_len: u32, alpha: f32, beta: f32, group: u32, g_offset: u32, g_rs: u32, _p0: u32, }
 
 override ACT: u32 = 0u;
 override OP: u32 = 0u;
@@ -50,4 +54,31 @@ fn gated(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: ve
     let r = i / f;
     let j = i - r * f;
     y[i] = activate(a[r * 2u * f + j], ACT) * a[r * 2u * f + f + j];
+}
+
+@compute @workgroup_size(WG, 1, 1)
+fn unary_grad(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+              @builtin(local_invocation_index) t: u32) {
+    let i = index(wid, nwg, t);
+    if (i >= P.n) { return; }
+    y[i] = b[i] * activate_grad(a[i], ACT);
+}
+
+// Here b_len is the row length.
+@compute @workgroup_size(WG, 1, 1)
+fn gate_rows(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+             @builtin(local_invocation_index) t: u32) {
+    let i = index(wid, nwg, t);
+    if (i >= P.n) { return; }
+    let r = i / P.b_len;
+    let j = i - r * P.b_len;
+    y[i] = a[i] * b[P.g_offset + (r / P.group) * P.g_rs + j];
+}
+
+@compute @workgroup_size(WG, 1, 1)
+fn fill(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+        @builtin(local_invocation_index) t: u32) {
+    let i = index(wid, nwg, t);
+    if (i >= P.n) { return; }
+    y[i] = P.beta;
 }

@@ -3,8 +3,10 @@
 //
 //   NT (TRANS_W = 0): Y[b] = act(alpha * X[b] · W[b]ᵀ + bias) * scale * gate + R[b]   (nn.Linear, W (N, K))
 //   NN (TRANS_W = 1): Y[b] = act(alpha * X[b] · W[b]  + bias) * scale * gate + R[b]   (W (K, N), e.g. P·V)
+//   TRANS_X reads X[b] transposed (stored (K, M): the dW = dYᵀ·X of a linear's backward);
+//   ACC adds the result to what Y holds (gradient accumulation).
 //
-// x:     (B, M, K) f32 at x_offset, row stride x_rs, batch stride x_bs
+// x:     (B, M, K) f32 at x_offset, row stride x_rs, batch stride x_bs ((B, K, M) if TRANS_X)
 // w:     (B, N, K) or (B, K, N) words of W_DTYPE at w_offset, row stride w_rs, batch stride w_bs (0: shared)
 // bias:  (N,) words of B_DTYPE          (read only if HAS_BIAS)
 // scale: (N,) words of B_DTYPE          (read only if HAS_SCALE; LayerScale)
@@ -29,6 +31,8 @@ override HAS_BIAS: bool = false;
 override HAS_SCALE: bool = false;
 override HAS_RES: bool = false;
 override HAS_GATE: bool = false;
+override TRANS_X: bool = false;
+override ACC: bool = false;
 // Workgroup shape, set by the Rust side (8x8, or 16x4 for skinny M).
 override WG_X: u32;
 override WG_Y: u32;
@@ -56,11 +60,15 @@ fn matmul(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) l
     let b = wid.z;
 
     // Out-of-range rows/columns read the last valid one (clamped) and are not stored.
+    // Element (m, k) of X sits at xb + m*xms + k*xks.
+    var xms = P.x_rs;
+    var xks = 1u;
+    if (TRANS_X) { xms = 1u; xks = P.x_rs; }
     let xb = P.x_offset + b * P.x_bs;
-    let x0 = xb + min(row0, P.m - 1u) * P.x_rs;
-    let x1 = xb + min(row0 + 1u, P.m - 1u) * P.x_rs;
-    let x2 = xb + min(row0 + 2u, P.m - 1u) * P.x_rs;
-    let x3 = xb + min(row0 + 3u, P.m - 1u) * P.x_rs;
+    let x0 = xb + min(row0, P.m - 1u) * xms;
+    let x1 = xb + min(row0 + 1u, P.m - 1u) * xms;
+    let x2 = xb + min(row0 + 2u, P.m - 1u) * xms;
+    let x3 = xb + min(row0 + 3u, P.m - 1u) * xms;
 
     let wb = P.w_offset + b * P.w_bs;
     let c0 = min(col0, P.n - 1u);
@@ -79,10 +87,11 @@ fn matmul(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) l
     for (var kk = 0u; kk < P.k; kk = kk + 1u) {
         let kw = wb + kk * ks;
         let wv = vec4<f32>(load_w(kw + c0 * cs), load_w(kw + c1 * cs), load_w(kw + c2 * cs), load_w(kw + c3 * cs));
-        a0 = fma(vec4<f32>(x[x0 + kk]), wv, a0);
-        a1 = fma(vec4<f32>(x[x1 + kk]), wv, a1);
-        a2 = fma(vec4<f32>(x[x2 + kk]), wv, a2);
-        a3 = fma(vec4<f32>(x[x3 + kk]), wv, a3);
+        let xk = kk * xks;
+        a0 = fma(vec4<f32>(x[x0 + xk]), wv, a0);
+        a1 = fma(vec4<f32>(x[x1 + xk]), wv, a1);
+        a2 = fma(vec4<f32>(x[x2 + xk]), wv, a2);
+        a3 = fma(vec4<f32>(x[x3 + xk]), wv, a3);
     }
 
     var acc = array<vec4<f32>, 4>(a0, a1, a2, a3);
@@ -98,7 +107,9 @@ fn matmul(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) l
             if (HAS_SCALE) { v = v * decode(scale[word_index(col, B_DTYPE)], col, B_DTYPE); }
             if (HAS_GATE) { v = v * gate[P.g_offset + (row / P.g_group) * P.g_rs + col]; }
             if (HAS_RES) { v = v + res[P.r_offset + b * P.r_bs + row * P.r_rs + col]; }
-            y[P.y_offset + b * P.y_bs + row * P.y_rs + col] = v;
+            let yi = P.y_offset + b * P.y_bs + row * P.y_rs + col;
+            if (ACC) { v = v + y[yi]; }
+            y[yi] = v;
         }
     }
 }

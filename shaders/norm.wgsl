@@ -8,6 +8,12 @@
 //
 // x: (R, D) f32, row stride x_rs;  w, b: (D,) words of W_DTYPE;  y: (R, D) f32, row stride y_rs
 // modv: (R / group, ·) f32; shift at shift_offset + g·mod_rs, scale at scale_offset + g·mod_rs
+//
+// Backward (norm_backward, norm_modulated_backward), with x̂ = (x − μ)·rsqrt(σ² + ε) (μ = 0 for
+// the RMS modes) and dx̂ = dy ⊙ w_eff (w, 1 + w, 1, or 1 + scale[g]):
+//   LayerNorm modes:  dx = rsqrt(σ² + ε)·(dx̂ − mean(dx̂) − x̂·mean(dx̂ ⊙ x̂))
+//   RMS modes:        dx = rsqrt(mean(x²) + ε)·(dx̂ − x̂·mean(dx̂ ⊙ x̂))
+// written to y; g = dy ⊙ x̂ (for dw and d scale) to gx.  dy, gx: (R, D) f32 contiguous
 
 struct Params {
     rows: u32, d: u32, x_rs: u32, y_rs: u32,
@@ -26,6 +32,9 @@ const WG: u32 = 64u;
 @group(0) @binding(3) var<storage, read> bias: array<u32>;
 @group(0) @binding(4) var<storage, read_write> y: array<f32>;
 @group(0) @binding(5) var<storage, read> modv: array<f32>;
+
+@group(0) @binding(6) var<storage, read> dy: array<f32>;
+@group(0) @binding(7) var<storage, read_write> gx: array<f32>;
 
 var<workgroup> red: array<f32, WG>;
 
@@ -96,4 +105,79 @@ fn norm_modulated(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups
         let v = (x[xb + j] - mean) * inv;
         y[yb + j] = fma(v, 1.0 + modv[mb + P.scale_offset + j], modv[mb + P.shift_offset + j]);
     }
+}
+
+// The row's mean (0 for the RMS modes) and rsqrt(variance + eps), as the forward computes them.
+fn row_stats(xb: u32, t: u32, centred: bool) -> vec2<f32> {
+    let n = f32(P.d);
+    var mean = 0.0;
+    if (centred) {
+        var s = 0.0;
+        for (var j = t; j < P.d; j = j + WG) { s = s + x[xb + j]; }
+        mean = workgroup_sum(s, t) / n;
+    }
+    var s2 = 0.0;
+    for (var j = t; j < P.d; j = j + WG) {
+        let c = x[xb + j] - mean;
+        s2 = fma(c, c, s2);
+    }
+    return vec2<f32>(mean, inverseSqrt(workgroup_sum(s2, t) / n + P.eps));
+}
+
+// dx (to y) and dy ⊙ x̂ (to gx) of one row, given the effective weight of each column.
+fn row_backward(row: u32, t: u32, centred: bool, modulated: bool) {
+    let xb = P.x_offset + row * P.x_rs;
+    let yb = P.y_offset + row * P.y_rs;
+    let db = row * P.d;
+    let n = f32(P.d);
+    let st = row_stats(xb, t, centred);
+    let mb = (row / P.group) * P.mod_rs + P.scale_offset;
+    var s1 = 0.0;
+    var s2 = 0.0;
+    for (var j = t; j < P.d; j = j + WG) {
+        let xh = (x[xb + j] - st.x) * st.y;
+        var we = 1.0;
+        if (modulated) {
+            we = 1.0 + modv[mb + j];
+        } else if (MODE == 0u || MODE == 1u) {
+            we = decode(w[word_index(j, W_DTYPE)], j, W_DTYPE);
+        } else if (MODE == 2u) {
+            we = 1.0 + decode(w[word_index(j, W_DTYPE)], j, W_DTYPE);
+        }
+        let dxh = dy[db + j] * we;
+        s1 = s1 + dxh;
+        s2 = fma(dxh, xh, s2);
+    }
+    let m1 = select(0.0, workgroup_sum(s1, t) / n, centred);
+    let m2 = workgroup_sum(s2, t) / n;
+    for (var j = t; j < P.d; j = j + WG) {
+        let xh = (x[xb + j] - st.x) * st.y;
+        var we = 1.0;
+        if (modulated) {
+            we = 1.0 + modv[mb + j];
+        } else if (MODE == 0u || MODE == 1u) {
+            we = decode(w[word_index(j, W_DTYPE)], j, W_DTYPE);
+        } else if (MODE == 2u) {
+            we = 1.0 + decode(w[word_index(j, W_DTYPE)], j, W_DTYPE);
+        }
+        let g = dy[db + j];
+        y[yb + j] = st.y * (g * we - m1 - xh * m2);
+        gx[db + j] = g * xh;
+    }
+}
+
+@compute @workgroup_size(WG, 1, 1)
+fn norm_backward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+                 @builtin(local_invocation_index) t: u32) {
+    let row = linear_workgroup(wid, nwg);
+    if (row >= P.rows) { return; }
+    row_backward(row, t, MODE == 0u || MODE == 3u, false);
+}
+
+@compute @workgroup_size(WG, 1, 1)
+fn norm_modulated_backward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+                           @builtin(local_invocation_index) t: u32) {
+    let row = linear_workgroup(wid, nwg);
+    if (row >= P.rows) { return; }
+    row_backward(row, t, true, true);
 }

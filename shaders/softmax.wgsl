@@ -1,6 +1,8 @@
 // Row softmax over the last dimension with max subtraction, y = softmax(scale * x), f32.
 // One workgroup per row.
 // x: (R, D) f32;  y: (R, D) f32
+// softmax_backward: x holds the forward's y, dy the output gradient;
+//   dx = scale · y ⊙ (dy − Σ_j dy_j·y_j)   dy, dx: (R, D) f32
 
 struct Params { rows: u32, d: u32, scale: f32, _p0: u32, }
 
@@ -9,6 +11,8 @@ const WG: u32 = 64u;
 @group(0) @binding(0) var<uniform> P: Params;
 @group(0) @binding(1) var<storage, read> x: array<f32>;
 @group(0) @binding(2) var<storage, read_write> y: array<f32>;
+@group(0) @binding(3) var<storage, read> dy: array<f32>;
+@group(0) @binding(4) var<storage, read_write> dx: array<f32>;
 
 var<workgroup> red: array<f32, WG>;
 
@@ -41,4 +45,22 @@ fn softmax(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: 
     let inv = 1.0 / red[0];
 
     for (var j = t; j < P.d; j = j + WG) { y[base + j] = exp(P.scale * x[base + j] - row_max) * inv; }
+}
+
+@compute @workgroup_size(WG, 1, 1)
+fn softmax_backward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+                    @builtin(local_invocation_index) t: u32) {
+    let row = linear_workgroup(wid, nwg);
+    if (row >= P.rows) { return; }
+    let base = row * P.d;
+    var s = 0.0;
+    for (var j = t; j < P.d; j = j + WG) { s = fma(dy[base + j], x[base + j], s); }
+    red[t] = s;
+    workgroupBarrier();
+    for (var k = WG / 2u; k > 0u; k = k >> 1u) {
+        if (t < k) { red[t] = red[t] + red[t + k]; }
+        workgroupBarrier();
+    }
+    let dot = red[0];
+    for (var j = t; j < P.d; j = j + WG) { dx[base + j] = P.scale * x[base + j] * (dy[base + j] - dot); }
 }

@@ -90,6 +90,8 @@ pub(crate) struct Inner {
     pub pool: BufferPool,
     /// Bound to kernel slots an op does not use.
     pub dummy: wgpu::Buffer,
+    /// A vector of ones, grown on demand (column sums as a product with ones).
+    pub ones: std::sync::Mutex<Option<crate::Tensor>>,
 }
 
 /// A device and queue plus paravla's caches. Cheap to clone.
@@ -212,8 +214,21 @@ impl Context {
                 info,
                 host_provided: host,
                 dummy,
+                ones: std::sync::Mutex::new(None),
             }),
         })
+    }
+
+    /// A tensor of at least `n` ones, shared (never written by the ops that read it).
+    pub fn ones(&self, n: usize) -> Result<crate::Tensor> {
+        let mut ones = self.inner.ones.lock().unwrap();
+        if let Some(t) = ones.as_ref().filter(|t| t.len() >= n) {
+            return Ok(t.clone());
+        }
+        let len = n.next_power_of_two().max(256);
+        let t = self.upload_f32(&[len], &vec![1.0; len])?;
+        *ones = Some(t.clone());
+        Ok(t)
     }
 
     pub fn device(&self) -> &wgpu::Device {

@@ -30,12 +30,14 @@ pub enum Family {
     Layout,
     Rng,
     Image,
+    Loss,
+    Optim,
 }
 
 const COMMON: &str = include_str!("../../shaders/common.wgsl");
 
 impl Family {
-    pub const ALL: [Family; 10] = [
+    pub const ALL: [Family; 12] = [
         Family::Matmul,
         Family::Attention,
         Family::Norm,
@@ -46,6 +48,8 @@ impl Family {
         Family::Layout,
         Family::Rng,
         Family::Image,
+        Family::Loss,
+        Family::Optim,
     ];
 
     pub fn file(self) -> &'static str {
@@ -60,6 +64,8 @@ impl Family {
             Family::Layout => "layout.wgsl",
             Family::Rng => "rng.wgsl",
             Family::Image => "image.wgsl",
+            Family::Loss => "loss.wgsl",
+            Family::Optim => "optim.wgsl",
         }
     }
 
@@ -75,6 +81,8 @@ impl Family {
             Family::Layout => include_str!("../../shaders/layout.wgsl"),
             Family::Rng => include_str!("../../shaders/rng.wgsl"),
             Family::Image => include_str!("../../shaders/image.wgsl"),
+            Family::Loss => include_str!("../../shaders/loss.wgsl"),
+            Family::Optim => include_str!("../../shaders/optim.wgsl"),
         }
     }
 
@@ -84,12 +92,15 @@ impl Family {
     }
 }
 
-/// How a binding is declared: `var<uniform>`, `var<storage, read>`, `var<storage, read_write>`.
+/// How a binding is declared: `var<uniform>`, `var<storage, read>`, `var<storage, read_write>`;
+/// or `Absent`: a binding of the family this entry point does not use, left out of its layout
+/// (so a kernel's layout holds only what it binds, within the device's per-stage limits).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Slot {
     Uniform,
     Read,
     ReadWrite,
+    Absent,
 }
 
 /// An entry point as the Rust side sees it (binding i = `bindings[i]`, group 0; binding 0 is
@@ -149,6 +160,8 @@ pub fn registry() -> Vec<&'static KernelDef> {
         layout::KERNELS,
         rng::KERNELS,
         image::KERNELS,
+        loss::KERNELS,
+        optim::KERNELS,
     ]
     .concat()
 }
@@ -163,24 +176,37 @@ fn literal_u32(module: &naga::Module, e: naga::Handle<naga::Expression>) -> Opti
 }
 
 /// Compares a kernel declaration with the WGSL `source` it runs: entry point, the uniform
-/// struct's size, each binding's address space and access, constants and overrides.
+/// struct's size, each binding's address space and access (every binding the Rust side declares,
+/// and every one the entry point uses), constants and overrides.
 pub fn check_kernel(source: &str, k: &KernelDef) -> std::result::Result<(), String> {
     let what = format!("{}::{}", k.family.file(), k.entry);
     let module = naga::front::wgsl::parse_str(source)
         .map_err(|e| format!("{what}: {}", e.emit_to_string(source)))?;
-    if !module.entry_points.iter().any(|e| e.name == k.entry) {
+    let Some(ep) = module.entry_points.iter().position(|e| e.name == k.entry) else {
         return Err(format!("{what}: no entry point `{}` in the WGSL", k.entry));
-    }
+    };
+    let info =
+        naga::valid::Validator::new(naga::valid::ValidationFlags::all(), REQUIRED_CAPABILITIES)
+            .validate(&module)
+            .map_err(|e| format!("{what}: {}", e.emit_to_string(source)))?;
+    let uses = info.get_entry_point(ep);
     let mut layouter = naga::proc::Layouter::default();
     layouter
         .update(module.to_ctx())
         .map_err(|e| format!("{what}: layout: {e}"))?;
     let mut seen = vec![false; k.bindings.len()];
-    for (_, g) in module.global_variables.iter() {
+    for (h, g) in module.global_variables.iter() {
         let Some(rb) = &g.binding else { continue };
         let name = g.name.as_deref().unwrap_or("?");
         let i = rb.binding as usize;
         let slot = (rb.group == 0).then(|| k.bindings.get(i)).flatten();
+        // a binding of the family this entry point never touches need not be in its layout
+        if slot.is_none_or(|s| *s == Slot::Absent) && uses[h].is_empty() {
+            if slot.is_some() {
+                seen[i] = true;
+            }
+            continue;
+        }
         let Some(&slot) = slot else {
             return Err(format!(
                 "{what}: WGSL binding @group({}) @binding({i}) `{name}` is not declared on the Rust side ({} slots)",
@@ -214,7 +240,11 @@ pub fn check_kernel(source: &str, k: &KernelDef) -> std::result::Result<(), Stri
             }
         }
     }
-    if let Some(i) = seen.iter().position(|s| !s) {
+    if let Some(i) = seen
+        .iter()
+        .zip(k.bindings)
+        .position(|(s, b)| !s && *b != Slot::Absent)
+    {
         return Err(format!(
             "{what}: the Rust side declares binding {i} ({:?}), the WGSL has none",
             k.bindings[i]
@@ -281,14 +311,15 @@ fn gpu_error(what: String, scope: wgpu::ErrorScopeGuard) -> Result<()> {
     }
 }
 
-fn layout_entry(i: usize, s: Slot) -> wgpu::BindGroupLayoutEntry {
+fn layout_entry(i: usize, s: Slot) -> Option<wgpu::BindGroupLayoutEntry> {
     let ty = match s {
         Slot::Uniform => wgpu::BufferBindingType::Uniform,
         Slot::Read | Slot::ReadWrite => wgpu::BufferBindingType::Storage {
             read_only: s == Slot::Read,
         },
+        Slot::Absent => return None,
     };
-    wgpu::BindGroupLayoutEntry {
+    Some(wgpu::BindGroupLayoutEntry {
         binding: i as u32,
         visibility: wgpu::ShaderStages::COMPUTE,
         ty: wgpu::BindingType::Buffer {
@@ -297,7 +328,7 @@ fn layout_entry(i: usize, s: Slot) -> wgpu::BindGroupLayoutEntry {
             min_binding_size: None,
         },
         count: None,
-    }
+    })
 }
 
 impl Context {
@@ -352,7 +383,7 @@ impl Context {
             .bindings
             .iter()
             .enumerate()
-            .map(|(i, s)| layout_entry(i, *s))
+            .filter_map(|(i, s)| layout_entry(i, *s))
             .collect();
         let scope = device.push_error_scope(wgpu::ErrorFilter::Validation);
         let layout = device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
@@ -505,6 +536,10 @@ mod tests {
             (
                 def::<Params>(&[U, R, W], &[], &["WG", "HAS_BIAS"]),
                 "sets `override HAS_BIAS`, the WGSL has none",
+            ),
+            (
+                def::<Params>(&[U, Slot::Absent, W], &[], &["WG"]),
+                "binding 1 `x` is Read in the WGSL, Absent on the Rust side",
             ),
         ];
         for (k, want) in cases {

@@ -13,6 +13,7 @@ use crate::tensor::{decode_to_f32, DType, Tensor};
 const PARAM_CHUNK: u64 = 64 * 1024;
 
 /// A buffer bound to a kernel slot: a tensor, or nothing (the context's dummy buffer).
+#[derive(Clone, Copy)]
 pub(crate) enum Arg<'a> {
     T(&'a Tensor),
     Unused,
@@ -248,13 +249,40 @@ impl Recorder {
                 size: Some(std::num::NonZeroU64::new((params.len() as u64).max(16)).unwrap()),
             }),
         }];
+        let scratch: Vec<Option<Arc<PooledBuffer>>> = args
+            .iter()
+            .enumerate()
+            .map(|(i, a)| {
+                (matches!(a, Arg::Unused) && k.bindings[i + 1] == Slot::ReadWrite).then(|| {
+                    self.ctx.inner.pool.get(
+                        16,
+                        crate::tensor::STORAGE_USAGE,
+                        "paravla unused output",
+                    )
+                })
+            })
+            .collect();
         for (i, a) in args.iter().enumerate() {
+            if k.bindings[i + 1] == Slot::Absent {
+                debug_assert!(
+                    matches!(a, Arg::Unused),
+                    "{}: binding {} is absent",
+                    k.entry,
+                    i + 1
+                );
+                continue;
+            }
             let resource = match a {
                 Arg::T(t) => wgpu::BindingResource::Buffer(wgpu::BufferBinding {
                     buffer: t.buffer(),
                     offset: 0,
                     size: Some(std::num::NonZeroU64::new(t.bytes().max(4)).unwrap()),
                 }),
+                // an unused output gets a scratch buffer of its own: the shared dummy may
+                // also sit in a read-only slot of this dispatch
+                Arg::Unused if scratch[i].is_some() => {
+                    scratch[i].as_ref().unwrap().buffer().as_entire_binding()
+                }
                 Arg::Unused => dummy.as_entire_binding(),
             };
             entries.push(wgpu::BindGroupEntry {
@@ -275,6 +303,7 @@ impl Recorder {
                 self.keep.push(t.buf.clone());
             }
         }
+        self.keep.extend(scratch.into_iter().flatten());
         let pass = self.pass();
         pass.set_pipeline(&pipeline.pipeline);
         pass.set_bind_group(0, &bind_group, &[]);

@@ -148,6 +148,7 @@ fn batched_nn_and_strided_views() {
             n: l,
             k: d,
             x: q,
+            x_transposed: false,
             w: k,
             w_transposed: false,
             bias: None,
@@ -156,6 +157,7 @@ fn batched_nn_and_strided_views() {
             gate: None,
             act: Activation::Identity,
             alpha: 0.5,
+            accumulate: false,
         };
         ops::matmul_into(&mut rec, &spec, View::contiguous(&scores)).unwrap();
         let right = rand_vec(&mut r, bt * l * n, 1.0);
@@ -167,6 +169,7 @@ fn batched_nn_and_strided_views() {
             n,
             k: l,
             x: View::contiguous(&scores),
+            x_transposed: false,
             w: View::contiguous(&right_t),
             w_transposed: true,
             bias: None,
@@ -175,6 +178,7 @@ fn batched_nn_and_strided_views() {
             gate: None,
             act: Activation::Identity,
             alpha: 1.0,
+            accumulate: false,
         };
         ops::matmul_into(
             &mut rec,
@@ -1037,6 +1041,7 @@ fn matmul_gate_rows_per_group() {
                 n,
                 k,
                 x: View::contiguous(&xt),
+                x_transposed: false,
                 w: View::contiguous(&wt),
                 w_transposed: false,
                 bias: Some(&bt),
@@ -1050,6 +1055,7 @@ fn matmul_gate_rows_per_group() {
                 }),
                 act: Activation::Identity,
                 alpha: 1.0,
+                accumulate: false,
             };
             let mut rec = c.recorder("gate");
             ops::matmul_into(&mut rec, &spec, View::contiguous(&y)).unwrap();

@@ -52,7 +52,7 @@ struct AttentionParams {
     o_offset: u32,
     o_rs: u32,
     o_bs: u32,
-    _p0: u32,
+    batch: u32,
 }
 
 /// The widest head the kernel's workgroup query tile holds (`const MAX_HD`).
@@ -60,26 +60,78 @@ pub const MAX_HEAD_DIM: usize = 256;
 /// Query rows per attention workgroup (`const QT`).
 const QUERY_TILE: usize = 4;
 
+// binding:                 q     k     v     bias  mask  o          stats      dO    grad
+const FORWARD: &[crate::kernels::Slot] =
+    &[Uniform, Read, Read, Read, Read, Read, ReadWrite, ReadWrite];
+const DELTA: &[crate::kernels::Slot] = &[
+    Uniform, Absent, Absent, Absent, Absent, Absent, ReadWrite, ReadWrite, Read,
+];
+const DQ_DK: &[crate::kernels::Slot] = &[
+    Uniform, Read, Read, Read, Read, Read, Absent, ReadWrite, Read, ReadWrite,
+];
+const CONSTANTS: &[(&str, u32)] = &[
+    ("QT", QUERY_TILE as u32),
+    ("MAX_HD", MAX_HEAD_DIM as u32),
+    ("WG", BACKWARD_WG as u32),
+];
+const OVERRIDES: &[&str] = &["HAS_BIAS", "HAS_MASK", "CAUSAL", "HAS_LSE"];
 const ATTENTION: Kernel<AttentionParams> = Kernel::new(
     Family::Attention,
     "attention",
-    &[Uniform, Read, Read, Read, Read, Read, ReadWrite],
-    &[("QT", QUERY_TILE as u32), ("MAX_HD", MAX_HEAD_DIM as u32)],
-    &["HAS_BIAS", "HAS_MASK", "CAUSAL"],
+    FORWARD,
+    CONSTANTS,
+    OVERRIDES,
 );
-pub(crate) const KERNELS: &[&KernelDef] = &[&ATTENTION.def];
+const ATTENTION_DELTA: Kernel<AttentionParams> = Kernel::new(
+    Family::Attention,
+    "attention_delta",
+    DELTA,
+    CONSTANTS,
+    OVERRIDES,
+);
+const ATTENTION_DQ: Kernel<AttentionParams> = Kernel::new(
+    Family::Attention,
+    "attention_dq",
+    DQ_DK,
+    CONSTANTS,
+    OVERRIDES,
+);
+const ATTENTION_DK: Kernel<AttentionParams> = Kernel::new(
+    Family::Attention,
+    "attention_dk",
+    DQ_DK,
+    CONSTANTS,
+    OVERRIDES,
+);
+const ATTENTION_DV: Kernel<AttentionParams> = Kernel::new(
+    Family::Attention,
+    "attention_dv",
+    DQ_DK,
+    CONSTANTS,
+    OVERRIDES,
+);
+pub(crate) const KERNELS: &[&KernelDef] = &[
+    &ATTENTION.def,
+    &ATTENTION_DELTA.def,
+    &ATTENTION_DQ.def,
+    &ATTENTION_DK.def,
+    &ATTENTION_DV.def,
+];
 
-pub fn attention_into(rec: &mut Recorder, s: &Attention<'_>, out: View<'_>) -> Result<()> {
-    const OP: &str = "attention";
+/// Invocations per workgroup (`const WG`); the backward kernels give each one (row, head).
+const BACKWARD_WG: usize = 64;
+
+/// Validates an attention over `out` and builds its parameters.
+fn params(op: &'static str, s: &Attention<'_>, out: View<'_>) -> Result<AttentionParams> {
     if s.head_dim == 0 || s.head_dim > MAX_HEAD_DIM {
         return Err(shape_err(
-            OP,
+            op,
             format!("head_dim {} outside 1..={MAX_HEAD_DIM}", s.head_dim),
         ));
     }
     if s.lq == 0 || s.lk == 0 || s.heads == 0 || s.batch == 0 {
         return Err(shape_err(
-            OP,
+            op,
             format!(
                 "empty attention (B {}, Lq {}, Lk {}, H {})",
                 s.batch, s.lq, s.lk, s.heads
@@ -93,19 +145,19 @@ pub fn attention_into(rec: &mut Recorder, s: &Attention<'_>, out: View<'_>) -> R
         ("v", &s.v, s.lk),
         ("out", &out, s.lq),
     ] {
-        need_f32(OP, name, v.tensor)?;
-        v.check(OP, name, s.batch, rows, width)?;
+        need_f32(op, name, v.tensor)?;
+        v.check(op, name, s.batch, rows, width)?;
     }
     let mut bias_bs = 0;
     if let Some(bias) = s.bias {
-        need_f32(OP, "bias", bias)?;
+        need_f32(op, "bias", bias)?;
         let per = s.heads * s.lq * s.lk;
         bias_bs = match bias.len() {
             n if n == per => 0,
             n if n == per * s.batch => per,
             _ => {
                 return Err(shape_err(
-                    OP,
+                    op,
                     format!(
                         "bias {:?} is neither (1 or {}, {}, {}, {})",
                         bias.shape(),
@@ -121,7 +173,7 @@ pub fn attention_into(rec: &mut Recorder, s: &Attention<'_>, out: View<'_>) -> R
     if let Some(m) = s.key_mask {
         if m.dtype() != DType::U32 || m.len() != s.batch * s.lk {
             return Err(shape_err(
-                OP,
+                op,
                 format!(
                     "key mask must be ({}, {}) u32, got {:?} {:?}",
                     s.batch,
@@ -132,33 +184,83 @@ pub fn attention_into(rec: &mut Recorder, s: &Attention<'_>, out: View<'_>) -> R
             ));
         }
     }
-    let p = AttentionParams {
+    Ok(AttentionParams {
         lq: s.lq as u32,
         lk: s.lk as u32,
         heads: s.heads as u32,
         hd: s.head_dim as u32,
-        q_offset: u32_of(OP, "q offset", s.q.offset)?,
-        q_rs: u32_of(OP, "q row stride", s.q.row_stride)?,
-        q_bs: u32_of(OP, "q batch stride", s.q.batch_stride)?,
+        q_offset: u32_of(op, "q offset", s.q.offset)?,
+        q_rs: u32_of(op, "q row stride", s.q.row_stride)?,
+        q_bs: u32_of(op, "q batch stride", s.q.batch_stride)?,
         scale: s.scale,
-        k_offset: u32_of(OP, "k offset", s.k.offset)?,
-        k_rs: u32_of(OP, "k row stride", s.k.row_stride)?,
-        k_bs: u32_of(OP, "k batch stride", s.k.batch_stride)?,
+        k_offset: u32_of(op, "k offset", s.k.offset)?,
+        k_rs: u32_of(op, "k row stride", s.k.row_stride)?,
+        k_bs: u32_of(op, "k batch stride", s.k.batch_stride)?,
         causal_offset: s.lk as i32 - s.lq as i32,
-        v_offset: u32_of(OP, "v offset", s.v.offset)?,
-        v_rs: u32_of(OP, "v row stride", s.v.row_stride)?,
-        v_bs: u32_of(OP, "v batch stride", s.v.batch_stride)?,
+        v_offset: u32_of(op, "v offset", s.v.offset)?,
+        v_rs: u32_of(op, "v row stride", s.v.row_stride)?,
+        v_bs: u32_of(op, "v batch stride", s.v.batch_stride)?,
         bias_bs: bias_bs as u32,
-        o_offset: u32_of(OP, "out offset", out.offset)?,
-        o_rs: u32_of(OP, "out row stride", out.row_stride)?,
-        o_bs: u32_of(OP, "out batch stride", out.batch_stride)?,
-        _p0: 0,
-    };
-    let overrides = [
+        o_offset: u32_of(op, "out offset", out.offset)?,
+        o_rs: u32_of(op, "out row stride", out.row_stride)?,
+        o_bs: u32_of(op, "out batch stride", out.batch_stride)?,
+        batch: u32_of(op, "batch", s.batch)?,
+    })
+}
+
+fn flags(s: &Attention<'_>) -> [(&'static str, f64); 3] {
+    [
         ("HAS_BIAS", flag(s.bias.is_some())),
         ("HAS_MASK", flag(s.key_mask.is_some())),
         ("CAUSAL", flag(s.causal)),
-    ];
+    ]
+}
+
+fn check_stats(op: &'static str, s: &Attention<'_>, stats: &Tensor) -> Result<()> {
+    need_f32(op, "stats", stats)?;
+    if stats.len() != s.batch * s.heads * s.lq * 2 {
+        return Err(shape_err(
+            op,
+            format!(
+                "stats {:?} is not ({}, {}, {}, 2)",
+                stats.shape(),
+                s.batch,
+                s.heads,
+                s.lq
+            ),
+        ));
+    }
+    Ok(())
+}
+
+pub fn attention_into(rec: &mut Recorder, s: &Attention<'_>, out: View<'_>) -> Result<()> {
+    record_forward(rec, s, out, None)
+}
+
+/// The forward, also writing each query row's softmax statistics (log-sum-exp) into `stats`
+/// (B, H, Lq, 2) for [`attention_backward`].
+pub fn attention_with_stats_into(
+    rec: &mut Recorder,
+    s: &Attention<'_>,
+    out: View<'_>,
+    stats: &Tensor,
+) -> Result<()> {
+    check_stats("attention", s, stats)?;
+    record_forward(rec, s, out, Some(stats))
+}
+
+fn record_forward(
+    rec: &mut Recorder,
+    s: &Attention<'_>,
+    out: View<'_>,
+    stats: Option<&Tensor>,
+) -> Result<()> {
+    const OP: &str = "attention";
+    let p = params(OP, s, out)?;
+    let mut overrides = flags(s).to_vec();
+    if stats.is_some() {
+        overrides.push(("HAS_LSE", 1.0));
+    }
     rec.dispatch(
         &ATTENTION,
         &overrides,
@@ -170,6 +272,7 @@ pub fn attention_into(rec: &mut Recorder, s: &Attention<'_>, out: View<'_>) -> R
             opt(s.bias),
             opt(s.key_mask),
             Arg::T(out.tensor),
+            opt(stats),
         ],
         [
             u32_of(OP, "lq", s.lq.div_ceil(QUERY_TILE))?,
@@ -177,6 +280,87 @@ pub fn attention_into(rec: &mut Recorder, s: &Attention<'_>, out: View<'_>) -> R
             s.batch as u32,
         ],
     )
+}
+
+/// Where the backward writes the gradients of q, k and v: each at the addressing of the view
+/// it belongs to (offset and strides of `s.q`, `s.k`, `s.v`), so one fused dQKV tensor can take
+/// all three. Keys and values shared by the batch (batch stride 0) get their sum over it.
+#[derive(Clone, Copy, Debug)]
+pub struct AttentionGrads<'a> {
+    pub dq: Option<&'a Tensor>,
+    pub dk: Option<&'a Tensor>,
+    pub dv: Option<&'a Tensor>,
+}
+
+/// The backward of an attention recorded with [`attention_with_stats_into`]: `out` its output
+/// and `stats` its statistics; `dout` the output's gradient, laid out as `out`.
+pub fn attention_backward(
+    rec: &mut Recorder,
+    s: &Attention<'_>,
+    out: View<'_>,
+    stats: &Tensor,
+    dout: &Tensor,
+    grads: AttentionGrads<'_>,
+) -> Result<()> {
+    const OP: &str = "attention_backward";
+    let p = params(OP, s, out)?;
+    check_stats(OP, s, stats)?;
+    need_f32(OP, "dout", dout)?;
+    let width = s.heads * s.head_dim;
+    View {
+        tensor: dout,
+        ..out
+    }
+    .check(OP, "dout", s.batch, s.lq, width)?;
+    let shared = s.k.batch_stride == 0 && s.v.batch_stride == 0 && s.batch > 1;
+    if !shared && (s.k.batch_stride == 0) != (s.v.batch_stride == 0) && s.batch > 1 {
+        return Err(shape_err(
+            OP,
+            "keys and values must both be shared or both per sequence",
+        ));
+    }
+    let overrides = flags(s);
+    let launch = |rows: usize, batches: usize| -> [u32; 3] {
+        let g = super::grid((rows * s.heads).div_ceil(BACKWARD_WG));
+        [g[0], g[1], batches as u32]
+    };
+    rec.dispatch(
+        &ATTENTION_DELTA,
+        &overrides,
+        &p,
+        &[
+            Arg::Unused,
+            Arg::Unused,
+            Arg::Unused,
+            Arg::Unused,
+            Arg::Unused,
+            Arg::T(out.tensor),
+            Arg::T(stats),
+            Arg::T(dout),
+        ],
+        launch(s.lq, s.batch),
+    )?;
+    let inputs = [
+        Arg::T(s.q.tensor),
+        Arg::T(s.k.tensor),
+        Arg::T(s.v.tensor),
+        opt(s.bias),
+        opt(s.key_mask),
+    ];
+    let key_batches = if shared { 1 } else { s.batch };
+    for (kernel, view, grad, rows, batches) in [
+        (&ATTENTION_DQ, &s.q, grads.dq, s.lq, s.batch),
+        (&ATTENTION_DK, &s.k, grads.dk, s.lk, key_batches),
+        (&ATTENTION_DV, &s.v, grads.dv, s.lk, key_batches),
+    ] {
+        let Some(g) = grad else { continue };
+        need_f32(OP, "gradient", g)?;
+        View { tensor: g, ..*view }.check(OP, "gradient", batches, rows, width)?;
+        let mut args = inputs.to_vec();
+        args.extend([Arg::Unused, Arg::T(stats), Arg::T(dout), Arg::T(g)]);
+        rec.dispatch(kernel, &overrides, &p, &args, launch(rows, batches))?;
+    }
+    Ok(())
 }
 
 /// Self-attention over a fused projection `qkv` (B, L, 3·H·hd) laid out [Q | K | V] per row
@@ -298,5 +482,92 @@ pub mod cpu {
             }
         }
         out
+    }
+
+    /// Twin of `attention_backward` on contiguous (B, L, H·hd) q/k/v/dout: (dq, dk, dv).
+    #[allow(clippy::too_many_arguments)]
+    pub fn attention_backward(
+        q: &[f32],
+        k: &[f32],
+        v: &[f32],
+        batch: usize,
+        lq: usize,
+        lk: usize,
+        heads: usize,
+        hd: usize,
+        scale: f32,
+        bias: Option<&[f32]>,
+        mask: Option<&[u32]>,
+        causal: bool,
+        dout: &[f32],
+    ) -> (Vec<f64>, Vec<f64>, Vec<f64>) {
+        let w = heads * hd;
+        let per = heads * lq * lk;
+        let (mut dq, mut dk, mut dv) = (
+            vec![0f64; batch * lq * w],
+            vec![0f64; batch * lk * w],
+            vec![0f64; batch * lk * w],
+        );
+        let at = |t: &[f32], b: usize, l: usize, r: usize, h: usize, d: usize| {
+            t[(b * l + r) * w + h * hd + d] as f64
+        };
+        for b in 0..batch {
+            for h in 0..heads {
+                for i in 0..lq {
+                    let visible = |j: usize| {
+                        !(mask.is_some_and(|m| m[b * lk + j] == 0)
+                            || causal && (j as i64) > i as i64 + lk as i64 - lq as i64)
+                    };
+                    let s: Vec<f64> = (0..lk)
+                        .map(|j| {
+                            if !visible(j) {
+                                return f64::NEG_INFINITY;
+                            }
+                            let dot: f64 = (0..hd)
+                                .map(|d| at(q, b, lq, i, h, d) * at(k, b, lk, j, h, d))
+                                .sum();
+                            let bs = bias.map_or(0.0, |bb| {
+                                let off = if bb.len() == per { 0 } else { b * per };
+                                bb[off + (h * lq + i) * lk + j] as f64
+                            });
+                            scale as f64 * dot + bs
+                        })
+                        .collect();
+                    let mx = s.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+                    let e: Vec<f64> = s
+                        .iter()
+                        .map(|&x| {
+                            if x == f64::NEG_INFINITY {
+                                0.0
+                            } else {
+                                (x - mx).exp()
+                            }
+                        })
+                        .collect();
+                    let z: f64 = e.iter().sum();
+                    if z == 0.0 {
+                        continue;
+                    }
+                    let p: Vec<f64> = e.iter().map(|x| x / z).collect();
+                    let dp: Vec<f64> = (0..lk)
+                        .map(|j| {
+                            (0..hd)
+                                .map(|d| at(dout, b, lq, i, h, d) * at(v, b, lk, j, h, d))
+                                .sum()
+                        })
+                        .collect();
+                    let delta: f64 = (0..lk).map(|j| p[j] * dp[j]).sum();
+                    for j in 0..lk {
+                        let ds = p[j] * (dp[j] - delta) * scale as f64;
+                        for d in 0..hd {
+                            dq[(b * lq + i) * w + h * hd + d] += ds * at(k, b, lk, j, h, d);
+                            dk[(b * lk + j) * w + h * hd + d] += ds * at(q, b, lq, i, h, d);
+                            dv[(b * lk + j) * w + h * hd + d] += p[j] * at(dout, b, lq, i, h, d);
+                        }
+                    }
+                }
+            }
+        }
+        (dq, dk, dv)
     }
 }

@@ -44,6 +44,22 @@ struct EltParams {
     b_len: u32,
     alpha: f32,
     beta: f32,
+    group: u32,
+    g_offset: u32,
+    g_rs: u32,
+    _p0: u32,
+}
+
+impl EltParams {
+    fn new(n: u32, b_len: u32, alpha: f32, beta: f32) -> Self {
+        EltParams {
+            n,
+            b_len,
+            alpha,
+            beta,
+            ..Zeroable::zeroed()
+        }
+    }
 }
 
 const SLOTS: &[crate::kernels::Slot] = &[Uniform, Read, Read, ReadWrite];
@@ -53,7 +69,24 @@ const BINARY: Kernel<EltParams> =
     Kernel::new(Family::Elementwise, "binary", SLOTS, &[], &["WG", "OP"]);
 const GATED: Kernel<EltParams> =
     Kernel::new(Family::Elementwise, "gated", SLOTS, &[], &["WG", "ACT"]);
-pub(crate) const KERNELS: &[&KernelDef] = &[&UNARY.def, &BINARY.def, &GATED.def];
+const UNARY_GRAD: Kernel<EltParams> = Kernel::new(
+    Family::Elementwise,
+    "unary_grad",
+    SLOTS,
+    &[],
+    &["WG", "ACT"],
+);
+const GATE_ROWS: Kernel<EltParams> =
+    Kernel::new(Family::Elementwise, "gate_rows", SLOTS, &[], &["WG"]);
+const FILL: Kernel<EltParams> = Kernel::new(Family::Elementwise, "fill", SLOTS, &[], &["WG"]);
+pub(crate) const KERNELS: &[&KernelDef] = &[
+    &UNARY.def,
+    &BINARY.def,
+    &GATED.def,
+    &UNARY_GRAD.def,
+    &GATE_ROWS.def,
+    &FILL.def,
+];
 
 fn launch(n: usize) -> [u32; 3] {
     grid(n.div_ceil(WG))
@@ -72,12 +105,7 @@ pub fn unary_into(
     need_f32("unary", "y", y)?;
     same_len("unary", x, y)?;
     let n = u32_of("unary", "elements", x.len())?;
-    let p = EltParams {
-        n,
-        b_len: 1,
-        alpha,
-        beta,
-    };
+    let p = EltParams::new(n, 1, alpha, beta);
     rec.dispatch(
         &UNARY,
         &[("WG", WG as f64), ("ACT", act.code() as f64)],
@@ -128,12 +156,12 @@ pub fn binary_into(
             ),
         ));
     }
-    let p = EltParams {
-        n: u32_of("binary", "elements", a.len())?,
-        b_len: bt.len() as u32,
-        alpha: 1.0,
-        beta: 0.0,
-    };
+    let p = EltParams::new(
+        u32_of("binary", "elements", a.len())?,
+        bt.len() as u32,
+        1.0,
+        0.0,
+    );
     let code = match op {
         BinaryOp::Add => 0.0,
         BinaryOp::Mul => 1.0,
@@ -173,12 +201,7 @@ pub fn gated(rec: &mut Recorder, x: &Tensor, act: Activation) -> Result<Tensor> 
     *shape.last_mut().unwrap() = f;
     let y = rec.context().empty(&shape, DType::F32)?;
     let n = y.len();
-    let p = EltParams {
-        n: u32_of("gated", "elements", n)?,
-        b_len: f as u32,
-        alpha: 1.0,
-        beta: 0.0,
-    };
+    let p = EltParams::new(u32_of("gated", "elements", n)?, f as u32, 1.0, 0.0);
     rec.dispatch(
         &GATED,
         &[("WG", WG as f64), ("ACT", act.code() as f64)],
@@ -187,6 +210,79 @@ pub fn gated(rec: &mut Recorder, x: &Tensor, act: Activation) -> Result<Tensor> 
         launch(n),
     )?;
     Ok(y)
+}
+
+/// The backward of `y = act(z)`: `dz = dy ⊙ act'(z)`.
+pub fn activation_backward(
+    rec: &mut Recorder,
+    z: &Tensor,
+    dy: &Tensor,
+    act: Activation,
+) -> Result<Tensor> {
+    const OP: &str = "activation_backward";
+    need_f32(OP, "z", z)?;
+    need_f32(OP, "dy", dy)?;
+    same_len(OP, z, dy)?;
+    let dz = rec.context().empty(z.shape(), DType::F32)?;
+    let p = EltParams::new(u32_of(OP, "elements", z.len())?, 1, 1.0, 0.0);
+    rec.dispatch(
+        &UNARY_GRAD,
+        &[("WG", WG as f64), ("ACT", act.code() as f64)],
+        &p,
+        &[Arg::T(z), Arg::T(dy), Arg::T(&dz)],
+        launch(z.len()),
+    )?;
+    Ok(dz)
+}
+
+/// `y[r, :] = x[r, :] ⊙ gate row (r / group)` over the rows of x (the backward of an adaLN-zero
+/// gate through its output: `d(pre-gate) = dy ⊙ g`).
+pub fn gate_rows(rec: &mut Recorder, x: &Tensor, gate: super::Gate<'_>) -> Result<Tensor> {
+    const OP: &str = "gate_rows";
+    need_f32(OP, "x", x)?;
+    need_f32(OP, "gate", gate.tensor)?;
+    let (rows, cols) = (x.rows(), x.cols());
+    if gate.group == 0 || rows == 0 {
+        return Err(shape_err(OP, "empty rows or a zero group"));
+    }
+    let last = gate.offset + (rows - 1) / gate.group * gate.row_stride + cols - 1;
+    if last >= gate.tensor.len() {
+        return Err(shape_err(
+            OP,
+            format!(
+                "gate rows reach element {last} of {:?}",
+                gate.tensor.shape()
+            ),
+        ));
+    }
+    let y = rec.context().empty(x.shape(), DType::F32)?;
+    let p = EltParams {
+        group: u32_of(OP, "group", gate.group)?,
+        g_offset: u32_of(OP, "gate offset", gate.offset)?,
+        g_rs: u32_of(OP, "gate row stride", gate.row_stride)?,
+        ..EltParams::new(u32_of(OP, "elements", x.len())?, cols as u32, 1.0, 0.0)
+    };
+    rec.dispatch(
+        &GATE_ROWS,
+        &[("WG", WG as f64)],
+        &p,
+        &[Arg::T(x), Arg::T(gate.tensor), Arg::T(&y)],
+        launch(x.len()),
+    )?;
+    Ok(y)
+}
+
+/// Sets every element of `y` to `value`.
+pub fn fill(rec: &mut Recorder, y: &Tensor, value: f32) -> Result<()> {
+    need_f32("fill", "y", y)?;
+    let p = EltParams::new(u32_of("fill", "elements", y.len())?, 1, 1.0, value);
+    rec.dispatch(
+        &FILL,
+        &[("WG", WG as f64)],
+        &p,
+        &[Arg::Unused, Arg::Unused, Arg::T(y)],
+        launch(y.len()),
+    )
 }
 
 /// CPU twins in f64.
@@ -205,6 +301,59 @@ pub mod cpu {
             }
             Activation::Silu => x / (1.0 + (-x).exp()),
         }
+    }
+
+    /// d act(x) / dx.
+    pub fn activate_grad(x: f64, act: Activation) -> f64 {
+        match act {
+            Activation::Identity => 1.0,
+            Activation::Relu => {
+                if x > 0.0 {
+                    1.0
+                } else {
+                    0.0
+                }
+            }
+            Activation::Gelu => {
+                let pdf = (-0.5 * x * x).exp() / (2.0 * std::f64::consts::PI).sqrt();
+                0.5 * (1.0 + libm::erf(x / std::f64::consts::SQRT_2)) + x * pdf
+            }
+            Activation::GeluTanh => {
+                let c = (2.0 / std::f64::consts::PI).sqrt();
+                let th = (c * (x + 0.044715 * x * x * x)).tanh();
+                0.5 * (1.0 + th) + 0.5 * x * (1.0 - th * th) * c * (1.0 + 3.0 * 0.044715 * x * x)
+            }
+            Activation::Silu => {
+                let sg = 1.0 / (1.0 + (-x).exp());
+                sg * (1.0 + x * (1.0 - sg))
+            }
+        }
+    }
+
+    /// Twin of `activation_backward`.
+    pub fn activation_backward(z: &[f32], dy: &[f32], act: Activation) -> Vec<f32> {
+        z.iter()
+            .zip(dy)
+            .map(|(&z, &g)| (g as f64 * activate_grad(z as f64, act)) as f32)
+            .collect()
+    }
+
+    /// Twin of `gate_rows`: rows of `cols`, gate row `r / group` at `offset + g·row_stride`.
+    pub fn gate_rows(
+        x: &[f32],
+        cols: usize,
+        gate: &[f32],
+        offset: usize,
+        row_stride: usize,
+        group: usize,
+    ) -> Vec<f32> {
+        x.iter()
+            .enumerate()
+            .map(|(i, &v)| {
+                let (r, j) = (i / cols, i % cols);
+                v * gate[offset + (r / group) * row_stride + j]
+            })
+            .collect()
     }
 
     pub fn unary(x: &[f32], act: Activation, alpha: f32, beta: f32) -> Vec<f32> {

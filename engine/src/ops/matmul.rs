@@ -17,7 +17,9 @@ pub struct Matmul<'a> {
     pub m: usize,
     pub n: usize,
     pub k: usize,
+    /// (M, K) rows, or (K, M) rows when `x_transposed` (dW = dYᵀ·X of a backward pass).
     pub x: View<'a>,
+    pub x_transposed: bool,
     /// (N, K) rows when `w_transposed` is false, (K, N) rows otherwise.
     pub w: View<'a>,
     pub w_transposed: bool,
@@ -28,6 +30,8 @@ pub struct Matmul<'a> {
     pub gate: Option<Gate<'a>>,
     pub act: Activation,
     pub alpha: f32,
+    /// Add the result to what `y` holds (gradient accumulation) instead of overwriting it.
+    pub accumulate: bool,
 }
 
 impl<'a> Matmul<'a> {
@@ -39,6 +43,7 @@ impl<'a> Matmul<'a> {
             n,
             k,
             x,
+            x_transposed: false,
             w,
             w_transposed: false,
             bias: None,
@@ -47,6 +52,7 @@ impl<'a> Matmul<'a> {
             gate: None,
             act: Activation::Identity,
             alpha: 1.0,
+            accumulate: false,
         }
     }
 }
@@ -106,6 +112,8 @@ const MATMUL: Kernel<MatmulParams> = Kernel::new(
         "HAS_SCALE",
         "HAS_RES",
         "HAS_GATE",
+        "TRANS_X",
+        "ACC",
         "WG_X",
         "WG_Y",
     ],
@@ -117,7 +125,11 @@ pub fn matmul_into(rec: &mut Recorder, s: &Matmul<'_>, y: View<'_>) -> Result<()
     need_f32(OP, "x", s.x.tensor)?;
     need_float(OP, "w", s.w.tensor)?;
     need_f32(OP, "y", y.tensor)?;
-    s.x.check(OP, "x", s.batch, s.m, s.k)?;
+    if s.x_transposed {
+        s.x.check(OP, "x (K, M)", s.batch, s.k, s.m)?;
+    } else {
+        s.x.check(OP, "x", s.batch, s.m, s.k)?;
+    }
     if s.w_transposed {
         s.w.check(OP, "w (K, N)", s.batch, s.k, s.n)?;
     } else {
@@ -197,7 +209,7 @@ pub fn matmul_into(rec: &mut Recorder, s: &Matmul<'_>, y: View<'_>) -> Result<()
     } else {
         (MM_WG, MM_WG)
     };
-    let overrides = [
+    let mut overrides = vec![
         ("W_DTYPE", s.w.tensor.dtype().code() as f64),
         ("B_DTYPE", aux_dtype.code() as f64),
         ("TRANS_W", flag(s.w_transposed)),
@@ -209,6 +221,12 @@ pub fn matmul_into(rec: &mut Recorder, s: &Matmul<'_>, y: View<'_>) -> Result<()
         ("WG_X", wg_x as f64),
         ("WG_Y", wg_y as f64),
     ];
+    // set only when on, so a forward's pipelines are the ones it always had
+    for (name, on) in [("TRANS_X", s.x_transposed), ("ACC", s.accumulate)] {
+        if on {
+            overrides.push((name, 1.0));
+        }
+    }
     let groups = [
         s.n.div_ceil(TILE * wg_x) as u32,
         s.m.div_ceil(TILE * wg_y) as u32,
@@ -352,6 +370,7 @@ pub fn linear_into(
             row_stride: k,
             ..mat(x)
         },
+        x_transposed: false,
         w: View {
             row_stride: k,
             ..mat(w)
@@ -366,6 +385,7 @@ pub fn linear_into(
         gate: epi.gate,
         act: epi.act,
         alpha: epi.alpha,
+        accumulate: false,
     };
     matmul_into(
         rec,
@@ -417,6 +437,124 @@ pub fn bmm_nt(rec: &mut Recorder, a: &Tensor, b: &Tensor) -> Result<Tensor> {
 /// Batched `a (B, M, K) · b (B, K, N) → (B, M, N)` (b may have batch 1, shared).
 pub fn bmm_nn(rec: &mut Recorder, a: &Tensor, b: &Tensor) -> Result<Tensor> {
     bmm(rec, a, b, true)
+}
+
+/// Row sums of `x` in `groups` groups of consecutive rows: `out[g] (+)= Σ_{r in g} x[r]` over
+/// the `rows` rows of `n` values x holds; out row g at `out.offset + g·out.row_stride`. A product
+/// with a row of ones (the bias, LayerScale, shift/scale and gate gradients).
+#[allow(clippy::too_many_arguments)]
+pub fn row_group_sums_into(
+    rec: &mut Recorder,
+    x: View<'_>,
+    rows: usize,
+    n: usize,
+    groups: usize,
+    out: View<'_>,
+    accumulate: bool,
+) -> Result<()> {
+    if groups == 0 || rows % groups != 0 {
+        return Err(shape_err(
+            "row_group_sums",
+            format!("{rows} rows are not whole groups of {groups}"),
+        ));
+    }
+    let per = rows / groups;
+    let ones = rec.context().ones(per)?;
+    let spec = Matmul {
+        w_transposed: true,
+        accumulate,
+        ..Matmul::nt(
+            groups,
+            1,
+            n,
+            per,
+            View::shared(&ones, 0),
+            View {
+                batch_stride: per * x.row_stride,
+                ..x
+            },
+        )
+    };
+    let y = View {
+        batch_stride: out.row_stride,
+        ..out
+    };
+    matmul_into(rec, &spec, y)
+}
+
+/// Where the backward of a linear layer adds its parameter gradients.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct LinearGrads<'a> {
+    /// (N, K), accumulated with dyᵀ·x.
+    pub dw: Option<&'a Tensor>,
+    /// (N), accumulated with the column sums of dy.
+    pub db: Option<&'a Tensor>,
+}
+
+/// The backward of `y = x·Wᵀ + b` for x (.., K) of M rows and W (N, K) (f32, f16 or bf16) given
+/// dy (M, N): adds `dyᵀ·x` to `dw` and `Σ_m dy` to `db`, and returns `dx = dy·W` (x's shape)
+/// when `want_dx`.
+pub fn linear_backward(
+    rec: &mut Recorder,
+    x: &Tensor,
+    w: &Tensor,
+    dy: &Tensor,
+    grads: LinearGrads<'_>,
+    want_dx: bool,
+) -> Result<Option<Tensor>> {
+    const OP: &str = "linear_backward";
+    let (n, k) = match w.shape() {
+        [n, k] => (*n, *k),
+        s => return Err(shape_err(OP, format!("weight must be (N, K), got {s:?}"))),
+    };
+    let m = x.rows();
+    if x.cols() != k || dy.cols() != n || dy.rows() != m {
+        return Err(shape_err(
+            OP,
+            format!(
+                "x {:?}, weight {:?} and dy {:?} do not make (M, K)·(N, K)ᵀ = (M, N)",
+                x.shape(),
+                w.shape(),
+                dy.shape()
+            ),
+        ));
+    }
+    if let Some(dw) = grads.dw {
+        if dw.shape() != [n, k] {
+            return Err(shape_err(
+                OP,
+                format!("dw {:?} is not ({n}, {k})", dw.shape()),
+            ));
+        }
+        // dW (N, K) = dyᵀ (N × M) · x (M × K)
+        let spec = Matmul {
+            x_transposed: true,
+            w_transposed: true,
+            accumulate: true,
+            ..Matmul::nt(1, n, k, m, View::shared(dy, n), View::shared(x, k))
+        };
+        matmul_into(rec, &spec, View::shared(dw, k))?;
+    }
+    if let Some(db) = grads.db {
+        if db.len() != n {
+            return Err(shape_err(
+                OP,
+                format!("db has {} elements, N = {n}", db.len()),
+            ));
+        }
+        row_group_sums_into(rec, View::shared(dy, n), m, n, 1, View::shared(db, n), true)?;
+    }
+    if !want_dx {
+        return Ok(None);
+    }
+    // dx (M, K) = dy (M × N) · W (N × K)
+    let dx = rec.context().empty(x.shape(), DType::F32)?;
+    let spec = Matmul {
+        w_transposed: true,
+        ..Matmul::nt(1, m, k, n, View::shared(dy, n), View::shared(w, k))
+    };
+    matmul_into(rec, &spec, View::shared(&dx, k))?;
+    Ok(Some(dx))
 }
 
 /// CPU twins in f64.

@@ -14,26 +14,37 @@ pub mod elementwise;
 pub mod embed;
 pub mod image;
 pub mod layout;
+pub mod loss;
 pub mod matmul;
 pub mod norm;
+pub mod optim;
 pub mod patch;
 pub mod rng;
 pub mod softmax;
 
-pub use attention::{attention, attention_into, fused_self_attention, Attention, MAX_HEAD_DIM};
+pub use attention::{
+    attention, attention_backward, attention_into, attention_with_stats_into, fused_self_attention,
+    Attention, AttentionGrads, MAX_HEAD_DIM,
+};
 pub use elementwise::{
-    activation, add, binary_into, gated, mul, scale, unary_into, Activation, BinaryOp,
+    activation, activation_backward, add, binary_into, fill, gate_rows, gated, mul, scale,
+    unary_into, Activation, BinaryOp,
 };
 pub use embed::embedding;
 pub use image::{pack_taps, resample_normalize, Taps};
 pub use layout::{concat, copy_strided_into, slice, transpose, Strided};
-pub use matmul::{bmm_nn, bmm_nt, linear, linear_into, matmul_into, Epilogue, Gate, Matmul};
+pub use loss::mse_weighted;
+pub use matmul::{
+    bmm_nn, bmm_nt, linear, linear_backward, linear_into, matmul_into, row_group_sums_into,
+    Epilogue, Gate, LinearGrads, Matmul,
+};
 pub use norm::{
-    gemma_rms_norm, layer_norm, modulated_layer_norm, norm, norm_into, rms_norm, ModRows, NormKind,
+    gemma_rms_norm, layer_norm, modulated_layer_norm, modulated_layer_norm_backward, norm,
+    norm_backward, norm_into, rms_norm, ModRows, NormGrads, NormKind,
 };
 pub use patch::{im2col, patch_embed};
 pub use rng::{normal, normal_into, randn};
-pub use softmax::{softmax, softmax_into};
+pub use softmax::{softmax, softmax_backward, softmax_into};
 
 /// A boolean pipeline constant.
 pub(crate) fn flag(v: bool) -> f64 {

@@ -24,7 +24,14 @@ const SOFTMAX: Kernel<SoftmaxParams> = Kernel::new(
     &[],
     &[],
 );
-pub(crate) const KERNELS: &[&KernelDef] = &[&SOFTMAX.def];
+const SOFTMAX_BACKWARD: Kernel<SoftmaxParams> = Kernel::new(
+    Family::Softmax,
+    "softmax_backward",
+    &[Uniform, Read, Absent, Read, ReadWrite],
+    &[],
+    &[],
+);
+pub(crate) const KERNELS: &[&KernelDef] = &[&SOFTMAX.def, &SOFTMAX_BACKWARD.def];
 
 /// Softmax over the last dimension of `scale · x`.
 pub fn softmax_into(rec: &mut Recorder, x: &Tensor, scale: f32, y: &Tensor) -> Result<()> {
@@ -46,7 +53,30 @@ pub fn softmax(rec: &mut Recorder, x: &Tensor, scale: f32) -> Result<Tensor> {
     Ok(y)
 }
 
-/// CPU twin in f64.
+/// The backward of `y = softmax(scale·x)` given y and dy: `dx = scale·y ⊙ (dy − Σ dy ⊙ y)`.
+pub fn softmax_backward(rec: &mut Recorder, y: &Tensor, dy: &Tensor, scale: f32) -> Result<Tensor> {
+    const OP: &str = "softmax_backward";
+    need_f32(OP, "y", y)?;
+    need_f32(OP, "dy", dy)?;
+    same_len(OP, y, dy)?;
+    let dx = rec.context().empty(y.shape(), DType::F32)?;
+    let p = SoftmaxParams {
+        rows: y.rows() as u32,
+        d: y.cols() as u32,
+        scale,
+        _p0: 0,
+    };
+    rec.dispatch(
+        &SOFTMAX_BACKWARD,
+        &[],
+        &p,
+        &[Arg::T(y), Arg::Unused, Arg::T(dy), Arg::T(&dx)],
+        grid(y.rows()),
+    )?;
+    Ok(dx)
+}
+
+/// CPU twins in f64.
 pub mod cpu {
     pub fn softmax(x: &[f32], d: usize, scale: f32) -> Vec<f32> {
         let mut y = vec![0f32; x.len()];
@@ -60,5 +90,18 @@ pub mod cpu {
             }
         }
         y
+    }
+
+    /// Twin of `softmax_backward`.
+    pub fn softmax_backward(y: &[f32], dy: &[f32], d: usize, scale: f32) -> Vec<f32> {
+        y.chunks_exact(d)
+            .zip(dy.chunks_exact(d))
+            .flat_map(|(yr, gr)| {
+                let dot: f64 = yr.iter().zip(gr).map(|(a, b)| *a as f64 * *b as f64).sum();
+                yr.iter()
+                    .zip(gr)
+                    .map(move |(y, g)| (scale as f64 * *y as f64 * (*g as f64 - dot)) as f32)
+            })
+            .collect()
     }
 }
