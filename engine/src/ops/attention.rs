@@ -57,6 +57,47 @@ struct AttentionParams {
 
 /// The widest head the kernel's workgroup query tile holds (`const MAX_HD`).
 pub const MAX_HEAD_DIM: usize = 256;
+
+impl<'a> Attention<'a> {
+    /// Self-attention over a fused projection `qkv` (B, L, 3·H·hd) laid out `[Q | K | V]` per
+    /// row (one GEMM against concatenated weights).
+    #[allow(clippy::too_many_arguments)]
+    pub fn fused_self(
+        qkv: &'a Tensor,
+        batch: usize,
+        len: usize,
+        heads: usize,
+        head_dim: usize,
+        scale: f32,
+        bias: Option<&'a Tensor>,
+        key_mask: Option<&'a Tensor>,
+    ) -> Self {
+        let inner = heads * head_dim;
+        let q = View {
+            tensor: qkv,
+            offset: 0,
+            row_stride: 3 * inner,
+            batch_stride: len * 3 * inner,
+        };
+        Attention {
+            batch,
+            lq: len,
+            lk: len,
+            heads,
+            head_dim,
+            q,
+            k: View { offset: inner, ..q },
+            v: View {
+                offset: 2 * inner,
+                ..q
+            },
+            scale,
+            bias,
+            key_mask,
+            causal: false,
+        }
+    }
+}
 /// Query rows per attention workgroup (`const QT`).
 const QUERY_TILE: usize = 4;
 
@@ -361,47 +402,6 @@ pub fn attention_backward(
         rec.dispatch(kernel, &overrides, &p, &args, launch(rows, batches))?;
     }
     Ok(())
-}
-
-/// Self-attention over a fused projection `qkv` (B, L, 3·H·hd) laid out [Q | K | V] per row
-/// (one GEMM against concatenated weights): returns (B, L, H·hd).
-#[allow(clippy::too_many_arguments)]
-pub fn fused_self_attention(
-    rec: &mut Recorder,
-    qkv: &Tensor,
-    batch: usize,
-    l: usize,
-    heads: usize,
-    head_dim: usize,
-    scale: f32,
-    bias: Option<&Tensor>,
-    key_mask: Option<&Tensor>,
-) -> Result<Tensor> {
-    let inner = heads * head_dim;
-    let q = View {
-        tensor: qkv,
-        offset: 0,
-        row_stride: 3 * inner,
-        batch_stride: l * 3 * inner,
-    };
-    let spec = Attention {
-        batch,
-        lq: l,
-        lk: l,
-        heads,
-        head_dim,
-        q,
-        k: View { offset: inner, ..q },
-        v: View {
-            offset: 2 * inner,
-            ..q
-        },
-        scale,
-        bias,
-        key_mask,
-        causal: false,
-    };
-    attention(rec, &spec)
 }
 
 /// Attention with a freshly allocated output (B, Lq, H·hd).

@@ -23,8 +23,8 @@ pub mod rng;
 pub mod softmax;
 
 pub use attention::{
-    attention, attention_backward, attention_into, attention_with_stats_into, fused_self_attention,
-    Attention, AttentionGrads, MAX_HEAD_DIM,
+    attention, attention_backward, attention_into, attention_with_stats_into, Attention,
+    AttentionGrads, MAX_HEAD_DIM,
 };
 pub use elementwise::{
     activation, activation_backward, add, binary_into, fill, gate_rows, gated, mul, scale,

@@ -30,15 +30,18 @@ pub mod block;
 pub mod config;
 pub mod reference;
 pub mod sampling;
+pub mod train;
 
 pub use block::Block;
 pub use config::{ExpertConfig, SUBLAYERS};
 pub use sampling::{Caching, KeyValues, TextInput};
+pub use train::{Param, Sample, TrainBatch};
 
 pub struct Expert {
     pub config: ExpertConfig,
     ctx: Context,
-    cam_embed: Vec<f32>,
+    /// (cameras, vis_dim), always f32 (it is added to f32 features).
+    cam_embed: Tensor,
     vis_norm: LayerNorm,
     vis_proj: Linear,
     txt_norm: LayerNorm,
@@ -72,7 +75,10 @@ impl Expert {
         let (pos, _) = ck.f32s_shape("act.pos_embed")?;
         Ok(Expert {
             ctx: ctx.clone(),
-            cam_embed: w.host("vis.cam_embed", &[c.cameras, c.vis_dim])?,
+            cam_embed: ctx.upload_f32(
+                &[c.cameras, c.vis_dim],
+                &w.host("vis.cam_embed", &[c.cameras, c.vis_dim])?,
+            )?,
             vis_norm: LayerNorm::load(&w, "vis.norm", c.vis_dim, eps)?,
             vis_proj: Linear::load(&w, "vis.proj", d, c.vis_dim)?,
             txt_norm: LayerNorm::load(&w, "txt.norm", c.txt_dim, eps)?,
@@ -98,7 +104,7 @@ impl Expert {
         })
     }
 
-    /// Bytes of every weight on the device (and the camera table on the host).
+    /// Bytes of every weight on the device.
     pub fn weight_bytes(&self) -> u64 {
         let linears = [
             &self.vis_proj,
@@ -111,7 +117,7 @@ impl Expert {
             &self.final_ada,
             &self.head,
         ];
-        4 * self.cam_embed.len() as u64
+        self.cam_embed.bytes()
             + self.pos_embed.bytes()
             + self.vis_norm.bytes()
             + self.txt_norm.bytes()

@@ -91,22 +91,54 @@ impl Modulation {
 }
 
 impl Expert {
-    /// cam_embed repeated over each camera's tokens: (nv, vis_dim).
+    /// cam_embed repeated over each camera's tokens: (nv, vis_dim), cached per token count.
     fn cam_table(&self, nv: usize) -> Result<Tensor> {
-        let c = &self.config;
         if let Some(t) = self.cam_tables.borrow().get(&nv) {
             return Ok(t.clone());
         }
-        let per = nv / c.cameras;
-        let mut table = Vec::with_capacity(nv * c.vis_dim);
-        for cam in 0..c.cameras {
-            for _ in 0..per {
-                table.extend_from_slice(&self.cam_embed[cam * c.vis_dim..(cam + 1) * c.vis_dim]);
-            }
-        }
-        let t = self.ctx.upload_f32(&[nv, c.vis_dim], &table)?;
+        let mut rec = self.ctx.recorder("expert camera table");
+        let t = self
+            .cam_broadcast(&mut rec, 1, nv)?
+            .reshape(&[nv, self.config.vis_dim])?;
+        rec.submit();
         self.cam_tables.borrow_mut().insert(nv, t.clone());
         Ok(t)
+    }
+
+    /// cam_embed repeated over the tokens of each camera of `batch` environments:
+    /// (batch, nv, vis_dim), the cameras' tokens in camera order.
+    pub(crate) fn cam_broadcast(
+        &self,
+        rec: &mut Recorder,
+        batch: usize,
+        nv: usize,
+    ) -> Result<Tensor> {
+        let c = &self.config;
+        let per = nv / c.cameras;
+        let t = self.ctx.empty(&[batch, nv, c.vis_dim], DType::F32)?;
+        let src = ops::Strided {
+            offset: 0,
+            strides: [0, c.vis_dim, 0, 1],
+        };
+        let dst = ops::Strided {
+            offset: 0,
+            strides: [nv * c.vis_dim, per * c.vis_dim, c.vis_dim, 1],
+        };
+        ops::copy_strided_into(
+            rec,
+            &self.cam_embed,
+            src,
+            &t,
+            dst,
+            [batch, c.cameras, per, c.vis_dim],
+        )?;
+        Ok(t)
+    }
+
+    /// Forgets the tables derived from weights (after the weights change).
+    pub fn clear_caches(&self) {
+        self.cam_tables.borrow_mut().clear();
+        self.time_tables.borrow_mut().clear();
     }
 
     /// Keys and values of every block for the visual tokens `vis` (B, cameras·T, vis_dim), the

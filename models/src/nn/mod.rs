@@ -13,6 +13,8 @@ use engine::{Recorder, Tensor};
 
 use crate::checkpoint::{Result, Weights};
 
+pub mod train;
+
 /// `nn.Linear`: `y = x·Wᵀ + b`, W (N, K).
 pub struct Linear {
     pub w: Tensor,
@@ -228,9 +230,21 @@ impl Attention {
         out: Epilogue<'_>,
     ) -> Result<Tensor> {
         let qkv = self.q.forward(rec, x, Epilogue::default())?;
-        let a = ops::fused_self_attention(
-            rec,
-            &qkv,
+        let a = ops::attention(rec, &self.self_spec(&qkv, batch, len, bias, mask))?;
+        self.o.forward(rec, &a, out)
+    }
+
+    /// The attention over a fused (B, L, 3·inner) projection laid out `[Q | K | V]` per row.
+    pub(crate) fn self_spec<'a>(
+        &self,
+        qkv: &'a Tensor,
+        batch: usize,
+        len: usize,
+        bias: Option<&'a Tensor>,
+        mask: Option<&'a Tensor>,
+    ) -> AttentionSpec<'a> {
+        AttentionSpec::fused_self(
+            qkv,
             batch,
             len,
             self.heads,
@@ -238,8 +252,38 @@ impl Attention {
             self.scale,
             bias,
             mask,
-        )?;
-        self.o.forward(rec, &a, out)
+        )
+    }
+
+    /// The attention of a (B, Lq, inner) query tensor against `memory`.
+    pub(crate) fn cross_spec<'a>(
+        &self,
+        q: &'a Tensor,
+        batch: usize,
+        lq: usize,
+        memory: Memory<'a>,
+    ) -> AttentionSpec<'a> {
+        let inner = self.inner();
+        let k = View {
+            tensor: memory.kv,
+            offset: 0,
+            row_stride: 2 * inner,
+            batch_stride: memory.batch_stride,
+        };
+        AttentionSpec {
+            batch,
+            lq,
+            lk: memory.len,
+            heads: self.heads,
+            head_dim: self.head_dim,
+            q: View::contiguous(q),
+            k,
+            v: View { offset: inner, ..k },
+            scale: self.scale,
+            bias: None,
+            key_mask: memory.mask,
+            causal: false,
+        }
     }
 
     /// The keys and values of `source` (.., L, D_source) for [`Attention::cross_attention`].
@@ -262,32 +306,9 @@ impl Attention {
         memory: Memory<'_>,
         out: Epilogue<'_>,
     ) -> Result<Tensor> {
-        let inner = self.inner();
         let q = self.q.forward(rec, x, Epilogue::default())?;
-        let q = q.reshape(&[batch, lq, inner])?;
-        let k = View {
-            tensor: memory.kv,
-            offset: 0,
-            row_stride: 2 * inner,
-            batch_stride: memory.batch_stride,
-        };
-        let a = ops::attention(
-            rec,
-            &AttentionSpec {
-                batch,
-                lq,
-                lk: memory.len,
-                heads: self.heads,
-                head_dim: self.head_dim,
-                q: View::contiguous(&q),
-                k,
-                v: View { offset: inner, ..k },
-                scale: self.scale,
-                bias: None,
-                key_mask: memory.mask,
-                causal: false,
-            },
-        )?;
+        let q = q.reshape(&[batch, lq, self.inner()])?;
+        let a = ops::attention(rec, &self.cross_spec(&q, batch, lq, memory))?;
         self.o.forward(rec, &a, out)
     }
 
