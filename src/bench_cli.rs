@@ -23,6 +23,8 @@ pub enum BenchCommand {
     /// ParaVLA control steps (DINOv2-L + the expert's 20 Euler steps) at paper sizes: ms per
     /// step split into DINOv2, expert and overhead, dispatches, submits, GFLOP/s.
     Policy(BenchPolicyArgs),
+    /// One training step of the expert on random frozen features (forward, backward, update).
+    Train(BenchTrainArgs),
 }
 
 pub fn run(c: BenchCommand) -> Result<()> {
@@ -31,6 +33,7 @@ pub fn run(c: BenchCommand) -> Result<()> {
         BenchCommand::T5(a) => t5(a),
         BenchCommand::Dinov2(a) => dinov2(a),
         BenchCommand::Policy(a) => policy(a),
+        BenchCommand::Train(a) => train_bench(a),
     }
 }
 
@@ -331,6 +334,72 @@ fn policy(a: BenchPolicyArgs) -> Result<()> {
             "weight_bytes": b.dinov2_weight_bytes() + b.expert_weight_bytes(),
             "expert_params": ec.params(), "flop_per_env": b.flop_per_env, "results": rows,
         });
+        println!("{}", serde_json::to_string_pretty(&v)?);
+    }
+    Ok(())
+}
+
+#[derive(Args)]
+pub struct BenchTrainArgs {
+    /// paper-a, paper-b or tiny.
+    #[arg(long, default_value = "tiny")]
+    config: String,
+    /// Samples per step.
+    #[arg(long, default_value = "8,32", value_delimiter = ',')]
+    batch: Vec<usize>,
+    /// Tokens of every instruction.
+    #[arg(long, default_value_t = 24)]
+    text_tokens: usize,
+    /// Timed repetitions (the median is reported), after one untimed step.
+    #[arg(long, default_value_t = 3)]
+    repeat: usize,
+    #[arg(long)]
+    json: bool,
+    #[command(flatten)]
+    device: DeviceArgs,
+}
+
+fn train_bench(a: BenchTrainArgs) -> Result<()> {
+    let preset = crate::policy_cli::preset(&a.config)?;
+    let ctx = a.device.context()?;
+    let info = ctx.adapter_info().clone();
+    let b = train::bench::TrainBench::new(&ctx, preset.expert(), a.text_tokens, a.repeat)?;
+    if !a.json {
+        println!(
+            "train {} expert ({:.2}M parameters) on {} ({:?}); {} visual tokens, {} text tokens",
+            a.config,
+            b.config.params() as f64 / 1e6,
+            info.name,
+            info.backend,
+            train::bench::VISUAL_TOKENS,
+            a.text_tokens
+        );
+        println!(
+            "{:>5} {:>10} {:>10} {:>10} {:>10} {:>10} {:>7} {:>6}",
+            "batch", "ms/step", "forward", "backward", "update", "samples/s", "submits", "disp"
+        );
+    }
+    let mut rows = Vec::new();
+    for &n in &a.batch {
+        let r = b.step(&ctx, n)?;
+        if !a.json {
+            println!(
+                "{:>5} {:>10.1} {:>10.1} {:>10.1} {:>10.1} {:>10.2} {:>7} {:>6}",
+                r.batch,
+                r.ms_per_step,
+                r.forward_ms,
+                r.backward_ms,
+                r.update_ms,
+                r.samples_per_s,
+                r.submits,
+                r.dispatches
+            );
+        }
+        rows.push(r);
+    }
+    if a.json {
+        let v = json!({"config": a.config, "adapter": info.name, "backend": format!("{:?}", info.backend),
+            "params": b.config.params(), "visual_tokens": train::bench::VISUAL_TOKENS, "rows": rows});
         println!("{}", serde_json::to_string_pretty(&v)?);
     }
     Ok(())

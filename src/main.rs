@@ -10,6 +10,7 @@ mod eval_cli;
 mod models_cli;
 mod policy_cli;
 mod sim_cli;
+mod train_cli;
 
 #[derive(Parser)]
 #[command(
@@ -50,6 +51,8 @@ enum Command {
     /// Demonstrations from the scripted expert.
     #[command(subcommand)]
     Demos(eval_cli::DemosCommand),
+    /// Trains a policy's expert on demonstrations (resumable run folder), or `train grad`.
+    Train(train_cli::TrainArgs),
 }
 
 #[derive(Args)]
@@ -140,6 +143,7 @@ fn main() -> Result<()> {
         Command::Act(a) => policy_cli::act(a),
         Command::Demos(c) => eval_cli::demos(c),
         Command::EncodeImage(a) => models_cli::encode_image(a),
+        Command::Train(a) => train_cli::run(a),
     }
 }
 

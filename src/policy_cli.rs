@@ -41,6 +41,9 @@ pub struct InitParavlaArgs {
     /// Std of the adaLN weights (0 = adaLN-zero, the training initialisation).
     #[arg(long, default_value_t = 0.0)]
     ada_std: f32,
+    /// Side of the square frames the policy reads (DINOv2 patch 14: 224 gives a 16×16 grid).
+    #[arg(long, default_value_t = 224)]
+    image_size: usize,
 }
 
 pub fn preset(name: &str) -> Result<Preset> {
@@ -58,6 +61,7 @@ pub fn init(c: InitCommand) -> Result<()> {
             t5: a.t5,
             dinov2: a.dinov2,
             tokenizer: a.tokenizer,
+            image_size: a.image_size,
             dtype: a.dtype.into(),
             ada_std: a.ada_std,
         },

@@ -326,7 +326,7 @@ fn replay_demo(a: &ReplayArgs) -> Result<()> {
     println!(
         "{}: task {} ({}), {} steps; max |state − recorded| {:.2e}; success at the end: {} (first at policy step {:?})",
         path.display(),
-        r.demo.task_id,
+        r.demo.meta.task_id,
         r.task_name,
         r.demo.action.len(),
         r.max_state_err,

@@ -2,14 +2,7 @@
 //! episodes through the evaluator, and every successful episode is written as one
 //! self-contained safetensors file (a chunk of the dataset); failures are counted, not saved.
 //!
-//! ```text
-//! DIR/meta.json                   format, layout, per-task counts (attempted, saved, failed)
-//! DIR/index.jsonl                 one line per saved episode: file, key, task, instruction, steps
-//! DIR/episodes/<key>.safetensors  agentview U8 (T, S, S, 3), wrist U8 (T, S, S, 3),
-//!                                 state F32 (T, 8), action F64 (T, 7); metadata: task_id,
-//!                                 instruction, init_state, fixture_episode, wait_steps, key
-//! DIR/results.jsonl               the evaluator's results (resumable)
-//! ```
+//! The format (`paravla-demos/1`) is read and written by `data::demos` (docs/demonstrations.md).
 //! Step t holds the observation the policy saw and the action it took; frames are in the
 //! policy's orientation (rotated 180°, as openpi and lerobot feed LIBERO policies), top row
 //! first. The episode starts from the task's init state with the openpi fixture poses of
@@ -21,16 +14,13 @@ use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::AtomicBool;
 
+pub use data::demos::{read_demo, Demo, DemoFrames, DemoMeta, FORMAT};
 use policy::{Action, Observation, Policy, PolicyError};
-use safetensors::tensor::TensorView;
-use safetensors::Dtype;
 use sim::{ReplayRow, Scene, World, WAIT_ACTION};
 
 use crate::error::{file_err, Error, Result};
 use crate::runner::{self, RunConfig, RunSummary};
 use crate::Episode;
-
-pub const FORMAT: &str = "paravla-demos/1";
 
 #[derive(Default)]
 struct Buffer {
@@ -54,49 +44,6 @@ pub struct DemoRecorder<'a> {
     error: Option<String>,
 }
 
-fn write_episode(path: &Path, b: &Buffer, ep: &Episode, size: usize, wait: usize) -> Result<()> {
-    let t = b.steps;
-    let state: Vec<u8> = bytemuck::cast_slice(&b.state).to_vec();
-    let action: Vec<u8> = bytemuck::cast_slice(&b.action).to_vec();
-    fn view<'b>(
-        path: &Path,
-        d: Dtype,
-        shape: Vec<usize>,
-        data: &'b [u8],
-    ) -> Result<TensorView<'b>> {
-        TensorView::new(d, shape, data).map_err(|e| file_err(path.display(), e))
-    }
-    let tensors = vec![
-        (
-            "agentview",
-            view(path, Dtype::U8, vec![t, size, size, 3], &b.agentview)?,
-        ),
-        (
-            "wrist",
-            view(path, Dtype::U8, vec![t, size, size, 3], &b.wrist)?,
-        ),
-        ("state", view(path, Dtype::F32, vec![t, 8], &state)?),
-        ("action", view(path, Dtype::F64, vec![t, 7], &action)?),
-    ];
-    let meta: HashMap<String, String> = [
-        ("format", FORMAT.to_string()),
-        ("key", ep.key.clone()),
-        ("task_id", ep.task_id.to_string()),
-        ("instruction", ep.instruction.clone()),
-        ("init_state", ep.init_state.to_string()),
-        ("fixture_episode", ep.fixture_episode.to_string()),
-        ("wait_steps", wait.to_string()),
-        ("control_hz", "20".to_string()),
-    ]
-    .into_iter()
-    .map(|(k, v)| (k.to_string(), v))
-    .collect();
-    let tmp = path.with_extension("safetensors.tmp");
-    safetensors::serialize_to_file(tensors, Some(meta), &tmp)
-        .map_err(|e| file_err(tmp.display(), e))?;
-    std::fs::rename(&tmp, path).map_err(|e| file_err(path.display(), e))
-}
-
 impl DemoRecorder<'_> {
     fn flush(&mut self, env: usize) -> Result<()> {
         if let Some(b) = self.slots.remove(&env) {
@@ -106,7 +53,20 @@ impl DemoRecorder<'_> {
                     .dir
                     .join("partial")
                     .join(format!("{}.safetensors", b.key));
-                write_episode(&path, &b, ep, self.size, self.wait_steps)?;
+                let meta = DemoMeta {
+                    key: ep.key.clone(),
+                    task_id: ep.task_id,
+                    instruction: ep.instruction.clone(),
+                    init_state: ep.init_state,
+                    fixture_episode: ep.fixture_episode,
+                    wait_steps: self.wait_steps,
+                };
+                let frames = DemoFrames {
+                    size: self.size,
+                    agentview: b.agentview,
+                    wrist: b.wrist,
+                };
+                data::demos::write_episode(&path, &meta, &frames, &b.state, &b.action)?;
             }
         }
         Ok(())
@@ -279,72 +239,6 @@ pub fn record(
     Ok(DemoSummary { run, per_task })
 }
 
-/// A recorded episode read back.
-pub struct Demo {
-    pub task_id: usize,
-    pub init_state: usize,
-    pub fixture_episode: usize,
-    pub wait_steps: usize,
-    pub instruction: String,
-    pub state: Vec<[f32; 8]>,
-    pub action: Vec<Action>,
-}
-
-pub fn read_demo(path: &Path) -> Result<Demo> {
-    let name = path.display().to_string();
-    let bytes = std::fs::read(path).map_err(|e| file_err(&name, e))?;
-    let (_, header) =
-        safetensors::SafeTensors::read_metadata(&bytes).map_err(|e| file_err(&name, e))?;
-    let meta = header.metadata().clone().unwrap_or_default();
-    let field = |k: &str| -> Result<String> {
-        meta.get(k)
-            .cloned()
-            .ok_or_else(|| file_err(&name, format!("metadata `{k}` is missing")))
-    };
-    let num = |k: &str| -> Result<usize> {
-        field(k)?
-            .parse()
-            .map_err(|_| file_err(&name, format!("metadata `{k}` is not an integer")))
-    };
-    if field("format")? != FORMAT {
-        return Err(file_err(&name, format!("not a {FORMAT} file")));
-    }
-    let st = safetensors::SafeTensors::deserialize(&bytes).map_err(|e| file_err(&name, e))?;
-    let get = |n: &str, d: Dtype, cols: usize| -> Result<Vec<u8>> {
-        let t = st
-            .tensor(n)
-            .map_err(|_| file_err(&name, format!("tensor `{n}` is missing")))?;
-        if t.dtype() != d || t.shape().len() != 2 || t.shape()[1] != cols {
-            return Err(file_err(
-                &name,
-                format!(
-                    "tensor `{n}` is {:?} {:?}, expected {d:?} [T, {cols}]",
-                    t.dtype(),
-                    t.shape()
-                ),
-            ));
-        }
-        Ok(t.data().to_vec())
-    };
-    let state: Vec<f32> = bytemuck::pod_collect_to_vec(&get("state", Dtype::F32, 8)?);
-    let action: Vec<f64> = bytemuck::pod_collect_to_vec(&get("action", Dtype::F64, 7)?);
-    Ok(Demo {
-        task_id: num("task_id")?,
-        init_state: num("init_state")?,
-        fixture_episode: num("fixture_episode")?,
-        wait_steps: num("wait_steps")?,
-        instruction: field("instruction")?,
-        state: state
-            .chunks_exact(8)
-            .map(|c| c.try_into().unwrap())
-            .collect(),
-        action: action
-            .chunks_exact(7)
-            .map(|c| c.try_into().unwrap())
-            .collect(),
-    })
-}
-
 /// A demonstration replayed from its start: every row, the largest difference between a
 /// replayed 8-d state and the recorded one, and the success.
 pub struct DemoReplay {
@@ -370,12 +264,16 @@ impl DemoReplay {
 pub fn replay(scene: &Scene, path: &Path) -> Result<DemoReplay> {
     let demo = read_demo(path)?;
     let start = scene
-        .episode_start(demo.task_id, demo.init_state, demo.fixture_episode)
+        .episode_start(
+            demo.meta.task_id,
+            demo.meta.init_state,
+            demo.meta.fixture_episode,
+        )
         .map_err(|e| file_err(path.display(), e))?;
     let mut w = World::new(scene, start.task)?;
     let mut out = w.reset(scene, start.task, start.state, start.fixtures)?;
     let mut rows = vec![w.row(&out)];
-    for _ in 0..demo.wait_steps {
+    for _ in 0..demo.meta.wait_steps {
         out = w.step(&WAIT_ACTION);
         rows.push(w.row(&out));
     }

@@ -6,6 +6,8 @@ pub enum Error {
     Invalid(String),
     #[error(transparent)]
     Sim(#[from] sim::Error),
+    #[error(transparent)]
+    Data(#[from] data::Error),
     #[error("policy {policy}: {message}")]
     Policy { policy: String, message: String },
 }

@@ -21,6 +21,8 @@ pub struct Checkpoint {
     index: BTreeMap<String, usize>,
     /// 64-bit digest of every weight byte and name (identifies the checkpoint's contents).
     pub fingerprint: u64,
+    /// Upload every tensor as f32 whatever its stored dtype (weights that train).
+    pub upload_f32: bool,
 }
 
 /// A fast 64-bit digest over bytes (FNV-style mixing on 8-byte words, SplitMix64 finaliser).
@@ -97,6 +99,7 @@ impl Checkpoint {
             files,
             index,
             fingerprint,
+            upload_f32: false,
         })
     }
 
@@ -158,10 +161,19 @@ impl Checkpoint {
         Ok(())
     }
 
-    /// A tensor uploaded in its stored dtype, shape checked.
+    /// The same checkpoint with every tensor uploaded as f32 (an f32 master copy to train).
+    pub fn as_f32(mut self) -> Checkpoint {
+        self.upload_f32 = true;
+        self
+    }
+
+    /// A tensor uploaded in its stored dtype (f32 with `upload_f32`), shape checked.
     pub fn tensor(&self, ctx: &Context, name: &str, shape: &[usize]) -> Result<Tensor> {
         let (v, _) = self.view(name)?;
         self.check_shape(name, v.shape(), shape)?;
+        if self.upload_f32 {
+            return Ok(ctx.upload_f32(shape, &self.f32s(name, shape)?)?);
+        }
         Ok(ctx.upload_view(name, &v)?)
     }
 
@@ -194,7 +206,16 @@ impl Checkpoint {
                 });
             }
             rows += v.shape()[0];
-            bytes.extend_from_slice(v.data());
+            if self.upload_f32 {
+                let n = v.shape().iter().product();
+                let f = engine::tensor::decode_to_f32(d, v.data(), n);
+                bytes.extend_from_slice(bytemuck::cast_slice(&f));
+            } else {
+                bytes.extend_from_slice(v.data());
+            }
+        }
+        if self.upload_f32 {
+            dtype = Some(DType::F32);
         }
         let shape: Vec<usize> = [&[rows][..], row_shape].concat();
         Ok(ctx.upload_bytes(&shape, dtype.unwrap_or(DType::F32), &bytes)?)
@@ -238,6 +259,14 @@ pub struct NamedTensor {
 }
 
 /// safetensors bytes of `tensors`, stored as `dtype` (f32, f16 or bf16, round to nearest even).
+/// Writes `tensors` as one f32 safetensors file (beside, then renamed: never torn).
+pub fn write_tensors(path: &Path, tensors: &[NamedTensor]) -> Result<()> {
+    let bytes = serialize(tensors, DType::F32, &path.display().to_string())?;
+    let tmp = path.with_extension("safetensors.partial");
+    std::fs::write(&tmp, bytes).map_err(|e| file_err(&tmp, e))?;
+    std::fs::rename(&tmp, path).map_err(|e| file_err(path, e))
+}
+
 pub fn serialize(tensors: &[NamedTensor], dtype: DType, label: &str) -> Result<Vec<u8>> {
     let encoded: Vec<(String, Vec<usize>, Vec<u8>)> = tensors
         .iter()

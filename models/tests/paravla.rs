@@ -15,6 +15,7 @@ fn tiny_checkpoint(name: &str) -> PathBuf {
     paravla::init(
         &dir,
         &InitOptions {
+            image_size: 224,
             preset: Preset::Tiny,
             seed: 5,
             t5: None,
@@ -134,6 +135,7 @@ fn bad_inputs_are_named() {
     let e = paravla::init(
         &dir,
         &InitOptions {
+            image_size: 224,
             preset: Preset::Tiny,
             seed: 1,
             t5: None,

@@ -41,3 +41,38 @@ fn bytemuck_free<const N: usize, T>(bytes: &[u8], f: fn([u8; N]) -> T) -> Vec<T>
 pub fn read(path: &std::path::Path) -> Vec<u8> {
     std::fs::read(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
 }
+
+/// Values of one tensor to write.
+pub enum Data {
+    F32(Vec<f32>),
+    U8(Vec<u8>),
+    I64(Vec<i64>),
+}
+
+/// Writes `tensors` (name, shape, values) with optional string metadata.
+pub fn write(
+    path: &std::path::Path,
+    tensors: Vec<(&str, Vec<usize>, Data)>,
+    metadata: Option<std::collections::HashMap<String, String>>,
+) {
+    let bytes: Vec<(Dtype, Vec<u8>)> = tensors
+        .iter()
+        .map(|(_, _, d)| match d {
+            Data::F32(v) => (Dtype::F32, v.iter().flat_map(|x| x.to_le_bytes()).collect()),
+            Data::U8(v) => (Dtype::U8, v.clone()),
+            Data::I64(v) => (Dtype::I64, v.iter().flat_map(|x| x.to_le_bytes()).collect()),
+        })
+        .collect();
+    let views: Vec<(&str, safetensors::tensor::TensorView<'_>)> = tensors
+        .iter()
+        .zip(&bytes)
+        .map(|((name, shape, _), (dt, b))| {
+            (
+                *name,
+                safetensors::tensor::TensorView::new(*dt, shape.clone(), b).unwrap(),
+            )
+        })
+        .collect();
+    safetensors::serialize_to_file(views, metadata, path)
+        .unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+}

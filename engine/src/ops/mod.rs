@@ -42,6 +42,7 @@ pub use norm::{
     gemma_rms_norm, layer_norm, modulated_layer_norm, modulated_layer_norm_backward, norm,
     norm_backward, norm_into, rms_norm, ModRows, NormGrads, NormKind,
 };
+pub use optim::{adamw_step, clip_factor, AdamW};
 pub use patch::{im2col, patch_embed};
 pub use rng::{normal, normal_into, randn};
 pub use softmax::{softmax, softmax_backward, softmax_into};

@@ -165,6 +165,31 @@ pub struct Param<'a> {
     pub tensor: &'a Tensor,
 }
 
+/// The training forward's loss and what its backward needs.
+pub struct Forward {
+    /// (1,).
+    pub loss: Tensor,
+    dv: Tensor,
+    v0: Tensor,
+    vn: Tensor,
+    vp: Tensor,
+    tn: Tensor,
+    tp: Tensor,
+    vkv: Vec<Tensor>,
+    tkv: Vec<Tensor>,
+    z_t: Tensor,
+    h_t: Tensor,
+    z_s: Tensor,
+    h_s: Tensor,
+    pre: Tensor,
+    cond: Tensor,
+    mods: Vec<Option<Tensor>>,
+    fmod: Tensor,
+    tapes: Vec<BlockTape>,
+    h: Tensor,
+    nf: Tensor,
+}
+
 /// What a block's backward needs: each sub-layer's input and output, and the sub-layers' tapes.
 struct BlockTape {
     inputs: [Tensor; 4],
@@ -463,6 +488,14 @@ impl Expert {
         batch: &TrainBatch,
         grad: &Expert,
     ) -> Result<Tensor> {
+        let f = self.forward_train(rec, batch)?;
+        let loss = f.loss.clone();
+        self.backward(rec, batch, f, grad)?;
+        Ok(loss)
+    }
+
+    /// Records the training forward of `batch`: the loss, and what the backward needs.
+    pub fn forward_train(&self, rec: &mut Recorder, batch: &TrainBatch) -> Result<Forward> {
         self.check_trainable()?;
         let c = &self.config;
         let (b, cc, d, a) = (batch.batch, c.chunk, c.width, c.action_dim);
@@ -563,8 +596,65 @@ impl Expert {
         let v = self.head.forward(rec, &nf, Epilogue::default())?;
         let v = v.reshape(&[b, cc, a])?;
         let (loss, dv) = ops::mse_weighted(rec, &v, &batch.target, &batch.weights, batch.denom)?;
+        Ok(Forward {
+            loss,
+            dv,
+            v0,
+            vn,
+            vp,
+            tn,
+            tp,
+            vkv,
+            tkv,
+            z_t,
+            h_t,
+            z_s,
+            h_s,
+            pre,
+            cond,
+            mods,
+            fmod,
+            tapes,
+            h,
+            nf,
+        })
+    }
 
-        // backward
+    /// Records the backward of [`Expert::forward_train`], adding every tensor's gradient into
+    /// `grad`.
+    pub fn backward(
+        &self,
+        rec: &mut Recorder,
+        batch: &TrainBatch,
+        f: Forward,
+        grad: &Expert,
+    ) -> Result<()> {
+        let Forward {
+            dv,
+            v0,
+            vn,
+            vp,
+            tn,
+            tp,
+            vkv,
+            tkv,
+            z_t,
+            h_t,
+            z_s,
+            h_s,
+            pre,
+            cond,
+            mods,
+            fmod,
+            tapes,
+            h,
+            nf,
+            ..
+        } = f;
+        let c = &self.config;
+        let (b, cc, d, a) = (batch.batch, c.chunk, c.width, c.action_dim);
+        let (nv, lt) = (batch.vis.shape()[1], batch.text.shape()[1]);
+        let mask = batch.text_mask.as_ref();
         let dv = dv.reshape(&[b * cc, a])?;
         let dnf = self.head.backward_dx(rec, &nf, &dv, &grad.head)?;
         let dfmod = zeroed(rec, fmod.shape())?;
@@ -675,7 +765,7 @@ impl Expert {
             batch_stride: 0,
         };
         ops::row_group_sums_into(rec, per_env, b, c.cameras * vd, 1, cam_out, true)?;
-        Ok(loss)
+        Ok(())
     }
 
     /// Sets every tensor to zero (a gradient before accumulating into it).

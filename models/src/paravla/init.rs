@@ -99,6 +99,8 @@ pub struct InitOptions {
     pub dtype: DType,
     /// Std of the adaLN weights: 0 is adaLN-zero (training init); > 0 makes every block act.
     pub ada_std: f32,
+    /// Side of the square frames the policy reads (224: DINOv2's 16×16 patch grid).
+    pub image_size: usize,
 }
 
 /// The feature width a Hugging Face encoder folder's config.json gives in `field`.
@@ -120,6 +122,15 @@ pub fn init(dir: &Path, o: &InitOptions) -> Result<ParaVlaConfig> {
         return Err(file_err(
             cfg_path.display(),
             "exists; refusing to overwrite a checkpoint",
+        ));
+    }
+    if o.image_size == 0 || o.image_size % 14 != 0 {
+        return Err(file_err(
+            cfg_path.display(),
+            format!(
+                "image size {} is not a multiple of DINOv2's 14-pixel patches",
+                o.image_size
+            ),
         ));
     }
     std::fs::create_dir_all(dir).map_err(|e| file_err(dir.display(), e))?;
@@ -182,7 +193,7 @@ pub fn init(dir: &Path, o: &InitOptions) -> Result<ParaVlaConfig> {
         flow_steps: 20,
         execute: 8,
         ensembling: Ensembling::default(),
-        image_size: 224,
+        image_size: o.image_size,
         resize: Resize::Bilinear,
         text_encoder,
         vision_encoder,

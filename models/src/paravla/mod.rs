@@ -53,7 +53,7 @@ impl Normalization {
         }
     }
 
-    pub(crate) fn tensors(&self) -> Vec<NamedTensor> {
+    pub fn tensors(&self) -> Vec<NamedTensor> {
         let t = |n: &str, v: &[f32]| NamedTensor {
             name: format!("normalization.{n}"),
             shape: vec![v.len()],
@@ -165,18 +165,37 @@ fn load_dinov2(ctx: &Context, folder: &Path, src: &EncoderSource) -> Result<Dino
     }
 }
 
+/// The configuration, the expert (f32 weights when `train`) and the normalisation statistics
+/// of a checkpoint folder, without its encoders.
+pub fn load_expert(
+    ctx: &Context,
+    folder: &Path,
+    train: bool,
+) -> Result<(ParaVlaConfig, Expert, Normalization)> {
+    let cfg_path = folder.join("config.json");
+    let text = std::fs::read_to_string(&cfg_path).map_err(|e| file_err(cfg_path.display(), e))?;
+    let v: serde_json::Value =
+        serde_json::from_str(&text).map_err(|e| file_err(cfg_path.display(), e))?;
+    let config = ParaVlaConfig::from_json(&v, &cfg_path)?;
+    let mut ck = Checkpoint::open(folder)?;
+    ck.upload_f32 = train;
+    let expert = Expert::load(ctx, &ck, config.heads, config.eps)?;
+    let ec = &expert.config;
+    let normalization = Normalization::load(&ck, ec.state_dim, ec.action_dim)?;
+    Ok((config, expert, normalization))
+}
+
 impl ParaVla {
     pub fn load(ctx: &Context, folder: &Path) -> Result<ParaVla> {
+        ParaVla::load_as(ctx, folder, false)
+    }
+
+    /// [`ParaVla::load`], with the expert's weights uploaded as f32 when `train` (an f32 master
+    /// copy whatever the stored dtype; the encoders stay as stored and frozen).
+    pub fn load_as(ctx: &Context, folder: &Path, train: bool) -> Result<ParaVla> {
         let cfg_path = folder.join("config.json");
-        let text =
-            std::fs::read_to_string(&cfg_path).map_err(|e| file_err(cfg_path.display(), e))?;
-        let v: serde_json::Value =
-            serde_json::from_str(&text).map_err(|e| file_err(cfg_path.display(), e))?;
-        let config = ParaVlaConfig::from_json(&v, &cfg_path)?;
-        let ck = Checkpoint::open(folder)?;
-        let expert = Expert::load(ctx, &ck, config.heads, config.eps)?;
+        let (config, expert, normalization) = load_expert(ctx, folder, train)?;
         let ec = &expert.config;
-        let normalization = Normalization::load(&ck, ec.state_dim, ec.action_dim)?;
         let t5 = load_t5(ctx, folder, &config.text_encoder)?;
         let dinov2 = load_dinov2(ctx, folder, &config.vision_encoder)?;
         if t5.config.d_model != ec.txt_dim {
@@ -283,6 +302,57 @@ impl ParaVla {
         Ok(1)
     }
 
+    /// Records the frozen vision features of `b` environments' frames, laid out per
+    /// environment agentview then wrist, each `frame_size`² RGB (resized to the policy's
+    /// `image_size` by the preprocessing): DINOv2's last hidden state (b, 2·T, hidden), the
+    /// cameras in order (what the expert's `vis` input is).
+    pub fn record_vision(
+        &self,
+        rec: &mut engine::Recorder,
+        frames: &[u8],
+        b: usize,
+        frame_size: usize,
+    ) -> Result<Tensor> {
+        let size = frame_size;
+        if frames.len() != 2 * b * size * size * 3 {
+            return Err(input_err(
+                "frames",
+                format!(
+                    "{} bytes are not {b} × 2 cameras × {size}² RGB",
+                    frames.len()
+                ),
+            ));
+        }
+        let frames_t = self.ctx.upload_rgb8(2 * b, size, size, frames)?;
+        let pixels = self.preprocess.record(rec, &frames_t, 2 * b, size, size)?;
+        let (vis, _) = self.dinov2.forward(rec, &pixels, false)?;
+        let t = vis.shape()[1];
+        Ok(vis.reshape(&[b, 2 * t, self.dinov2.config.hidden])?)
+    }
+
+    pub fn context(&self) -> &Context {
+        &self.ctx
+    }
+
+    /// The frozen T5 features of an instruction (L, d_model), read back to the host.
+    pub fn text_features(&self, instruction: &str) -> Result<Vec<f32>> {
+        let tok = self.tokenizer.as_ref().ok_or_else(|| {
+            file_err(
+                self.folder.display(),
+                "no tokenizer: set `tokenizer` in config.json",
+            )
+        })?;
+        let ids = tok
+            .encode_instruction(instruction)
+            .map_err(|e| input_err("instruction", e))?
+            .ids;
+        let mut rec = self.ctx.recorder("paravla text features");
+        let (t, _) = self.t5.forward(&mut rec, &TokenBatch::pad(&[ids]), false)?;
+        let r = rec.read(&t);
+        rec.submit();
+        Ok(r.wait()?)
+    }
+
     fn ensembler(&mut self, env: usize) -> &mut TemporalEnsembler {
         while self.ensemblers.len() <= env {
             let e = &self.config.ensembling;
@@ -349,13 +419,7 @@ impl ParaVla {
             let kv = self.expert.batch_text(&mut rec, &kvs, shared)?;
             self.batch_text = Some((key, kv));
         }
-        let frames_t = self.ctx.upload_rgb8(2 * b, size, size, &frames)?;
-        let pixels = self
-            .preprocess
-            .record(&mut rec, &frames_t, 2 * b, size, size)?;
-        let (vis, _) = self.dinov2.forward(&mut rec, &pixels, false)?;
-        let t = vis.shape()[1];
-        let vis = vis.reshape(&[b, 2 * t, self.dinov2.config.hidden])?;
+        let vis = self.record_vision(&mut rec, &frames, b, size)?;
         let state_t = self.ctx.upload_f32(&[b, ec.state_dim], &state)?;
         let noise_t = self.ctx.upload_f32(&[b, ec.chunk, ec.action_dim], &noise)?;
         let text = &self.batch_text.as_ref().unwrap().1;

@@ -1,0 +1,279 @@
+//! Demonstration episodes (`paravla-demos/1`, docs/demonstrations.md): one self-contained
+//! safetensors file per episode, listed in the folder's `index.jsonl`.
+//!
+//! ```text
+//! DIR/index.jsonl                 one line per saved episode: file, key, task_id, instruction, …
+//! DIR/episodes/<key>.safetensors  agentview U8 (T, S, S, 3), wrist U8 (T, S, S, 3),
+//!                                 state F32 (T, 8), action F64 (T, 7); metadata: format, key,
+//!                                 task_id, instruction, init_state, fixture_episode, wait_steps,
+//!                                 control_hz
+//! ```
+//! Step t holds the observation the policy saw and the action it took; frames are in the
+//! policy's orientation (rotated 180°), top row first.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+use safetensors::tensor::TensorView;
+use safetensors::Dtype;
+
+use crate::{file_err, Result};
+
+pub const FORMAT: &str = "paravla-demos/1";
+pub const STATE_DIM: usize = 8;
+pub const ACTION_DIM: usize = 7;
+
+/// Where an episode starts and what it was asked to do.
+#[derive(Clone, Debug, PartialEq)]
+pub struct DemoMeta {
+    pub key: String,
+    pub task_id: usize,
+    pub instruction: String,
+    pub init_state: usize,
+    pub fixture_episode: usize,
+    pub wait_steps: usize,
+}
+
+/// A recorded episode read back: its start, and per step the 8-d state and the 7-d action.
+pub struct Demo {
+    pub meta: DemoMeta,
+    pub state: Vec<[f32; STATE_DIM]>,
+    pub action: Vec<[f64; ACTION_DIM]>,
+}
+
+impl Demo {
+    pub fn steps(&self) -> usize {
+        self.action.len()
+    }
+}
+
+/// An episode's camera frames: (T, S, S, 3) RGB each.
+pub struct DemoFrames {
+    pub size: usize,
+    pub agentview: Vec<u8>,
+    pub wrist: Vec<u8>,
+}
+
+impl DemoFrames {
+    /// Step t's two frames.
+    pub fn at(&self, t: usize) -> (&[u8], &[u8]) {
+        let n = self.size * self.size * 3;
+        (
+            &self.agentview[t * n..(t + 1) * n],
+            &self.wrist[t * n..(t + 1) * n],
+        )
+    }
+}
+
+/// Writes one episode of `steps` steps (beside, then renamed: never a torn file).
+pub fn write_episode(
+    path: &Path,
+    meta: &DemoMeta,
+    frames: &DemoFrames,
+    state: &[f32],
+    action: &[f64],
+) -> Result<()> {
+    let t = action.len() / ACTION_DIM;
+    let size = frames.size;
+    let state_b: Vec<u8> = bytemuck::cast_slice(state).to_vec();
+    let action_b: Vec<u8> = bytemuck::cast_slice(action).to_vec();
+    fn view<'b>(
+        path: &Path,
+        d: Dtype,
+        shape: Vec<usize>,
+        data: &'b [u8],
+    ) -> Result<TensorView<'b>> {
+        TensorView::new(d, shape, data).map_err(|e| file_err(path.display(), e))
+    }
+    let tensors = vec![
+        (
+            "agentview",
+            view(path, Dtype::U8, vec![t, size, size, 3], &frames.agentview)?,
+        ),
+        (
+            "wrist",
+            view(path, Dtype::U8, vec![t, size, size, 3], &frames.wrist)?,
+        ),
+        (
+            "state",
+            view(path, Dtype::F32, vec![t, STATE_DIM], &state_b)?,
+        ),
+        (
+            "action",
+            view(path, Dtype::F64, vec![t, ACTION_DIM], &action_b)?,
+        ),
+    ];
+    let header: HashMap<String, String> = [
+        ("format", FORMAT.to_string()),
+        ("key", meta.key.clone()),
+        ("task_id", meta.task_id.to_string()),
+        ("instruction", meta.instruction.clone()),
+        ("init_state", meta.init_state.to_string()),
+        ("fixture_episode", meta.fixture_episode.to_string()),
+        ("wait_steps", meta.wait_steps.to_string()),
+        ("control_hz", "20".to_string()),
+    ]
+    .into_iter()
+    .map(|(k, v)| (k.to_string(), v))
+    .collect();
+    let tmp = path.with_extension("safetensors.tmp");
+    safetensors::serialize_to_file(tensors, Some(header), &tmp)
+        .map_err(|e| file_err(tmp.display(), e))?;
+    std::fs::rename(&tmp, path).map_err(|e| file_err(path.display(), e))
+}
+
+fn read_bytes(path: &Path) -> Result<Vec<u8>> {
+    std::fs::read(path).map_err(|e| file_err(path.display(), e))
+}
+
+fn read_meta(name: &str, bytes: &[u8]) -> Result<DemoMeta> {
+    let (_, header) =
+        safetensors::SafeTensors::read_metadata(bytes).map_err(|e| file_err(name, e))?;
+    let meta = header.metadata().clone().unwrap_or_default();
+    let field = |k: &str| -> Result<String> {
+        meta.get(k)
+            .cloned()
+            .ok_or_else(|| file_err(name, format!("metadata `{k}` is missing")))
+    };
+    let num = |k: &str| -> Result<usize> {
+        field(k)?
+            .parse()
+            .map_err(|_| file_err(name, format!("metadata `{k}` is not an integer")))
+    };
+    if field("format")? != FORMAT {
+        return Err(file_err(name, format!("not a {FORMAT} file")));
+    }
+    Ok(DemoMeta {
+        key: meta.get("key").cloned().unwrap_or_default(),
+        task_id: num("task_id")?,
+        instruction: field("instruction")?,
+        init_state: num("init_state")?,
+        fixture_episode: num("fixture_episode")?,
+        wait_steps: num("wait_steps")?,
+    })
+}
+
+/// A tensor of `dtype` with shape `[T, tail…]`: its bytes and T.
+fn tensor<'a>(
+    name: &str,
+    st: &'a safetensors::SafeTensors<'a>,
+    n: &str,
+    d: Dtype,
+    tail: &[usize],
+) -> Result<(&'a [u8], usize)> {
+    let t = st
+        .tensor(n)
+        .map_err(|_| file_err(name, format!("tensor `{n}` is missing")))?;
+    if t.dtype() != d || t.shape().len() != 1 + tail.len() || t.shape()[1..] != *tail {
+        return Err(file_err(
+            name,
+            format!(
+                "tensor `{n}` is {:?} {:?}, expected {d:?} [T, {tail:?}]",
+                t.dtype(),
+                t.shape()
+            ),
+        ));
+    }
+    Ok((t.data(), t.shape()[0]))
+}
+
+/// An episode's metadata, states and actions (the frames are left on disk).
+pub fn read_demo(path: &Path) -> Result<Demo> {
+    let name = path.display().to_string();
+    let bytes = read_bytes(path)?;
+    let meta = read_meta(&name, &bytes)?;
+    let st = safetensors::SafeTensors::deserialize(&bytes).map_err(|e| file_err(&name, e))?;
+    let (s, ts) = tensor(&name, &st, "state", Dtype::F32, &[STATE_DIM])?;
+    let (a, ta) = tensor(&name, &st, "action", Dtype::F64, &[ACTION_DIM])?;
+    if ts != ta {
+        return Err(file_err(
+            &name,
+            format!("{ts} states but {ta} actions; every step has both"),
+        ));
+    }
+    let state: Vec<f32> = bytemuck::pod_collect_to_vec(s);
+    let action: Vec<f64> = bytemuck::pod_collect_to_vec(a);
+    Ok(Demo {
+        meta,
+        state: state
+            .chunks_exact(STATE_DIM)
+            .map(|c| c.try_into().unwrap())
+            .collect(),
+        action: action
+            .chunks_exact(ACTION_DIM)
+            .map(|c| c.try_into().unwrap())
+            .collect(),
+    })
+}
+
+/// An episode's frames.
+pub fn read_frames(path: &Path) -> Result<DemoFrames> {
+    let name = path.display().to_string();
+    let bytes = read_bytes(path)?;
+    let st = safetensors::SafeTensors::deserialize(&bytes).map_err(|e| file_err(&name, e))?;
+    let av = st
+        .tensor("agentview")
+        .map_err(|_| file_err(&name, "tensor `agentview` is missing"))?;
+    let size = av.shape().get(1).copied().unwrap_or(0);
+    let (a, ta) = tensor(&name, &st, "agentview", Dtype::U8, &[size, size, 3])?;
+    let (w, tw) = tensor(&name, &st, "wrist", Dtype::U8, &[size, size, 3])?;
+    if ta != tw {
+        return Err(file_err(
+            &name,
+            format!("{ta} agentview frames but {tw} wrist frames"),
+        ));
+    }
+    Ok(DemoFrames {
+        size,
+        agentview: a.to_vec(),
+        wrist: w.to_vec(),
+    })
+}
+
+/// A folder of demonstrations: its `index.jsonl`, in order.
+pub struct DemoFolder {
+    pub dir: PathBuf,
+    /// Each saved episode's file (absolute) and metadata as indexed.
+    pub episodes: Vec<(PathBuf, DemoMeta)>,
+}
+
+impl DemoFolder {
+    pub fn open(dir: &Path) -> Result<DemoFolder> {
+        let ip = dir.join("index.jsonl");
+        let text = std::fs::read_to_string(&ip).map_err(|e| file_err(ip.display(), e))?;
+        let mut episodes = Vec::new();
+        for (i, line) in text.lines().enumerate() {
+            if line.trim().is_empty() {
+                continue;
+            }
+            let at = format!("{}:{}", ip.display(), i + 1);
+            let v: serde_json::Value = serde_json::from_str(line).map_err(|e| file_err(&at, e))?;
+            let s = |k: &str| -> Result<String> {
+                v[k].as_str()
+                    .map(str::to_string)
+                    .ok_or_else(|| file_err(&at, format!("field `{k}` is missing or not a string")))
+            };
+            let n = |k: &str| -> Result<usize> {
+                v[k].as_u64().map(|x| x as usize).ok_or_else(|| {
+                    file_err(&at, format!("field `{k}` is missing or not an integer"))
+                })
+            };
+            let meta = DemoMeta {
+                key: s("key")?,
+                task_id: n("task_id")?,
+                instruction: s("instruction")?,
+                init_state: n("init_state")?,
+                fixture_episode: n("fixture_episode")?,
+                wait_steps: v["wait_steps"].as_u64().unwrap_or(10) as usize,
+            };
+            episodes.push((dir.join(s("file")?), meta));
+        }
+        if episodes.is_empty() {
+            return Err(file_err(ip.display(), "no episodes"));
+        }
+        Ok(DemoFolder {
+            dir: dir.to_path_buf(),
+            episodes,
+        })
+    }
+}

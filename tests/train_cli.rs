@@ -1,0 +1,406 @@
+//! `paravla train` and `paravla train grad`: gradients against a JAX float64 implementation
+//! written from docs/ (tests/reference/expert_grad.py), a tiny policy learning its recorded
+//! demonstration, and a killed run resuming to the same records.
+
+mod common;
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
+
+use common::{cli, in_scene, ok, text, tmp};
+use safetensors::SafeTensors;
+use testkit::st::{self, Data};
+
+fn tokenizer() -> String {
+    testkit::fixtures()
+        .join("tokenizer/tokenizer.json")
+        .display()
+        .to_string()
+}
+
+/// Python with the reference packages (scripts/setup_reference.sh, which scripts/test.sh runs).
+fn reference_python(script: &str, args: &[&Path]) -> std::process::Output {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let site = root.join("third_party/reference-python");
+    assert!(
+        site.join("jax").is_dir(),
+        "{} is missing: run scripts/setup_reference.sh",
+        site.display()
+    );
+    std::process::Command::new("python3")
+        .arg(root.join("tests/reference").join(script))
+        .args(args)
+        .env("PYTHONPATH", &site)
+        .env("JAX_PLATFORMS", "cpu")
+        .output()
+        .expect("python3")
+}
+
+fn normal(seed: u64, n: usize) -> Vec<f32> {
+    engine::rng::normal(seed, 5, 0, n)
+}
+
+#[test]
+fn train_grad_matches_a_jax_float64_reference() {
+    let d = tmp("grad");
+    let policy = d.join("policy");
+    ok(&cli().output(&[
+        "init",
+        "paravla",
+        "--config",
+        "tiny",
+        "--out",
+        policy.to_str().unwrap(),
+        "--tokenizer",
+        &tokenizer(),
+        "--ada-std",
+        "0.3",
+        "--seed",
+        "4",
+    ]));
+    // non-trivial normalisation statistics, so the reference checks their use too
+    let model = policy.join("model.safetensors");
+    let bytes = st::read(&model);
+    let weights = SafeTensors::deserialize(&bytes).unwrap();
+    let names: Vec<String> = weights.names().into_iter().map(str::to_string).collect();
+    let mut tensors = Vec::new();
+    for name in &names {
+        let mut v = st::f32s(&weights, name);
+        if name.starts_with("normalization.") {
+            for (i, x) in v.iter_mut().enumerate() {
+                *x = if name.ends_with(".std") {
+                    0.5 + 0.1 * i as f32
+                } else {
+                    0.2 - 0.05 * i as f32
+                };
+            }
+        }
+        tensors.push((name.as_ref(), st::shape(&weights, name), Data::F32(v)));
+    }
+    let rewritten = d.join("model.safetensors");
+    st::write(&rewritten, tensors, None);
+    std::fs::rename(&rewritten, &model).unwrap();
+
+    // three samples, 2 cameras × 5 visual tokens, text of 6, 2 and 4 tokens, padding at the
+    // end of the second sample's chunk
+    let (n, nv, dv, l, dt, s, c, a) = (3, 10, 48, 6, 64, 8, 16, 7);
+    let lens = [6usize, 2, 4];
+    let mut words = normal(1, n * l * dt);
+    let mut mask = vec![0f32; n * l];
+    for (i, len) in lens.iter().enumerate() {
+        mask[i * l..i * l + len].fill(1.0);
+        words[(i * l + len) * dt..(i + 1) * l * dt].fill(0.0);
+    }
+    let mut pad = vec![0f32; n * c];
+    pad[c + 12..2 * c].fill(1.0);
+    let batch = d.join("batch.safetensors");
+    st::write(
+        &batch,
+        vec![
+            ("vis", vec![n, nv, dv], Data::F32(normal(2, n * nv * dv))),
+            ("text", vec![n, l, dt], Data::F32(words)),
+            ("text_mask", vec![n, l], Data::F32(mask)),
+            ("state", vec![n, s], Data::F32(normal(3, n * s))),
+            ("actions", vec![n, c, a], Data::F32(normal(4, n * c * a))),
+            ("noise", vec![n, c, a], Data::F32(normal(6, n * c * a))),
+            ("t", vec![n], Data::F32(vec![0.1, 0.5, 0.93])),
+            ("action_is_pad", vec![n, c], Data::F32(pad)),
+        ],
+        None,
+    );
+    let grads = d.join("grads.safetensors");
+    let out = ok(&cli().output(&[
+        "train",
+        "grad",
+        "--policy",
+        policy.to_str().unwrap(),
+        "--batch",
+        batch.to_str().unwrap(),
+        "--out",
+        grads.to_str().unwrap(),
+    ]));
+    assert!(out.contains("gradients written"), "{out}");
+    let r = reference_python("expert_grad.py", &[&policy, &batch, &grads]);
+    println!("{}", text(&r));
+    assert!(
+        r.status.success(),
+        "against the JAX reference:\n{}",
+        text(&r)
+    );
+
+    // a batch that does not fit is named
+    st::write(
+        &batch,
+        vec![("vis", vec![n, nv, dv], Data::F32(normal(2, n * nv * dv)))],
+        None,
+    );
+    let err = cli().fails(&[
+        "train",
+        "grad",
+        "--policy",
+        policy.to_str().unwrap(),
+        "--batch",
+        batch.to_str().unwrap(),
+        "--out",
+        grads.to_str().unwrap(),
+    ]);
+    assert!(
+        err.contains("batch.safetensors") && err.contains("`text`"),
+        "{err}"
+    );
+}
+
+/// One scripted demonstration at 112² (recorded once per test process).
+fn demo() -> &'static Path {
+    static DIR: OnceLock<PathBuf> = OnceLock::new();
+    DIR.get_or_init(|| {
+        let d = tmp("train-demo");
+        let o = in_scene(&[
+            "demos",
+            "record",
+            "--tasks",
+            "6",
+            "--episodes-per-task",
+            "1",
+            "--envs",
+            "1",
+            "--size",
+            "112",
+            "--out",
+            d.to_str().unwrap(),
+            "--quiet",
+        ]);
+        assert!(text(&o).contains("1 saved"), "{}", text(&o));
+        d
+    })
+}
+
+fn tiny_policy(dir: &Path) {
+    ok(&cli().output(&[
+        "init",
+        "paravla",
+        "--config",
+        "tiny",
+        "--out",
+        dir.to_str().unwrap(),
+        "--tokenizer",
+        &tokenizer(),
+        "--image-size",
+        "112",
+        "--seed",
+        "1",
+    ]));
+}
+
+fn records(path: &Path) -> Vec<serde_json::Value> {
+    std::fs::read_to_string(path)
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect()
+}
+
+/// The chunk `paravla act` samples for step `t` of the demonstration, and the demonstrated
+/// actions from t, in units of the policy's action std.
+fn act_on_demo(policy: &Path, t: usize, dir: &Path) -> f64 {
+    let file = std::fs::read_dir(demo().join("episodes"))
+        .unwrap()
+        .next()
+        .unwrap()
+        .unwrap()
+        .path();
+    let bytes = st::read(&file);
+    let ep = SafeTensors::deserialize(&bytes).unwrap();
+    let (_, header) = SafeTensors::read_metadata(&bytes).unwrap();
+    let instruction = header.metadata().as_ref().unwrap()["instruction"].clone();
+    let frame = 112 * 112 * 3;
+    let state = st::f32s(&ep, "state");
+    let action = st::f64s(&ep, "action");
+    let av = ep.tensor("agentview").unwrap().data()[t * frame..(t + 1) * frame].to_vec();
+    let wr = ep.tensor("wrist").unwrap().data()[t * frame..(t + 1) * frame].to_vec();
+    let obs = dir.join("obs.safetensors");
+    let meta: HashMap<String, String> = [(
+        "instructions".to_string(),
+        serde_json::to_string(&[&instruction]).unwrap(),
+    )]
+    .into();
+    st::write(
+        &obs,
+        vec![
+            (
+                "state",
+                vec![1, 8],
+                Data::F32(state[t * 8..(t + 1) * 8].to_vec()),
+            ),
+            ("agentview", vec![1, 112, 112, 3], Data::U8(av)),
+            ("wrist", vec![1, 112, 112, 3], Data::U8(wr)),
+        ],
+        Some(meta),
+    );
+    let out = dir.join("act.safetensors");
+    ok(&cli().output(&[
+        "act",
+        "--policy",
+        policy.to_str().unwrap(),
+        "--obs",
+        obs.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]));
+    let ab = st::read(&out);
+    let chunk = st::f32s(&SafeTensors::deserialize(&ab).unwrap(), "chunk");
+    let wb = st::read(&policy.join("model.safetensors"));
+    let std = st::f32s(
+        &SafeTensors::deserialize(&wb).unwrap(),
+        "normalization.action.std",
+    );
+    let steps = action.len() / 7;
+    let (mut err, mut count) = (0.0, 0);
+    for k in 0..16 {
+        if t + k >= steps {
+            break;
+        }
+        for j in 0..7 {
+            err += ((chunk[k * 7 + j] as f64 - action[(t + k) * 7 + j]) / std[j] as f64).abs();
+            count += 1;
+        }
+    }
+    err / count as f64
+}
+
+#[test]
+fn a_tiny_policy_learns_its_demonstration() {
+    let d = tmp("learn");
+    let init = d.join("init");
+    tiny_policy(&init);
+    let config = d.join("train.toml");
+    std::fs::write(
+        &config,
+        "seed = 3\n[optimizer]\nlr = 0.005\n[schedule]\nwarmup_steps = 10\ndecay_steps = 800\ndecay_lr = 0.0005\n",
+    )
+    .unwrap();
+    let run = d.join("run");
+    let out = ok(&cli().output(&[
+        "train",
+        "--policy",
+        init.to_str().unwrap(),
+        "--data",
+        demo().to_str().unwrap(),
+        "--config",
+        config.to_str().unwrap(),
+        "--steps",
+        "800",
+        "--batch",
+        "8",
+        "--save-every",
+        "400",
+        "--out",
+        run.to_str().unwrap(),
+        "--quiet",
+    ]));
+    println!("{out}");
+    let rec = records(&run.join("metrics.jsonl"));
+    assert_eq!(rec.len(), 800);
+    let loss: Vec<f64> = rec.iter().map(|r| r["loss"].as_f64().unwrap()).collect();
+    let last = loss[750..].iter().sum::<f64>() / 50.0;
+    println!("loss: first {:.4}, mean of the last 50 {last:.4}", loss[0]);
+    assert!(last < loss[0] / 10.0, "loss {} → {last}", loss[0]);
+    for f in [
+        "final/config.json",
+        "final/model.safetensors",
+        "loss.svg",
+        "train.toml",
+    ] {
+        assert!(run.join(f).is_file(), "{f}");
+    }
+    assert!(run
+        .join("checkpoints/step-400/trainer_state.json")
+        .is_file());
+    // the trained policy reproduces the demonstration on a training frame; the untrained one
+    // does not
+    let trained = act_on_demo(&run.join("final"), 20, &d);
+    let untrained = act_on_demo(&init, 20, &d);
+    println!("mean |chunk − demonstration| / std: trained {trained:.3}, initial {untrained:.3}");
+    assert!(
+        trained < 0.25 && trained < untrained / 3.0,
+        "trained {trained}, initial {untrained}"
+    );
+}
+
+#[test]
+fn a_killed_run_resumes_to_the_same_records() {
+    let d = tmp("resume");
+    let init = d.join("init");
+    tiny_policy(&init);
+    let args = |out: &Path| -> Vec<String> {
+        [
+            "train",
+            "--policy",
+            init.to_str().unwrap(),
+            "--data",
+            demo().to_str().unwrap(),
+            "--steps",
+            "30",
+            "--batch",
+            "4",
+            "--save-every",
+            "3",
+            "--out",
+            out.to_str().unwrap(),
+            "--quiet",
+        ]
+        .iter()
+        .map(|s| s.to_string())
+        .collect()
+    };
+    let whole = d.join("whole");
+    let a = args(&whole);
+    ok(&cli().output(&a.iter().map(String::as_str).collect::<Vec<_>>()));
+
+    let cut = d.join("cut");
+    let a = args(&cut);
+    let mut child = cli()
+        .command(&a.iter().map(String::as_str).collect::<Vec<_>>())
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let mark = cut.join("checkpoints/step-6/trainer_state.json");
+    let t0 = std::time::Instant::now();
+    while !mark.exists() {
+        assert!(t0.elapsed().as_secs() < 600, "no checkpoint at step 6");
+        std::thread::sleep(std::time::Duration::from_millis(5));
+    }
+    child.kill().unwrap(); // SIGKILL
+    let status = child.wait().unwrap();
+    assert!(!status.success(), "the run finished before it was killed");
+    let before = records(&cut.join("metrics.jsonl")).len();
+    assert!(before < 30, "{before} records before the resume");
+    // --resume is required to continue, and continues
+    let err = cli().fails(&a.iter().map(String::as_str).collect::<Vec<_>>());
+    assert!(err.contains("--resume"), "{err}");
+    let mut resumed = a.clone();
+    resumed.push("--resume".into());
+    ok(&cli().output(&resumed.iter().map(String::as_str).collect::<Vec<_>>()));
+
+    let strip = |r: &serde_json::Value| {
+        let mut r = r.clone();
+        r.as_object_mut().unwrap().remove("elapsed_s");
+        r.as_object_mut().unwrap().remove("samples_per_s");
+        r
+    };
+    let (w, c) = (
+        records(&whole.join("metrics.jsonl")),
+        records(&cut.join("metrics.jsonl")),
+    );
+    assert_eq!(w.len(), 30);
+    assert_eq!(c.len(), 30);
+    for (x, y) in w.iter().zip(&c) {
+        assert_eq!(strip(x), strip(y), "killed after {before} records");
+    }
+    assert_eq!(
+        st::read(&whole.join("final/model.safetensors")),
+        st::read(&cut.join("final/model.safetensors")),
+        "the resumed run ends with other weights"
+    );
+}

@@ -1,0 +1,151 @@
+//! `paravla bench train`: the trainable part (the expert and its projections) on random frozen
+//! features of the real shapes, one optimiser step split into forward, backward and update
+//! (three recordings of the same batch: forward; forward + backward; the whole step), with
+//! the dispatches and submits of a step. Wall clock from submit to read-back.
+
+use std::time::Instant;
+
+use engine::{Context, Tensor};
+use models::checkpoint::Checkpoint;
+use models::expert::{Expert, ExpertConfig, Sample, TrainBatch};
+use serde::Serialize;
+
+use crate::config::OptimizerConfig;
+use crate::error::Result;
+use crate::trainer::Optimizer;
+
+/// Visual tokens of one sample: DINOv2 on both 224² cameras (256 patches + CLS each).
+pub const VISUAL_TOKENS: usize = 2 * 257;
+
+#[derive(Clone, Debug, Serialize)]
+pub struct TrainRow {
+    pub batch: usize,
+    pub ms_per_step: f64,
+    pub forward_ms: f64,
+    pub backward_ms: f64,
+    pub update_ms: f64,
+    pub samples_per_s: f64,
+    pub dispatches: u32,
+    pub submits: u32,
+}
+
+pub struct TrainBench {
+    pub config: ExpertConfig,
+    expert: Expert,
+    optimizer: Optimizer,
+    pub text_tokens: usize,
+    pub repeat: usize,
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(|a, b| a.partial_cmp(b).unwrap());
+    v[v.len() / 2]
+}
+
+fn timed(
+    ctx: &Context,
+    label: &str,
+    f: impl FnOnce(&mut engine::Recorder) -> Result<Tensor>,
+) -> Result<(f64, u32)> {
+    let mut rec = ctx.recorder(label);
+    let out = f(&mut rec)?;
+    let r = rec.read(&out);
+    let n = rec.dispatches();
+    let t = Instant::now();
+    rec.submit();
+    r.wait()?;
+    Ok((t.elapsed().as_secs_f64(), n))
+}
+
+impl TrainBench {
+    pub fn new(
+        ctx: &Context,
+        config: ExpertConfig,
+        text_tokens: usize,
+        repeat: usize,
+    ) -> Result<TrainBench> {
+        let tensors = models::random::expert_tensors(&config, 3, 0.02, 0.02);
+        let ck = Checkpoint::from_tensors("random expert", &tensors)?;
+        let expert = Expert::load(ctx, &ck, config.heads, config.eps)?;
+        let optimizer = Optimizer::new(&expert, &OptimizerConfig::default(), 0)?;
+        Ok(TrainBench {
+            config,
+            expert,
+            optimizer,
+            text_tokens,
+            repeat: repeat.max(1),
+        })
+    }
+
+    /// One batch of `b` samples with random features, every text of `text_tokens` tokens.
+    fn batch(&self, b: usize) -> Vec<(Vec<f32>, Vec<f32>, Vec<f32>, Vec<f32>, Vec<f32>, f64)> {
+        let c = &self.config;
+        let ca = c.chunk * c.action_dim;
+        (0..b)
+            .map(|i| {
+                let r =
+                    |stream: u64, n: usize| engine::rng::normal(11, stream * 1000 + i as u64, 0, n);
+                let l = self.text_tokens;
+                (
+                    r(1, VISUAL_TOKENS * c.vis_dim),
+                    r(2, l * c.txt_dim),
+                    r(3, c.state_dim),
+                    r(4, ca),
+                    r(5, ca),
+                    (i as f64 + 0.5) / b as f64,
+                )
+            })
+            .collect()
+    }
+
+    pub fn step(&self, ctx: &Context, b: usize) -> Result<TrainRow> {
+        let data = self.batch(b);
+        let pad = vec![false; self.config.chunk];
+        let samples: Vec<Sample<'_>> = data
+            .iter()
+            .map(|(vis, text, state, actions, noise, t)| Sample {
+                vis,
+                text,
+                state,
+                actions,
+                noise,
+                t: *t,
+                pad: &pad,
+            })
+            .collect();
+        let (e, o) = (&self.expert, &self.optimizer);
+        let c = &self.config;
+        let (mut fwd, mut both, mut all, mut disp) = (vec![], vec![], vec![], 0);
+        // one untimed step first: pipelines compile, the pool fills
+        for k in 0..=self.repeat {
+            let batch = TrainBatch::new(ctx, c, &samples)?;
+            let (f, _) = timed(ctx, "bench forward", |rec| {
+                Ok(e.forward_train(rec, &batch)?.loss)
+            })?;
+            let (fb, _) = timed(ctx, "bench forward+backward", |rec| {
+                o.grads.zero(rec)?;
+                Ok(e.loss_and_grads(rec, &batch, &o.grads)?)
+            })?;
+            let (s, n) = timed(ctx, "bench step", |rec| {
+                Ok(o.record_step(rec, e, &samples, 1e-9, k as u64 + 1)?.0)
+            })?;
+            if k > 0 {
+                fwd.push(f);
+                both.push(fb);
+                all.push(s);
+                disp = n;
+            }
+        }
+        let (f, fb, s) = (median(fwd), median(both), median(all));
+        Ok(TrainRow {
+            batch: b,
+            ms_per_step: s * 1e3,
+            forward_ms: f * 1e3,
+            backward_ms: (fb - f).max(0.0) * 1e3,
+            update_ms: (s - fb).max(0.0) * 1e3,
+            samples_per_s: b as f64 / s,
+            dispatches: disp,
+            submits: 1,
+        })
+    }
+}

@@ -1,0 +1,215 @@
+//! Training samples from demonstration folders (docs/demonstrations.md): every step t of every
+//! episode is a sample — its frames, state and instruction, and the action chunk
+//! `a[t .. t + C]` with the steps past the episode's end padded (a copy of the last action,
+//! flagged as padding, as lerobot's `action_is_pad`). Normalisation statistics (mean and std per
+//! dimension, over every step) come from the training data.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+use data::demos::{self, DemoFolder, DemoMeta, ACTION_DIM, STATE_DIM};
+use models::paravla::{Normalization, ParaVla};
+
+use crate::error::{invalid, Result};
+
+pub struct Episode {
+    pub file: PathBuf,
+    pub meta: DemoMeta,
+    pub state: Vec<[f32; STATE_DIM]>,
+    pub action: Vec<[f64; ACTION_DIM]>,
+}
+
+pub struct Dataset {
+    pub source: PathBuf,
+    pub episodes: Vec<Episode>,
+    /// (episode, step) of every sample.
+    pub samples: Vec<(usize, usize)>,
+}
+
+/// `A-B` (inclusive) or `A`: episode indices (lines of index.jsonl, from 0).
+pub fn parse_range(s: &str) -> Result<(usize, usize)> {
+    let bad = || {
+        invalid(format!(
+            "episodes {s:?}: expected A-B or A (indices from 0)"
+        ))
+    };
+    let (a, b) = match s.split_once('-') {
+        Some((a, b)) => (a.trim(), b.trim()),
+        None => (s.trim(), s.trim()),
+    };
+    let (a, b): (usize, usize) = (a.parse().map_err(|_| bad())?, b.parse().map_err(|_| bad())?);
+    if a > b {
+        return Err(bad());
+    }
+    Ok((a, b))
+}
+
+impl Dataset {
+    /// The episodes of a demonstration folder, optionally only indices `range` (inclusive).
+    pub fn demos(dir: &Path, range: Option<(usize, usize)>) -> Result<Dataset> {
+        let folder = DemoFolder::open(dir)?;
+        let n = folder.episodes.len();
+        let (a, b) = range.unwrap_or((0, n - 1));
+        if b >= n {
+            return Err(invalid(format!(
+                "{}: episodes {a}-{b} asked for, the folder has {n} (0-{})",
+                dir.display(),
+                n - 1
+            )));
+        }
+        let mut episodes = Vec::new();
+        let mut samples = Vec::new();
+        for (file, meta) in &folder.episodes[a..=b] {
+            let d = demos::read_demo(file)?;
+            if d.meta.instruction != meta.instruction {
+                return Err(invalid(format!(
+                    "{}: instruction {:?} differs from index.jsonl's {:?}",
+                    file.display(),
+                    d.meta.instruction,
+                    meta.instruction
+                )));
+            }
+            let e = episodes.len();
+            samples.extend((0..d.steps()).map(|t| (e, t)));
+            episodes.push(Episode {
+                file: file.clone(),
+                meta: meta.clone(),
+                state: d.state,
+                action: d.action,
+            });
+        }
+        if samples.is_empty() {
+            return Err(invalid(format!("{}: no steps to train on", dir.display())));
+        }
+        Ok(Dataset {
+            source: dir.to_path_buf(),
+            episodes,
+            samples,
+        })
+    }
+
+    /// Mean and std of every state and action dimension over all steps (std as lerobot
+    /// normalises: the population std plus 1e-8, so constant dimensions stay finite).
+    pub fn normalization(&self) -> Normalization {
+        fn stats<const N: usize>(rows: impl Iterator<Item = [f64; N]>) -> (Vec<f32>, Vec<f32>) {
+            let (mut s, mut s2, mut n) = ([0f64; N], [0f64; N], 0f64);
+            for r in rows {
+                for i in 0..N {
+                    s[i] += r[i];
+                    s2[i] += r[i] * r[i];
+                }
+                n += 1.0;
+            }
+            let mean: Vec<f64> = s.iter().map(|v| v / n).collect();
+            let std = (0..N)
+                .map(|i| ((s2[i] / n - mean[i] * mean[i]).max(0.0).sqrt() + 1e-8) as f32)
+                .collect();
+            (mean.iter().map(|m| *m as f32).collect(), std)
+        }
+        let states = self
+            .episodes
+            .iter()
+            .flat_map(|e| e.state.iter().map(|s| s.map(|v| v as f64)));
+        let actions = self.episodes.iter().flat_map(|e| e.action.iter().copied());
+        let (state_mean, state_std) = stats(states);
+        let (action_mean, action_std) = stats(actions);
+        Normalization {
+            state_mean,
+            state_std,
+            action_mean,
+            action_std,
+        }
+    }
+
+    /// The action chunk of sample `s`: C actions from its step and which are padding.
+    pub fn chunk(&self, s: usize, c: usize) -> (Vec<[f64; ACTION_DIM]>, Vec<bool>) {
+        let (e, t) = self.samples[s];
+        let a = &self.episodes[e].action;
+        (0..c)
+            .map(|k| {
+                let i = t + k;
+                (a[i.min(a.len() - 1)], i >= a.len())
+            })
+            .unzip()
+    }
+
+    pub fn state(&self, s: usize) -> &[f32; STATE_DIM] {
+        let (e, t) = self.samples[s];
+        &self.episodes[e].state[t]
+    }
+
+    pub fn instruction(&self, s: usize) -> &str {
+        &self.episodes[self.samples[s].0].meta.instruction
+    }
+}
+
+/// The frozen encoders' outputs for every sample, computed once (T5 and DINOv2 do not train):
+/// the text features per instruction and the visual features per step, in memory (f32).
+/// Frames of any size are resized to the policy's `image_size` by its own preprocessing.
+pub struct Features {
+    /// (L, txt_dim) per instruction.
+    pub text: HashMap<String, Vec<f32>>,
+    /// Per episode, (T, cameras·Tv, vis_dim).
+    pub vis: Vec<Vec<f32>>,
+    /// Values per step: cameras·Tv·vis_dim.
+    pub per_step: usize,
+}
+
+impl Features {
+    /// Runs the policy's T5 and DINOv2 over the dataset (`frames_per_submit` steps per
+    /// recording); `progress(done, total)` after each.
+    pub fn compute(
+        policy: &ParaVla,
+        ds: &Dataset,
+        frames_per_submit: usize,
+        mut progress: impl FnMut(usize, usize),
+    ) -> Result<Features> {
+        let mut text = HashMap::new();
+        for e in &ds.episodes {
+            if !text.contains_key(&e.meta.instruction) {
+                text.insert(
+                    e.meta.instruction.clone(),
+                    policy.text_features(&e.meta.instruction)?,
+                );
+            }
+        }
+        let (total, mut done) = (ds.samples.len(), 0);
+        let mut vis = Vec::with_capacity(ds.episodes.len());
+        let mut per_step = 0;
+        for e in &ds.episodes {
+            let frames = demos::read_frames(&e.file)?;
+            let steps = e.action.len();
+            let mut out = Vec::new();
+            for start in (0..steps).step_by(frames_per_submit.max(1)) {
+                let end = (start + frames_per_submit.max(1)).min(steps);
+                let mut pixels =
+                    Vec::with_capacity((end - start) * 2 * frames.size * frames.size * 3);
+                for t in start..end {
+                    let (av, wr) = frames.at(t);
+                    pixels.extend_from_slice(av);
+                    pixels.extend_from_slice(wr);
+                }
+                let ctx = policy.context();
+                let mut rec = ctx.recorder("frozen vision features");
+                let v = policy.record_vision(&mut rec, &pixels, end - start, frames.size)?;
+                per_step = v.len() / (end - start);
+                let r = rec.read(&v);
+                rec.submit();
+                out.extend(r.wait()?);
+                done += end - start;
+                progress(done, total);
+            }
+            vis.push(out);
+        }
+        Ok(Features {
+            text,
+            vis,
+            per_step,
+        })
+    }
+
+    pub fn vis(&self, ds: &Dataset, s: usize) -> &[f32] {
+        let (e, t) = ds.samples[s];
+        &self.vis[e][t * self.per_step..(t + 1) * self.per_step]
+    }
+}

@@ -1,0 +1,151 @@
+//! `paravla train grad`: the loss and every trainable tensor's gradient for one batch with
+//! explicit noise and flow times, for checking against other implementations
+//! (docs/training.md, "Checking gradients").
+//!
+//! Input safetensors (f32): `vis` (N, cameras·Tv, Dv) the vision encoder's last hidden state
+//! per camera before `vis.cam_embed`; `text` (N, L, Dt) and `text_mask` (N, L), 1 for valid
+//! tokens (valid tokens first); `state` (N, S) and `actions` (N, C, A) raw (normalised inside
+//! with the checkpoint's statistics); `noise` (N, C, A); `t` (N); optionally `action_is_pad`
+//! (N, C), 1 past the episode's end. Output: `loss` (a scalar) and `grad.<name>` for every
+//! tensor of model.safetensors but `normalization.*`.
+
+use std::path::Path;
+
+use engine::Context;
+use models::checkpoint::NamedTensor;
+use models::expert::{Sample, TrainBatch};
+use safetensors::SafeTensors;
+
+use crate::error::{file_err, Result};
+
+fn tensor(
+    file: &str,
+    st: &SafeTensors<'_>,
+    name: &str,
+    rank: usize,
+) -> Result<(Vec<f32>, Vec<usize>)> {
+    let t = st
+        .tensor(name)
+        .map_err(|_| file_err(file, format!("tensor `{name}` is missing")))?;
+    if t.dtype() != safetensors::Dtype::F32 || t.shape().len() != rank {
+        return Err(file_err(
+            file,
+            format!(
+                "tensor `{name}` is {:?} {:?}; expected F32 of rank {rank}",
+                t.dtype(),
+                t.shape()
+            ),
+        ));
+    }
+    Ok((bytemuck::pod_collect_to_vec(t.data()), t.shape().to_vec()))
+}
+
+/// The loss and the gradients of the policy folder's expert on the batch file.
+pub fn loss_and_gradients(
+    ctx: &Context,
+    policy: &Path,
+    batch: &Path,
+) -> Result<(f64, Vec<NamedTensor>)> {
+    let (_, expert, norm) = models::paravla::load_expert(ctx, policy, true)?;
+    let c = expert.config.clone();
+    let file = batch.display().to_string();
+    let bytes = std::fs::read(batch).map_err(|e| file_err(&file, e))?;
+    let st = SafeTensors::deserialize(&bytes).map_err(|e| file_err(&file, e))?;
+    let (vis, vs) = tensor(&file, &st, "vis", 3)?;
+    let (text, ts) = tensor(&file, &st, "text", 3)?;
+    let (mask, ms) = tensor(&file, &st, "text_mask", 2)?;
+    let (state, ss) = tensor(&file, &st, "state", 2)?;
+    let (actions, as_) = tensor(&file, &st, "actions", 3)?;
+    let (noise, ns) = tensor(&file, &st, "noise", 3)?;
+    let (t, tt) = tensor(&file, &st, "t", 1)?;
+    let n = vs[0];
+    let (cc, a) = (c.chunk, c.action_dim);
+    let pad = if st.names().iter().any(|k| *k == "action_is_pad") {
+        let (p, ps) = tensor(&file, &st, "action_is_pad", 2)?;
+        if ps != [n, cc] {
+            return Err(file_err(
+                &file,
+                format!("`action_is_pad` is {ps:?}, expected [{n}, {cc}]"),
+            ));
+        }
+        p.iter().map(|v| *v != 0.0).collect()
+    } else {
+        vec![false; n * cc]
+    };
+    let want = [
+        ("text", ts[0], ts.get(2).copied() == Some(c.txt_dim)),
+        ("text_mask", ms[0], ms.get(1) == ts.get(1)),
+        ("state", ss[0], ss[1] == c.state_dim),
+        ("actions", as_[0], as_[1..] == [cc, a]),
+        ("noise", ns[0], ns[1..] == [cc, a]),
+        ("t", tt[0], true),
+    ];
+    for (name, rows, ok) in want {
+        if rows != n || !ok {
+            return Err(file_err(
+                &file,
+                format!("tensor `{name}` does not fit N = {n} samples of this expert (C {cc}, A {a}, S {}, Dt {})", c.state_dim, c.txt_dim),
+            ));
+        }
+    }
+    let l = ts[1];
+    let (per_vis, per_text) = (vs[1] * vs[2], l * c.txt_dim);
+    let mut lens = Vec::with_capacity(n);
+    for i in 0..n {
+        let row = &mask[i * l..(i + 1) * l];
+        let len = row.iter().take_while(|m| **m != 0.0).count();
+        if row[len..].iter().any(|m| *m != 0.0) || len == 0 {
+            return Err(file_err(
+                &file,
+                format!("`text_mask` row {i}: valid tokens must come first, at least one"),
+            ));
+        }
+        lens.push(len);
+    }
+    let norm_state: Vec<Vec<f32>> = state
+        .chunks_exact(c.state_dim)
+        .map(|s| norm.state(&s.iter().map(|v| *v as f64).collect::<Vec<_>>()))
+        .collect();
+    let norm_actions: Vec<f32> = actions
+        .iter()
+        .enumerate()
+        .map(|(i, v)| {
+            ((*v as f64 - norm.action_mean[i % a] as f64) / norm.action_std[i % a] as f64) as f32
+        })
+        .collect();
+    let samples: Vec<Sample<'_>> = (0..n)
+        .map(|i| Sample {
+            vis: &vis[i * per_vis..(i + 1) * per_vis],
+            text: &text[i * per_text..i * per_text + lens[i] * c.txt_dim],
+            state: &norm_state[i],
+            actions: &norm_actions[i * cc * a..(i + 1) * cc * a],
+            noise: &noise[i * cc * a..(i + 1) * cc * a],
+            t: t[i] as f64,
+            pad: &pad[i * cc..(i + 1) * cc],
+        })
+        .collect();
+    let tb = TrainBatch::new(ctx, &c, &samples)?;
+    let grads = expert.zeros_like()?;
+    let mut rec = ctx.recorder("train grad");
+    grads.zero(&mut rec)?;
+    let loss = expert.loss_and_grads(&mut rec, &tb, &grads)?;
+    let r = rec.read(&loss);
+    rec.submit();
+    let loss = r.wait()?[0] as f64;
+    let mut out = grads.tensors()?;
+    for g in &mut out {
+        g.name = format!("grad.{}", g.name);
+    }
+    Ok((loss, out))
+}
+
+/// Writes `loss` (a 0-d tensor) and the gradients to `out`.
+pub fn write(out: &Path, loss: f64, grads: &[NamedTensor]) -> Result<()> {
+    let mut all = vec![NamedTensor {
+        name: "loss".into(),
+        shape: vec![],
+        data: vec![loss as f32],
+    }];
+    all.extend(grads.iter().cloned());
+    Ok(models::checkpoint::write_tensors(out, &all)?)
+}

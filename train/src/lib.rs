@@ -1,0 +1,25 @@
+//! Training on the engine (docs/training.md): the ParaVLA expert and its projections learn by
+//! flow matching on demonstrations, with the encoders frozen and their features computed once.
+//!
+//! - [`config`]: the recipe (`train.toml`), lerobot's SmolVLA/pi0 defaults;
+//! - [`schedule`]: warmup and cosine decay of the learning rate;
+//! - [`sampler`]: data order, flow noise and times from the seed and the step (resumable);
+//! - [`dataset`]: samples and normalisation statistics from demonstration folders, and the
+//!   frozen features;
+//! - [`trainer`]: one optimiser step in one submit (forward, backward, clip, AdamW);
+//! - [`run`]: the resumable run folder behind `paravla train`;
+//! - [`grad`]: `paravla train grad`, one batch's loss and gradients.
+
+pub mod bench;
+pub mod config;
+pub mod dataset;
+pub mod error;
+pub mod grad;
+pub mod run;
+pub mod sampler;
+pub mod schedule;
+pub mod trainer;
+
+pub use config::TrainConfig;
+pub use error::{Error, Result};
+pub use trainer::{StepStats, Trainer};

@@ -1,0 +1,362 @@
+//! One optimiser step on the device, recorded into one command encoder and submitted once:
+//! zero the gradients, the forward and backward of every micro-batch (gradients accumulate),
+//! the global gradient norm and clipping factor, and AdamW on every tensor. The parameters, the
+//! gradients and both moments stay on the device; the loss and the norm are read back.
+//!
+//! Micro-batches share the whole batch's denominator, so their losses and gradients sum to
+//! exactly the batch's (the mean over every valid (sample, chunk step, action dim)).
+
+use std::path::{Path, PathBuf};
+
+use engine::ops::{self, AdamW};
+use engine::{DType, Recorder, Tensor};
+use models::checkpoint::{self, Checkpoint, NamedTensor};
+use models::expert::{Expert, Sample, TrainBatch};
+use models::paravla::{EncoderSource, Normalization, ParaVla};
+
+use crate::config::{OptimizerConfig, TrainConfig};
+use crate::dataset::{Dataset, Features};
+use crate::error::{file_err, invalid, Result};
+use crate::sampler::{flow_time, Sampler};
+use crate::schedule::Schedule;
+
+/// What one optimiser step did.
+#[derive(Clone, Debug, PartialEq)]
+pub struct StepStats {
+    /// Steps done, this one included (1-based).
+    pub step: u64,
+    pub loss: f64,
+    pub lr: f64,
+    /// The global gradient norm before clipping.
+    pub grad_norm: f64,
+    pub samples: usize,
+    pub seconds: f64,
+}
+
+/// The gradients and AdamW's moments of an expert (experts of the same shape), and one
+/// recorded update.
+pub struct Optimizer {
+    pub grads: Expert,
+    pub m: Expert,
+    pub v: Expert,
+    pub adamw: AdamW,
+    pub clip_norm: f32,
+    /// Samples per recorded micro-batch (0: all at once).
+    pub micro_batch: usize,
+}
+
+impl Optimizer {
+    pub fn new(expert: &Expert, c: &OptimizerConfig, micro_batch: usize) -> Result<Optimizer> {
+        Ok(Optimizer {
+            grads: expert.zeros_like()?,
+            m: expert.zeros_like()?,
+            v: expert.zeros_like()?,
+            adamw: AdamW {
+                beta1: c.betas[0],
+                beta2: c.betas[1],
+                eps: c.eps,
+                weight_decay: c.weight_decay,
+            },
+            clip_norm: c.clip_norm,
+            micro_batch,
+        })
+    }
+
+    /// Records one update of `expert` on `samples` at learning rate `lr` (`step` ≥ 1 counts
+    /// the updates, for AdamW's bias corrections): returns the loss (1,) and `[norm, factor]`
+    /// of the gradient clipping.
+    pub fn record_step(
+        &self,
+        rec: &mut Recorder,
+        expert: &Expert,
+        samples: &[Sample<'_>],
+        lr: f64,
+        step: u64,
+    ) -> Result<(Tensor, Tensor)> {
+        let ctx = rec.context().clone();
+        let c = &expert.config;
+        let micro = match self.micro_batch {
+            0 => samples.len(),
+            m => m,
+        };
+        let denom: f64 = samples
+            .iter()
+            .map(|s| (s.pad.iter().filter(|p| !**p).count() * c.action_dim) as f64)
+            .sum();
+        self.grads.zero(rec)?;
+        let mut loss: Option<Tensor> = None;
+        for part in samples.chunks(micro.max(1)) {
+            let mut batch = TrainBatch::new(&ctx, c, part)?;
+            batch.denom = denom;
+            let l = expert.loss_and_grads(rec, &batch, &self.grads)?;
+            loss = Some(match loss {
+                Some(acc) => ops::add(rec, &acc, &l)?,
+                None => l,
+            });
+        }
+        let loss = loss.ok_or_else(|| invalid("an empty batch"))?;
+        let gp = self.grads.params();
+        let grads: Vec<&Tensor> = gp.iter().map(|p| p.tensor).collect();
+        let coef = ops::clip_factor(rec, &grads, self.clip_norm)?;
+        let (mp, vp) = (self.m.params(), self.v.params());
+        for (((p, g), m), v) in expert.params().iter().zip(&gp).zip(&mp).zip(&vp) {
+            ops::adamw_step(
+                rec,
+                p.tensor,
+                g.tensor,
+                m.tensor,
+                v.tensor,
+                &coef,
+                &self.adamw,
+                lr as f32,
+                step,
+            )?;
+        }
+        Ok((loss, coef))
+    }
+}
+
+pub struct Trainer {
+    /// The policy whose expert trains (f32 weights); its encoders are frozen.
+    pub policy: ParaVla,
+    pub optimizer: Optimizer,
+    pub config: TrainConfig,
+    pub schedule: Schedule,
+    /// Optimiser steps done.
+    pub step: u64,
+    sampler: Sampler,
+    pub normalization: Normalization,
+}
+
+/// Host copies of a step's samples.
+struct Host {
+    vis: Vec<Vec<f32>>,
+    text: Vec<Vec<f32>>,
+    state: Vec<Vec<f32>>,
+    actions: Vec<Vec<f32>>,
+    noise: Vec<Vec<f32>>,
+    t: Vec<f64>,
+    pad: Vec<Vec<bool>>,
+}
+
+impl Host {
+    fn samples(&self) -> Vec<Sample<'_>> {
+        (0..self.t.len())
+            .map(|i| Sample {
+                vis: &self.vis[i],
+                text: &self.text[i],
+                state: &self.state[i],
+                actions: &self.actions[i],
+                noise: &self.noise[i],
+                t: self.t[i],
+                pad: &self.pad[i],
+            })
+            .collect()
+    }
+}
+
+impl Trainer {
+    /// `policy` loaded for training ([`ParaVla::load_as`]), over a dataset of `samples`
+    /// samples normalised with `normalization`.
+    pub fn new(
+        mut policy: ParaVla,
+        config: TrainConfig,
+        normalization: Normalization,
+        samples: usize,
+    ) -> Result<Trainer> {
+        let e = &policy.expert;
+        if e.weight_dtype() != DType::F32 {
+            return Err(invalid(format!(
+                "{}: the expert's weights are {:?}; load it for training (f32)",
+                policy.folder.display(),
+                e.weight_dtype()
+            )));
+        }
+        let optimizer = Optimizer::new(e, &config.optimizer, config.micro_batch)?;
+        policy.normalization = normalization.clone();
+        Ok(Trainer {
+            optimizer,
+            schedule: Schedule::new(&config),
+            sampler: Sampler::new(config.seed, samples),
+            step: 0,
+            config,
+            normalization,
+            policy,
+        })
+    }
+
+    fn host_batch(&mut self, ds: &Dataset, f: &Features) -> Host {
+        let c = &self.policy.expert.config;
+        let (cc, a) = (c.chunk, c.action_dim);
+        let idx = self.sampler.batch(self.step, self.config.batch);
+        let n = &self.normalization;
+        let fl = &self.config.flow;
+        let mut h = Host {
+            vis: vec![],
+            text: vec![],
+            state: vec![],
+            actions: vec![],
+            noise: vec![],
+            t: vec![],
+            pad: vec![],
+        };
+        for (i, &s) in idx.iter().enumerate() {
+            let (chunk, pad) = ds.chunk(s, cc);
+            h.vis.push(f.vis(ds, s).to_vec());
+            h.text.push(f.text[ds.instruction(s)].clone());
+            let st: Vec<f64> = ds.state(s).iter().map(|v| *v as f64).collect();
+            h.state.push(n.state(&st));
+            h.actions.push(
+                chunk
+                    .iter()
+                    .flat_map(|act| {
+                        (0..a).map(move |j| {
+                            ((act[j] - n.action_mean[j] as f64) / n.action_std[j] as f64) as f32
+                        })
+                    })
+                    .collect(),
+            );
+            h.noise.push(self.sampler.noise(self.step, i, cc * a));
+            let u = self.sampler.time_uniform(self.step, i);
+            h.t.push(flow_time(u, fl.time_alpha, fl.time_scale, fl.time_offset));
+            h.pad.push(pad);
+        }
+        h
+    }
+
+    /// The next optimiser step on `ds` (with its frozen features `f`).
+    pub fn step(&mut self, ds: &Dataset, f: &Features) -> Result<StepStats> {
+        let start = std::time::Instant::now();
+        let host = self.host_batch(ds, f);
+        let samples = host.samples();
+        let lr = self.schedule.lr(self.step);
+        let (loss, grad_norm) = self.apply(&samples, lr)?;
+        self.step += 1;
+        if !loss.is_finite() || !grad_norm.is_finite() {
+            return Err(invalid(format!(
+                "step {}: loss {loss}, gradient norm {grad_norm}: training diverged (the weights of the last checkpoint are intact)",
+                self.step
+            )));
+        }
+        Ok(StepStats {
+            step: self.step,
+            loss,
+            lr,
+            grad_norm,
+            samples: samples.len(),
+            seconds: start.elapsed().as_secs_f64(),
+        })
+    }
+
+    /// Loss and gradient norm of one update with `samples` at learning rate `lr`.
+    fn apply(&mut self, samples: &[Sample<'_>], lr: f64) -> Result<(f64, f64)> {
+        let mut rec = self.policy.context().recorder("train step");
+        let (loss, coef) = self.optimizer.record_step(
+            &mut rec,
+            &self.policy.expert,
+            samples,
+            lr,
+            self.step + 1,
+        )?;
+        let rl = rec.read(&loss);
+        let rc = rec.read(&coef);
+        rec.submit();
+        let (l, cf) = (rl.wait()?, rc.wait()?);
+        self.policy.expert.clear_caches();
+        Ok((l[0] as f64, cf[0] as f64))
+    }
+
+    /// The policy checkpoint folder of the current weights (loadable by `paravla eval` and
+    /// `paravla act`): config.json with the encoders' folders as absolute paths and the
+    /// tokenizer copied beside, model.safetensors (f32) with the normalisation statistics.
+    pub fn save_policy(&self, dir: &Path) -> Result<()> {
+        let p = &self.policy;
+        let mut config = p.config.clone();
+        let absolute = |src: &EncoderSource| -> Result<EncoderSource> {
+            Ok(match src {
+                EncoderSource::Folder { path } => {
+                    let full = if path.is_absolute() {
+                        path.clone()
+                    } else {
+                        p.folder.join(path)
+                    };
+                    EncoderSource::Folder {
+                        path: full
+                            .canonicalize()
+                            .map_err(|e| file_err(full.display(), e))?,
+                    }
+                }
+                other => other.clone(),
+            })
+        };
+        config.text_encoder = absolute(&p.config.text_encoder)?;
+        config.vision_encoder = absolute(&p.config.vision_encoder)?;
+        std::fs::create_dir_all(dir).map_err(|e| file_err(dir.display(), e))?;
+        let tokenizer = match (&p.config.tokenizer, &p.config.text_encoder) {
+            (Some(t), _) => Some(p.folder.join(t)),
+            (None, EncoderSource::Folder { path }) => {
+                Some(p.folder.join(path).join("tokenizer.json"))
+            }
+            _ => None,
+        };
+        if let Some(t) = tokenizer.filter(|t| t.is_file()) {
+            let dst = dir.join("tokenizer.json");
+            if t != dst {
+                std::fs::copy(&t, &dst).map_err(|e| file_err(t.display(), e))?;
+            }
+            config.tokenizer = Some(PathBuf::from("tokenizer.json"));
+        }
+        let mut tensors = p.expert.tensors()?;
+        tensors.extend(self.normalization.tensors());
+        checkpoint::write_folder(dir, &config.to_json(), &tensors, DType::F32)?;
+        Ok(())
+    }
+
+    /// AdamW's moments under `m.<name>` and `v.<name>`.
+    pub fn optimizer_tensors(&self) -> Result<Vec<NamedTensor>> {
+        let mut out = Vec::new();
+        for (prefix, e) in [("m", &self.optimizer.m), ("v", &self.optimizer.v)] {
+            for mut t in e.tensors()? {
+                t.name = format!("{prefix}.{}", t.name);
+                out.push(t);
+            }
+        }
+        Ok(out)
+    }
+
+    /// Restores AdamW's moments and the step count (a resumed run).
+    pub fn restore(&mut self, optimizer: &Path, step: u64) -> Result<()> {
+        let bytes = std::fs::read(optimizer).map_err(|e| file_err(optimizer.display(), e))?;
+        let st = safetensors::SafeTensors::deserialize(&bytes)
+            .map_err(|e| file_err(optimizer.display(), e))?;
+        let c = self.policy.expert.config.clone();
+        let ctx = self.policy.context().clone();
+        let (heads, eps) = (self.policy.config.heads, self.policy.config.eps);
+        let load = |prefix: &str| -> Result<Expert> {
+            let mut tensors = Vec::new();
+            for (name, _) in c.tensor_shapes() {
+                let key = format!("{prefix}.{name}");
+                let v = st.tensor(&key).map_err(|_| {
+                    file_err(optimizer.display(), format!("tensor `{key}` is missing"))
+                })?;
+                if v.dtype() != safetensors::Dtype::F32 {
+                    return Err(file_err(
+                        optimizer.display(),
+                        format!("tensor `{key}` is not F32"),
+                    ));
+                }
+                tensors.push(NamedTensor {
+                    name,
+                    shape: v.shape().to_vec(),
+                    data: bytemuck::pod_collect_to_vec(v.data()),
+                });
+            }
+            let ck = Checkpoint::from_tensors(&optimizer.display().to_string(), &tensors)?;
+            Ok(Expert::load(&ctx, &ck, heads, eps)?)
+        };
+        self.optimizer.m = load("m")?;
+        self.optimizer.v = load("v")?;
+        self.step = step;
+        Ok(())
+    }
+}
