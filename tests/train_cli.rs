@@ -404,3 +404,67 @@ fn a_killed_run_resumes_to_the_same_records() {
         "the resumed run ends with other weights"
     );
 }
+
+#[test]
+fn a_lerobot_dataset_written_by_pyarrow_reads_as_its_demonstrations() {
+    let d = tmp("lerobot");
+    let lr = d.join("libero");
+    let r = reference_python(
+        "write_lerobot.py",
+        &[demo(), &lr, Path::new("--first-index"), Path::new("379")],
+    );
+    assert!(r.status.success(), "{}", text(&r));
+    let want = train::dataset::Dataset::open(demo(), None).unwrap();
+    let got = train::dataset::Dataset::open(&lr, Some((379, 806))).unwrap();
+    assert_eq!(got.episodes.len(), 1);
+    let (w, g) = (&want.episodes[0], &got.episodes[0]);
+    assert_eq!(g.instruction, w.instruction);
+    assert_eq!(g.state, w.state);
+    assert_eq!(g.action.len(), w.action.len());
+    for (a, b) in g.action.iter().zip(&w.action) {
+        assert_eq!(a.map(|v| v as f32), b.map(|v| v as f32));
+    }
+    let (fg, fw) = (g.frames().unwrap(), w.frames().unwrap());
+    assert_eq!(fg.size, 112);
+    assert!(
+        fg.agentview == fw.agentview && fg.wrist == fw.wrist,
+        "decoded frames differ"
+    );
+    // episodes outside the range are not read; a range with none is an error naming it
+    let err = train::dataset::Dataset::open(&lr, Some((0, 10)))
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(err.contains("no episodes"), "{err}");
+
+    // the run reads it like a demonstration folder
+    let init = d.join("init");
+    tiny_policy(&init);
+    let out = ok(&cli().output(&[
+        "train",
+        "--policy",
+        init.to_str().unwrap(),
+        "--data",
+        lr.to_str().unwrap(),
+        "--episodes",
+        "379-806",
+        "--steps",
+        "2",
+        "--batch",
+        "4",
+        "--out",
+        d.join("run").to_str().unwrap(),
+        "--quiet",
+    ]));
+    assert!(out.contains("2 steps"), "{out}");
+
+    // a dataset without its state column is named
+    let info = lr.join("meta/info.json");
+    let text_info = std::fs::read_to_string(&info).unwrap();
+    std::fs::write(&info, text_info.replace("\"state\"", "\"joint_state\"")).unwrap();
+    let err = train::dataset::Dataset::open(&lr, None)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(err.contains("info.json") && err.contains("state"), "{err}");
+}

@@ -1,8 +1,10 @@
 //! Training data on disk, read and written without the simulator or the GPU: the project's
-//! demonstration episodes ([`demos`], docs/demonstrations.md). The recorder (eval) writes them,
-//! `paravla sim replay` checks them and training (paravla-train) reads them.
+//! demonstration episodes ([`demos`], docs/demonstrations.md), which the recorder (eval) writes,
+//! `paravla sim replay` checks and training (paravla-train) reads; and LeRobot v2.x datasets
+//! ([`lerobot`], docs/training.md), which training reads.
 
 pub mod demos;
+pub mod lerobot;
 
 #[derive(Debug, thiserror::Error)]
 pub enum Error {

@@ -1,4 +1,5 @@
-//! Training samples from demonstration folders (docs/demonstrations.md): every step t of every
+//! Training samples from demonstration folders (docs/demonstrations.md) or LeRobot v2.x
+//! datasets (`data::lerobot`): every step t of every
 //! episode is a sample — its frames, state and instruction, and the action chunk
 //! `a[t .. t + C]` with the steps past the episode's end padded (a copy of the last action,
 //! flagged as padding, as lerobot's `action_is_pad`). Normalisation statistics (mean and std per
@@ -7,16 +8,43 @@
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
-use data::demos::{self, DemoFolder, DemoMeta, ACTION_DIM, STATE_DIM};
+use std::sync::Arc;
+
+use data::demos::{self, DemoFolder, DemoFrames, ACTION_DIM, STATE_DIM};
+use data::lerobot::LeRobotDataset;
 use models::paravla::{Normalization, ParaVla};
 
 use crate::error::{invalid, Result};
 
+/// Where an episode's frames are.
+pub enum Source {
+    Demo(PathBuf),
+    LeRobot(Arc<LeRobotDataset>, usize),
+}
+
 pub struct Episode {
-    pub file: PathBuf,
-    pub meta: DemoMeta,
+    pub source: Source,
+    pub instruction: String,
     pub state: Vec<[f32; STATE_DIM]>,
     pub action: Vec<[f64; ACTION_DIM]>,
+}
+
+impl Episode {
+    /// Both cameras' frames, decoded.
+    pub fn frames(&self) -> Result<DemoFrames> {
+        Ok(match &self.source {
+            Source::Demo(f) => demos::read_frames(f)?,
+            Source::LeRobot(d, i) => d.frames(*i)?,
+        })
+    }
+
+    /// The file or dataset episode, for messages.
+    pub fn name(&self) -> String {
+        match &self.source {
+            Source::Demo(f) => f.display().to_string(),
+            Source::LeRobot(d, i) => format!("{} episode {i}", d.root.display()),
+        }
+    }
 }
 
 pub struct Dataset {
@@ -26,7 +54,8 @@ pub struct Dataset {
     pub samples: Vec<(usize, usize)>,
 }
 
-/// `A-B` (inclusive) or `A`: episode indices (lines of index.jsonl, from 0).
+/// `A-B` (inclusive) or `A`: episode indices (lines of a demonstration folder's index.jsonl
+/// from 0, or a LeRobot dataset's `episode_index`).
 pub fn parse_range(s: &str) -> Result<(usize, usize)> {
     let bad = || {
         invalid(format!(
@@ -45,6 +74,56 @@ pub fn parse_range(s: &str) -> Result<(usize, usize)> {
 }
 
 impl Dataset {
+    /// A LeRobot v2.x dataset (a folder with meta/info.json) or a demonstration folder.
+    pub fn open(dir: &Path, range: Option<(usize, usize)>) -> Result<Dataset> {
+        if dir.join("meta/info.json").is_file() {
+            Dataset::lerobot(dir, range)
+        } else {
+            Dataset::demos(dir, range)
+        }
+    }
+
+    /// The episodes of a LeRobot dataset whose `episode_index` is in `range` (inclusive).
+    pub fn lerobot(dir: &Path, range: Option<(usize, usize)>) -> Result<Dataset> {
+        let d = Arc::new(LeRobotDataset::open(dir)?);
+        let (mut episodes, mut samples) = (Vec::new(), Vec::new());
+        for ep in &d.episodes {
+            if range.is_some_and(|(a, b)| ep.index < a || ep.index > b) {
+                continue;
+            }
+            let s = d.steps(ep.index)?;
+            if s.action.len() != ep.length {
+                return Err(invalid(format!(
+                    "{} episode {}: {} rows, meta/episodes.jsonl says {}",
+                    dir.display(),
+                    ep.index,
+                    s.action.len(),
+                    ep.length
+                )));
+            }
+            let e = episodes.len();
+            samples.extend((0..s.action.len()).map(|t| (e, t)));
+            episodes.push(Episode {
+                source: Source::LeRobot(d.clone(), ep.index),
+                instruction: s.instruction,
+                state: s.state,
+                action: s.action,
+            });
+        }
+        if samples.is_empty() {
+            return Err(invalid(format!(
+                "{}: no episodes in {range:?} (the dataset has {})",
+                dir.display(),
+                d.episodes.len()
+            )));
+        }
+        Ok(Dataset {
+            source: dir.to_path_buf(),
+            episodes,
+            samples,
+        })
+    }
+
     /// The episodes of a demonstration folder, optionally only indices `range` (inclusive).
     pub fn demos(dir: &Path, range: Option<(usize, usize)>) -> Result<Dataset> {
         let folder = DemoFolder::open(dir)?;
@@ -72,8 +151,8 @@ impl Dataset {
             let e = episodes.len();
             samples.extend((0..d.steps()).map(|t| (e, t)));
             episodes.push(Episode {
-                file: file.clone(),
-                meta: meta.clone(),
+                source: Source::Demo(file.clone()),
+                instruction: d.meta.instruction,
                 state: d.state,
                 action: d.action,
             });
@@ -139,7 +218,7 @@ impl Dataset {
     }
 
     pub fn instruction(&self, s: usize) -> &str {
-        &self.episodes[self.samples[s].0].meta.instruction
+        &self.episodes[self.samples[s].0].instruction
     }
 }
 
@@ -166,18 +245,23 @@ impl Features {
     ) -> Result<Features> {
         let mut text = HashMap::new();
         for e in &ds.episodes {
-            if !text.contains_key(&e.meta.instruction) {
-                text.insert(
-                    e.meta.instruction.clone(),
-                    policy.text_features(&e.meta.instruction)?,
-                );
+            if !text.contains_key(&e.instruction) {
+                text.insert(e.instruction.clone(), policy.text_features(&e.instruction)?);
             }
         }
         let (total, mut done) = (ds.samples.len(), 0);
         let mut vis = Vec::with_capacity(ds.episodes.len());
         let mut per_step = 0;
         for e in &ds.episodes {
-            let frames = demos::read_frames(&e.file)?;
+            let frames = e.frames()?;
+            if frames.agentview.len() != e.action.len() * frames.size * frames.size * 3 {
+                return Err(invalid(format!(
+                    "{}: frames for {} steps, {} actions",
+                    e.name(),
+                    frames.agentview.len() / (frames.size * frames.size * 3).max(1),
+                    e.action.len()
+                )));
+            }
             let steps = e.action.len();
             let mut out = Vec::new();
             for start in (0..steps).step_by(frames_per_submit.max(1)) {

@@ -214,7 +214,7 @@ pub fn run(
             &(serde_json::to_string_pretty(&run_json(o)).expect("json") + "\n"),
         )?;
     }
-    let ds = Dataset::demos(&o.data, o.episodes)?;
+    let ds = Dataset::open(&o.data, o.episodes)?;
     let resume_from = if o.resume {
         last_checkpoint(&o.out)
     } else {
