@@ -6,7 +6,7 @@ pub use crate::ops::attention::cpu::{attention, attention_backward};
 pub use crate::ops::elementwise::cpu::{
     activate, activate_grad, activation_backward, binary, gate_rows, gated, unary,
 };
-pub use crate::ops::embed::cpu::embedding;
+pub use crate::ops::embed::cpu::{embedding, embedding_backward};
 pub use crate::ops::image::cpu::resample_normalize;
 pub use crate::ops::layout::cpu::{concat, slice, transpose};
 pub use crate::ops::loss::cpu::mse_weighted;

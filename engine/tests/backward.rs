@@ -961,3 +961,45 @@ fn clipped_adamw_steps_match_torch_semantics() {
         }
     });
 }
+
+#[test]
+fn embedding_backward_sums_rows_per_token_id() {
+    on_each_adapter(|| {
+        // repeated ids, an unused vocabulary row, odd width; the table gradient accumulates
+        let (vocab, d) = (11, 67);
+        let ids: Vec<u32> = vec![3, 7, 3, 0, 10, 3, 7, 9, 2, 2, 5, 3, 8];
+        let mut r = rng(21);
+        let table = rand_vec(&mut r, vocab * d, 1.0);
+        let dy = rand_vec(&mut r, ids.len() * d, 1.0);
+        let before = rand_vec(&mut r, vocab * d, 1.0);
+        let g = cpu::embedding_backward(&ids, &dy, vocab, d);
+        // the twin against finite differences of L = Σ dy ⊙ gather(ids, table)
+        let gather64 = |t: &[f64]| -> Vec<f64> {
+            ids.iter()
+                .flat_map(|&id| t[id as usize * d..(id as usize + 1) * d].to_vec())
+                .collect()
+        };
+        let fd = numeric_grad(&f64s(&table), |t| dot(&gather64(t), &dy));
+        assert_matches_numeric(&g, &fd, "embedding table");
+        let want: Vec<f32> = before
+            .iter()
+            .zip(&g)
+            .map(|(b, g)| (*b as f64 + g) as f32)
+            .collect();
+        let c = ctx();
+        let dyt = c.upload_f32(&[ids.len(), d], &dy).unwrap();
+        let dtable = c.upload_f32(&[vocab, d], &before).unwrap();
+        let mut rec = c.recorder("embedding backward");
+        ops::embedding_backward(&mut rec, &ids, &dyt, &dtable).unwrap();
+        rec.submit();
+        assert_close(&read(&dtable), &want, TOL, "embedding backward");
+        // an id out of range is named
+        let two = c.upload_f32(&[2, d], &dy[..2 * d]).unwrap();
+        let mut rec = c.recorder("embedding backward");
+        let err = ops::embedding_backward(&mut rec, &[1, 11], &two, &dtable)
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(err.contains("token id 11 at position 1"), "{err}");
+    });
+}

@@ -30,7 +30,7 @@ pub use elementwise::{
     activation, activation_backward, add, binary_into, fill, gate_rows, gated, mul, scale,
     unary_into, Activation, BinaryOp,
 };
-pub use embed::embedding;
+pub use embed::{embedding, embedding_backward};
 pub use image::{pack_taps, resample_normalize, Taps};
 pub use layout::{concat, copy_strided_into, slice, transpose, Strided};
 pub use loss::mse_weighted;
