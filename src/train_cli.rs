@@ -55,6 +55,10 @@ struct RunArgs {
     /// Continue the run in --out from its last checkpoint.
     #[arg(long)]
     resume: bool,
+    /// Cache the frozen visual features here (f16, one file per episode; reused by later runs).
+    /// Without it they are held in memory (f32).
+    #[arg(long)]
+    feature_cache: Option<PathBuf>,
     #[arg(long)]
     quiet: bool,
     #[command(flatten)]
@@ -145,11 +149,15 @@ fn train(a: RunArgs) -> Result<()> {
         out: out.clone(),
         resume: a.resume,
         config,
+        feature_cache: a.feature_cache,
     };
     let s = run::run(&ctx, &opts, &stop, |e| match e {
         Event::Features { done, total } => {
             bar.set_message(format!("frozen features {done}/{total}"))
         }
+        Event::FeaturesReady { encoded, reused } => bar.println(format!(
+            "frozen features: {encoded} episodes encoded, {reused} read from the cache"
+        )),
         Event::Resumed { step } => {
             bar.set_position(step);
             bar.println(format!("resumed after step {step}"));
@@ -171,10 +179,12 @@ fn train(a: RunArgs) -> Result<()> {
     bar.finish_and_clear();
     let fmt = |l: Option<f64>| l.map_or("-".into(), |l| format!("{l:.5}"));
     println!(
-        "{} steps; loss {} → {}; {}",
+        "{} steps; loss {} → {}; frozen features of {} episodes encoded, {} from the cache; {}",
         s.steps,
         fmt(s.first_loss),
         fmt(s.last_loss),
+        s.encoded,
+        s.reused,
         match (&s.final_dir, s.interrupted) {
             (Some(d), _) => format!("policy in {}", d.display()),
             (None, true) => format!("stopped; resume with --resume --out {}", out.display()),

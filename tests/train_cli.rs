@@ -468,3 +468,84 @@ fn a_lerobot_dataset_written_by_pyarrow_reads_as_its_demonstrations() {
         .to_string();
     assert!(err.contains("info.json") && err.contains("state"), "{err}");
 }
+
+#[test]
+fn frozen_features_are_cached_on_disk_keyed_by_weights_and_frames() {
+    let d = tmp("features");
+    let (init, other) = (d.join("init"), d.join("other"));
+    tiny_policy(&init);
+    ok(&cli().output(&[
+        "init",
+        "paravla",
+        "--config",
+        "tiny",
+        "--out",
+        other.to_str().unwrap(),
+        "--tokenizer",
+        &tokenizer(),
+        "--image-size",
+        "112",
+        "--seed",
+        "2",
+    ]));
+    let cache = d.join("cache");
+    let train = |policy: &Path, out: &str, cached: bool| -> String {
+        let run = d.join(out);
+        let mut args = vec![
+            "train",
+            "--policy",
+            policy.to_str().unwrap(),
+            "--data",
+            demo().to_str().unwrap(),
+            "--steps",
+            "3",
+            "--batch",
+            "4",
+            "--out",
+            run.to_str().unwrap(),
+            "--quiet",
+        ]
+        .into_iter()
+        .map(String::from)
+        .collect::<Vec<_>>();
+        if cached {
+            args.extend(["--feature-cache".into(), cache.display().to_string()]);
+        }
+        ok(&cli().output(&args.iter().map(String::as_str).collect::<Vec<_>>()))
+    };
+    let losses = |out: &str| -> Vec<f64> {
+        records(&d.join(out).join("metrics.jsonl"))
+            .iter()
+            .map(|r| r["loss"].as_f64().unwrap())
+            .collect()
+    };
+    let files = || std::fs::read_dir(&cache).unwrap().count();
+    let first = train(&init, "a", true);
+    assert!(
+        first.contains("1 episodes encoded, 0 from the cache"),
+        "{first}"
+    );
+    assert_eq!(files(), 1);
+    let again = train(&init, "b", true);
+    assert!(
+        again.contains("0 episodes encoded, 1 from the cache"),
+        "{again}"
+    );
+    assert_eq!(
+        losses("a"),
+        losses("b"),
+        "cached features give other losses"
+    );
+    // in memory (f32) the losses differ from the f16 cache's only by its rounding
+    train(&init, "c", false);
+    for (x, y) in losses("a").iter().zip(losses("c")) {
+        assert!((x - y).abs() <= 1e-2 * y, "f16 cache {x} vs f32 {y}");
+    }
+    // other vision weights: the cache does not answer for them
+    let third = train(&other, "d", true);
+    assert!(
+        third.contains("1 episodes encoded, 0 from the cache"),
+        "{third}"
+    );
+    assert_eq!(files(), 2);
+}

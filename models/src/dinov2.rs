@@ -147,6 +147,9 @@ pub struct Dinov2 {
     pub(crate) pos_cache: PositionTables,
     /// Overrides the device's binding limit that decides the sub-batch size (tests).
     pub binding_limit: Option<u64>,
+    /// Identifies the weights: the checkpoint's digest, or the random preset's name and seed
+    /// (keys cached features).
+    pub fingerprint: u64,
 }
 
 impl Dinov2 {
@@ -235,6 +238,7 @@ impl Dinov2 {
         let kdim = cfg.channels * cfg.patch * cfg.patch;
         let conv = "embeddings.patch_embeddings.projection";
         Ok(Dinov2 {
+            fingerprint: ck.fingerprint,
             // the Conv2d (D, C, p, p) as the (D, C·p·p) matrix of im2col's patch rows
             patch: Linear {
                 w: w.tensor(

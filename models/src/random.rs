@@ -378,6 +378,7 @@ pub fn dinov2(ctx: &Context, config: Dinov2Config, seed: u64) -> Result<Dinov2> 
     let kdim = c.channels * c.patch * c.patch;
     let patch_w = g.weight(&[d, c.channels, c.patch, c.patch], fan_in(kdim))?;
     g.finish();
+    let fingerprint = crate::checkpoint::digest(seed, format!("random dinov2 {c:?}").as_bytes());
     Ok(Dinov2 {
         patch: Linear {
             w: patch_w.reshape(&[d, kdim])?,
@@ -392,5 +393,6 @@ pub fn dinov2(ctx: &Context, config: Dinov2Config, seed: u64) -> Result<Dinov2> 
         ctx: ctx.clone(),
         pos_cache: RefCell::new(HashMap::new()),
         binding_limit: None,
+        fingerprint,
     })
 }

@@ -5,14 +5,13 @@
 //! flagged as padding, as lerobot's `action_is_pad`). Normalisation statistics (mean and std per
 //! dimension, over every step) come from the training data.
 
-use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 use std::sync::Arc;
 
 use data::demos::{self, DemoFolder, DemoFrames, ACTION_DIM, STATE_DIM};
 use data::lerobot::LeRobotDataset;
-use models::paravla::{Normalization, ParaVla};
+use models::paravla::Normalization;
 
 use crate::error::{invalid, Result};
 
@@ -219,81 +218,5 @@ impl Dataset {
 
     pub fn instruction(&self, s: usize) -> &str {
         &self.episodes[self.samples[s].0].instruction
-    }
-}
-
-/// The frozen encoders' outputs for every sample, computed once (T5 and DINOv2 do not train):
-/// the text features per instruction and the visual features per step, in memory (f32).
-/// Frames of any size are resized to the policy's `image_size` by its own preprocessing.
-pub struct Features {
-    /// (L, txt_dim) per instruction.
-    pub text: HashMap<String, Vec<f32>>,
-    /// Per episode, (T, cameras·Tv, vis_dim).
-    pub vis: Vec<Vec<f32>>,
-    /// Values per step: cameras·Tv·vis_dim.
-    pub per_step: usize,
-}
-
-impl Features {
-    /// Runs the policy's T5 and DINOv2 over the dataset (`frames_per_submit` steps per
-    /// recording); `progress(done, total)` after each.
-    pub fn compute(
-        policy: &ParaVla,
-        ds: &Dataset,
-        frames_per_submit: usize,
-        mut progress: impl FnMut(usize, usize),
-    ) -> Result<Features> {
-        let mut text = HashMap::new();
-        for e in &ds.episodes {
-            if !text.contains_key(&e.instruction) {
-                text.insert(e.instruction.clone(), policy.text_features(&e.instruction)?);
-            }
-        }
-        let (total, mut done) = (ds.samples.len(), 0);
-        let mut vis = Vec::with_capacity(ds.episodes.len());
-        let mut per_step = 0;
-        for e in &ds.episodes {
-            let frames = e.frames()?;
-            if frames.agentview.len() != e.action.len() * frames.size * frames.size * 3 {
-                return Err(invalid(format!(
-                    "{}: frames for {} steps, {} actions",
-                    e.name(),
-                    frames.agentview.len() / (frames.size * frames.size * 3).max(1),
-                    e.action.len()
-                )));
-            }
-            let steps = e.action.len();
-            let mut out = Vec::new();
-            for start in (0..steps).step_by(frames_per_submit.max(1)) {
-                let end = (start + frames_per_submit.max(1)).min(steps);
-                let mut pixels =
-                    Vec::with_capacity((end - start) * 2 * frames.size * frames.size * 3);
-                for t in start..end {
-                    let (av, wr) = frames.at(t);
-                    pixels.extend_from_slice(av);
-                    pixels.extend_from_slice(wr);
-                }
-                let ctx = policy.context();
-                let mut rec = ctx.recorder("frozen vision features");
-                let v = policy.record_vision(&mut rec, &pixels, end - start, frames.size)?;
-                per_step = v.len() / (end - start);
-                let r = rec.read(&v);
-                rec.submit();
-                out.extend(r.wait()?);
-                done += end - start;
-                progress(done, total);
-            }
-            vis.push(out);
-        }
-        Ok(Features {
-            text,
-            vis,
-            per_step,
-        })
-    }
-
-    pub fn vis(&self, ds: &Dataset, s: usize) -> &[f32] {
-        let (e, t) = ds.samples[s];
-        &self.vis[e][t * self.per_step..(t + 1) * self.per_step]
     }
 }

@@ -4,8 +4,9 @@
 //! - [`config`]: the recipe (`train.toml`), lerobot's SmolVLA/pi0 defaults;
 //! - [`schedule`]: warmup and cosine decay of the learning rate;
 //! - [`sampler`]: data order, flow noise and times from the seed and the step (resumable);
-//! - [`dataset`]: samples and normalisation statistics from demonstration folders, and the
-//!   frozen features;
+//! - [`dataset`]: samples and normalisation statistics from demonstration folders and LeRobot
+//!   datasets;
+//! - [`features`]: the frozen encoders' outputs, in memory or in an f16 cache on disk;
 //! - [`trainer`]: one optimiser step in one submit (forward, backward, clip, AdamW);
 //! - [`run`]: the resumable run folder behind `paravla train`;
 //! - [`grad`]: `paravla train grad`, one batch's loss and gradients.
@@ -14,6 +15,7 @@ pub mod bench;
 pub mod config;
 pub mod dataset;
 pub mod error;
+pub mod features;
 pub mod grad;
 pub mod run;
 pub mod sampler;

@@ -21,8 +21,9 @@ use engine::Context;
 use models::paravla::ParaVla;
 
 use crate::config::TrainConfig;
-use crate::dataset::{Dataset, Features};
+use crate::dataset::Dataset;
 use crate::error::{file_err, invalid, Result};
+use crate::features::Features;
 use crate::trainer::{StepStats, Trainer};
 
 pub const FORMAT: &str = "paravla-train/1";
@@ -34,6 +35,8 @@ pub struct RunOptions {
     pub out: PathBuf,
     pub resume: bool,
     pub config: TrainConfig,
+    /// Where the frozen visual features are cached (f16); None: in memory (f32).
+    pub feature_cache: Option<PathBuf>,
 }
 
 pub enum Event<'a> {
@@ -41,6 +44,11 @@ pub enum Event<'a> {
     Features {
         done: usize,
         total: usize,
+    },
+    /// Frozen features of `encoded` episodes computed, `reused` read from the cache.
+    FeaturesReady {
+        encoded: usize,
+        reused: usize,
     },
     /// Training resumes after `step` steps.
     Resumed {
@@ -59,6 +67,9 @@ pub struct RunSummary {
     pub last_loss: Option<f64>,
     pub final_dir: Option<PathBuf>,
     pub interrupted: bool,
+    /// Episodes whose frozen features were computed, and read from the cache.
+    pub encoded: usize,
+    pub reused: usize,
 }
 
 fn write(path: &Path, text: &str) -> Result<()> {
@@ -73,6 +84,7 @@ fn run_json(o: &RunOptions) -> serde_json::Value {
         "policy": o.policy.display().to_string(),
         "data": o.data.display().to_string(),
         "episodes": o.episodes.map(|(a, b)| format!("{a}-{b}")),
+        "vision_features": if o.feature_cache.is_some() { "f16 cache" } else { "f32 in memory" },
     })
 }
 
@@ -228,9 +240,17 @@ pub fn run(
         Some(_) => policy.normalization.clone(),
         None => ds.normalization(),
     };
-    let feats = Features::compute(&policy, &ds, 16, |done, total| {
-        on(Event::Features { done, total })
-    })?;
+    let feats = Features::compute(
+        &policy,
+        &ds,
+        16,
+        o.feature_cache.as_deref(),
+        |done, total| on(Event::Features { done, total }),
+    )?;
+    on(Event::FeaturesReady {
+        encoded: feats.encoded,
+        reused: feats.reused,
+    });
     let mut t = Trainer::new(policy, c.clone(), normalization, ds.samples.len())?;
     let metrics = o.out.join("metrics.jsonl");
     let mut losses = match &resume_from {
@@ -293,5 +313,7 @@ pub fn run(
         last_loss: losses.last().copied(),
         final_dir,
         interrupted,
+        encoded: feats.encoded,
+        reused: feats.reused,
     })
 }

@@ -15,8 +15,9 @@ use models::expert::{Expert, Sample, TrainBatch};
 use models::paravla::{EncoderSource, Normalization, ParaVla};
 
 use crate::config::{OptimizerConfig, TrainConfig};
-use crate::dataset::{Dataset, Features};
+use crate::dataset::Dataset;
 use crate::error::{file_err, invalid, Result};
+use crate::features::Features;
 use crate::sampler::{flow_time, Sampler};
 use crate::schedule::Schedule;
 
@@ -185,7 +186,7 @@ impl Trainer {
         })
     }
 
-    fn host_batch(&mut self, ds: &Dataset, f: &Features) -> Host {
+    fn host_batch(&mut self, ds: &Dataset, f: &Features) -> Result<Host> {
         let c = &self.policy.expert.config;
         let (cc, a) = (c.chunk, c.action_dim);
         let idx = self.sampler.batch(self.step, self.config.batch);
@@ -202,7 +203,7 @@ impl Trainer {
         };
         for (i, &s) in idx.iter().enumerate() {
             let (chunk, pad) = ds.chunk(s, cc);
-            h.vis.push(f.vis(ds, s).to_vec());
+            h.vis.push(f.vis(ds, s)?);
             h.text.push(f.text[ds.instruction(s)].clone());
             let st: Vec<f64> = ds.state(s).iter().map(|v| *v as f64).collect();
             h.state.push(n.state(&st));
@@ -221,13 +222,13 @@ impl Trainer {
             h.t.push(flow_time(u, fl.time_alpha, fl.time_scale, fl.time_offset));
             h.pad.push(pad);
         }
-        h
+        Ok(h)
     }
 
     /// The next optimiser step on `ds` (with its frozen features `f`).
     pub fn step(&mut self, ds: &Dataset, f: &Features) -> Result<StepStats> {
         let start = std::time::Instant::now();
-        let host = self.host_batch(ds, f);
+        let host = self.host_batch(ds, f)?;
         let samples = host.samples();
         let lr = self.schedule.lr(self.step);
         let (loss, grad_norm) = self.apply(&samples, lr)?;
