@@ -4,15 +4,17 @@ use std::path::PathBuf;
 
 use anyhow::{bail, Context as _, Result};
 use clap::Args;
-use models::t5::{T5Encoder, TokenBatch};
-use models::tokenizer::T5Tokenizer;
+use models::t5::TokenBatch;
+use models::text::TextEncoder;
+use models::tokenizer::TextTokenizer;
 use serde_json::json;
 
 use crate::DeviceArgs;
 
 #[derive(Args)]
 pub struct EncodeTextArgs {
-    /// Hugging Face T5 folder (config.json, model.safetensors; tokenizer.json for --text).
+    /// Hugging Face text encoder folder, T5 or BERT by its config's model_type (config.json,
+    /// model.safetensors; tokenizer.json for --text).
     #[arg(long)]
     encoder: PathBuf,
     /// Instructions to encode (a padded batch).
@@ -57,9 +59,19 @@ fn ids_from_json(path: &PathBuf) -> Result<TokenBatch> {
                 r.as_array()
                     .with_context(|| format!("{}: {k}[{i}] must be a list", path.display()))?
                     .iter()
-                    .map(|x| {
-                        x.as_u64().map(|x| x as u32).with_context(|| {
-                            format!("{}: {k}[{i}] holds a non-integer", path.display())
+                    .enumerate()
+                    .map(|(j, x)| {
+                        let n = x.as_u64().with_context(|| {
+                            format!(
+                                "{}: {k}[{i}][{j}] is {x}, not a non-negative integer",
+                                path.display()
+                            )
+                        })?;
+                        u32::try_from(n).ok().with_context(|| {
+                            format!(
+                                "{}: {k}[{i}][{j}] = {n} does not fit a u32 token id",
+                                path.display()
+                            )
                         })
                     })
                     .collect()
@@ -70,6 +82,16 @@ fn ids_from_json(path: &PathBuf) -> Result<TokenBatch> {
     let ids = rows("input_ids")?.with_context(|| format!("{}: no `input_ids`", path.display()))?;
     let mask =
         rows("attention_mask")?.unwrap_or_else(|| ids.iter().map(|r| vec![1; r.len()]).collect());
+    if let Some((i, j, m)) = mask
+        .iter()
+        .enumerate()
+        .find_map(|(i, r)| r.iter().position(|&m| m > 1).map(|j| (i, j, r[j])))
+    {
+        bail!(
+            "{}: attention_mask[{i}][{j}] = {m} (masks are 0 or 1)",
+            path.display()
+        );
+    }
     if ids.iter().chain(&mask).any(|r| r.len() != ids[0].len()) {
         bail!(
             "{}: every input_ids and attention_mask row must have the same length",
@@ -81,14 +103,14 @@ fn ids_from_json(path: &PathBuf) -> Result<TokenBatch> {
 
 pub fn encode_text(a: EncodeTextArgs) -> Result<()> {
     let ctx = a.device.context()?;
-    let enc = T5Encoder::load(&ctx, &a.encoder)?;
+    let enc = TextEncoder::load(&ctx, &a.encoder)?;
     let batch = match &a.input_ids {
         Some(p) => ids_from_json(p)?,
         None => {
             if a.text.is_empty() {
                 bail!("give --text \"...\" or --input-ids FILE.json");
             }
-            let tok = T5Tokenizer::from_file(
+            let tok = TextTokenizer::from_file(
                 &a.tokenizer
                     .clone()
                     .unwrap_or_else(|| a.encoder.join("tokenizer.json")),
@@ -102,7 +124,7 @@ pub fn encode_text(a: EncodeTextArgs) -> Result<()> {
         }
     };
     let y = enc.encode(&batch)?;
-    let (b, l, d) = (batch.ids.len(), batch.len(), enc.config.d_model);
+    let (b, l, d) = (batch.ids.len(), batch.len(), enc.width());
     let yb: Vec<u8> = y.iter().flat_map(|v| v.to_le_bytes()).collect();
     let ib: Vec<u8> = batch
         .ids
@@ -131,8 +153,9 @@ pub fn encode_text(a: EncodeTextArgs) -> Result<()> {
     safetensors::serialize_to_file(tensors, None, &a.out)
         .with_context(|| format!("writing {}", a.out.display()))?;
     eprintln!(
-        "encoded {b} sequence(s) of length {l} with {} ({:?}) -> {}",
+        "encoded {b} sequence(s) of length {l} with {} ({}, {:?}) -> {}",
         a.encoder.display(),
+        enc.kind(),
         ctx.backend(),
         a.out.display()
     );
@@ -140,7 +163,7 @@ pub fn encode_text(a: EncodeTextArgs) -> Result<()> {
 }
 
 pub fn tokenize(a: TokenizeArgs) -> Result<()> {
-    let tok = T5Tokenizer::from_file(&a.tokenizer)?;
+    let tok = TextTokenizer::from_file(&a.tokenizer)?;
     let e = tok.encode(&a.text)?;
     if a.json {
         println!(

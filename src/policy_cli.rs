@@ -24,9 +24,11 @@ pub struct InitParavlaArgs {
     config: String,
     #[arg(long)]
     out: PathBuf,
-    /// Hugging Face T5 folder (paper configs; default: random t5-large at load).
-    #[arg(long)]
-    t5: Option<PathBuf>,
+    /// Hugging Face text encoder folder, T5 or BERT (e.g. third_party/all-MiniLM-L6-v2, which
+    /// setup fetches); its tokenizer.json is used unless --tokenizer is given. Default: random
+    /// t5-large at load (paper configs), a small random T5 written beside it (tiny).
+    #[arg(long, alias = "t5")]
+    text_encoder: Option<PathBuf>,
     /// Hugging Face DINOv2 folder (paper configs; default: random dinov2-large at load).
     #[arg(long)]
     dinov2: Option<PathBuf>,
@@ -58,7 +60,7 @@ pub fn init(c: InitCommand) -> Result<()> {
         &InitOptions {
             preset,
             seed: a.seed,
-            t5: a.t5,
+            text_encoder: a.text_encoder,
             dinov2: a.dinov2,
             tokenizer: a.tokenizer,
             image_size: a.image_size,

@@ -549,3 +549,71 @@ fn frozen_features_are_cached_on_disk_keyed_by_weights_and_frames() {
     );
     assert_eq!(files(), 2);
 }
+
+#[test]
+fn a_policy_over_the_pretrained_minilm_text_encoder_trains_and_acts() {
+    let d = tmp("minilm");
+    let init = d.join("init");
+    let minilm = testkit::minilm();
+    ok(&cli().output(&[
+        "init",
+        "paravla",
+        "--config",
+        "tiny",
+        "--out",
+        init.to_str().unwrap(),
+        "--text-encoder",
+        minilm.to_str().unwrap(),
+        "--image-size",
+        "112",
+        "--seed",
+        "5",
+    ]));
+    // the checkpoint names the encoder folder (its tokenizer.json is used) and reads its width
+    let cfg = testkit::json(&init.join("config.json"));
+    let named = PathBuf::from(cfg["text_encoder"]["path"].as_str().unwrap());
+    assert_eq!(named, std::fs::canonicalize(&minilm).unwrap());
+    assert!(!init.join("text_encoder").exists());
+    let wb = st::read(&init.join("model.safetensors"));
+    assert_eq!(
+        st::shape(&SafeTensors::deserialize(&wb).unwrap(), "txt.proj.weight")[1],
+        384
+    );
+    let config = d.join("train.toml");
+    std::fs::write(
+        &config,
+        "seed = 3\n[optimizer]\nlr = 0.005\n[schedule]\nwarmup_steps = 5\ndecay_steps = 120\ndecay_lr = 0.0005\n",
+    )
+    .unwrap();
+    let run = d.join("run");
+    ok(&cli().output(&[
+        "train",
+        "--policy",
+        init.to_str().unwrap(),
+        "--data",
+        demo().to_str().unwrap(),
+        "--config",
+        config.to_str().unwrap(),
+        "--steps",
+        "120",
+        "--batch",
+        "8",
+        "--out",
+        run.to_str().unwrap(),
+        "--quiet",
+    ]));
+    let loss: Vec<f64> = records(&run.join("metrics.jsonl"))
+        .iter()
+        .map(|r| r["loss"].as_f64().unwrap())
+        .collect();
+    let last = loss[100..].iter().sum::<f64>() / 20.0;
+    println!("loss: first {:.4}, mean of the last 20 {last:.4}", loss[0]);
+    assert!(last < loss[0] / 2.0, "loss {} → {last}", loss[0]);
+    let trained = act_on_demo(&run.join("final"), 20, &d);
+    let untrained = act_on_demo(&init, 20, &d);
+    println!("mean |chunk − demonstration| / std: trained {trained:.3}, initial {untrained:.3}");
+    assert!(
+        trained < untrained,
+        "trained {trained}, initial {untrained}"
+    );
+}

@@ -1,9 +1,10 @@
 //! ParaVLA and GSR models on `engine` (docs/models/): checkpoint loading, a layer vocabulary
-//! ([`nn`]), the T5 text encoder and its tokenizer, DINOv2 with GPU preprocessing, the
+//! ([`nn`]), the text encoders (T5, BERT) and their tokenizer, DINOv2 with GPU preprocessing, the
 //! flow-matching action expert, ParaVLA as a [`policy::Policy`], random-initialised models for
 //! benchmarks, and the model benchmarks.
 
 pub mod bench;
+pub mod bert;
 pub mod checkpoint;
 pub mod dinov2;
 pub mod error;
@@ -16,6 +17,7 @@ pub mod random;
 pub mod registry;
 pub mod resample;
 pub mod t5;
+pub mod text;
 pub mod text_cache;
 pub mod tokenizer;
 

@@ -12,7 +12,7 @@ use std::sync::Arc;
 
 use crate::checkpoint::digest;
 use crate::t5::{T5Encoder, TokenBatch};
-use crate::tokenizer::T5Tokenizer;
+use crate::tokenizer::TextTokenizer;
 
 #[derive(Clone, Debug, PartialEq)]
 pub struct TextFeatures {
@@ -67,7 +67,7 @@ impl TextFeatureCache {
         })
     }
 
-    fn key(enc: &T5Encoder, tok: &T5Tokenizer, text: &str) -> u64 {
+    fn key(enc: &T5Encoder, tok: &TextTokenizer, text: &str) -> u64 {
         digest(
             digest(
                 enc.fingerprint ^ tok.fingerprint.rotate_left(17),
@@ -140,7 +140,7 @@ impl TextFeatureCache {
     pub fn get(
         &mut self,
         enc: &T5Encoder,
-        tok: &T5Tokenizer,
+        tok: &TextTokenizer,
         text: &str,
     ) -> Result<Arc<TextFeatures>, CacheError> {
         let key = Self::key(enc, tok, text);

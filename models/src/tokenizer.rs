@@ -1,5 +1,8 @@
-//! T5 tokenisation with the `tokenizers` crate from a folder's `tokenizer.json` (SentencePiece
-//! Unigram; the file's post-processor appends `</s>`, id 1, as T5 does; no BOS).
+//! Tokenisation with the `tokenizers` crate from a folder's `tokenizer.json`, as the model's
+//! own post-processor defines it: T5's SentencePiece Unigram appends `</s>` (id 1, no BOS);
+//! BERT's WordPiece wraps the text in `[CLS] … [SEP]`. Padding and truncation stored in the file
+//! are switched off (all-MiniLM-L6-v2's pads and truncates at 128): an instruction is encoded at
+//! its exact length, and an encoder with a length limit says so when it is exceeded.
 
 use std::path::Path;
 
@@ -13,7 +16,7 @@ pub enum TokenizerError {
     Encode { text: String, message: String },
 }
 
-pub struct T5Tokenizer {
+pub struct TextTokenizer {
     inner: tokenizers::Tokenizer,
     /// Digest of the tokenizer.json bytes (for feature caches).
     pub fingerprint: u64,
@@ -26,22 +29,27 @@ pub struct Encoded {
     pub tokens: Vec<String>,
 }
 
-impl T5Tokenizer {
-    pub fn from_file(path: &Path) -> Result<T5Tokenizer, TokenizerError> {
+impl TextTokenizer {
+    pub fn from_file(path: &Path) -> Result<TextTokenizer, TokenizerError> {
         let load = |m: String| TokenizerError::Load {
             path: path.display().to_string(),
             message: m,
         };
         let bytes = std::fs::read(path).map_err(|e| load(e.to_string()))?;
-        let inner = tokenizers::Tokenizer::from_bytes(&bytes).map_err(|e| load(e.to_string()))?;
-        Ok(T5Tokenizer {
+        let mut inner =
+            tokenizers::Tokenizer::from_bytes(&bytes).map_err(|e| load(e.to_string()))?;
+        inner.with_padding(None);
+        inner
+            .with_truncation(None)
+            .map_err(|e| load(e.to_string()))?;
+        Ok(TextTokenizer {
             inner,
             fingerprint: crate::checkpoint::digest(0x9e37_79b9, &bytes),
         })
     }
 
     /// `tokenizer.json` in a model folder.
-    pub fn from_folder(folder: &Path) -> Result<T5Tokenizer, TokenizerError> {
+    pub fn from_folder(folder: &Path) -> Result<TextTokenizer, TokenizerError> {
         Self::from_file(&folder.join("tokenizer.json"))
     }
 

@@ -7,7 +7,7 @@ use std::path::Path;
 
 use models::t5::T5Encoder;
 use models::text_cache::TextFeatureCache;
-use models::tokenizer::T5Tokenizer;
+use models::tokenizer::TextTokenizer;
 
 fn copy_dir(from: &Path, to: &Path) {
     std::fs::create_dir_all(to).unwrap();
@@ -29,7 +29,7 @@ fn cache_hits_only_for_the_same_checkpoint_tokenizer_and_text() {
     let tmp = std::env::temp_dir().join(format!("paravla-cache-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&tmp);
     let enc = T5Encoder::load(&ctx, &fixtures().join("t5_relu")).unwrap();
-    let tok = T5Tokenizer::from_folder(&fixtures().join("tokenizer")).unwrap();
+    let tok = TextTokenizer::from_folder(&fixtures().join("tokenizer")).unwrap();
     // texts whose ids fit the tiny encoder's 320-token vocabulary
     let (a, b) = (
         "open the middle drawer of the cabinet",
@@ -78,7 +78,7 @@ fn cache_hits_only_for_the_same_checkpoint_tokenizer_and_text() {
     let mut t = std::fs::read_to_string(&tj).unwrap();
     t.push('\n');
     std::fs::write(&tj, t).unwrap();
-    let tok2 = T5Tokenizer::from_folder(&tdir).unwrap();
+    let tok2 = TextTokenizer::from_folder(&tdir).unwrap();
     c2.get(&enc, &tok2, a).unwrap();
     assert_eq!(c2.encodes, 2);
 
@@ -105,7 +105,7 @@ fn cache_hits_only_for_the_same_checkpoint_tokenizer_and_text() {
 fn empty_instructions_are_refused() {
     let ctx = testkit::ctx();
     let enc = T5Encoder::load(&ctx, &fixtures().join("t5_relu")).unwrap();
-    let tok = T5Tokenizer::from_folder(&fixtures().join("tokenizer")).unwrap();
+    let tok = TextTokenizer::from_folder(&fixtures().join("tokenizer")).unwrap();
     let mut c = TextFeatureCache::new(None).unwrap();
     assert!(c
         .get(&enc, &tok, "  ")

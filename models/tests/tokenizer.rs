@@ -1,9 +1,9 @@
-//! Tokenizer ids identical to Hugging Face's T5TokenizerFast (tokenizers 0.21.4) on the
+//! Tokenizer ids identical to Hugging Face's TextTokenizerFast (tokenizers 0.21.4) on the
 //! fixture's 20 sentences.
 
 use std::path::PathBuf;
 
-use models::tokenizer::T5Tokenizer;
+use models::tokenizer::TextTokenizer;
 
 fn dir() -> PathBuf {
     std::env::var_os("PARAVLA_SHARED")
@@ -14,7 +14,7 @@ fn dir() -> PathBuf {
 
 #[test]
 fn ids_and_pieces_match_the_fixture() {
-    let tok = T5Tokenizer::from_folder(&dir()).unwrap();
+    let tok = TextTokenizer::from_folder(&dir()).unwrap();
     let io: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(dir().join("io.json")).unwrap()).unwrap();
     let tests = io["tests"].as_array().unwrap();
@@ -47,7 +47,7 @@ fn ids_and_pieces_match_the_fixture() {
         tok.encode_instruction("a").unwrap(),
         tok.encode("a").unwrap()
     );
-    assert!(T5Tokenizer::from_file(&dir().join("nope.json"))
+    assert!(TextTokenizer::from_file(&dir().join("nope.json"))
         .err()
         .unwrap()
         .to_string()

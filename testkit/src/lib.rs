@@ -8,7 +8,7 @@
 //!   lavapipe and the machine's GPU; or comma-separated name fragments), naming the adapter in a
 //!   failure. `scripts/conformance.sh` runs the kernel and model parity suites that way.
 //! - **Data paths**: [`shared`] (`../shared` or `PARAVLA_SHARED`), [`fixtures`], [`libero_assets`],
-//!   [`tmp`].
+//!   [`minilm`], [`tmp`].
 //! - **Closeness**: [`assert_close`] (relative to max |ref|, NaN-poisoned outputs caught),
 //!   [`poisoned`], random inputs [`rng`] and [`rand_vec`].
 //! - **safetensors**: [`st`].
@@ -35,6 +35,22 @@ pub fn shared() -> PathBuf {
 /// The tiny Hugging Face checkpoints with their reference inputs and outputs.
 pub fn fixtures() -> PathBuf {
     shared().join("fixtures/models")
+}
+
+/// sentence-transformers' all-MiniLM-L6-v2 as scripts/setup_minilm.sh fetches it:
+/// `PARAVLA_MINILM`, else third_party/all-MiniLM-L6-v2 of the repository (test.sh runs setup).
+pub fn minilm() -> PathBuf {
+    let p = std::env::var_os("PARAVLA_MINILM")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| {
+            PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../third_party/all-MiniLM-L6-v2")
+        });
+    assert!(
+        p.join("model.safetensors").is_file(),
+        "{}: no all-MiniLM-L6-v2 (run scripts/setup_minilm.sh)",
+        p.display()
+    );
+    p
 }
 
 /// The LIBERO meshes and textures: `PARAVLA_LIBERO_ASSETS`, else ../shared's copy.

@@ -14,7 +14,7 @@ use crate::expert::ExpertConfig;
 use crate::preprocess::Resize;
 use crate::random;
 use crate::t5::T5Config;
-use crate::tokenizer::T5Tokenizer;
+use crate::tokenizer::TextTokenizer;
 
 /// Preset sizes for `paravla init paravla`.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -91,8 +91,9 @@ impl Preset {
 pub struct InitOptions {
     pub preset: Preset,
     pub seed: u64,
-    /// Hugging Face folders for the encoders (paper presets; random presets otherwise).
-    pub t5: Option<PathBuf>,
+    /// Hugging Face folders for the encoders (random presets otherwise); the text encoder may be
+    /// T5 or BERT, for every preset.
+    pub text_encoder: Option<PathBuf>,
     pub dinov2: Option<PathBuf>,
     /// tokenizer.json copied into the checkpoint.
     pub tokenizer: Option<PathBuf>,
@@ -112,6 +113,19 @@ fn width_of(folder: &Path, field: &str) -> Result<usize> {
         .as_u64()
         .map(|x| x as usize)
         .ok_or_else(|| file_err(p.display(), format!("missing integer field `{field}`")))
+}
+
+/// The token-feature width of a text encoder folder: `hidden_size` for BERT, `d_model` for T5.
+fn text_width_of(folder: &Path) -> Result<usize> {
+    let p = folder.join("config.json");
+    let text = std::fs::read_to_string(&p).map_err(|e| file_err(p.display(), e))?;
+    let v: serde_json::Value = serde_json::from_str(&text).map_err(|e| file_err(p.display(), e))?;
+    let field = if v["model_type"] == "bert" {
+        "hidden_size"
+    } else {
+        "d_model"
+    };
+    width_of(folder, field)
 }
 
 /// Writes a random-initialised ParaVLA checkpoint into `dir` (created; an existing
@@ -142,20 +156,35 @@ pub fn init(dir: &Path, o: &InitOptions) -> Result<ParaVlaConfig> {
         tokenizer = Some(PathBuf::from("tokenizer.json"));
     }
     let folder = |p: &str| EncoderSource::Folder { path: p.into() };
+    let given_text = match &o.text_encoder {
+        Some(p) => {
+            ec.txt_dim = text_width_of(p)?;
+            // an absolute path: the checkpoint folder may move, the encoder stays
+            let abs = std::fs::canonicalize(p).map_err(|e| file_err(p.display(), e))?;
+            Some(EncoderSource::Folder { path: abs })
+        }
+        None => None,
+    };
     let (text_encoder, vision_encoder) = if o.preset == Preset::Tiny {
-        let vocab = match &o.tokenizer {
-            Some(t) => T5Tokenizer::from_file(t)
-                .map_err(|e| file_err(t.display(), e))?
-                .vocab_size(),
-            None => 32128,
+        let text_encoder = match given_text {
+            Some(t) => t,
+            None => {
+                let vocab = match &o.tokenizer {
+                    Some(t) => TextTokenizer::from_file(t)
+                        .map_err(|e| file_err(t.display(), e))?
+                        .vocab_size(),
+                    None => 32128,
+                };
+                let t5 = o.preset.t5(vocab);
+                checkpoint::write_folder(
+                    &dir.join("text_encoder"),
+                    &random::t5_hf_config(&t5),
+                    &random::t5_tensors(&t5, o.seed ^ 0x75),
+                    o.dtype,
+                )?;
+                folder("text_encoder")
+            }
         };
-        let t5 = o.preset.t5(vocab);
-        checkpoint::write_folder(
-            &dir.join("text_encoder"),
-            &random::t5_hf_config(&t5),
-            &random::t5_tensors(&t5, o.seed ^ 0x75),
-            o.dtype,
-        )?;
         let dino = o.preset.dinov2();
         checkpoint::write_folder(
             &dir.join("vision_encoder"),
@@ -163,18 +192,12 @@ pub fn init(dir: &Path, o: &InitOptions) -> Result<ParaVlaConfig> {
             &random::dinov2_tensors(&dino, o.seed ^ 0xd2),
             o.dtype,
         )?;
-        (folder("text_encoder"), folder("vision_encoder"))
+        (text_encoder, folder("vision_encoder"))
     } else {
-        let t = match &o.t5 {
-            Some(p) => {
-                ec.txt_dim = width_of(p, "d_model")?;
-                EncoderSource::Folder { path: p.clone() }
-            }
-            None => EncoderSource::Random {
-                preset: "t5-large".into(),
-                seed: o.seed ^ 0x75,
-            },
-        };
+        let t = given_text.unwrap_or(EncoderSource::Random {
+            preset: "t5-large".into(),
+            seed: o.seed ^ 0x75,
+        });
         let v = match &o.dinov2 {
             Some(p) => {
                 ec.vis_dim = width_of(p, "hidden_size")?;

@@ -1,12 +1,12 @@
-//! ParaVLA (docs/models/paravla.md): frozen T5 on the instruction (once per task, cached), a
-//! shared DINOv2 on both cameras (once per control step), and the flow-matching expert that
-//! fuses them (20 Euler steps over a 16-action chunk), with ACT temporal ensembling of the
-//! executed actions.
+//! ParaVLA (docs/models/paravla.md): a frozen text encoder (T5 or BERT) on the instruction
+//! (once per task, cached), a shared DINOv2 on both cameras (once per control step), and the
+//! flow-matching expert that fuses them (20 Euler steps over a 16-action chunk), with ACT
+//! temporal ensembling of the executed actions.
 //!
 //! One control step (every environment of the batch) is recorded as one submit: frame
 //! preprocessing, DINOv2, the visual K/V, the conditioning of every integration step, the 20
-//! Euler steps and the read-back. A new instruction costs one more submit (T5 and its K/V),
-//! once per process.
+//! Euler steps and the read-back. A new instruction costs one more submit (the text encoder and
+//! its K/V), once per process.
 //!
 //! Checkpoint folder (docs/paravla-checkpoint.md): `config.json` (`model_type: "paravla"`) and
 //! `model.safetensors` with the expert's tensors and the normalisation statistics; the encoders
@@ -24,8 +24,9 @@ use crate::error::{file_err, input_err, Result};
 use crate::expert::{Caching, Expert, KeyValues, TextInput};
 use crate::flow::TemporalEnsembler;
 use crate::preprocess::Preprocess;
-use crate::t5::{T5Config, T5Encoder, TokenBatch};
-use crate::tokenizer::T5Tokenizer;
+use crate::t5::{T5Config, TokenBatch};
+use crate::text::TextEncoder;
+use crate::tokenizer::TextTokenizer;
 
 pub mod act_file;
 pub mod config;
@@ -110,8 +111,9 @@ pub struct ParaVla {
     pub config: ParaVlaConfig,
     pub folder: PathBuf,
     ctx: Context,
-    pub t5: T5Encoder,
-    tokenizer: Option<T5Tokenizer>,
+    /// The frozen text encoder (T5 or BERT).
+    pub text: TextEncoder,
+    tokenizer: Option<TextTokenizer>,
     pub dinov2: Dinov2,
     pub expert: Expert,
     pub normalization: Normalization,
@@ -142,13 +144,13 @@ fn unknown_preset(folder: &Path, field: &str, preset: &str, known: &str) -> crat
     )
 }
 
-fn load_t5(ctx: &Context, folder: &Path, src: &EncoderSource) -> Result<T5Encoder> {
+fn load_text(ctx: &Context, folder: &Path, src: &EncoderSource) -> Result<TextEncoder> {
     match src {
-        EncoderSource::Folder { path } => T5Encoder::load(ctx, &resolve(folder, path)),
+        EncoderSource::Folder { path } => TextEncoder::load(ctx, &resolve(folder, path)),
         EncoderSource::Random { preset, seed } => {
             let c = T5Config::preset(preset)
                 .ok_or_else(|| unknown_preset(folder, "text_encoder", preset, T5Config::PRESETS))?;
-            crate::random::t5_encoder(ctx, c, *seed)
+            Ok(crate::random::t5_encoder(ctx, c, *seed)?.into())
         }
     }
 }
@@ -196,14 +198,15 @@ impl ParaVla {
         let cfg_path = folder.join("config.json");
         let (config, expert, normalization) = load_expert(ctx, folder, train)?;
         let ec = &expert.config;
-        let t5 = load_t5(ctx, folder, &config.text_encoder)?;
+        let text = load_text(ctx, folder, &config.text_encoder)?;
         let dinov2 = load_dinov2(ctx, folder, &config.vision_encoder)?;
-        if t5.config.d_model != ec.txt_dim {
+        if text.width() != ec.txt_dim {
             return Err(file_err(
                 folder.display(),
                 format!(
                     "text encoder width {} but `txt.proj.weight` expects {}",
-                    t5.config.d_model, ec.txt_dim
+                    text.width(),
+                    ec.txt_dim
                 ),
             ));
         }
@@ -240,7 +243,7 @@ impl ParaVla {
         };
         let tokenizer = match tok_path {
             Some(p) if p.is_file() => {
-                Some(T5Tokenizer::from_file(&p).map_err(|e| file_err(p.display(), e))?)
+                Some(TextTokenizer::from_file(&p).map_err(|e| file_err(p.display(), e))?)
             }
             Some(p) if config.tokenizer.is_some() => {
                 return Err(file_err(p.display(), "tokenizer file not found"));
@@ -251,7 +254,7 @@ impl ParaVla {
         Ok(ParaVla {
             folder: folder.to_path_buf(),
             ctx: ctx.clone(),
-            t5,
+            text,
             tokenizer,
             dinov2,
             expert,
@@ -292,9 +295,11 @@ impl ParaVla {
                 .encode_instruction(text)
                 .map_err(|e| input_err("instruction", e))?
                 .ids;
-            let (t, _) = self.t5.forward(&mut rec, &TokenBatch::pad(&[ids]), false)?;
+            let (t, _) = self
+                .text
+                .forward(&mut rec, &TokenBatch::pad(&[ids]), false)?;
             let l = t.shape()[1];
-            let t = t.reshape(&[l, self.t5.config.d_model])?;
+            let t = t.reshape(&[l, self.text.width()])?;
             out.push((text.to_string(), self.expert.text_kv(&mut rec, &t)?));
         }
         rec.submit();
@@ -334,7 +339,7 @@ impl ParaVla {
         &self.ctx
     }
 
-    /// The frozen T5 features of an instruction (L, d_model), read back to the host.
+    /// The frozen text features of an instruction (L, d_model), read back to the host.
     pub fn text_features(&self, instruction: &str) -> Result<Vec<f32>> {
         let tok = self.tokenizer.as_ref().ok_or_else(|| {
             file_err(
@@ -347,7 +352,9 @@ impl ParaVla {
             .map_err(|e| input_err("instruction", e))?
             .ids;
         let mut rec = self.ctx.recorder("paravla text features");
-        let (t, _) = self.t5.forward(&mut rec, &TokenBatch::pad(&[ids]), false)?;
+        let (t, _) = self
+            .text
+            .forward(&mut rec, &TokenBatch::pad(&[ids]), false)?;
         let r = rec.read(&t);
         rec.submit();
         Ok(r.wait()?)
