@@ -126,12 +126,17 @@ pub fn eval(a: EvalArgs) -> Result<()> {
     })?;
     bar.finish_and_clear();
     eprintln!(
-        "{} episodes of {} ({}): {} run now ({} successes), {} already in {}{}",
+        "{} episodes of {} ({}): {} run now ({} successes{}), {} already in {}{}",
         eps.len(),
         suite.name(),
         policy.id(),
         summary.ran,
         summary.successes,
+        if summary.errors > 0 {
+            format!(", {} errors", summary.errors)
+        } else {
+            String::new()
+        },
         summary.skipped,
         a.out.display(),
         if summary.stopped {
@@ -140,16 +145,33 @@ pub fn eval(a: EvalArgs) -> Result<()> {
             ""
         }
     );
-    if !summary.stopped {
-        let r = report::of_run(&a.out, &eps)?;
-        eprintln!(
-            "SR {:.1}% of {}{}",
-            r.all.sr,
-            r.all.n,
-            r.all
-                .pride_at(0.5)
-                .map(|p| format!(", PRIDE(0.5) {:.1}", p.rounded))
-                .unwrap_or_default()
+    if summary.stopped {
+        // the finished episodes are saved; 130 = interrupted by SIGINT
+        std::process::exit(130);
+    }
+    let r = report::of_run(&a.out, &eps)?;
+    eprintln!(
+        "SR {:.1}% of {}{}{}",
+        r.all.sr,
+        r.all.n,
+        r.all
+            .pride_at(0.5)
+            .map(|p| format!(", PRIDE(0.5) {:.1}", p.rounded))
+            .unwrap_or_default(),
+        if r.errors > 0 {
+            format!(
+                " ({} episodes could not be judged: error records, excluded)",
+                r.errors
+            )
+        } else {
+            String::new()
+        }
+    );
+    if r.errors > 0 {
+        bail!(
+            "{} of the run's episodes ended in errors (see their `error` field in {}); rerun to retry them",
+            r.errors,
+            a.out.display()
         );
     }
     Ok(())

@@ -242,7 +242,7 @@ fn report_reproduces_the_official_figures_from_the_cli() {
 }
 
 #[test]
-fn ctrl_c_stops_cleanly_with_finished_episodes_saved() {
+fn ctrl_c_stops_cleanly_with_finished_episodes_saved_and_a_second_writer_is_refused() {
     let d = tmp("sigint");
     let out = d.join("r.jsonl");
     let child = cmd(&[
@@ -272,13 +272,36 @@ fn ctrl_c_stops_cleanly_with_finished_episodes_saved() {
     {
         std::thread::sleep(Duration::from_millis(5));
     }
+    // while it runs, another eval on the same results file fails at once, naming the writer
+    let second = cmd(&[
+        "eval",
+        "--suite",
+        "libero-goal",
+        "--policy",
+        "noop",
+        "--task",
+        "2",
+        "--max-steps",
+        "40",
+        "--out",
+        out.to_str().unwrap(),
+    ])
+    .output()
+    .unwrap();
+    let second_err = String::from_utf8_lossy(&second.stderr);
+    assert!(!second.status.success(), "{second_err}");
+    assert!(
+        second_err.contains(&format!("pid {}", child.id())),
+        "{second_err}"
+    );
     Command::new("kill")
         .args(["-INT", &child.id().to_string()])
         .status()
         .unwrap();
     let o = child.wait_with_output().unwrap();
     let err = String::from_utf8_lossy(&o.stderr);
-    assert!(o.status.success(), "{err}");
+    // interrupted by SIGINT: exit 130, the finished episodes kept
+    assert_eq!(o.status.code(), Some(130), "{err}");
     assert!(err.contains("stopped by Ctrl-C"), "{err}");
     let n = records(&out).len();
     assert!((2..50).contains(&n), "{n} episodes saved");

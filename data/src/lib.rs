@@ -5,6 +5,7 @@
 
 pub mod demos;
 pub mod lerobot;
+pub mod lock;
 
 #[derive(Debug, thiserror::Error)]
 pub enum Error {

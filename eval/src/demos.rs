@@ -77,6 +77,13 @@ impl Policy for DemoRecorder<'_> {
     fn id(&self) -> String {
         self.inner.id()
     }
+    fn identity(&self) -> String {
+        format!(
+            "{} recording demonstrations at {}px",
+            self.inner.identity(),
+            self.size
+        )
+    }
     fn frame_size(&self) -> Option<usize> {
         Some(self.size)
     }

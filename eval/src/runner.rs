@@ -5,7 +5,9 @@
 //! each policy chunk is executed whole (its length is the replanning horizon).
 //!
 //! What the policy sees is assembled on the simulator side ([`sim::Observer`]); results go to
-//! a [`ResultsFile`], one record per finished episode, so a restart resumes.
+//! a [`ResultsFile`], one record per finished episode, so a restart resumes. An episode whose
+//! policy returns a non-finite action, or whose simulated state becomes non-finite, ends as an
+//! `error` record (not a failure) and the run goes on.
 
 use std::collections::VecDeque;
 use std::path::PathBuf;
@@ -17,7 +19,7 @@ use sim::{Batch, Observer, Scene, StepOutput, WAIT_ACTION};
 
 use crate::episodes::Episode;
 use crate::error::{Error, Result};
-use crate::results::{EpisodeRecord, ResultsFile};
+use crate::results::{EpisodeRecord, ResultsFile, RunIdentity, Status, FORMAT};
 
 #[derive(Clone, Debug)]
 pub struct RunConfig {
@@ -55,9 +57,41 @@ pub struct Progress {
 #[derive(Clone, Debug, Default)]
 pub struct RunSummary {
     pub skipped: usize,
+    /// Episodes finished now, errors included.
     pub ran: usize,
     pub successes: usize,
+    /// Episodes of this run that ended as error records.
+    pub errors: usize,
     pub stopped: bool,
+}
+
+/// The identity of a run of `policy` over `episodes` (what its results file records).
+pub fn identity(policy: &dyn Policy, episodes: &[Episode], cfg: &RunConfig) -> RunIdentity {
+    let mut suites: Vec<&str> = episodes.iter().map(|e| e.suite.name()).collect();
+    suites.sort();
+    suites.dedup();
+    RunIdentity {
+        format: FORMAT.into(),
+        suite: suites.join("+"),
+        policy: policy.identity(),
+        seed: cfg.base_seed,
+        max_steps: cfg.max_steps,
+        wait_steps: cfg.wait_steps,
+        simulator: sim::SIMULATOR.into(),
+        paravla: env!("CARGO_PKG_VERSION").into(),
+    }
+}
+
+/// Why an action cannot be executed, if it cannot.
+fn non_finite(chunk: &[Action]) -> Option<String> {
+    chunk.iter().enumerate().find_map(|(k, a)| {
+        a.iter().position(|v| !v.is_finite()).map(|j| {
+            format!(
+                "non-finite action: chunk step {k}, dimension {j} is {}",
+                a[j]
+            )
+        })
+    })
 }
 
 struct Slot {
@@ -79,7 +113,7 @@ pub fn run(
     stop: &AtomicBool,
     mut progress: impl FnMut(Progress),
 ) -> Result<RunSummary> {
-    let mut results = ResultsFile::open(&cfg.results)?;
+    let mut results = ResultsFile::open(&cfg.results, &identity(policy, episodes, cfg))?;
     let pending: Vec<(&Episode, u64)> = episodes
         .iter()
         .map(|e| (e, episode_seed(cfg.base_seed, &e.key)))
@@ -129,6 +163,8 @@ pub fn run(
         if slots.iter().all(Option::is_none) {
             break;
         }
+        // episodes that cannot go on: (slot, why), recorded as errors below
+        let mut errored: Vec<Option<String>> = vec![None; n];
         // one batched policy call for every environment that has run out of actions
         let need: Vec<usize> = (0..n)
             .filter(|&i| {
@@ -176,12 +212,19 @@ pub fn run(
                         message: "an empty action chunk".into(),
                     });
                 }
+                if let Some(why) = non_finite(&c) {
+                    errored[i] = Some(why);
+                    continue;
+                }
                 slots[i].as_mut().unwrap().queue.extend(c);
             }
         }
         let mut actions = vec![WAIT_ACTION; n];
         let mut policy_step = vec![false; n];
         for i in 0..n {
+            if errored[i].is_some() {
+                continue;
+            }
             if let Some(s) = slots[i].as_mut() {
                 if s.wait_left > 0 {
                     s.wait_left -= 1;
@@ -198,16 +241,33 @@ pub fn run(
         let outs = batch.step(&actions);
         for i in 0..n {
             let Some(s) = slots[i].as_mut() else { continue };
-            s.last = outs[i];
-            if !policy_step[i] {
+            if errored[i].is_none() {
+                s.last = outs[i];
+                if s.last.obs.iter().any(|v| !v.is_finite()) {
+                    errored[i] = Some(format!(
+                        "the simulated state became non-finite (observation {:?})",
+                        s.last.obs
+                    ));
+                }
+            }
+            let error = errored[i].take();
+            if error.is_none() && !policy_step[i] {
                 continue;
             }
-            s.steps += 1;
-            if outs[i].success || s.steps >= cfg.max_steps {
+            if error.is_none() {
+                s.steps += 1;
+            }
+            let success = error.is_none() && outs[i].success;
+            if error.is_some() || success || s.steps >= cfg.max_steps {
                 let ep = pending[s.ep].0;
-                let success = outs[i].success;
                 results.append(&EpisodeRecord {
                     episode_key: ep.key.clone(),
+                    status: if error.is_some() {
+                        Status::Error
+                    } else {
+                        Status::Ok
+                    },
+                    error: error.clone(),
                     instruction: ep.instruction.clone(),
                     policy: policy_id.clone(),
                     seed: s.seed,
@@ -217,6 +277,13 @@ pub fn run(
                     task_id: ep.task_id,
                     wall_time_s: s.t0.elapsed().as_secs_f64(),
                 })?;
+                if let Some(why) = &error {
+                    eprintln!(
+                        "episode {} (seed {}): error at step {}: {why}",
+                        ep.key, s.seed, s.steps
+                    );
+                    summary.errors += 1;
+                }
                 summary.ran += 1;
                 summary.successes += success as usize;
                 slots[i] = None;

@@ -142,6 +142,7 @@ fn baseline_comparison_pairs_by_episode_and_seed() {
         key: keys[i].clone(),
         seed: Some(7),
         success: s,
+        error: false,
     };
     let this: Vec<_> = (0..40).map(|i| rec(i, i % 2 == 0)).collect();
     let base: Vec<_> = (0..40).map(|i| rec(i, i % 4 == 0)).collect();
@@ -177,6 +178,7 @@ fn baseline_comparison_pairs_by_episode_and_seed() {
         key: "nope_eval0_ver0".into(),
         seed: None,
         success: true,
+        error: false,
     }];
     assert!(report::build(&bad, &idx, None, &ReportOptions::default())
         .unwrap_err()

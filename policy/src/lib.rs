@@ -59,6 +59,11 @@ impl PolicyError {
 pub trait Policy {
     /// Identifier written into results (`noop`, `replay:FILE`, a checkpoint path).
     fn id(&self) -> String;
+    /// What identifies the policy's behaviour for a results file (weights' digests and the
+    /// options that change actions); by default its id.
+    fn identity(&self) -> String {
+        self.id()
+    }
     /// Frame size the policy reads; frames are rendered only when this is Some.
     fn frame_size(&self) -> Option<usize> {
         None

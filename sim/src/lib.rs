@@ -23,3 +23,6 @@ pub use observe::{Observer, PolicyFrames, WorldObservation};
 pub use scene::{EpisodeStart, Scene};
 pub use tasks::{FixturePoses, Task};
 pub use world::{Obs8, ReplayRow, StepOutput, World, WAIT_ACTION};
+
+/// What results files record as the simulator: the physics library and this scene's build.
+pub const SIMULATOR: &str = "MuJoCo 3.17.0; LIBERO-Goal scene of robosuite 1.4.1 (paravla-sim)";

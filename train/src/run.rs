@@ -188,6 +188,9 @@ pub fn run(
     let c = &o.config;
     c.validate("training configuration")?;
     let (toml_path, run_path) = (o.out.join("train.toml"), o.out.join("run.json"));
+    // one process per run folder, for the whole run
+    std::fs::create_dir_all(&o.out).map_err(|e| file_err(o.out.display(), e))?;
+    let _writer = data::lock::exclusive(&o.out.join(".lock"), &o.out)?;
     if run_path.exists() {
         if !o.resume {
             return Err(file_err(

@@ -23,6 +23,8 @@ pub struct Record {
     /// Per-episode seed; CSV files carry none.
     pub seed: Option<u64>,
     pub success: bool,
+    /// An `error` record: the episode could not be judged (excluded from SR and PRIDE).
+    pub error: bool,
 }
 
 fn parse_bool(v: &str) -> Option<bool> {
@@ -46,6 +48,7 @@ pub fn read_results(path: &Path) -> Result<Vec<Record>> {
                 key: r.episode_key,
                 seed: Some(r.seed),
                 success: r.success,
+                error: r.status == crate::results::Status::Error,
             })
             .collect();
     } else {
@@ -74,29 +77,46 @@ pub fn read_results(path: &Path) -> Result<Vec<Record>> {
                 key: row[ki].trim().to_string(),
                 seed,
                 success,
+                error: false,
             });
         }
     }
     Ok(out)
 }
 
-/// Pools records of several files; identical duplicates (shards written twice) collapse, a
-/// (key, seed) with two different outcomes is an error.
+/// Pools records of several files. Records of one episode pair by key and seed, a record
+/// without a seed (CSV) pairing with any seed of its key: identical duplicates (shards written
+/// twice, the same run as CSV and JSONL) collapse, a judged record replaces an error record,
+/// and two different outcomes are an error.
 pub fn pool(files: &[(String, Vec<Record>)]) -> Result<Vec<Record>> {
-    let mut seen: HashMap<(String, Option<u64>), (bool, String)> = HashMap::new();
-    let mut out = Vec::new();
+    // per key: indices into `out` with the file each came from
+    let mut seen: HashMap<String, Vec<(usize, String)>> = HashMap::new();
+    let mut out: Vec<Record> = Vec::new();
     for (file, recs) in files {
         for r in recs {
-            match seen.get(&(r.key.clone(), r.seed)) {
-                Some((s, _)) if *s == r.success => {}
-                Some((_, other)) => {
-                    return Err(Error::Invalid(format!(
-                        "episode {} (seed {:?}) has different outcomes in {other} and {file}",
-                        r.key, r.seed
-                    )))
+            let entries = seen.entry(r.key.clone()).or_default();
+            let pair = entries.iter().find(|(i, _)| {
+                let (a, b) = (out[*i].seed, r.seed);
+                a.is_none() || b.is_none() || a == b
+            });
+            match pair {
+                Some((i, other)) => {
+                    let prev = &mut out[*i];
+                    if prev.error && !r.error {
+                        *prev = r.clone();
+                    } else if r.error || (prev.success == r.success) {
+                        if prev.seed.is_none() {
+                            prev.seed = r.seed;
+                        }
+                    } else {
+                        return Err(Error::Invalid(format!(
+                            "episode {} (seed {:?}) has different outcomes in {other} and {file}",
+                            r.key, r.seed
+                        )));
+                    }
                 }
                 None => {
-                    seen.insert((r.key.clone(), r.seed), (r.success, file.clone()));
+                    entries.push((out.len(), file.clone()));
                     out.push(r.clone());
                 }
             }
@@ -200,6 +220,8 @@ pub struct Report {
     pub sr_diff: Option<f64>,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub paraphrase_drop: Option<ParaphraseDrop>,
+    /// Episodes with error records (not judged; not in `n`, SR or PRIDE).
+    pub errors: usize,
 }
 
 impl Report {
@@ -267,8 +289,15 @@ pub fn build(
     baseline: Option<&[Record]>,
     opts: &ReportOptions,
 ) -> Result<Report> {
+    let errors = records.iter().filter(|r| r.error).count();
+    let judged: Vec<Record> = records.iter().filter(|r| !r.error).cloned().collect();
+    let records = &judged[..];
     if records.is_empty() {
-        return Err(Error::Invalid("no episodes in the results".into()));
+        return Err(Error::Invalid(if errors > 0 {
+            format!("no judged episodes in the results ({errors} error records)")
+        } else {
+            "no episodes in the results".into()
+        }));
     }
     let mut alphas = vec![0.0, 0.25, 0.5, 0.75, 1.0];
     for &a in &opts.extra_alphas {
@@ -306,10 +335,12 @@ pub fn build(
         mcnemar: None,
         sr_diff: None,
         paraphrase_drop: None,
+        errors,
     };
     if let Some(base) = baseline {
         let idx: HashMap<(&str, Option<u64>), bool> = base
             .iter()
+            .filter(|r| !r.error)
             .map(|r| ((r.key.as_str(), r.seed), r.success))
             .collect();
         let (mut b, mut c, mut n, mut s_this, mut s_base) = (0, 0, 0, 0, 0);
@@ -372,7 +403,7 @@ pub fn paraphrase_drop(
     canonical: &[Record],
 ) -> Result<ParaphraseDrop> {
     let mut canon: HashMap<(usize, usize), (usize, usize)> = HashMap::new();
-    for r in canonical {
+    for r in canonical.iter().filter(|r| !r.error) {
         if let Some(e) = episodes
             .get(&r.key)
             .filter(|e| e.suite == crate::Suite::LiberoGoal)
@@ -384,7 +415,7 @@ pub fn paraphrase_drop(
     }
     // per task: (n, paraphrased successes, canonical successes, agreeing outcomes)
     let mut by_task: BTreeMap<usize, [f64; 4]> = BTreeMap::new();
-    for r in records {
+    for r in records.iter().filter(|r| !r.error) {
         let Some(e) = episodes
             .get(&r.key)
             .filter(|e| e.suite == crate::Suite::LiberoPara)
@@ -458,6 +489,7 @@ mod tests {
             key: key.into(),
             seed: Some(1),
             success,
+            error: false,
         }
     }
 

@@ -37,6 +37,12 @@ pub fn markdown(r: &Report) -> String {
     for (k, g) in &r.by_task {
         s.push_str(&row(&format!("task {k}"), g));
     }
+    if r.errors > 0 {
+        s.push_str(&format!(
+            "\n{} episodes could not be judged (error records): not counted above.\n",
+            r.errors
+        ));
+    }
     if let Some(b) = r.bootstrap95 {
         s.push_str(&format!(
             "\nTask-stratified bootstrap 95% of SR: [{}, {}]\n",

@@ -61,6 +61,9 @@ pub struct Expert {
     cam_tables: RefCell<HashMap<usize, Tensor>>,
     /// time.fc2(SiLU(time.fc1(sincos(t_k)))) for every k, per step count.
     time_tables: RefCell<HashMap<usize, Tensor>>,
+    /// Digest of the checkpoint the weights were loaded from (0 for derived experts: gradients,
+    /// moments).
+    pub fingerprint: u64,
 }
 
 impl Expert {
@@ -74,6 +77,7 @@ impl Expert {
             .collect::<Result<Vec<_>>>()?;
         let (pos, _) = ck.f32s_shape("act.pos_embed")?;
         Ok(Expert {
+            fingerprint: ck.fingerprint,
             ctx: ctx.clone(),
             cam_embed: ctx.upload_f32(
                 &[c.cameras, c.vis_dim],

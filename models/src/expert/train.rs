@@ -384,6 +384,7 @@ impl Expert {
     pub fn zeros_like(&self) -> Result<Expert> {
         let ctx = &self.ctx;
         Ok(Expert {
+            fingerprint: 0,
             config: self.config.clone(),
             ctx: ctx.clone(),
             cam_embed: zeros_like(ctx, &self.cam_embed)?,

@@ -460,6 +460,27 @@ impl Policy for ParaVla {
         self.folder.display().to_string()
     }
 
+    /// The weights (expert and normalisation, text and vision encoders, by digest) and the
+    /// options that change the actions.
+    fn identity(&self) -> String {
+        let c = &self.config;
+        let e = &c.ensembling;
+        format!(
+            "paravla checkpoint {:016x} (text {} {:016x}, vision {:016x}); image {} {}, flow steps {}, execute {}, ensembling m {} oldest_first {} gripper {}",
+            self.expert.fingerprint,
+            self.text.kind(),
+            self.text.fingerprint(),
+            self.dinov2.fingerprint,
+            c.image_size,
+            c.resize.name(),
+            c.flow_steps,
+            c.execute,
+            e.m,
+            e.oldest_first,
+            e.ensemble_gripper,
+        )
+    }
+
     fn frame_size(&self) -> Option<usize> {
         Some(self.config.image_size)
     }
