@@ -106,6 +106,18 @@ pub fn eval(a: EvalArgs) -> Result<()> {
         limit: a.limit,
         shard: a.shard.as_deref().map(episodes::parse_shard).transpose()?,
     };
+    if let Some(t) = a.task.iter().find(|&&t| t >= scene.tasks.len()) {
+        bail!(
+            "--task {t}: LIBERO-Goal has tasks 0..={} ({})",
+            scene.tasks.len() - 1,
+            scene
+                .tasks
+                .iter()
+                .map(|t| format!("{} {}", t.id, t.name))
+                .collect::<Vec<_>>()
+                .join(", ")
+        );
+    }
     let eps = filter.apply(all);
     if eps.is_empty() {
         bail!("no episodes match the filters");

@@ -192,7 +192,8 @@ pub struct EncodeImageArgs {
     /// Resize filter for --image: bilinear, bilinear-aa, bicubic, bicubic-aa, resize256-crop224.
     #[arg(long, default_value = "bilinear")]
     resize: String,
-    #[arg(long, default_value_t = 224)]
+    /// Side of the square input (a multiple of the patch size, 14).
+    #[arg(long, default_value_t = 224, value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..=4096))]
     size: usize,
     /// Output safetensors: last_hidden_state (B, T, D), pooler_output (B, D).
     #[arg(long)]

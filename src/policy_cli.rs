@@ -4,7 +4,7 @@ use std::collections::HashMap;
 use std::path::PathBuf;
 use std::time::Instant;
 
-use anyhow::{Context as _, Result};
+use anyhow::{bail, Context as _, Result};
 use clap::{Args, Subcommand};
 use models::paravla::{self, act_file, InitOptions, ParaVla, Preset};
 
@@ -107,6 +107,20 @@ pub fn act(a: ActArgs) -> Result<()> {
     let t = Instant::now();
     let chunks = p.chunks(&obs)?;
     let secs = t.elapsed().as_secs_f64();
+    // a broken model must not produce a file that looks like actions
+    for (i, ch) in chunks.iter().enumerate() {
+        if let Some((k, j)) = ch
+            .iter()
+            .enumerate()
+            .find_map(|(k, a)| a.iter().position(|v| !v.is_finite()).map(|j| (k, j)))
+        {
+            bail!(
+                "tensor `chunk`: observation {i}, step {k}, dimension {j} is {}; refusing to write {}",
+                ch[k][j],
+                a.out.display()
+            );
+        }
+    }
     let (c, ad) = (p.expert.config.chunk, p.expert.config.action_dim);
     let exec = p.config.execute;
     let meta: HashMap<String, String> = [

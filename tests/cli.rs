@@ -1,7 +1,7 @@
 //! The `paravla` binary end to end.
 
 mod common;
-use common::{assets, run, shared};
+use common::{assets, in_scene, run, shared};
 
 #[test]
 fn info_reports_the_vulkan_adapter_as_json() {
@@ -202,4 +202,32 @@ fn sim_render_writes_a_png_of_the_requested_size() {
     bad[i] = "frontcam".into();
     let (ok, _, err) = run(&bad.iter().map(|s| s.as_str()).collect::<Vec<_>>());
     assert!(!ok && err.contains("unknown camera `frontcam`"), "{err}");
+}
+
+#[test]
+fn out_of_range_sizes_and_task_ids_are_named() {
+    let (ok, _, err) = run(&[
+        "encode-image",
+        "--encoder",
+        "x",
+        "--size",
+        "0",
+        "--out",
+        "y",
+    ]);
+    assert!(!ok && err.contains("'0' for '--size <SIZE>'"), "{err}");
+    let o = in_scene(&[
+        "eval",
+        "--suite",
+        "libero-goal",
+        "--task",
+        "10",
+        "--out",
+        "unused.jsonl",
+    ]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !o.status.success() && err.contains("--task 10: LIBERO-Goal has tasks 0..=9"),
+        "{err}"
+    );
 }

@@ -207,3 +207,107 @@ fn bench_policy_reports_one_submit_per_control_step() {
     // the same recording for any batch size: dispatch counts do not grow with environments
     assert_eq!(rows[0]["dispatches"], rows[1]["dispatches"]);
 }
+
+/// Rewrites the f32 tensor `name` of a safetensors file through `f` (other tensors and the
+/// metadata kept).
+fn rewrite_f32(path: &Path, name: &str, f: impl Fn(&mut Vec<f32>)) {
+    use safetensors::tensor::TensorView;
+    let bytes = std::fs::read(path).unwrap();
+    let (_, header) = safetensors::SafeTensors::read_metadata(&bytes).unwrap();
+    let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+    let mut data: Vec<(String, safetensors::Dtype, Vec<usize>, Vec<u8>)> = Vec::new();
+    for (n, t) in st.tensors() {
+        let mut raw = t.data().to_vec();
+        if n == name {
+            let mut v: Vec<f32> = bytemuck::pod_collect_to_vec(&raw);
+            f(&mut v);
+            raw = bytemuck::cast_slice(&v).to_vec();
+        }
+        data.push((n, t.dtype(), t.shape().to_vec(), raw));
+    }
+    let views: Vec<(String, TensorView)> = data
+        .iter()
+        .map(|(n, d, s, r)| (n.clone(), TensorView::new(*d, s.clone(), r).unwrap()))
+        .collect();
+    safetensors::serialize_to_file(views, header.metadata().clone(), path).unwrap();
+}
+
+#[test]
+fn non_finite_states_and_weights_are_refused_naming_them() {
+    let d = tmp("nonfinite");
+    let ck = init_tiny(&d);
+    let obs = d.join("obs.safetensors");
+    write_obs(&obs, 1, 1);
+    rewrite_f32(&obs, "state", |v| v[3] = f32::NAN);
+    let out = d.join("a.safetensors");
+    let act = || {
+        paravla(&[
+            "act",
+            "--policy",
+            ck.to_str().unwrap(),
+            "--obs",
+            obs.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ])
+    };
+    let o = act();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && !out.exists(), "{err}");
+    assert!(err.contains("state[3] is NaN"), "{err}");
+    // a NaN weight: the checkpoint is refused at load, naming the tensor
+    write_obs(&obs, 1, 1);
+    rewrite_f32(&ck.join("model.safetensors"), "txt.proj.weight", |v| {
+        v[5] = f32::INFINITY
+    });
+    let o = act();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && !out.exists(), "{err}");
+    assert!(
+        err.contains("`txt.proj.weight`") && err.contains("non-finite") && err.contains("index 5"),
+        "{err}"
+    );
+    let _ = std::fs::remove_dir_all(&d);
+}
+
+#[test]
+fn a_tiny_checkpoint_without_a_tokenizer_argument_is_complete() {
+    let d = tmp("tiny-complete");
+    let ck = d.join("ck");
+    ok(&paravla(&[
+        "init",
+        "paravla",
+        "--config",
+        "tiny",
+        "--out",
+        ck.to_str().unwrap(),
+    ]));
+    assert!(ck.join("tokenizer.json").is_file());
+    let obs = d.join("obs.safetensors");
+    write_obs(&obs, 2, 2);
+    let out = d.join("a.safetensors");
+    ok(&paravla(&[
+        "act",
+        "--policy",
+        ck.to_str().unwrap(),
+        "--obs",
+        obs.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]));
+    let (shape, chunk) = f32s(&out, "chunk");
+    assert_eq!(shape, [2, 16, 7]);
+    assert!(chunk.iter().all(|v| v.is_finite()));
+    // the byte-level tokenizer encodes any text, one id per UTF-8 byte and </s>
+    let t = ok(&paravla(&[
+        "tokenize",
+        "--tokenizer",
+        ck.join("tokenizer.json").to_str().unwrap(),
+        "--text",
+        "öl",
+        "--json",
+    ]));
+    let v: serde_json::Value = serde_json::from_str(t.trim()).unwrap();
+    assert_eq!(v["ids"], serde_json::json!([195, 182, 108, 256]));
+    let _ = std::fs::remove_dir_all(&d);
+}

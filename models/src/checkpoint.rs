@@ -90,6 +90,14 @@ impl Checkpoint {
             tnames.sort();
             for n in tnames {
                 let t = st.tensor(&n).map_err(|e| file_err(p, e))?;
+                if let Some(i) = first_non_finite(t.dtype(), t.data()) {
+                    return Err(file_err(
+                        p,
+                        format!(
+                            "tensor `{n}` holds a non-finite value (NaN or ±Inf) at flat index {i}"
+                        ),
+                    ));
+                }
                 fingerprint = digest(digest(fingerprint, n.as_bytes()), t.data());
                 index.insert(n, i);
             }
@@ -235,6 +243,23 @@ impl Checkpoint {
         let d = to_dtype(name, v.dtype(), &self.folder)?;
         let n: usize = shape.iter().product();
         Ok(engine::tensor::decode_to_f32(d, v.data(), n))
+    }
+}
+
+/// The index of the first NaN or ±Inf of a float tensor's little-endian data (exponent bits
+/// all set), None for finite data or non-float dtypes.
+fn first_non_finite(d: safetensors::Dtype, data: &[u8]) -> Option<usize> {
+    match d {
+        safetensors::Dtype::F32 => data.chunks_exact(4).position(|c| {
+            u32::from_le_bytes([c[0], c[1], c[2], c[3]]) & 0x7f80_0000 == 0x7f80_0000
+        }),
+        safetensors::Dtype::F16 => data
+            .chunks_exact(2)
+            .position(|c| u16::from_le_bytes([c[0], c[1]]) & 0x7c00 == 0x7c00),
+        safetensors::Dtype::BF16 => data
+            .chunks_exact(2)
+            .position(|c| u16::from_le_bytes([c[0], c[1]]) & 0x7f80 == 0x7f80),
+        _ => None,
     }
 }
 

@@ -82,3 +82,56 @@ impl TextTokenizer {
         self.inner.get_vocab_size(true)
     }
 }
+
+/// GPT-2's byte → printable character table (the byte-level alphabet): printable Latin-1
+/// bytes map to themselves, the others to U+0100 onwards, in byte order.
+fn byte_alphabet() -> Vec<char> {
+    let printable = |b: u32| (33..=126).contains(&b) || (161..=172).contains(&b) || b >= 174;
+    let mut next = 256u32;
+    (0u32..256)
+        .map(|b| {
+            if printable(b) {
+                char::from_u32(b).expect("latin-1")
+            } else {
+                next += 1;
+                char::from_u32(next - 1).expect("a code point")
+            }
+        })
+        .collect()
+}
+
+/// Writes a byte-level tokenizer.json: one token per UTF-8 byte (ids 0–255, no merges) and
+/// `</s>` (id 256) appended as T5 does, so any text encodes. The tokenizer of `init paravla
+/// --config tiny` when none is given (small random text encoders need no real vocabulary).
+pub fn write_byte_level(path: &Path) -> Result<(), TokenizerError> {
+    use tokenizers::models::bpe::BPE;
+    use tokenizers::pre_tokenizers::byte_level::ByteLevel;
+    use tokenizers::processors::template::TemplateProcessing;
+    use tokenizers::AddedToken;
+    let fail = |m: String| TokenizerError::Load {
+        path: path.display().to_string(),
+        message: m,
+    };
+    let vocab: tokenizers::models::bpe::Vocab = byte_alphabet()
+        .into_iter()
+        .enumerate()
+        .map(|(i, c)| (c.to_string(), i as u32))
+        .collect();
+    let bpe = BPE::builder()
+        .vocab_and_merges(vocab, vec![])
+        .build()
+        .map_err(|e| fail(e.to_string()))?;
+    let mut t = tokenizers::Tokenizer::new(bpe);
+    t.with_pre_tokenizer(Some(ByteLevel::new(false, true, true)));
+    t.with_decoder(Some(ByteLevel::default()));
+    t.add_special_tokens([AddedToken::from("</s>", true)])
+        .map_err(|e| fail(e.to_string()))?;
+    let post = TemplateProcessing::builder()
+        .try_single("$A </s>")
+        .map_err(fail)?
+        .special_tokens(vec![("</s>", 256)])
+        .build()
+        .map_err(|e| fail(e.to_string()))?;
+    t.with_post_processor(Some(post));
+    t.save(path, true).map_err(|e| fail(e.to_string()))
+}

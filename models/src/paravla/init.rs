@@ -173,7 +173,17 @@ pub fn init(dir: &Path, o: &InitOptions) -> Result<ParaVlaConfig> {
                     Some(t) => TextTokenizer::from_file(t)
                         .map_err(|e| file_err(t.display(), e))?
                         .vocab_size(),
-                    None => 32128,
+                    None => {
+                        // a complete checkpoint needs a tokenizer: a byte-level one encodes any
+                        // text for a random text encoder
+                        let dst = dir.join("tokenizer.json");
+                        crate::tokenizer::write_byte_level(&dst)
+                            .map_err(|e| file_err(dst.display(), e))?;
+                        tokenizer = Some(PathBuf::from("tokenizer.json"));
+                        TextTokenizer::from_file(&dst)
+                            .map_err(|e| file_err(dst.display(), e))?
+                            .vocab_size()
+                    }
                 };
                 let t5 = o.preset.t5(vocab);
                 checkpoint::write_folder(

@@ -378,6 +378,18 @@ impl ParaVla {
         if b == 0 {
             return Ok(vec![]);
         }
+        if let Some((o, k)) = obs
+            .iter()
+            .find_map(|o| o.state.iter().position(|v| !v.is_finite()).map(|k| (o, k)))
+        {
+            return Err(input_err(
+                "observation",
+                format!(
+                    "environment {}: state[{k}] is {} (a non-finite state is refused)",
+                    o.env, o.state[k]
+                ),
+            ));
+        }
         let instructions: Vec<&str> = obs.iter().map(|o| o.instruction.as_str()).collect();
         let mut submits = self.ensure_text(&instructions)?;
         let size = self.config.image_size;
