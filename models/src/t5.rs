@@ -278,7 +278,26 @@ impl T5Encoder {
                 "empty token batch (encode at least one token, e.g. EOS)".into(),
             ));
         }
+        // the (B or 1, H, L, L) position bias and attention scores must fit one binding
+        let lim = self.ctx.limits();
+        let limit = lim.max_storage_buffer_binding_size.min(lim.max_buffer_size);
+        let per_row = (batch.ids.len() * self.config.num_heads * 4) as u64;
+        let l = batch.len() as u64;
+        if per_row * l * l > limit {
+            let most = ((limit / per_row) as f64).sqrt() as u64;
+            return Err(bad(format!(
+                "{l} tokens: the attention over them needs {} MB, more than this device binds ({} MB); at most {most} tokens per sequence at batch {}",
+                per_row * l * l / 1_000_000,
+                limit / 1_000_000,
+                batch.ids.len()
+            )));
+        }
         for (b, (ids, m)) in batch.ids.iter().zip(&batch.mask).enumerate() {
+            if let Some(x) = m.iter().find(|&&x| x > 1) {
+                return Err(bad(format!(
+                    "sequence {b}: mask value {x} (masks are 0 or 1)"
+                )));
+            }
             if ids.len() != batch.len() || m.len() != batch.len() {
                 return Err(bad(format!(
                     "sequence {b}: ids and mask must have the batch length {}",

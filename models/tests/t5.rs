@@ -225,3 +225,27 @@ fn sharded_checkpoints_load_like_single_files() {
         let _ = std::fs::remove_dir_all(&tmp);
     });
 }
+
+#[test]
+fn an_instruction_too_long_for_the_device_is_refused_up_front() {
+    let enc = T5Encoder::load(ctx(), &fixtures().join("t5_relu")).unwrap();
+    let lim = ctx().limits();
+    let limit = lim.max_storage_buffer_binding_size.min(lim.max_buffer_size);
+    // one sequence whose (H, L, L) attention is just over the binding limit
+    let h = enc.config.num_heads as u64;
+    let l = ((limit / (4 * h)) as f64).sqrt() as usize + 2;
+    let e = enc
+        .encode(&TokenBatch::pad(&[vec![5; l]]))
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains(&format!("{l} tokens")) && e.contains("at most"),
+        "{e}"
+    );
+    let bad_mask = TokenBatch {
+        ids: vec![vec![5, 6]],
+        mask: vec![vec![1, 2]],
+    };
+    let e = enc.encode(&bad_mask).unwrap_err().to_string();
+    assert!(e.contains("mask value 2"), "{e}");
+}

@@ -73,3 +73,28 @@ pub fn json(path: &std::path::Path) -> serde_json::Value {
     let text = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
     serde_json::from_str(&text).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
 }
+
+/// A valid file damaged the way fuzzers damage it: each `(position, byte)` edit overwrites the
+/// byte at `position` (modulo the length), `insert` bytes go in at `at`, and the result is cut
+/// to `cut` bytes (modulo length + 1) when given. Property tests of parsers feed these.
+pub fn mutate(
+    valid: &[u8],
+    edits: &[(usize, u8)],
+    insert: &[u8],
+    at: usize,
+    cut: Option<usize>,
+) -> Vec<u8> {
+    let mut b = valid.to_vec();
+    if !b.is_empty() {
+        for &(p, v) in edits {
+            let n = b.len();
+            b[p % n] = v;
+        }
+    }
+    let at = at % (b.len() + 1);
+    b.splice(at..at, insert.iter().copied());
+    if let Some(c) = cut {
+        b.truncate(c % (b.len() + 1));
+    }
+    b
+}
