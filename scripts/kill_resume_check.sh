@@ -32,11 +32,16 @@ def lines():
         return 0
 for k in range(kills):
     p = subprocess.Popen(args + ["--out", out], stderr=subprocess.DEVNULL)
-    # a random point within the first part of what is left
-    time.sleep(rng.uniform(0.3, max(0.4, full / kills)))
+    # a random point of the run: after a random number of further records, plus a random
+    # fraction of a record's time (so kills land mid-line too)
+    target = lines() + rng.randint(1, 2 * 4092 // (kills + 2))
+    while lines() < target and p.poll() is None:
+        time.sleep(0.001)
+    time.sleep(rng.uniform(0, 0.01))
     p.send_signal(signal.SIGKILL)
     p.wait()
-    print(f"kill {k + 1}: {lines()} records on disk")
+    text = open(out).read()
+    print(f"kill {k + 1}: {lines()} records on disk" + ("" if text.endswith("\n") else ", a torn last line"))
 subprocess.run(args + ["--out", out], check=True, stderr=subprocess.DEVNULL)
 def records(path):
     text = open(path).read()

@@ -188,13 +188,26 @@ pub fn run(cmd: SimCommand) -> Result<()> {
             let mut w = World::new(&scene, task)?;
             let first = w.reset(&scene, task, &state, fixture(&scene, e)?)?;
             let mut rows = vec![w.row(&first)];
-            for act in &actions {
+            let mut failed = None;
+            for (k, act) in actions.iter().enumerate() {
                 let out = w.step(act);
                 rows.push(w.row(&out));
+                if let Some(warning) = out.warning {
+                    failed = Some((k, warning));
+                    break;
+                }
             }
             let out = a.out.as_ref().unwrap();
             std::fs::write(out, serde_json::to_string(&rows)?)
                 .with_context(|| format!("writing {}", out.display()))?;
+            if let Some((k, warning)) = failed {
+                bail!(
+                    "step {k} (action row {k} of {}): {warning}; {} rows up to it written to {}",
+                    actions_path.display(),
+                    rows.len(),
+                    out.display()
+                );
+            }
             eprintln!(
                 "{} steps of task {} ({}); success at the end: {}",
                 actions.len(),

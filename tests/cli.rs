@@ -231,3 +231,35 @@ fn out_of_range_sizes_and_task_ids_are_named() {
         "{err}"
     );
 }
+
+#[test]
+fn an_unstable_replay_exits_non_zero_naming_the_step() {
+    // an init state with a huge qpos: MuJoCo warns (bad qpos) and resets at the first step
+    let d = std::env::temp_dir().join(format!("paravla-unstable-{}", std::process::id()));
+    std::fs::create_dir_all(&d).unwrap();
+    let mut state = vec![0.0f64; 79];
+    state[1] = 1e300;
+    let (s, acts, out) = (d.join("s.json"), d.join("a.json"), d.join("rows.json"));
+    std::fs::write(&s, serde_json::to_string(&state).unwrap()).unwrap();
+    std::fs::write(
+        &acts,
+        "[[0,0,0,0,0,0,-1],[0,0,0,0,0,0,-1],[0,0,0,0,0,0,-1]]",
+    )
+    .unwrap();
+    let o = in_scene(&[
+        "sim",
+        "replay",
+        "--task",
+        "7",
+        "--state",
+        s.to_str().unwrap(),
+        "--actions",
+        acts.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success(), "{err}");
+    assert!(err.contains("step 0") && err.contains("bad qpos"), "{err}");
+    let _ = std::fs::remove_dir_all(&d);
+}

@@ -293,6 +293,12 @@ pub fn replay(scene: &Scene, path: &Path) -> Result<DemoReplay> {
         }
         out = w.step(act);
         rows.push(w.row(&out));
+        if let Some(warning) = out.warning {
+            return Err(file_err(
+                path.display(),
+                format!("replaying policy step {t}: {warning}"),
+            ));
+        }
         if out.success && first_success.is_none() {
             first_success = Some(t + 1);
         }

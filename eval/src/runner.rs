@@ -243,7 +243,9 @@ pub fn run(
             let Some(s) = slots[i].as_mut() else { continue };
             if errored[i].is_none() {
                 s.last = outs[i];
-                if s.last.obs.iter().any(|v| !v.is_finite()) {
+                if let Some(w) = s.last.warning {
+                    errored[i] = Some(w.to_string());
+                } else if s.last.obs.iter().any(|v| !v.is_finite()) {
                     errored[i] = Some(format!(
                         "the simulated state became non-finite (observation {:?})",
                         s.last.obs

@@ -37,7 +37,27 @@ pub type Obs8 = [f64; 8];
 pub struct StepOutput {
     pub obs: Obs8,
     pub success: bool,
+    /// A MuJoCo instability warning raised during the step (bad qpos, qvel, qacc or ctrl:
+    /// MuJoCo then resets the state to the model's default, so the episode is void).
+    pub warning: Option<&'static str>,
 }
+
+/// MuJoCo's warnings that void a simulation (mjtWarning 3–6) and what they mean.
+const INSTABILITY: [(usize, &str); 4] = [
+    (
+        3,
+        "MuJoCo warning: bad qpos (non-finite or huge); the state was reset",
+    ),
+    (
+        4,
+        "MuJoCo warning: bad qvel (non-finite or huge); the state was reset",
+    ),
+    (
+        5,
+        "MuJoCo warning: bad qacc (the simulation became unstable); the state was reset",
+    ),
+    (6, "MuJoCo warning: bad ctrl (non-finite control)"),
+];
 
 /// One row of a replay: the full state after a step, its 8-d observation and the goal
 /// (fields in the order they are written).
@@ -188,6 +208,7 @@ impl World {
     /// One control step of 25 physics substeps.
     pub fn step(&mut self, action: &[f64; 7]) -> StepOutput {
         let mut obs = [0.0; 8];
+        let warnings_before = self.instability_counts();
         if !self.capture {
             self.frame_qpos = None;
         }
@@ -226,10 +247,23 @@ impl World {
         }
         self.steps += 1;
         self.capture = false;
+        let after = self.instability_counts();
+        let warning = INSTABILITY
+            .iter()
+            .zip(warnings_before.iter().zip(after))
+            .find(|(_, (b, a))| a > *b)
+            .map(|((_, what), _)| *what);
         StepOutput {
             obs,
             success: self.success(),
+            warning,
         }
+    }
+
+    /// How often each of [`INSTABILITY`]'s warnings has been raised in this data.
+    fn instability_counts(&self) -> [i32; 4] {
+        let d = self.data.ffi();
+        INSTABILITY.map(|(i, _)| d.warning[i].number)
     }
 
     fn observe_obs8(&self) -> Obs8 {
@@ -255,6 +289,7 @@ impl World {
         StepOutput {
             obs: self.observe_obs8(),
             success: self.success(),
+            warning: None,
         }
     }
 
