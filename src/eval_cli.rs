@@ -85,6 +85,10 @@ pub struct ReportArgs {
     bootstrap: usize,
     #[arg(long, default_value_t = 0)]
     bootstrap_seed: u64,
+    /// Pool result files of different policies (refused by default: their identity sidecars
+    /// name the policy).
+    #[arg(long)]
+    pool: bool,
 }
 
 pub fn eval(a: EvalArgs) -> Result<()> {
@@ -189,7 +193,27 @@ pub fn eval(a: EvalArgs) -> Result<()> {
     Ok(())
 }
 
-fn read_all(files: &[PathBuf]) -> Result<Vec<report::Record>> {
+/// The records of `files`, pooled; files of different policies (by their identity sidecars)
+/// are refused unless `pool_policies`.
+fn read_all(files: &[PathBuf], pool_policies: bool) -> Result<Vec<report::Record>> {
+    let mut policies: Vec<(String, &PathBuf)> = Vec::new();
+    for f in files {
+        if let Some(id) = eval::results::read_identity(f)? {
+            if !policies.iter().any(|(p, _)| *p == id.policy) {
+                policies.push((id.policy, f));
+            }
+        }
+    }
+    if policies.len() > 1 && !pool_policies {
+        bail!(
+            "these results are of different policies ({}); pass --pool to pool them anyway",
+            policies
+                .iter()
+                .map(|(p, f)| format!("{}: {p}", f.display()))
+                .collect::<Vec<_>>()
+                .join("; ")
+        );
+    }
     let parts = files
         .iter()
         .map(|f| Ok((f.display().to_string(), report::read_results(f)?)))
@@ -200,11 +224,11 @@ fn read_all(files: &[PathBuf]) -> Result<Vec<report::Record>> {
 pub fn report_cmd(a: ReportArgs) -> Result<()> {
     // LIBERO-Goal keys need the task list only (no assets): the vendored task files suffice
     let idx = episodes::index(&sim::tasks::tasks()?)?;
-    let recs = read_all(&a.results)?;
+    let recs = read_all(&a.results, a.pool)?;
     let base = if a.baseline.is_empty() {
         None
     } else {
-        Some(read_all(&a.baseline)?)
+        Some(read_all(&a.baseline, a.pool)?)
     };
     let opts = ReportOptions {
         extra_alphas: a.alpha.clone(),
@@ -216,7 +240,7 @@ pub fn report_cmd(a: ReportArgs) -> Result<()> {
         v.paraphrase_drop = Some(report::paraphrase_drop(
             &recs,
             &idx,
-            &read_all(&a.canonical)?,
+            &read_all(&a.canonical, a.pool)?,
         )?);
     }
     match a.format.as_str() {

@@ -357,3 +357,48 @@ fn scripted_expert_succeeds_on_task_6_in_both_suites() {
         );
     }
 }
+
+#[test]
+fn report_refuses_to_pool_different_policies_unless_asked() {
+    let d = tmp("pool");
+    let acts = d.join("acts.json");
+    std::fs::write(&acts, "[[0, 0, 0.2, 0, 0, 0, -1]]").unwrap();
+    let replay = format!("replay:{}", acts.display());
+    let mut files = Vec::new();
+    for (name, policy) in [("noop", "noop"), ("replay", replay.as_str())] {
+        let out = d.join(format!("{name}.jsonl"));
+        let o = cmd(&[
+            "eval",
+            "--suite",
+            "libero-goal",
+            "--policy",
+            policy,
+            "--task",
+            "7",
+            "--limit",
+            "2",
+            "--max-steps",
+            "3",
+            "--out",
+            out.to_str().unwrap(),
+        ])
+        .output()
+        .unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        files.push(out.display().to_string());
+    }
+    let report = |extra: &[&str]| {
+        let mut args = vec!["report", &files[0], &files[1]];
+        args.extend(extra);
+        paravla(&args)
+    };
+    let o = report(&[]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success(), "{err}");
+    assert!(
+        err.contains("different policies") && err.contains("noop") && err.contains("--pool"),
+        "{err}"
+    );
+    let o = report(&["--pool"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+}

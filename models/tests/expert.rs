@@ -300,3 +300,36 @@ fn a_wrong_tensor_is_named() {
         assert!(err.contains("head.bias"), "{err}");
     });
 }
+
+#[test]
+fn a_mis_shaped_state_projection_is_reported_against_the_statistics_shape() {
+    let c = ExpertConfig {
+        width: 64,
+        heads: 4,
+        blocks: 1,
+        mlp_hidden: 128,
+        vis_dim: 16,
+        txt_dim: 16,
+        ..ExpertConfig::paper_a()
+    };
+    let mut tensors = models::random::expert_tensors(&c, 1, 0.02, 0.0);
+    tensors.extend(models::paravla::Normalization::identity(8, 7).tensors());
+    let t = tensors
+        .iter_mut()
+        .find(|t| t.name == "state.fc1.weight")
+        .unwrap();
+    *t = NamedTensor {
+        name: t.name.clone(),
+        shape: vec![32, 16],
+        data: vec![0.1; 512],
+    };
+    let ck = Checkpoint::from_tensors("bad", &tensors).unwrap();
+    let e = match ExpertConfig::from_checkpoint(&ck, 4, 1e-6) {
+        Err(e) => e.to_string(),
+        Ok(_) => panic!("a mis-shaped checkpoint loaded"),
+    };
+    assert!(
+        e.contains("`state.fc1.weight` has shape [32, 16], expected [64, 8]"),
+        "{e}"
+    );
+}

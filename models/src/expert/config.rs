@@ -188,7 +188,12 @@ impl ExpertConfig {
             })
         };
         let in_proj = shape("act.in_proj.weight")?;
-        let (width, action_dim) = (in_proj[0], in_proj[1]);
+        let width = in_proj[0];
+        // the state and action sizes from the normalisation statistics where the checkpoint
+        // has them (an independent witness), so a mis-shaped projection is reported against
+        // the right expected shape
+        let stat = |n: &str| ck.shape(n).filter(|s| s.len() == 1).map(|s| s[0]);
+        let action_dim = stat("normalization.action.mean").unwrap_or(in_proj[1]);
         let mut blocks = 0;
         while ck.has(&format!("blocks.{blocks}.sa.q.weight")) {
             blocks += 1;
@@ -205,7 +210,10 @@ impl ExpertConfig {
             mlp_hidden: shape("blocks.0.mlp.fc1.weight")?[0],
             chunk: shape("act.pos_embed")?[0],
             action_dim,
-            state_dim: shape("state.fc1.weight")?[1],
+            state_dim: match stat("normalization.state.mean") {
+                Some(s) => s,
+                None => shape("state.fc1.weight")?[1],
+            },
             vis_dim: cam[1],
             txt_dim: shape("txt.proj.weight")?[1],
             cameras: cam[0],
