@@ -174,3 +174,24 @@ fn safetensors_views_upload_in_their_dtype() {
         );
     });
 }
+
+#[test]
+fn a_frame_batch_larger_than_a_binding_is_refused_up_front() {
+    let ctx = testkit::ctx();
+    let lim = ctx.limits();
+    let limit = lim.max_storage_buffer_binding_size.min(lim.max_buffer_size) as usize;
+    let side = ((limit / 3) as f64).sqrt() as usize + 2;
+    let bytes = vec![0u8; side * side * 3];
+    let e = ctx
+        .upload_rgb8(1, side, side, &bytes)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains(&format!("{side}×{side} RGB")) && e.contains("more than this device binds"),
+        "{e}"
+    );
+    // one just inside is accepted
+    let side = ((limit / 3) as f64).sqrt() as usize / 4;
+    ctx.upload_rgb8(1, side, side, &vec![0u8; side * side * 3])
+        .unwrap();
+}

@@ -58,6 +58,20 @@ impl crate::Context {
                 format!("{} bytes for ({b}, {h}, {w}, 3) frames", bytes.len()),
             ));
         }
+        // stated up front: a frame batch larger than one storage binding cannot be read
+        let lim = self.limits();
+        let limit = lim.max_storage_buffer_binding_size.min(lim.max_buffer_size);
+        if bytes.len() as u64 > limit {
+            return Err(shape_err(
+                "frames",
+                format!(
+                    "{b} frame(s) of {w}×{h} RGB are {} MB, more than this device binds ({} MB); at most {} pixels per frame at this batch",
+                    bytes.len() / 1_000_000,
+                    limit / 1_000_000,
+                    limit / (3 * b.max(1) as u64)
+                ),
+            ));
+        }
         let mut padded = bytes.to_vec();
         padded.resize(bytes.len().div_ceil(4) * 4, 0);
         self.upload_bytes(&[padded.len() / 4], DType::U32, &padded)
