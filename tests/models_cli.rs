@@ -244,3 +244,73 @@ fn encode_image_from_pixels_and_pngs() {
     ]);
     assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("junk.png"));
 }
+
+#[test]
+fn misread_inputs_are_refused_naming_the_field() {
+    let d = std::env::temp_dir().join(format!("paravla-misread-{}", std::process::id()));
+    std::fs::create_dir_all(&d).unwrap();
+    let enc = fixtures().join("t5_relu");
+    let ids = d.join("ids.json");
+    let out = d.join("o.safetensors");
+    let encode = |json: &str| {
+        std::fs::write(&ids, json).unwrap();
+        let o = paravla(&[
+            "encode-text",
+            "--encoder",
+            enc.to_str().unwrap(),
+            "--input-ids",
+            ids.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ]);
+        (
+            o.status.success(),
+            String::from_utf8_lossy(&o.stderr).into_owned(),
+        )
+    };
+    // 2³² used to wrap to 0 (the pad id)
+    let (ok, err) = encode(r#"{"input_ids": [[5, 4294967296, 1]]}"#);
+    assert!(
+        !ok && err.contains("input_ids[0][1] = 4294967296 does not fit"),
+        "{err}"
+    );
+    // a mask of 2 used to be taken as 1
+    let (ok, err) = encode(r#"{"input_ids": [[5, 6, 1]], "attention_mask": [[1, 2, 1]]}"#);
+    assert!(!ok && err.contains("attention_mask[0][1] = 2"), "{err}");
+    // a wrong-typed config field is an error naming it, not a silent default
+    let ck = d.join("ck");
+    assert!(paravla(&[
+        "init",
+        "paravla",
+        "--config",
+        "tiny",
+        "--out",
+        ck.to_str().unwrap()
+    ])
+    .status
+    .success());
+    let cfg_path = ck.join("config.json");
+    let mut cfg: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&cfg_path).unwrap()).unwrap();
+    cfg["expert"]["eps"] = serde_json::json!("0.5");
+    std::fs::write(&cfg_path, cfg.to_string()).unwrap();
+    let o = common::in_scene(&[
+        "eval",
+        "--suite",
+        "libero-goal",
+        "--task",
+        "7",
+        "--limit",
+        "1",
+        "--policy",
+        ck.to_str().unwrap(),
+        "--out",
+        d.join("r.jsonl").to_str().unwrap(),
+    ]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !o.status.success() && err.contains("expert.eps") && err.contains("expected f64"),
+        "{err}"
+    );
+    let _ = std::fs::remove_dir_all(&d);
+}
