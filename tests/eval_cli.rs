@@ -224,7 +224,14 @@ fn report_reproduces_the_official_figures_from_the_cli() {
     for k in ["0", "0.25", "0.5", "0.75", "1"] {
         assert!(v["pride"][k]["rounded"].is_number(), "pride {k}");
     }
-    assert!(v["bootstrap95"][0].as_f64().unwrap() < v["sr"].as_f64().unwrap());
+    // the task bootstrap (tasks resampled) brackets SR and is wider than the within-task one
+    let sr = v["sr"].as_f64().unwrap();
+    let width = |k: &str| {
+        let (lo, hi) = (v[k][0].as_f64().unwrap(), v[k][1].as_f64().unwrap());
+        assert!(lo < sr && sr < hi, "{k}: [{lo}, {hi}] vs SR {sr}");
+        hi - lo
+    };
+    assert!(width("task_bootstrap95") > width("within_task_bootstrap95"));
     assert!(d.join("sr_per_axis.svg").exists() && d.join("pride_vs_alpha.svg").exists());
     // the same run as its own baseline: no discordant pairs
     let o = paravla(&[

@@ -104,10 +104,22 @@ impl SplitMix64 {
     }
 }
 
-/// Task-stratified bootstrap 95% interval of `stat`: each draw resamples every task's
-/// episodes with replacement (each task keeps its size), `draws` times, seeded.
+/// Which bootstrap: the paper's task bootstrap, or resampling within each task.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Bootstrap {
+    /// Draw as many tasks as there are, with replacement; each drawn task brings all its
+    /// episodes (twice if drawn twice). Paraphrases of one task are not independent units, so
+    /// this is the interval the paper means (spec: eval.md, "Task bootstrap").
+    Tasks,
+    /// Resample episodes with replacement within each task (each task keeps its size): treats
+    /// paraphrases as independent, so it is narrower; reported only under its own name.
+    WithinTask,
+}
+
+/// Bootstrap 95% interval of `stat` (2.5th and 97.5th percentiles of `draws` draws, seeded).
 pub fn bootstrap95(
     o: &[Outcome],
+    kind: Bootstrap,
     draws: usize,
     seed: u64,
     stat: impl Fn(&[Outcome]) -> Option<f64>,
@@ -127,9 +139,19 @@ pub fn bootstrap95(
     let mut values = Vec::with_capacity(draws);
     for _ in 0..draws {
         sample.clear();
-        for g in &groups {
-            for _ in 0..g.len() {
-                sample.push(g[rng.below(g.len())].clone());
+        match kind {
+            Bootstrap::Tasks => {
+                for _ in 0..groups.len() {
+                    let g = &groups[rng.below(groups.len())];
+                    sample.extend(g.iter().map(|x| (*x).clone()));
+                }
+            }
+            Bootstrap::WithinTask => {
+                for g in &groups {
+                    for _ in 0..g.len() {
+                        sample.push(g[rng.below(g.len())].clone());
+                    }
+                }
             }
         }
         if let Some(v) = stat(&sample) {

@@ -185,3 +185,27 @@ fn baseline_comparison_pairs_by_episode_and_seed() {
         .to_string()
         .contains("nope_eval0_ver0"));
 }
+
+/// Ten equal tasks, five always succeeding and five always failing: resampling inside a task
+/// never changes it (the within-task interval is a point), while drawing ten tasks with
+/// replacement gives SR = 10·K with K ~ Binomial(10, ½), whose 2.5th and 97.5th percentiles
+/// are K = 2 and K = 8 (P(K ≤ 1) = 1.07%, P(K ≤ 2) = 5.47%): the interval [20, 80].
+#[test]
+fn the_task_bootstrap_resamples_tasks_the_within_task_one_does_not() {
+    use eval::metrics::{bootstrap95, Bootstrap, Outcome};
+    let o: Vec<Outcome> = (0..10)
+        .flat_map(|t| {
+            (0..7).map(move |_| Outcome {
+                success: t % 2 == 0,
+                s_k: 0.5,
+                s_t: 0.5,
+                task_id: t,
+            })
+        })
+        .collect();
+    let sr = |s: &[Outcome]| Some(metrics::success_rate(s));
+    let within = bootstrap95(&o, Bootstrap::WithinTask, 4000, 1, sr).unwrap();
+    assert_eq!(within, (50.0, 50.0));
+    let (lo, hi) = bootstrap95(&o, Bootstrap::Tasks, 20000, 1, sr).unwrap();
+    assert_eq!((lo, hi), (20.0, 80.0));
+}

@@ -1,5 +1,5 @@
 //! Reports over result files: SR, Wilson intervals, PRIDE at several α (unrounded and with the
-//! official 1-decimal rounding), a task-stratified bootstrap, per-axis, per-cell and per-task
+//! official 1-decimal rounding), the task bootstrap (and the within-task one), per-axis, per-cell and per-task
 //! breakdowns, the exact McNemar test against a baseline, and the paraphrase drop against
 //! canonical results ([`Report`]); Markdown and SVG renderings in [`render`]. The metrics are
 //! defined in docs/metrics.md.
@@ -11,7 +11,7 @@ use serde::Serialize;
 
 use crate::episodes::Episode;
 use crate::error::{file_err, Error, Result};
-use crate::metrics::{self, Outcome};
+use crate::metrics::{self, Bootstrap, Outcome};
 
 mod render;
 pub use render::{markdown, svg_plots};
@@ -205,9 +205,13 @@ pub struct ParaphraseDrop {
 pub struct Report {
     #[serde(flatten)]
     pub all: Group,
-    /// Task-stratified bootstrap 95% interval of SR, of PRIDE(0.5).
-    pub bootstrap95: Option<[f64; 2]>,
-    pub pride_bootstrap95: Option<[f64; 2]>,
+    /// The paper's task bootstrap 95% interval of SR, of PRIDE(0.5) (tasks drawn with
+    /// replacement, each with all its episodes).
+    pub task_bootstrap95: Option<[f64; 2]>,
+    pub pride_task_bootstrap95: Option<[f64; 2]>,
+    /// The narrower within-task bootstrap (episodes resampled inside each task).
+    pub within_task_bootstrap95: Option<[f64; 2]>,
+    pub pride_within_task_bootstrap95: Option<[f64; 2]>,
     pub by_axis: BTreeMap<String, Group>,
     pub by_cell: BTreeMap<String, Group>,
     pub by_task: BTreeMap<String, Group>,
@@ -320,14 +324,18 @@ pub fn build(
             .map(|(k, g)| (k, Group::of(&g, &alphas)))
             .collect::<BTreeMap<_, _>>()
     };
-    let boot = |stat: &dyn Fn(&[Outcome]) -> Option<f64>| {
-        metrics::bootstrap95(&all, opts.bootstrap_draws, opts.bootstrap_seed, stat)
+    let boot = |kind, stat: &dyn Fn(&[Outcome]) -> Option<f64>| {
+        metrics::bootstrap95(&all, kind, opts.bootstrap_draws, opts.bootstrap_seed, stat)
             .map(|(a, b)| [a, b])
     };
+    let sr = |s: &[Outcome]| Some(metrics::success_rate(s));
+    let pride = |s: &[Outcome]| metrics::pride(s, 0.5);
     let mut report = Report {
         all: Group::of(&all, &alphas),
-        bootstrap95: boot(&|s| Some(metrics::success_rate(s))),
-        pride_bootstrap95: boot(&|s| metrics::pride(s, 0.5)),
+        task_bootstrap95: boot(Bootstrap::Tasks, &sr),
+        pride_task_bootstrap95: boot(Bootstrap::Tasks, &pride),
+        within_task_bootstrap95: boot(Bootstrap::WithinTask, &sr),
+        pride_within_task_bootstrap95: boot(Bootstrap::WithinTask, &pride),
         by_axis: by(&|x| x.1.clone()),
         by_cell: by(&|x| x.2.clone()),
         by_task: by(&|x| x.0.task_id.to_string()),

@@ -43,12 +43,20 @@ pub fn markdown(r: &Report) -> String {
             r.errors
         ));
     }
-    if let Some(b) = r.bootstrap95 {
+    if let Some(b) = r.task_bootstrap95 {
         s.push_str(&format!(
-            "\nTask-stratified bootstrap 95% of SR: [{}, {}]\n",
+            "\nTask bootstrap 95% of SR (tasks resampled): [{}, {}]",
             pct(b[0]),
             pct(b[1])
         ));
+        if let Some(w) = r.within_task_bootstrap95 {
+            s.push_str(&format!(
+                "; within-task bootstrap (episodes resampled in each task): [{}, {}]",
+                pct(w[0]),
+                pct(w[1])
+            ));
+        }
+        s.push('\n');
     }
     if let Some(d) = &r.paraphrase_drop {
         s.push_str(&format!(
