@@ -240,9 +240,12 @@ fn dinov2(a: BenchDinoArgs) -> Result<()> {
 
 #[derive(Args)]
 pub struct BenchPolicyArgs {
-    /// paper-a or paper-b (random weights, real sizes: DINOv2-L + the expert), or tiny.
+    /// paper-a or paper-b (random weights, real sizes: DINOv2-L + the expert), tiny or mini.
     #[arg(long, default_value = "paper-a")]
     config: String,
+    /// Side of the camera frames (a multiple of 14; default: the preset's, 224 or mini's 98).
+    #[arg(long)]
+    image_size: Option<usize>,
     /// Environments per control step.
     #[arg(long, default_value = "1,4,16", value_delimiter = ',')]
     batch: Vec<usize>,
@@ -281,6 +284,7 @@ fn policy(a: BenchPolicyArgs) -> Result<()> {
             repeat: a.repeat,
             warmup: !a.no_warmup,
             dtype,
+            image_size: a.image_size.unwrap_or(preset.image_size()),
         },
     )?;
     let ec = &b.config;
@@ -341,9 +345,12 @@ fn policy(a: BenchPolicyArgs) -> Result<()> {
 
 #[derive(Args)]
 pub struct BenchTrainArgs {
-    /// paper-a, paper-b or tiny.
+    /// paper-a, paper-b, tiny or mini.
     #[arg(long, default_value = "tiny")]
     config: String,
+    /// Side of the camera frames whose visual tokens the expert reads (default: the preset's).
+    #[arg(long)]
+    image_size: Option<usize>,
     /// Samples per step.
     #[arg(long, default_value = "8,32", value_delimiter = ',')]
     batch: Vec<usize>,
@@ -363,15 +370,17 @@ fn train_bench(a: BenchTrainArgs) -> Result<()> {
     let preset = crate::policy_cli::preset(&a.config)?;
     let ctx = a.device.context()?;
     let info = ctx.adapter_info().clone();
-    let b = train::bench::TrainBench::new(&ctx, preset.expert(), a.text_tokens, a.repeat)?;
+    let size = a.image_size.unwrap_or(preset.image_size());
+    let vt = train::bench::visual_tokens(size);
+    let b = train::bench::TrainBench::new(&ctx, preset.expert(), a.text_tokens, vt, a.repeat)?;
     if !a.json {
         println!(
-            "train {} expert ({:.2}M parameters) on {} ({:?}); {} visual tokens, {} text tokens",
+            "train {} expert ({:.2}M parameters) on {} ({:?}); {} visual tokens ({size}² frames), {} text tokens",
             a.config,
             b.config.params() as f64 / 1e6,
             info.name,
             info.backend,
-            train::bench::VISUAL_TOKENS,
+            vt,
             a.text_tokens
         );
         println!(
@@ -399,7 +408,7 @@ fn train_bench(a: BenchTrainArgs) -> Result<()> {
     }
     if a.json {
         let v = json!({"config": a.config, "adapter": info.name, "backend": format!("{:?}", info.backend),
-            "params": b.config.params(), "visual_tokens": train::bench::VISUAL_TOKENS, "rows": rows});
+            "params": b.config.params(), "visual_tokens": vt, "rows": rows});
         println!("{}", serde_json::to_string_pretty(&v)?);
     }
     Ok(())

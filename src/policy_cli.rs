@@ -18,8 +18,9 @@ pub enum InitCommand {
 
 #[derive(Args)]
 pub struct InitParavlaArgs {
-    /// paper-a (d = 384, adaLN on sa/mlp), paper-b (d = 1024, adaLN everywhere) or tiny (small
-    /// random encoders written beside it).
+    /// paper-a (d = 384, adaLN on sa/mlp), paper-b (d = 1024, adaLN everywhere), tiny (small
+    /// random encoders written beside it) or mini (ParaVLA-mini: a 4-block d = 128 expert over
+    /// --text-encoder and a small random DINOv2 at 98 px).
     #[arg(long)]
     config: String,
     #[arg(long)]
@@ -43,13 +44,15 @@ pub struct InitParavlaArgs {
     /// Std of the adaLN weights (0 = adaLN-zero, the training initialisation).
     #[arg(long, default_value_t = 0.0)]
     ada_std: f32,
-    /// Side of the square frames the policy reads (DINOv2 patch 14: 224 gives a 16×16 grid).
-    #[arg(long, default_value_t = 224)]
-    image_size: usize,
+    /// Side of the square frames the policy reads (DINOv2 patch 14: 224 gives a 16×16 grid;
+    /// default: the preset's, 224, or 98 for mini).
+    #[arg(long)]
+    image_size: Option<usize>,
 }
 
 pub fn preset(name: &str) -> Result<Preset> {
-    Preset::parse(name).with_context(|| format!("--config {name:?}: paper-a, paper-b or tiny"))
+    Preset::parse(name)
+        .with_context(|| format!("--config {name:?}: paper-a, paper-b, tiny or mini"))
 }
 
 pub fn init(c: InitCommand) -> Result<()> {
@@ -63,7 +66,7 @@ pub fn init(c: InitCommand) -> Result<()> {
             text_encoder: a.text_encoder,
             dinov2: a.dinov2,
             tokenizer: a.tokenizer,
-            image_size: a.image_size,
+            image_size: a.image_size.unwrap_or(preset.image_size()),
             dtype: a.dtype.into(),
             ada_std: a.ada_std,
         },

@@ -311,3 +311,50 @@ fn a_tiny_checkpoint_without_a_tokenizer_argument_is_complete() {
     assert_eq!(v["ids"], serde_json::json!([195, 182, 108, 256]));
     let _ = std::fs::remove_dir_all(&d);
 }
+
+#[test]
+fn the_mini_preset_reads_a_pretrained_text_encoder_at_98_px() {
+    let d = tmp("mini");
+    let ck = d.join("ck");
+    let o = paravla(&[
+        "init",
+        "paravla",
+        "--config",
+        "mini",
+        "--out",
+        ck.to_str().unwrap(),
+    ]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !o.status.success() && err.contains("--text-encoder"),
+        "{err}"
+    );
+    let minilm = testkit::minilm();
+    ok(&paravla(&[
+        "init",
+        "paravla",
+        "--config",
+        "mini",
+        "--out",
+        ck.to_str().unwrap(),
+        "--text-encoder",
+        minilm.to_str().unwrap(),
+    ]));
+    let cfg: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(ck.join("config.json")).unwrap()).unwrap();
+    assert_eq!(cfg["image"]["size"], 98);
+    let vis: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(ck.join("vision_encoder/config.json")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(
+        (
+            vis["hidden_size"].as_u64(),
+            vis["num_hidden_layers"].as_u64()
+        ),
+        (Some(96), Some(4))
+    );
+    let (shape, _) = f32s(&ck.join("model.safetensors"), "txt.proj.weight");
+    assert_eq!(shape, [128, 384]);
+    let _ = std::fs::remove_dir_all(&d);
+}

@@ -197,6 +197,8 @@ pub struct PolicyBenchOptions {
     pub warmup: bool,
     /// Storage dtype of the expert's weights (the random DINOv2 is f32).
     pub dtype: DType,
+    /// Side of the square camera frames (a multiple of 14; 224 at the paper's sizes).
+    pub image_size: usize,
 }
 
 #[derive(Clone, Debug, Serialize)]
@@ -234,8 +236,10 @@ pub struct PolicyBench {
     pub flop_per_env: FlopPerEnv,
 }
 
-/// Visual tokens of one environment: DINOv2 on both 224² cameras.
-const VISUAL_TOKENS: usize = 2 * 257;
+/// Visual tokens of one environment: DINOv2's CLS and patches on both cameras.
+fn visual_tokens(image_size: usize) -> usize {
+    2 * (1 + (image_size / 14) * (image_size / 14))
+}
 
 impl PolicyBench {
     pub fn new(ctx: &Context, o: &PolicyBenchOptions) -> Result<PolicyBench> {
@@ -254,10 +258,10 @@ impl PolicyBench {
         let mut rec = ctx.recorder("text kv");
         let text = expert.text_kv(&mut rec, &t5)?;
         rec.submit();
-        let (once, per_step) = ec.flops(VISUAL_TOKENS, o.text_tokens, o.steps);
+        let (once, per_step) = ec.flops(visual_tokens(o.image_size), o.text_tokens, o.steps);
         Ok(PolicyBench {
             flop_per_env: FlopPerEnv {
-                dinov2: 2.0 * dino_cfg.flops(224, 224),
+                dinov2: 2.0 * dino_cfg.flops(o.image_size, o.image_size),
                 expert_once: once,
                 expert_per_step: per_step,
             },
@@ -266,7 +270,7 @@ impl PolicyBench {
             config: ec,
             dino,
             expert,
-            pre: Preprocess::new(ctx, Resize::Bilinear, 224),
+            pre: Preprocess::new(ctx, Resize::Bilinear, o.image_size),
             text,
         })
     }
@@ -281,7 +285,8 @@ impl PolicyBench {
 
     /// Preprocessing and DINOv2 on both cameras of `b` environments: (2B, 257, vis_dim).
     fn record_dino(&self, rec: &mut Recorder, frames: &Tensor, b: usize) -> Result<Tensor> {
-        let px = self.pre.record(rec, frames, 2 * b, 224, 224)?;
+        let size = self.options.image_size;
+        let px = self.pre.record(rec, frames, 2 * b, size, size)?;
         Ok(self.dino.forward(rec, &px, false)?.0)
     }
 
@@ -294,7 +299,11 @@ impl PolicyBench {
         state: &Tensor,
     ) -> Result<Tensor> {
         let b = noise.shape()[0];
-        let vis = vis.reshape(&[b, VISUAL_TOKENS, self.config.vis_dim])?;
+        let vis = vis.reshape(&[
+            b,
+            visual_tokens(self.options.image_size),
+            self.config.vis_dim,
+        ])?;
         let text = TextInput::Cached(text);
         let steps = self.options.steps;
         self.expert
@@ -306,7 +315,8 @@ impl PolicyBench {
     /// then DINOv2 alone and the expert alone on its output; medians over the repeats.
     pub fn control_step(&self, b: usize) -> Result<PolicyRow> {
         let (o, ec, ctx) = (&self.options, &self.config, self.dino.ctx.clone());
-        let frames: Vec<u8> = engine::rng::normal(5, b as u64, 0, 2 * b * 224 * 224 * 3)
+        let size = o.image_size;
+        let frames: Vec<u8> = engine::rng::normal(5, b as u64, 0, 2 * b * size * size * 3)
             .iter()
             .map(|v| (128.0 + 50.0 * v).clamp(0.0, 255.0) as u8)
             .collect();
@@ -326,7 +336,7 @@ impl PolicyBench {
             let mut rec = ctx.recorder("control step");
             let text = self.expert.batch_text(&mut rec, &kvs, true)?;
             // the frame and noise uploads are part of a control step
-            let f = ctx.upload_rgb8(2 * b, 224, 224, &frames)?;
+            let f = ctx.upload_rgb8(2 * b, size, size, &frames)?;
             let vis = self.record_dino(&mut rec, &f, b)?;
             let noise = ctx.upload_f32(&[b, ec.chunk, ec.action_dim], &noise_host)?;
             let x = self.record_expert(&mut rec, &vis, &text, &noise, &state)?;

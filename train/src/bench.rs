@@ -14,8 +14,10 @@ use crate::config::OptimizerConfig;
 use crate::error::Result;
 use crate::trainer::Optimizer;
 
-/// Visual tokens of one sample: DINOv2 on both 224² cameras (256 patches + CLS each).
-pub const VISUAL_TOKENS: usize = 2 * 257;
+/// Visual tokens of one sample: DINOv2's CLS and patches on both cameras of `image_size`².
+pub fn visual_tokens(image_size: usize) -> usize {
+    2 * (1 + (image_size / 14) * (image_size / 14))
+}
 
 #[derive(Clone, Debug, Serialize)]
 pub struct TrainRow {
@@ -34,6 +36,7 @@ pub struct TrainBench {
     expert: Expert,
     optimizer: Optimizer,
     pub text_tokens: usize,
+    pub visual_tokens: usize,
     pub repeat: usize,
 }
 
@@ -62,6 +65,7 @@ impl TrainBench {
         ctx: &Context,
         config: ExpertConfig,
         text_tokens: usize,
+        visual_tokens: usize,
         repeat: usize,
     ) -> Result<TrainBench> {
         let tensors = models::random::expert_tensors(&config, 3, 0.02, 0.02);
@@ -73,6 +77,7 @@ impl TrainBench {
             expert,
             optimizer,
             text_tokens,
+            visual_tokens,
             repeat: repeat.max(1),
         })
     }
@@ -87,7 +92,7 @@ impl TrainBench {
                     |stream: u64, n: usize| engine::rng::normal(11, stream * 1000 + i as u64, 0, n);
                 let l = self.text_tokens;
                 (
-                    r(1, VISUAL_TOKENS * c.vis_dim),
+                    r(1, self.visual_tokens * c.vis_dim),
                     r(2, l * c.txt_dim),
                     r(3, c.state_dim),
                     r(4, ca),

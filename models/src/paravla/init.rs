@@ -25,6 +25,10 @@ pub enum Preset {
     PaperB,
     /// A small model with small random encoders written beside it (tests, demos).
     Tiny,
+    /// ParaVLA-mini (issue 14's candidate size for CPU machines): a 4-block, width-128 expert
+    /// over a pretrained text encoder given with `--text-encoder` (all-MiniLM-L6-v2, 384 wide)
+    /// and a small random 4-layer, width-96 DINOv2 at 98 px (7×7 patches).
+    Mini,
 }
 
 impl Preset {
@@ -33,6 +37,7 @@ impl Preset {
             "paper-a" => Preset::PaperA,
             "paper-b" => Preset::PaperB,
             "tiny" => Preset::Tiny,
+            "mini" => Preset::Mini,
             _ => return None,
         })
     }
@@ -50,6 +55,23 @@ impl Preset {
                 txt_dim: 64,
                 ..ExpertConfig::paper_a()
             },
+            Preset::Mini => ExpertConfig {
+                width: 128,
+                heads: 4,
+                blocks: 4,
+                mlp_hidden: 512,
+                vis_dim: 96,
+                txt_dim: 384,
+                ..ExpertConfig::paper_a()
+            },
+        }
+    }
+
+    /// The frame side the preset reads by default.
+    pub fn image_size(self) -> usize {
+        match self {
+            Preset::Mini => 98,
+            _ => 224,
         }
     }
 
@@ -57,14 +79,14 @@ impl Preset {
     pub fn dinov2(self) -> Dinov2Config {
         match self {
             Preset::PaperA | Preset::PaperB => Dinov2Config::large(),
-            Preset::Tiny => {
+            Preset::Tiny | Preset::Mini => {
                 let e = self.expert();
                 Dinov2Config {
                     hidden: e.vis_dim,
-                    layers: 2,
+                    layers: if self == Preset::Mini { 4 } else { 2 },
                     heads: 4,
                     mlp_hidden: 4 * e.vis_dim,
-                    grid: 16,
+                    grid: self.image_size() / 14,
                     ..Dinov2Config::large()
                 }
             }
@@ -75,7 +97,7 @@ impl Preset {
     pub fn t5(self, vocab: usize) -> T5Config {
         match self {
             Preset::PaperA | Preset::PaperB => T5Config::t5_large(),
-            Preset::Tiny => T5Config {
+            Preset::Tiny | Preset::Mini => T5Config {
                 d_model: self.expert().txt_dim,
                 d_kv: 16,
                 num_heads: 4,
@@ -165,7 +187,13 @@ pub fn init(dir: &Path, o: &InitOptions) -> Result<ParaVlaConfig> {
         }
         None => None,
     };
-    let (text_encoder, vision_encoder) = if o.preset == Preset::Tiny {
+    if o.preset == Preset::Mini && given_text.is_none() {
+        return Err(file_err(
+            cfg_path.display(),
+            "--config mini reads a pretrained text encoder: give --text-encoder (e.g. third_party/all-MiniLM-L6-v2, which setup fetches)",
+        ));
+    }
+    let (text_encoder, vision_encoder) = if matches!(o.preset, Preset::Tiny | Preset::Mini) {
         let text_encoder = match given_text {
             Some(t) => t,
             None => {
