@@ -192,6 +192,46 @@ fn tiny_policy(dir: &Path) {
     ]));
 }
 
+/// `paravla train` of `init` on the recorded demonstration with a fast recipe (lr, warmup,
+/// decay over `steps`), `--quiet`, plus `extra` arguments; the run folder.
+fn train_fast(
+    d: &Path,
+    init: &Path,
+    lr: f64,
+    warmup: usize,
+    steps: usize,
+    batch: usize,
+    extra: &[&str],
+) -> PathBuf {
+    let config = d.join("train.toml");
+    std::fs::write(
+        &config,
+        format!("seed = 3\n[optimizer]\nlr = {lr}\n[schedule]\nwarmup_steps = {warmup}\ndecay_steps = {steps}\ndecay_lr = {}\n", lr / 10.0),
+    )
+    .unwrap();
+    let run = d.join("run");
+    let (steps, batch) = (steps.to_string(), batch.to_string());
+    let mut args = vec![
+        "train",
+        "--policy",
+        init.to_str().unwrap(),
+        "--data",
+        demo().to_str().unwrap(),
+        "--config",
+        config.to_str().unwrap(),
+        "--steps",
+        &steps,
+        "--batch",
+        &batch,
+        "--out",
+        run.to_str().unwrap(),
+        "--quiet",
+    ];
+    args.extend(extra);
+    println!("{}", ok(&cli().output(&args)));
+    run
+}
+
 fn records(path: &Path) -> Vec<serde_json::Value> {
     std::fs::read_to_string(path)
         .unwrap()
@@ -273,32 +313,7 @@ fn a_tiny_policy_learns_its_demonstration() {
     let d = tmp("learn");
     let init = d.join("init");
     tiny_policy(&init);
-    let config = d.join("train.toml");
-    std::fs::write(
-        &config,
-        "seed = 3\n[optimizer]\nlr = 0.005\n[schedule]\nwarmup_steps = 10\ndecay_steps = 800\ndecay_lr = 0.0005\n",
-    )
-    .unwrap();
-    let run = d.join("run");
-    let out = ok(&cli().output(&[
-        "train",
-        "--policy",
-        init.to_str().unwrap(),
-        "--data",
-        demo().to_str().unwrap(),
-        "--config",
-        config.to_str().unwrap(),
-        "--steps",
-        "800",
-        "--batch",
-        "8",
-        "--save-every",
-        "400",
-        "--out",
-        run.to_str().unwrap(),
-        "--quiet",
-    ]));
-    println!("{out}");
+    let run = train_fast(&d, &init, 0.005, 10, 800, 8, &["--save-every", "400"]);
     let rec = records(&run.join("metrics.jsonl"));
     assert_eq!(rec.len(), 800);
     let loss: Vec<f64> = rec.iter().map(|r| r["loss"].as_f64().unwrap()).collect();
@@ -579,29 +594,7 @@ fn a_policy_over_the_pretrained_minilm_text_encoder_trains_and_acts() {
         st::shape(&SafeTensors::deserialize(&wb).unwrap(), "txt.proj.weight")[1],
         384
     );
-    let config = d.join("train.toml");
-    std::fs::write(
-        &config,
-        "seed = 3\n[optimizer]\nlr = 0.005\n[schedule]\nwarmup_steps = 5\ndecay_steps = 120\ndecay_lr = 0.0005\n",
-    )
-    .unwrap();
-    let run = d.join("run");
-    ok(&cli().output(&[
-        "train",
-        "--policy",
-        init.to_str().unwrap(),
-        "--data",
-        demo().to_str().unwrap(),
-        "--config",
-        config.to_str().unwrap(),
-        "--steps",
-        "120",
-        "--batch",
-        "8",
-        "--out",
-        run.to_str().unwrap(),
-        "--quiet",
-    ]));
+    let run = train_fast(&d, &init, 0.005, 5, 120, 8, &[]);
     let loss: Vec<f64> = records(&run.join("metrics.jsonl"))
         .iter()
         .map(|r| r["loss"].as_f64().unwrap())

@@ -196,45 +196,19 @@ impl BertEncoder {
     }
 
     fn check(&self, batch: &TokenBatch) -> Result<()> {
-        let bad = |m: String| input_err("token ids", m);
         let c = &self.config;
-        if batch.ids.is_empty() || batch.is_empty() {
-            return Err(bad("empty token batch".into()));
-        }
+        batch.validate(c.vocab_size)?;
         if batch.len() > c.max_position_embeddings {
-            return Err(bad(format!(
-                "{} tokens; this encoder takes at most {} (max_position_embeddings)",
-                batch.len(),
-                c.max_position_embeddings
-            )));
+            return Err(input_err(
+                "token ids",
+                format!(
+                    "{} tokens; this encoder takes at most {} (max_position_embeddings)",
+                    batch.len(),
+                    c.max_position_embeddings
+                ),
+            ));
         }
-        for (b, (ids, m)) in batch.ids.iter().zip(&batch.mask).enumerate() {
-            if ids.len() != batch.len() || m.len() != batch.len() {
-                return Err(bad(format!(
-                    "sequence {b}: ids and mask must have the batch length {}",
-                    batch.len()
-                )));
-            }
-            if m.iter().all(|&x| x == 0) {
-                return Err(bad(format!("sequence {b} has no unmasked token")));
-            }
-            if let Some(x) = m.iter().find(|&&x| x > 1) {
-                return Err(bad(format!(
-                    "sequence {b}: mask value {x} (masks are 0 or 1)"
-                )));
-            }
-            if let Some((p, id)) = ids
-                .iter()
-                .enumerate()
-                .find(|(_, &id)| id as usize >= c.vocab_size)
-            {
-                return Err(bad(format!(
-                    "sequence {b}: token id {id} at position {p} is out of range for a vocabulary of {}",
-                    c.vocab_size
-                )));
-            }
-        }
-        Ok(())
+        batch.check_attention_fits(&self.ctx, c.num_attention_heads)
     }
 
     /// `(W[id] + T[0]) + P[i]` per token, in HF's order of additions: (B, L, D) on the host.

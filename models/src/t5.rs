@@ -171,6 +171,72 @@ impl TokenBatch {
     pub fn len(&self) -> usize {
         self.ids.first().map_or(0, Vec::len)
     }
+
+    /// What every encoder needs of a batch: at least one sequence with an unmasked token each,
+    /// ids and masks of the batch length, masks of 0 or 1, ids inside the vocabulary.
+    pub fn validate(&self, vocab_size: usize) -> Result<()> {
+        let bad = |m: String| input_err("token ids", m);
+        if self.ids.is_empty() || self.is_empty() {
+            return Err(bad(
+                "empty token batch (encode at least one token, e.g. EOS)".into(),
+            ));
+        }
+        if self.mask.len() != self.ids.len() {
+            return Err(bad(format!(
+                "{} masks for {} sequences",
+                self.mask.len(),
+                self.ids.len()
+            )));
+        }
+        for (b, (ids, m)) in self.ids.iter().zip(&self.mask).enumerate() {
+            if let Some(x) = m.iter().find(|&&x| x > 1) {
+                return Err(bad(format!(
+                    "sequence {b}: mask value {x} (masks are 0 or 1)"
+                )));
+            }
+            if ids.len() != self.len() || m.len() != self.len() {
+                return Err(bad(format!(
+                    "sequence {b}: ids and mask must have the batch length {}",
+                    self.len()
+                )));
+            }
+            if m.iter().all(|&x| x == 0) {
+                return Err(bad(format!("sequence {b} has no unmasked token")));
+            }
+            if let Some((p, id)) = ids
+                .iter()
+                .enumerate()
+                .find(|(_, &id)| id as usize >= vocab_size)
+            {
+                return Err(bad(format!(
+                    "sequence {b}: token id {id} at position {p} is out of range for a vocabulary of {vocab_size}"
+                )));
+            }
+        }
+        Ok(())
+    }
+
+    /// The (B, H, L, L) attention of `heads` heads over this batch must fit one storage
+    /// binding of `ctx`'s device; the error names the most tokens that would.
+    pub fn check_attention_fits(&self, ctx: &Context, heads: usize) -> Result<()> {
+        let lim = ctx.limits();
+        let limit = lim.max_storage_buffer_binding_size.min(lim.max_buffer_size);
+        let per_row = (self.ids.len() * heads * 4) as u64;
+        let l = self.len() as u64;
+        if per_row * l * l > limit {
+            let most = ((limit / per_row) as f64).sqrt() as u64;
+            return Err(input_err(
+                "token ids",
+                format!(
+                    "{l} tokens: the attention over them needs {} MB, more than this device binds ({} MB); at most {most} tokens per sequence at batch {}",
+                    per_row * l * l / 1_000_000,
+                    limit / 1_000_000,
+                    self.ids.len()
+                ),
+            ));
+        }
+        Ok(())
+    }
     pub fn is_empty(&self) -> bool {
         self.len() == 0
     }
@@ -272,50 +338,9 @@ impl T5Encoder {
     }
 
     fn check(&self, batch: &TokenBatch) -> Result<()> {
-        let bad = |m: String| input_err("token ids", m);
-        if batch.ids.is_empty() || batch.is_empty() {
-            return Err(bad(
-                "empty token batch (encode at least one token, e.g. EOS)".into(),
-            ));
-        }
+        batch.validate(self.config.vocab_size)?;
         // the (B or 1, H, L, L) position bias and attention scores must fit one binding
-        let lim = self.ctx.limits();
-        let limit = lim.max_storage_buffer_binding_size.min(lim.max_buffer_size);
-        let per_row = (batch.ids.len() * self.config.num_heads * 4) as u64;
-        let l = batch.len() as u64;
-        if per_row * l * l > limit {
-            let most = ((limit / per_row) as f64).sqrt() as u64;
-            return Err(bad(format!(
-                "{l} tokens: the attention over them needs {} MB, more than this device binds ({} MB); at most {most} tokens per sequence at batch {}",
-                per_row * l * l / 1_000_000,
-                limit / 1_000_000,
-                batch.ids.len()
-            )));
-        }
-        for (b, (ids, m)) in batch.ids.iter().zip(&batch.mask).enumerate() {
-            if let Some(x) = m.iter().find(|&&x| x > 1) {
-                return Err(bad(format!(
-                    "sequence {b}: mask value {x} (masks are 0 or 1)"
-                )));
-            }
-            if ids.len() != batch.len() || m.len() != batch.len() {
-                return Err(bad(format!(
-                    "sequence {b}: ids and mask must have the batch length {}",
-                    batch.len()
-                )));
-            }
-            if m.iter().all(|&x| x == 0) {
-                return Err(bad(format!("sequence {b} has no unmasked token")));
-            }
-            if let Some((p, id)) = ids
-                .iter()
-                .enumerate()
-                .find(|(_, &id)| id as usize >= self.config.vocab_size)
-            {
-                return Err(bad(format!("sequence {b}: token id {id} at position {p} is out of range for a vocabulary of {}", self.config.vocab_size)));
-            }
-        }
-        Ok(())
+        batch.check_attention_fits(&self.ctx, self.config.num_heads)
     }
 
     /// Records the encoder into `rec`; returns `last_hidden_state` (B, L, D) and, when
