@@ -18,6 +18,11 @@ pub struct EvalArgs {
     /// noop, scripted, replay:FILE, or a checkpoint folder.
     #[arg(long, default_value = "noop")]
     policy: String,
+    /// An instruction set instead of a suite: CSV with header `task,init_state,instruction`
+    /// (optional `fixture_episode,key`) or JSONL with those fields; runs exactly its rows
+    /// (docs/results.md).
+    #[arg(long)]
+    instructions: Option<PathBuf>,
     /// Results file (JSON lines, appended; an existing file is resumed).
     #[arg(long, default_value = "results.jsonl")]
     out: PathBuf,
@@ -85,6 +90,9 @@ pub struct ReportArgs {
     bootstrap: usize,
     #[arg(long, default_value_t = 0)]
     bootstrap_seed: u64,
+    /// Instruction sets the results ran (`eval --instructions`), so their episodes are known.
+    #[arg(long, num_args = 1..)]
+    instructions: Vec<PathBuf>,
     /// Pool result files of different policies (refused by default: their identity sidecars
     /// name the policy).
     #[arg(long)]
@@ -99,9 +107,11 @@ pub fn eval(a: EvalArgs) -> Result<()> {
             .clone()
             .unwrap_or_else(sim::scene::default_assets_dir),
     )?;
-    let all = match suite {
-        Suite::LiberoGoal => episodes::libero_goal(&scene.tasks),
-        Suite::LiberoPara => episodes::libero_para()?,
+    let all = match (&a.instructions, suite) {
+        (Some(f), _) => episodes::from_instructions(f, &scene.tasks, scene.fixtures.len())?,
+        (None, Suite::LiberoGoal) => episodes::libero_goal(&scene.tasks),
+        (None, Suite::LiberoPara) => episodes::libero_para()?,
+        (None, Suite::Instructions) => bail!("--suite instructions needs --instructions FILE"),
     };
     let filter = Filter {
         tasks: a.task.clone(),
@@ -144,7 +154,11 @@ pub fn eval(a: EvalArgs) -> Result<()> {
     eprintln!(
         "{} episodes of {} ({}): {} run now ({} successes{}), {} already in {}{}",
         eps.len(),
-        suite.name(),
+        if a.instructions.is_some() {
+            "the instruction set"
+        } else {
+            suite.name()
+        },
         policy.id(),
         summary.ran,
         summary.successes,
@@ -223,7 +237,14 @@ fn read_all(files: &[PathBuf], pool_policies: bool) -> Result<Vec<report::Record
 
 pub fn report_cmd(a: ReportArgs) -> Result<()> {
     // LIBERO-Goal keys need the task list only (no assets): the vendored task files suffice
-    let idx = episodes::index(&sim::tasks::tasks()?)?;
+    let tasks = sim::tasks::tasks()?;
+    let mut idx = episodes::index(&tasks)?;
+    let fixture_episodes = sim::tasks::fixture_episodes()?.len();
+    for f in &a.instructions {
+        for e in episodes::from_instructions(f, &tasks, fixture_episodes)? {
+            idx.insert(e.key.clone(), e);
+        }
+    }
     let recs = read_all(&a.results, a.pool)?;
     let base = if a.baseline.is_empty() {
         None

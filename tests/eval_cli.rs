@@ -409,3 +409,96 @@ fn report_refuses_to_pool_different_policies_unless_asked() {
     let o = report(&["--pool"]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
 }
+
+#[test]
+fn eval_runs_exactly_the_rows_of_an_instruction_set() {
+    let d = tmp("instructions");
+    let set = d.join("mine.csv");
+    std::fs::write(
+        &set,
+        "task,init_state,instruction,key\n7,0,turn on the stove,\n7,1,switch the stove on,stove-b\n1,2,set the bowl down onto the stovetop,\n",
+    )
+    .unwrap();
+    let out = d.join("r.jsonl");
+    let o = cmd(&[
+        "eval",
+        "--instructions",
+        set.to_str().unwrap(),
+        "--policy",
+        "noop",
+        "--max-steps",
+        "3",
+        "--out",
+        out.to_str().unwrap(),
+    ])
+    .output()
+    .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let recs: Vec<serde_json::Value> = records(&out)
+        .iter()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    let got: BTreeSet<(String, String, u64)> = recs
+        .iter()
+        .map(|r| {
+            (
+                r["episode_key"].as_str().unwrap().to_string(),
+                r["instruction"].as_str().unwrap().to_string(),
+                r["task_id"].as_u64().unwrap(),
+            )
+        })
+        .collect();
+    let want: BTreeSet<(String, String, u64)> = [
+        ("mine:2", "turn on the stove", 7),
+        ("stove-b", "switch the stove on", 7),
+        ("mine:4", "set the bowl down onto the stovetop", 1),
+    ]
+    .into_iter()
+    .map(|(k, i, t)| (k.to_string(), i.to_string(), t))
+    .collect();
+    assert_eq!(got, want);
+    assert!(recs.iter().all(|r| r["suite"] == "instructions"));
+    // the report knows the set's episodes when told the file
+    let o = paravla(&[
+        "report",
+        out.to_str().unwrap(),
+        "--instructions",
+        set.to_str().unwrap(),
+        "--bootstrap",
+        "0",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    // bad rows are named by line
+    for (body, want) in [
+        (
+            "task,init_state,instruction\n7,0,turn on the stove\n12,0,fly\n",
+            "line 3: task 12",
+        ),
+        (
+            "task,init_state,instruction\n7,50,turn on the stove\n",
+            "line 2: init_state 50",
+        ),
+        (
+            "task,init_state,instruction,key\n7,0,a,x\n7,1,b,x\n",
+            "line 3: key \"x\" repeats line 2",
+        ),
+        (
+            "{\"task\": 7, \"init_state\": 0, \"instruction\": \"a\"}\n{\"task\": 7}\n",
+            "line 2: missing field",
+        ),
+    ] {
+        let bad = d.join("bad.csv");
+        std::fs::write(&bad, body).unwrap();
+        let o = cmd(&[
+            "eval",
+            "--instructions",
+            bad.to_str().unwrap(),
+            "--out",
+            d.join("x.jsonl").to_str().unwrap(),
+        ])
+        .output()
+        .unwrap();
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success() && err.contains(want), "{want}: {err}");
+    }
+}

@@ -18,6 +18,8 @@ const PARA_FILE: &str = "eval/data/libero_para_episodes.csv";
 pub enum Suite {
     LiberoGoal,
     LiberoPara,
+    /// A custom instruction set (`eval --instructions FILE`, or the built-in `goal100`).
+    Instructions,
 }
 
 impl Suite {
@@ -25,6 +27,7 @@ impl Suite {
         match self {
             Suite::LiberoGoal => "libero-goal",
             Suite::LiberoPara => "libero-para",
+            Suite::Instructions => "instructions",
         }
     }
     pub fn parse(s: &str) -> Result<Suite> {
@@ -121,6 +124,125 @@ pub fn libero_para() -> Result<Vec<Episode>> {
             fixture_episode: 0,
             s_k: r.s_k,
             s_t: r.s_t,
+        });
+    }
+    Ok(out)
+}
+
+/// One row of an instruction set: CSV with header `task,init_state,instruction` (optional
+/// `fixture_episode,key`) or JSONL objects with the same fields.
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct InstructionRow {
+    task: usize,
+    init_state: usize,
+    instruction: String,
+    #[serde(default)]
+    fixture_episode: Option<usize>,
+    #[serde(default)]
+    key: Option<String>,
+    /// A group for the report's per-axis breakdown (e.g. Goal-100's conditions).
+    #[serde(default)]
+    axis: Option<String>,
+}
+
+/// The seed's Goal-100 set: LIBERO-Goal tasks × official init states 0–9 under three
+/// conditions (axis `canonical`, `paraphrase`: the seed's manual paraphrase, `wrong_task`: the
+/// canonical instruction of task (i + 1) mod 10); `eval --instructions goal100`.
+pub const GOAL100: &str = include_str!("../data/goal100.csv");
+
+/// The episodes of an instruction set file (docs/results.md), or of the built-in `goal100`
+/// when the path is that name: exactly its rows, in order; each
+/// episode's key is its `key` or `<file stem>:<line>` and seeds it; `fixture_episode` defaults
+/// to `init_state`. Every bad row is an error naming the file and line.
+pub fn from_instructions(
+    path: &std::path::Path,
+    tasks: &[sim::Task],
+    fixture_episodes: usize,
+) -> Result<Vec<Episode>> {
+    let name = path.display().to_string();
+    let text = if name == "goal100" && !path.exists() {
+        GOAL100.to_string()
+    } else {
+        std::fs::read_to_string(path).map_err(|e| file_err(&name, e))?
+    };
+    let stem = path
+        .file_stem()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_else(|| "instructions".into());
+    let first = text.lines().find(|l| !l.trim().is_empty()).unwrap_or("");
+    // (line number, row)
+    let mut rows: Vec<(usize, InstructionRow)> = Vec::new();
+    if first.trim_start().starts_with('{') {
+        for (i, line) in text.lines().enumerate() {
+            if line.trim().is_empty() {
+                continue;
+            }
+            let r = serde_json::from_str(line)
+                .map_err(|e| file_err(&name, format!("line {}: {e}", i + 1)))?;
+            rows.push((i + 1, r));
+        }
+    } else {
+        let mut rdr = csv::Reader::from_reader(text.as_bytes());
+        let headers = rdr.headers().map_err(|e| file_err(&name, e))?.clone();
+        for rec in rdr.records() {
+            let rec = rec.map_err(|e| file_err(&name, e))?;
+            let line = rec.position().map_or(0, |p| p.line() as usize);
+            let r = rec
+                .deserialize(Some(&headers))
+                .map_err(|e| file_err(&name, format!("line {line}: {e}")))?;
+            rows.push((line, r));
+        }
+    }
+    if rows.is_empty() {
+        return Err(file_err(
+            &name,
+            "no instructions (header task,init_state,instruction)",
+        ));
+    }
+    let mut seen: HashMap<String, usize> = HashMap::new();
+    let mut out = Vec::with_capacity(rows.len());
+    for (line, r) in rows {
+        let bad = |m: String| file_err(&name, format!("line {line}: {m}"));
+        let task = tasks.iter().find(|t| t.id == r.task).ok_or_else(|| {
+            bad(format!(
+                "task {} is not a LIBERO-Goal task id (0..={})",
+                r.task,
+                tasks.len().saturating_sub(1)
+            ))
+        })?;
+        if r.init_state >= task.init_states.len() {
+            return Err(bad(format!(
+                "init_state {} is out of range (task {} has {})",
+                r.init_state,
+                r.task,
+                task.init_states.len()
+            )));
+        }
+        let fixture_episode = r.fixture_episode.unwrap_or(r.init_state);
+        if fixture_episode >= fixture_episodes {
+            return Err(bad(format!(
+                "fixture_episode {fixture_episode} is out of range (0..{fixture_episodes})"
+            )));
+        }
+        if r.instruction.trim().is_empty() {
+            return Err(bad("empty instruction".into()));
+        }
+        let key = r.key.unwrap_or_else(|| format!("{stem}:{line}"));
+        if let Some(prev) = seen.insert(key.clone(), line) {
+            return Err(bad(format!("key {key:?} repeats line {prev}")));
+        }
+        out.push(Episode {
+            key,
+            suite: Suite::Instructions,
+            axis: r.axis.unwrap_or_else(|| "instructions".into()),
+            cell: "instructions".into(),
+            task_id: r.task,
+            instruction: r.instruction,
+            init_state: r.init_state,
+            fixture_episode,
+            s_k: 1.0,
+            s_t: 1.0,
         });
     }
     Ok(out)

@@ -1,6 +1,6 @@
 //! Parsers a user feeds, under damaged input (property tests, bounded for CI): results JSONL
-//! (read and resumed), the report's CSV and replay action files never panic; every rejection is
-//! an error naming the file.
+//! (read and resumed), the report's CSV, replay action files and instruction sets never panic;
+//! every rejection is an error naming the file.
 
 use eval::policies::Replay;
 use eval::report;
@@ -92,6 +92,23 @@ proptest! {
         std::fs::write(&p, testkit::mutate(valid, &edits, &insert, at, cut)).unwrap();
         if let Err(e) = Replay::from_file(&p) {
             prop_assert!(e.to_string().contains("actions.json"), "{e}");
+        }
+    }
+
+    #[test]
+    fn a_damaged_instruction_set_is_read_or_refused((edits, insert, at, cut) in damage(), jsonl in any::<bool>()) {
+        let valid: &[u8] = if jsonl {
+            b"{\"task\": 7, \"init_state\": 0, \"instruction\": \"turn on the stove\"}\n{\"task\": 1, \"init_state\": 3, \"instruction\": \"put the bowl on the stove\", \"key\": \"b\", \"fixture_episode\": 4}\n"
+        } else {
+            b"task,init_state,instruction,fixture_episode,key\n7,0,turn on the stove,,\n1,3,put the bowl on the stove,4,b\n"
+        };
+        let tasks = sim::tasks::tasks().unwrap();
+        let d = testkit::tmp("fuzz-instructions");
+        let p = d.join("set.csv");
+        std::fs::write(&p, testkit::mutate(valid, &edits, &insert, at, cut)).unwrap();
+        match eval::episodes::from_instructions(&p, &tasks, 50) {
+            Ok(eps) => prop_assert!(eps.iter().all(|e| e.task_id < 10 && e.init_state < 50)),
+            Err(e) => prop_assert!(e.to_string().contains("set.csv"), "{e}"),
         }
     }
 }

@@ -284,3 +284,24 @@ fn csv_and_jsonl_of_the_same_episodes_pool_by_key() {
         "{e}"
     );
 }
+
+#[test]
+fn goal100_is_ten_tasks_by_ten_init_states_under_three_conditions() {
+    let tasks = sim::tasks::tasks().unwrap();
+    let eps = episodes::from_instructions(Path::new("goal100"), &tasks, 50).unwrap();
+    assert_eq!(eps.len(), 300);
+    for cond in ["canonical", "paraphrase", "wrong_task"] {
+        let part: Vec<&Episode> = eps.iter().filter(|e| e.axis == cond).collect();
+        assert_eq!(part.len(), 100, "{cond}");
+        for e in &part {
+            let own = &tasks[e.task_id].language;
+            let next = &tasks[(e.task_id + 1) % 10].language;
+            match cond {
+                "canonical" => assert_eq!(&e.instruction, own),
+                "wrong_task" => assert_eq!(&e.instruction, next),
+                _ => assert!(&e.instruction != own && !e.instruction.is_empty()),
+            }
+            assert!(e.init_state < 10 && e.fixture_episode == e.init_state);
+        }
+    }
+}
