@@ -81,6 +81,19 @@ fn f32s(path: &Path, name: &str) -> (Vec<usize>, Vec<f32>) {
     (t.shape().to_vec(), bytemuck::pod_collect_to_vec(t.data()))
 }
 
+/// `paravla act --policy ck --obs obs --out out`.
+fn act(ck: &Path, obs: &Path, out: &Path) -> std::process::Output {
+    paravla(&[
+        "act",
+        "--policy",
+        ck.to_str().unwrap(),
+        "--obs",
+        obs.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ])
+}
+
 #[test]
 fn init_then_act_writes_reproducible_chunks() {
     let d = tmp("act");
@@ -102,15 +115,7 @@ fn init_then_act_writes_reproducible_chunks() {
     let obs = d.join("obs.safetensors");
     write_obs(&obs, 2, 2);
     let run = |out: &Path| {
-        let s = ok(&paravla(&[
-            "act",
-            "--policy",
-            ck.to_str().unwrap(),
-            "--obs",
-            obs.to_str().unwrap(),
-            "--out",
-            out.to_str().unwrap(),
-        ]));
+        let s = ok(&act(&ck, &obs, out));
         assert!(s.contains("1 submit") || s.contains("2 submit"), "{s}");
     };
     let (o1, o2) = (d.join("a1.safetensors"), d.join("a2.safetensors"));
@@ -128,15 +133,7 @@ fn init_then_act_writes_reproducible_chunks() {
     assert_ne!(chunk[..112], chunk[112..]);
     // a malformed observation file names the tensor
     write_obs(&obs, 2, 3);
-    let bad = paravla(&[
-        "act",
-        "--policy",
-        ck.to_str().unwrap(),
-        "--obs",
-        obs.to_str().unwrap(),
-        "--out",
-        o1.to_str().unwrap(),
-    ]);
+    let bad = act(&ck, &obs, &o1);
     assert!(!bad.status.success());
     let err = String::from_utf8_lossy(&bad.stderr);
     assert!(err.contains("`state`") && err.contains("[3, 8]"), "{err}");
@@ -240,18 +237,7 @@ fn non_finite_states_and_weights_are_refused_naming_them() {
     write_obs(&obs, 1, 1);
     rewrite_f32(&obs, "state", |v| v[3] = f32::NAN);
     let out = d.join("a.safetensors");
-    let act = || {
-        paravla(&[
-            "act",
-            "--policy",
-            ck.to_str().unwrap(),
-            "--obs",
-            obs.to_str().unwrap(),
-            "--out",
-            out.to_str().unwrap(),
-        ])
-    };
-    let o = act();
+    let o = act(&ck, &obs, &out);
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success() && !out.exists(), "{err}");
     assert!(err.contains("state[3] is NaN"), "{err}");
@@ -260,7 +246,7 @@ fn non_finite_states_and_weights_are_refused_naming_them() {
     rewrite_f32(&ck.join("model.safetensors"), "txt.proj.weight", |v| {
         v[5] = f32::INFINITY
     });
-    let o = act();
+    let o = act(&ck, &obs, &out);
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success() && !out.exists(), "{err}");
     assert!(
@@ -286,15 +272,7 @@ fn a_tiny_checkpoint_without_a_tokenizer_argument_is_complete() {
     let obs = d.join("obs.safetensors");
     write_obs(&obs, 2, 2);
     let out = d.join("a.safetensors");
-    ok(&paravla(&[
-        "act",
-        "--policy",
-        ck.to_str().unwrap(),
-        "--obs",
-        obs.to_str().unwrap(),
-        "--out",
-        out.to_str().unwrap(),
-    ]));
+    ok(&act(&ck, &obs, &out));
     let (shape, chunk) = f32s(&out, "chunk");
     assert_eq!(shape, [2, 16, 7]);
     assert!(chunk.iter().all(|v| v.is_finite()));
