@@ -211,17 +211,23 @@ mod tests {
                 task_id: i % 10,
             })
             .collect();
-        let a = bootstrap95(&o, 2000, 7, |s| Some(success_rate(s))).unwrap();
-        let b = bootstrap95(&o, 2000, 7, |s| Some(success_rate(s))).unwrap();
-        assert_eq!(a, b);
         let sr = success_rate(&o);
-        assert!(
-            a.0 < sr && sr < a.1 && a.1 - a.0 < 15.0,
-            "{a:?} around {sr}"
-        );
-        assert_ne!(
-            bootstrap95(&o, 2000, 8, |s| Some(success_rate(s))).unwrap(),
-            a
-        );
+        for kind in [Bootstrap::Tasks, Bootstrap::WithinTask] {
+            let a = bootstrap95(&o, kind, 2000, 7, |s| Some(success_rate(s))).unwrap();
+            let b = bootstrap95(&o, kind, 2000, 7, |s| Some(success_rate(s))).unwrap();
+            assert_eq!(a, b, "{kind:?}");
+            assert!(
+                a.0 < sr && sr < a.1 && a.1 - a.0 < 15.0,
+                "{kind:?}: {a:?} around {sr}"
+            );
+            if kind == Bootstrap::WithinTask {
+                // (with 10 tasks of near-equal SR the task bootstrap's percentiles take few
+                // values, so another seed may give the same interval)
+                assert_ne!(
+                    bootstrap95(&o, kind, 2000, 8, |s| Some(success_rate(s))).unwrap(),
+                    a
+                );
+            }
+        }
     }
 }
