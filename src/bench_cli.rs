@@ -25,6 +25,70 @@ pub enum BenchCommand {
     Policy(BenchPolicyArgs),
     /// One training step of the expert on random frozen features (forward, backward, update).
     Train(BenchTrainArgs),
+    /// openpi-protocol serving: ms per call in-process vs a websocket round trip over loopback,
+    /// and requests/s of concurrent clients (batched by the server) vs one in-process batch.
+    Serve(BenchServeArgs),
+}
+
+#[derive(Args)]
+pub struct BenchServeArgs {
+    /// noop, replay:FILE or a checkpoint folder (e.g. one `paravla init paravla --config tiny`
+    /// writes).
+    #[arg(long)]
+    policy: String,
+    /// Timed calls per measurement (after two warm-up calls).
+    #[arg(long, default_value_t = 20)]
+    calls: usize,
+    /// Concurrent clients.
+    #[arg(long, default_value_t = 8)]
+    clients: usize,
+    #[command(flatten)]
+    device: DeviceArgs,
+    #[arg(long)]
+    json: bool,
+}
+
+fn serve_bench(a: BenchServeArgs) -> Result<()> {
+    let mut local = crate::policies(&a.device)?.load(&a.policy)?;
+    let (device, spec) = (a.device.clone(), a.policy.clone());
+    let r = serve::bench::run(
+        local.as_mut(),
+        move || {
+            crate::policies(&device)
+                .map_err(|e| e.to_string())?
+                .load(&spec)
+                .map_err(|e| e.to_string())
+        },
+        a.calls,
+        a.clients,
+    )?;
+    if a.json {
+        println!(
+            "{}",
+            json!({
+                "policy": r.policy, "frame_size": r.frame_size, "calls": r.calls,
+                "clients": r.clients, "in_process_ms": r.in_process_ms,
+                "round_trip_ms": r.round_trip_ms, "in_process_batch_rps": r.in_process_batch_rps,
+                "concurrent_rps": r.concurrent_rps, "mean_server_batch": r.mean_server_batch,
+            })
+        );
+    } else {
+        let frames = r
+            .frame_size
+            .map_or("no frames".to_string(), |s| format!("two {s}² frames"));
+        println!("{} ({frames}), {} calls per figure", r.policy, r.calls);
+        println!(
+            "one call:        in-process {:8.2} ms   websocket round trip {:8.2} ms   (+{:.2} ms)",
+            r.in_process_ms,
+            r.round_trip_ms,
+            r.round_trip_ms - r.in_process_ms
+        );
+        println!(
+            "{} at once:      in-process batch {:8.1} req/s   {} clients {:8.1} req/s (server batches of {:.1} on average)",
+            r.clients, r.in_process_batch_rps, r.clients, r.concurrent_rps, r.mean_server_batch
+        );
+    }
+    Ok(())
 }
 
 pub fn run(c: BenchCommand) -> Result<()> {
@@ -34,6 +98,7 @@ pub fn run(c: BenchCommand) -> Result<()> {
         BenchCommand::Dinov2(a) => dinov2(a),
         BenchCommand::Policy(a) => policy(a),
         BenchCommand::Train(a) => train_bench(a),
+        BenchCommand::Serve(a) => serve_bench(a),
     }
 }
 

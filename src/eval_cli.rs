@@ -15,9 +15,24 @@ pub struct EvalArgs {
     /// libero-goal (10 tasks × 50 init states) or libero-para (4,092 paraphrases).
     #[arg(long, default_value = "libero-para")]
     suite: String,
-    /// noop, scripted, replay:FILE, or a checkpoint folder.
+    /// noop, scripted, replay:FILE, a checkpoint folder, or ws://HOST:PORT (a policy served
+    /// over openpi's websocket protocol: `paravla serve`, openpi's serve_policy.py, ...).
     #[arg(long, default_value = "noop")]
     policy: String,
+    /// ws:// policies: actions of each returned chunk executed before asking again (openpi's
+    /// LIBERO client: 5).
+    #[arg(long)]
+    replan_steps: Option<usize>,
+    /// ws:// policies: how observations are sent (openpi-libero: the 256² renders rotated 180°
+    /// and resized with padding to 224, the 8-d state, the prompt; docs/serve.md).
+    #[arg(long)]
+    obs_format: Option<String>,
+    /// ws:// policies: seconds to keep retrying a server that refuses connections.
+    #[arg(long)]
+    connect_timeout: Option<f64>,
+    /// ws:// policies: seconds to wait for one reply.
+    #[arg(long)]
+    server_timeout: Option<f64>,
     /// An instruction set instead of a suite: CSV with header `task,init_state,instruction`
     /// (optional `fixture_episode,key`) or JSONL with those fields; runs exactly its rows
     /// (docs/results.md).
@@ -136,7 +151,33 @@ pub fn eval(a: EvalArgs) -> Result<()> {
     if eps.is_empty() {
         bail!("no episodes match the filters");
     }
-    let mut policy = policies.load(&a.policy)?;
+    let mut policy = if a.policy.starts_with("ws://") {
+        let mut c = serve::ClientConfig::default();
+        if let Some(f) = a.obs_format.as_deref() {
+            if f != "openpi-libero" {
+                bail!("--obs-format {f}: the one format is openpi-libero");
+            }
+        }
+        if let Some(k) = a.replan_steps {
+            c.replan_steps = k;
+        }
+        if let Some(s) = a.connect_timeout {
+            c.connect_timeout = std::time::Duration::from_secs_f64(s.max(0.0));
+        }
+        if let Some(s) = a.server_timeout {
+            c.timeout = std::time::Duration::from_secs_f64(s.max(0.001));
+        }
+        Box::new(serve::RemotePolicy::connect(&a.policy, c)?) as Box<dyn policy::Policy>
+    } else {
+        if a.replan_steps.is_some()
+            || a.obs_format.is_some()
+            || a.connect_timeout.is_some()
+            || a.server_timeout.is_some()
+        {
+            bail!("--replan-steps, --obs-format, --connect-timeout and --server-timeout are for ws:// policies");
+        }
+        policies.load(&a.policy)?
+    };
     let (stop, bar) = stop_and_progress(eps.len(), a.quiet)?;
     let cfg = RunConfig {
         envs: a.envs,
@@ -149,6 +190,12 @@ pub fn eval(a: EvalArgs) -> Result<()> {
     let summary = runner::run(&scene, policy.as_mut(), &eps, &cfg, &stop, |p| {
         bar.set_position(p.finished as u64);
         bar.set_message(format!("{} successes this run", p.successes));
+    })
+    .with_context(|| {
+        format!(
+            "the run stopped; its finished episodes are in {} and the same command resumes it",
+            a.out.display()
+        )
     })?;
     bar.finish_and_clear();
     eprintln!(

@@ -9,6 +9,7 @@ mod bench_cli;
 mod eval_cli;
 mod models_cli;
 mod policy_cli;
+mod serve_cli;
 mod sim_cli;
 mod train_cli;
 
@@ -53,9 +54,12 @@ enum Command {
     Demos(eval_cli::DemosCommand),
     /// Trains a policy's expert on demonstrations (resumable run folder), or `train grad`.
     Train(train_cli::TrainArgs),
+    /// Serves a policy over openpi's websocket protocol (openpi clients, robots, `eval
+    /// --policy ws://...`).
+    Serve(serve_cli::ServeArgs),
 }
 
-#[derive(Args)]
+#[derive(Args, Clone)]
 pub struct DeviceArgs {
     /// wgpu backend: auto, vulkan, metal, dx12 or gl.
     #[arg(long, default_value = "auto")]
@@ -84,6 +88,7 @@ pub fn policies(device: &DeviceArgs) -> Result<policy::Factory> {
     let mut f = policy::Factory::default();
     eval::policies::register(&mut f);
     models::register(&mut f, device.options()?);
+    serve::register(&mut f);
     Ok(f)
 }
 
@@ -144,6 +149,7 @@ fn main() -> Result<()> {
         Command::Demos(c) => eval_cli::demos(c),
         Command::EncodeImage(a) => models_cli::encode_image(a),
         Command::Train(a) => train_cli::run(a),
+        Command::Serve(a) => serve_cli::serve(a),
     }
 }
 

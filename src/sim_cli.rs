@@ -38,6 +38,11 @@ pub struct RenderArgs {
     /// Rotate 180° as openpi/lerobot feed LIBERO policies (`raw[::-1, ::-1]`).
     #[arg(long)]
     policy_view: bool,
+    /// Step this many wait actions (`[0]*6 + [-1]`) first and render the observation a policy
+    /// then reads (robosuite's observation time, as the evaluator renders it): `--wait-steps 10`
+    /// is the first frame an evaluated policy sees.
+    #[arg(long, default_value_t = 0)]
+    wait_steps: usize,
     #[arg(long)]
     out: PathBuf,
     #[command(flatten)]
@@ -301,6 +306,12 @@ pub fn run(cmd: SimCommand) -> Result<()> {
                 &state,
                 fixture(&scene, a.fixture_episode.unwrap_or(a.init_state))?,
             )?;
+            for k in 0..a.wait_steps {
+                if k + 1 == a.wait_steps {
+                    w.capture_frame_state();
+                }
+                w.step(&sim::WAIT_ACTION);
+            }
             let mut r = sim::render::Renderer::new(&scene, a.size)?;
             let mut rgb = r.render(&mut w, sim::render::Camera::parse(&a.camera)?)?;
             if a.policy_view {

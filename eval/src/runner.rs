@@ -195,7 +195,7 @@ pub fn run(
                     privileged: seen.privileged,
                 });
             }
-            let chunks = policy.act(&obs).map_err(|e| Error::Policy {
+            let chunks = policy.act_each(&obs).map_err(|e| Error::Policy {
                 policy: policy_id.clone(),
                 message: e.to_string(),
             })?;
@@ -206,6 +206,13 @@ pub fn run(
                 });
             }
             for (&i, c) in need.iter().zip(chunks) {
+                let c = match c {
+                    Ok(c) => c,
+                    Err(e) => {
+                        errored[i] = Some(format!("policy: {e}"));
+                        continue;
+                    }
+                };
                 if c.is_empty() {
                     return Err(Error::Policy {
                         policy: policy_id.clone(),

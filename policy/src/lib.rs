@@ -72,7 +72,34 @@ pub trait Policy {
     fn privileged(&self) -> bool {
         false
     }
+    /// Length of the chunk the model samples per call, where it has a fixed one (servers
+    /// advertise it).
+    fn chunk_len(&self) -> Option<usize> {
+        None
+    }
+    /// How many actions [`Policy::act`] returns per call, where that is fixed (after temporal
+    /// ensembling, the executed prefix of the chunk).
+    fn execute_len(&self) -> Option<usize> {
+        None
+    }
     /// A new episode starts in slot `env`.
     fn reset(&mut self, _env: usize, _episode_key: &str) {}
+    /// The actions to execute for each observation, then ask again.
     fn act(&mut self, obs: &[Observation]) -> Result<Vec<Vec<Action>>, PolicyError>;
+    /// The whole sampled chunk per observation, before temporal ensembling and truncation to
+    /// the executed steps: what a policy server returns when the client decides how many
+    /// actions it executes. By default what [`Policy::act`] returns.
+    fn raw_chunks(&mut self, obs: &[Observation]) -> Result<Vec<Vec<Action>>, PolicyError> {
+        self.act(obs)
+    }
+    /// [`Policy::act`] with one result per environment, for policies where one environment can
+    /// fail alone (a remote server's connection lost mid-episode): the runner records that
+    /// episode as an error and goes on. An `Err` of the whole call stops the run.
+    #[allow(clippy::type_complexity)]
+    fn act_each(
+        &mut self,
+        obs: &[Observation],
+    ) -> Result<Vec<Result<Vec<Action>, PolicyError>>, PolicyError> {
+        Ok(self.act(obs)?.into_iter().map(Ok).collect())
+    }
 }

@@ -8,7 +8,7 @@
 //!   lavapipe and the machine's GPU; or comma-separated name fragments), naming the adapter in a
 //!   failure. `scripts/conformance.sh` runs the kernel and model parity suites that way.
 //! - **Data paths**: [`shared`] (`../shared` or `PARAVLA_SHARED`), [`fixtures`], [`libero_assets`],
-//!   [`minilm`], [`tmp`].
+//!   [`minilm`], [`openpi_python`], [`tmp`].
 //! - **Closeness**: [`assert_close`] (relative to max |ref|, NaN-poisoned outputs caught),
 //!   [`poisoned`], random inputs [`rng`] and [`rand_vec`].
 //! - **safetensors**: [`st`].
@@ -48,6 +48,19 @@ pub fn minilm() -> PathBuf {
     assert!(
         p.join("model.safetensors").is_file(),
         "{}: no all-MiniLM-L6-v2 (run scripts/setup_minilm.sh)",
+        p.display()
+    );
+    p
+}
+
+/// The Python of the venv scripts/setup_openpi_client.sh makes (openpi's `openpi-client` from
+/// PyPI, with Pillow, msgpack and websockets): the serving tests' independent client and server.
+pub fn openpi_python() -> PathBuf {
+    let p = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("../third_party/openpi-client-venv/bin/python");
+    assert!(
+        p.is_file(),
+        "{}: no openpi-client venv (run scripts/setup_openpi_client.sh)",
         p.display()
     );
     p

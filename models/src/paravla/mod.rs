@@ -392,7 +392,12 @@ impl ParaVla {
         }
         let instructions: Vec<&str> = obs.iter().map(|o| o.instruction.as_str()).collect();
         let mut submits = self.ensure_text(&instructions)?;
-        let size = self.config.image_size;
+        // frames of any (square) size: the preprocessing resizes them to `image_size` with the
+        // checkpoint's filter; one batch shares one size
+        let size = obs[0]
+            .frames
+            .as_ref()
+            .map_or(self.config.image_size, |f| f.size);
         let mut frames = Vec::with_capacity(2 * b * size * size * 3);
         for o in obs {
             let f = o.frames.as_ref().ok_or_else(|| {
@@ -405,7 +410,7 @@ impl ParaVla {
                 return Err(input_err(
                     "observation",
                     format!(
-                        "frames of environment {} are {}², the policy reads {size}²",
+                        "frames of environment {} are {}², others in the batch {size}² (one batch shares one frame size)",
                         o.env, f.size
                     ),
                 ));
@@ -497,11 +502,32 @@ impl Policy for ParaVla {
         Some(self.config.image_size)
     }
 
+    fn chunk_len(&self) -> Option<usize> {
+        Some(self.expert.config.chunk)
+    }
+
+    fn execute_len(&self) -> Option<usize> {
+        Some(self.config.execute)
+    }
+
     fn reset(&mut self, env: usize, _episode_key: &str) {
         self.ensembler(env).reset();
     }
 
     fn act(&mut self, obs: &[Observation]) -> std::result::Result<Vec<Vec<Action>>, PolicyError> {
+        let chunks = self.raw_chunks(obs)?;
+        let execute = self.config.execute;
+        Ok(obs
+            .iter()
+            .zip(chunks)
+            .map(|(o, chunk)| self.ensembler(o.env).push(chunk, execute))
+            .collect())
+    }
+
+    fn raw_chunks(
+        &mut self,
+        obs: &[Observation],
+    ) -> std::result::Result<Vec<Vec<Action>>, PolicyError> {
         if self.expert.config.action_dim != 7 || self.expert.config.state_dim != 8 {
             return Err(PolicyError(format!(
                 "{}: LIBERO needs 7-d actions and 8-d states, the expert has {} and {}",
@@ -511,16 +537,13 @@ impl Policy for ParaVla {
             )));
         }
         let chunks = self.chunks(obs).map_err(|e| PolicyError(e.to_string()))?;
-        let execute = self.config.execute;
-        Ok(obs
+        Ok(chunks
             .iter()
-            .zip(chunks)
-            .map(|(o, chunk)| {
-                let chunk: Vec<[f64; 7]> = chunk
+            .map(|chunk| {
+                chunk
                     .iter()
                     .map(|a| std::array::from_fn(|i| a[i]))
-                    .collect();
-                self.ensembler(o.env).push(chunk, execute)
+                    .collect()
             })
             .collect())
     }
