@@ -9,6 +9,7 @@ mod bench_cli;
 mod eval_cli;
 mod models_cli;
 mod policy_cli;
+mod probe_cli;
 mod serve_cli;
 mod sim_cli;
 mod train_cli;
@@ -57,6 +58,9 @@ enum Command {
     /// Serves a policy over openpi's websocket protocol (openpi clients, robots, `eval
     /// --policy ws://...`).
     Serve(serve_cli::ServeArgs),
+    /// Diagnostics: the Goal-100 audit, and its metrics from saved arrays.
+    #[command(subcommand)]
+    Probe(probe_cli::ProbeCommand),
 }
 
 #[derive(Args, Clone)]
@@ -150,6 +154,7 @@ fn main() -> Result<()> {
         Command::EncodeImage(a) => models_cli::encode_image(a),
         Command::Train(a) => train_cli::run(a),
         Command::Serve(a) => serve_cli::serve(a),
+        Command::Probe(c) => probe_cli::run(c),
     }
 }
 

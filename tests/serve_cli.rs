@@ -119,8 +119,16 @@ fn init_tiny(d: &Path) -> PathBuf {
     ck
 }
 
-/// The tiny policy's chunk for one observation with `paravla act` (seed 0, step 0).
-fn act_chunk(ck: &Path, d: &Path, size: usize, av: &[u8], wr: &[u8], state: &[f64; 8]) -> Vec<f64> {
+/// The tiny policy's chunk and executed actions for one observation with `paravla act`
+/// (seed 0, step 0).
+fn act_chunk(
+    ck: &Path,
+    d: &Path,
+    size: usize,
+    av: &[u8],
+    wr: &[u8],
+    state: &[f64; 8],
+) -> (Vec<f64>, Vec<f64>) {
     use safetensors::tensor::TensorView;
     use safetensors::Dtype;
     let s32: Vec<f32> = state.iter().map(|&v| v as f32).collect();
@@ -158,11 +166,13 @@ fn act_chunk(ck: &Path, d: &Path, size: usize, av: &[u8], wr: &[u8], state: &[f6
     ]));
     let bytes = std::fs::read(&out).unwrap();
     let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
-    let t = st.tensor("chunk").unwrap();
-    bytemuck::pod_collect_to_vec::<u8, f32>(t.data())
-        .into_iter()
-        .map(|v| v as f64)
-        .collect()
+    let read = |name: &str| -> Vec<f64> {
+        bytemuck::pod_collect_to_vec::<u8, f32>(st.tensor(name).unwrap().data())
+            .into_iter()
+            .map(|v| v as f64)
+            .collect()
+    };
+    (read("chunk"), read("actions"))
 }
 
 #[test]
@@ -202,7 +212,7 @@ fn openpi_client_gets_the_actions_paravla_act_gives() {
         let keys = meta["observation_keys"].to_string();
         assert!(keys.contains("observation/wrist_image") && keys.contains("prompt"));
         let (shape, got) = read_raw_f64(&out.join("actions.bin"));
-        let want = act_chunk(&ck, &d, size, &av, &wr, &state);
+        let (want, executed) = act_chunk(&ck, &d, size, &av, &wr, &state);
         assert_eq!(shape, vec![want.len() / 7, 7]);
         // the server sends f64; `act` writes the same values as f32
         let as_f32: Vec<f64> = got.iter().map(|&v| v as f32 as f64).collect();
@@ -214,6 +224,37 @@ fn openpi_client_gets_the_actions_paravla_act_gives() {
             err.contains("Error in inference server") && err.contains("observation/state"),
             "{err}"
         );
+        if size == 224 {
+            // --ensemble: the executed actions `act` gives, and the metadata says how many
+            let (_ens, port) = paravla_serve(&["--policy", ck.to_str().unwrap(), "--ensemble"]);
+            let mut c = serve::Connection::open(
+                &format!("ws://127.0.0.1:{port}"),
+                std::time::Duration::from_secs(60),
+            )
+            .unwrap();
+            let meta = serve::client::to_json(&c.metadata);
+            assert_eq!(meta["actions"], "ensembled");
+            assert_eq!(meta["execute_steps"], executed.len() / 7, "{meta}");
+            use serve::numpy::{str_map, NdArray};
+            let req = str_map(vec![
+                (
+                    "observation/image",
+                    NdArray::from_u8(&[size, size, 3], &av).to_value(),
+                ),
+                (
+                    "observation/wrist_image",
+                    NdArray::from_u8(&[size, size, 3], &wr).to_value(),
+                ),
+                (
+                    "observation/state",
+                    NdArray::from_f64(&[8], &state).to_value(),
+                ),
+                ("prompt", "put the bowl on the plate".into()),
+            ]);
+            let got = serve::libero::parse_actions(&c.infer(&req).unwrap()).unwrap();
+            let got: Vec<f64> = got.iter().flatten().map(|&v| v as f32 as f64).collect();
+            assert_eq!(got, executed);
+        }
     }
 }
 

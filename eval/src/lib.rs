@@ -12,5 +12,6 @@ pub mod results;
 pub use episodes::{Episode, Filter, Suite};
 pub use error::{Error, Result};
 pub mod policies;
+pub mod probe;
 pub mod runner;
 pub mod scripted;

@@ -1,0 +1,180 @@
+//! `paravla probe`: the seed's diagnostics (docs/probes.md).
+
+use std::collections::HashMap;
+use std::path::PathBuf;
+
+use anyhow::{bail, Context as _, Result};
+use clap::{Args, Subcommand};
+use eval::probe::{self, AuditConfig, Scores};
+use serde_json::json;
+
+#[derive(Subcommand)]
+pub enum ProbeCommand {
+    /// The fixed-observation audit on Goal-100: Retrieval@1, R, Δpara, Δwrong, their ratio and
+    /// the action gap, from the policy's sampled chunks.
+    Audit(AuditArgs),
+    /// The audit metrics from saved arrays (the file `probe audit` writes, or your own).
+    Score(ScoreArgs),
+}
+
+#[derive(Args)]
+pub struct AuditArgs {
+    /// A policy that reads no simulator ground truth (a checkpoint folder, ws://HOST:PORT, ...).
+    #[arg(long)]
+    policy: String,
+    /// Output folder: actions.safetensors, audit.json, audit.md.
+    #[arg(long)]
+    out: PathBuf,
+    /// Init states of the test cases (Goal-100: 0-9), as A-B or a comma list.
+    #[arg(long, default_value = "0-9")]
+    inits: String,
+    /// Init states of the canonical corpus the mean chunk μ comes from (disjoint from --inits).
+    #[arg(long, default_value = "10-19")]
+    mean_inits: String,
+    /// The flow-noise seed of every call (the seed's 35), step 0.
+    #[arg(long, default_value_t = 35)]
+    seed: u64,
+    #[arg(long, default_value_t = 10)]
+    wait_steps: usize,
+    #[command(flatten)]
+    device: crate::DeviceArgs,
+    /// LIBERO asset folder (default $PARAVLA_LIBERO_ASSETS or third_party/libero-assets).
+    #[arg(long)]
+    assets: Option<PathBuf>,
+    #[arg(long)]
+    quiet: bool,
+}
+
+#[derive(Args)]
+pub struct ScoreArgs {
+    /// safetensors with canonical (M, K, C, A), paraphrase and wrong (M, C, A), label (M) I64,
+    /// mean (C, A), optional patched (M, C, A); F32 or F64.
+    #[arg(long)]
+    actions: PathBuf,
+    #[arg(long)]
+    json: bool,
+}
+
+pub fn run(c: ProbeCommand) -> Result<()> {
+    match c {
+        ProbeCommand::Audit(a) => audit(a),
+        ProbeCommand::Score(a) => score(a),
+    }
+}
+
+/// `A-B` or `a,b,c`.
+fn index_list(s: &str, flag: &str) -> Result<Vec<usize>> {
+    let bad = || format!("{flag} {s}: expected A-B or a comma list of init states");
+    if let Some((a, b)) = s.split_once('-') {
+        let (a, b): (usize, usize) = (
+            a.trim().parse().with_context(bad)?,
+            b.trim().parse().with_context(bad)?,
+        );
+        if a > b {
+            bail!(bad());
+        }
+        return Ok((a..=b).collect());
+    }
+    s.split(',')
+        .map(|v| v.trim().parse::<usize>().with_context(bad))
+        .collect()
+}
+
+fn table(s: &Scores, k: usize) -> String {
+    let mut t = String::from("| metric | value |\n|---|---|\n");
+    t += &format!("| cases | {} |\n", s.n);
+    t += &format!(
+        "| Retrieval@1 | {:.3} (chance {:.3}) |\n",
+        s.retrieval_at_1,
+        1.0 / k as f64
+    );
+    t += &format!("| R | {:.4} |\n", s.r);
+    t += &format!("| Δpara | {:.4} |\n", s.delta_para);
+    t += &format!("| Δwrong | {:.4} |\n", s.delta_wrong);
+    t += &format!("| Δwrong/Δpara | {:.3} |\n", s.ratio);
+    t += &format!(
+        "| action gap (canonical vs paraphrase, raw) | {:.4} |\n",
+        s.gap
+    );
+    if let Some(r) = s.recovery {
+        t += &format!("| recovery | {r:.4} |\n");
+    }
+    t
+}
+
+fn audit(a: AuditArgs) -> Result<()> {
+    let cfg = AuditConfig {
+        inits: index_list(&a.inits, "--inits")?,
+        mean_inits: index_list(&a.mean_inits, "--mean-inits")?,
+        wait_steps: a.wait_steps,
+        seed: a.seed,
+    };
+    let scene = sim::Scene::load(
+        &a.assets
+            .clone()
+            .unwrap_or_else(sim::scene::default_assets_dir),
+    )?;
+    let mut policy = crate::policies(&a.device)?.load(&a.policy)?;
+    std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
+    let quiet = a.quiet;
+    let x = probe::audit(&scene, policy.as_mut(), &cfg, |done, total| {
+        if !quiet {
+            eprint!("\raudit: {done}/{total} observations");
+        }
+    })?;
+    if !quiet {
+        eprintln!();
+    }
+    let s = probe::score(&x)?;
+    let meta: HashMap<String, String> = [
+        ("policy".to_string(), policy.id()),
+        ("identity".to_string(), policy.identity()),
+        ("inits".to_string(), format!("{:?}", cfg.inits)),
+        ("mean_inits".to_string(), format!("{:?}", cfg.mean_inits)),
+        ("seed".to_string(), cfg.seed.to_string()),
+        (
+            "tasks".to_string(),
+            "goal100: LIBERO-Goal task ids 0-9".to_string(),
+        ),
+    ]
+    .into();
+    probe::write_arrays(&a.out.join("actions.safetensors"), &x, meta)?;
+    let report = json!({
+        "policy": policy.id(),
+        "identity": policy.identity(),
+        "point": "action chunk",
+        "scores": s,
+        "inits": cfg.inits,
+        "mean_inits": cfg.mean_inits,
+        "seed": cfg.seed,
+        "wait_steps": cfg.wait_steps,
+        "chunk": [x.c, x.a],
+    });
+    std::fs::write(
+        a.out.join("audit.json"),
+        serde_json::to_string_pretty(&report)? + "\n",
+    )?;
+    let md = format!(
+        "# Goal-100 audit of {}\n\nFixed observations (init states {:?}, noise seed {}), the mean chunk from init states {:?}; the final action chunk.\n\n{}",
+        policy.id(),
+        cfg.inits,
+        cfg.seed,
+        cfg.mean_inits,
+        table(&s, x.k)
+    );
+    std::fs::write(a.out.join("audit.md"), &md)?;
+    println!("{}", table(&s, x.k));
+    eprintln!("audit of {} -> {}", policy.id(), a.out.display());
+    Ok(())
+}
+
+fn score(a: ScoreArgs) -> Result<()> {
+    let x = probe::read_arrays(&a.actions)?;
+    let s = probe::score(&x)?;
+    if a.json {
+        println!("{}", serde_json::to_string(&s)?);
+    } else {
+        print!("{}", table(&s, x.k));
+    }
+    Ok(())
+}

@@ -1,0 +1,181 @@
+//! `paravla probe score` against an independent numpy implementation of the audit's formulas
+//! (tests/reference/probe_score.py), and `paravla probe audit` end to end on a tiny ParaVLA
+//! checkpoint.
+
+use std::collections::HashMap;
+use std::path::Path;
+
+mod common;
+use common::{in_scene, ok, paravla, shared, tmp};
+
+fn numpy_reference(file: &Path) -> serde_json::Value {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let site = root.join("third_party/reference-python");
+    assert!(
+        site.join("numpy").is_dir(),
+        "{} is missing: run scripts/setup_reference.sh",
+        site.display()
+    );
+    let o = std::process::Command::new("python3")
+        .arg(root.join("tests/reference/probe_score.py"))
+        .arg(file)
+        .env("PYTHONPATH", &site)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", testkit::cli::text(&o));
+    serde_json::from_slice(&o.stdout).unwrap()
+}
+
+#[test]
+fn probe_score_matches_numpy_on_random_arrays() {
+    use rand::{Rng, SeedableRng};
+    use safetensors::tensor::TensorView;
+    use safetensors::Dtype;
+    let d = tmp("probe-score");
+    let mut rng = rand::rngs::StdRng::seed_from_u64(11);
+    let (m, k, c, a) = (13usize, 10usize, 5usize, 7usize);
+    let mut r = |n: usize| -> Vec<f64> { (0..n).map(|_| rng.random_range(-1.0..1.0)).collect() };
+    let canonical = r(m * k * c * a);
+    // paraphrases near their own task's canonical chunk, some nearer another task's
+    let paraphrase: Vec<f64> = (0..m)
+        .flat_map(|n| {
+            let y = n % k;
+            canonical[(n * k + y) * c * a..(n * k + y + 1) * c * a].to_vec()
+        })
+        .zip(r(m * c * a))
+        .map(|(x, e)| x + 2.5 * e)
+        .collect();
+    let wrong = r(m * c * a);
+    let mean: Vec<f64> = r(c * a).iter().map(|v| 0.1 * v).collect();
+    let patched = r(m * c * a);
+    let label: Vec<i64> = (0..m as i64).map(|n| n % k as i64).collect();
+    let b = |v: &[f64]| bytemuck::cast_slice::<f64, u8>(v).to_vec();
+    let data = [
+        ("canonical", vec![m, k, c, a], b(&canonical), Dtype::F64),
+        ("paraphrase", vec![m, c, a], b(&paraphrase), Dtype::F64),
+        ("wrong", vec![m, c, a], b(&wrong), Dtype::F64),
+        ("mean", vec![c, a], b(&mean), Dtype::F64),
+        ("patched", vec![m, c, a], b(&patched), Dtype::F64),
+        (
+            "label",
+            vec![m],
+            bytemuck::cast_slice(&label).to_vec(),
+            Dtype::I64,
+        ),
+    ];
+    let views: Vec<(&str, TensorView)> = data
+        .iter()
+        .map(|(n, s, bytes, dt)| (*n, TensorView::new(*dt, s.clone(), bytes).unwrap()))
+        .collect();
+    let file = d.join("a.safetensors");
+    safetensors::serialize_to_file(views, None::<HashMap<String, String>>, &file).unwrap();
+    let got: serde_json::Value = serde_json::from_str(&ok(&paravla(&[
+        "probe",
+        "score",
+        "--actions",
+        file.to_str().unwrap(),
+        "--json",
+    ])))
+    .unwrap();
+    let want = numpy_reference(&file);
+    for key in [
+        "retrieval_at_1",
+        "R",
+        "delta_para",
+        "delta_wrong",
+        "ratio",
+        "gap",
+        "recovery",
+    ] {
+        let (g, w) = (got[key].as_f64().unwrap(), want[key].as_f64().unwrap());
+        assert!(
+            (g - w).abs() <= 1e-9 * w.abs().max(1.0),
+            "{key}: {g} vs numpy {w}"
+        );
+    }
+    assert_eq!(got["n"], 13);
+    // retrieval is neither 0 nor 1 here: the comparison covers the argmin
+    let r1 = got["retrieval_at_1"].as_f64().unwrap();
+    assert!(r1 > 0.0 && r1 < 1.0, "{got}");
+    // a bad file names the tensor
+    let o = paravla(&[
+        "probe",
+        "score",
+        "--actions",
+        d.join("nope.safetensors").to_str().unwrap(),
+    ]);
+    assert!(!o.status.success());
+}
+
+#[test]
+fn probe_audit_runs_end_to_end_on_a_tiny_checkpoint() {
+    let d = tmp("probe-audit");
+    let ck = d.join("ck");
+    let tok = shared().join("fixtures/models/tokenizer/tokenizer.json");
+    ok(&paravla(&[
+        "init",
+        "paravla",
+        "--config",
+        "tiny",
+        "--out",
+        ck.to_str().unwrap(),
+        "--tokenizer",
+        tok.to_str().unwrap(),
+        "--ada-std",
+        "0.2",
+        "--seed",
+        "3",
+        "--image-size",
+        "56",
+    ]));
+    let out = d.join("audit");
+    ok(&in_scene(&[
+        "probe",
+        "audit",
+        "--policy",
+        ck.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--inits",
+        "0-1",
+        "--mean-inits",
+        "2",
+        "--quiet",
+    ]));
+    let report = testkit::json(&out.join("audit.json"));
+    assert_eq!(report["scores"]["n"], 20, "{report}");
+    let r = report["scores"]["R"].as_f64().unwrap();
+    assert!(r.is_finite() && (-1.0..=1.0).contains(&r), "{report}");
+    // the saved arrays rescore to the same numbers, in paravla and in numpy
+    let file = out.join("actions.safetensors");
+    let again: serde_json::Value = serde_json::from_str(&ok(&paravla(&[
+        "probe",
+        "score",
+        "--actions",
+        file.to_str().unwrap(),
+        "--json",
+    ])))
+    .unwrap();
+    assert_eq!(again, report["scores"]);
+    let want = numpy_reference(&file);
+    let (g, w) = (again["R"].as_f64().unwrap(), want["R"].as_f64().unwrap());
+    assert!((g - w).abs() < 1e-9, "{g} vs {w}");
+    assert!(std::fs::read_to_string(out.join("audit.md"))
+        .unwrap()
+        .contains("Retrieval@1"));
+    // the test cases and the mean's corpus must be disjoint
+    let o = in_scene(&[
+        "probe",
+        "audit",
+        "--policy",
+        ck.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--inits",
+        "0-1",
+        "--mean-inits",
+        "1",
+    ]);
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("disjoint"));
+}
