@@ -135,20 +135,7 @@ fn replayed_robosuite_pick_and_place_is_judged_a_success() {
     // robosuite's recorded actions for task 6, init state 0, fixture episode 0 (= LIBERO-Goal
     // episode put_the_cream_cheese_in_the_bowl_init0); its first success is row 100, i.e. after
     // the 10 wait steps and 90 policy steps.
-    let bytes = std::fs::read(
-        shared()
-            .join("libero/reference/scripted_task6_arm_pick_place_cheese_into_bowl.safetensors"),
-    )
-    .unwrap();
-    let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
-    let a: Vec<f64> = st
-        .tensor("actions")
-        .unwrap()
-        .data()
-        .chunks_exact(8)
-        .map(|c| f64::from_le_bytes(c.try_into().unwrap()))
-        .collect();
-    let acts: Vec<&[f64]> = a.chunks_exact(7).skip(10).collect();
+    let acts = common::robosuite_task6_actions();
     let d = tmp("replay");
     let file = d.join("actions.json");
     std::fs::write(

@@ -8,23 +8,7 @@ mod common;
 use common::{ok, paravla, shared, tmp};
 
 fn init_tiny(d: &Path) -> PathBuf {
-    let ck = d.join("ck");
-    let tok = shared().join("fixtures/models/tokenizer/tokenizer.json");
-    ok(&paravla(&[
-        "init",
-        "paravla",
-        "--config",
-        "tiny",
-        "--out",
-        ck.to_str().unwrap(),
-        "--tokenizer",
-        tok.to_str().unwrap(),
-        "--ada-std",
-        "0.2",
-        "--seed",
-        "3",
-    ]));
-    ck
+    common::init_tiny(d, 3, &[])
 }
 
 fn write_obs(path: &Path, b: usize, state_rows: usize) {

@@ -6,7 +6,7 @@ use std::collections::HashMap;
 use std::path::Path;
 
 mod common;
-use common::{in_scene, ok, paravla, shared, tmp};
+use common::{in_scene, ok, paravla, tmp};
 
 fn numpy_reference(file: &Path) -> serde_json::Value {
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
@@ -110,24 +110,7 @@ fn probe_score_matches_numpy_on_random_arrays() {
 #[test]
 fn probe_audit_runs_end_to_end_on_a_tiny_checkpoint() {
     let d = tmp("probe-audit");
-    let ck = d.join("ck");
-    let tok = shared().join("fixtures/models/tokenizer/tokenizer.json");
-    ok(&paravla(&[
-        "init",
-        "paravla",
-        "--config",
-        "tiny",
-        "--out",
-        ck.to_str().unwrap(),
-        "--tokenizer",
-        tok.to_str().unwrap(),
-        "--ada-std",
-        "0.2",
-        "--seed",
-        "3",
-        "--image-size",
-        "56",
-    ]));
+    let ck = common::init_tiny(&d, 3, &["--image-size", "56"]);
     let out = d.join("audit");
     ok(&in_scene(&[
         "probe",

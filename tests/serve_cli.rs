@@ -9,7 +9,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 
 mod common;
-use common::{ok, paravla, quiet_in_scene, shared, tmp};
+use common::{ok, paravla, quiet_in_scene, tmp};
 
 const TOOLS: &str = concat!(
     env!("CARGO_MANIFEST_DIR"),
@@ -99,26 +99,6 @@ fn read_raw_f64(path: &Path) -> (Vec<usize>, Vec<f64>) {
     (shape, v)
 }
 
-fn init_tiny(d: &Path) -> PathBuf {
-    let ck = d.join("ck");
-    let tok = shared().join("fixtures/models/tokenizer/tokenizer.json");
-    ok(&paravla(&[
-        "init",
-        "paravla",
-        "--config",
-        "tiny",
-        "--out",
-        ck.to_str().unwrap(),
-        "--tokenizer",
-        tok.to_str().unwrap(),
-        "--ada-std",
-        "0.2",
-        "--seed",
-        "5",
-    ]));
-    ck
-}
-
 /// The tiny policy's chunk and executed actions for one observation with `paravla act`
 /// (seed 0, step 0).
 fn act_chunk(
@@ -178,7 +158,7 @@ fn act_chunk(
 #[test]
 fn openpi_client_gets_the_actions_paravla_act_gives() {
     let d = tmp("serve-openpi-client");
-    let ck = init_tiny(&d);
+    let ck = common::init_tiny(&d, 5, &[]);
     let (_server, port) = paravla_serve(&["--policy", ck.to_str().unwrap()]);
     // states use the full f64 precision a robot sends; `act` reads f32, so pick f32 values
     let state: [f64; 8] = [0.125, -0.25, 1.0625, 3.0, 0.5, -0.125, 0.03125, -0.03125];
@@ -308,22 +288,12 @@ fn healthz_answers_and_malformed_requests_name_their_key() {
 /// robosuite's recorded actions for task 6, init 0, fixture episode 0, after the 10 wait steps
 /// (their first success is 90 policy steps in; tests/eval_cli.rs replays them in-process).
 fn recorded_actions(d: &Path) -> PathBuf {
-    let bytes = std::fs::read(
-        shared()
-            .join("libero/reference/scripted_task6_arm_pick_place_cheese_into_bowl.safetensors"),
+    let file = d.join("actions.json");
+    std::fs::write(
+        &file,
+        serde_json::to_string(&common::robosuite_task6_actions()).unwrap(),
     )
     .unwrap();
-    let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
-    let a: Vec<f64> = st
-        .tensor("actions")
-        .unwrap()
-        .data()
-        .chunks_exact(8)
-        .map(|c| f64::from_le_bytes(c.try_into().unwrap()))
-        .collect();
-    let acts: Vec<&[f64]> = a.chunks_exact(7).skip(10).collect();
-    let file = d.join("actions.json");
-    std::fs::write(&file, serde_json::to_string(&acts).unwrap()).unwrap();
     file
 }
 

@@ -49,3 +49,48 @@ pub fn quiet_in_scene(args: &[&str]) -> Command {
     )
     .command(args)
 }
+
+/// `paravla init paravla --config tiny` into `d/ck` with the shared test tokenizer, adaLN
+/// modulation std 0.2 and `seed`, plus `extra` arguments.
+pub fn init_tiny(d: &std::path::Path, seed: u64, extra: &[&str]) -> std::path::PathBuf {
+    let ck = d.join("ck");
+    let tok = shared().join("fixtures/models/tokenizer/tokenizer.json");
+    let seed = seed.to_string();
+    let mut args = vec![
+        "init",
+        "paravla",
+        "--config",
+        "tiny",
+        "--out",
+        ck.to_str().unwrap(),
+        "--tokenizer",
+        tok.to_str().unwrap(),
+        "--ada-std",
+        "0.2",
+        "--seed",
+        &seed,
+    ];
+    args.extend_from_slice(extra);
+    ok(&paravla(&args));
+    ck
+}
+
+/// robosuite's recorded actions for task 6, init state 0, fixture episode 0 (= LIBERO-Goal
+/// episode put_the_cream_cheese_in_the_bowl_init0) after its 10 wait steps: its first success
+/// is 90 policy steps in.
+pub fn robosuite_task6_actions() -> Vec<Vec<f64>> {
+    let bytes = std::fs::read(
+        shared()
+            .join("libero/reference/scripted_task6_arm_pick_place_cheese_into_bowl.safetensors"),
+    )
+    .unwrap();
+    let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+    let a: Vec<f64> = st
+        .tensor("actions")
+        .unwrap()
+        .data()
+        .chunks_exact(8)
+        .map(|c| f64::from_le_bytes(c.try_into().unwrap()))
+        .collect();
+    a.chunks_exact(7).skip(10).map(<[f64]>::to_vec).collect()
+}
