@@ -38,6 +38,10 @@ pub struct EvalArgs {
     /// (docs/results.md).
     #[arg(long)]
     instructions: Option<PathBuf>,
+    /// Episodes from sampled starts (`paravla sim sample-init`) of the one `--task`, with its
+    /// canonical instruction, instead of a suite's official init states.
+    #[arg(long, conflicts_with = "instructions")]
+    starts: Option<PathBuf>,
     /// Results file (JSON lines, appended; an existing file is resumed).
     #[arg(long, default_value = "results.jsonl")]
     out: PathBuf,
@@ -123,6 +127,17 @@ pub fn eval(a: EvalArgs) -> Result<()> {
             .unwrap_or_else(sim::scene::default_assets_dir),
     )?;
     let all = match (&a.instructions, suite) {
+        _ if a.starts.is_some() => {
+            let [t] = a.task[..] else {
+                bail!("--starts needs exactly one --task (a starts file belongs to one task)");
+            };
+            let task = scene
+                .tasks
+                .get(t)
+                .with_context(|| format!("--task {t}: LIBERO-Goal has tasks 0..=9"))?;
+            let bodies: Vec<String> = scene.fixtures[0].keys().cloned().collect();
+            episodes::from_starts(a.starts.as_ref().unwrap(), task, &bodies)?
+        }
         (Some(f), _) => episodes::from_instructions(f, &scene.tasks, scene.fixtures.len())?,
         (None, Suite::LiberoGoal) => episodes::libero_goal(&scene.tasks),
         (None, Suite::LiberoPara) => episodes::libero_para()?,

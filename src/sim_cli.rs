@@ -19,6 +19,27 @@ pub enum SimCommand {
     Bench(BenchArgs),
     /// Renders a camera frame of an init state to PNG (top row first, as seen).
     Render(RenderArgs),
+    /// Fresh episode starts for a task (LIBERO's placement of its BDDL :init, seeded), for
+    /// training away from the 50 official init states; each accepted start satisfies :init, has
+    /// no interpenetration over 1 mm and is at rest after the wait steps (docs/sim.md).
+    SampleInit(SampleInitArgs),
+}
+
+#[derive(Args)]
+pub struct SampleInitArgs {
+    #[arg(long)]
+    task: String,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    #[arg(long, default_value_t = 50)]
+    count: usize,
+    /// JSON list of {state: [79], fixture_poses: {body: {pos, quat_wxyz}}, seed, index}.
+    #[arg(long)]
+    out: PathBuf,
+    #[arg(long, default_value_t = 10)]
+    wait_steps: usize,
+    #[command(flatten)]
+    assets: AssetArgs,
 }
 
 #[derive(Args)]
@@ -289,6 +310,7 @@ pub fn run(cmd: SimCommand) -> Result<()> {
                 println!("one control step = 25 MuJoCo substeps + OSC; robosuite/LIBERO on a 2-core VM: ~58 steps/s, 4.2 with two 224² cameras (docs/sim.md)");
             }
         }
+        SimCommand::SampleInit(a) => sample_init(a)?,
         SimCommand::Render(a) => {
             let scene = a.assets.scene()?;
             let task = scene.task(&a.task)?;
@@ -370,5 +392,86 @@ fn replay_demo(a: &ReplayArgs) -> Result<()> {
             r.max_state_err
         );
     }
+    Ok(())
+}
+
+/// `paravla sim sample-init`: the starts, and the same checks on the official init states for
+/// comparison.
+fn sample_init(a: SampleInitArgs) -> Result<()> {
+    use sim::sample::{self, SampleConfig};
+    let scene = a.assets.scene()?;
+    let task = scene.task(&a.task)?;
+    let cfg = SampleConfig {
+        seed: a.seed,
+        count: a.count,
+        wait_steps: a.wait_steps,
+        ..Default::default()
+    };
+    let (starts, rejected) = sample::sample_starts(&scene, task, &cfg)?;
+    let rows: Vec<Value> = starts
+        .iter()
+        .map(|s| {
+            json!({
+                "state": s.state.to_vec(),
+                "fixture_poses": s.fixture_poses,
+                "seed": s.seed,
+                "index": s.index,
+            })
+        })
+        .collect();
+    std::fs::write(&a.out, serde_json::to_string(&rows)? + "\n")
+        .with_context(|| format!("writing {}", a.out.display()))?;
+    // the official states under the same checks (fixture episode = init state, as evaluated)
+    let mut w = World::new(&scene, task)?;
+    let init = sample::init_conditions(&w, task)?;
+    let (mut holds, mut pen, mut speed) = (0, 0.0f64, 0.0f64);
+    for (i, s) in task.init_states.iter().enumerate() {
+        let c = sample::check(
+            &scene,
+            task,
+            &mut w,
+            &init,
+            s,
+            &scene.fixtures[i],
+            a.wait_steps,
+        )?;
+        holds += c.init_holds as usize;
+        pen = pen.max(c.penetration);
+        speed = speed.max(c.speed);
+    }
+    let mut w2 = World::new(&scene, task)?;
+    let (mut spen, mut sspeed) = (0.0f64, 0.0f64);
+    for s in &starts {
+        let c = sample::check(
+            &scene,
+            task,
+            &mut w2,
+            &init,
+            &s.state,
+            &s.fixture_poses,
+            a.wait_steps,
+        )?;
+        spen = spen.max(c.penetration);
+        sspeed = sspeed.max(c.speed);
+    }
+    eprintln!(
+        "task {} ({}): {} starts (seed {}) -> {}; {} draws rejected {:?}; deepest interpenetration {:.3} mm, fastest object after {} wait steps {:.1e} m/s",
+        task.id,
+        task.name,
+        starts.len(),
+        a.seed,
+        a.out.display(),
+        rejected.values().sum::<usize>(),
+        rejected,
+        spen * 1e3,
+        a.wait_steps,
+        sspeed
+    );
+    eprintln!(
+        "the {} official init states: :init holds in {holds}; deepest interpenetration {:.3} mm, fastest object {:.1e} m/s",
+        task.init_states.len(),
+        pen * 1e3,
+        speed
+    );
     Ok(())
 }

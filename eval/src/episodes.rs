@@ -6,6 +6,7 @@
 //! index of the LIBERO-Goal BDDL names; `task_id` here is always the upstream LIBERO-Goal id.
 
 use std::collections::HashMap;
+use std::path::Path;
 
 use serde::Deserialize;
 
@@ -61,6 +62,16 @@ pub struct Episode {
     /// Keyword and structural similarity to the original instruction (1, 1 for canonical).
     pub s_k: f64,
     pub s_t: f64,
+    /// A start of its own (a sampled one, `eval --starts`) instead of the task's init state
+    /// `init_state` with the fixture poses of `fixture_episode`.
+    pub start: Option<std::sync::Arc<ExplicitStart>>,
+}
+
+/// An episode start given explicitly: the state and the fixture poses.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ExplicitStart {
+    pub state: [f64; sim::tasks::STATE_LEN],
+    pub fixtures: sim::tasks::FixturePoses,
 }
 
 impl Episode {
@@ -86,6 +97,7 @@ pub fn libero_goal(tasks: &[sim::Task]) -> Vec<Episode> {
                 fixture_episode: k,
                 s_k: 1.0,
                 s_t: 1.0,
+                start: None,
             });
         }
     }
@@ -124,6 +136,7 @@ pub fn libero_para() -> Result<Vec<Episode>> {
             fixture_episode: 0,
             s_k: r.s_k,
             s_t: r.s_t,
+            start: None,
         });
     }
     Ok(out)
@@ -243,6 +256,7 @@ pub fn from_instructions(
             fixture_episode,
             s_k: 1.0,
             s_t: 1.0,
+            start: None,
         });
     }
     Ok(out)
@@ -369,4 +383,72 @@ mod tests {
         assert_eq!(parse_shard("2/5").unwrap(), (2, 5));
         assert!(parse_shard("5/5").is_err() && parse_shard("x").is_err());
     }
+}
+
+#[derive(Deserialize)]
+struct StartRow {
+    state: Vec<f64>,
+    fixture_poses: sim::tasks::FixturePoses,
+    index: usize,
+}
+
+/// FNV-1a (64 bits) of a file's bytes: names a starts file in episode keys.
+fn fnv1a(bytes: &[u8]) -> u64 {
+    bytes.iter().fold(0xcbf29ce484222325u64, |h, &b| {
+        (h ^ b as u64).wrapping_mul(0x100000001b3)
+    })
+}
+
+/// Canonical episodes of `task` from a starts file (`paravla sim sample-init`): one per start,
+/// keyed `<task name>_start<index>@<digest of the file>`, the fixture poses checked against
+/// the scene's fixture bodies.
+pub fn from_starts(
+    path: &Path,
+    task: &sim::Task,
+    fixture_bodies: &[String],
+) -> Result<Vec<Episode>> {
+    let name = path.display().to_string();
+    let bytes = std::fs::read(path).map_err(|e| Error::Invalid(format!("reading {name}: {e}")))?;
+    let rows: Vec<StartRow> = serde_json::from_slice(&bytes)
+        .map_err(|e| Error::Invalid(format!("{name}: not a starts file ({e})")))?;
+    let digest = format!("{:016x}", fnv1a(&bytes));
+    rows.into_iter()
+        .enumerate()
+        .map(|(i, r)| {
+            let bad = |m: String| Error::Invalid(format!("{name}: start {i}: {m}"));
+            let state: [f64; sim::tasks::STATE_LEN] =
+                r.state.as_slice().try_into().map_err(|_| {
+                    bad(format!(
+                        "`state` has {} numbers, not {}",
+                        r.state.len(),
+                        sim::tasks::STATE_LEN
+                    ))
+                })?;
+            if let Some(k) = state.iter().position(|v| !v.is_finite()) {
+                return Err(bad(format!("state[{k}] is not finite")));
+            }
+            if let Some(b) = fixture_bodies
+                .iter()
+                .find(|b| !r.fixture_poses.contains_key(*b))
+            {
+                return Err(bad(format!("`fixture_poses` has no `{b}`")));
+            }
+            Ok(Episode {
+                key: format!("{}_start{}@{digest}", task.name, r.index),
+                suite: Suite::LiberoGoal,
+                axis: "canonical".into(),
+                cell: "canonical".into(),
+                task_id: task.id,
+                instruction: task.language.clone(),
+                init_state: r.index,
+                fixture_episode: 0,
+                s_k: 1.0,
+                s_t: 1.0,
+                start: Some(std::sync::Arc::new(ExplicitStart {
+                    state,
+                    fixtures: r.fixture_poses,
+                })),
+            })
+        })
+        .collect()
 }

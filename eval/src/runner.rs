@@ -104,6 +104,26 @@ struct Slot {
     t0: Instant,
 }
 
+/// Where `ep` starts: its explicit start, else its task's init state with the fixture poses
+/// of its fixture episode.
+pub fn episode_start<'a>(
+    scene: &'a Scene,
+    ep: &'a Episode,
+) -> Result<sim::scene::EpisodeStart<'a>> {
+    match &ep.start {
+        Some(s) => Ok(sim::scene::EpisodeStart {
+            task: scene.tasks.get(ep.task_id).ok_or_else(|| {
+                Error::Invalid(format!("episode {}: no task {}", ep.key, ep.task_id))
+            })?,
+            state: &s.state,
+            fixtures: &s.fixtures,
+        }),
+        None => scene
+            .episode_start(ep.task_id, ep.init_state, ep.fixture_episode)
+            .map_err(|e| Error::Invalid(format!("episode {}: {e}", ep.key))),
+    }
+}
+
 /// Runs `episodes` (those not already in the results file) with `policy`.
 pub fn run(
     scene: &Scene,
@@ -127,11 +147,7 @@ pub fn run(
         return Ok(summary);
     }
     let n = cfg.envs.clamp(1, pending.len());
-    let start = |ep: &Episode| {
-        scene
-            .episode_start(ep.task_id, ep.init_state, ep.fixture_episode)
-            .map_err(|e| Error::Invalid(format!("episode {}: {e}", ep.key)))
-    };
+    let start = |ep| episode_start(scene, ep);
     let mut batch = Batch::new(scene, start(pending[0].0)?.task, n, cfg.threads)?;
     let mut observer = Observer::new(scene, policy.frame_size(), policy.privileged())?;
     let policy_id = policy.id();

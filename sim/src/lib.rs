@@ -12,6 +12,7 @@ mod mj;
 pub mod observe;
 pub mod predicates;
 pub mod render;
+pub mod sample;
 pub mod scene;
 pub mod tasks;
 pub mod world;

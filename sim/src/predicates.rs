@@ -80,7 +80,12 @@ fn matvec(r: &[f64; 9], v: [f64; 3]) -> [f64; 3] {
 
 impl Goal {
     pub fn compile(m: &mjModel, task: &Task) -> Result<Goal> {
-        let what = |p: &Predicate| format!("task {} goal {p:?}", task.name);
+        Goal::compile_terms(m, task, &task.goal)
+    }
+
+    /// A conjunction of `terms` of `task` (its goal, or its BDDL `:init` conditions).
+    pub fn compile_terms(m: &mjModel, task: &Task, terms: &[Predicate]) -> Result<Goal> {
+        let what = |p: &Predicate| format!("task {} condition {p:?}", task.name);
         let object = |name: &str, p: &Predicate| {
             task.objects
                 .get(name)
@@ -97,9 +102,9 @@ impl Goal {
             // SAFETY: j is a valid joint id.
             Ok(unsafe { *m.jnt_qposadr.add(j) } as usize)
         };
-        let mut terms = Vec::new();
-        for p in &task.goal {
-            terms.push(match p {
+        let mut compiled = Vec::new();
+        for p in terms {
+            compiled.push(match p {
                 Predicate::Open { region } => {
                     let site = task
                         .sites
@@ -180,7 +185,7 @@ impl Goal {
                 }
             });
         }
-        Ok(Goal { terms })
+        Ok(Goal { terms: compiled })
     }
 
     /// Evaluates the goal on `d` as it stands (LIBERO reads sim.data without a forward).

@@ -73,6 +73,8 @@ pub struct SiteSpec {
 pub struct RobotSpec {
     pub init_qpos: [f64; 7],
     pub gripper_init_qpos: [f64; 2],
+    pub arm_joints: Vec<String>,
+    pub gripper_joints: Vec<String>,
     pub eef_site: String,
     pub arm_actuators: Vec<String>,
     pub gripper_actuators: Vec<String>,
@@ -90,12 +92,24 @@ pub struct ControllerSpec {
     pub substeps_per_action: usize,
 }
 
+/// A BDDL region: the object or fixture it belongs to (`target`), its placement ranges
+/// `[x_min, y_min, x_max, y_max]` (in the target's frame; the table's is the world's in x, y)
+/// and its yaw range.
+#[derive(Clone, Debug, Deserialize)]
+pub struct Region {
+    pub target: String,
+    pub ranges: Vec<[f64; 4]>,
+    pub yaw_rotation: [f64; 2],
+}
+
 #[derive(Deserialize)]
 struct TaskJson {
     task_id: usize,
     name: String,
     language: String,
     goal_state: Vec<Vec<String>>,
+    initial_state: Vec<Vec<String>>,
+    regions: BTreeMap<String, Region>,
     objects: BTreeMap<String, ObjectSpec>,
     sites: BTreeMap<String, SiteSpec>,
     robot: RobotSpec,
@@ -128,6 +142,9 @@ pub struct Task {
     pub name: String,
     pub language: String,
     pub goal: Vec<Predicate>,
+    /// The BDDL `:init` conditions (where each object and fixture starts).
+    pub init: Vec<Predicate>,
+    pub regions: BTreeMap<String, Region>,
     pub objects: BTreeMap<String, ObjectSpec>,
     pub sites: BTreeMap<String, SiteSpec>,
     pub robot: RobotSpec,
@@ -139,7 +156,7 @@ pub struct Task {
 }
 
 /// Pose of one fixture body (model.body_pos / body_quat, quaternion w,x,y,z).
-#[derive(Clone, Copy, Debug, Deserialize, PartialEq)]
+#[derive(Clone, Copy, Debug, Deserialize, serde::Serialize, PartialEq)]
 pub struct BodyPose {
     pub pos: [f64; 3],
     pub quat_wxyz: [f64; 4],
@@ -201,11 +218,18 @@ impl Task {
             .iter()
             .map(|g| parse_predicate(&t.name, g))
             .collect::<Result<Vec<_>>>()?;
+        let init = t
+            .initial_state
+            .iter()
+            .map(|g| parse_predicate(&t.name, g))
+            .collect::<Result<Vec<_>>>()?;
         Ok(Task {
             id: t.task_id,
             name: t.name,
             language: t.language,
             goal,
+            init,
+            regions: t.regions,
             objects: t.objects,
             sites: t.sites,
             robot: t.robot,

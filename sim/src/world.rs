@@ -298,6 +298,62 @@ impl World {
         self.goal.holds(self.data.model().ffi(), self.data.ffi())
     }
 
+    /// A compiled condition (a goal, or a task's `:init`) on the data as it stands.
+    pub fn holds(&self, g: &Goal) -> bool {
+        g.holds(self.data.model().ffi(), self.data.ffi())
+    }
+
+    /// The deepest contact between geoms of two different objects or fixtures of `task`
+    /// (the table and the robot excluded): `(a, b, depth)` with depth > 0 where they
+    /// interpenetrate, from the contacts of the last forward or step.
+    pub fn deepest_object_contact(&self, task: &Task) -> Result<Option<(String, String, f64)>> {
+        let m = self.data.model().ffi();
+        let mut owner = std::collections::HashMap::new();
+        for (name, o) in &task.objects {
+            for g in &o.contact_geoms {
+                owner.insert(mj::id(m, mujoco_rs::mujoco_c::mjtObj::mjOBJ_GEOM, g)?, name);
+            }
+        }
+        let d = self.data.ffi();
+        // SAFETY: d.contact holds d.ncon valid entries.
+        let cons = unsafe { mj::view(d.contact, 0, d.ncon.max(0) as usize) };
+        let mut deepest: Option<(String, String, f64)> = None;
+        for c in cons {
+            let (a, b) = (
+                owner.get(&(c.geom1 as usize)),
+                owner.get(&(c.geom2 as usize)),
+            );
+            if let (Some(a), Some(b)) = (a, b) {
+                if a != b && deepest.as_ref().is_none_or(|x| -c.dist > x.2) {
+                    deepest = Some((a.to_string(), b.to_string(), -c.dist));
+                }
+            }
+        }
+        Ok(deepest)
+    }
+
+    /// The fastest linear speed (m/s) of a free-floating object of `task`, with its name.
+    pub fn fastest_object(&self, task: &Task) -> Result<(String, f64)> {
+        let m = self.data.model().ffi();
+        let d = self.data.ffi();
+        let mut best = (String::new(), 0.0f64);
+        for (name, o) in task.objects.iter().filter(|(_, o)| !o.is_fixture) {
+            for j in &o.joints {
+                let id = mj::id(m, mujoco_rs::mujoco_c::mjtObj::mjOBJ_JOINT, j)?;
+                // SAFETY: id is a valid joint; a free joint has 6 dofs from its dofadr.
+                let (kind, adr) = unsafe { (*m.jnt_type.add(id), *m.jnt_dofadr.add(id) as usize) };
+                if kind == mujoco_rs::mujoco_c::mjtJoint::mjJNT_FREE as i32 {
+                    let v = unsafe { mj::view(d.qvel, adr, 3) };
+                    let speed = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
+                    if speed > best.1 {
+                        best = (name.clone(), speed);
+                    }
+                }
+            }
+        }
+        Ok(best)
+    }
+
     /// `[time, qpos(41), qvel(37)]`.
     pub fn state(&self) -> [f64; STATE_LEN] {
         let d = self.data.ffi();

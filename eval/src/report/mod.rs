@@ -488,6 +488,7 @@ mod tests {
             fixture_episode: init_state,
             s_k: 1.0,
             s_t: 1.0,
+            start: None,
         };
         (key.into(), e)
     }
