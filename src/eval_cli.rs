@@ -353,9 +353,13 @@ pub struct DemosRecordArgs {
     /// `all` or comma-separated LIBERO-Goal task ids.
     #[arg(long, default_value = "all")]
     tasks: String,
-    /// Init states 0..N of each task.
+    /// Init states 0..N of each task (with --starts: the first N starts).
     #[arg(long, default_value_t = 50)]
     episodes_per_task: usize,
+    /// Record from sampled starts (`paravla sim sample-init`) of the one task in --tasks
+    /// instead of its official init states (which are the evaluation set).
+    #[arg(long)]
+    starts: Option<PathBuf>,
     #[arg(long)]
     out: PathBuf,
     /// Frame size of both cameras (224 or 256).
@@ -412,10 +416,21 @@ pub fn demos(c: DemosCommand) -> Result<()> {
             })
             .collect::<Result<_>>()?
     };
-    let eps: Vec<episodes::Episode> = episodes::libero_goal(&scene.tasks)
-        .into_iter()
-        .filter(|e| tasks.contains(&e.task_id) && e.init_state < a.episodes_per_task)
-        .collect();
+    let eps: Vec<episodes::Episode> = match &a.starts {
+        Some(f) => {
+            let [t] = tasks[..] else {
+                bail!("--starts needs exactly one task in --tasks (a starts file belongs to one task)");
+            };
+            let bodies: Vec<String> = scene.fixtures[0].keys().cloned().collect();
+            let mut eps = episodes::from_starts(f, &scene.tasks[t], &bodies)?;
+            eps.truncate(a.episodes_per_task);
+            eps
+        }
+        None => episodes::libero_goal(&scene.tasks)
+            .into_iter()
+            .filter(|e| tasks.contains(&e.task_id) && e.init_state < a.episodes_per_task)
+            .collect(),
+    };
     if eps.is_empty() {
         bail!("no episodes to record");
     }

@@ -124,3 +124,93 @@ fn failed_episodes_are_counted_not_saved() {
     assert!(text(&o).contains("no task 12"), "{}", text(&o));
     let _ = std::fs::remove_dir_all(&d);
 }
+
+#[test]
+fn demonstrations_from_sampled_starts_name_and_keep_their_start() {
+    let d = tmp("starts");
+    let starts = d.join("starts.json");
+    let o = in_scene(&[
+        "sim",
+        "sample-init",
+        "--task",
+        "6",
+        "--seed",
+        "2",
+        "--count",
+        "2",
+        "--out",
+        starts.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", text(&o));
+    let rows: Vec<serde_json::Value> =
+        serde_json::from_str(&std::fs::read_to_string(&starts).unwrap()).unwrap();
+    assert_eq!(rows.len(), 2);
+    assert_eq!(rows[1]["index"], 1);
+    assert_eq!(rows[1]["seed"], 2);
+    assert_eq!(rows[0]["state"].as_array().unwrap().len(), 79);
+    for body in [
+        "wooden_cabinet_1_main",
+        "flat_stove_1_main",
+        "wine_rack_1_main",
+    ] {
+        assert_eq!(
+            rows[0]["fixture_poses"][body]["quat_wxyz"]
+                .as_array()
+                .unwrap()
+                .len(),
+            4
+        );
+    }
+    let out = d.join("demos");
+    let o = in_scene(&[
+        "demos",
+        "record",
+        "--tasks",
+        "6",
+        "--starts",
+        starts.to_str().unwrap(),
+        "--episodes-per-task",
+        "1",
+        "--envs",
+        "1",
+        "--out",
+        out.to_str().unwrap(),
+        "--quiet",
+    ]);
+    assert!(o.status.success(), "{}", text(&o));
+    assert!(text(&o).contains("1 attempted, 1 saved"), "{}", text(&o));
+    let index = std::fs::read_to_string(out.join("index.jsonl")).unwrap();
+    let line: serde_json::Value = serde_json::from_str(index.lines().next().unwrap()).unwrap();
+    assert_eq!(line["start_index"], 0);
+    let file = out.join(line["file"].as_str().unwrap());
+    let bytes = std::fs::read(&file).unwrap();
+    let (_, header) = safetensors::SafeTensors::read_metadata(&bytes).unwrap();
+    let meta = header.metadata().clone().unwrap();
+    assert_eq!(meta["format"], "paravla-demos/2");
+    assert_eq!(meta["start_file"], line["start_file"].as_str().unwrap());
+    let kept: Vec<f64> = serde_json::from_str(&meta["start_state"]).unwrap();
+    assert_eq!(serde_json::json!(kept), rows[0]["state"]);
+    // the replay starts from the kept start and reproduces the recording exactly
+    let r = in_scene(&["sim", "replay", "--demo", file.to_str().unwrap()]);
+    assert!(r.status.success(), "{}", text(&r));
+    assert!(
+        text(&r).contains("max |state − recorded| 0.00e0"),
+        "{}",
+        text(&r)
+    );
+    // a starts file belongs to one task
+    let o = in_scene(&[
+        "demos",
+        "record",
+        "--tasks",
+        "6,8",
+        "--starts",
+        starts.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--quiet",
+    ]);
+    assert!(!o.status.success());
+    assert!(text(&o).contains("exactly one task"), "{}", text(&o));
+    let _ = std::fs::remove_dir_all(&d);
+}

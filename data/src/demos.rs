@@ -1,4 +1,4 @@
-//! Demonstration episodes (`paravla-demos/1`, docs/demonstrations.md): one self-contained
+//! Demonstration episodes (`paravla-demos/2`, docs/demonstrations.md): one self-contained
 //! safetensors file per episode, listed in the folder's `index.jsonl`.
 //!
 //! ```text
@@ -6,8 +6,11 @@
 //! DIR/episodes/<key>.safetensors  agentview U8 (T, S, S, 3), wrist U8 (T, S, S, 3),
 //!                                 state F32 (T, 8), action F64 (T, 7); metadata: format, key,
 //!                                 task_id, instruction, init_state, fixture_episode, wait_steps,
-//!                                 control_hz
+//!                                 control_hz; from a sampled start (version 2) also
+//!                                 start_file (the starts file's digest), start_index,
+//!                                 start_state (JSON: 79 numbers), start_fixture_poses (JSON)
 //! ```
+//! Version 1 files (no sampled starts) read as before.
 //! Step t holds the observation the policy saw and the action it took; frames are in the
 //! policy's orientation (rotated 180°), top row first.
 
@@ -19,7 +22,9 @@ use safetensors::Dtype;
 
 use crate::{file_err, Result};
 
-pub const FORMAT: &str = "paravla-demos/1";
+pub const FORMAT: &str = "paravla-demos/2";
+/// The versions [`read_demo`] reads.
+pub const FORMATS_READ: [&str; 2] = ["paravla-demos/1", FORMAT];
 pub const STATE_DIM: usize = 8;
 pub const ACTION_DIM: usize = 7;
 
@@ -32,11 +37,37 @@ pub struct DemoMeta {
     pub init_state: usize,
     pub fixture_episode: usize,
     pub wait_steps: usize,
+    /// A sampled start (`paravla sim sample-init`): which file (by digest) and which start in
+    /// it; `init_state` and `fixture_episode` then do not apply.
+    pub start: Option<StartRef>,
+}
+
+#[derive(Clone, Debug, PartialEq)]
+pub struct StartRef {
+    pub file: String,
+    pub index: usize,
+}
+
+/// A fixture body's pose (MuJoCo body_pos, body_quat w x y z).
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Pose {
+    pub pos: [f64; 3],
+    pub quat_wxyz: [f64; 4],
+}
+
+/// What a sampled start is: the state `[time, qpos, qvel]` and the fixture poses, kept in the
+/// episode so that its replay needs nothing else.
+#[derive(Clone, Debug, PartialEq)]
+pub struct StartState {
+    pub state: Vec<f64>,
+    pub fixture_poses: std::collections::BTreeMap<String, Pose>,
 }
 
 /// A recorded episode read back: its start, and per step the 8-d state and the 7-d action.
 pub struct Demo {
     pub meta: DemoMeta,
+    /// The sampled start's state and fixture poses (version 2 files from sampled starts).
+    pub start: Option<StartState>,
     pub state: Vec<[f32; STATE_DIM]>,
     pub action: Vec<[f64; ACTION_DIM]>,
 }
@@ -72,6 +103,7 @@ pub fn write_episode(
     frames: &DemoFrames,
     state: &[f32],
     action: &[f64],
+    start: Option<&StartState>,
 ) -> Result<()> {
     let t = action.len() / ACTION_DIM;
     let size = frames.size;
@@ -103,7 +135,7 @@ pub fn write_episode(
             view(path, Dtype::F64, vec![t, ACTION_DIM], &action_b)?,
         ),
     ];
-    let header: HashMap<String, String> = [
+    let mut header: HashMap<String, String> = [
         ("format", FORMAT.to_string()),
         ("key", meta.key.clone()),
         ("task_id", meta.task_id.to_string()),
@@ -116,6 +148,27 @@ pub fn write_episode(
     .into_iter()
     .map(|(k, v)| (k.to_string(), v))
     .collect();
+    match (&meta.start, start) {
+        (Some(r), Some(s)) => {
+            header.insert("start_file".into(), r.file.clone());
+            header.insert("start_index".into(), r.index.to_string());
+            header.insert(
+                "start_state".into(),
+                serde_json::to_string(&s.state).expect("json"),
+            );
+            header.insert(
+                "start_fixture_poses".into(),
+                serde_json::to_string(&s.fixture_poses).expect("json"),
+            );
+        }
+        (None, None) => {}
+        _ => {
+            return Err(file_err(
+                path.display(),
+                "a sampled start needs both its reference and its state",
+            ))
+        }
+    }
     let tmp = path.with_extension("safetensors.tmp");
     safetensors::serialize_to_file(tensors, Some(header), &tmp)
         .map_err(|e| file_err(tmp.display(), e))?;
@@ -140,9 +193,20 @@ fn read_meta(name: &str, bytes: &[u8]) -> Result<DemoMeta> {
             .parse()
             .map_err(|_| file_err(name, format!("metadata `{k}` is not an integer")))
     };
-    if field("format")? != FORMAT {
-        return Err(file_err(name, format!("not a {FORMAT} file")));
+    let format = field("format")?;
+    if !FORMATS_READ.contains(&format.as_str()) {
+        return Err(file_err(
+            name,
+            format!("format `{format}` is none of {FORMATS_READ:?}"),
+        ));
     }
+    let start = match meta.get("start_file") {
+        Some(f) => Some(StartRef {
+            file: f.clone(),
+            index: num("start_index")?,
+        }),
+        None => None,
+    };
     Ok(DemoMeta {
         key: meta.get("key").cloned().unwrap_or_default(),
         task_id: num("task_id")?,
@@ -150,7 +214,29 @@ fn read_meta(name: &str, bytes: &[u8]) -> Result<DemoMeta> {
         init_state: num("init_state")?,
         fixture_episode: num("fixture_episode")?,
         wait_steps: num("wait_steps")?,
+        start,
     })
+}
+
+/// The sampled start kept in an episode's metadata, if any.
+fn read_start(name: &str, bytes: &[u8]) -> Result<Option<StartState>> {
+    let (_, header) =
+        safetensors::SafeTensors::read_metadata(bytes).map_err(|e| file_err(name, e))?;
+    let meta = header.metadata().clone().unwrap_or_default();
+    let Some(state) = meta.get("start_state") else {
+        return Ok(None);
+    };
+    let state: Vec<f64> = serde_json::from_str(state)
+        .map_err(|e| file_err(name, format!("metadata `start_state`: {e}")))?;
+    let poses = meta
+        .get("start_fixture_poses")
+        .ok_or_else(|| file_err(name, "metadata `start_fixture_poses` is missing"))?;
+    let fixture_poses = serde_json::from_str(poses)
+        .map_err(|e| file_err(name, format!("metadata `start_fixture_poses`: {e}")))?;
+    Ok(Some(StartState {
+        state,
+        fixture_poses,
+    }))
 }
 
 /// A tensor of `dtype` with shape `[T, tail…]`: its bytes and T.
@@ -182,6 +268,7 @@ pub fn read_demo(path: &Path) -> Result<Demo> {
     let name = path.display().to_string();
     let bytes = read_bytes(path)?;
     let meta = read_meta(&name, &bytes)?;
+    let start = read_start(&name, &bytes)?;
     let st = safetensors::SafeTensors::deserialize(&bytes).map_err(|e| file_err(&name, e))?;
     let (s, ts) = tensor(&name, &st, "state", Dtype::F32, &[STATE_DIM])?;
     let (a, ta) = tensor(&name, &st, "action", Dtype::F64, &[ACTION_DIM])?;
@@ -195,6 +282,7 @@ pub fn read_demo(path: &Path) -> Result<Demo> {
     let action: Vec<f64> = bytemuck::pod_collect_to_vec(a);
     Ok(Demo {
         meta,
+        start,
         state: state
             .chunks_exact(STATE_DIM)
             .map(|c| c.try_into().unwrap())
@@ -265,6 +353,13 @@ impl DemoFolder {
                 init_state: n("init_state")?,
                 fixture_episode: n("fixture_episode")?,
                 wait_steps: v["wait_steps"].as_u64().unwrap_or(10) as usize,
+                start: match v["start_file"].as_str() {
+                    Some(f) => Some(StartRef {
+                        file: f.to_string(),
+                        index: n("start_index")?,
+                    }),
+                    None => None,
+                },
             };
             episodes.push((dir.join(s("file")?), meta));
         }

@@ -2,7 +2,7 @@
 //! episodes through the evaluator, and every successful episode is written as one
 //! self-contained safetensors file (a chunk of the dataset); failures are counted, not saved.
 //!
-//! The format (`paravla-demos/1`) is read and written by `data::demos` (docs/demonstrations.md).
+//! The format (`paravla-demos/2`) is read and written by `data::demos` (docs/demonstrations.md).
 //! Step t holds the observation the policy saw and the action it took; frames are in the
 //! policy's orientation (rotated 180°, as openpi and lerobot feed LIBERO policies), top row
 //! first. The episode starts from the task's init state with the openpi fixture poses of
@@ -60,13 +60,40 @@ impl DemoRecorder<'_> {
                     init_state: ep.init_state,
                     fixture_episode: ep.fixture_episode,
                     wait_steps: self.wait_steps,
+                    start: ep.start.as_ref().map(|s| data::demos::StartRef {
+                        file: s.file.clone(),
+                        index: s.index,
+                    }),
                 };
+                let start = ep.start.as_ref().map(|s| data::demos::StartState {
+                    state: s.state.to_vec(),
+                    fixture_poses: s
+                        .fixtures
+                        .iter()
+                        .map(|(k, p)| {
+                            (
+                                k.clone(),
+                                data::demos::Pose {
+                                    pos: p.pos,
+                                    quat_wxyz: p.quat_wxyz,
+                                },
+                            )
+                        })
+                        .collect(),
+                });
                 let frames = DemoFrames {
                     size: self.size,
                     agentview: b.agentview,
                     wrist: b.wrist,
                 };
-                data::demos::write_episode(&path, &meta, &frames, &b.state, &b.action)?;
+                data::demos::write_episode(
+                    &path,
+                    &meta,
+                    &frames,
+                    &b.state,
+                    &b.action,
+                    start.as_ref(),
+                )?;
             }
         }
         Ok(())
@@ -205,11 +232,16 @@ pub fn record(
             }
             if saved.exists() {
                 c.saved += 1;
-                index.push(serde_json::json!({
+                let mut line = serde_json::json!({
                     "file": format!("episodes/{name}"), "key": r.episode_key, "task_id": ep.task_id,
                     "instruction": ep.instruction, "init_state": ep.init_state,
                     "fixture_episode": ep.fixture_episode,
-                }));
+                });
+                if let Some(s) = &ep.start {
+                    line["start_file"] = s.file.clone().into();
+                    line["start_index"] = s.index.into();
+                }
+                index.push(line);
             }
         } else {
             c.failed += 1;
@@ -270,15 +302,47 @@ impl DemoReplay {
 /// comparing each step's 8-d state (as f32, as recorded) with the recording.
 pub fn replay(scene: &Scene, path: &Path) -> Result<DemoReplay> {
     let demo = read_demo(path)?;
-    let start = scene
-        .episode_start(
-            demo.meta.task_id,
-            demo.meta.init_state,
-            demo.meta.fixture_episode,
-        )
-        .map_err(|e| file_err(path.display(), e))?;
-    let mut w = World::new(scene, start.task)?;
-    let mut out = w.reset(scene, start.task, start.state, start.fixtures)?;
+    let (task, state, fixtures) = match &demo.start {
+        // a sampled start: the state and fixture poses the file keeps
+        Some(s) => {
+            let task = scene.tasks.get(demo.meta.task_id).ok_or_else(|| {
+                file_err(path.display(), format!("no task {}", demo.meta.task_id))
+            })?;
+            let state: [f64; sim::tasks::STATE_LEN] =
+                s.state.as_slice().try_into().map_err(|_| {
+                    file_err(
+                        path.display(),
+                        format!("start_state has {} numbers, not 79", s.state.len()),
+                    )
+                })?;
+            let fixtures: sim::tasks::FixturePoses = s
+                .fixture_poses
+                .iter()
+                .map(|(k, p)| {
+                    (
+                        k.clone(),
+                        sim::tasks::BodyPose {
+                            pos: p.pos,
+                            quat_wxyz: p.quat_wxyz,
+                        },
+                    )
+                })
+                .collect();
+            (task, state, fixtures)
+        }
+        None => {
+            let st = scene
+                .episode_start(
+                    demo.meta.task_id,
+                    demo.meta.init_state,
+                    demo.meta.fixture_episode,
+                )
+                .map_err(|e| file_err(path.display(), e))?;
+            (st.task, *st.state, st.fixtures.clone())
+        }
+    };
+    let mut w = World::new(scene, task)?;
+    let mut out = w.reset(scene, task, &state, &fixtures)?;
     let mut rows = vec![w.row(&out)];
     for _ in 0..demo.meta.wait_steps {
         out = w.step(&WAIT_ACTION);
@@ -304,7 +368,7 @@ pub fn replay(scene: &Scene, path: &Path) -> Result<DemoReplay> {
         }
     }
     Ok(DemoReplay {
-        task_name: start.task.name.clone(),
+        task_name: task.name.clone(),
         demo,
         rows,
         max_state_err,

@@ -72,6 +72,9 @@ pub struct Episode {
 pub struct ExplicitStart {
     pub state: [f64; sim::tasks::STATE_LEN],
     pub fixtures: sim::tasks::FixturePoses,
+    /// The starts file it came from (its digest) and its index there.
+    pub file: String,
+    pub index: usize,
 }
 
 impl Episode {
@@ -447,6 +450,8 @@ pub fn from_starts(
                 start: Some(std::sync::Arc::new(ExplicitStart {
                     state,
                     fixtures: r.fixture_poses,
+                    file: digest.clone(),
+                    index: r.index,
                 })),
             })
         })
