@@ -481,3 +481,89 @@ fn bench_serve_prints_both_paths() {
     }
     assert!(v["mean_server_batch"].as_f64().unwrap() >= 1.0, "{v}");
 }
+
+#[test]
+fn batched_requests_of_several_connections_get_their_own_answers() {
+    use serve::numpy::{str_map, NdArray};
+    let d = tmp("serve-batch");
+    let ck = common::init_tiny(&d, 7, &["--image-size", "56"]);
+    let req = |k: usize| {
+        let img: Vec<u8> = (0..56 * 56 * 3)
+            .map(|i| ((i * (7 + k)) % 251) as u8)
+            .collect();
+        str_map(vec![
+            (
+                "observation/image",
+                NdArray::from_u8(&[56, 56, 3], &img).to_value(),
+            ),
+            (
+                "observation/wrist_image",
+                NdArray::from_u8(&[56, 56, 3], &img).to_value(),
+            ),
+            (
+                "observation/state",
+                NdArray::from_f64(&[8], &[0.1 * k as f64; 8]).to_value(),
+            ),
+            (
+                "prompt",
+                [
+                    "put the bowl on the plate",
+                    "turn on the stove",
+                    "open the top drawer",
+                ][k]
+                    .into(),
+            ),
+        ])
+    };
+    let infer_on = |port: u16, k: usize| {
+        let mut c = serve::Connection::open(
+            &format!("ws://127.0.0.1:{port}"),
+            std::time::Duration::from_secs(120),
+        )
+        .unwrap();
+        serve::libero::parse_actions(&c.infer(&req(k)).unwrap()).unwrap()
+    };
+    // one at a time
+    let (_single, p1) = paravla_serve(&["--policy", ck.to_str().unwrap(), "--max-batch", "1"]);
+    let alone: Vec<_> = (0..3).map(|k| infer_on(p1, k)).collect();
+    // three connections at once, batched
+    let (_batched, p2) =
+        paravla_serve(&["--policy", ck.to_str().unwrap(), "--batch-wait-ms", "3000"]);
+    // all three connected before any asks, so the server waits for all three
+    let conns: Vec<serve::Connection> = (0..3)
+        .map(|_| {
+            serve::Connection::open(
+                &format!("ws://127.0.0.1:{p2}"),
+                std::time::Duration::from_secs(120),
+            )
+            .unwrap()
+        })
+        .collect();
+    let t0 = std::time::Instant::now();
+    let together: Vec<_> = std::thread::scope(|s| {
+        let h: Vec<_> = conns
+            .into_iter()
+            .enumerate()
+            .map(|(k, mut c)| {
+                let r = req(k);
+                s.spawn(move || serve::libero::parse_actions(&c.infer(&r).unwrap()).unwrap())
+            })
+            .collect();
+        h.into_iter().map(|h| h.join().unwrap()).collect()
+    });
+    // answered as one batch: well before the 20 s the first request would otherwise wait
+    assert!(t0.elapsed().as_secs_f64() < 10.0, "{:?}", t0.elapsed());
+    for k in 0..3 {
+        let (a, b) = (&alone[k], &together[k]);
+        let err = a
+            .iter()
+            .flatten()
+            .zip(b.iter().flatten())
+            .map(|(x, y)| (x - y).abs())
+            .fold(0.0, f64::max);
+        assert!(err < 1e-4, "request {k}: batched differs by {err}");
+    }
+    // and the three answers differ from each other (the routing is checked, not only equality)
+    assert_ne!(alone[0], alone[1]);
+    assert_ne!(alone[1], alone[2]);
+}

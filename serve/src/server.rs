@@ -135,9 +135,12 @@ pub fn serve(
     let frames = policy.frame_size().is_some();
     let (tx, rx) = mpsc::channel::<Job>();
     let log = Arc::new(log);
+    // open websocket connections: a batch waits no longer once each of them has a request in it
+    let open = Arc::new(std::sync::atomic::AtomicUsize::new(0));
     {
         let log = log.clone();
         let stop = stop.clone();
+        let open = open.clone();
         std::thread::spawn(move || {
             let mut next = 0u64;
             for stream in listener.incoming() {
@@ -145,14 +148,14 @@ pub fn serve(
                     break;
                 }
                 let Ok(stream) = stream else { continue };
-                let (tx, meta, log) = (tx.clone(), meta.clone(), log.clone());
+                let (tx, meta, log, open) = (tx.clone(), meta.clone(), log.clone(), open.clone());
                 let conn = next;
                 next += 1;
                 std::thread::spawn(move || {
                     let peer = stream
                         .peer_addr()
                         .map_or("?".to_string(), |a| a.to_string());
-                    if let Err(e) = connection(stream, conn, &meta, frames, &tx) {
+                    if let Err(e) = connection(stream, conn, &meta, frames, &tx, &open) {
                         log(&format!("connection {conn} ({peer}): {e}"));
                     }
                     let _ = tx.send(Job::Closed { conn });
@@ -174,7 +177,7 @@ pub fn serve(
         if matches!(jobs[0], Job::Act { .. }) {
             let deadline = Instant::now() + cfg.batch_wait;
             let mut acts = 1;
-            while acts < cfg.max_batch {
+            while acts < cfg.max_batch && acts < open.load(Ordering::SeqCst) {
                 let left = deadline.saturating_duration_since(Instant::now());
                 match rx.recv_timeout(left) {
                     Ok(j) => {
@@ -347,6 +350,7 @@ fn connection(
     meta: &[u8],
     frames: bool,
     jobs: &mpsc::Sender<Job>,
+    open: &std::sync::atomic::AtomicUsize,
 ) -> Result<(), String> {
     stream
         .set_read_timeout(Some(Duration::from_secs(30)))
@@ -355,8 +359,22 @@ fn connection(
     if health_check(&mut stream).map_err(|e| e.to_string())? {
         return Ok(());
     }
-    let mut ws = tungstenite::accept_with_config(stream, Some(ws_config()))
+    let ws = tungstenite::accept_with_config(stream, Some(ws_config()))
         .map_err(|e| format!("websocket handshake: {e}"))?;
+    open.fetch_add(1, Ordering::SeqCst);
+    let r = session(ws, conn, meta, frames, jobs);
+    open.fetch_sub(1, Ordering::SeqCst);
+    r
+}
+
+/// One websocket connection after the handshake: metadata, then requests until it closes.
+fn session(
+    mut ws: WebSocket<TcpStream>,
+    conn: u64,
+    meta: &[u8],
+    frames: bool,
+    jobs: &mpsc::Sender<Job>,
+) -> Result<(), String> {
     // clients may idle between episodes
     ws.get_mut()
         .set_read_timeout(None)
