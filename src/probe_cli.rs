@@ -125,7 +125,6 @@ fn audit(a: AuditArgs) -> Result<()> {
     if !quiet {
         eprintln!();
     }
-    let s = probe::score(&x)?;
     let meta: HashMap<String, String> = [
         ("policy".to_string(), policy.id()),
         ("identity".to_string(), policy.identity()),
@@ -138,32 +137,43 @@ fn audit(a: AuditArgs) -> Result<()> {
         ),
     ]
     .into();
-    probe::write_arrays(&a.out.join("actions.safetensors"), &x, meta)?;
+    // each point: its name, its file and its scores
+    let mut points = vec![("action chunk", "actions.safetensors", &x.chunk)];
+    if let Some(t) = &x.trace {
+        points.push(("velocity trace (x = ε, t = 0.5)", "trace.safetensors", t));
+    }
+    let mut scores = Vec::new();
+    let mut md = format!(
+        "# Goal-100 audit of {}\n\nFixed observations (init states {:?}, noise seed {}), the mean from init states {:?}.\n",
+        policy.id(),
+        cfg.inits,
+        cfg.seed,
+        cfg.mean_inits,
+    );
+    for (name, file, arrays) in &points {
+        let s = probe::score(arrays)?;
+        let mut m = meta.clone();
+        m.insert("point".to_string(), name.to_string());
+        probe::write_arrays(&a.out.join(file), arrays, m)?;
+        md += &format!("\n## {name} (`{file}`)\n\n{}", table(&s, arrays.k));
+        println!("{name}\n{}", table(&s, arrays.k));
+        scores
+            .push(json!({"point": name, "file": file, "scores": s, "chunk": [arrays.c, arrays.a]}));
+    }
     let report = json!({
         "policy": policy.id(),
         "identity": policy.identity(),
-        "point": "action chunk",
-        "scores": s,
+        "points": scores,
         "inits": cfg.inits,
         "mean_inits": cfg.mean_inits,
         "seed": cfg.seed,
         "wait_steps": cfg.wait_steps,
-        "chunk": [x.c, x.a],
     });
     std::fs::write(
         a.out.join("audit.json"),
         serde_json::to_string_pretty(&report)? + "\n",
     )?;
-    let md = format!(
-        "# Goal-100 audit of {}\n\nFixed observations (init states {:?}, noise seed {}), the mean chunk from init states {:?}; the final action chunk.\n\n{}",
-        policy.id(),
-        cfg.inits,
-        cfg.seed,
-        cfg.mean_inits,
-        table(&s, x.k)
-    );
     std::fs::write(a.out.join("audit.md"), &md)?;
-    println!("{}", table(&s, x.k));
     eprintln!("audit of {} -> {}", policy.id(), a.out.display());
     Ok(())
 }

@@ -126,23 +126,29 @@ fn probe_audit_runs_end_to_end_on_a_tiny_checkpoint() {
         "--quiet",
     ]));
     let report = testkit::json(&out.join("audit.json"));
-    assert_eq!(report["scores"]["n"], 20, "{report}");
-    let r = report["scores"]["R"].as_f64().unwrap();
-    assert!(r.is_finite() && (-1.0..=1.0).contains(&r), "{report}");
-    // the saved arrays rescore to the same numbers, in paravla and in numpy
-    let file = out.join("actions.safetensors");
-    let again: serde_json::Value = serde_json::from_str(&ok(&paravla(&[
-        "probe",
-        "score",
-        "--actions",
-        file.to_str().unwrap(),
-        "--json",
-    ])))
-    .unwrap();
-    assert_eq!(again, report["scores"]);
-    let want = numpy_reference(&file);
-    let (g, w) = (again["R"].as_f64().unwrap(), want["R"].as_f64().unwrap());
-    assert!((g - w).abs() < 1e-9, "{g} vs {w}");
+    // the sampled chunk and the velocity trace
+    assert_eq!(report["points"].as_array().unwrap().len(), 2, "{report}");
+    for point in report["points"].as_array().unwrap() {
+        let scores = &point["scores"];
+        assert_eq!(scores["n"], 20, "{report}");
+        let r = scores["R"].as_f64().unwrap();
+        assert!(r.is_finite() && (-1.0..=1.0).contains(&r), "{report}");
+        // the saved arrays rescore to the same numbers, in paravla and in numpy
+        let file = out.join(point["file"].as_str().unwrap());
+        let again: serde_json::Value = serde_json::from_str(&ok(&paravla(&[
+            "probe",
+            "score",
+            "--actions",
+            file.to_str().unwrap(),
+            "--json",
+        ])))
+        .unwrap();
+        assert_eq!(&again, scores);
+        let want = numpy_reference(&file);
+        let (g, w) = (again["R"].as_f64().unwrap(), want["R"].as_f64().unwrap());
+        assert!((g - w).abs() < 1e-9, "{g} vs {w}");
+    }
+    assert_ne!(report["points"][0]["scores"], report["points"][1]["scores"]);
     assert!(std::fs::read_to_string(out.join("audit.md"))
         .unwrap()
         .contains("Retrieval@1"));

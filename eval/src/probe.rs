@@ -360,15 +360,80 @@ fn same_len(chunk_len: &mut Option<usize>, c: &[f64]) -> Result<()> {
     }
 }
 
+/// The audit's arrays at each point it reads: the sampled chunk, and the policy's probe trace
+/// where it has one ([`Policy::probe_trace`]).
+#[derive(Clone, Debug)]
+pub struct Audit {
+    pub chunk: AuditArrays,
+    pub trace: Option<AuditArrays>,
+}
+
+/// One point's accumulators.
+#[derive(Default)]
+struct Point {
+    sum: Vec<f64>,
+    count: usize,
+    len: Option<usize>,
+    canonical: Vec<f64>,
+    paraphrase: Vec<f64>,
+    wrong: Vec<f64>,
+}
+
+impl Point {
+    fn add_mean(&mut self, c: &[f64]) -> Result<()> {
+        same_len(&mut self.len, c)?;
+        if self.sum.is_empty() {
+            self.sum = vec![0.0; c.len()];
+        }
+        self.sum.iter_mut().zip(c).for_each(|(s, v)| *s += v);
+        self.count += 1;
+        Ok(())
+    }
+
+    /// One case's K canonical runs, then its paraphrase and wrong-task runs.
+    fn add_case(&mut self, runs: &[Vec<f64>], k: usize) -> Result<()> {
+        for c in runs {
+            same_len(&mut self.len, c)?;
+        }
+        for c in &runs[..k] {
+            self.canonical.extend_from_slice(c);
+        }
+        self.paraphrase.extend_from_slice(&runs[k]);
+        self.wrong.extend_from_slice(&runs[k + 1]);
+        Ok(())
+    }
+
+    fn arrays(self, label: &[usize], k: usize) -> AuditArrays {
+        let per = self.len.unwrap_or(0);
+        AuditArrays {
+            m: label.len(),
+            k,
+            c: per / 7,
+            a: 7,
+            mean: self
+                .sum
+                .iter()
+                .map(|s| s / self.count.max(1) as f64)
+                .collect(),
+            canonical: self.canonical,
+            paraphrase: self.paraphrase,
+            wrong: self.wrong,
+            label: label.to_vec(),
+            patched: None,
+        }
+    }
+}
+
 /// Runs the audit: every case's observation with the K = 10 canonical instructions, its
-/// paraphrase and its wrong task, in one batched policy call per case (raw chunks, noise fixed).
-/// `progress(done, total)` after each call.
+/// paraphrase and its wrong task, in one batched policy call per case (raw chunks, noise
+/// fixed), and the same batch through the policy's probe trace where it has one.
+/// `progress(done, total)` after each case.
 pub fn audit(
     scene: &Scene,
     policy: &mut dyn Policy,
     cfg: &AuditConfig,
     mut progress: impl FnMut(usize, usize),
-) -> Result<AuditArrays> {
+) -> Result<Audit> {
     let tasks = goal100_instructions()?;
     let k = tasks.len();
     if let Some(i) = cfg.inits.iter().find(|i| cfg.mean_inits.contains(i)) {
@@ -395,23 +460,37 @@ pub fn audit(
             frames: frames.clone(),
             privileged: None,
         };
-    let flat = |chunks: Vec<Vec<policy::Action>>| -> Vec<Vec<f64>> {
-        chunks
-            .into_iter()
-            .map(|c| c.into_iter().flatten().collect())
-            .collect()
-    };
     let pid = policy.id();
     let pol_err = |e: policy::PolicyError| Error::Policy {
         policy: pid.clone(),
         message: e.to_string(),
     };
+    let flat = |chunks: Vec<Vec<policy::Action>>, n: usize| -> Result<Vec<Vec<f64>>> {
+        if chunks.len() != n {
+            return Err(Error::Invalid(format!(
+                "the policy returned {} chunks for {n} observations",
+                chunks.len()
+            )));
+        }
+        Ok(chunks
+            .into_iter()
+            .map(|c| c.into_iter().flatten().collect())
+            .collect())
+    };
+    // both points of one batch: (chunks, traces)
+    let mut run = |batch: &[Observation]| -> Result<(Vec<Vec<f64>>, Option<Vec<Vec<f64>>>)> {
+        let chunks = flat(policy.raw_chunks(batch).map_err(pol_err)?, batch.len())?;
+        let traces = match policy.probe_trace(batch) {
+            None => None,
+            Some(t) => Some(flat(t.map_err(pol_err)?, batch.len())?),
+        };
+        Ok((chunks, traces))
+    };
     let total = k * (cfg.inits.len() + cfg.mean_inits.len());
     let mut done = 0;
-    // the mean chunk over the canonical corpus
-    let mut sum: Vec<f64> = Vec::new();
-    let mut count = 0usize;
-    let mut chunk_len: Option<usize> = None;
+    let (mut chunk, mut trace) = (Point::default(), Point::default());
+    let mut has_trace = true;
+    // the mean over the canonical corpus
     for (t, ti) in tasks.iter().enumerate() {
         let batch: Vec<Observation> = cfg
             .mean_inits
@@ -423,21 +502,22 @@ pub fn audit(
                 Ok(obs(&f, s, t, &ti.canonical, e))
             })
             .collect::<Result<_>>()?;
-        for c in flat(policy.raw_chunks(&batch).map_err(pol_err)?) {
-            same_len(&mut chunk_len, &c)?;
-            if sum.is_empty() {
-                sum = vec![0.0; c.len()];
+        let (c, tr) = run(&batch)?;
+        for v in &c {
+            chunk.add_mean(v)?;
+        }
+        match tr {
+            Some(tr) => {
+                for v in &tr {
+                    trace.add_mean(v)?;
+                }
             }
-            sum.iter_mut().zip(&c).for_each(|(s, v)| *s += v);
-            count += 1;
+            None => has_trace = false,
         }
         done += cfg.mean_inits.len();
         progress(done, total);
     }
-    let per = chunk_len.unwrap_or(0);
-    let mean: Vec<f64> = sum.iter().map(|s| s / count.max(1) as f64).collect();
-    let (mut canonical, mut paraphrase, mut wrong, mut label) =
-        (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let mut label = Vec::new();
     for (t, ti) in tasks.iter().enumerate() {
         for &i in &cfg.inits {
             let (f, s) = first_observation(scene, &mut world, &mut observer, t, i, cfg.wait_steps)?;
@@ -448,38 +528,20 @@ pub fn audit(
                 .collect();
             batch.push(obs(&f, s, t, &ti.paraphrase, k));
             batch.push(obs(&f, s, t, &ti.wrong, k + 1));
-            let chunks = flat(policy.raw_chunks(&batch).map_err(pol_err)?);
-            if chunks.len() != k + 2 {
-                return Err(Error::Invalid(format!(
-                    "the policy returned {} chunks for {} observations",
-                    chunks.len(),
-                    k + 2
-                )));
+            let (c, tr) = run(&batch)?;
+            chunk.add_case(&c, k)?;
+            match tr {
+                Some(tr) => trace.add_case(&tr, k)?,
+                None => has_trace = false,
             }
-            for c in &chunks {
-                same_len(&mut chunk_len, c)?;
-            }
-            for c in &chunks[..k] {
-                canonical.extend_from_slice(c);
-            }
-            paraphrase.extend_from_slice(&chunks[k]);
-            wrong.extend_from_slice(&chunks[k + 1]);
             label.push(t);
             done += 1;
             progress(done, total);
         }
     }
-    Ok(AuditArrays {
-        m: label.len(),
-        k,
-        c: per / 7,
-        a: 7,
-        canonical,
-        paraphrase,
-        wrong,
-        label,
-        mean,
-        patched: None,
+    Ok(Audit {
+        chunk: chunk.arrays(&label, k),
+        trace: has_trace.then(|| trace.arrays(&label, k)),
     })
 }
 

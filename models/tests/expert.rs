@@ -163,6 +163,48 @@ fn expert_matches_the_cpu_reference() {
 }
 
 #[test]
+fn one_velocity_evaluation_matches_the_cpu_reference() {
+    // the probe trace: v(x = ε, t = 0.5), text given as features (projected in the call)
+    testkit::on_each_adapter(|| {
+        let c = small([true, false, false, true]);
+        let ck = checkpoint(&c, 70);
+        let e = Expert::load(ctx(), &ck, c.heads, c.eps).unwrap();
+        let host = HostExpert::new(&ck, c.heads, c.eps).unwrap();
+        let tv = 7;
+        let x = inputs(&c, 1, tv, &[4], 71);
+        let ctx = ctx();
+        let vis = ctx
+            .upload_f32(&[1, c.cameras * tv, c.vis_dim], &x.vis)
+            .unwrap();
+        let state = ctx.upload_f32(&[1, c.state_dim], &x.state).unwrap();
+        let noise = ctx
+            .upload_f32(&[1, c.chunk, c.action_dim], &x.noise)
+            .unwrap();
+        let t5 = ctx.upload_f32(&[1, 4, c.txt_dim], &x.texts[0]).unwrap();
+        let mut rec = ctx.recorder("velocity test");
+        let text = TextInput::Features {
+            t5: &t5,
+            len: 4,
+            mask: None,
+        };
+        let v = e
+            .velocity(&mut rec, &noise, &vis, text, &state, 0.5)
+            .unwrap();
+        let r = rec.read(&v);
+        rec.submit();
+        let got = r.wait().unwrap();
+        let want = host.velocity_of(&x.vis, &x.texts[0], &x.state, &x.noise, 0.5);
+        let scale = want.iter().fold(0f64, |m, v| m.max(v.abs()));
+        let err = got
+            .iter()
+            .zip(&want)
+            .fold(0f64, |m, (g, w)| m.max((*g as f64 - w).abs()));
+        assert!(scale > 0.1, "a degenerate reference ({scale})");
+        assert!(err <= 1e-4 * scale, "velocity: {err} > 1e-4 × {scale}");
+    });
+}
+
+#[test]
 fn caches_are_exact() {
     testkit::on_each_adapter(|| {
         let c = small([true; 4]);

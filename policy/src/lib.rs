@@ -92,6 +92,16 @@ pub trait Policy {
     fn raw_chunks(&mut self, obs: &[Observation]) -> Result<Vec<Vec<Action>>, PolicyError> {
         self.act(obs)
     }
+    /// The seed's probe trace, where the model has one (flow-matching policies: one velocity
+    /// evaluation at x = ε, t = 0.5, in the model's normalised units; docs/probes.md); `None`
+    /// for policies without it.
+    #[allow(clippy::type_complexity)]
+    fn probe_trace(
+        &mut self,
+        _obs: &[Observation],
+    ) -> Option<Result<Vec<Vec<Action>>, PolicyError>> {
+        None
+    }
     /// [`Policy::act`] with one result per environment, for policies where one environment can
     /// fail alone (a remote server's connection lost mid-episode): the runner records that
     /// episode as an error and goes on. An `Err` of the whole call stops the run.

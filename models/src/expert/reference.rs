@@ -222,6 +222,20 @@ impl HostExpert {
         self.lin(&n, d, "head")
     }
 
+    /// One environment's velocity v(x, t) (C, A), inputs as for [`HostExpert::sample`].
+    pub fn velocity_of(
+        &self,
+        vis: &[f32],
+        text: &[f32],
+        state: &[f32],
+        x: &[f32],
+        t: f64,
+    ) -> Vec<f64> {
+        let (vp, tp) = self.inputs(vis, text);
+        let x: Vec<f64> = x.iter().map(|v| *v as f64).collect();
+        self.velocity(&vp, &tp, state, &x, t)
+    }
+
     /// One environment: visual tokens (cameras·T, vis_dim) in camera order, T5 features
     /// (L, txt_dim), normalised state (S), noise (C, A) → the chunk at t = 0.
     pub fn sample(

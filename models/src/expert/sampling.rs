@@ -333,7 +333,8 @@ impl Expert {
         Ok(Modulation { blocks, fin, nt })
     }
 
-    /// One Euler step: `x (B, C, A) → x + dt·v(x, t_k)`, modulation rows of step k in `mods`.
+    /// One Euler step: `x (B, C, A) → x + dt·v(x, t_k)`, modulation rows of step k in `mods`;
+    /// with `residual` false, `dt·v(x, t_k)` alone.
     #[allow(clippy::too_many_arguments)]
     fn euler_step(
         &self,
@@ -344,6 +345,7 @@ impl Expert {
         vis: &KeyValues,
         txt: &KeyValues,
         dt: &Tensor,
+        residual: bool,
     ) -> Result<Tensor> {
         let c = &self.config;
         let (b, cc, d, a) = (x.shape()[0], c.chunk, c.width, c.action_dim);
@@ -381,7 +383,7 @@ impl Expert {
         let y = self.ctx.empty(x.shape(), DType::F32)?;
         let spec = Matmul {
             bias: self.head.b.as_ref(),
-            residual: Some(View {
+            residual: residual.then(|| View {
                 row_stride: a,
                 ..View::contiguous(x)
             }),
@@ -406,6 +408,44 @@ impl Expert {
         };
         ops::matmul_into(rec, &spec, y_rows)?;
         Ok(y)
+    }
+
+    /// One velocity evaluation `v(x, t)` (B, C, A), normalised units: the seed's probe trace
+    /// evaluates it at x = ε, t = 0.5 (docs/probes.md). Text as for [`Expert::sample`].
+    pub fn velocity(
+        &self,
+        rec: &mut Recorder,
+        x: &Tensor,
+        vis: &Tensor,
+        text: TextInput<'_>,
+        state: &Tensor,
+        t: f64,
+    ) -> Result<Tensor> {
+        let c = &self.config;
+        let ones = self
+            .ctx
+            .upload_f32(&[c.action_dim], &vec![1.0; c.action_dim])?;
+        let vis_kv = self.visual_kv(rec, vis)?;
+        let own_text;
+        let txt = match text {
+            TextInput::Cached(kv) => kv,
+            TextInput::Features { t5, len, mask } => {
+                own_text = KeyValues {
+                    kv: self.text_kv(rec, t5)?,
+                    len,
+                    batch_stride: if t5.shape()[0] == 1 {
+                        0
+                    } else {
+                        len * 2 * c.width
+                    },
+                    mask: mask.cloned(),
+                };
+                &own_text
+            }
+        };
+        let e_t = self.time_embedding(rec, &[t])?;
+        let mods = self.modulation(rec, state, &e_t)?;
+        self.euler_step(rec, x, &mods, 0, &vis_kv, txt, &ones, false)
     }
 
     /// Records the whole flow integration: noise `x` (B, C, A) at t = 1 to the action chunk at
@@ -494,7 +534,7 @@ impl Expert {
                 (TextInput::Cached(kv), None) => *kv,
                 _ => unreachable!("text K/V are cached or computed per step"),
             };
-            x = self.euler_step(rec, &x, mods, mk, vkv, tkv, &dt)?;
+            x = self.euler_step(rec, &x, mods, mk, vkv, tkv, &dt, true)?;
         }
         Ok(x)
     }

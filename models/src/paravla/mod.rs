@@ -373,6 +373,20 @@ impl ParaVla {
     /// One batched model call: the raw action chunks (B, C, A) in action units, before
     /// ensembling (one submit, plus one per batch of new instructions).
     pub fn chunks(&mut self, obs: &[Observation]) -> Result<Vec<Vec<Vec<f64>>>> {
+        self.call(obs, None)
+    }
+
+    /// The seed's probe trace: one velocity evaluation v(x = ε, t) per observation, ε the
+    /// call's flow noise, in the expert's normalised units (B, C, A).
+    pub fn velocity_trace(&mut self, obs: &[Observation], t: f64) -> Result<Vec<Vec<Vec<f64>>>> {
+        self.call(obs, Some(t))
+    }
+
+    fn call(
+        &mut self,
+        obs: &[Observation],
+        velocity_at: Option<f64>,
+    ) -> Result<Vec<Vec<Vec<f64>>>> {
         let ec = self.expert.config.clone();
         let b = obs.len();
         if b == 0 {
@@ -447,15 +461,25 @@ impl ParaVla {
         let state_t = self.ctx.upload_f32(&[b, ec.state_dim], &state)?;
         let noise_t = self.ctx.upload_f32(&[b, ec.chunk, ec.action_dim], &noise)?;
         let text = &self.batch_text.as_ref().unwrap().1;
-        let x = self.expert.sample(
-            &mut rec,
-            &noise_t,
-            &vis,
-            TextInput::Cached(text),
-            &state_t,
-            self.config.flow_steps,
-            self.caching,
-        )?;
+        let x = match velocity_at {
+            None => self.expert.sample(
+                &mut rec,
+                &noise_t,
+                &vis,
+                TextInput::Cached(text),
+                &state_t,
+                self.config.flow_steps,
+                self.caching,
+            )?,
+            Some(t) => self.expert.velocity(
+                &mut rec,
+                &noise_t,
+                &vis,
+                TextInput::Cached(text),
+                &state_t,
+                t,
+            )?,
+        };
         self.last_dispatches = rec.dispatches();
         let r = rec.read(&x);
         rec.submit();
@@ -465,7 +489,10 @@ impl ParaVla {
         Ok(x.chunks_exact(per)
             .map(|c| {
                 c.chunks_exact(ec.action_dim)
-                    .map(|a| self.normalization.action(a))
+                    .map(|a| match velocity_at {
+                        None => self.normalization.action(a),
+                        Some(_) => a.iter().map(|&v| v as f64).collect(),
+                    })
                     .collect()
             })
             .collect())
@@ -522,6 +549,24 @@ impl Policy for ParaVla {
             .zip(chunks)
             .map(|(o, chunk)| self.ensembler(o.env).push(chunk, execute))
             .collect())
+    }
+
+    fn probe_trace(
+        &mut self,
+        obs: &[Observation],
+    ) -> Option<std::result::Result<Vec<Vec<Action>>, PolicyError>> {
+        if self.expert.config.action_dim != 7 {
+            return None;
+        }
+        Some(
+            self.velocity_trace(obs, 0.5)
+                .map_err(|e| PolicyError(e.to_string()))
+                .map(|v| {
+                    v.iter()
+                        .map(|c| c.iter().map(|a| std::array::from_fn(|i| a[i])).collect())
+                        .collect()
+                }),
+        )
     }
 
     fn raw_chunks(
