@@ -56,7 +56,7 @@ fi
 export LD_LIBRARY_PATH="$PWD/$DIR/lib:${LD_LIBRARY_PATH:-}"
 export XDG_RUNTIME_DIR=${XDG_RUNTIME_DIR:-/tmp/paravla-xdg}; mkdir -p -m 700 "$XDG_RUNTIME_DIR"
 P="$PWD/$DIR/paravla"
-if [ -n "$quick" ]; then cfg=tiny; else cfg=paper-a; fi
+if [ -n "$quick" ]; then cfg=tiny; calls=3; else cfg=paper-a; calls=20; fi
 
 step() { # name timeout_s args...
   local name=$1 limit=$2; shift 2
@@ -77,7 +77,7 @@ step train 90 bench train --config "$cfg" --batch 8,32
 [ -n "$quick" ] || step dinov2 60 bench dinov2 --batch 1,8
 rm -rf /tmp/devbench-tiny
 "$P" init paravla --config tiny --out /tmp/devbench-tiny > "$OUT/init-tiny.err" 2>&1 || true
-step serve 60 bench serve --policy /tmp/devbench-tiny --calls 20 --clients 8
+step serve 90 bench serve --policy /tmp/devbench-tiny --calls "$calls" --clients 8
 
 python3 - "$OUT" <<'PY' || true
 import json, sys, pathlib
