@@ -313,6 +313,14 @@ pub fn report_cmd(a: ReportArgs) -> Result<()> {
     } else {
         Some(read_all(&a.baseline, a.pool)?)
     };
+    // episodes run from sampled starts (`eval --starts`) are named by their key
+    for r in recs.iter().chain(base.iter().flatten()) {
+        if !idx.contains_key(&r.key) {
+            if let Some(e) = episodes::from_start_key(&r.key, &tasks) {
+                idx.insert(r.key.clone(), e);
+            }
+        }
+    }
     let opts = ReportOptions {
         extra_alphas: a.alpha.clone(),
         bootstrap_draws: a.bootstrap,

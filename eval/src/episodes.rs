@@ -329,6 +329,46 @@ mod tests {
     use std::collections::BTreeMap;
 
     #[test]
+    fn sampled_start_files_give_keys_reports_read_back() {
+        let tasks = sim::tasks::tasks().unwrap();
+        let fixtures = sim::tasks::fixture_episodes().unwrap();
+        let bodies: Vec<String> = fixtures[0].keys().cloned().collect();
+        let task = &tasks[6];
+        let mut rows = Vec::new();
+        for i in 0..2 {
+            rows.push(serde_json::json!({
+                "state": task.init_states[i].to_vec(),
+                "fixture_poses": fixtures[i],
+                "seed": 0,
+                "index": i,
+            }));
+        }
+        let dir = std::env::temp_dir().join(format!("paravla-starts-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let f = dir.join("s.json");
+        std::fs::write(&f, serde_json::to_string(&rows).unwrap()).unwrap();
+        let eps = from_starts(&f, task, &bodies).unwrap();
+        assert_eq!(eps.len(), 2);
+        assert_eq!(eps[1].start.as_ref().unwrap().state, task.init_states[1]);
+        let back = from_start_key(&eps[1].key, &tasks).unwrap();
+        assert_eq!((back.task_id, back.init_state), (6, 1));
+        assert_eq!(back.axis, "canonical");
+        assert!(from_start_key("put_the_cream_cheese_in_the_bowl_start1@xyz", &tasks).is_none());
+        // a start without a fixture body is refused by name
+        rows[0]["fixture_poses"]
+            .as_object_mut()
+            .unwrap()
+            .remove("wine_rack_1_main");
+        std::fs::write(&f, serde_json::to_string(&rows).unwrap()).unwrap();
+        let e = from_starts(&f, task, &bodies).unwrap_err().to_string();
+        assert!(
+            e.contains("start 0") && e.contains("wine_rack_1_main"),
+            "{e}"
+        );
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    #[test]
     fn libero_para_accounting_matches_the_paper() {
         let eps = libero_para().unwrap();
         assert_eq!(eps.len(), 4092);
@@ -456,4 +496,30 @@ pub fn from_starts(
             })
         })
         .collect()
+}
+
+/// The canonical episode a sampled-start key names (`<task name>_start<index>@<16 hex
+/// digits>`, as [`from_starts`] writes them), for reports: its task and canonical weights; the
+/// start itself is not needed to score it.
+pub fn from_start_key(key: &str, tasks: &[sim::Task]) -> Option<Episode> {
+    let (head, digest) = key.rsplit_once('@')?;
+    if digest.len() != 16 || !digest.bytes().all(|b| b.is_ascii_hexdigit()) {
+        return None;
+    }
+    let (name, index) = head.rsplit_once("_start")?;
+    let index: usize = index.parse().ok()?;
+    let task = tasks.iter().find(|t| t.name == name)?;
+    Some(Episode {
+        key: key.to_string(),
+        suite: Suite::LiberoGoal,
+        axis: "canonical".into(),
+        cell: "canonical".into(),
+        task_id: task.id,
+        instruction: task.language.clone(),
+        init_state: index,
+        fixture_episode: 0,
+        s_k: 1.0,
+        s_t: 1.0,
+        start: None,
+    })
 }
