@@ -335,10 +335,10 @@ mod tests {
         let bodies: Vec<String> = fixtures[0].keys().cloned().collect();
         let task = &tasks[6];
         let mut rows = Vec::new();
-        for i in 0..2 {
+        for (i, f) in fixtures.iter().take(2).enumerate() {
             rows.push(serde_json::json!({
                 "state": task.init_states[i].to_vec(),
-                "fixture_poses": fixtures[i],
+                "fixture_poses": f,
                 "seed": 0,
                 "index": i,
             }));

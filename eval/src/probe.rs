@@ -478,7 +478,8 @@ pub fn audit(
             .collect())
     };
     // both points of one batch: (chunks, traces)
-    let mut run = |batch: &[Observation]| -> Result<(Vec<Vec<f64>>, Option<Vec<Vec<f64>>>)> {
+    type Runs = (Vec<Vec<f64>>, Option<Vec<Vec<f64>>>);
+    let mut run = |batch: &[Observation]| -> Result<Runs> {
         let chunks = flat(policy.raw_chunks(batch).map_err(pol_err)?, batch.len())?;
         let traces = match policy.probe_trace(batch) {
             None => None,
