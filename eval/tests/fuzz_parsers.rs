@@ -111,4 +111,25 @@ proptest! {
             Err(e) => prop_assert!(e.to_string().contains("set.csv"), "{e}"),
         }
     }
+
+    #[test]
+    fn a_damaged_starts_file_is_read_or_refused((edits, insert, at, cut) in damage()) {
+        let tasks = sim::tasks::tasks().unwrap();
+        let fixtures = sim::tasks::fixture_episodes().unwrap();
+        let bodies: Vec<String> = fixtures[0].keys().cloned().collect();
+        let valid = serde_json::to_vec(&serde_json::json!([{
+            "state": tasks[7].init_states[0].to_vec(),
+            "fixture_poses": fixtures[0],
+            "seed": 1,
+            "index": 0,
+        }]))
+        .unwrap();
+        let d = testkit::tmp("fuzz-starts");
+        let p = d.join("starts.json");
+        std::fs::write(&p, testkit::mutate(&valid, &edits, &insert, at, cut)).unwrap();
+        match eval::episodes::from_starts(&p, &tasks[7], &bodies) {
+            Ok(eps) => prop_assert!(eps.iter().all(|e| e.start.as_ref().unwrap().state.iter().all(|v| v.is_finite()))),
+            Err(e) => prop_assert!(e.to_string().contains("starts.json"), "{e}"),
+        }
+    }
 }
