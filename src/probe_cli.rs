@@ -138,28 +138,36 @@ fn audit(a: AuditArgs) -> Result<()> {
     ]
     .into();
     // each point: its name, its file and its scores
-    let mut points = vec![("action chunk", "actions.safetensors", &x.chunk)];
-    if let Some(t) = &x.trace {
-        points.push(("velocity trace (x = ε, t = 0.5)", "trace.safetensors", t));
-    }
+    let file_of = |name: &str| match name {
+        "action chunk" => "actions.safetensors".to_string(),
+        "velocity trace" => "trace.safetensors".to_string(),
+        n => format!("{}.safetensors", n.replace(' ', "-")),
+    };
     let mut scores = Vec::new();
+    let mut named = Vec::new();
     let mut md = format!(
-        "# Goal-100 audit of {}\n\nFixed observations (init states {:?}, noise seed {}), the mean from init states {:?}.\n",
+        "# Goal-100 audit of {}\n\nFixed observations (init states {:?}, noise seed {}), each point's mean from init states {:?}.\n\n| point | file | Retrieval@1 | R | Δpara | Δwrong | Δwrong/Δpara | gap |\n|---|---|---|---|---|---|---|---|\n",
         policy.id(),
         cfg.inits,
         cfg.seed,
         cfg.mean_inits,
     );
-    for (name, file, arrays) in &points {
+    for (name, arrays) in &x.points {
         let s = probe::score(arrays)?;
+        let file = file_of(name);
         let mut m = meta.clone();
         m.insert("point".to_string(), name.to_string());
-        probe::write_arrays(&a.out.join(file), arrays, m)?;
-        md += &format!("\n## {name} (`{file}`)\n\n{}", table(&s, arrays.k));
-        println!("{name}\n{}", table(&s, arrays.k));
+        probe::write_arrays(&a.out.join(&file), arrays, m)?;
+        md += &format!(
+            "| {name} | `{file}` | {:.3} | {:.4} | {:.4} | {:.4} | {:.3} | {:.4} |\n",
+            s.retrieval_at_1, s.r, s.delta_para, s.delta_wrong, s.ratio, s.gap
+        );
         scores
-            .push(json!({"point": name, "file": file, "scores": s, "chunk": [arrays.c, arrays.a]}));
+            .push(json!({"point": name, "file": file, "scores": s, "dims": [arrays.c, arrays.a]}));
+        named.push((name.clone(), s));
     }
+    print!("{md}");
+    std::fs::write(a.out.join("audit.svg"), probe::depth_svg(&named))?;
     let report = json!({
         "policy": policy.id(),
         "identity": policy.identity(),

@@ -126,8 +126,19 @@ fn probe_audit_runs_end_to_end_on_a_tiny_checkpoint() {
         "--quiet",
     ]));
     let report = testkit::json(&out.join("audit.json"));
-    // the sampled chunk and the velocity trace
-    assert_eq!(report["points"].as_array().unwrap().len(), 2, "{report}");
+    // the sampled chunk, the velocity trace, then the expert's capture points in depth order
+    let points = report["points"].as_array().unwrap();
+    assert_eq!(points[0]["point"], "action chunk");
+    assert_eq!(points[1]["point"], "velocity trace");
+    let hidden: Vec<&str> = points[2..]
+        .iter()
+        .map(|p| p["point"].as_str().unwrap())
+        .collect();
+    assert_eq!(hidden.first(), Some(&"hidden block0"), "{hidden:?}");
+    assert_eq!(hidden.last(), Some(&"hidden final_norm"), "{hidden:?}");
+    assert!(hidden.contains(&"hidden block1"), "{hidden:?}");
+    let svg = std::fs::read_to_string(out.join("audit.svg")).unwrap();
+    assert!(svg.contains("<polyline") && svg.contains("final_norm"));
     for point in report["points"].as_array().unwrap() {
         let scores = &point["scores"];
         assert_eq!(scores["n"], 20, "{report}");

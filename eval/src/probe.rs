@@ -360,17 +360,18 @@ fn same_len(chunk_len: &mut Option<usize>, c: &[f64]) -> Result<()> {
     }
 }
 
-/// The audit's arrays at each point it reads: the sampled chunk, and the policy's probe trace
-/// where it has one ([`Policy::probe_trace`]).
+/// The audit's arrays at each point it reads, in order: the sampled chunk (`action chunk`),
+/// then, where the policy offers them ([`Policy::probe`]), its trace (`velocity trace`) and its
+/// hidden states at each capture point (`hidden <name>`, in depth order).
 #[derive(Clone, Debug)]
 pub struct Audit {
-    pub chunk: AuditArrays,
-    pub trace: Option<AuditArrays>,
+    pub points: Vec<(String, AuditArrays)>,
 }
 
 /// One point's accumulators.
 #[derive(Default)]
 struct Point {
+    dims: (usize, usize),
     sum: Vec<f64>,
     count: usize,
     len: Option<usize>,
@@ -404,12 +405,11 @@ impl Point {
     }
 
     fn arrays(self, label: &[usize], k: usize) -> AuditArrays {
-        let per = self.len.unwrap_or(0);
         AuditArrays {
             m: label.len(),
             k,
-            c: per / 7,
-            a: 7,
+            c: self.dims.0,
+            a: self.dims.1,
             mean: self
                 .sum
                 .iter()
@@ -424,9 +424,12 @@ impl Point {
     }
 }
 
+/// Every point's readings of one batch: (name, (rows, width), per observation the values).
+type Readings = Vec<(String, (usize, usize), Vec<Vec<f64>>)>;
+
 /// Runs the audit: every case's observation with the K = 10 canonical instructions, its
 /// paraphrase and its wrong task, in one batched policy call per case (raw chunks, noise
-/// fixed), and the same batch through the policy's probe trace where it has one.
+/// fixed), and the same batch through the policy's probe where it has one.
 /// `progress(done, total)` after each case.
 pub fn audit(
     scene: &Scene,
@@ -465,33 +468,56 @@ pub fn audit(
         policy: pid.clone(),
         message: e.to_string(),
     };
-    let flat = |chunks: Vec<Vec<policy::Action>>, n: usize| -> Result<Vec<Vec<f64>>> {
-        if chunks.len() != n {
+    let count = |n: usize, want: usize, what: &str| -> Result<()> {
+        if n != want {
             return Err(Error::Invalid(format!(
-                "the policy returned {} chunks for {n} observations",
-                chunks.len()
+                "the policy returned {n} {what} for {want} observations"
             )));
         }
-        Ok(chunks
-            .into_iter()
-            .map(|c| c.into_iter().flatten().collect())
-            .collect())
+        Ok(())
     };
-    // both points of one batch: (chunks, traces)
-    type Runs = (Vec<Vec<f64>>, Option<Vec<Vec<f64>>>);
-    let mut run = |batch: &[Observation]| -> Result<Runs> {
-        let chunks = flat(policy.raw_chunks(batch).map_err(pol_err)?, batch.len())?;
-        let traces = match policy.probe_trace(batch) {
-            None => None,
-            Some(t) => Some(flat(t.map_err(pol_err)?, batch.len())?),
-        };
-        Ok((chunks, traces))
+    let mut run = |batch: &[Observation]| -> Result<Readings> {
+        let chunks = policy.raw_chunks(batch).map_err(pol_err)?;
+        count(chunks.len(), batch.len(), "chunks")?;
+        let c = chunks.first().map_or(0, Vec::len);
+        let mut out: Readings = vec![(
+            "action chunk".into(),
+            (c, 7),
+            chunks
+                .into_iter()
+                .map(|c| c.into_iter().flatten().collect())
+                .collect(),
+        )];
+        if let Some(p) = policy.probe(batch) {
+            let p = p.map_err(pol_err)?;
+            count(p.trace.len(), batch.len(), "traces")?;
+            out.push(("velocity trace".into(), p.trace_dims, p.trace));
+            for q in p.points {
+                count(q.values.len(), batch.len(), "hidden states")?;
+                out.push((format!("hidden {}", q.name), q.dims, q.values));
+            }
+        }
+        Ok(out)
     };
     let total = k * (cfg.inits.len() + cfg.mean_inits.len());
     let mut done = 0;
-    let (mut chunk, mut trace) = (Point::default(), Point::default());
-    let mut has_trace = true;
-    // the mean over the canonical corpus
+    let mut points: Vec<(String, Point)> = Vec::new();
+    let point = |points: &mut Vec<(String, Point)>, name: &str, dims| -> usize {
+        match points.iter().position(|(n, _)| n == name) {
+            Some(i) => i,
+            None => {
+                points.push((
+                    name.to_string(),
+                    Point {
+                        dims,
+                        ..Default::default()
+                    },
+                ));
+                points.len() - 1
+            }
+        }
+    };
+    // the means over the canonical corpus
     for (t, ti) in tasks.iter().enumerate() {
         let batch: Vec<Observation> = cfg
             .mean_inits
@@ -503,17 +529,11 @@ pub fn audit(
                 Ok(obs(&f, s, t, &ti.canonical, e))
             })
             .collect::<Result<_>>()?;
-        let (c, tr) = run(&batch)?;
-        for v in &c {
-            chunk.add_mean(v)?;
-        }
-        match tr {
-            Some(tr) => {
-                for v in &tr {
-                    trace.add_mean(v)?;
-                }
+        for (name, dims, values) in run(&batch)? {
+            let i = point(&mut points, &name, dims);
+            for v in &values {
+                points[i].1.add_mean(v)?;
             }
-            None => has_trace = false,
         }
         done += cfg.mean_inits.len();
         progress(done, total);
@@ -529,11 +549,9 @@ pub fn audit(
                 .collect();
             batch.push(obs(&f, s, t, &ti.paraphrase, k));
             batch.push(obs(&f, s, t, &ti.wrong, k + 1));
-            let (c, tr) = run(&batch)?;
-            chunk.add_case(&c, k)?;
-            match tr {
-                Some(tr) => trace.add_case(&tr, k)?,
-                None => has_trace = false,
+            for (name, dims, values) in run(&batch)? {
+                let i = point(&mut points, &name, dims);
+                points[i].1.add_case(&values, k)?;
             }
             label.push(t);
             done += 1;
@@ -541,9 +559,82 @@ pub fn audit(
         }
     }
     Ok(Audit {
-        chunk: chunk.arrays(&label, k),
-        trace: has_trace.then(|| trace.arrays(&label, k)),
+        points: points
+            .into_iter()
+            .map(|(n, p)| (n, p.arrays(&label, k)))
+            .collect(),
     })
+}
+
+/// The stage-aligned figure: R and Retrieval@1 at each hidden capture point in depth order,
+/// the trace and the final action chunk as isolated points at the right (SVG).
+pub fn depth_svg(points: &[(String, Scores)]) -> String {
+    let (w, h, pad) = (640.0, 320.0, 50.0);
+    let hidden: Vec<&(String, Scores)> = points
+        .iter()
+        .filter(|(n, _)| n.starts_with("hidden "))
+        .collect();
+    let others: Vec<&(String, Scores)> = points
+        .iter()
+        .filter(|(n, _)| !n.starts_with("hidden "))
+        .collect();
+    let slots = (hidden.len() + others.len()).max(1) as f64;
+    let x = |i: usize| pad + (i as f64 + 0.5) * (w - 2.0 * pad) / slots;
+    // R in [-1, 1] and Retrieval@1 in [0, 1] on one axis from -1 to 1
+    let y = |v: f64| h - pad - (h - 2.0 * pad) * (v.clamp(-1.0, 1.0) + 1.0) / 2.0;
+    let mut s = format!(
+        "<svg xmlns=\"http://www.w3.org/2000/svg\" width=\"{w}\" height=\"{h}\" font-family=\"sans-serif\" font-size=\"11\">\n"
+    );
+    s += &format!("<text x=\"{pad}\" y=\"20\">Goal-100 audit by depth: R (red), Retrieval@1 (blue; chance 0.1 dashed)</text>\n");
+    s += &format!(
+        "<line x1=\"{pad}\" y1=\"{:.1}\" x2=\"{:.1}\" y2=\"{:.1}\" stroke=\"#888\"/>\n",
+        y(0.0),
+        w - pad,
+        y(0.0)
+    );
+    s += &format!(
+        "<line x1=\"{pad}\" y1=\"{:.1}\" x2=\"{:.1}\" y2=\"{:.1}\" stroke=\"#4a78b5\" stroke-dasharray=\"4 3\"/>\n",
+        y(0.1),
+        w - pad,
+        y(0.1)
+    );
+    for v in [1.0, 0.0, -1.0] {
+        s += &format!("<text x=\"20\" y=\"{:.1}\">{v}</text>\n", y(v) + 4.0);
+    }
+    let series: [(&str, &str, fn(&Scores) -> f64); 2] = [
+        ("R", "#b54a4a", |s| s.r),
+        ("Retrieval@1", "#4a78b5", |s| s.retrieval_at_1),
+    ];
+    for (metric, colour, get) in series {
+        let line: Vec<String> = hidden
+            .iter()
+            .enumerate()
+            .filter(|(_, (_, sc))| get(sc).is_finite())
+            .map(|(i, (_, sc))| format!("{:.1},{:.1}", x(i), y(get(sc))))
+            .collect();
+        s += &format!(
+            "<polyline fill=\"none\" stroke=\"{colour}\" stroke-width=\"2\" points=\"{}\"><title>{metric}</title></polyline>\n",
+            line.join(" ")
+        );
+        for (j, (_, sc)) in others.iter().enumerate() {
+            let v = get(sc);
+            if v.is_finite() {
+                s += &format!(
+                    "<circle cx=\"{:.1}\" cy=\"{:.1}\" r=\"4\" fill=\"{colour}\"><title>{metric}</title></circle>\n",
+                    x(hidden.len() + j),
+                    y(v)
+                );
+            }
+        }
+    }
+    for (i, (name, _)) in hidden.iter().chain(others.iter()).enumerate() {
+        let label = name.trim_start_matches("hidden ");
+        let (lx, ly) = (x(i) - 10.0, h - pad + 14.0);
+        s += &format!(
+            "<text x=\"{lx:.1}\" y=\"{ly:.1}\" transform=\"rotate(30 {lx:.1} {ly:.1})\">{label}</text>\n"
+        );
+    }
+    s + "</svg>\n"
 }
 
 #[cfg(test)]

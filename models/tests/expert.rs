@@ -193,6 +193,31 @@ fn one_velocity_evaluation_matches_the_cpu_reference() {
         let r = rec.read(&v);
         rec.submit();
         let got = r.wait().unwrap();
+        // with the capture points copied out: the same bits, and one capture per point
+        let mut rec = ctx.recorder("velocity test, captured");
+        let mut caps = Vec::new();
+        let text = TextInput::Features {
+            t5: &t5,
+            len: 4,
+            mask: None,
+        };
+        let v2 = e
+            .velocity_captured(&mut rec, &noise, &vis, text, &state, 0.5, Some(&mut caps))
+            .unwrap();
+        let r2 = rec.read(&v2);
+        rec.submit();
+        assert_eq!(r2.wait().unwrap(), got);
+        let names: Vec<&str> = caps.iter().map(|(n, _)| n.as_str()).collect();
+        assert_eq!(names.len(), c.blocks + 1, "{names:?}");
+        assert_eq!((names[0], names[names.len() - 1]), ("block0", "final_norm"));
+        for (n, t) in &caps {
+            assert_eq!(
+                t.shape().iter().product::<usize>(),
+                c.chunk * c.width,
+                "{n} {:?}",
+                t.shape()
+            );
+        }
         let want = host.velocity_of(&x.vis, &x.texts[0], &x.state, &x.noise, 0.5);
         let scale = want.iter().fold(0f64, |m, v| m.max(v.abs()));
         let err = got

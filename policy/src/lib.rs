@@ -43,6 +43,24 @@ pub struct Observation {
     pub privileged: Option<Privileged>,
 }
 
+/// One batched call's probe readings ([`Policy::probe`]).
+#[derive(Clone, Debug)]
+pub struct Probe {
+    /// Per observation, the trace flattened (`trace_dims` = (rows, width), e.g. (C, A)).
+    pub trace: Vec<Vec<f64>>,
+    pub trace_dims: (usize, usize),
+    /// Hidden states at the model's capture points, in depth order.
+    pub points: Vec<ProbePoint>,
+}
+
+/// One capture point: its name, (rows, width) per observation, and per observation the values.
+#[derive(Clone, Debug)]
+pub struct ProbePoint {
+    pub name: String,
+    pub dims: (usize, usize),
+    pub values: Vec<Vec<f64>>,
+}
+
 #[derive(Debug, thiserror::Error)]
 #[error("{0}")]
 pub struct PolicyError(pub String);
@@ -92,14 +110,10 @@ pub trait Policy {
     fn raw_chunks(&mut self, obs: &[Observation]) -> Result<Vec<Vec<Action>>, PolicyError> {
         self.act(obs)
     }
-    /// The seed's probe trace, where the model has one (flow-matching policies: one velocity
-    /// evaluation at x = ε, t = 0.5, in the model's normalised units; docs/probes.md); `None`
-    /// for policies without it.
-    #[allow(clippy::type_complexity)]
-    fn probe_trace(
-        &mut self,
-        _obs: &[Observation],
-    ) -> Option<Result<Vec<Vec<Action>>, PolicyError>> {
+    /// What the probes read of one batched call, where the model offers it (docs/probes.md):
+    /// flow-matching policies give the seed's trace (one velocity evaluation at x = ε, t = 0.5)
+    /// and their hidden states at declared capture points; `None` for policies without.
+    fn probe(&mut self, _obs: &[Observation]) -> Option<Result<Probe, PolicyError>> {
         None
     }
     /// [`Policy::act`] with one result per environment, for policies where one environment can

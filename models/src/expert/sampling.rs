@@ -346,7 +346,15 @@ impl Expert {
         txt: &KeyValues,
         dt: &Tensor,
         residual: bool,
+        mut captures: Option<&mut Vec<(String, Tensor)>>,
     ) -> Result<Tensor> {
+        // a capture is a copy made in the pass at that point (later dispatches cannot touch it)
+        let mut capture = |rec: &mut Recorder, name: String, t: &Tensor| -> Result<()> {
+            if let Some(c) = captures.as_deref_mut() {
+                c.push((name, ops::scale(rec, t, 1.0, 0.0)?));
+            }
+            Ok(())
+        };
         let c = &self.config;
         let (b, cc, d, a) = (x.shape()[0], c.chunk, c.width, c.action_dim);
         // X = x·in_projᵀ + b + pos_embed (pos_embed broadcast over environments)
@@ -375,10 +383,12 @@ impl Expert {
                 .as_ref()
                 .map(|t| Modulation::rows(t, k, mods.nt));
             h = blk.forward(rec, h, m, vis.layer(l), txt.layer(l), b, cc)?;
+            capture(rec, format!("block{l}"), &h)?;
         }
         let n = self
             .final_norm
             .forward(rec, &h, Modulation::rows(&mods.fin, k, mods.nt))?;
+        capture(rec, "final_norm".into(), &n)?;
         // x + dt·(n·headᵀ + b): dt as a gate row shared by every row
         let y = self.ctx.empty(x.shape(), DType::F32)?;
         let spec = Matmul {
@@ -421,6 +431,24 @@ impl Expert {
         state: &Tensor,
         t: f64,
     ) -> Result<Tensor> {
+        self.velocity_captured(rec, x, vis, text, state, t, None)
+    }
+
+    /// [`Expert::velocity`], with the expert's capture points copied out when `captures` is
+    /// given: `block0`… (each block's output, where vision and text have been fused in) and
+    /// `final_norm`, each (B·C, d) (docs/probes.md). The embedded action tokens before the
+    /// first block are not one: they do not depend on the observation or the instruction.
+    #[allow(clippy::too_many_arguments)]
+    pub fn velocity_captured(
+        &self,
+        rec: &mut Recorder,
+        x: &Tensor,
+        vis: &Tensor,
+        text: TextInput<'_>,
+        state: &Tensor,
+        t: f64,
+        captures: Option<&mut Vec<(String, Tensor)>>,
+    ) -> Result<Tensor> {
         let c = &self.config;
         let ones = self
             .ctx
@@ -445,7 +473,7 @@ impl Expert {
         };
         let e_t = self.time_embedding(rec, &[t])?;
         let mods = self.modulation(rec, state, &e_t)?;
-        self.euler_step(rec, x, &mods, 0, &vis_kv, txt, &ones, false)
+        self.euler_step(rec, x, &mods, 0, &vis_kv, txt, &ones, false, captures)
     }
 
     /// Records the whole flow integration: noise `x` (B, C, A) at t = 1 to the action chunk at
@@ -534,7 +562,7 @@ impl Expert {
                 (TextInput::Cached(kv), None) => *kv,
                 _ => unreachable!("text K/V are cached or computed per step"),
             };
-            x = self.euler_step(rec, &x, mods, mk, vkv, tkv, &dt, true)?;
+            x = self.euler_step(rec, &x, mods, mk, vkv, tkv, &dt, true, None)?;
         }
         Ok(x)
     }

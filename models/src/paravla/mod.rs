@@ -16,7 +16,7 @@ use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 use engine::{Context, Tensor};
-use policy::{Action, Observation, Policy, PolicyError};
+use policy::{Action, Observation, Policy, PolicyError, Probe, ProbePoint};
 
 use crate::checkpoint::{Checkpoint, NamedTensor};
 use crate::dinov2::{Dinov2, Dinov2Config};
@@ -373,24 +373,37 @@ impl ParaVla {
     /// One batched model call: the raw action chunks (B, C, A) in action units, before
     /// ensembling (one submit, plus one per batch of new instructions).
     pub fn chunks(&mut self, obs: &[Observation]) -> Result<Vec<Vec<Vec<f64>>>> {
-        self.call(obs, None)
+        Ok(self.call(obs, None, false)?.0)
     }
 
     /// The seed's probe trace: one velocity evaluation v(x = ε, t) per observation, ε the
     /// call's flow noise, in the expert's normalised units (B, C, A).
     pub fn velocity_trace(&mut self, obs: &[Observation], t: f64) -> Result<Vec<Vec<Vec<f64>>>> {
-        self.call(obs, Some(t))
+        Ok(self.call(obs, Some(t), false)?.0)
     }
 
+    /// [`ParaVla::velocity_trace`] with the expert's capture points of that evaluation: per
+    /// point its name and, per observation, its (C, d) hidden state flattened.
+    #[allow(clippy::type_complexity)]
+    pub fn velocity_probe(
+        &mut self,
+        obs: &[Observation],
+        t: f64,
+    ) -> Result<(Vec<Vec<Vec<f64>>>, Vec<(String, Vec<Vec<f64>>)>)> {
+        self.call(obs, Some(t), true)
+    }
+
+    #[allow(clippy::type_complexity)]
     fn call(
         &mut self,
         obs: &[Observation],
         velocity_at: Option<f64>,
-    ) -> Result<Vec<Vec<Vec<f64>>>> {
+        capture: bool,
+    ) -> Result<(Vec<Vec<Vec<f64>>>, Vec<(String, Vec<Vec<f64>>)>)> {
         let ec = self.expert.config.clone();
         let b = obs.len();
         if b == 0 {
-            return Ok(vec![]);
+            return Ok((vec![], vec![]));
         }
         if let Some((o, k)) = obs
             .iter()
@@ -461,6 +474,7 @@ impl ParaVla {
         let state_t = self.ctx.upload_f32(&[b, ec.state_dim], &state)?;
         let noise_t = self.ctx.upload_f32(&[b, ec.chunk, ec.action_dim], &noise)?;
         let text = &self.batch_text.as_ref().unwrap().1;
+        let mut captured: Vec<(String, Tensor)> = Vec::new();
         let x = match velocity_at {
             None => self.expert.sample(
                 &mut rec,
@@ -471,22 +485,39 @@ impl ParaVla {
                 self.config.flow_steps,
                 self.caching,
             )?,
-            Some(t) => self.expert.velocity(
+            Some(t) => self.expert.velocity_captured(
                 &mut rec,
                 &noise_t,
                 &vis,
                 TextInput::Cached(text),
                 &state_t,
                 t,
+                capture.then_some(&mut captured),
             )?,
         };
         self.last_dispatches = rec.dispatches();
         let r = rec.read(&x);
+        let reads: Vec<(String, _)> = captured
+            .iter()
+            .map(|(n, t)| (n.clone(), rec.read(t)))
+            .collect();
         rec.submit();
         submits += 1;
         self.last_submits = submits;
         let x = r.wait()?;
-        Ok(x.chunks_exact(per)
+        let mut points = Vec::with_capacity(reads.len());
+        for (name, r) in reads {
+            let v = r.wait()?;
+            let per_env = v.len() / b;
+            points.push((
+                name,
+                v.chunks_exact(per_env)
+                    .map(|c| c.iter().map(|&x| x as f64).collect())
+                    .collect(),
+            ));
+        }
+        let out = x
+            .chunks_exact(per)
             .map(|c| {
                 c.chunks_exact(ec.action_dim)
                     .map(|a| match velocity_at {
@@ -495,7 +526,8 @@ impl ParaVla {
                     })
                     .collect()
             })
-            .collect())
+            .collect();
+        Ok((out, points))
     }
 }
 
@@ -551,20 +583,23 @@ impl Policy for ParaVla {
             .collect())
     }
 
-    fn probe_trace(
-        &mut self,
-        obs: &[Observation],
-    ) -> Option<std::result::Result<Vec<Vec<Action>>, PolicyError>> {
-        if self.expert.config.action_dim != 7 {
-            return None;
-        }
+    fn probe(&mut self, obs: &[Observation]) -> Option<std::result::Result<Probe, PolicyError>> {
+        let ec = &self.expert.config;
+        let (chunk, a, d) = (ec.chunk, ec.action_dim, ec.width);
         Some(
-            self.velocity_trace(obs, 0.5)
+            self.velocity_probe(obs, 0.5)
                 .map_err(|e| PolicyError(e.to_string()))
-                .map(|v| {
-                    v.iter()
-                        .map(|c| c.iter().map(|a| std::array::from_fn(|i| a[i])).collect())
-                        .collect()
+                .map(|(trace, points)| Probe {
+                    trace: trace.into_iter().map(|c| c.concat()).collect(),
+                    trace_dims: (chunk, a),
+                    points: points
+                        .into_iter()
+                        .map(|(name, values)| ProbePoint {
+                            name,
+                            dims: (chunk, d),
+                            values,
+                        })
+                        .collect(),
                 }),
         )
     }
