@@ -601,7 +601,8 @@ pub fn depth_svg(points: &[(String, Scores)]) -> String {
     for v in [1.0, 0.0, -1.0] {
         s += &format!("<text x=\"20\" y=\"{:.1}\">{v}</text>\n", y(v) + 4.0);
     }
-    let series: [(&str, &str, fn(&Scores) -> f64); 2] = [
+    type Series = (&'static str, &'static str, fn(&Scores) -> f64);
+    let series: [Series; 2] = [
         ("R", "#b54a4a", |s| s.r),
         ("Retrieval@1", "#4a78b5", |s| s.retrieval_at_1),
     ];
