@@ -11,12 +11,13 @@
 #
 # Every stage writes as it goes and resumes: rerun the same command after a stop. Sizes come
 # from the environment (defaults below); QUICK=1 runs a few-minute plumbing check of every
-# stage (2 tasks, 2 starts each, 20 steps; its numbers mean nothing).
+# stage (2 tasks, 2 starts each, 20 steps; its numbers mean nothing); `--quick` is the same.
 #
-#   scripts/paravla-mini.sh                 # out/mini
-#   QUICK=1 OUT=/tmp/mini-quick scripts/paravla-mini.sh
+#   scripts/reproduce_mini.sh                              # out/mini
+#   OUT=/tmp/mini-quick scripts/reproduce_mini.sh --quick
 set -euo pipefail
 cd "$(dirname "$0")/.."
+if [ "${1:-}" = --quick ]; then QUICK=1; fi
 source scripts/env.sh
 OUT=${OUT:-out/mini}
 if [ -n "${QUICK:-}" ]; then
