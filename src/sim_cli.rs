@@ -439,21 +439,11 @@ fn sample_init(a: SampleInitArgs) -> Result<()> {
         pen = pen.max(c.penetration);
         speed = speed.max(c.speed);
     }
-    let mut w2 = World::new(&scene, task)?;
-    let (mut spen, mut sspeed) = (0.0f64, 0.0f64);
-    for s in &starts {
-        let c = sample::check(
-            &scene,
-            task,
-            &mut w2,
-            &init,
-            &s.state,
-            &s.fixture_poses,
-            a.wait_steps,
-        )?;
-        spen = spen.max(c.penetration);
-        sspeed = sspeed.max(c.speed);
-    }
+    let spen = starts
+        .iter()
+        .map(|s| s.check.penetration)
+        .fold(0.0, f64::max);
+    let sspeed = starts.iter().map(|s| s.check.speed).fold(0.0, f64::max);
     eprintln!(
         "task {} ({}): {} starts (seed {}) -> {}; {} draws rejected {:?}; deepest interpenetration {:.3} mm, fastest object after {} wait steps {:.1e} m/s",
         task.id,

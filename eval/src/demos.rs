@@ -22,6 +22,21 @@ use crate::error::{file_err, Error, Result};
 use crate::runner::{self, RunConfig, RunSummary};
 use crate::Episode;
 
+/// A fixture pose as the demonstration format stores it (the data crate knows no simulator).
+fn demo_pose(p: &sim::tasks::BodyPose) -> data::demos::Pose {
+    data::demos::Pose {
+        pos: p.pos,
+        quat_wxyz: p.quat_wxyz,
+    }
+}
+
+fn body_pose(p: &data::demos::Pose) -> sim::tasks::BodyPose {
+    sim::tasks::BodyPose {
+        pos: p.pos,
+        quat_wxyz: p.quat_wxyz,
+    }
+}
+
 #[derive(Default)]
 struct Buffer {
     key: String,
@@ -70,15 +85,7 @@ impl DemoRecorder<'_> {
                     fixture_poses: s
                         .fixtures
                         .iter()
-                        .map(|(k, p)| {
-                            (
-                                k.clone(),
-                                data::demos::Pose {
-                                    pos: p.pos,
-                                    quat_wxyz: p.quat_wxyz,
-                                },
-                            )
-                        })
+                        .map(|(k, p)| (k.clone(), demo_pose(p)))
                         .collect(),
                 });
                 let frames = DemoFrames {
@@ -318,15 +325,7 @@ pub fn replay(scene: &Scene, path: &Path) -> Result<DemoReplay> {
             let fixtures: sim::tasks::FixturePoses = s
                 .fixture_poses
                 .iter()
-                .map(|(k, p)| {
-                    (
-                        k.clone(),
-                        sim::tasks::BodyPose {
-                            pos: p.pos,
-                            quat_wxyz: p.quat_wxyz,
-                        },
-                    )
-                })
+                .map(|(k, p)| (k.clone(), body_pose(p)))
                 .collect();
             (task, state, fixtures)
         }

@@ -323,6 +323,102 @@ pub fn parse_shard(s: &str) -> Result<(usize, usize)> {
     Ok((k, n))
 }
 
+#[derive(Deserialize)]
+struct StartRow {
+    state: Vec<f64>,
+    fixture_poses: sim::tasks::FixturePoses,
+    index: usize,
+}
+
+/// FNV-1a (64 bits) of a file's bytes: names a starts file in episode keys.
+fn fnv1a(bytes: &[u8]) -> u64 {
+    bytes.iter().fold(0xcbf29ce484222325u64, |h, &b| {
+        (h ^ b as u64).wrapping_mul(0x100000001b3)
+    })
+}
+
+/// Canonical episodes of `task` from a starts file (`paravla sim sample-init`): one per start,
+/// keyed `<task name>_start<index>@<digest of the file>`, the fixture poses checked against
+/// the scene's fixture bodies.
+pub fn from_starts(
+    path: &Path,
+    task: &sim::Task,
+    fixture_bodies: &[String],
+) -> Result<Vec<Episode>> {
+    let name = path.display().to_string();
+    let bytes = std::fs::read(path).map_err(|e| Error::Invalid(format!("reading {name}: {e}")))?;
+    let rows: Vec<StartRow> = serde_json::from_slice(&bytes)
+        .map_err(|e| Error::Invalid(format!("{name}: not a starts file ({e})")))?;
+    let digest = format!("{:016x}", fnv1a(&bytes));
+    rows.into_iter()
+        .enumerate()
+        .map(|(i, r)| {
+            let bad = |m: String| Error::Invalid(format!("{name}: start {i}: {m}"));
+            let state: [f64; sim::tasks::STATE_LEN] =
+                r.state.as_slice().try_into().map_err(|_| {
+                    bad(format!(
+                        "`state` has {} numbers, not {}",
+                        r.state.len(),
+                        sim::tasks::STATE_LEN
+                    ))
+                })?;
+            if let Some(k) = state.iter().position(|v| !v.is_finite()) {
+                return Err(bad(format!("state[{k}] is not finite")));
+            }
+            if let Some(b) = fixture_bodies
+                .iter()
+                .find(|b| !r.fixture_poses.contains_key(*b))
+            {
+                return Err(bad(format!("`fixture_poses` has no `{b}`")));
+            }
+            Ok(Episode {
+                key: format!("{}_start{}@{digest}", task.name, r.index),
+                suite: Suite::LiberoGoal,
+                axis: "canonical".into(),
+                cell: "canonical".into(),
+                task_id: task.id,
+                instruction: task.language.clone(),
+                init_state: r.index,
+                fixture_episode: 0,
+                s_k: 1.0,
+                s_t: 1.0,
+                start: Some(std::sync::Arc::new(ExplicitStart {
+                    state,
+                    fixtures: r.fixture_poses,
+                    file: digest.clone(),
+                    index: r.index,
+                })),
+            })
+        })
+        .collect()
+}
+
+/// The canonical episode a sampled-start key names (`<task name>_start<index>@<16 hex
+/// digits>`, as [`from_starts`] writes them), for reports: its task and canonical weights; the
+/// start itself is not needed to score it.
+pub fn from_start_key(key: &str, tasks: &[sim::Task]) -> Option<Episode> {
+    let (head, digest) = key.rsplit_once('@')?;
+    if digest.len() != 16 || !digest.bytes().all(|b| b.is_ascii_hexdigit()) {
+        return None;
+    }
+    let (name, index) = head.rsplit_once("_start")?;
+    let index: usize = index.parse().ok()?;
+    let task = tasks.iter().find(|t| t.name == name)?;
+    Some(Episode {
+        key: key.to_string(),
+        suite: Suite::LiberoGoal,
+        axis: "canonical".into(),
+        cell: "canonical".into(),
+        task_id: task.id,
+        instruction: task.language.clone(),
+        init_state: index,
+        fixture_episode: 0,
+        s_k: 1.0,
+        s_t: 1.0,
+        start: None,
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -426,100 +522,4 @@ mod tests {
         assert_eq!(parse_shard("2/5").unwrap(), (2, 5));
         assert!(parse_shard("5/5").is_err() && parse_shard("x").is_err());
     }
-}
-
-#[derive(Deserialize)]
-struct StartRow {
-    state: Vec<f64>,
-    fixture_poses: sim::tasks::FixturePoses,
-    index: usize,
-}
-
-/// FNV-1a (64 bits) of a file's bytes: names a starts file in episode keys.
-fn fnv1a(bytes: &[u8]) -> u64 {
-    bytes.iter().fold(0xcbf29ce484222325u64, |h, &b| {
-        (h ^ b as u64).wrapping_mul(0x100000001b3)
-    })
-}
-
-/// Canonical episodes of `task` from a starts file (`paravla sim sample-init`): one per start,
-/// keyed `<task name>_start<index>@<digest of the file>`, the fixture poses checked against
-/// the scene's fixture bodies.
-pub fn from_starts(
-    path: &Path,
-    task: &sim::Task,
-    fixture_bodies: &[String],
-) -> Result<Vec<Episode>> {
-    let name = path.display().to_string();
-    let bytes = std::fs::read(path).map_err(|e| Error::Invalid(format!("reading {name}: {e}")))?;
-    let rows: Vec<StartRow> = serde_json::from_slice(&bytes)
-        .map_err(|e| Error::Invalid(format!("{name}: not a starts file ({e})")))?;
-    let digest = format!("{:016x}", fnv1a(&bytes));
-    rows.into_iter()
-        .enumerate()
-        .map(|(i, r)| {
-            let bad = |m: String| Error::Invalid(format!("{name}: start {i}: {m}"));
-            let state: [f64; sim::tasks::STATE_LEN] =
-                r.state.as_slice().try_into().map_err(|_| {
-                    bad(format!(
-                        "`state` has {} numbers, not {}",
-                        r.state.len(),
-                        sim::tasks::STATE_LEN
-                    ))
-                })?;
-            if let Some(k) = state.iter().position(|v| !v.is_finite()) {
-                return Err(bad(format!("state[{k}] is not finite")));
-            }
-            if let Some(b) = fixture_bodies
-                .iter()
-                .find(|b| !r.fixture_poses.contains_key(*b))
-            {
-                return Err(bad(format!("`fixture_poses` has no `{b}`")));
-            }
-            Ok(Episode {
-                key: format!("{}_start{}@{digest}", task.name, r.index),
-                suite: Suite::LiberoGoal,
-                axis: "canonical".into(),
-                cell: "canonical".into(),
-                task_id: task.id,
-                instruction: task.language.clone(),
-                init_state: r.index,
-                fixture_episode: 0,
-                s_k: 1.0,
-                s_t: 1.0,
-                start: Some(std::sync::Arc::new(ExplicitStart {
-                    state,
-                    fixtures: r.fixture_poses,
-                    file: digest.clone(),
-                    index: r.index,
-                })),
-            })
-        })
-        .collect()
-}
-
-/// The canonical episode a sampled-start key names (`<task name>_start<index>@<16 hex
-/// digits>`, as [`from_starts`] writes them), for reports: its task and canonical weights; the
-/// start itself is not needed to score it.
-pub fn from_start_key(key: &str, tasks: &[sim::Task]) -> Option<Episode> {
-    let (head, digest) = key.rsplit_once('@')?;
-    if digest.len() != 16 || !digest.bytes().all(|b| b.is_ascii_hexdigit()) {
-        return None;
-    }
-    let (name, index) = head.rsplit_once("_start")?;
-    let index: usize = index.parse().ok()?;
-    let task = tasks.iter().find(|t| t.name == name)?;
-    Some(Episode {
-        key: key.to_string(),
-        suite: Suite::LiberoGoal,
-        axis: "canonical".into(),
-        cell: "canonical".into(),
-        task_id: task.id,
-        instruction: task.language.clone(),
-        init_state: index,
-        fixture_episode: 0,
-        s_k: 1.0,
-        s_t: 1.0,
-        start: None,
-    })
 }

@@ -245,19 +245,18 @@ pub fn serve(
                 }
             }
         }
-        // one policy call per frame size
-        let mut sizes: Vec<Option<usize>> = batch
-            .iter()
-            .map(|(o, _)| o.frames.as_ref().map(|f| f.size))
-            .collect();
-        sizes.sort();
-        sizes.dedup();
-        for size in sizes {
-            let (obs, replies): (Vec<Observation>, Vec<mpsc::Sender<Reply>>) = batch
-                .iter()
-                .filter(|(o, _)| o.frames.as_ref().map(|f| f.size) == size)
-                .cloned()
-                .unzip();
+        // one policy call per frame size (the observations move into their group: frames are
+        // not copied)
+        let mut groups: std::collections::BTreeMap<Option<usize>, Vec<_>> = Default::default();
+        for (o, r) in batch {
+            groups
+                .entry(o.frames.as_ref().map(|f| f.size))
+                .or_default()
+                .push((o, r));
+        }
+        for group in groups.into_values() {
+            let (obs, replies): (Vec<Observation>, Vec<mpsc::Sender<Reply>>) =
+                group.into_iter().unzip();
             stats.calls += 1;
             let t0 = Instant::now();
             let call = |policy: &mut dyn Policy, obs: &[Observation]| {

@@ -62,6 +62,8 @@ pub struct Start {
     pub index: usize,
     /// Draws rejected before this one.
     pub rejected: usize,
+    /// What the acceptance checks found on it.
+    pub check: Check,
 }
 
 /// What a start (sampled or official) looks like under the acceptance checks.
@@ -282,6 +284,7 @@ pub fn sample_starts(
                         seed: cfg.seed,
                         index,
                         rejected,
+                        check: c,
                     });
                     break;
                 }
