@@ -36,6 +36,11 @@ pub struct InitParavlaArgs {
     /// tokenizer.json to copy into the checkpoint.
     #[arg(long)]
     tokenizer: Option<PathBuf>,
+    /// Instead of --text-encoder: a BERT text encoder to train from scratch with the expert
+    /// (`train_text_encoder = true`), "LAYERS,HIDDEN,HEADS" (e.g. 2,64,4), over --tokenizer's
+    /// vocabulary; written into the checkpoint's text_encoder/.
+    #[arg(long, value_name = "LAYERS,HIDDEN,HEADS")]
+    text_encoder_scratch: Option<String>,
     #[arg(long, default_value_t = 0)]
     seed: u64,
     /// Storage dtype of the weights.
@@ -58,6 +63,21 @@ pub fn preset(name: &str) -> Result<Preset> {
 pub fn init(c: InitCommand) -> Result<()> {
     let InitCommand::Paravla(a) = c;
     let preset = preset(&a.config)?;
+    let text_scratch = match &a.text_encoder_scratch {
+        None => None,
+        Some(s) => {
+            let v: Vec<usize> = s
+                .split(',')
+                .map(|x| x.trim().parse::<usize>())
+                .collect::<std::result::Result<_, _>>()
+                .ok()
+                .filter(|v: &Vec<usize>| v.len() == 3)
+                .with_context(|| {
+                    format!("--text-encoder-scratch {s:?}: expected LAYERS,HIDDEN,HEADS (e.g. 2,64,4)")
+                })?;
+            Some((v[0], v[1], v[2]))
+        }
+    };
     let cfg = paravla::init(
         &a.out,
         &InitOptions {
@@ -66,6 +86,7 @@ pub fn init(c: InitCommand) -> Result<()> {
             text_encoder: a.text_encoder,
             dinov2: a.dinov2,
             tokenizer: a.tokenizer,
+            text_scratch,
             image_size: a.image_size.unwrap_or(preset.image_size()),
             dtype: a.dtype.into(),
             ada_std: a.ada_std,

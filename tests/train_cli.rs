@@ -150,6 +150,78 @@ fn train_grad_matches_a_jax_float64_reference() {
     );
 }
 
+/// The control of the mini reproduction: a BERT text encoder trained from scratch with the
+/// expert. `train grad` with token ids differentiates through it; the JAX reference runs
+/// transformers' BertModel equations on the same ids.
+#[test]
+fn train_grad_through_a_text_encoder_from_scratch_matches_jax() {
+    let d = tmp("grad-text");
+    let policy = d.join("policy");
+    ok(&cli().output(&[
+        "init",
+        "paravla",
+        "--config",
+        "tiny",
+        "--out",
+        policy.to_str().unwrap(),
+        "--tokenizer",
+        &tokenizer(),
+        "--text-encoder-scratch",
+        "2,24,3",
+        "--ada-std",
+        "0.3",
+        "--seed",
+        "6",
+    ]));
+    let te = std::fs::read_to_string(policy.join("text_encoder/config.json")).unwrap();
+    assert!(te.contains("\"bert\"") && te.contains("\"hidden_size\": 24"), "{te}");
+    // three samples of 5, 1 and 3 tokens; id 7 repeats inside and across samples (its
+    // embedding row sums their gradients)
+    let (n, nv, dv, l, s, c, a) = (3, 10, 48, 5, 8, 16, 7);
+    let lens = [5usize, 1, 3];
+    let rows: [&[f32]; 3] = [&[2., 7., 113., 7., 399.], &[7.], &[54., 3., 7.]];
+    let (mut ids, mut mask) = (vec![0f32; n * l], vec![0f32; n * l]);
+    for (i, len) in lens.iter().enumerate() {
+        ids[i * l..i * l + len].copy_from_slice(rows[i]);
+        mask[i * l..i * l + len].fill(1.0);
+    }
+    let batch = d.join("batch.safetensors");
+    st::write(
+        &batch,
+        vec![
+            ("vis", vec![n, nv, dv], Data::F32(normal(2, n * nv * dv))),
+            ("text_ids", vec![n, l], Data::F32(ids)),
+            ("text_mask", vec![n, l], Data::F32(mask)),
+            ("state", vec![n, s], Data::F32(normal(3, n * s))),
+            ("actions", vec![n, c, a], Data::F32(normal(4, n * c * a))),
+            ("noise", vec![n, c, a], Data::F32(normal(6, n * c * a))),
+            ("t", vec![n], Data::F32(vec![0.2, 0.6, 0.9])),
+        ],
+        None,
+    );
+    let grads = d.join("grads.safetensors");
+    ok(&cli().output(&[
+        "train",
+        "grad",
+        "--policy",
+        policy.to_str().unwrap(),
+        "--batch",
+        batch.to_str().unwrap(),
+        "--out",
+        grads.to_str().unwrap(),
+    ]));
+    let bytes = st::read(&grads);
+    let g = SafeTensors::deserialize(&bytes).unwrap();
+    let word = st::f32s(&g, "grad.text_encoder.embeddings.word_embeddings.weight");
+    let row = |id: usize| word[id * 24..(id + 1) * 24].iter().map(|v| v.abs()).sum::<f32>();
+    assert!(row(7) > 0.0 && row(113) > 0.0 && row(8) == 0.0, "only the ids read get gradients");
+    let r = reference_python("expert_grad.py", &[&policy, &batch, &grads]);
+    println!("{}", text(&r));
+    assert!(r.status.success(), "against the JAX reference:\n{}", text(&r));
+    // embeddings 3 + their norm 2, and 16 tensors per layer
+    assert!(text(&r).contains("(37 of the text encoder): ok"), "{}", text(&r));
+}
+
 /// One scripted demonstration at 112² (recorded once per test process).
 fn demo() -> &'static Path {
     static DIR: OnceLock<PathBuf> = OnceLock::new();

@@ -122,7 +122,13 @@ pub struct BertEncoder {
 impl BertEncoder {
     /// Loads a Hugging Face BERT folder (config.json and model.safetensors, sharded or not).
     pub fn load(ctx: &Context, folder: &Path) -> Result<BertEncoder> {
+        Self::load_as(ctx, folder, false)
+    }
+
+    /// [`BertEncoder::load`], with every weight uploaded as f32 when `f32` (to train it).
+    pub fn load_as(ctx: &Context, folder: &Path, f32: bool) -> Result<BertEncoder> {
         let ck = Checkpoint::open(folder)?;
+        let ck = if f32 { ck.as_f32() } else { ck };
         let cfg_path = folder.join("config.json");
         let cfg: BertConfig = parse_config(&cfg_path, ck.config()?)?;
         if cfg.position_embedding_type != "absolute" {

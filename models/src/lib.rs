@@ -5,6 +5,7 @@
 
 pub mod bench;
 pub mod bert;
+pub mod bert_train;
 pub mod checkpoint;
 pub mod dinov2;
 pub mod error;

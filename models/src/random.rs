@@ -9,6 +9,7 @@ use std::collections::HashMap;
 use engine::ops::{self, Activation, NormKind};
 use engine::{Context, Recorder, Tensor};
 
+use crate::bert::BertConfig;
 use crate::checkpoint::{NamedTensor, Result};
 use crate::dinov2::{self, Dinov2, Dinov2Config};
 use crate::expert::ExpertConfig;
@@ -105,6 +106,60 @@ pub fn t5_tensors(c: &T5Config, seed: u64) -> Vec<NamedTensor> {
         r.push(p("layer.1.layer_norm.weight"), vec![d], 0.1, 1.0);
     }
     r.push("encoder.final_layer_norm.weight".into(), vec![d], 0.1, 1.0);
+    r.tensors
+}
+
+/// A Hugging Face `config.json` for a `BertModel`.
+pub fn bert_hf_config(c: &BertConfig) -> serde_json::Value {
+    serde_json::json!({
+        "architectures": ["BertModel"],
+        "model_type": "bert",
+        "hidden_size": c.hidden_size,
+        "num_hidden_layers": c.num_hidden_layers,
+        "num_attention_heads": c.num_attention_heads,
+        "intermediate_size": c.intermediate_size,
+        "vocab_size": c.vocab_size,
+        "max_position_embeddings": c.max_position_embeddings,
+        "type_vocab_size": c.type_vocab_size,
+        // the f32's shortest decimal, not its f64 widening (1e-12, not 9.99999996e-13)
+        "layer_norm_eps": c.layer_norm_eps.to_string().parse::<f64>().unwrap_or(1e-12),
+        "hidden_act": c.hidden_act,
+        "position_embedding_type": c.position_embedding_type,
+        "pad_token_id": 0,
+        "initializer_range": 0.02,
+    })
+}
+
+/// `BertModel` weights as transformers initialises them to train from scratch
+/// (`BertPreTrainedModel._init_weights`: linear weights and embeddings N(0, 0.02²), biases 0,
+/// LayerNorm 1 and 0, the padding token's row 0), under Hugging Face's names.
+pub fn bert_tensors(c: &BertConfig, seed: u64) -> Vec<NamedTensor> {
+    let (d, f) = (c.hidden_size, c.intermediate_size);
+    let mut r = RandomTensors::new(seed);
+    r.push("embeddings.word_embeddings.weight".into(), vec![c.vocab_size, d], 0.02, 0.0);
+    r.tensors[0].data[..d].fill(0.0); // pad_token_id 0
+    r.push("embeddings.position_embeddings.weight".into(), vec![c.max_position_embeddings, d], 0.02, 0.0);
+    r.push("embeddings.token_type_embeddings.weight".into(), vec![c.type_vocab_size, d], 0.02, 0.0);
+    let norm = |r: &mut RandomTensors, p: String| {
+        r.push(format!("{p}.weight"), vec![d], 0.0, 1.0);
+        r.push(format!("{p}.bias"), vec![d], 0.0, 0.0);
+    };
+    let linear = |r: &mut RandomTensors, p: String, n: usize, k: usize| {
+        r.push(format!("{p}.weight"), vec![n, k], 0.02, 0.0);
+        r.push(format!("{p}.bias"), vec![n], 0.0, 0.0);
+    };
+    norm(&mut r, "embeddings.LayerNorm".into());
+    for l in 0..c.num_hidden_layers {
+        let p = |s: &str| format!("encoder.layer.{l}.{s}");
+        for x in ["query", "key", "value"] {
+            linear(&mut r, p(&format!("attention.self.{x}")), d, d);
+        }
+        linear(&mut r, p("attention.output.dense"), d, d);
+        norm(&mut r, p("attention.output.LayerNorm"));
+        linear(&mut r, p("intermediate.dense"), f, d);
+        linear(&mut r, p("output.dense"), d, f);
+        norm(&mut r, p("output.LayerNorm"));
+    }
     r.tensors
 }
 

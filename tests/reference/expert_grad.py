@@ -4,6 +4,10 @@ docs/paravla-checkpoint.md and docs/models/expert.md (not from the Rust code), c
 
 usage: expert_grad.py POLICY_DIR BATCH.safetensors GRADS.safetensors
 
+With `text_ids` in the batch, the text features come from the policy's BERT text encoder
+(docs/models/bert.md, transformers' BertModel: post-LN, exact GELU), whose tensors are
+differentiated too (`grad.text_encoder.<name>`).
+
 Exits 1 unless the loss agrees within 1e-5 relative and every gradient tensor within 1e-3 of
 its own max |reference gradient| (key biases, whose exact gradient is zero, within 1e-3 of a
 floor of 1e-4 of the largest gradient); prints the worst tensors either way.
@@ -15,6 +19,7 @@ import sys
 
 import jax
 import jax.numpy as jnp
+import jax.scipy.special
 import numpy as np
 
 jax.config.update("jax_enable_x64", True)
@@ -63,6 +68,31 @@ def silu(x):
 
 def gelu_tanh(x):
     return 0.5 * x * (1.0 + jnp.tanh(np.sqrt(2.0 / np.pi) * (x + 0.044715 * x**3)))
+
+
+def gelu_erf(x):
+    return 0.5 * x * (1.0 + jax.scipy.special.erf(x / np.sqrt(2.0)))
+
+
+def bert(p, cfg, ids):
+    # BertModel's last_hidden_state over the valid tokens only (a padded key is masked out
+    # exactly, so the valid rows are the same): (word + token type 0) + position, LayerNorm,
+    # then post-LN layers
+    eps = cfg["layer_norm_eps"]
+    e = "embeddings."
+    x = p[e + "word_embeddings.weight"][ids] + p[e + "token_type_embeddings.weight"][0]
+    x = x + p[e + "position_embeddings.weight"][: len(ids)]
+    x = layer_norm(x, eps, p[e + "LayerNorm.weight"], p[e + "LayerNorm.bias"])
+    lin = lambda name, h: h @ p[name + ".weight"].T + p[name + ".bias"]
+    for l in range(cfg["num_hidden_layers"]):
+        b = f"encoder.layer.{l}."
+        s = b + "attention.self."
+        a = attention(lin(s + "query", x), lin(s + "key", x), lin(s + "value", x), cfg["num_attention_heads"])
+        o = b + "attention.output."
+        x = layer_norm(x + lin(o + "dense", a), eps, p[o + "LayerNorm.weight"], p[o + "LayerNorm.bias"])
+        h = lin(b + "output.dense", gelu_erf(lin(b + "intermediate.dense", x)))
+        x = layer_norm(x + h, eps, p[b + "output.LayerNorm.weight"], p[b + "output.LayerNorm.bias"])
+    return x
 
 
 def sincos(t, d):
@@ -137,6 +167,13 @@ def main():
     norm = {k: v for k, v in weights.items() if k.startswith("normalization.")}
     params = {k: jnp.asarray(v) for k, v in weights.items() if not k.startswith("normalization.")}
     b = read_safetensors(batch_path)
+    text_cfg = None
+    if "text_ids" in b:
+        te = cfg_json["text_encoder"]["path"]
+        te = te if te.startswith("/") else f"{folder}/{te}"
+        text_cfg = json.load(open(f"{te}/config.json"))
+        for k, v in read_safetensors(f"{te}/model.safetensors").items():
+            params["text_encoder." + k] = jnp.asarray(v)
     n = b["vis"].shape[0]
     chunk = b["actions"].shape[1]
     pad = b.get("action_is_pad", np.zeros((n, chunk))) != 0
@@ -150,7 +187,12 @@ def main():
             t = b["t"][i]
             x_t = t * b["noise"][i] + (1.0 - t) * actions[i]
             u = b["noise"][i] - actions[i]
-            v = velocity(p, cfg, b["vis"][i], b["text"][i, :L], state[i], x_t, t)
+            if text_cfg is None:
+                text = b["text"][i, :L]
+            else:
+                tp = {k[len("text_encoder.") :]: v for k, v in p.items() if k.startswith("text_encoder.")}
+                text = bert(tp, text_cfg, b["text_ids"][i, :L].astype(np.int64))
+            v = velocity(p, cfg, b["vis"][i], text, state[i], x_t, t)
             w = (~pad[i]).astype(np.float64)[:, None]
             total = total + (w * (v - u) ** 2).sum()
             count += int(w.sum()) * u.shape[1]
@@ -185,7 +227,8 @@ def main():
     rows.sort(reverse=True)
     for r, name, err, scale in rows[:5]:
         print(f"{name}: max |paravla - reference| {err:.3e}, max |reference| {scale:.3e} ({r:.2e})")
-    print(f"{len(rows)} gradients compared: {'ok' if ok else 'MISMATCH'}")
+    n_text = sum(1 for r in rows if r[1].startswith("text_encoder."))
+    print(f"{len(rows)} gradients compared ({n_text} of the text encoder): {'ok' if ok else 'MISMATCH'}")
     sys.exit(0 if ok else 1)
 
 

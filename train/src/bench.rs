@@ -132,7 +132,7 @@ impl TrainBench {
                 Ok(e.loss_and_grads(rec, &batch, &o.grads)?)
             })?;
             let (s, n) = timed(ctx, "bench step", |rec| {
-                Ok(o.record_step(rec, e, &samples, 1e-9, k as u64 + 1)?.0)
+                Ok(o.record_step(rec, e, &samples, &[], 1e-9, k as u64 + 1)?.0)
             })?;
             if k > 0 {
                 fwd.push(f);

@@ -19,6 +19,10 @@ pub struct TrainConfig {
     pub micro_batch: usize,
     /// A checkpoint (weights, optimiser state, data position) every this many steps.
     pub save_every: u64,
+    /// Train the policy's text encoder (a BERT folder) with the expert, the instruction's
+    /// features recomputed every step instead of cached (the control of docs/reproduction.md:
+    /// a text tower trained from scratch). False: the text encoder is frozen.
+    pub train_text_encoder: bool,
     pub optimizer: OptimizerConfig,
     pub schedule: ScheduleConfig,
     pub flow: FlowConfig,
@@ -64,6 +68,7 @@ impl Default for TrainConfig {
             batch: 32,
             micro_batch: 0,
             save_every: 1_000,
+            train_text_encoder: false,
             optimizer: OptimizerConfig::default(),
             schedule: ScheduleConfig::default(),
             flow: FlowConfig::default(),

@@ -8,15 +8,23 @@
 //! with the checkpoint's statistics); `noise` (N, C, A); `t` (N); optionally `action_is_pad`
 //! (N, C), 1 past the episode's end. Output: `loss` (a scalar) and `grad.<name>` for every
 //! tensor of model.safetensors but `normalization.*`.
+//!
+//! With `text_ids` (N, L) (token ids as f32, padding after the valid tokens) in place of
+//! `text`, the text features come from the policy's BERT text encoder as it trains
+//! (`train_text_encoder`), and the output also holds `grad.text_encoder.<name>` for every
+//! tensor of that encoder's folder.
 
 use std::path::Path;
 
 use engine::Context;
 use models::checkpoint::NamedTensor;
 use models::expert::{Sample, TrainBatch};
+use models::paravla::EncoderSource;
+use models::t5::TokenBatch;
 use safetensors::SafeTensors;
 
 use crate::error::{file_err, Result};
+use crate::trainer::TextTraining;
 
 fn tensor(
     file: &str,
@@ -46,13 +54,22 @@ pub fn loss_and_gradients(
     policy: &Path,
     batch: &Path,
 ) -> Result<(f64, Vec<NamedTensor>)> {
-    let (_, expert, norm) = models::paravla::load_expert(ctx, policy, true)?;
+    let (cfg, expert, norm) = models::paravla::load_expert(ctx, policy, true)?;
     let c = expert.config.clone();
     let file = batch.display().to_string();
     let bytes = std::fs::read(batch).map_err(|e| file_err(&file, e))?;
     let st = SafeTensors::deserialize(&bytes).map_err(|e| file_err(&file, e))?;
     let (vis, vs) = tensor(&file, &st, "vis", 3)?;
-    let (text, ts) = tensor(&file, &st, "text", 3)?;
+    let trains_text = st.names().iter().any(|k| *k == "text_ids");
+    let (text, ts, text_ids) = if trains_text {
+        let (ids, is) = tensor(&file, &st, "text_ids", 2)?;
+        // placeholder features: only their lengths matter, the encoder replaces them
+        let zeros = vec![0f32; is[0] * is[1] * c.txt_dim];
+        (zeros, vec![is[0], is[1], c.txt_dim], Some(ids))
+    } else {
+        let (text, ts) = tensor(&file, &st, "text", 3)?;
+        (text, ts, None)
+    };
     let (mask, ms) = tensor(&file, &st, "text_mask", 2)?;
     let (state, ss) = tensor(&file, &st, "state", 2)?;
     let (actions, as_) = tensor(&file, &st, "actions", 3)?;
@@ -124,17 +141,47 @@ pub fn loss_and_gradients(
             pad: &pad[i * cc..(i + 1) * cc],
         })
         .collect();
-    let tb = TrainBatch::new(ctx, &c, &samples)?;
+    let mut tb = TrainBatch::new(ctx, &c, &samples)?;
     let grads = expert.zeros_like()?;
     let mut rec = ctx.recorder("train grad");
     grads.zero(&mut rec)?;
-    let loss = expert.loss_and_grads(&mut rec, &tb, &grads)?;
+    let (loss, text) = match &text_ids {
+        None => (expert.loss_and_grads(&mut rec, &tb, &grads)?, None),
+        Some(ids) => {
+            let src = match &cfg.text_encoder {
+                EncoderSource::Folder { path } if path.is_absolute() => path.clone(),
+                EncoderSource::Folder { path } => policy.join(path),
+                EncoderSource::Random { .. } => {
+                    return Err(file_err(
+                        policy.display(),
+                        "`text_ids` needs a BERT text encoder folder to train",
+                    ))
+                }
+            };
+            let tt = TextTraining::load(ctx, &src)?;
+            tt.grads.zero(&mut rec)?;
+            let seqs: Vec<Vec<u32>> = (0..n)
+                .map(|i| ids[i * l..i * l + lens[i]].iter().map(|v| *v as u32).collect())
+                .collect();
+            let (y, tape) = tt.model.forward_train(&mut rec, &TokenBatch::pad(&seqs))?;
+            tb.set_text(y)?;
+            let (loss, dtext) = expert.loss_and_grads_with_text(&mut rec, &tb, &grads)?;
+            tt.model.backward(&mut rec, tape, &dtext, &tt.grads)?;
+            (loss, Some(tt))
+        }
+    };
     let r = rec.read(&loss);
     rec.submit();
     let loss = r.wait()?[0] as f64;
     let mut out = grads.tensors()?;
     for g in &mut out {
         g.name = format!("grad.{}", g.name);
+    }
+    if let Some(tt) = text {
+        for mut g in tt.grads.tensors()? {
+            g.name = format!("grad.text_encoder.{}", g.name);
+            out.push(g);
+        }
     }
     Ok((loss, out))
 }

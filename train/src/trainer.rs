@@ -8,9 +8,13 @@
 
 use std::path::{Path, PathBuf};
 
+use std::collections::HashMap;
+
 use engine::ops::{self, AdamW};
 use engine::{DType, Recorder, Tensor};
+use models::bert_train::BertTrainable;
 use models::checkpoint::{self, Checkpoint, NamedTensor};
+use models::t5::TokenBatch;
 use models::expert::{Expert, Sample, TrainBatch};
 use models::paravla::{EncoderSource, Normalization, ParaVla};
 
@@ -34,12 +38,34 @@ pub struct StepStats {
     pub seconds: f64,
 }
 
-/// The gradients and AdamW's moments of an expert (experts of the same shape), and one
-/// recorded update.
+/// A text encoder that trains with the expert (`train_text_encoder`): the model, its gradient
+/// and AdamW's moments, all f32 on the device.
+pub struct TextTraining {
+    pub model: BertTrainable,
+    pub grads: BertTrainable,
+    pub m: BertTrainable,
+    pub v: BertTrainable,
+}
+
+impl TextTraining {
+    pub fn load(ctx: &engine::Context, folder: &Path) -> Result<TextTraining> {
+        let model = BertTrainable::load(ctx, folder)?;
+        Ok(TextTraining {
+            grads: model.zeros_like()?,
+            m: model.zeros_like()?,
+            v: model.zeros_like()?,
+            model,
+        })
+    }
+}
+
+/// The gradients and AdamW's moments of an expert (experts of the same shape), those of a text
+/// encoder that trains with it, and one recorded update.
 pub struct Optimizer {
     pub grads: Expert,
     pub m: Expert,
     pub v: Expert,
+    pub text: Option<TextTraining>,
     pub adamw: AdamW,
     pub clip_norm: f32,
     /// Samples per recorded micro-batch (0: all at once).
@@ -52,6 +78,7 @@ impl Optimizer {
             grads: expert.zeros_like()?,
             m: expert.zeros_like()?,
             v: expert.zeros_like()?,
+            text: None,
             adamw: AdamW {
                 beta1: c.betas[0],
                 beta2: c.betas[1],
@@ -63,14 +90,16 @@ impl Optimizer {
         })
     }
 
-    /// Records one update of `expert` on `samples` at learning rate `lr` (`step` ≥ 1 counts
-    /// the updates, for AdamW's bias corrections): returns the loss (1,) and `[norm, factor]`
-    /// of the gradient clipping.
+    /// Records one update of `expert` (and of the text encoder that trains with it, reading
+    /// each sample's token ids `ids`) on `samples` at learning rate `lr` (`step` ≥ 1 counts the
+    /// updates, for AdamW's bias corrections): returns the loss (1,) and `[norm, factor]` of the
+    /// gradient clipping.
     pub fn record_step(
         &self,
         rec: &mut Recorder,
         expert: &Expert,
         samples: &[Sample<'_>],
+        ids: &[Vec<u32>],
         lr: f64,
         step: u64,
     ) -> Result<(Tensor, Tensor)> {
@@ -85,22 +114,51 @@ impl Optimizer {
             .map(|s| (s.pad.iter().filter(|p| !**p).count() * c.action_dim) as f64)
             .sum();
         self.grads.zero(rec)?;
+        if let Some(tt) = &self.text {
+            tt.grads.zero(rec)?;
+            if ids.len() != samples.len() {
+                return Err(invalid(format!(
+                    "{} token sequences for {} samples",
+                    ids.len(),
+                    samples.len()
+                )));
+            }
+        }
+        let micro = micro.max(1);
         let mut loss: Option<Tensor> = None;
-        for part in samples.chunks(micro.max(1)) {
+        for (k, part) in samples.chunks(micro).enumerate() {
             let mut batch = TrainBatch::new(&ctx, c, part)?;
             batch.denom = denom;
-            let l = expert.loss_and_grads(rec, &batch, &self.grads)?;
+            let l = match &self.text {
+                None => expert.loss_and_grads(rec, &batch, &self.grads)?,
+                Some(tt) => {
+                    // the text features of this micro-batch from the encoder that trains
+                    let tokens = TokenBatch::pad(&ids[k * micro..k * micro + part.len()]);
+                    let (y, tape) = tt.model.forward_train(rec, &tokens)?;
+                    batch.set_text(y)?;
+                    let (l, dtext) = expert.loss_and_grads_with_text(rec, &batch, &self.grads)?;
+                    tt.model.backward(rec, tape, &dtext, &tt.grads)?;
+                    l
+                }
+            };
             loss = Some(match loss {
                 Some(acc) => ops::add(rec, &acc, &l)?,
                 None => l,
             });
         }
         let loss = loss.ok_or_else(|| invalid("an empty batch"))?;
-        let gp = self.grads.params();
+        let mut pp = expert.params();
+        let mut gp = self.grads.params();
+        let (mut mp, mut vp) = (self.m.params(), self.v.params());
+        if let Some(tt) = &self.text {
+            pp.extend(tt.model.params());
+            gp.extend(tt.grads.params());
+            mp.extend(tt.m.params());
+            vp.extend(tt.v.params());
+        }
         let grads: Vec<&Tensor> = gp.iter().map(|p| p.tensor).collect();
         let coef = ops::clip_factor(rec, &grads, self.clip_norm)?;
-        let (mp, vp) = (self.m.params(), self.v.params());
-        for (((p, g), m), v) in expert.params().iter().zip(&gp).zip(&mp).zip(&vp) {
+        for (((p, g), m), v) in pp.iter().zip(&gp).zip(&mp).zip(&vp) {
             ops::adamw_step(
                 rec,
                 p.tensor,
@@ -127,10 +185,13 @@ pub struct Trainer {
     pub step: u64,
     sampler: Sampler,
     pub normalization: Normalization,
+    /// Token ids per instruction (a text encoder that trains).
+    ids: HashMap<String, Vec<u32>>,
 }
 
 /// Host copies of a step's samples.
 struct Host {
+    ids: Vec<Vec<u32>>,
     vis: Vec<Vec<f32>>,
     text: Vec<Vec<f32>>,
     state: Vec<Vec<f32>>,
@@ -173,7 +234,18 @@ impl Trainer {
                 e.weight_dtype()
             )));
         }
-        let optimizer = Optimizer::new(e, &config.optimizer, config.micro_batch)?;
+        let mut optimizer = Optimizer::new(e, &config.optimizer, config.micro_batch)?;
+        if config.train_text_encoder {
+            let folder = policy.text_encoder_folder().filter(|_| policy.text.kind() == "bert");
+            let Some(folder) = folder else {
+                return Err(invalid(format!(
+                    "{}: train_text_encoder needs a BERT text encoder folder (this one is {})",
+                    policy.folder.display(),
+                    policy.text.kind()
+                )));
+            };
+            optimizer.text = Some(TextTraining::load(policy.context(), &folder)?);
+        }
         policy.normalization = normalization.clone();
         Ok(Trainer {
             optimizer,
@@ -183,6 +255,7 @@ impl Trainer {
             config,
             normalization,
             policy,
+            ids: HashMap::new(),
         })
     }
 
@@ -193,6 +266,7 @@ impl Trainer {
         let n = &self.normalization;
         let fl = &self.config.flow;
         let mut h = Host {
+            ids: vec![],
             vis: vec![],
             text: vec![],
             state: vec![],
@@ -204,7 +278,17 @@ impl Trainer {
         for (i, &s) in idx.iter().enumerate() {
             let (chunk, pad) = ds.chunk(s, cc);
             h.vis.push(f.vis(ds, s)?);
+            // with a text encoder that trains, these frozen features only give the token count:
+            // the step replaces them on the device
             h.text.push(f.text[ds.instruction(s)].clone());
+            if self.optimizer.text.is_some() {
+                let text = ds.instruction(s);
+                if !self.ids.contains_key(text) {
+                    let ids = self.policy.instruction_ids(text)?;
+                    self.ids.insert(text.to_string(), ids);
+                }
+                h.ids.push(self.ids[text].clone());
+            }
             let st: Vec<f64> = ds.state(s).iter().map(|v| *v as f64).collect();
             h.state.push(n.state(&st));
             h.actions.push(
@@ -231,7 +315,7 @@ impl Trainer {
         let host = self.host_batch(ds, f)?;
         let samples = host.samples();
         let lr = self.schedule.lr(self.step);
-        let (loss, grad_norm) = self.apply(&samples, lr)?;
+        let (loss, grad_norm) = self.apply(&samples, &host.ids, lr)?;
         self.step += 1;
         if !loss.is_finite() || !grad_norm.is_finite() {
             return Err(invalid(format!(
@@ -250,12 +334,13 @@ impl Trainer {
     }
 
     /// Loss and gradient norm of one update with `samples` at learning rate `lr`.
-    fn apply(&mut self, samples: &[Sample<'_>], lr: f64) -> Result<(f64, f64)> {
+    fn apply(&mut self, samples: &[Sample<'_>], ids: &[Vec<u32>], lr: f64) -> Result<(f64, f64)> {
         let mut rec = self.policy.context().recorder("train step");
         let (loss, coef) = self.optimizer.record_step(
             &mut rec,
             &self.policy.expert,
             samples,
+            ids,
             lr,
             self.step + 1,
         )?;
@@ -291,6 +376,13 @@ impl Trainer {
             })
         };
         config.text_encoder = absolute(&p.config.text_encoder)?;
+        if let Some(tt) = &self.optimizer.text {
+            // the trained text encoder lives in the checkpoint, as a BERT folder
+            tt.model.save(&dir.join("text_encoder"))?;
+            config.text_encoder = EncoderSource::Folder {
+                path: PathBuf::from("text_encoder"),
+            };
+        }
         config.vision_encoder = absolute(&p.config.vision_encoder)?;
         std::fs::create_dir_all(dir).map_err(|e| file_err(dir.display(), e))?;
         let tokenizer = match (&p.config.tokenizer, &p.config.text_encoder) {
@@ -320,6 +412,14 @@ impl Trainer {
             for mut t in e.tensors()? {
                 t.name = format!("{prefix}.{}", t.name);
                 out.push(t);
+            }
+        }
+        if let Some(tt) = &self.optimizer.text {
+            for (prefix, e) in [("m", &tt.m), ("v", &tt.v)] {
+                for mut t in e.tensors()? {
+                    t.name = format!("{prefix}.text_encoder.{}", t.name);
+                    out.push(t);
+                }
             }
         }
         Ok(out)
@@ -357,6 +457,32 @@ impl Trainer {
         };
         self.optimizer.m = load("m")?;
         self.optimizer.v = load("v")?;
+        if let Some(tt) = &self.optimizer.text {
+            for (prefix, e) in [("m", &tt.m), ("v", &tt.v)] {
+                for p in e.params() {
+                    let mut data = Vec::with_capacity(p.tensor.len());
+                    for name in &p.names {
+                        let key = format!("{prefix}.text_encoder.{name}");
+                        let v = st.tensor(&key).map_err(|_| {
+                            file_err(optimizer.display(), format!("tensor `{key}` is missing"))
+                        })?;
+                        data.extend(bytemuck::pod_collect_to_vec::<u8, f32>(v.data()));
+                    }
+                    if data.len() != p.tensor.len() {
+                        return Err(file_err(
+                            optimizer.display(),
+                            format!(
+                                "`{prefix}.text_encoder.{}` has {} values, expected {}",
+                                p.names[0],
+                                data.len(),
+                                p.tensor.len()
+                            ),
+                        ));
+                    }
+                    ctx.write_f32(p.tensor, &data)?;
+                }
+            }
+        }
         self.step = step;
         Ok(())
     }

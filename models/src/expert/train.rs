@@ -157,6 +157,25 @@ impl TrainBatch {
     }
 }
 
+impl TrainBatch {
+    /// Replaces the text features with `text` computed on the device (a text encoder that
+    /// trains): the same (B, L_max, txt_dim) as the samples' lengths gave, valid tokens first.
+    pub fn set_text(&mut self, text: Tensor) -> Result<()> {
+        if text.shape() != self.text.shape() {
+            return Err(input_err(
+                "training batch",
+                format!(
+                    "text features {:?}, expected {:?}",
+                    text.shape(),
+                    self.text.shape()
+                ),
+            ));
+        }
+        self.text = text;
+        Ok(())
+    }
+}
+
 /// A trainable tensor and the checkpoint names of its rows: one name, or several when layers
 /// that read the same input are stacked as one GEMM (Q|K|V, K|V), each owning an equal share
 /// of the rows.
@@ -489,10 +508,21 @@ impl Expert {
         batch: &TrainBatch,
         grad: &Expert,
     ) -> Result<Tensor> {
+        Ok(self.loss_and_grads_with_text(rec, batch, grad)?.0)
+    }
+
+    /// [`Expert::loss_and_grads`], and the gradient of the text features `batch.text`
+    /// (B, L_max, txt_dim) for a text encoder that trains with the expert.
+    pub fn loss_and_grads_with_text(
+        &self,
+        rec: &mut Recorder,
+        batch: &TrainBatch,
+        grad: &Expert,
+    ) -> Result<(Tensor, Tensor)> {
         let f = self.forward_train(rec, batch)?;
         let loss = f.loss.clone();
-        self.backward(rec, batch, f, grad)?;
-        Ok(loss)
+        let dtext = self.backward(rec, batch, f, grad)?;
+        Ok((loss, dtext))
     }
 
     /// Records the training forward of `batch`: the loss, and what the backward needs.
@@ -622,14 +652,14 @@ impl Expert {
     }
 
     /// Records the backward of [`Expert::forward_train`], adding every tensor's gradient into
-    /// `grad`.
+    /// `grad`; returns the gradient of the text features `batch.text`.
     pub fn backward(
         &self,
         rec: &mut Recorder,
         batch: &TrainBatch,
         f: Forward,
         grad: &Expert,
-    ) -> Result<()> {
+    ) -> Result<Tensor> {
         let Forward {
             dv,
             v0,
@@ -736,7 +766,8 @@ impl Expert {
         // text and visual inputs
         let dtp = dtp.expect("at least one block");
         let dtn = self.txt_proj.backward_dx(rec, &tn, &dtp, &grad.txt_proj)?;
-        self.txt_norm
+        let dtext = self
+            .txt_norm
             .backward(rec, &batch.text, &dtn, &grad.txt_norm)?;
         let dvp = dvp.expect("at least one block");
         let dvn = self.vis_proj.backward_dx(rec, &vn, &dvp, &grad.vis_proj)?;
@@ -766,7 +797,7 @@ impl Expert {
             batch_stride: 0,
         };
         ops::row_group_sums_into(rec, per_env, b, c.cameras * vd, 1, cam_out, true)?;
-        Ok(())
+        Ok(dtext)
     }
 
     /// Sets every tensor to zero (a gradient before accumulating into it).

@@ -119,6 +119,10 @@ pub struct InitOptions {
     pub dinov2: Option<PathBuf>,
     /// tokenizer.json copied into the checkpoint.
     pub tokenizer: Option<PathBuf>,
+    /// A BERT text encoder to train from scratch, written beside the checkpoint
+    /// (`text_encoder/`, transformers' initialisation) over the vocabulary of `tokenizer`,
+    /// instead of a pretrained `text_encoder`: (layers, hidden size, heads).
+    pub text_scratch: Option<(usize, usize, usize)>,
     pub dtype: DType,
     /// Std of the adaLN weights: 0 is adaLN-zero (training init); > 0 makes every block act.
     pub ada_std: f32,
@@ -178,6 +182,39 @@ pub fn init(dir: &Path, o: &InitOptions) -> Result<ParaVlaConfig> {
         tokenizer = Some(PathBuf::from("tokenizer.json"));
     }
     let folder = |p: &str| EncoderSource::Folder { path: p.into() };
+    if let Some((layers, hidden, heads)) = o.text_scratch {
+        let (Some(t), None) = (&o.tokenizer, &o.text_encoder) else {
+            return Err(file_err(
+                cfg_path.display(),
+                "a text encoder from scratch needs --tokenizer (its vocabulary) and no --text-encoder",
+            ));
+        };
+        if layers == 0 || heads == 0 || hidden % heads != 0 {
+            return Err(file_err(
+                cfg_path.display(),
+                format!("text encoder from scratch: {layers} layers, hidden {hidden}, {heads} heads (hidden must be a multiple of heads, ≥ 1 layer)"),
+            ));
+        }
+        let vocab = TextTokenizer::from_file(t)
+            .map_err(|e| file_err(t.display(), e))?
+            .vocab_size();
+        let bert = crate::bert::BertConfig {
+            hidden_size: hidden,
+            num_hidden_layers: layers,
+            num_attention_heads: heads,
+            intermediate_size: 4 * hidden,
+            vocab_size: vocab,
+            max_position_embeddings: 128,
+            ..crate::bert::BertConfig::minilm_l6()
+        };
+        checkpoint::write_folder(
+            &dir.join("text_encoder"),
+            &random::bert_hf_config(&bert),
+            &random::bert_tensors(&bert, o.seed ^ 0xbe),
+            DType::F32,
+        )?;
+        ec.txt_dim = hidden;
+    }
     let given_text = match &o.text_encoder {
         Some(p) => {
             ec.txt_dim = text_width_of(p)?;
@@ -185,6 +222,7 @@ pub fn init(dir: &Path, o: &InitOptions) -> Result<ParaVlaConfig> {
             let abs = std::fs::canonicalize(p).map_err(|e| file_err(p.display(), e))?;
             Some(EncoderSource::Folder { path: abs })
         }
+        None if o.text_scratch.is_some() => Some(folder("text_encoder")),
         None => None,
     };
     if o.preset == Preset::Mini && given_text.is_none() {

@@ -341,16 +341,7 @@ impl ParaVla {
 
     /// The frozen text features of an instruction (L, d_model), read back to the host.
     pub fn text_features(&self, instruction: &str) -> Result<Vec<f32>> {
-        let tok = self.tokenizer.as_ref().ok_or_else(|| {
-            file_err(
-                self.folder.display(),
-                "no tokenizer: set `tokenizer` in config.json",
-            )
-        })?;
-        let ids = tok
-            .encode_instruction(instruction)
-            .map_err(|e| input_err("instruction", e))?
-            .ids;
+        let ids = self.instruction_ids(instruction)?;
         let mut rec = self.ctx.recorder("paravla text features");
         let (t, _) = self
             .text
@@ -358,6 +349,28 @@ impl ParaVla {
         let r = rec.read(&t);
         rec.submit();
         Ok(r.wait()?)
+    }
+
+    /// The token ids the text encoder reads for `instruction`.
+    pub fn instruction_ids(&self, instruction: &str) -> Result<Vec<u32>> {
+        let tok = self.tokenizer.as_ref().ok_or_else(|| {
+            file_err(
+                self.folder.display(),
+                "no tokenizer: set `tokenizer` in config.json",
+            )
+        })?;
+        Ok(tok
+            .encode_instruction(instruction)
+            .map_err(|e| input_err("instruction", e))?
+            .ids)
+    }
+
+    /// The text encoder's folder, where the config names one (relative paths resolved).
+    pub fn text_encoder_folder(&self) -> Option<PathBuf> {
+        match &self.config.text_encoder {
+            EncoderSource::Folder { path } => Some(resolve(&self.folder, path)),
+            EncoderSource::Random { .. } => None,
+        }
     }
 
     fn ensembler(&mut self, env: usize) -> &mut TemporalEnsembler {
