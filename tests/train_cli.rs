@@ -414,6 +414,93 @@ fn a_tiny_policy_learns_its_demonstration() {
     );
 }
 
+/// The control's recipe on the tiny policy: its BERT text encoder from scratch trains with the
+/// expert (`train_text_encoder`), is saved into every checkpoint as a BERT folder the policy
+/// then reads, and a run resumed from a checkpoint continues with the same records (the text
+/// encoder's weights and AdamW moments restored).
+#[test]
+fn a_text_encoder_from_scratch_trains_saves_and_resumes() {
+    let d = tmp("text-scratch");
+    let init = d.join("init");
+    ok(&cli().output(&[
+        "init",
+        "paravla",
+        "--config",
+        "tiny",
+        "--out",
+        init.to_str().unwrap(),
+        "--tokenizer",
+        &tokenizer(),
+        "--text-encoder-scratch",
+        "1,32,4",
+        "--image-size",
+        "112",
+        "--seed",
+        "2",
+    ]));
+    let config = d.join("train.toml");
+    std::fs::write(&config, "seed = 5\ntrain_text_encoder = true\n[optimizer]\nlr = 1e-3\n[schedule]\nwarmup_steps = 1\ndecay_steps = 6\n").unwrap();
+    let run = d.join("run");
+    let args = |resume: bool| {
+        let mut a = vec![
+            "train",
+            "--policy",
+            init.to_str().unwrap(),
+            "--data",
+            demo().to_str().unwrap(),
+            "--config",
+            config.to_str().unwrap(),
+            "--steps",
+            "6",
+            "--batch",
+            "4",
+            "--save-every",
+            "3",
+            "--out",
+            run.to_str().unwrap(),
+            "--quiet",
+        ];
+        if resume {
+            a.push("--resume");
+        }
+        a.into_iter().map(String::from).collect::<Vec<_>>()
+    };
+    let a = args(false);
+    ok(&cli().output(&a.iter().map(String::as_str).collect::<Vec<_>>()));
+    let whole = records(&run.join("metrics.jsonl"));
+    assert_eq!(whole.len(), 6);
+    // the trained encoder is the checkpoint's own BERT folder, changed by training
+    let cfg = std::fs::read_to_string(run.join("final/config.json")).unwrap();
+    assert!(cfg.contains("\"path\": \"text_encoder\""), "{cfg}");
+    let name = "embeddings.word_embeddings.weight";
+    let table = |p: &Path| {
+        let b = st::read(&p.join("text_encoder/model.safetensors"));
+        st::f32s(&SafeTensors::deserialize(&b).unwrap(), name)
+    };
+    let (before, after) = (table(&init), table(&run.join("final")));
+    let changed = before.iter().zip(&after).filter(|(x, y)| x != y).count();
+    assert!(changed > 0 && changed < before.len(), "{changed} of {} changed", before.len());
+    // the trained policy loads its trained encoder and acts
+    assert!(act_on_demo(&run.join("final"), 10, &d).is_finite());
+    // resume from step 3: steps 4-6 again, the same records
+    std::fs::remove_dir_all(run.join("checkpoints/step-6")).unwrap();
+    std::fs::remove_dir_all(run.join("final")).unwrap();
+    let a = args(true);
+    ok(&cli().output(&a.iter().map(String::as_str).collect::<Vec<_>>()));
+    let strip = |r: &serde_json::Value| {
+        let mut r = r.clone();
+        r.as_object_mut().unwrap().remove("elapsed_s");
+        r.as_object_mut().unwrap().remove("samples_per_s");
+        r
+    };
+    let resumed = records(&run.join("metrics.jsonl"));
+    assert_eq!(
+        whole.iter().map(strip).collect::<Vec<_>>(),
+        resumed.iter().map(strip).collect::<Vec<_>>()
+    );
+    assert_eq!(table(&run.join("final")), after, "the resumed run ends on the same weights");
+}
+
 #[test]
 fn a_killed_run_resumes_to_the_same_records() {
     let d = tmp("resume");
