@@ -1,17 +1,23 @@
 #!/usr/bin/env bash
-# ParaVLA-mini end to end on this machine class (issue #14; docs/training.md, "The mini recipe"):
+# ParaVLA-mini end to end on this machine class (issue #14; docs/reproduction.md):
 #
 #   1. sampled starts per task (paravla sim sample-init), never the official init states
 #   2. the scripted expert's demonstrations from them (paravla demos record --starts)
-#   3. a mini policy over the frozen pretrained all-MiniLM-L6-v2, trained on them with their
-#      canonical instructions only (paravla train)
-#   4. evaluation on the official init states (the evaluation set): canonical instructions and
-#      the Goal-100 manual paraphrases (paravla eval --instructions), then the Goal-100 audit
-#      (paravla probe audit) and the report
+#   3. ParaVLA-mini: the frozen pretrained all-MiniLM-L6-v2 text encoder; the expert trained on
+#      the demonstrations with their canonical instructions only (paravla train)
+#   4. the control: the same recipe, data and seeds, its text features from a BERT tower trained
+#      from scratch with the expert (init --text-encoder-scratch, train_text_encoder = true)
+#   5. both packed as the committed checkpoints are (paravla pack: f16 weights, FLOW_STEPS Euler
+#      steps, the MiniLM linked from third_party/), then evaluated on official init states (the
+#      evaluation set): canonical LIBERO-Goal (the first TRIALS init states of every task) and a
+#      LIBERO-Para shard, the same episodes and seeds for both
+#   6. the reports: SR, Wilson, PRIDE and the paraphrase drop per model; McNemar between them
 #
-# Every stage writes as it goes and resumes: rerun the same command after a stop. Sizes come
-# from the environment (defaults below); QUICK=1 runs a few-minute plumbing check of every
-# stage (2 tasks, 2 starts each, 20 steps; its numbers mean nothing); `--quick` is the same.
+# LIBERO-Para's paraphrases never train or select a model (no selection is made: the last
+# step's weights are evaluated). Every stage writes as it goes and resumes: rerun the same
+# command after a stop. Sizes come from the environment (defaults below); QUICK=1 (or --quick)
+# runs a few-minute plumbing check of every stage (2 tasks, 2 starts each, 20 steps; its
+# numbers mean nothing). PUBLISH=1 also packs both models into checkpoints/ (the main job's).
 #
 #   scripts/reproduce_mini.sh                              # out/mini
 #   OUT=/tmp/mini-quick scripts/reproduce_mini.sh --quick
@@ -22,14 +28,18 @@ source scripts/env.sh
 OUT=${OUT:-out/mini}
 if [ -n "${QUICK:-}" ]; then
   TASKS=${TASKS:-1,8}; STARTS=${STARTS:-2}; STEPS=${STEPS:-20}; BATCH=${BATCH:-4}
-  EVAL_INITS=${EVAL_INITS:-0}; AUDIT=${AUDIT:-0}
+  TRIALS=${TRIALS:-1}; PARA_SHARD=${PARA_SHARD:-0/1000}; MAX_STEPS=${MAX_STEPS:-40}
 else
-  TASKS=${TASKS:-0,1,2,3,4,5,6,7,8,9}; STARTS=${STARTS:-20}; STEPS=${STEPS:-3000}; BATCH=${BATCH:-16}
-  EVAL_INITS=${EVAL_INITS:-0,1,2,3,4,5,6,7,8,9}; AUDIT=${AUDIT:-1}
+  TASKS=${TASKS:-0,1,2,3,4,5,6,7,8,9}; STARTS=${STARTS:-10}; STEPS=${STEPS:-2000}; BATCH=${BATCH:-16}
+  TRIALS=${TRIALS:-5}; PARA_SHARD=${PARA_SHARD:-0/32}; MAX_STEPS=${MAX_STEPS:-300}
 fi
+AUDIT=${AUDIT:-0}         # 1: also the Goal-100 audit of each model (paravla probe audit)
 SIZE=${SIZE:-98}          # mini's frame size (DINOv2 patch 14: a 7×7 grid)
 SEED=${SEED:-1}
 ENVS=${ENVS:-8}
+CONTROL=${CONTROL:-1}     # 0: ParaVLA-mini only
+CONTROL_TEXT=${CONTROL_TEXT:-2,64,4}   # the control's text tower: layers, width, heads
+FLOW_STEPS=${FLOW_STEPS:-10}           # Euler steps of the packed policies
 BIN=${BIN:-./target/release/paravla}
 [ -x "$BIN" ] || cargo build --release --locked -q
 [ -f third_party/all-MiniLM-L6-v2/model.safetensors ] || bash scripts/setup_minilm.sh
@@ -60,43 +70,113 @@ done
 mv "$OUT/demos/all/index.jsonl.tmp" "$OUT/demos/all/index.jsonl"
 echo "$(wc -l < "$OUT/demos/all/index.jsonl") demonstrations"
 
-echo "== 3. train mini ($STEPS steps, batch $BATCH)"
+# train NAME DIR [EXTRA]: the run DIR/run from DIR/init with DIR/train.toml (written once,
+# EXTRA lines at its top)
+train() {
+  local name=$1 dir=$2 extra=${3:-}
+  if [ ! -f "$dir/train.toml" ]; then
+    local warm=$(( STEPS / 30 > 0 ? STEPS / 30 : 1 ))
+    { echo "seed = 3"; [ -n "$extra" ] && echo "$extra"
+      echo "[optimizer]"; echo "lr = 1e-3"
+      echo "[schedule]"; echo "warmup_steps = $warm"; echo "decay_steps = $STEPS"; echo "decay_lr = 1e-4"
+    } > "$dir/train.toml"
+  fi
+  local resume=()
+  [ -f "$dir/run/train.toml" ] && resume=(--resume)
+  if [ ! -d "$dir/run/final" ]; then
+    echo "== train $name ($STEPS steps, batch $BATCH)"
+    "$BIN" train --policy "$dir/init" --data "$OUT/demos/all" --config "$dir/train.toml" \
+      --steps "$STEPS" --batch "$BATCH" --out "$dir/run" --feature-cache "$OUT/features" "${resume[@]}"
+  fi
+}
+
+echo "== 3. ParaVLA-mini over the frozen all-MiniLM-L6-v2"
 [ -d "$OUT/init" ] || "$BIN" init paravla --config mini --text-encoder third_party/all-MiniLM-L6-v2 \
   --out "$OUT/init" --seed "$SEED"
-if [ ! -f "$OUT/train.toml" ]; then
-  warm=$(( STEPS / 30 > 0 ? STEPS / 30 : 1 ))
-  cat > "$OUT/train.toml" <<EOF
-seed = 3
-[optimizer]
-lr = 1e-3
-[schedule]
-warmup_steps = $warm
-decay_steps = $STEPS
-decay_lr = 1e-4
-EOF
-fi
-resume=()
-[ -f "$OUT/run/train.toml" ] && resume=(--resume)
-if [ ! -d "$OUT/run/final" ]; then
-  "$BIN" train --policy "$OUT/init" --data "$OUT/demos/all" --config "$OUT/train.toml" \
-    --steps "$STEPS" --batch "$BATCH" --out "$OUT/run" --feature-cache "$OUT/features" "${resume[@]}"
+train paravla-mini "$OUT"
+MODELS=("paravla-mini:$OUT")
+if [ "$CONTROL" = 1 ]; then
+  echo "== 4. the control: a text tower ($CONTROL_TEXT) trained from scratch with the expert"
+  mkdir -p "$OUT/control"
+  # the same seed: the same random DINOv2 (its cached features are shared) and expert init
+  [ -d "$OUT/control/init" ] || "$BIN" init paravla --config mini \
+    --tokenizer third_party/all-MiniLM-L6-v2/tokenizer.json --text-encoder-scratch "$CONTROL_TEXT" \
+    --out "$OUT/control/init" --seed "$SEED"
+  train paravla-mini-control "$OUT/control" "train_text_encoder = true"
+  MODELS+=("paravla-mini-control:$OUT/control")
 fi
 
-echo "== 4. evaluation on the official init states $EVAL_INITS"
+# pack NAME DIR DEST: the packed checkpoint, its train.toml and training.json
+pack() {
+  local name=$1 dir=$2 dest=$3
+  [ -f "$dest/training.json" ] && return 0
+  [ -f "$dest/config.json" ] || "$BIN" pack --policy "$dir/run/final" --out "$dest" --dtype f16 \
+    --link third_party --flow-steps "$FLOW_STEPS"
+  cp "$dir/train.toml" "$dest/train.toml"
+  local instructions
+  instructions=$(grep -o '"instruction":"[^"]*"' "$OUT/demos/all/index.jsonl" | sed 's/"instruction"://' \
+    | sort -u | paste -sd, - | sed 's/,/, /g')
+  cat > "$dest/training.json" <<EOF
 {
-  echo "task,init_state,instruction,axis,key"
-  while IFS=, read -r task init text axis key; do
-    [ "$task" = task ] && continue
-    case ",$TASKS," in *",$task,"*) ;; *) continue ;; esac
-    case ",$EVAL_INITS," in *",$init,"*) ;; *) continue ;; esac
-    [ "$axis" = wrong_task ] && continue
-    echo "$task,$init,$text,$axis,$key"
-  done < eval/data/goal100.csv
-} > "$OUT/heldout.csv"
-"$BIN" eval --instructions "$OUT/heldout.csv" --policy "$OUT/run/final" --envs "$ENVS" \
-  --out "$OUT/heldout.jsonl" --quiet
-"$BIN" report "$OUT/heldout.jsonl" --instructions "$OUT/heldout.csv" --format md | tee "$OUT/report.md"
-if [ "$AUDIT" = 1 ]; then
-  "$BIN" probe audit --policy "$OUT/run/final" --out "$OUT/audit" --quiet
+  "model": "$name",
+  "trained_on_instructions": [$instructions],
+  "instruction_source": "each task's canonical LIBERO-Goal instruction only; no LIBERO-Para or Goal-100 paraphrase trained or selected this model",
+  "data": "scripted-expert demonstrations (paravla demos record --size $SIZE) from sampled starts (paravla sim sample-init --seed $SEED, $STARTS per task), tasks $TASKS",
+  "demonstrations": $(wc -l < "$OUT/demos/all/index.jsonl"),
+  "steps": $STEPS,
+  "batch": $BATCH,
+  "train_config": "train.toml",
+  "init_seed": $SEED,
+  "model_selection": "none (the last step's weights)",
+  "packed": "f16 weights, f32 normalisation statistics, $FLOW_STEPS Euler steps",
+  "commit": "$(git rev-parse HEAD 2>/dev/null || echo unknown)"
+}
+EOF
+}
+
+echo "== 5. pack, then evaluate on official init states (canonical: $TRIALS per task; LIBERO-Para shard $PARA_SHARD)"
+for m in "${MODELS[@]}"; do
+  name=${m%%:*}; dir=${m#*:}
+  pack "$name" "$dir" "$OUT/packed/$name"
+  policy="$OUT/packed/$name"
+  "$BIN" eval --suite libero-goal --trials-per-task "$TRIALS" --task "$TASKS" --policy "$policy" \
+    --envs "$ENVS" --max-steps "$MAX_STEPS" --out "$dir/canonical.jsonl" --quiet
+  "$BIN" eval --suite libero-para --shard "$PARA_SHARD" --task "$TASKS" --policy "$policy" \
+    --envs "$ENVS" --max-steps "$MAX_STEPS" --out "$dir/libero-para.jsonl" --quiet
+  if [ "$AUDIT" = 1 ]; then
+    "$BIN" probe audit --policy "$policy" --out "$dir/audit" --quiet
+  fi
+done
+
+echo "== 6. reports"
+for m in "${MODELS[@]}"; do
+  name=${m%%:*}; dir=${m#*:}
+  {
+    echo "# $name"; echo
+    echo "## Canonical LIBERO-Goal (init states 0-$((TRIALS - 1)) of tasks $TASKS)"; echo
+    "$BIN" report "$dir/canonical.jsonl" --format md
+    echo; echo "## LIBERO-Para (shard $PARA_SHARD)"; echo
+    "$BIN" report "$dir/libero-para.jsonl" --canonical "$dir/canonical.jsonl" --format md
+  } > "$dir/report.md"
+  echo "$dir/report.md"
+done
+if [ "$CONTROL" = 1 ]; then
+  {
+    echo "# ParaVLA-mini (baseline: its control), paired by episode and seed"; echo
+    echo "## Canonical LIBERO-Goal"; echo
+    "$BIN" report "$OUT/canonical.jsonl" --baseline "$OUT/control/canonical.jsonl" --format md
+    echo; echo "## LIBERO-Para"; echo
+    "$BIN" report "$OUT/libero-para.jsonl" --baseline "$OUT/control/libero-para.jsonl" --format md
+  } > "$OUT/comparison.md"
+  echo "$OUT/comparison.md"
 fi
-echo "done: $OUT (report.md, heldout.jsonl$([ "$AUDIT" = 1 ] && echo ', audit/'))"
+if [ -n "${PUBLISH:-}" ]; then
+  for m in "${MODELS[@]}"; do
+    name=${m%%:*}; dir=${m#*:}
+    rm -rf "checkpoints/$name"
+    pack "$name" "$dir" "checkpoints/$name"
+    cp "$dir/report.md" "checkpoints/$name/results.md"
+  done
+  if [ -f "$OUT/comparison.md" ]; then cp "$OUT/comparison.md" checkpoints/comparison.md; fi
+fi
+echo "done: $OUT"

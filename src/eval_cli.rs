@@ -54,6 +54,10 @@ pub struct EvalArgs {
     /// Only this LIBERO-Para cell `obj_type|act_type`.
     #[arg(long)]
     cell: Option<String>,
+    /// Init states 0..N of every task only (LIBERO's num_trials_per_task; LIBERO-Para's
+    /// episodes all start from init state 0).
+    #[arg(long)]
+    trials_per_task: Option<usize>,
     /// The first N episodes (after the filters).
     #[arg(long)]
     limit: Option<usize>,
@@ -147,6 +151,7 @@ pub fn eval(a: EvalArgs) -> Result<()> {
         tasks: a.task.clone(),
         axis: a.axis.clone(),
         cell: a.cell.clone(),
+        trials_per_task: a.trials_per_task,
         limit: a.limit,
         shard: a.shard.as_deref().map(episodes::parse_shard).transpose()?,
     };

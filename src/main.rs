@@ -50,6 +50,9 @@ enum Command {
     Init(policy_cli::InitCommand),
     /// One batched policy call: observations (safetensors) → action chunks (safetensors).
     Act(policy_cli::ActArgs),
+    /// A ParaVLA checkpoint made self-contained: encoders copied in (or named relative to it
+    /// under --link folders), weights stored as --dtype.
+    Pack(policy_cli::PackArgs),
     /// Demonstrations from the scripted expert.
     #[command(subcommand)]
     Demos(eval_cli::DemosCommand),
@@ -150,6 +153,7 @@ fn main() -> Result<()> {
         Command::Tokenize(a) => models_cli::tokenize(a),
         Command::Init(c) => policy_cli::init(c),
         Command::Act(a) => policy_cli::act(a),
+        Command::Pack(a) => policy_cli::pack(a),
         Command::Demos(c) => eval_cli::demos(c),
         Command::EncodeImage(a) => models_cli::encode_image(a),
         Command::Train(a) => train_cli::run(a),

@@ -163,3 +163,43 @@ pub fn act(a: ActArgs) -> Result<()> {
     );
     Ok(())
 }
+
+#[derive(Args)]
+pub struct PackArgs {
+    /// ParaVLA checkpoint folder (e.g. a training run's final/).
+    #[arg(long)]
+    policy: PathBuf,
+    /// The packed folder (created).
+    #[arg(long)]
+    out: PathBuf,
+    /// Storage dtype of the weights (the normalisation statistics stay f32).
+    #[arg(long, value_enum, default_value = "f32")]
+    dtype: WeightDtype,
+    /// Encoders inside these folders are named by a path relative to the packed folder
+    /// instead of copied (e.g. third_party, which setup fills).
+    #[arg(long)]
+    link: Vec<PathBuf>,
+    /// Euler steps of the packed policy's flow sampling (default: the source's).
+    #[arg(long)]
+    flow_steps: Option<usize>,
+}
+
+pub fn pack(a: PackArgs) -> Result<()> {
+    let cfg = paravla::pack(
+        &a.policy,
+        &a.out,
+        &paravla::PackOptions {
+            dtype: a.dtype.into(),
+            link: a.link,
+            flow_steps: a.flow_steps,
+        },
+    )?;
+    println!(
+        "packed {} -> {} (text {}; vision {})",
+        a.policy.display(),
+        a.out.display(),
+        cfg.text_encoder,
+        cfg.vision_encoder
+    );
+    Ok(())
+}

@@ -281,6 +281,8 @@ pub struct Filter {
     pub tasks: Vec<usize>,
     pub axis: Option<String>,
     pub cell: Option<String>,
+    /// Init states 0..n of every task only (LIBERO's `num_trials_per_task`).
+    pub trials_per_task: Option<usize>,
     pub limit: Option<usize>,
     /// `(k, n)`: every n-th episode starting at k (deterministic shards).
     pub shard: Option<(usize, usize)>,
@@ -293,6 +295,7 @@ impl Filter {
             .filter(|e| self.tasks.is_empty() || self.tasks.contains(&e.task_id))
             .filter(|e| self.axis.as_ref().is_none_or(|a| &e.axis == a))
             .filter(|e| self.cell.as_ref().is_none_or(|c| &e.cell == c))
+            .filter(|e| self.trials_per_task.is_none_or(|n| e.init_state < n))
             .collect();
         if let Some(n) = self.limit {
             out.truncate(n);
@@ -508,6 +511,14 @@ mod tests {
             ..Default::default()
         };
         assert_eq!(f.apply(eps.clone()).len(), 259);
+        let goal = libero_goal(&sim::tasks::tasks().unwrap());
+        let f = Filter {
+            trials_per_task: Some(3),
+            ..Default::default()
+        };
+        let some = f.apply(goal);
+        assert_eq!(some.len(), 30);
+        assert!(some.iter().all(|e| e.init_state < 3));
         let shards: Vec<Vec<Episode>> = (0..3)
             .map(|k| {
                 Filter {

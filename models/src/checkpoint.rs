@@ -293,9 +293,19 @@ pub fn write_tensors(path: &Path, tensors: &[NamedTensor]) -> Result<()> {
 }
 
 pub fn serialize(tensors: &[NamedTensor], dtype: DType, label: &str) -> Result<Vec<u8>> {
-    let encoded: Vec<(String, Vec<usize>, Vec<u8>)> = tensors
+    serialize_with(tensors, |_| dtype, label)
+}
+
+/// [`serialize`] with each tensor's storage dtype chosen by its name.
+pub fn serialize_with(
+    tensors: &[NamedTensor],
+    dtype_of: impl Fn(&str) -> DType,
+    label: &str,
+) -> Result<Vec<u8>> {
+    let encoded: Vec<(String, Vec<usize>, Vec<u8>, DType)> = tensors
         .iter()
         .map(|t| {
+            let dtype = dtype_of(&t.name);
             let bytes: Vec<u8> = match dtype {
                 DType::F16 => t
                     .data
@@ -309,18 +319,18 @@ pub fn serialize(tensors: &[NamedTensor], dtype: DType, label: &str) -> Result<V
                     .collect(),
                 _ => bytemuck::cast_slice(&t.data).to_vec(),
             };
-            (t.name.clone(), t.shape.clone(), bytes)
+            (t.name.clone(), t.shape.clone(), bytes, dtype)
         })
         .collect();
-    let st_dtype = match dtype {
+    let st_dtype = |dtype: &DType| match dtype {
         DType::F16 => safetensors::Dtype::F16,
         DType::BF16 => safetensors::Dtype::BF16,
         _ => safetensors::Dtype::F32,
     };
     let views: Vec<(String, safetensors::tensor::TensorView<'_>)> = encoded
         .iter()
-        .map(|(n, s, b)| {
-            safetensors::tensor::TensorView::new(st_dtype, s.clone(), b)
+        .map(|(n, s, b, d)| {
+            safetensors::tensor::TensorView::new(st_dtype(d), s.clone(), b)
                 .map(|v| (n.clone(), v))
                 .map_err(|e| file_err(Path::new(label), format!("tensor `{n}`: {e}")))
         })

@@ -31,9 +31,11 @@ use crate::tokenizer::TextTokenizer;
 pub mod act_file;
 pub mod config;
 pub mod init;
+pub mod pack;
 
 pub use config::{EncoderSource, Ensembling, ParaVlaConfig, FORMAT_VERSION};
 pub use init::{init, InitOptions, Preset};
+pub use pack::{pack, PackOptions};
 
 /// Mean/std normalisation of states and actions (`normalization.{state,action}.{mean,std}`).
 #[derive(Clone, Debug)]
