@@ -73,7 +73,9 @@ pub fn init(c: InitCommand) -> Result<()> {
                 .ok()
                 .filter(|v: &Vec<usize>| v.len() == 3)
                 .with_context(|| {
-                    format!("--text-encoder-scratch {s:?}: expected LAYERS,HIDDEN,HEADS (e.g. 2,64,4)")
+                    format!(
+                        "--text-encoder-scratch {s:?}: expected LAYERS,HIDDEN,HEADS (e.g. 2,64,4)"
+                    )
                 })?;
             Some((v[0], v[1], v[2]))
         }

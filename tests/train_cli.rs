@@ -174,7 +174,10 @@ fn train_grad_through_a_text_encoder_from_scratch_matches_jax() {
         "6",
     ]));
     let te = std::fs::read_to_string(policy.join("text_encoder/config.json")).unwrap();
-    assert!(te.contains("\"bert\"") && te.contains("\"hidden_size\": 24"), "{te}");
+    assert!(
+        te.contains("\"bert\"") && te.contains("\"hidden_size\": 24"),
+        "{te}"
+    );
     // three samples of 5, 1 and 3 tokens; id 7 repeats inside and across samples (its
     // embedding row sums their gradients)
     let (n, nv, dv, l, s, c, a) = (3, 10, 48, 5, 8, 16, 7);
@@ -213,13 +216,29 @@ fn train_grad_through_a_text_encoder_from_scratch_matches_jax() {
     let bytes = st::read(&grads);
     let g = SafeTensors::deserialize(&bytes).unwrap();
     let word = st::f32s(&g, "grad.text_encoder.embeddings.word_embeddings.weight");
-    let row = |id: usize| word[id * 24..(id + 1) * 24].iter().map(|v| v.abs()).sum::<f32>();
-    assert!(row(7) > 0.0 && row(113) > 0.0 && row(8) == 0.0, "only the ids read get gradients");
+    let row = |id: usize| {
+        word[id * 24..(id + 1) * 24]
+            .iter()
+            .map(|v| v.abs())
+            .sum::<f32>()
+    };
+    assert!(
+        row(7) > 0.0 && row(113) > 0.0 && row(8) == 0.0,
+        "only the ids read get gradients"
+    );
     let r = reference_python("expert_grad.py", &[&policy, &batch, &grads]);
     println!("{}", text(&r));
-    assert!(r.status.success(), "against the JAX reference:\n{}", text(&r));
+    assert!(
+        r.status.success(),
+        "against the JAX reference:\n{}",
+        text(&r)
+    );
     // embeddings 3 + their norm 2, and 16 tensors per layer
-    assert!(text(&r).contains("(37 of the text encoder): ok"), "{}", text(&r));
+    assert!(
+        text(&r).contains("(37 of the text encoder): ok"),
+        "{}",
+        text(&r)
+    );
 }
 
 /// One scripted demonstration at 112² (recorded once per test process).
@@ -479,7 +498,11 @@ fn a_text_encoder_from_scratch_trains_saves_and_resumes() {
     };
     let (before, after) = (table(&init), table(&run.join("final")));
     let changed = before.iter().zip(&after).filter(|(x, y)| x != y).count();
-    assert!(changed > 0 && changed < before.len(), "{changed} of {} changed", before.len());
+    assert!(
+        changed > 0 && changed < before.len(),
+        "{changed} of {} changed",
+        before.len()
+    );
     // the trained policy loads its trained encoder and acts
     assert!(act_on_demo(&run.join("final"), 10, &d).is_finite());
     // resume from step 3: steps 4-6 again, the same records
@@ -498,7 +521,11 @@ fn a_text_encoder_from_scratch_trains_saves_and_resumes() {
         whole.iter().map(strip).collect::<Vec<_>>(),
         resumed.iter().map(strip).collect::<Vec<_>>()
     );
-    assert_eq!(table(&run.join("final")), after, "the resumed run ends on the same weights");
+    assert_eq!(
+        table(&run.join("final")),
+        after,
+        "the resumed run ends on the same weights"
+    );
 }
 
 #[test]

@@ -277,13 +277,7 @@ impl BertTrainable {
         let d = self.config.hidden_size;
         let shape = [tape.batch, tape.len, d];
         let mut dx = dy.reshape(&shape)?;
-        for ((layer, g), t) in self
-            .layers
-            .iter()
-            .zip(&grad.layers)
-            .zip(&tape.layers)
-            .rev()
-        {
+        for ((layer, g), t) in self.layers.iter().zip(&grad.layers).zip(&tape.layers).rev() {
             let dr2 = layer.ln2.backward(rec, &t.r2, &dx, &g.ln2)?;
             let dm = layer.mlp.backward(rec, &t.mlp, &dr2, &g.mlp)?;
             let dx1 = ops::add(rec, &dr2, &dm.reshape(&shape)?)?;
@@ -297,7 +291,9 @@ impl BertTrainable {
             )?;
             dx = ops::add(rec, &dr1, &da.reshape(&shape)?)?;
         }
-        let de = self.embed_norm.backward(rec, &tape.e, &dx, &grad.embed_norm)?;
+        let de = self
+            .embed_norm
+            .backward(rec, &tape.e, &dx, &grad.embed_norm)?;
         let rows = de.reshape(&[tape.batch * tape.len, d])?;
         ops::embedding_backward(rec, &tape.ids, &rows, &grad.word)?;
         ops::embedding_backward(rec, &tape.positions, &rows, &grad.position)?;

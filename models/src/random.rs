@@ -136,10 +136,25 @@ pub fn bert_hf_config(c: &BertConfig) -> serde_json::Value {
 pub fn bert_tensors(c: &BertConfig, seed: u64) -> Vec<NamedTensor> {
     let (d, f) = (c.hidden_size, c.intermediate_size);
     let mut r = RandomTensors::new(seed);
-    r.push("embeddings.word_embeddings.weight".into(), vec![c.vocab_size, d], 0.02, 0.0);
+    r.push(
+        "embeddings.word_embeddings.weight".into(),
+        vec![c.vocab_size, d],
+        0.02,
+        0.0,
+    );
     r.tensors[0].data[..d].fill(0.0); // pad_token_id 0
-    r.push("embeddings.position_embeddings.weight".into(), vec![c.max_position_embeddings, d], 0.02, 0.0);
-    r.push("embeddings.token_type_embeddings.weight".into(), vec![c.type_vocab_size, d], 0.02, 0.0);
+    r.push(
+        "embeddings.position_embeddings.weight".into(),
+        vec![c.max_position_embeddings, d],
+        0.02,
+        0.0,
+    );
+    r.push(
+        "embeddings.token_type_embeddings.weight".into(),
+        vec![c.type_vocab_size, d],
+        0.02,
+        0.0,
+    );
     let norm = |r: &mut RandomTensors, p: String| {
         r.push(format!("{p}.weight"), vec![d], 0.0, 1.0);
         r.push(format!("{p}.bias"), vec![d], 0.0, 0.0);

@@ -161,7 +161,12 @@ pub fn loss_and_gradients(
             let tt = TextTraining::load(ctx, &src)?;
             tt.grads.zero(&mut rec)?;
             let seqs: Vec<Vec<u32>> = (0..n)
-                .map(|i| ids[i * l..i * l + lens[i]].iter().map(|v| *v as u32).collect())
+                .map(|i| {
+                    ids[i * l..i * l + lens[i]]
+                        .iter()
+                        .map(|v| *v as u32)
+                        .collect()
+                })
                 .collect();
             let (y, tape) = tt.model.forward_train(&mut rec, &TokenBatch::pad(&seqs))?;
             tb.set_text(y)?;

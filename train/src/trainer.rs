@@ -14,9 +14,9 @@ use engine::ops::{self, AdamW};
 use engine::{DType, Recorder, Tensor};
 use models::bert_train::BertTrainable;
 use models::checkpoint::{self, Checkpoint, NamedTensor};
-use models::t5::TokenBatch;
 use models::expert::{Expert, Sample, TrainBatch};
 use models::paravla::{EncoderSource, Normalization, ParaVla};
+use models::t5::TokenBatch;
 
 use crate::config::{OptimizerConfig, TrainConfig};
 use crate::dataset::Dataset;
@@ -236,7 +236,9 @@ impl Trainer {
         }
         let mut optimizer = Optimizer::new(e, &config.optimizer, config.micro_batch)?;
         if config.train_text_encoder {
-            let folder = policy.text_encoder_folder().filter(|_| policy.text.kind() == "bert");
+            let folder = policy
+                .text_encoder_folder()
+                .filter(|_| policy.text.kind() == "bert");
             let Some(folder) = folder else {
                 return Err(invalid(format!(
                     "{}: train_text_encoder needs a BERT text encoder folder (this one is {})",

@@ -83,7 +83,9 @@ fn step(micro: usize, lr: f64) -> (f32, Vec<f32>, Vec<f32>, Vec<f32>) {
     let o = Optimizer::new(&e, &OptimizerConfig::default(), micro).unwrap();
     let d = data(&c, 5);
     let mut rec = ctx().recorder("step");
-    let (loss, coef) = o.record_step(&mut rec, &e, &samples(&d), &[], lr, 1).unwrap();
+    let (loss, coef) = o
+        .record_step(&mut rec, &e, &samples(&d), &[], lr, 1)
+        .unwrap();
     let (rl, rc) = (rec.read(&loss), rec.read(&coef));
     rec.submit();
     let (l, cf) = (rl.wait().unwrap()[0], rc.wait().unwrap());

@@ -153,7 +153,10 @@ mod tests {
     #[test]
     fn relative_paths() {
         let r = |a: &str, b: &str| relative(Path::new(a), Path::new(b)).display().to_string();
-        assert_eq!(r("/r/checkpoints/m", "/r/third_party/enc"), "../../third_party/enc");
+        assert_eq!(
+            r("/r/checkpoints/m", "/r/third_party/enc"),
+            "../../third_party/enc"
+        );
         assert_eq!(r("/r/a", "/r/a/b"), "b");
         assert_eq!(r("/x/y", "/z"), "../../z");
     }

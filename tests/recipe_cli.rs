@@ -1,0 +1,171 @@
+//! `scripts/reproduce_mini.sh --quick` end to end with this build's binary: sampled starts,
+//! demonstrations from them, ParaVLA-mini over the pretrained all-MiniLM-L6-v2 and the control
+//! (a text tower from scratch) trained, packed, evaluated on official init states and reported
+//! against each other; the trained policy's open-loop action error on its own training frames
+//! is below the untrained policy's.
+
+mod common;
+use std::collections::HashMap;
+use std::path::Path;
+
+use common::{cli, ok, tmp};
+use safetensors::SafeTensors;
+use testkit::json;
+use testkit::st::{self, Data};
+
+/// Mean |chunk − demonstrated actions| / action std of `policy` on frames `ts` of a
+/// demonstration (one batched `paravla act`, the same flow noise for every policy).
+fn open_loop_error(policy: &Path, episode: &Path, ts: &[usize], size: usize, dir: &Path) -> f64 {
+    let bytes = st::read(episode);
+    let ep = SafeTensors::deserialize(&bytes).unwrap();
+    let (_, header) = SafeTensors::read_metadata(&bytes).unwrap();
+    let instruction = header.metadata().as_ref().unwrap()["instruction"].clone();
+    let frame = size * size * 3;
+    let (state, action) = (st::f32s(&ep, "state"), st::f64s(&ep, "action"));
+    let (av, wr) = (
+        ep.tensor("agentview").unwrap().data(),
+        ep.tensor("wrist").unwrap().data(),
+    );
+    let pick = |v: &[u8]| -> Vec<u8> {
+        ts.iter()
+            .flat_map(|&t| v[t * frame..(t + 1) * frame].to_vec())
+            .collect()
+    };
+    let b = ts.len();
+    let obs = dir.join("obs.safetensors");
+    let meta: HashMap<String, String> = [(
+        "instructions".to_string(),
+        serde_json::to_string(&vec![&instruction; b]).unwrap(),
+    )]
+    .into();
+    st::write(
+        &obs,
+        vec![
+            (
+                "state",
+                vec![b, 8],
+                Data::F32(
+                    ts.iter()
+                        .flat_map(|&t| state[t * 8..(t + 1) * 8].to_vec())
+                        .collect(),
+                ),
+            ),
+            ("agentview", vec![b, size, size, 3], Data::U8(pick(av))),
+            ("wrist", vec![b, size, size, 3], Data::U8(pick(wr))),
+        ],
+        Some(meta),
+    );
+    let out = dir.join("act.safetensors");
+    ok(&cli().output(&[
+        "act",
+        "--policy",
+        policy.to_str().unwrap(),
+        "--obs",
+        obs.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]));
+    let ab = st::read(&out);
+    let chunk = st::f32s(&SafeTensors::deserialize(&ab).unwrap(), "chunk");
+    let wb = st::read(&policy.join("model.safetensors"));
+    let std = st::f32s(
+        &SafeTensors::deserialize(&wb).unwrap(),
+        "normalization.action.std",
+    );
+    let steps = action.len() / 7;
+    let (mut err, mut count) = (0.0, 0);
+    for (i, &t) in ts.iter().enumerate() {
+        for k in 0..16.min(steps - t) {
+            for j in 0..7 {
+                let got = chunk[(i * 16 + k) * 7 + j] as f64;
+                err += ((got - action[(t + k) * 7 + j]) / std[j] as f64).abs();
+                count += 1;
+            }
+        }
+    }
+    err / count as f64
+}
+
+#[test]
+fn the_quick_mini_recipe_trains_packs_evaluates_and_reports_both_models() {
+    let d = tmp("recipe");
+    let out = d.join("mini");
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let r = std::process::Command::new("bash")
+        .arg(root.join("scripts/reproduce_mini.sh"))
+        .arg("--quick")
+        .env("OUT", &out)
+        .env("BIN", env!("CARGO_BIN_EXE_paravla"))
+        .current_dir(root)
+        .output()
+        .unwrap();
+    let log = format!(
+        "{}{}",
+        String::from_utf8_lossy(&r.stdout),
+        String::from_utf8_lossy(&r.stderr)
+    );
+    println!("{log}");
+    assert!(r.status.success(), "the quick recipe failed:\n{log}");
+
+    // both models were trained on the two tasks' canonical instructions only
+    for name in ["paravla-mini", "paravla-mini-control"] {
+        let packed = out.join("packed").join(name);
+        let t = json(&packed.join("training.json"));
+        let mut got: Vec<&str> = t["trained_on_instructions"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_str().unwrap())
+            .collect();
+        got.sort();
+        assert_eq!(
+            got,
+            ["put the bowl on the plate", "put the bowl on the stove"],
+            "{name}"
+        );
+        assert!(packed.join("train.toml").is_file());
+        let cfg = json(&packed.join("config.json"));
+        assert_eq!(cfg["flow"]["steps"], 10, "{name}");
+        let text = cfg["text_encoder"]["path"].as_str().unwrap().to_string();
+        if name == "paravla-mini" {
+            // linked, not copied: setup fetches it
+            let linked = packed.join(&text).canonicalize().unwrap();
+            assert_eq!(
+                linked,
+                root.join("third_party/all-MiniLM-L6-v2")
+                    .canonicalize()
+                    .unwrap()
+            );
+        } else {
+            // the tower trained from scratch travels with the checkpoint
+            assert_eq!(text, "text_encoder");
+            assert!(packed.join("text_encoder/model.safetensors").is_file());
+        }
+    }
+    // evaluated on the same episodes, reported against each other
+    for dir in [out.clone(), out.join("control")] {
+        let lines = std::fs::read_to_string(dir.join("canonical.jsonl")).unwrap();
+        assert_eq!(lines.lines().count(), 2, "{}", dir.display());
+        let report = std::fs::read_to_string(dir.join("report.md")).unwrap();
+        assert!(report.contains("Paraphrase drop"), "{report}");
+    }
+    let cmp = std::fs::read_to_string(out.join("comparison.md")).unwrap();
+    assert_eq!(cmp.matches("McNemar").count(), 2, "{cmp}");
+
+    // the trained policy follows its own demonstrations better than the untrained one
+    let episode = std::fs::read_dir(out.join("demos/task1/episodes"))
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .min()
+        .unwrap();
+    let ts = [0, 10, 20, 30];
+    let trained = open_loop_error(&out.join("packed/paravla-mini"), &episode, &ts, 98, &d);
+    let untrained = open_loop_error(&out.join("init"), &episode, &ts, 98, &d);
+    println!(
+        "open-loop |chunk − demonstration| / std: trained {trained:.3}, untrained {untrained:.3}"
+    );
+    assert!(
+        trained < 0.8 * untrained,
+        "trained {trained}, untrained {untrained}"
+    );
+}
