@@ -15,6 +15,38 @@ pub enum ProbeCommand {
     Audit(AuditArgs),
     /// The audit metrics from saved arrays (the file `probe audit` writes, or your own).
     Score(ScoreArgs),
+    /// Activation patching on Goal-100's fixed observations: at each patch point the policy
+    /// declares, canonical → paraphrase (recovery), wrong → canonical (task control) and the
+    /// identity patch.
+    Patch(PatchArgs),
+}
+
+#[derive(Args)]
+pub struct PatchArgs {
+    /// A policy that declares patch points (a ParaVLA checkpoint folder).
+    #[arg(long)]
+    policy: String,
+    /// Output folder: patch.json, patch.md.
+    #[arg(long)]
+    out: PathBuf,
+    /// Init states of the test cases (Goal-100: 0-9), as A-B or a comma list.
+    #[arg(long, default_value = "0-9")]
+    inits: String,
+    /// Only these patch points (comma-separated; default: every point the policy declares).
+    #[arg(long, value_delimiter = ',')]
+    points: Vec<String>,
+    /// The flow-noise seed of every call (the seed's 35), step 0.
+    #[arg(long, default_value_t = 35)]
+    seed: u64,
+    #[arg(long, default_value_t = 10)]
+    wait_steps: usize,
+    #[command(flatten)]
+    device: crate::DeviceArgs,
+    /// LIBERO asset folder (default $PARAVLA_LIBERO_ASSETS or third_party/libero-assets).
+    #[arg(long)]
+    assets: Option<PathBuf>,
+    #[arg(long)]
+    quiet: bool,
 }
 
 #[derive(Args)]
@@ -59,6 +91,7 @@ pub fn run(c: ProbeCommand) -> Result<()> {
     match c {
         ProbeCommand::Audit(a) => audit(a),
         ProbeCommand::Score(a) => score(a),
+        ProbeCommand::Patch(a) => patch(a),
     }
 }
 
@@ -194,5 +227,65 @@ fn score(a: ScoreArgs) -> Result<()> {
     } else {
         print!("{}", table(&s, x.k));
     }
+    Ok(())
+}
+
+fn patch(a: PatchArgs) -> Result<()> {
+    let cfg = probe::PatchConfig {
+        inits: index_list(&a.inits, "--inits")?,
+        wait_steps: a.wait_steps,
+        seed: a.seed,
+        points: a.points.clone(),
+    };
+    let scene = sim::Scene::load(
+        &a.assets
+            .clone()
+            .unwrap_or_else(sim::scene::default_assets_dir),
+    )?;
+    let mut policy = crate::policies(&a.device)?.load(&a.policy)?;
+    std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
+    let quiet = a.quiet;
+    let scores = probe::patch(&scene, policy.as_mut(), &cfg, |done, total| {
+        if !quiet {
+            eprint!("\rpatch: {done}/{total} observations");
+        }
+    })?;
+    if !quiet {
+        eprintln!();
+    }
+    let mut md = format!(
+        "# Activation patching of {} on Goal-100\n\nFixed observations (init states {:?}, noise seed {}); d(x, y) = mean ‖x − y‖₂ over raw action chunks.\n\n| point | recovery (canonical → paraphrase) | task control (wrong → canonical) | identity d | d(p, c) | d(p←c, c) | d(c, w) | d(c←w, w) |\n|---|---|---|---|---|---|---|---|\n",
+        policy.id(),
+        cfg.inits,
+        cfg.seed
+    );
+    for s in &scores {
+        md += &format!(
+            "| {} | {:.4} | {:.4} | {:.2e} | {:.4} | {:.4} | {:.4} | {:.4} |\n",
+            s.point,
+            s.recovery,
+            s.task_control,
+            s.identity,
+            s.d_para,
+            s.d_patched,
+            s.d_wrong,
+            s.d_controlled
+        );
+    }
+    print!("{md}");
+    let report = json!({
+        "policy": policy.id(),
+        "identity": policy.identity(),
+        "inits": cfg.inits,
+        "seed": cfg.seed,
+        "wait_steps": cfg.wait_steps,
+        "points": scores,
+    });
+    std::fs::write(
+        a.out.join("patch.json"),
+        serde_json::to_string_pretty(&report)? + "\n",
+    )?;
+    std::fs::write(a.out.join("patch.md"), &md)?;
+    eprintln!("patching of {} -> {}", policy.id(), a.out.display());
     Ok(())
 }

@@ -179,3 +179,82 @@ fn probe_audit_runs_end_to_end_on_a_tiny_checkpoint() {
     assert!(!o.status.success());
     assert!(String::from_utf8_lossy(&o.stderr).contains("disjoint"));
 }
+
+/// Activation patching at the text route of a tiny checkpoint: the identity patch changes no
+/// bit; patching every block's text K/V from the other instruction gives that instruction's
+/// chunk (recovery and task control 1); one block alone lies in between; a policy without
+/// patch points is refused by name.
+#[test]
+fn probe_patch_is_exact_at_the_identity_and_the_whole_route() {
+    let d = tmp("probe-patch");
+    let ck = common::init_tiny(&d, 4, &["--image-size", "56"]);
+    let out = d.join("patch");
+    ok(&in_scene(&[
+        "probe",
+        "patch",
+        "--policy",
+        ck.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--inits",
+        "0",
+        "--quiet",
+    ]));
+    let report = testkit::json(&out.join("patch.json"));
+    let points = report["points"].as_array().unwrap();
+    let names: Vec<&str> = points
+        .iter()
+        .map(|p| p["point"].as_str().unwrap())
+        .collect();
+    assert_eq!(names, ["text_kv", "block0.text_kv", "block1.text_kv"]);
+    for p in points {
+        assert_eq!(p["n"], 10);
+        assert_eq!(p["identity"].as_f64().unwrap(), 0.0, "{p}");
+        assert!(
+            p["d_para"].as_f64().unwrap() > 0.0,
+            "the paraphrase changes the chunk: {p}"
+        );
+    }
+    let whole = &points[0];
+    assert!(whole["d_patched"].as_f64().unwrap() < 1e-6, "{whole}");
+    assert!(whole["d_controlled"].as_f64().unwrap() < 1e-6, "{whole}");
+    assert!(
+        (whole["recovery"].as_f64().unwrap() - 1.0).abs() < 1e-6,
+        "{whole}"
+    );
+    for p in &points[1..] {
+        let r = p["recovery"].as_f64().unwrap();
+        assert!(
+            r.is_finite() && r < 1.0 - 1e-6,
+            "one block alone is not the whole route: {p}"
+        );
+    }
+    assert!(std::fs::read_to_string(out.join("patch.md"))
+        .unwrap()
+        .contains("| block1.text_kv |"));
+    let o = in_scene(&[
+        "probe",
+        "patch",
+        "--policy",
+        "noop",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(!o.status.success());
+    assert!(
+        String::from_utf8_lossy(&o.stderr).contains("no patch points"),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let o = in_scene(&[
+        "probe",
+        "patch",
+        "--policy",
+        ck.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--points",
+        "block9.text_kv",
+    ]);
+    assert!(String::from_utf8_lossy(&o.stderr).contains("no patch point `block9.text_kv`"));
+}

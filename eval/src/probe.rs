@@ -566,6 +566,164 @@ pub fn audit(
     })
 }
 
+/// `probe patch` (docs/probes.md): Goal-100's fixed observations, the canonical (c),
+/// paraphrase (p) and wrong-task (w) runs, and at every patch point three patched runs:
+/// p with c's state there (recoverability), c with w's (task control) and c with its own
+/// (identity, which must change nothing). With d(x, y) = mean_n ‖x_n − y_n‖₂ on raw chunks:
+///
+/// ```text
+/// recovery     = 1 − d(p←c, c) / d(p, c)
+/// task control = 1 − d(c←w, w) / d(c, w)
+/// identity     = d(c←c, c)
+/// ```
+#[derive(Clone, Debug)]
+pub struct PatchConfig {
+    pub inits: Vec<usize>,
+    pub wait_steps: usize,
+    pub seed: u64,
+    /// The points to patch (empty: every point the policy declares).
+    pub points: Vec<String>,
+}
+
+impl Default for PatchConfig {
+    fn default() -> Self {
+        PatchConfig {
+            inits: (0..10).collect(),
+            wait_steps: 10,
+            seed: 35,
+            points: Vec::new(),
+        }
+    }
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct PatchScores {
+    pub point: String,
+    pub n: usize,
+    pub recovery: f64,
+    pub task_control: f64,
+    pub identity: f64,
+    /// d(p, c), d(p←c, c), d(c, w), d(c←w, w).
+    pub d_para: f64,
+    pub d_patched: f64,
+    pub d_wrong: f64,
+    pub d_controlled: f64,
+}
+
+/// Runs the patching probe; `progress(done, total)` after each case.
+pub fn patch(
+    scene: &Scene,
+    policy: &mut dyn Policy,
+    cfg: &PatchConfig,
+    mut progress: impl FnMut(usize, usize),
+) -> Result<Vec<PatchScores>> {
+    let tasks = goal100_instructions()?;
+    let declared = policy.patch_points();
+    if declared.is_empty() {
+        return Err(Error::Invalid(format!(
+            "{} declares no patch points (ParaVLA checkpoints do: text_kv, block<l>.text_kv)",
+            policy.id()
+        )));
+    }
+    let points = if cfg.points.is_empty() {
+        declared.clone()
+    } else {
+        if let Some(p) = cfg.points.iter().find(|p| !declared.contains(p)) {
+            return Err(Error::Invalid(format!(
+                "{}: no patch point `{p}` (it has {})",
+                policy.id(),
+                declared.join(", ")
+            )));
+        }
+        cfg.points.clone()
+    };
+    let mut world = World::new(scene, &scene.tasks[0])?;
+    let mut observer = Observer::new(scene, policy.frame_size(), false)?;
+    let pid = policy.id();
+    let pol_err = |e: policy::PolicyError| Error::Policy {
+        policy: pid.clone(),
+        message: e.to_string(),
+    };
+    let flat = |c: Vec<policy::Action>| -> Vec<f64> { c.into_iter().flatten().collect() };
+    let d = |x: &[f64], y: &[f64]| dist(x, y);
+    // per point: Σ d(p, c), Σ d(p←c, c), Σ d(c, w), Σ d(c←w, w), Σ d(c←c, c)
+    let mut sums = vec![[0.0f64; 5]; points.len()];
+    let total = tasks.len() * cfg.inits.len();
+    let mut n = 0;
+    for (t, ti) in tasks.iter().enumerate() {
+        for &i in &cfg.inits {
+            let (f, s) = first_observation(scene, &mut world, &mut observer, t, i, cfg.wait_steps)?;
+            let obs = |text: &str, env| Observation {
+                env,
+                episode_seed: cfg.seed,
+                step: 0,
+                task_id: t,
+                instruction: text.to_string(),
+                state: s,
+                frames: f.clone(),
+                privileged: None,
+            };
+            let base = [
+                obs(&ti.canonical, 0),
+                obs(&ti.paraphrase, 1),
+                obs(&ti.wrong, 2),
+            ];
+            let mut r = policy
+                .raw_chunks(&base)
+                .map_err(pol_err)?
+                .into_iter()
+                .map(flat);
+            let (c, p, w) = (r.next().unwrap(), r.next().unwrap(), r.next().unwrap());
+            let batch = [
+                obs(&ti.paraphrase, 0),
+                obs(&ti.canonical, 1),
+                obs(&ti.canonical, 2),
+            ];
+            let sources = [ti.canonical.clone(), ti.wrong.clone(), ti.canonical.clone()];
+            for (k, point) in points.iter().enumerate() {
+                let out = policy
+                    .raw_chunks_patched(&batch, &sources, point)
+                    .map_err(pol_err)?;
+                if out.len() != 3 {
+                    return Err(Error::Invalid(format!(
+                        "{} patched chunks for 3 observations",
+                        out.len()
+                    )));
+                }
+                let mut o = out.into_iter().map(flat);
+                let (pc, cw, cc) = (o.next().unwrap(), o.next().unwrap(), o.next().unwrap());
+                for (v, x) in sums[k].iter_mut().zip([
+                    d(&p, &c),
+                    d(&pc, &c),
+                    d(&c, &w),
+                    d(&cw, &w),
+                    d(&cc, &c),
+                ]) {
+                    *v += x;
+                }
+            }
+            n += 1;
+            progress(n, total);
+        }
+    }
+    let m = n.max(1) as f64;
+    Ok(points
+        .into_iter()
+        .zip(sums)
+        .map(|(point, s)| PatchScores {
+            point,
+            n,
+            recovery: 1.0 - s[1] / s[0].max(1e-12),
+            task_control: 1.0 - s[3] / s[2].max(1e-12),
+            identity: s[4] / m,
+            d_para: s[0] / m,
+            d_patched: s[1] / m,
+            d_wrong: s[2] / m,
+            d_controlled: s[3] / m,
+        })
+        .collect())
+}
+
 /// The stage-aligned figure: R and Retrieval@1 at each hidden capture point in depth order,
 /// the trace and the final action chunk as isolated points at the right (SVG).
 pub fn depth_svg(points: &[(String, Scores)]) -> String {

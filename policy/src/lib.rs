@@ -116,6 +116,25 @@ pub trait Policy {
     fn probe(&mut self, _obs: &[Observation]) -> Option<Result<Probe, PolicyError>> {
         None
     }
+    /// The points where [`Policy::raw_chunks_patched`] can substitute the state another
+    /// instruction gives the same observation (activation patching, docs/probes.md); empty for
+    /// policies without.
+    fn patch_points(&self) -> Vec<String> {
+        Vec::new()
+    }
+    /// [`Policy::raw_chunks`], with the state at `point` of observation i taken from a run of
+    /// the same observation with instruction `sources[i]`.
+    fn raw_chunks_patched(
+        &mut self,
+        _obs: &[Observation],
+        _sources: &[String],
+        point: &str,
+    ) -> Result<Vec<Vec<Action>>, PolicyError> {
+        Err(PolicyError(format!(
+            "{} has no patch points (asked for `{point}`)",
+            self.id()
+        )))
+    }
     /// [`Policy::act`] with one result per environment, for policies where one environment can
     /// fail alone (a remote server's connection lost mid-episode): the runner records that
     /// episode as an error and goes on. An `Err` of the whole call stops the run.

@@ -25,6 +25,9 @@ pub struct KeyValues {
     pub len: usize,
     pub batch_stride: usize,
     pub mask: Option<Tensor>,
+    /// Per block key masks, where blocks read texts of different lengths (a patched run:
+    /// [`Expert::batch_text_blocks`]); they replace `mask`.
+    pub block_masks: Option<Vec<Tensor>>,
 }
 
 impl KeyValues {
@@ -34,7 +37,10 @@ impl KeyValues {
             kv: &self.kv[l],
             len: self.len,
             batch_stride: self.batch_stride,
-            mask: self.mask.as_ref(),
+            mask: match &self.block_masks {
+                Some(m) => Some(&m[l]),
+                None => self.mask.as_ref(),
+            },
         }
     }
 }
@@ -176,6 +182,7 @@ impl Expert {
             len: nv,
             batch_stride: nv * 2 * c.width,
             mask: None,
+            block_masks: None,
         })
     }
 
@@ -233,14 +240,48 @@ impl Expert {
                 len: kvs[0][0].rows(),
                 batch_stride: 0,
                 mask: None,
+                block_masks: None,
             });
         }
-        let b = kvs.len();
-        let lmax = kvs.iter().map(|t| t[0].rows()).max().unwrap_or(1);
-        let mut mask = vec![0u32; b * lmax];
-        for (i, t) in kvs.iter().enumerate() {
-            mask[i * lmax..i * lmax + t[0].rows()].fill(1);
+        let blocks: Vec<Vec<&Tensor>> = kvs.iter().map(|kv| kv.iter().collect()).collect();
+        self.batch_text_blocks(rec, &blocks)
+    }
+
+    /// The text K/V of a batch whose samples may read different texts in different blocks
+    /// (activation patching: block l of sample i from another instruction's K/V): each block
+    /// padded to the longest text of the batch, with its own key mask where lengths differ
+    /// between blocks.
+    pub fn batch_text_blocks(&self, rec: &mut Recorder, kvs: &[Vec<&Tensor>]) -> Result<KeyValues> {
+        let c = &self.config;
+        let width = 2 * c.width;
+        for kv in kvs {
+            if kv.len() != c.blocks || kv.iter().any(|t| t.cols() != width || t.rows() == 0) {
+                return Err(input_err(
+                    "text keys/values",
+                    format!(
+                        "{} tensors {:?}, expected {} blocks of (L, {width})",
+                        kv.len(),
+                        kv.first().map(|t| t.shape().to_vec()),
+                        c.blocks
+                    ),
+                ));
+            }
         }
+        let b = kvs.len();
+        let lmax = kvs
+            .iter()
+            .flat_map(|t| t.iter().map(|x| x.rows()))
+            .max()
+            .unwrap_or(1);
+        let mask_of = |l: usize| {
+            let mut mask = vec![0u32; b * lmax];
+            for (i, t) in kvs.iter().enumerate() {
+                mask[i * lmax..i * lmax + t[l].rows()].fill(1);
+            }
+            mask
+        };
+        let mask = mask_of(0);
+        let per_block = (1..c.blocks).any(|l| mask_of(l) != mask);
         let mut out = Vec::with_capacity(c.blocks);
         for l in 0..c.blocks {
             let kv = self
@@ -263,11 +304,19 @@ impl Expert {
             }
             out.push(kv);
         }
+        let block_masks = per_block
+            .then(|| {
+                (0..c.blocks)
+                    .map(|l| self.ctx.upload_u32(&[b, lmax], &mask_of(l)))
+                    .collect::<std::result::Result<Vec<_>, _>>()
+            })
+            .transpose()?;
         Ok(KeyValues {
             kv: out,
             len: lmax,
             batch_stride: lmax * width,
             mask: Some(self.ctx.upload_u32(&[b, lmax], &mask)?),
+            block_masks,
         })
     }
 
@@ -467,6 +516,7 @@ impl Expert {
                         len * 2 * c.width
                     },
                     mask: mask.cloned(),
+                    block_masks: None,
                 };
                 &own_text
             }
@@ -525,6 +575,7 @@ impl Expert {
                         len: *len,
                         batch_stride: if t5.shape()[0] == 1 { 0 } else { len * width },
                         mask: mask.map(|m| (*m).clone()),
+                        block_masks: None,
                     })
                 }
             })

@@ -388,13 +388,13 @@ impl ParaVla {
     /// One batched model call: the raw action chunks (B, C, A) in action units, before
     /// ensembling (one submit, plus one per batch of new instructions).
     pub fn chunks(&mut self, obs: &[Observation]) -> Result<Vec<Vec<Vec<f64>>>> {
-        Ok(self.call(obs, None, false)?.0)
+        Ok(self.call(obs, None, false, None)?.0)
     }
 
     /// The seed's probe trace: one velocity evaluation v(x = ε, t) per observation, ε the
     /// call's flow noise, in the expert's normalised units (B, C, A).
     pub fn velocity_trace(&mut self, obs: &[Observation], t: f64) -> Result<Vec<Vec<Vec<f64>>>> {
-        Ok(self.call(obs, Some(t), false)?.0)
+        Ok(self.call(obs, Some(t), false, None)?.0)
     }
 
     /// [`ParaVla::velocity_trace`] with the expert's capture points of that evaluation: per
@@ -405,7 +405,47 @@ impl ParaVla {
         obs: &[Observation],
         t: f64,
     ) -> Result<(Vec<Vec<Vec<f64>>>, Vec<(String, Vec<Vec<f64>>)>)> {
-        self.call(obs, Some(t), true)
+        self.call(obs, Some(t), true, None)
+    }
+
+    /// Activation patching at the text route (docs/probes.md): the raw chunks (B, C, A) of
+    /// `obs`, with every block in `blocks` reading the text K/V of `sources[i]` (the same
+    /// observation's other instruction) instead of its own; the other blocks and everything
+    /// else as in [`ParaVla::chunks`]. Patching with the observation's own instruction gives
+    /// exactly [`ParaVla::chunks`].
+    pub fn chunks_patched(
+        &mut self,
+        obs: &[Observation],
+        sources: &[String],
+        blocks: &[usize],
+    ) -> Result<Vec<Vec<Vec<f64>>>> {
+        if sources.len() != obs.len() {
+            return Err(input_err(
+                "patch",
+                format!(
+                    "{} source instructions for {} observations",
+                    sources.len(),
+                    obs.len()
+                ),
+            ));
+        }
+        let n = self.expert.config.blocks;
+        if let Some(l) = blocks.iter().find(|l| **l >= n) {
+            return Err(input_err(
+                "patch",
+                format!("block {l}: the expert has blocks 0..{n}"),
+            ));
+        }
+        Ok(self.call(obs, None, false, Some((sources, blocks)))?.0)
+    }
+
+    /// The points [`ParaVla::chunks_patched`] patches: the whole text route (`text_kv`: every
+    /// block's text K/V) and each block's alone (`block<l>.text_kv`).
+    pub fn text_patch_points(&self) -> Vec<(String, Vec<usize>)> {
+        let n = self.expert.config.blocks;
+        let mut out = vec![("text_kv".to_string(), (0..n).collect())];
+        out.extend((0..n).map(|l| (format!("block{l}.text_kv"), vec![l])));
+        out
     }
 
     #[allow(clippy::type_complexity)]
@@ -414,6 +454,7 @@ impl ParaVla {
         obs: &[Observation],
         velocity_at: Option<f64>,
         capture: bool,
+        patch: Option<(&[String], &[usize])>,
     ) -> Result<(Vec<Vec<Vec<f64>>>, Vec<(String, Vec<Vec<f64>>)>)> {
         let ec = self.expert.config.clone();
         let b = obs.len();
@@ -434,6 +475,10 @@ impl ParaVla {
         }
         let instructions: Vec<&str> = obs.iter().map(|o| o.instruction.as_str()).collect();
         let mut submits = self.ensure_text(&instructions)?;
+        if let Some((sources, _)) = patch {
+            let s: Vec<&str> = sources.iter().map(String::as_str).collect();
+            submits += self.ensure_text(&s)?;
+        }
         // frames of any (square) size: the preprocessing resizes them to `image_size` with the
         // checkpoint's filter; one batch shares one size
         let size = obs[0]
@@ -471,11 +516,32 @@ impl ParaVla {
             .collect();
         let key: Vec<String> = instructions.iter().map(|s| s.to_string()).collect();
         let mut rec = self.ctx.recorder("paravla control step");
-        if self
-            .batch_text
-            .as_ref()
-            .map(|(k, _)| k != &key)
-            .unwrap_or(true)
+        let patched = match patch {
+            None => None,
+            Some((sources, blocks)) => {
+                let kvs: Vec<Vec<&Tensor>> = (0..b)
+                    .map(|i| {
+                        (0..ec.blocks)
+                            .map(|l| {
+                                let from = if blocks.contains(&l) {
+                                    sources[i].as_str()
+                                } else {
+                                    instructions[i]
+                                };
+                                &self.text_kv[from][l]
+                            })
+                            .collect()
+                    })
+                    .collect();
+                Some(self.expert.batch_text_blocks(&mut rec, &kvs)?)
+            }
+        };
+        if patched.is_none()
+            && self
+                .batch_text
+                .as_ref()
+                .map(|(k, _)| k != &key)
+                .unwrap_or(true)
         {
             let kvs: Vec<&[Tensor]> = instructions
                 .iter()
@@ -488,7 +554,10 @@ impl ParaVla {
         let vis = self.record_vision(&mut rec, &frames, b, size)?;
         let state_t = self.ctx.upload_f32(&[b, ec.state_dim], &state)?;
         let noise_t = self.ctx.upload_f32(&[b, ec.chunk, ec.action_dim], &noise)?;
-        let text = &self.batch_text.as_ref().unwrap().1;
+        let text = match &patched {
+            Some(kv) => kv,
+            None => &self.batch_text.as_ref().unwrap().1,
+        };
         let mut captured: Vec<(String, Tensor)> = Vec::new();
         let x = match velocity_at {
             None => self.expert.sample(
@@ -617,6 +686,44 @@ impl Policy for ParaVla {
                         .collect(),
                 }),
         )
+    }
+
+    fn patch_points(&self) -> Vec<String> {
+        self.text_patch_points()
+            .into_iter()
+            .map(|(n, _)| n)
+            .collect()
+    }
+
+    fn raw_chunks_patched(
+        &mut self,
+        obs: &[Observation],
+        sources: &[String],
+        point: &str,
+    ) -> std::result::Result<Vec<Vec<Action>>, PolicyError> {
+        let Some((_, blocks)) = self
+            .text_patch_points()
+            .into_iter()
+            .find(|(n, _)| n == point)
+        else {
+            return Err(PolicyError(format!(
+                "{}: no patch point `{point}` (it has {})",
+                self.folder.display(),
+                self.patch_points().join(", ")
+            )));
+        };
+        let chunks = self
+            .chunks_patched(obs, sources, &blocks)
+            .map_err(|e| PolicyError(e.to_string()))?;
+        Ok(chunks
+            .iter()
+            .map(|chunk| {
+                chunk
+                    .iter()
+                    .map(|a| std::array::from_fn(|i| a[i]))
+                    .collect()
+            })
+            .collect())
     }
 
     fn raw_chunks(
