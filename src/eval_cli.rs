@@ -75,6 +75,12 @@ pub struct EvalArgs {
     seed: u64,
     #[arg(long, default_value_t = 300)]
     max_steps: usize,
+    /// Closed-loop activation patching at this point of the policy (`paravla probe patch`
+    /// lists them; ParaVLA: text_kv, block<l>.text_kv): every call also runs the task's
+    /// canonical instruction on the same observation and patches its state there into the
+    /// episode's run.
+    #[arg(long)]
+    patch: Option<String>,
     #[arg(long, default_value_t = 10)]
     wait_steps: usize,
     /// The GPU of model policies (built-in policies need none).
@@ -198,6 +204,20 @@ pub fn eval(a: EvalArgs) -> Result<()> {
         }
         policies.load(&a.policy)?
     };
+    if let Some(p) = &a.patch {
+        let points = policy.patch_points();
+        if !points.contains(p) {
+            bail!(
+                "--patch {p}: {} has {}",
+                policy.id(),
+                if points.is_empty() {
+                    "no patch points".to_string()
+                } else {
+                    format!("the patch points {}", points.join(", "))
+                }
+            );
+        }
+    }
     let (stop, bar) = stop_and_progress(eps.len(), a.quiet)?;
     let cfg = RunConfig {
         envs: a.envs,
@@ -206,6 +226,7 @@ pub fn eval(a: EvalArgs) -> Result<()> {
         wait_steps: a.wait_steps,
         max_steps: a.max_steps,
         results: a.out.clone(),
+        patch: a.patch.clone(),
     };
     let summary = runner::run(&scene, policy.as_mut(), &eps, &cfg, &stop, |p| {
         bar.set_position(p.finished as u64);
@@ -455,6 +476,7 @@ pub fn demos(c: DemosCommand) -> Result<()> {
         wait_steps: 10,
         max_steps: a.max_steps,
         results: a.out.join("results.jsonl"),
+        patch: None,
     };
     let mut policy = eval::scripted::Scripted::default();
     let s = eval::demos::record(

@@ -5,7 +5,7 @@ use std::path::Path;
 use std::process::Command;
 
 mod common;
-use common::{paravla, quiet_in_scene as cmd, shared, tmp};
+use common::{in_scene, ok, paravla, quiet_in_scene as cmd, shared, tmp};
 use std::time::{Duration, Instant};
 
 /// Every line of a results file as JSON.
@@ -488,4 +488,75 @@ fn eval_runs_exactly_the_rows_of_an_instruction_set() {
         let err = String::from_utf8_lossy(&o.stderr);
         assert!(!o.status.success() && err.contains(want), "{want}: {err}");
     }
+}
+
+/// `eval --patch`: the point is checked against the policy's own before anything runs, and a
+/// patched run is a different run (its identity names the patch), so it never resumes or
+/// pools with an unpatched one.
+#[test]
+fn a_patched_evaluation_is_its_own_run() {
+    let d = tmp("eval-patch");
+    let ck = common::init_tiny(&d, 2, &["--image-size", "56"]);
+    let out = d.join("patched.jsonl");
+    let args = |patch: Option<&str>| {
+        let mut a = vec![
+            "eval".to_string(),
+            "--suite".into(),
+            "libero-para".into(),
+            "--limit".into(),
+            "1".into(),
+            "--max-steps".into(),
+            "16".into(),
+            "--envs".into(),
+            "1".into(),
+            "--policy".into(),
+            ck.display().to_string(),
+            "--out".into(),
+            out.display().to_string(),
+            "--quiet".into(),
+        ];
+        if let Some(p) = patch {
+            a.extend(["--patch".to_string(), p.to_string()]);
+        }
+        a
+    };
+    fn strs(a: &[String]) -> Vec<&str> {
+        a.iter().map(String::as_str).collect()
+    }
+    let bad = args(Some("block9.text_kv"));
+    let o = in_scene(&strs(&bad));
+    let err = String::from_utf8_lossy(&o.stderr).to_string();
+    assert!(
+        !o.status.success() && err.contains("text_kv, block0.text_kv"),
+        "{err}"
+    );
+    assert!(!out.exists(), "nothing ran");
+    let good = args(Some("block1.text_kv"));
+    ok(&in_scene(&strs(&good)));
+    assert_eq!(read_jsonl(&out).len(), 1);
+    let meta = std::fs::read_to_string(d.join("patched.jsonl.meta.json")).unwrap();
+    assert!(
+        meta.contains("patched at block1.text_kv from the canonical instruction"),
+        "{meta}"
+    );
+    let plain = args(None);
+    let o = in_scene(&strs(&plain));
+    assert!(
+        !o.status.success(),
+        "an unpatched run resumed a patched results file"
+    );
+    let o = in_scene(&[
+        "eval",
+        "--suite",
+        "libero-para",
+        "--limit",
+        "1",
+        "--policy",
+        "scripted",
+        "--patch",
+        "text_kv",
+        "--out",
+        d.join("s.jsonl").to_str().unwrap(),
+    ]);
+    assert!(String::from_utf8_lossy(&o.stderr).contains("no patch points"));
 }

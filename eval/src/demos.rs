@@ -207,6 +207,7 @@ pub fn record(
     };
     let cfg = RunConfig {
         results: dir.join("results.jsonl"),
+        patch: None,
         ..cfg.clone()
     };
     let run = runner::run(scene, &mut rec, episodes, &cfg, stop, progress)?;

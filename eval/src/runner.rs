@@ -31,6 +31,10 @@ pub struct RunConfig {
     pub wait_steps: usize,
     pub max_steps: usize,
     pub results: PathBuf,
+    /// Closed-loop activation patching (docs/probes.md): every policy call also runs the
+    /// episode's task's canonical instruction on the same observation and patches that run's
+    /// state at this point into the episode's run ([`Policy::act_patched`]).
+    pub patch: Option<String>,
 }
 
 /// Per-episode seed: SplitMix64 of the base seed xor the FNV-1a hash of the episode key, so it
@@ -73,7 +77,13 @@ pub fn identity(policy: &dyn Policy, episodes: &[Episode], cfg: &RunConfig) -> R
     RunIdentity {
         format: FORMAT.into(),
         suite: suites.join("+"),
-        policy: policy.identity(),
+        policy: match &cfg.patch {
+            None => policy.identity(),
+            Some(p) => format!(
+                "{} patched at {p} from the canonical instruction",
+                policy.identity()
+            ),
+        },
         seed: cfg.base_seed,
         max_steps: cfg.max_steps,
         wait_steps: cfg.wait_steps,
@@ -211,7 +221,19 @@ pub fn run(
                     privileged: seen.privileged,
                 });
             }
-            let chunks = policy.act_each(&obs).map_err(|e| Error::Policy {
+            let chunks = match &cfg.patch {
+                None => policy.act_each(&obs),
+                Some(point) => {
+                    let sources: Vec<String> = obs
+                        .iter()
+                        .map(|o| scene.tasks[o.task_id].language.clone())
+                        .collect();
+                    policy
+                        .act_patched(&obs, &sources, point)
+                        .map(|c| c.into_iter().map(Ok).collect())
+                }
+            }
+            .map_err(|e| Error::Policy {
                 policy: policy_id.clone(),
                 message: e.to_string(),
             })?;

@@ -47,6 +47,7 @@ fn cfg(out: &Path, seed: u64) -> RunConfig {
         wait_steps: 2,
         max_steps: 8,
         results: out.to_path_buf(),
+        patch: None,
     }
 }
 

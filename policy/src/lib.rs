@@ -122,6 +122,16 @@ pub trait Policy {
     fn patch_points(&self) -> Vec<String> {
         Vec::new()
     }
+    /// [`Policy::act`] with [`Policy::raw_chunks_patched`]'s chunks (closed-loop patching: the
+    /// executed actions of the patched run, ensembled as the policy ensembles).
+    fn act_patched(
+        &mut self,
+        obs: &[Observation],
+        sources: &[String],
+        point: &str,
+    ) -> Result<Vec<Vec<Action>>, PolicyError> {
+        self.raw_chunks_patched(obs, sources, point)
+    }
     /// [`Policy::raw_chunks`], with the state at `point` of observation i taken from a run of
     /// the same observation with instruction `sources[i]`.
     fn raw_chunks_patched(

@@ -657,6 +657,21 @@ impl Policy for ParaVla {
         self.ensembler(env).reset();
     }
 
+    fn act_patched(
+        &mut self,
+        obs: &[Observation],
+        sources: &[String],
+        point: &str,
+    ) -> std::result::Result<Vec<Vec<Action>>, PolicyError> {
+        let chunks = self.raw_chunks_patched(obs, sources, point)?;
+        let execute = self.config.execute;
+        Ok(obs
+            .iter()
+            .zip(chunks)
+            .map(|(o, chunk)| self.ensembler(o.env).push(chunk, execute))
+            .collect())
+    }
+
     fn act(&mut self, obs: &[Observation]) -> std::result::Result<Vec<Vec<Action>>, PolicyError> {
         let chunks = self.raw_chunks(obs)?;
         let execute = self.config.execute;
