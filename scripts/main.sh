@@ -14,7 +14,7 @@ source scripts/env.sh
 [ -d "$PARAVLA_LIBERO_ASSETS" ] || bash scripts/setup_libero_assets.sh "$PARAVLA_LIBERO_ASSETS"
 cargo build --release --locked
 POLICY=${POLICY:-checkpoints/paravla-mini}
-BIN=./target/release/paravla
+BIN=${CARGO_TARGET_DIR:-target}/release/paravla
 OUT=out/main/$(basename "$POLICY")
 mkdir -p "$OUT"
 "$BIN" info

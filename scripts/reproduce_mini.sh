@@ -76,7 +76,8 @@ train() {
   local name=$1 dir=$2 extra=${3:-}
   if [ ! -f "$dir/train.toml" ]; then
     local warm=$(( STEPS / 30 > 0 ? STEPS / 30 : 1 ))
-    { echo "seed = 3"; [ -n "$extra" ] && echo "$extra"
+    # a checkpoint every 200 steps: a stopped sitting loses at most that much
+    { echo "seed = 3"; echo "save_every = 200"; [ -n "$extra" ] && echo "$extra"
       echo "[optimizer]"; echo "lr = 1e-3"
       echo "[schedule]"; echo "warmup_steps = $warm"; echo "decay_steps = $STEPS"; echo "decay_lr = 1e-4"
     } > "$dir/train.toml"
