@@ -52,6 +52,9 @@ for t in ${TASKS//,/ }; do
 done
 
 echo "== 2. demonstrations from them (scripted expert, ${SIZE}px)"
+# the commit of each stage's build, for training.json
+commit() { git rev-parse --short HEAD 2>/dev/null || echo unknown; }
+[ -f "$OUT/demos/commit" ] || commit > "$OUT/demos/commit"
 for t in ${TASKS//,/ }; do
   "$BIN" demos record --tasks "$t" --starts "$OUT/starts/task$t.json" \
     --episodes-per-task "$STARTS" --size "$SIZE" --envs "$ENVS" --out "$OUT/demos/task$t" --quiet
@@ -86,6 +89,7 @@ train() {
   [ -f "$dir/run/train.toml" ] && resume=(--resume)
   if [ ! -d "$dir/run/final" ]; then
     echo "== train $name ($STEPS steps, batch $BATCH)"
+    [ -f "$dir/train.commit" ] || commit > "$dir/train.commit"
     "$BIN" train --policy "$dir/init" --data "$OUT/demos/all" --config "$dir/train.toml" \
       --steps "$STEPS" --batch "$BATCH" --out "$dir/run" --feature-cache "$OUT/features" "${resume[@]}"
   fi
@@ -130,7 +134,7 @@ pack() {
   "init_seed": $SEED,
   "model_selection": "none (the last step's weights)",
   "packed": "f16 weights, f32 normalisation statistics, $FLOW_STEPS Euler steps",
-  "commit": "$(git rev-parse HEAD 2>/dev/null || echo unknown)"
+  "commits": {"demonstrations": "$(cat "$OUT/demos/commit" 2>/dev/null || echo unknown)", "training": "$(cat "$dir/train.commit" 2>/dev/null || echo unknown)", "packing": "$(commit)"}
 }
 EOF
 }
