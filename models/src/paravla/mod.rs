@@ -727,24 +727,25 @@ impl Policy for ParaVla {
                 self.patch_points().join(", ")
             )));
         };
+        self.check_libero()?;
         let chunks = self
             .chunks_patched(obs, sources, &blocks)
             .map_err(|e| PolicyError(e.to_string()))?;
-        Ok(chunks
-            .iter()
-            .map(|chunk| {
-                chunk
-                    .iter()
-                    .map(|a| std::array::from_fn(|i| a[i]))
-                    .collect()
-            })
-            .collect())
+        Ok(libero_actions(chunks))
     }
 
     fn raw_chunks(
         &mut self,
         obs: &[Observation],
     ) -> std::result::Result<Vec<Vec<Action>>, PolicyError> {
+        self.check_libero()?;
+        let chunks = self.chunks(obs).map_err(|e| PolicyError(e.to_string()))?;
+        Ok(libero_actions(chunks))
+    }
+}
+
+impl ParaVla {
+    fn check_libero(&self) -> std::result::Result<(), PolicyError> {
         if self.expert.config.action_dim != 7 || self.expert.config.state_dim != 8 {
             return Err(PolicyError(format!(
                 "{}: LIBERO needs 7-d actions and 8-d states, the expert has {} and {}",
@@ -753,15 +754,19 @@ impl Policy for ParaVla {
                 self.expert.config.state_dim
             )));
         }
-        let chunks = self.chunks(obs).map_err(|e| PolicyError(e.to_string()))?;
-        Ok(chunks
-            .iter()
-            .map(|chunk| {
-                chunk
-                    .iter()
-                    .map(|a| std::array::from_fn(|i| a[i]))
-                    .collect()
-            })
-            .collect())
+        Ok(())
     }
+}
+
+/// Chunks in action units as LIBERO's 7-d actions (the dimensions checked by `check_libero`).
+fn libero_actions(chunks: Vec<Vec<Vec<f64>>>) -> Vec<Vec<Action>> {
+    chunks
+        .iter()
+        .map(|chunk| {
+            chunk
+                .iter()
+                .map(|a| std::array::from_fn(|i| a[i]))
+                .collect()
+        })
+        .collect()
 }
