@@ -113,6 +113,23 @@ fn index_list(s: &str, flag: &str) -> Result<Vec<usize>> {
         .collect()
 }
 
+/// The scene, the policy and the output folder (created) of a probe.
+fn open(
+    assets: &Option<PathBuf>,
+    device: &crate::DeviceArgs,
+    policy: &str,
+    out: &std::path::Path,
+) -> Result<(sim::Scene, Box<dyn policy::Policy>)> {
+    let scene = sim::Scene::load(
+        &assets
+            .clone()
+            .unwrap_or_else(sim::scene::default_assets_dir),
+    )?;
+    let policy = crate::policies(device)?.load(policy)?;
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    Ok((scene, policy))
+}
+
 fn table(s: &Scores, k: usize) -> String {
     let mut t = String::from("| metric | value |\n|---|---|\n");
     t += &format!("| cases | {} |\n", s.n);
@@ -142,13 +159,7 @@ fn audit(a: AuditArgs) -> Result<()> {
         wait_steps: a.wait_steps,
         seed: a.seed,
     };
-    let scene = sim::Scene::load(
-        &a.assets
-            .clone()
-            .unwrap_or_else(sim::scene::default_assets_dir),
-    )?;
-    let mut policy = crate::policies(&a.device)?.load(&a.policy)?;
-    std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
+    let (scene, mut policy) = open(&a.assets, &a.device, &a.policy, &a.out)?;
     let quiet = a.quiet;
     let x = probe::audit(&scene, policy.as_mut(), &cfg, |done, total| {
         if !quiet {
@@ -237,13 +248,7 @@ fn patch(a: PatchArgs) -> Result<()> {
         seed: a.seed,
         points: a.points.clone(),
     };
-    let scene = sim::Scene::load(
-        &a.assets
-            .clone()
-            .unwrap_or_else(sim::scene::default_assets_dir),
-    )?;
-    let mut policy = crate::policies(&a.device)?.load(&a.policy)?;
-    std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
+    let (scene, mut policy) = open(&a.assets, &a.device, &a.policy, &a.out)?;
     let quiet = a.quiet;
     let scores = probe::patch(&scene, policy.as_mut(), &cfg, |done, total| {
         if !quiet {

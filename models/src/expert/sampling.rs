@@ -215,26 +215,8 @@ impl Expert {
         kvs: &[&[Tensor]],
         shared: bool,
     ) -> Result<KeyValues> {
-        let c = &self.config;
-        let width = 2 * c.width;
-        for kv in kvs {
-            if kv.len() != c.blocks
-                || kv
-                    .iter()
-                    .any(|t| t.cols() != width || t.rows() != kv[0].rows())
-            {
-                return Err(input_err(
-                    "text keys/values",
-                    format!(
-                        "{} tensors {:?}, expected {} blocks of (L, {width})",
-                        kv.len(),
-                        kv.first().map(|t| t.shape().to_vec()),
-                        c.blocks
-                    ),
-                ));
-            }
-        }
         if shared || kvs.len() == 1 {
+            self.check_text_blocks(&kvs[0].iter().collect::<Vec<_>>(), true)?;
             return Ok(KeyValues {
                 kv: kvs[0].to_vec(),
                 len: kvs[0][0].rows(),
@@ -247,6 +229,28 @@ impl Expert {
         self.batch_text_blocks(rec, &blocks)
     }
 
+    /// One environment's text K/V: a (L, 2d) tensor per block, L ≥ 1 (the same L in every
+    /// block when `same_len`).
+    fn check_text_blocks(&self, kv: &[&Tensor], same_len: bool) -> Result<()> {
+        let c = &self.config;
+        let width = 2 * c.width;
+        let bad = |t: &&Tensor| {
+            t.cols() != width || t.rows() == 0 || (same_len && t.rows() != kv[0].rows())
+        };
+        if kv.len() != c.blocks || kv.iter().any(bad) {
+            return Err(input_err(
+                "text keys/values",
+                format!(
+                    "{} tensors {:?}, expected {} blocks of (L, {width})",
+                    kv.len(),
+                    kv.first().map(|t| t.shape().to_vec()),
+                    c.blocks
+                ),
+            ));
+        }
+        Ok(())
+    }
+
     /// The text K/V of a batch whose samples may read different texts in different blocks
     /// (activation patching: block l of sample i from another instruction's K/V): each block
     /// padded to the longest text of the batch, with its own key mask where lengths differ
@@ -255,17 +259,7 @@ impl Expert {
         let c = &self.config;
         let width = 2 * c.width;
         for kv in kvs {
-            if kv.len() != c.blocks || kv.iter().any(|t| t.cols() != width || t.rows() == 0) {
-                return Err(input_err(
-                    "text keys/values",
-                    format!(
-                        "{} tensors {:?}, expected {} blocks of (L, {width})",
-                        kv.len(),
-                        kv.first().map(|t| t.shape().to_vec()),
-                        c.blocks
-                    ),
-                ));
-            }
+            self.check_text_blocks(kv, false)?;
         }
         let b = kvs.len();
         let lmax = kvs

@@ -664,22 +664,12 @@ impl Policy for ParaVla {
         point: &str,
     ) -> std::result::Result<Vec<Vec<Action>>, PolicyError> {
         let chunks = self.raw_chunks_patched(obs, sources, point)?;
-        let execute = self.config.execute;
-        Ok(obs
-            .iter()
-            .zip(chunks)
-            .map(|(o, chunk)| self.ensembler(o.env).push(chunk, execute))
-            .collect())
+        Ok(self.ensemble(obs, chunks))
     }
 
     fn act(&mut self, obs: &[Observation]) -> std::result::Result<Vec<Vec<Action>>, PolicyError> {
         let chunks = self.raw_chunks(obs)?;
-        let execute = self.config.execute;
-        Ok(obs
-            .iter()
-            .zip(chunks)
-            .map(|(o, chunk)| self.ensembler(o.env).push(chunk, execute))
-            .collect())
+        Ok(self.ensemble(obs, chunks))
     }
 
     fn probe(&mut self, obs: &[Observation]) -> Option<std::result::Result<Probe, PolicyError>> {
@@ -745,6 +735,15 @@ impl Policy for ParaVla {
 }
 
 impl ParaVla {
+    /// Each environment's executed actions: its chunk through its temporal ensembler.
+    fn ensemble(&mut self, obs: &[Observation], chunks: Vec<Vec<Action>>) -> Vec<Vec<Action>> {
+        let execute = self.config.execute;
+        obs.iter()
+            .zip(chunks)
+            .map(|(o, chunk)| self.ensembler(o.env).push(chunk, execute))
+            .collect()
+    }
+
     fn check_libero(&self) -> std::result::Result<(), PolicyError> {
         if self.expert.config.action_dim != 7 || self.expert.config.state_dim != 8 {
             return Err(PolicyError(format!(
