@@ -38,6 +38,7 @@ SIZE=${SIZE:-98}          # mini's frame size (DINOv2 patch 14: a 7×7 grid)
 SEED=${SEED:-1}
 ENVS=${ENVS:-8}
 CONTROL=${CONTROL:-1}     # 0: ParaVLA-mini only
+MINI=${MINI:-1}           # 0: the control only (ParaVLA-mini's outcomes, if wanted, already in $OUT)
 CONTROL_TEXT=${CONTROL_TEXT:-2,64,4}   # the control's text tower: layers, width, heads
 FLOW_STEPS=${FLOW_STEPS:-10}           # Euler steps of the packed policies
 BIN=${BIN:-./target/release/paravla}
@@ -96,10 +97,13 @@ train() {
 }
 
 echo "== 3. ParaVLA-mini over the frozen all-MiniLM-L6-v2"
-[ -d "$OUT/init" ] || "$BIN" init paravla --config mini --text-encoder third_party/all-MiniLM-L6-v2 \
+[ "$MINI" = 0 ] || [ -d "$OUT/init" ] || "$BIN" init paravla --config mini --text-encoder third_party/all-MiniLM-L6-v2 \
   --out "$OUT/init" --seed "$SEED"
-train paravla-mini "$OUT"
-MODELS=("paravla-mini:$OUT")
+MODELS=()
+if [ "$MINI" = 1 ]; then
+  train paravla-mini "$OUT"
+  MODELS+=("paravla-mini:$OUT")
+fi
 if [ "$CONTROL" = 1 ]; then
   echo "== 4. the control: a text tower ($CONTROL_TEXT) trained from scratch with the expert"
   mkdir -p "$OUT/control"
@@ -165,7 +169,7 @@ for m in "${MODELS[@]}"; do
   } > "$dir/report.md"
   echo "$dir/report.md"
 done
-if [ "$CONTROL" = 1 ]; then
+if [ "$CONTROL" = 1 ] && [ -f "$OUT/canonical.jsonl" ] && [ -f "$OUT/libero-para.jsonl" ]; then
   {
     echo "# ParaVLA-mini (baseline: its control), paired by episode and seed"; echo
     echo "## Canonical LIBERO-Goal"; echo
@@ -181,6 +185,9 @@ if [ -n "${PUBLISH:-}" ]; then
     rm -rf "checkpoints/$name"
     pack "$name" "$dir" "checkpoints/$name"
     cp "$dir/report.md" "checkpoints/$name/results.md"
+    # the per-episode outcomes behind results.md: a later comparison pairs with them
+    mkdir -p "checkpoints/$name/outcomes"
+    cp "$dir/canonical.jsonl" "$dir/libero-para.jsonl" "checkpoints/$name/outcomes/"
   done
   if [ -f "$OUT/comparison.md" ]; then cp "$OUT/comparison.md" checkpoints/comparison.md; fi
 fi
