@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Installs what paravla needs on a fresh Debian/Ubuntu machine (no GPU required):
-#   - Mesa's Vulkan driver (lavapipe), so wgpu gets a Vulkan adapter on CPU-only machines;
+#   - Mesa's Vulkan driver (lavapipe), so wgpu gets a Vulkan adapter on CPU-only machines, and
+#     on Debian 12 a newer lavapipe beside it (scripts/setup_lavapipe.sh: Mesa 25, 1.5-2x faster);
 #   - EGL/Mesa GL libraries for headless MuJoCo rendering;
 #   - a Rust toolchain check;
 #   - libmujoco 3.17.0 from the PyPI wheel (scripts/setup_mujoco.sh);
@@ -31,6 +32,7 @@ if ! command -v cargo >/dev/null 2>&1; then
     exit 1
   fi
 fi
+bash scripts/setup_lavapipe.sh
 bash scripts/setup_mujoco.sh
 bash scripts/setup_minilm.sh
 echo "setup: ok"
