@@ -1,5 +1,7 @@
 // Batched matmul with fused epilogue, register-blocked 4x4 outputs per invocation, no workgroup
-// memory (on lavapipe barriers cost more than they save; docs/kernels.md).
+// memory (on lavapipe barriers cost more than they save; docs/kernels.md). Two entry points:
+// `matmul` (any layout, scalar loads) and `matmul_vec4` (NT with K and every X/W offset and
+// stride aligned: vec4 loads along K; see its comment below).
 //
 //   NT (TRANS_W = 0): Y[b] = act(alpha * X[b] · W[b]ᵀ + bias) * scale * gate + R[b]   (nn.Linear, W (N, K))
 //   NN (TRANS_W = 1): Y[b] = act(alpha * X[b] · W[b]  + bias) * scale * gate + R[b]   (W (K, N), e.g. P·V)
@@ -94,7 +96,12 @@ fn matmul(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) l
         a3 = fma(vec4<f32>(x[x3 + xk]), wv, a3);
     }
 
-    var acc = array<vec4<f32>, 4>(a0, a1, a2, a3);
+    store_tile(array<vec4<f32>, 4>(a0, a1, a2, a3), row0, col0, b);
+}
+
+// The epilogue and the single store of one invocation's 4x4 block (rows row0.., columns col0..).
+fn store_tile(tile: array<vec4<f32>, 4>, row0: u32, col0: u32, b: u32) {
+    var acc = tile;
     for (var r = 0u; r < 4u; r = r + 1u) {
         let row = row0 + r;
         if (row >= P.m) { break; }
@@ -112,4 +119,80 @@ fn matmul(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) l
             y[yi] = v;
         }
     }
+}
+
+// matmul_vec4: the NT product (TRANS_W = 0, TRANS_X off) with X and W read as vec4 words along
+// K, for K a multiple of 4 (f32 weights) or 8 (f16/bf16) and every offset and stride of X and W
+// a multiple of that. On lavapipe a storage load costs a loop over the SIMD lanes whatever its
+// width, so one vec4 load does the work of four (docs/kernels.md, "Matmul"). Each output sums
+// its products in the same order (k ascending, one fma each) as `matmul`: the same bits.
+//
+// xv: (B, M, K) f32 as vec4s: element (b, m, k) at (x_offset + b*x_bs + m*x_rs + k) / 4
+// wv: (B, N, K) words of W_DTYPE as vec4<u32>: 4 f32 or 8 halves (even index in the low half)
+@group(0) @binding(1) var<storage, read> xv: array<vec4<f32>>;
+@group(0) @binding(2) var<storage, read> wv: array<vec4<u32>>;
+
+// Four consecutive K values of a W row from its vec4 word: f32: the word; 16-bit: its low
+// (x, y) or high (z, w) pair.
+fn w_quad(v: vec4<u32>, high: bool) -> vec4<f32> {
+    if (W_DTYPE == 0u) { return bitcast<vec4<f32>>(v); }
+    let h = select(v.xy, v.zw, high);
+    if (W_DTYPE == 1u) { return vec4<f32>(unpack2x16float(h.x), unpack2x16float(h.y)); }
+    return vec4<f32>(bitcast<f32>(h.x << 16u), bitcast<f32>(h.x & 0xffff0000u),
+                     bitcast<f32>(h.y << 16u), bitcast<f32>(h.y & 0xffff0000u));
+}
+
+// a[r] += x_r[k] * (w_c0[k], w_c1[k], w_c2[k], w_c3[k]) for the four k of one quad, k ascending
+fn fma_quad(a: vec4<f32>, x: vec4<f32>, w0: vec4<f32>, w1: vec4<f32>, w2: vec4<f32>, w3: vec4<f32>) -> vec4<f32> {
+    var r = fma(vec4<f32>(x.x), vec4<f32>(w0.x, w1.x, w2.x, w3.x), a);
+    r = fma(vec4<f32>(x.y), vec4<f32>(w0.y, w1.y, w2.y, w3.y), r);
+    r = fma(vec4<f32>(x.z), vec4<f32>(w0.z, w1.z, w2.z, w3.z), r);
+    return fma(vec4<f32>(x.w), vec4<f32>(w0.w, w1.w, w2.w, w3.w), r);
+}
+
+@compute @workgroup_size(WG_X, WG_Y, 1)
+fn matmul_vec4(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>) {
+    let row0 = (wid.y * WG_Y + lid.y) * TILE;
+    let col0 = (wid.x * WG_X + lid.x) * TILE;
+    if (row0 >= P.m || col0 >= P.n) { return; }
+    let b = wid.z;
+    // out-of-range rows/columns read the last valid one (clamped) and are not stored
+    let xb = P.x_offset + b * P.x_bs;
+    let x0 = (xb + min(row0, P.m - 1u) * P.x_rs) / 4u;
+    let x1 = (xb + min(row0 + 1u, P.m - 1u) * P.x_rs) / 4u;
+    let x2 = (xb + min(row0 + 2u, P.m - 1u) * P.x_rs) / 4u;
+    let x3 = (xb + min(row0 + 3u, P.m - 1u) * P.x_rs) / 4u;
+    // elements per vec4 word of W
+    var per = 4u;
+    if (W_DTYPE != 0u) { per = 8u; }
+    let wb = P.w_offset + b * P.w_bs;
+    let w0 = (wb + min(col0, P.n - 1u) * P.w_rs) / per;
+    let w1 = (wb + min(col0 + 1u, P.n - 1u) * P.w_rs) / per;
+    let w2 = (wb + min(col0 + 2u, P.n - 1u) * P.w_rs) / per;
+    let w3 = (wb + min(col0 + 3u, P.n - 1u) * P.w_rs) / per;
+
+    var a0 = vec4<f32>(0.0);
+    var a1 = vec4<f32>(0.0);
+    var a2 = vec4<f32>(0.0);
+    var a3 = vec4<f32>(0.0);
+    for (var q = 0u; q < P.k / per; q = q + 1u) {
+        let v0 = wv[w0 + q];
+        let v1 = wv[w1 + q];
+        let v2 = wv[w2 + q];
+        let v3 = wv[w3 + q];
+        // the first (f32: only) quad of K values in this word
+        var xq = q * (per / 4u);
+        a0 = fma_quad(a0, xv[x0 + xq], w_quad(v0, false), w_quad(v1, false), w_quad(v2, false), w_quad(v3, false));
+        a1 = fma_quad(a1, xv[x1 + xq], w_quad(v0, false), w_quad(v1, false), w_quad(v2, false), w_quad(v3, false));
+        a2 = fma_quad(a2, xv[x2 + xq], w_quad(v0, false), w_quad(v1, false), w_quad(v2, false), w_quad(v3, false));
+        a3 = fma_quad(a3, xv[x3 + xq], w_quad(v0, false), w_quad(v1, false), w_quad(v2, false), w_quad(v3, false));
+        if (W_DTYPE != 0u) {
+            xq = xq + 1u;
+            a0 = fma_quad(a0, xv[x0 + xq], w_quad(v0, true), w_quad(v1, true), w_quad(v2, true), w_quad(v3, true));
+            a1 = fma_quad(a1, xv[x1 + xq], w_quad(v0, true), w_quad(v1, true), w_quad(v2, true), w_quad(v3, true));
+            a2 = fma_quad(a2, xv[x2 + xq], w_quad(v0, true), w_quad(v1, true), w_quad(v2, true), w_quad(v3, true));
+            a3 = fma_quad(a3, xv[x3 + xq], w_quad(v0, true), w_quad(v1, true), w_quad(v2, true), w_quad(v3, true));
+        }
+    }
+    store_tile(array<vec4<f32>, 4>(a0, a1, a2, a3), row0, col0, b);
 }

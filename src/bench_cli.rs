@@ -141,11 +141,12 @@ fn kernels(a: KernelArgs) -> Result<()> {
     let info = ctx.adapter_info().clone();
     if !a.json {
         println!(
-            "adapter: {} ({:?}); weights {:?}; CPU reference: gemm crate on {threads} thread(s)",
-            info.name, info.backend, wdtype
+            "adapter: {} ({:?}, {}); weights {:?}; CPU reference: gemm crate on {threads} thread(s); \
+             linear layers also timed with the scalar-load matmul (`scalar`), in the same run",
+            info.name, info.backend, info.driver_info, wdtype
         );
         println!(
-            "{:<9} {:<18} {:<22} {:>9} {:>9} {:>8} {:>6} {:>9} {:>9} {:>8}",
+            "{:<9} {:<18} {:<22} {:>9} {:>9} {:>8} {:>6} {:>9} {:>9} {:>8} {:>9} {:>7}",
             "model",
             "kernel",
             "shape",
@@ -155,7 +156,9 @@ fn kernels(a: KernelArgs) -> Result<()> {
             "disp",
             "CPU ms",
             "GFLOP/s",
-            "GPU/CPU"
+            "GPU/CPU",
+            "scalar",
+            "speedup"
         );
     }
     let mut rows = Vec::new();
@@ -164,9 +167,20 @@ fn kernels(a: KernelArgs) -> Result<()> {
         let r = bench::measure(&ctx, case, wdtype, threads, a.min_time)
             .with_context(|| format!("{} {}", case.model, case.name))?;
         total_dispatches += r.gpu.dispatches_per_op;
+        // the previous kernel beside the one chosen (the same bits; only the loads differ)
+        let scalar_gflops = if matches!(case.op, bench::BenchOp::Linear { .. }) {
+            ctx.set_vec4_matmul(false);
+            let t = bench::time_gpu(&ctx, case, wdtype, a.min_time);
+            ctx.set_vec4_matmul(true);
+            let t = t.with_context(|| format!("{} {} (scalar matmul)", case.model, case.name))?;
+            Some(r.flop / t.gpu_seconds.unwrap_or(t.seconds) * 1e-9)
+        } else {
+            None
+        };
+        let cell = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{v:.2}"));
         if !a.json {
             println!(
-                "{:<9} {:<18} {:<22} {:>9.3} {:>9.2} {:>8.2} {:>6} {:>9.3} {:>9.2} {:>8.3}",
+                "{:<9} {:<18} {:<22} {:>9.3} {:>9.2} {:>8.2} {:>6} {:>9.3} {:>9.2} {:>8.3} {:>9} {:>7}",
                 case.model,
                 case.name,
                 case.shape(),
@@ -176,7 +190,9 @@ fn kernels(a: KernelArgs) -> Result<()> {
                 r.gpu.dispatches_per_op,
                 r.cpu_seconds * 1e3,
                 r.cpu_gflops(),
-                r.gpu_over_cpu()
+                r.gpu_over_cpu(),
+                cell(scalar_gflops),
+                cell(scalar_gflops.map(|g| r.gpu_gflops() / g))
             );
         }
         rows.push(json!({
@@ -186,11 +202,12 @@ fn kernels(a: KernelArgs) -> Result<()> {
             "gpu_gflops": r.gpu_gflops(), "gpu_gbps": r.gpu_gbps(),
             "reps": r.gpu.reps, "dispatches_per_op": r.gpu.dispatches_per_op,
             "cpu_ms": r.cpu_seconds * 1e3, "cpu_gflops": r.cpu_gflops(), "gpu_over_cpu": r.gpu_over_cpu(),
+            "scalar_matmul_gflops": scalar_gflops,
         }));
     }
     if a.json {
         let out = json!({
-            "adapter": info.name, "backend": format!("{:?}", info.backend), "weights": format!("{wdtype:?}"),
+            "adapter": info.name, "backend": format!("{:?}", info.backend), "driver": info.driver_info, "weights": format!("{wdtype:?}"),
             "cpu_reference": {"library": "gemm 0.19", "threads": threads},
             "timing": "GPU: timestamp queries when available, else wall clock of one submit of `reps` ops; CPU: wall clock",
             "cases": rows, "dispatches": total_dispatches,

@@ -92,6 +92,9 @@ pub(crate) struct Inner {
     pub dummy: wgpu::Buffer,
     /// A vector of ones, grown on demand (column sums as a product with ones).
     pub ones: std::sync::Mutex<Option<crate::Tensor>>,
+    /// Aligned NT products take `matmul_vec4` (on by default; off: always the scalar-load
+    /// `matmul`, for benchmarks and the tests that hold the two to the same bits).
+    pub vec4_matmul: std::sync::atomic::AtomicBool,
 }
 
 /// A device and queue plus paravla's caches. Cheap to clone.
@@ -215,6 +218,7 @@ impl Context {
                 host_provided: host,
                 dummy,
                 ones: std::sync::Mutex::new(None),
+                vec4_matmul: std::sync::atomic::AtomicBool::new(true),
             }),
         })
     }
@@ -229,6 +233,21 @@ impl Context {
         let t = self.upload_f32(&[len], &vec![1.0; len])?;
         *ones = Some(t.clone());
         Ok(t)
+    }
+
+    /// Whether aligned NT matmuls use the vec4-load kernel (shaders/matmul.wgsl `matmul_vec4`);
+    /// both kernels give the same bits, so this only moves speed.
+    pub fn vec4_matmul(&self) -> bool {
+        self.inner
+            .vec4_matmul
+            .load(std::sync::atomic::Ordering::Relaxed)
+    }
+
+    /// Turns the vec4-load matmul on or off for what this context records from now on.
+    pub fn set_vec4_matmul(&self, on: bool) {
+        self.inner
+            .vec4_matmul
+            .store(on, std::sync::atomic::Ordering::Relaxed);
     }
 
     pub fn device(&self) -> &wgpu::Device {

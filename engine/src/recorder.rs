@@ -64,6 +64,8 @@ pub struct Recorder {
     keep: Vec<Arc<PooledBuffer>>,
     reads: Vec<PendingRead>,
     dispatches: u32,
+    /// The entry point of every dispatch, in order (which kernel variant an op chose).
+    entries: Vec<&'static str>,
     timestamps: Option<(wgpu::QuerySet, u32)>,
 }
 
@@ -97,12 +99,18 @@ impl Recorder {
             keep: Vec::new(),
             reads: Vec::new(),
             dispatches: 0,
+            entries: Vec::new(),
             timestamps: None,
         }
     }
 
     pub fn context(&self) -> &Context {
         &self.ctx
+    }
+
+    /// The entry points dispatched so far, in order.
+    pub fn dispatched_entries(&self) -> &[&'static str] {
+        &self.entries
     }
 
     /// Dispatches recorded so far.
@@ -309,6 +317,7 @@ impl Recorder {
         pass.set_bind_group(0, &bind_group, &[]);
         pass.dispatch_workgroups(groups[0], groups[1], groups[2]);
         self.dispatches += 1;
+        self.entries.push(k.entry);
         Ok(())
     }
 

@@ -339,6 +339,110 @@ fn half_precision_weights() {
     });
 }
 
+fn view(t: &Tensor, offset: usize, row_stride: usize, batch_stride: usize) -> View<'_> {
+    View {
+        tensor: t,
+        offset,
+        row_stride,
+        batch_stride,
+    }
+}
+
+/// `matmul_vec4` (aligned NT products, vec4 loads along K) against the CPU twin and, bit for
+/// bit, against the scalar-load `matmul` it replaces: f32, f16 and bf16 weights, odd M and N,
+/// batched strided views with padded rows, the full epilogue; a view off the word grid takes the
+/// scalar kernel.
+#[test]
+fn vec4_matmul_matches_scalar_bits_and_reference() {
+    on_each_adapter(|| {
+        let c = ctx();
+        for dtype in [DType::F32, DType::F16, DType::BF16] {
+            for (case, &(bt, m, n, k)) in [
+                (1, 7, 65, 40),
+                (3, 65, 33, 136),
+                (1, 1, 257, 8),
+                (2, 33, 7, 264),
+            ]
+            .iter()
+            .enumerate()
+            {
+                let mut r = rng(40 + case as u64);
+                // rows padded by 8 elements, the views starting 8 in: aligned for every dtype
+                let (xrs, wrs, off) = (k + 8, k + 8, 8);
+                let x = rand_vec(&mut r, off + bt * m * xrs, 1.0);
+                let w = rand_vec(&mut r, off + bt * n * wrs, 0.5);
+                let bias = rand_vec(&mut r, n, 0.5);
+                let res = rand_vec(&mut r, bt * m * n, 1.0);
+                let xt = c.upload_f32(&[x.len()], &x).unwrap();
+                let (wt, wd) = if dtype == DType::F32 {
+                    (c.upload_f32(&[w.len()], &w).unwrap(), w.clone())
+                } else {
+                    to_half(dtype, &w)
+                };
+                let bt_ = c.upload_f32(&[n], &bias).unwrap();
+                let rt = c.upload_f32(&[bt, m, n], &res).unwrap();
+                let spec = Matmul {
+                    bias: Some(&bt_),
+                    residual: Some(View::contiguous(&rt)),
+                    act: Activation::Gelu,
+                    alpha: 0.5,
+                    ..Matmul::nt(
+                        bt,
+                        m,
+                        n,
+                        k,
+                        view(&xt, off, xrs, m * xrs),
+                        view(&wt, off, wrs, n * wrs),
+                    )
+                };
+                let run = |vec4: bool, spec: &Matmul<'_>| {
+                    c.set_vec4_matmul(vec4);
+                    let y = poisoned(&[bt, m, n]);
+                    let mut rec = c.recorder("vec4");
+                    ops::matmul_into(&mut rec, spec, View::contiguous(&y)).unwrap();
+                    let entries = rec.dispatched_entries().to_vec();
+                    rec.submit();
+                    c.set_vec4_matmul(true);
+                    (read(&y), entries)
+                };
+                let what = format!("{dtype:?} {bt}x{m}x{n}x{k}");
+                let (fast, e) = run(true, &spec);
+                assert_eq!(e, ["matmul_vec4"], "{what}: the aligned product's kernel");
+                let (slow, e) = run(false, &spec);
+                assert_eq!(e, ["matmul"], "{what}: vec4 off");
+                assert!(
+                    fast.iter()
+                        .zip(&slow)
+                        .all(|(a, b)| a.to_bits() == b.to_bits()),
+                    "{what}: matmul_vec4 and matmul differ in bits"
+                );
+                let want = cpu::matmul(
+                    bt,
+                    m,
+                    n,
+                    k,
+                    Mat::new(&x[off..], xrs, m * xrs),
+                    Mat::new(&wd[off..], wrs, n * wrs),
+                    false,
+                    Some(&bias),
+                    None,
+                    Some(Mat::new(&res, n, m * n)),
+                    Activation::Gelu,
+                    0.5,
+                );
+                assert_close(&fast, &want, TOL, &what);
+                // one element off the word grid: the scalar kernel, the same values shifted
+                let shifted = Matmul {
+                    x: view(&xt, off + 1, xrs, m * xrs),
+                    ..spec
+                };
+                let (_, e) = run(true, &shifted);
+                assert_eq!(e, ["matmul"], "{what}: a misaligned X offset");
+            }
+        }
+    });
+}
+
 struct AttnCase {
     batch: usize,
     lq: usize,

@@ -98,27 +98,60 @@ const TILE: usize = 4;
 /// M <= 16); the `WG_X`/`WG_Y` overrides.
 const MM_WG: usize = 8;
 
+const OVERRIDES: &[&str] = &[
+    "W_DTYPE",
+    "B_DTYPE",
+    "TRANS_W",
+    "ACT",
+    "HAS_BIAS",
+    "HAS_SCALE",
+    "HAS_RES",
+    "HAS_GATE",
+    "TRANS_X",
+    "ACC",
+    "WG_X",
+    "WG_Y",
+];
+const BINDINGS: &[crate::kernels::Slot] = &[Uniform, Read, Read, Read, Read, Read, ReadWrite, Read];
 const MATMUL: Kernel<MatmulParams> = Kernel::new(
     Family::Matmul,
     "matmul",
-    &[Uniform, Read, Read, Read, Read, Read, ReadWrite, Read],
+    BINDINGS,
     &[("TILE", TILE as u32)],
-    &[
-        "W_DTYPE",
-        "B_DTYPE",
-        "TRANS_W",
-        "ACT",
-        "HAS_BIAS",
-        "HAS_SCALE",
-        "HAS_RES",
-        "HAS_GATE",
-        "TRANS_X",
-        "ACC",
-        "WG_X",
-        "WG_Y",
-    ],
+    OVERRIDES,
 );
-pub(crate) const KERNELS: &[&KernelDef] = &[&MATMUL.def];
+/// NT with K and X/W offsets and strides aligned to a vec4 word: the same products, the same
+/// order, a quarter of the loads.
+const MATMUL_VEC4: Kernel<MatmulParams> = Kernel::new(
+    Family::Matmul,
+    "matmul_vec4",
+    BINDINGS,
+    &[("TILE", TILE as u32)],
+    OVERRIDES,
+);
+pub(crate) const KERNELS: &[&KernelDef] = &[&MATMUL.def, &MATMUL_VEC4.def];
+
+/// Whether `matmul_vec4` can run this product: NT, X not transposed, and K plus every offset
+/// and stride of X (f32: 4 per word) and W (4 f32 or 8 halves per vec4 word) a whole number
+/// of words, so each row starts on a word.
+fn vec4_aligned(s: &Matmul<'_>, w_bs: usize) -> bool {
+    if s.w_transposed || s.x_transposed {
+        return false;
+    }
+    let per_w = if s.w.tensor.dtype() == DType::F32 {
+        4
+    } else {
+        8
+    };
+    let x_bs = if s.batch == 1 { 0 } else { s.x.batch_stride };
+    let x_ok = [s.k, s.x.offset, s.x.row_stride, x_bs]
+        .iter()
+        .all(|v| v % 4 == 0);
+    let w_ok = [s.k, s.w.offset, s.w.row_stride, w_bs]
+        .iter()
+        .all(|v| v % per_w == 0);
+    x_ok && w_ok && s.k > 0
+}
 
 pub fn matmul_into(rec: &mut Recorder, s: &Matmul<'_>, y: View<'_>) -> Result<()> {
     const OP: &str = "matmul";
@@ -232,8 +265,13 @@ pub fn matmul_into(rec: &mut Recorder, s: &Matmul<'_>, y: View<'_>) -> Result<()
         s.m.div_ceil(TILE * wg_y) as u32,
         s.batch as u32,
     ];
+    let kernel = if rec.context().vec4_matmul() && vec4_aligned(s, w_bs) {
+        &MATMUL_VEC4
+    } else {
+        &MATMUL
+    };
     rec.dispatch(
-        &MATMUL,
+        kernel,
         &overrides,
         &p,
         &[

@@ -1,0 +1,312 @@
+//! Matmul formulations on the default adapter, side by side, each checked against the first
+//! (issue #18's lavapipe kernels; docs/performance.md):
+//! `cargo run --release --example matmul_lab [-- M,N,K ...]`. Y = X·Wᵀ, f32, no epilogue. The
+//! engine's kernels are shaders/matmul.wgsl; this is where register blocks, workgroup shapes and
+//! load widths are tried before one goes there.
+
+use std::time::Instant;
+
+use wgpu::util::DeviceExt;
+
+struct Variant {
+    name: String,
+    src: String,
+    wg: (u32, u32),
+    tile: (u32, u32), // rows, cols per invocation
+}
+
+/// Scalar loads, a 4x4 register block per invocation (shaders/matmul.wgsl's core).
+fn scalar4x4(wgx: u32, wgy: u32) -> Variant {
+    let src = format!(
+        r#"
+struct P {{ m: u32, n: u32, k: u32, _p: u32 }}
+@group(0) @binding(0) var<uniform> p: P;
+@group(0) @binding(1) var<storage, read> x: array<f32>;
+@group(0) @binding(2) var<storage, read> w: array<u32>;
+@group(0) @binding(3) var<storage, read_write> y: array<f32>;
+@compute @workgroup_size({wgx}, {wgy}, 1)
+fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>) {{
+    let row0 = (wid.y * {wgy}u + lid.y) * 4u;
+    let col0 = (wid.x * {wgx}u + lid.x) * 4u;
+    if (row0 >= p.m || col0 >= p.n) {{ return; }}
+    let x0 = min(row0, p.m - 1u) * p.k; let x1 = min(row0 + 1u, p.m - 1u) * p.k;
+    let x2 = min(row0 + 2u, p.m - 1u) * p.k; let x3 = min(row0 + 3u, p.m - 1u) * p.k;
+    let c0 = min(col0, p.n - 1u) * p.k; let c1 = min(col0 + 1u, p.n - 1u) * p.k;
+    let c2 = min(col0 + 2u, p.n - 1u) * p.k; let c3 = min(col0 + 3u, p.n - 1u) * p.k;
+    var a0 = vec4<f32>(0.0); var a1 = vec4<f32>(0.0); var a2 = vec4<f32>(0.0); var a3 = vec4<f32>(0.0);
+    for (var kk = 0u; kk < p.k; kk = kk + 1u) {{
+        let wv = vec4<f32>(bitcast<f32>(w[c0 + kk]), bitcast<f32>(w[c1 + kk]), bitcast<f32>(w[c2 + kk]), bitcast<f32>(w[c3 + kk]));
+        a0 = fma(vec4<f32>(x[x0 + kk]), wv, a0);
+        a1 = fma(vec4<f32>(x[x1 + kk]), wv, a1);
+        a2 = fma(vec4<f32>(x[x2 + kk]), wv, a2);
+        a3 = fma(vec4<f32>(x[x3 + kk]), wv, a3);
+    }}
+    var acc = array<vec4<f32>, 4>(a0, a1, a2, a3);
+    for (var r = 0u; r < 4u; r = r + 1u) {{
+        let row = row0 + r;
+        if (row >= p.m) {{ break; }}
+        for (var c = 0u; c < 4u; c = c + 1u) {{
+            let col = col0 + c;
+            if (col >= p.n) {{ break; }}
+            y[row * p.n + col] = acc[r][c];
+        }}
+    }}
+}}
+"#
+    );
+    Variant {
+        name: format!("scalar 4x4 wg {wgx}x{wgy}"),
+        src,
+        wg: (wgx, wgy),
+        tile: (4, 4),
+    }
+}
+
+/// vec4 loads along K (K % 4 == 0), a TM x TN register block (TN % 4 == 0); the same fma order
+/// per output as the scalar kernel (k ascending), so the same bits.
+fn vec4k(tm: u32, tn: u32, wgx: u32, wgy: u32) -> Variant {
+    vec4k_with(tm, tn, wgx, wgy, true)
+}
+
+/// `arrays`: vec4 arrays; else f32 arrays read 4 scalars at a time (does the driver merge them?)
+fn vec4k_with(tm: u32, tn: u32, wgx: u32, wgy: u32, arrays: bool) -> Variant {
+    let nb = tn / 4;
+    let mut body = String::new();
+    let ld = |buf: &str, base: String| {
+        if arrays {
+            format!("{buf}v[{base}]")
+        } else {
+            format!("vec4<f32>({buf}s[4u * ({base})], {buf}s[4u * ({base}) + 1u], {buf}s[4u * ({base}) + 2u], {buf}s[4u * ({base}) + 3u])")
+        }
+    };
+    for i in 0..tm {
+        body += &format!(
+            "    let xr{i} = {};\n",
+            ld("x", format!("min(row0 + {i}u, p.m - 1u) * kq + q"))
+        );
+    }
+    for j in 0..tn {
+        body += &format!(
+            "    let wc{j} = {};\n",
+            ld("w", format!("min(col0 + {j}u, p.n - 1u) * kq + q"))
+        );
+    }
+    for t in ["x", "y", "z", "w"] {
+        for b in 0..nb {
+            let (j0, j1, j2, j3) = (4 * b, 4 * b + 1, 4 * b + 2, 4 * b + 3);
+            body += &format!(
+                "    let wt{b}{t} = vec4<f32>(wc{j0}.{t}, wc{j1}.{t}, wc{j2}.{t}, wc{j3}.{t});\n"
+            );
+        }
+        for i in 0..tm {
+            for b in 0..nb {
+                body += &format!(
+                    "    acc[{}] = fma(vec4<f32>(xr{i}.{t}), wt{b}{t}, acc[{}]);\n",
+                    i * nb + b,
+                    i * nb + b
+                );
+            }
+        }
+    }
+    let src = format!(
+        r#"
+struct P {{ m: u32, n: u32, k: u32, _p: u32 }}
+@group(0) @binding(0) var<uniform> p: P;
+{decl}
+@group(0) @binding(3) var<storage, read_write> y: array<f32>;
+@compute @workgroup_size({wgx}, {wgy}, 1)
+fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>) {{
+    let row0 = (wid.y * {wgy}u + lid.y) * {tm}u;
+    let col0 = (wid.x * {wgx}u + lid.x) * {tn}u;
+    if (row0 >= p.m || col0 >= p.n) {{ return; }}
+    let kq = p.k / 4u;
+    var acc: array<vec4<f32>, {na}>;
+    for (var q = 0u; q < kq; q = q + 1u) {{
+{body}    }}
+    for (var r = 0u; r < {tm}u; r = r + 1u) {{
+        let row = row0 + r;
+        if (row >= p.m) {{ break; }}
+        for (var c = 0u; c < {tn}u; c = c + 1u) {{
+            let col = col0 + c;
+            if (col >= p.n) {{ break; }}
+            y[row * p.n + col] = acc[r * {nb}u + c / 4u][c % 4u];
+        }}
+    }}
+}}
+"#,
+        na = tm * nb,
+        decl = if arrays {
+            "@group(0) @binding(1) var<storage, read> xv: array<vec4<f32>>;\n@group(0) @binding(2) var<storage, read> wv: array<vec4<f32>>;"
+        } else {
+            "@group(0) @binding(1) var<storage, read> xs: array<f32>;\n@group(0) @binding(2) var<storage, read> ws: array<f32>;"
+        }
+    );
+    Variant {
+        name: format!(
+            "{} {tm}x{tn} wg {wgx}x{wgy}",
+            if arrays { "vec4-K" } else { "4scalar-K" }
+        ),
+        src,
+        wg: (wgx, wgy),
+        tile: (tm, tn),
+    }
+}
+
+fn main() -> Result<(), Box<dyn std::error::Error>> {
+    let ctx = engine::Context::new(&engine::ContextOptions::default())?;
+    let dev = ctx.device();
+    let queue = ctx.queue();
+    println!(
+        "adapter: {} ({} {})",
+        ctx.adapter_info().name,
+        ctx.adapter_info().driver,
+        ctx.adapter_info().driver_info
+    );
+    let mut shapes: Vec<(u32, u32, u32)> = std::env::args()
+        .skip(1)
+        .map(|s| {
+            let v: Vec<u32> = s.split(',').map(|t| t.parse().unwrap()).collect();
+            (v[0], v[1], v[2])
+        })
+        .collect();
+    if shapes.is_empty() {
+        shapes = vec![(514, 1024, 1024), (128, 1536, 384), (16, 1536, 384)];
+    }
+    let variants = vec![
+        scalar4x4(8, 8),
+        scalar4x4(16, 4),
+        vec4k(4, 4, 8, 8),
+        vec4k(4, 4, 16, 4),
+        vec4k(4, 8, 8, 8),
+        vec4k(8, 4, 8, 8),
+        vec4k(2, 8, 16, 4),
+        vec4k(4, 4, 64, 1),
+        vec4k(1, 8, 64, 1),
+        vec4k_with(4, 4, 8, 8, false),
+        vec4k_with(8, 4, 8, 8, false),
+    ];
+    for &(m, n, k) in &shapes {
+        let xs: Vec<f32> = (0..m * k)
+            .map(|i| ((i * 7919 % 1000) as f32) / 1000.0 - 0.5)
+            .collect();
+        let ws: Vec<f32> = (0..n * k)
+            .map(|i| ((i * 104729 % 997) as f32) / 997.0 - 0.5)
+            .collect();
+        let mk = |d: &[f32]| {
+            dev.create_buffer_init(&wgpu::util::BufferInitDescriptor {
+                label: None,
+                contents: bytemuck::cast_slice(d),
+                usage: wgpu::BufferUsages::STORAGE,
+            })
+        };
+        let (xb, wb) = (mk(&xs), mk(&ws));
+        let yb = dev.create_buffer(&wgpu::BufferDescriptor {
+            label: None,
+            size: (m * n * 4) as u64,
+            usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC,
+            mapped_at_creation: false,
+        });
+        let rb = dev.create_buffer(&wgpu::BufferDescriptor {
+            label: None,
+            size: (m * n * 4) as u64,
+            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        let pb = dev.create_buffer_init(&wgpu::util::BufferInitDescriptor {
+            label: None,
+            contents: bytemuck::cast_slice(&[m, n, k, 0u32]),
+            usage: wgpu::BufferUsages::UNIFORM,
+        });
+        let flops = 2.0 * m as f64 * n as f64 * k as f64;
+        let mut reference: Option<Vec<f32>> = None;
+        println!("M={m} N={n} K={k}");
+        for v in &variants {
+            let module = dev.create_shader_module(wgpu::ShaderModuleDescriptor {
+                label: None,
+                source: wgpu::ShaderSource::Wgsl(v.src.as_str().into()),
+            });
+            let pipe = dev.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+                label: None,
+                layout: None,
+                module: &module,
+                entry_point: Some("main"),
+                compilation_options: Default::default(),
+                cache: None,
+            });
+            let bg = dev.create_bind_group(&wgpu::BindGroupDescriptor {
+                label: None,
+                layout: &pipe.get_bind_group_layout(0),
+                entries: &[
+                    wgpu::BindGroupEntry {
+                        binding: 0,
+                        resource: pb.as_entire_binding(),
+                    },
+                    wgpu::BindGroupEntry {
+                        binding: 1,
+                        resource: xb.as_entire_binding(),
+                    },
+                    wgpu::BindGroupEntry {
+                        binding: 2,
+                        resource: wb.as_entire_binding(),
+                    },
+                    wgpu::BindGroupEntry {
+                        binding: 3,
+                        resource: yb.as_entire_binding(),
+                    },
+                ],
+            });
+            let groups = (n.div_ceil(v.wg.0 * v.tile.1), m.div_ceil(v.wg.1 * v.tile.0));
+            let run = |reps: u32| {
+                let mut enc = dev.create_command_encoder(&Default::default());
+                {
+                    let mut pass = enc.begin_compute_pass(&Default::default());
+                    pass.set_pipeline(&pipe);
+                    pass.set_bind_group(0, &bg, &[]);
+                    for _ in 0..reps {
+                        pass.dispatch_workgroups(groups.0, groups.1, 1);
+                    }
+                }
+                enc.copy_buffer_to_buffer(&yb, 0, &rb, 0, (m * n * 4) as u64);
+                queue.submit([enc.finish()]);
+                dev.poll(wgpu::PollType::wait_indefinitely()).unwrap();
+            };
+            run(1); // compile, warm
+            let mut reps = 1;
+            let secs = loop {
+                let t = Instant::now();
+                run(reps);
+                let s = t.elapsed().as_secs_f64();
+                if s > 0.5 || reps > 1000 {
+                    break s / reps as f64;
+                }
+                reps *= 2;
+            };
+            let slice = rb.slice(..);
+            slice.map_async(wgpu::MapMode::Read, |_| {});
+            dev.poll(wgpu::PollType::wait_indefinitely()).unwrap();
+            let out: Vec<f32> = bytemuck::cast_slice(&slice.get_mapped_range().unwrap()).to_vec();
+            rb.unmap();
+            let same = match &reference {
+                None => {
+                    reference = Some(out);
+                    "reference".to_string()
+                }
+                Some(r) => {
+                    let diff = r
+                        .iter()
+                        .zip(&out)
+                        .map(|(a, b)| (a - b).abs())
+                        .fold(0.0f32, f32::max);
+                    format!("max |diff| {diff:e}")
+                }
+            };
+            println!(
+                "  {:<24} {:8.2} ms {:7.2} GFLOP/s  {same}",
+                v.name,
+                secs * 1e3,
+                flops / secs / 1e9
+            );
+        }
+    }
+    Ok(())
+}
