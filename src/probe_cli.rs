@@ -19,6 +19,50 @@ pub enum ProbeCommand {
     /// declares, canonical → paraphrase (recovery), wrong → canonical (task control) and the
     /// identity patch.
     Patch(PatchArgs),
+    /// The wording subspace: k directions of an instruction-only feature point estimated from
+    /// paraphrase shifts on task-disjoint folds, removed on the held-out tasks, against k random
+    /// directions and the task subspace (action gap, canonical shift, feature shift left).
+    Subspace(SubspaceArgs),
+}
+
+#[derive(Args)]
+pub struct SubspaceArgs {
+    /// A policy that declares feature points (a ParaVLA checkpoint folder).
+    #[arg(long)]
+    policy: String,
+    /// Output folder: subspace.json, subspace.md, directions.safetensors.
+    #[arg(long)]
+    out: PathBuf,
+    /// The feature point (default: the policy's first; ParaVLA: text).
+    #[arg(long, default_value = "")]
+    point: String,
+    /// Wording and random directions.
+    #[arg(long, default_value_t = 32)]
+    k: usize,
+    /// Task-disjoint folds (task t is held out in fold t mod folds).
+    #[arg(long, default_value_t = 5)]
+    folds: usize,
+    /// Init states of the held-out test cases (Goal-100: 0-9), as A-B or a comma list.
+    #[arg(long, default_value = "0-9")]
+    inits: String,
+    /// At most this many LIBERO-Para paraphrases per task (default: all distinct ones).
+    #[arg(long)]
+    paraphrases_per_task: Option<usize>,
+    /// The flow-noise seed of every call (the seed's 35), step 0.
+    #[arg(long, default_value_t = 35)]
+    seed: u64,
+    /// Seed of the random directions.
+    #[arg(long, default_value_t = 1)]
+    random_seed: u64,
+    #[arg(long, default_value_t = 10)]
+    wait_steps: usize,
+    #[command(flatten)]
+    device: crate::DeviceArgs,
+    /// LIBERO asset folder (default $PARAVLA_LIBERO_ASSETS or third_party/libero-assets).
+    #[arg(long)]
+    assets: Option<PathBuf>,
+    #[arg(long)]
+    quiet: bool,
 }
 
 #[derive(Args)]
@@ -92,6 +136,7 @@ pub fn run(c: ProbeCommand) -> Result<()> {
         ProbeCommand::Audit(a) => audit(a),
         ProbeCommand::Score(a) => score(a),
         ProbeCommand::Patch(a) => patch(a),
+        ProbeCommand::Subspace(a) => subspace(a),
     }
 }
 
@@ -292,5 +337,98 @@ fn patch(a: PatchArgs) -> Result<()> {
     )?;
     std::fs::write(a.out.join("patch.md"), &md)?;
     eprintln!("patching of {} -> {}", policy.id(), a.out.display());
+    Ok(())
+}
+
+fn subspace(a: SubspaceArgs) -> Result<()> {
+    use eval::subspace::{self, SubspaceConfig};
+    let cfg = SubspaceConfig {
+        point: a.point.clone(),
+        k: a.k,
+        folds: a.folds,
+        inits: index_list(&a.inits, "--inits")?,
+        wait_steps: a.wait_steps,
+        seed: a.seed,
+        random_seed: a.random_seed,
+        paraphrases_per_task: a.paraphrases_per_task,
+    };
+    let (scene, mut policy) = open(&a.assets, &a.device, &a.policy, &a.out)?;
+    let quiet = a.quiet;
+    let s = subspace::subspace(&scene, policy.as_mut(), &cfg, |done, total| {
+        if !quiet {
+            eprint!("\rsubspace: {done}/{total} cases");
+        }
+    })?;
+    if !quiet {
+        eprintln!();
+    }
+    let sizes = |v: &[usize]| {
+        let (lo, hi) = (v.iter().min().unwrap_or(&0), v.iter().max().unwrap_or(&0));
+        if lo == hi {
+            lo.to_string()
+        } else {
+            format!("{lo}-{hi}")
+        }
+    };
+    let pairs: Vec<usize> = s.folds.iter().map(|f| f.pairs).collect();
+    let explained: Vec<f64> = s.folds.iter().map(|f| f.explained).collect();
+    let mut md = format!(
+        "# Wording subspace of {} at `{}`\n\n{} task-disjoint folds; wording directions: the {} leading eigenvectors of Σδδᵀ over {} LIBERO-Para paraphrase shifts per fold (explained {:.3}–{:.3} of Σ‖δ‖²); removed on every token of the held-out tasks' canonical and manual-paraphrase instructions. Cases: held-out tasks × init states {:?}, noise seed {}.\n\n| removal | directions | cases | action gap | canonical shift | feature shift left |\n|---|---|---|---|---|---|\n",
+        policy.id(),
+        s.point,
+        cfg.folds,
+        cfg.k,
+        sizes(&pairs),
+        explained.iter().cloned().fold(f64::INFINITY, f64::min),
+        explained.iter().cloned().fold(0.0, f64::max),
+        cfg.inits,
+        cfg.seed
+    );
+    for c in &s.scores {
+        md += &format!(
+            "| {} | {} | {} | {:.4} | {:.4} | {:.4} |\n",
+            c.condition,
+            sizes(&c.directions),
+            c.n,
+            c.gap,
+            c.shift,
+            c.left
+        );
+    }
+    print!("{md}");
+    let folds: Vec<_> = s
+        .folds
+        .iter()
+        .map(|f| {
+            json!({"held_out": f.held_out, "pairs": f.pairs, "explained": f.explained,
+                   "wording": f.wording.len(), "random": f.random.len(), "task": f.task.len()})
+        })
+        .collect();
+    let report = json!({
+        "policy": policy.id(),
+        "identity": policy.identity(),
+        "point": s.point,
+        "k": cfg.k,
+        "folds": folds,
+        "inits": cfg.inits,
+        "seed": cfg.seed,
+        "random_seed": cfg.random_seed,
+        "paraphrases_per_task": cfg.paraphrases_per_task,
+        "wait_steps": cfg.wait_steps,
+        "instructions": s.features,
+        "scores": s.scores,
+    });
+    std::fs::write(
+        a.out.join("subspace.json"),
+        serde_json::to_string_pretty(&report)? + "\n",
+    )?;
+    std::fs::write(a.out.join("subspace.md"), &md)?;
+    let meta = HashMap::from([
+        ("policy".to_string(), policy.id()),
+        ("point".to_string(), s.point.clone()),
+        ("folds".to_string(), cfg.folds.to_string()),
+    ]);
+    subspace::write_directions(&a.out.join("directions.safetensors"), &s, meta)?;
+    eprintln!("wording subspace of {} -> {}", policy.id(), a.out.display());
     Ok(())
 }

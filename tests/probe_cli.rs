@@ -1,6 +1,7 @@
 //! `paravla probe score` against an independent numpy implementation of the audit's formulas
-//! (tests/reference/probe_score.py), and `paravla probe audit` end to end on a tiny ParaVLA
-//! checkpoint.
+//! (tests/reference/probe_score.py), and `paravla probe audit`, `patch` and `subspace` end to
+//! end on tiny ParaVLA checkpoints (the subspace's estimation against
+//! tests/reference/wording_subspace.py).
 
 use std::collections::HashMap;
 use std::path::Path;
@@ -9,6 +10,10 @@ mod common;
 use common::{in_scene, ok, paravla, tmp};
 
 fn numpy_reference(file: &Path) -> serde_json::Value {
+    python_reference("probe_score.py", file)
+}
+
+fn python_reference(script: &str, file: &Path) -> serde_json::Value {
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
     let site = root.join("third_party/reference-python");
     assert!(
@@ -17,7 +22,7 @@ fn numpy_reference(file: &Path) -> serde_json::Value {
         site.display()
     );
     let o = std::process::Command::new("python3")
-        .arg(root.join("tests/reference/probe_score.py"))
+        .arg(root.join("tests/reference").join(script))
         .arg(file)
         .env("PYTHONPATH", &site)
         .output()
@@ -257,4 +262,97 @@ fn probe_patch_is_exact_at_the_identity_and_the_whole_route() {
         "block9.text_kv",
     ]);
     assert!(String::from_utf8_lossy(&o.stderr).contains("no patch point `block9.text_kv`"));
+}
+
+/// The wording subspace on a tiny checkpoint (5 task-disjoint folds, k = 4): the directions
+/// and the feature shift left recomputed in numpy from the written features; no removal
+/// leaves the chunks as they are; policies and points without features are refused by name.
+#[test]
+fn probe_subspace_matches_numpy_and_is_exact_without_removal() {
+    let d = tmp("probe-subspace");
+    let ck = common::init_tiny(&d, 5, &["--image-size", "56"]);
+    let out = d.join("subspace");
+    let run = |extra: &[&str]| {
+        let mut args = vec![
+            "probe",
+            "subspace",
+            "--policy",
+            ck.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--inits",
+            "0",
+            "--k",
+            "4",
+            "--paraphrases-per-task",
+            "6",
+            "--quiet",
+        ];
+        args.extend_from_slice(extra);
+        in_scene(&args)
+    };
+    ok(&run(&[]));
+    let report = testkit::json(&out.join("subspace.json"));
+    let scores = report["scores"].as_array().unwrap();
+    let names: Vec<&str> = scores
+        .iter()
+        .map(|s| s["condition"].as_str().unwrap())
+        .collect();
+    assert_eq!(names, ["none", "wording", "random", "task"]);
+    for s in scores {
+        assert_eq!(s["n"], 10, "5 folds × 2 held-out tasks × 1 init state: {s}");
+        assert!(s["gap"].as_f64().unwrap() > 0.0, "{s}");
+    }
+    assert_eq!(scores[0]["shift"].as_f64().unwrap(), 0.0);
+    assert_eq!(scores[0]["left"].as_f64().unwrap(), 1.0);
+    for s in &scores[1..] {
+        assert!(
+            s["shift"].as_f64().unwrap() > 0.0,
+            "a removal moves the action: {s}"
+        );
+    }
+    let folds = report["folds"].as_array().unwrap();
+    assert_eq!(folds.len(), 5);
+    for f in folds {
+        assert_eq!(f["held_out"].as_array().unwrap().len(), 2);
+        assert_eq!(f["pairs"], 48, "8 estimation tasks × 6 paraphrases: {f}");
+        assert_eq!(f["wording"], 4);
+    }
+    let want = python_reference("wording_subspace.py", &out);
+    for key in [
+        "wording_projector_diff",
+        "task_projector_diff",
+        "random_orthonormal_err",
+    ] {
+        let v = want[key].as_f64().unwrap();
+        assert!(v < 1e-8, "{key} = {v}: {want}");
+    }
+    for (f, fold) in folds.iter().enumerate() {
+        assert_eq!(fold["task"], want[format!("fold{f}_task_rank")], "{want}");
+    }
+    for s in scores {
+        let c = s["condition"].as_str().unwrap();
+        let (g, w) = (
+            s["left"].as_f64().unwrap(),
+            want["left"][c].as_f64().unwrap(),
+        );
+        assert!((g - w).abs() < 1e-9, "{c}: left {g} vs numpy {w}");
+    }
+    assert!(std::fs::read_to_string(out.join("subspace.md"))
+        .unwrap()
+        .contains("| wording | 4 | 10 |"));
+    let err = |o: std::process::Output| String::from_utf8_lossy(&o.stderr).to_string();
+    let e = err(run(&["--point", "block0"]));
+    assert!(e.contains("no feature point `block0`"), "{e}");
+    let e = err(run(&["--folds", "1"]));
+    assert!(e.contains("1 folds"), "{e}");
+    let e = err(in_scene(&[
+        "probe",
+        "subspace",
+        "--policy",
+        "noop",
+        "--out",
+        out.to_str().unwrap(),
+    ]));
+    assert!(e.contains("no feature points"), "{e}");
 }

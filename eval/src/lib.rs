@@ -15,3 +15,4 @@ pub mod policies;
 pub mod probe;
 pub mod runner;
 pub mod scripted;
+pub mod subspace;

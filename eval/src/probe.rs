@@ -315,7 +315,7 @@ impl Default for AuditConfig {
 
 /// The first observation of episode (task, init state; fixture episode = init state, as in
 /// LIBERO-Goal) as the evaluator shows it: after the wait steps, frames at observation time.
-fn first_observation(
+pub(crate) fn first_observation(
     scene: &Scene,
     world: &mut World,
     observer: &mut Observer,

@@ -152,3 +152,81 @@ fn bad_inputs_are_named() {
     assert!(e.contains("refusing"), "{e}");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// The wording-subspace hook (`Policy::set_removal`, docs/probes.md): an instruction under a
+/// removal of no directions goes through the host projection and comes back bit-identical; a
+/// removal changes only the chunks of the instructions it names; the projection leaves no
+/// component along the removed directions; features are read without removal; the removal's
+/// identity is distinct, bad directions are named, and clearing restores the plain chunks.
+#[test]
+fn text_feature_removal_is_exact_and_scoped() {
+    use std::collections::HashMap;
+    use std::sync::Arc;
+    let dir = tiny_checkpoint("removal");
+    let mut p = ParaVla::load(ctx(), &dir).unwrap();
+    let batch: Vec<Observation> = (0..3)
+        .map(|e| obs(e, 200 + e as u64, 0, TEXTS[e]))
+        .collect();
+    let plain = p.chunks(&batch).unwrap();
+    let plain_id = p.identity();
+    assert_eq!(p.feature_points(), ["text"]);
+    let texts: Vec<String> = TEXTS.iter().map(|s| s.to_string()).collect();
+    let f = p.instruction_features("text", &texts).unwrap();
+    let d = f[0].len();
+    assert!(f.iter().all(|v| v.len() == d) && d > 2);
+
+    // no directions: the host round trip changes no bit
+    let none: HashMap<String, policy::Directions> =
+        HashMap::from([(texts[0].clone(), Arc::new(Vec::new()))]);
+    p.set_removal("text", none).unwrap();
+    assert_eq!(p.chunks(&batch).unwrap(), plain);
+    assert_ne!(
+        p.identity(),
+        plain_id,
+        "a run under a removal is told apart"
+    );
+
+    // two orthonormal directions removed from instruction 1 only
+    let mut u0 = vec![0.0; d];
+    let mut u1 = vec![0.0; d];
+    u0[0] = 0.6;
+    u0[1] = 0.8;
+    u1[2] = 1.0;
+    let dirs = Arc::new(vec![u0.clone(), u1.clone()]);
+    p.set_removal("text", HashMap::from([(texts[1].clone(), dirs.clone())]))
+        .unwrap();
+    let removed = p.chunks(&batch).unwrap();
+    assert_eq!(removed[0], plain[0]);
+    assert_eq!(removed[2], plain[2]);
+    assert_ne!(removed[1], plain[1], "the removal reaches the action");
+    // the same removal by hand on the token features: pooling commutes with the projection
+    let mut tokens: Vec<f32> = p.text_features(TEXTS[1]).unwrap();
+    models::paravla::remove_directions(&mut tokens, d, &dirs);
+    let l = tokens.len() / d;
+    for (j, u) in [(0usize, &u0), (2, &u1)] {
+        let along: f64 = (0..d)
+            .map(|i| u[i] * (0..l).map(|t| tokens[t * d + i] as f64).sum::<f64>() / l as f64)
+            .sum();
+        assert!(along.abs() < 1e-6, "direction {j} left {along}");
+    }
+    // features are what the model computes without removal, whatever is set
+    assert_eq!(p.instruction_features("text", &texts).unwrap(), f);
+    // bad input is named
+    let e = p
+        .set_removal(
+            "text",
+            HashMap::from([(texts[0].clone(), Arc::new(vec![vec![1.0; d + 1]]))]),
+        )
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("direction 0") && e.contains(&format!("{}", d + 1)),
+        "{e}"
+    );
+    assert!(p.set_removal("block0", HashMap::new()).is_err());
+    // cleared: the plain chunks again
+    p.set_removal("text", HashMap::new()).unwrap();
+    assert_eq!(p.chunks(&batch).unwrap(), plain);
+    assert_eq!(p.identity(), plain_id);
+    let _ = std::fs::remove_dir_all(&dir);
+}

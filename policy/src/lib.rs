@@ -61,6 +61,10 @@ pub struct ProbePoint {
     pub values: Vec<Vec<f64>>,
 }
 
+/// Orthonormal directions (each of a point's width) removed from that point's features:
+/// h ← h − Σ_j (u_j · h) u_j for every token (the wording-subspace probe, docs/probes.md).
+pub type Directions = std::sync::Arc<Vec<Vec<f64>>>;
+
 #[derive(Debug, thiserror::Error)]
 #[error("{0}")]
 pub struct PolicyError(pub String);
@@ -142,6 +146,37 @@ pub trait Policy {
     ) -> Result<Vec<Vec<Action>>, PolicyError> {
         Err(PolicyError(format!(
             "{} has no patch points (asked for `{point}`)",
+            self.id()
+        )))
+    }
+    /// Points whose features depend on the instruction alone, where [`Policy::set_removal`]
+    /// can remove directions (ParaVLA: `text`, the text encoder's token features); empty for
+    /// policies without.
+    fn feature_points(&self) -> Vec<String> {
+        Vec::new()
+    }
+    /// Each instruction's features at `point`, mean-pooled over its tokens (width d), as the
+    /// model computes them without any removal.
+    fn instruction_features(
+        &mut self,
+        point: &str,
+        _instructions: &[String],
+    ) -> Result<Vec<Vec<f64>>, PolicyError> {
+        Err(PolicyError(format!(
+            "{} has no feature points (asked for `{point}`)",
+            self.id()
+        )))
+    }
+    /// From now on, every call reads the features at `point` of each instruction in `removal`
+    /// with those directions removed (every token); instructions not in the map, and an empty
+    /// map, as without removal.
+    fn set_removal(
+        &mut self,
+        point: &str,
+        _removal: std::collections::HashMap<String, Directions>,
+    ) -> Result<(), PolicyError> {
+        Err(PolicyError(format!(
+            "{} has no feature points (asked for `{point}`)",
             self.id()
         )))
     }

@@ -16,7 +16,7 @@ use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 use engine::{Context, Tensor};
-use policy::{Action, Observation, Policy, PolicyError, Probe, ProbePoint};
+use policy::{Action, Directions, Observation, Policy, PolicyError, Probe, ProbePoint};
 
 use crate::checkpoint::{Checkpoint, NamedTensor};
 use crate::dinov2::{Dinov2, Dinov2Config};
@@ -125,10 +125,29 @@ pub struct ParaVla {
     text_kv: HashMap<String, Vec<Tensor>>,
     /// The last batch's text K/V, reused while the batch's instructions do not change.
     batch_text: Option<(Vec<String>, KeyValues)>,
+    /// Directions removed from instructions' text features ([`Policy::set_removal`]).
+    removal: HashMap<String, Directions>,
     ensemblers: Vec<TemporalEnsembler>,
     /// Submits of the last `act` (control step, plus text encodings).
     pub last_submits: usize,
     pub last_dispatches: u32,
+}
+
+/// Removes orthonormal directions from every row of `h` (rows of `width`):
+/// h ← h − Σ_j (u_j · h) u_j, accumulated in f64 (docs/probes.md, "Wording subspace").
+pub fn remove_directions(h: &mut [f32], width: usize, dirs: &[Vec<f64>]) {
+    for row in h.chunks_exact_mut(width) {
+        let mut v: Vec<f64> = row.iter().map(|&x| x as f64).collect();
+        for u in dirs {
+            let dot: f64 = u.iter().zip(&v).map(|(a, b)| a * b).sum();
+            for (x, a) in v.iter_mut().zip(u) {
+                *x -= dot * a;
+            }
+        }
+        for (o, x) in row.iter_mut().zip(v) {
+            *o = x as f32;
+        }
+    }
 }
 
 fn resolve(folder: &Path, p: &Path) -> PathBuf {
@@ -265,6 +284,7 @@ impl ParaVla {
             caching: Caching::default(),
             text_kv: HashMap::new(),
             batch_text: None,
+            removal: HashMap::new(),
             ensemblers: Vec::new(),
             last_submits: 0,
             last_dispatches: 0,
@@ -291,7 +311,9 @@ impl ParaVla {
             )
         })?;
         let mut rec = self.ctx.recorder("paravla text");
+        let mut submits = 1;
         let mut out = Vec::new();
+        let w = self.text.width();
         for text in &new {
             let ids = tok
                 .encode_instruction(text)
@@ -301,12 +323,47 @@ impl ParaVla {
                 .text
                 .forward(&mut rec, &TokenBatch::pad(&[ids]), false)?;
             let l = t.shape()[1];
-            let t = t.reshape(&[l, self.text.width()])?;
+            let mut t = t.reshape(&[l, w])?;
+            if let Some(dirs) = self.removal.get(*text) {
+                // the projection runs on the host: what is recorded so far is submitted first
+                let r = rec.read(&t);
+                std::mem::replace(&mut rec, self.ctx.recorder("paravla text")).submit();
+                submits += 1;
+                let mut h = r.wait()?;
+                remove_directions(&mut h, w, dirs);
+                t = self.ctx.upload_f32(&[l, w], &h)?;
+            }
             out.push((text.to_string(), self.expert.text_kv(&mut rec, &t)?));
         }
         rec.submit();
         self.text_kv.extend(out);
-        Ok(1)
+        Ok(submits)
+    }
+
+    /// Each instruction's text-encoder output (its tokens' last hidden states), mean-pooled
+    /// over its tokens: the `text` feature point, without any removal. One submit.
+    pub fn pooled_text_features(&mut self, instructions: &[String]) -> Result<Vec<Vec<f64>>> {
+        let mut rec = self.ctx.recorder("paravla text features");
+        let mut reads = Vec::with_capacity(instructions.len());
+        for text in instructions {
+            let ids = self.instruction_ids(text)?;
+            let (t, _) = self
+                .text
+                .forward(&mut rec, &TokenBatch::pad(&[ids]), false)?;
+            reads.push(rec.read(&t));
+        }
+        rec.submit();
+        let w = self.text.width();
+        reads
+            .into_iter()
+            .map(|r| {
+                let h = r.wait()?;
+                let l = h.len() / w;
+                Ok((0..w)
+                    .map(|j| (0..l).map(|i| h[i * w + j] as f64).sum::<f64>() / l as f64)
+                    .collect())
+            })
+            .collect()
     }
 
     /// Records the frozen vision features of `b` environments' frames, laid out per
@@ -638,7 +695,7 @@ impl Policy for ParaVla {
             e.m,
             e.oldest_first,
             e.ensemble_gripper,
-        )
+        ) + &self.removal_identity()
     }
 
     fn frame_size(&self) -> Option<usize> {
@@ -693,6 +750,47 @@ impl Policy for ParaVla {
         )
     }
 
+    fn feature_points(&self) -> Vec<String> {
+        vec!["text".to_string()]
+    }
+
+    fn instruction_features(
+        &mut self,
+        point: &str,
+        instructions: &[String],
+    ) -> std::result::Result<Vec<Vec<f64>>, PolicyError> {
+        self.check_feature_point(point)?;
+        self.pooled_text_features(instructions)
+            .map_err(|e| PolicyError(e.to_string()))
+    }
+
+    fn set_removal(
+        &mut self,
+        point: &str,
+        removal: HashMap<String, Directions>,
+    ) -> std::result::Result<(), PolicyError> {
+        self.check_feature_point(point)?;
+        let w = self.text.width();
+        for (text, dirs) in &removal {
+            if let Some((j, u)) = dirs
+                .iter()
+                .enumerate()
+                .find(|(_, u)| u.len() != w || u.iter().any(|x| !x.is_finite()))
+            {
+                return Err(PolicyError(format!(
+                    "removal for `{text}`: direction {j} has {} values (finite: {}), the text features {w}",
+                    u.len(),
+                    u.iter().all(|x| x.is_finite())
+                )));
+            }
+        }
+        // the cached text K/V were made with the previous removal
+        self.text_kv.clear();
+        self.batch_text = None;
+        self.removal = removal;
+        Ok(())
+    }
+
     fn patch_points(&self) -> Vec<String> {
         self.text_patch_points()
             .into_iter()
@@ -742,6 +840,35 @@ impl ParaVla {
             .zip(chunks)
             .map(|(o, chunk)| self.ensembler(o.env).push(chunk, execute))
             .collect()
+    }
+
+    /// `; text removal <digest> (<n> instructions)` while a removal is set, else empty.
+    fn removal_identity(&self) -> String {
+        if self.removal.is_empty() {
+            return String::new();
+        }
+        let mut keys: Vec<&String> = self.removal.keys().collect();
+        keys.sort();
+        let mut h = 0xcbf2_9ce4_8422_2325u64;
+        for k in &keys {
+            h = crate::checkpoint::digest(h, k.as_bytes());
+            for u in self.removal[*k].iter() {
+                for x in u {
+                    h = crate::checkpoint::digest(h, &x.to_le_bytes());
+                }
+            }
+        }
+        format!("; text removal {h:016x} ({} instructions)", keys.len())
+    }
+
+    fn check_feature_point(&self, point: &str) -> std::result::Result<(), PolicyError> {
+        if point != "text" {
+            return Err(PolicyError(format!(
+                "{}: no feature point `{point}` (it has text)",
+                self.folder.display()
+            )));
+        }
+        Ok(())
     }
 
     fn check_libero(&self) -> std::result::Result<(), PolicyError> {
