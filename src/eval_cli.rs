@@ -81,6 +81,14 @@ pub struct EvalArgs {
     /// episode's run.
     #[arg(long)]
     patch: Option<String>,
+    /// Closed-loop wording-subspace removal from a `paravla probe subspace` output folder:
+    /// each episode's instruction runs with that folder's directions removed, those of the fold
+    /// where its task is held out.
+    #[arg(long, value_name = "DIR")]
+    remove_subspace: Option<PathBuf>,
+    /// Which directions --remove-subspace removes: wording, random or task.
+    #[arg(long, default_value = "wording", requires = "remove_subspace")]
+    removal: String,
     #[arg(long, default_value_t = 10)]
     wait_steps: usize,
     /// The GPU of model policies (built-in policies need none).
@@ -217,6 +225,19 @@ pub fn eval(a: EvalArgs) -> Result<()> {
                 }
             );
         }
+    }
+    if let Some(dir) = &a.remove_subspace {
+        let (point, folds) = eval::subspace::read_removal(dir, &a.removal)
+            .with_context(|| format!("--remove-subspace {}", dir.display()))?;
+        let map = eval::subspace::removal_map(
+            &folds,
+            eps.iter().map(|e| (e.task_id, e.instruction.as_str())),
+        )
+        .with_context(|| format!("--remove-subspace {}", dir.display()))?;
+        // the policy's identity then names the removal, so the run never pools with a plain one
+        policy
+            .set_removal(&point, map)
+            .map_err(|e| anyhow::anyhow!("--remove-subspace {}: {e}", dir.display()))?;
     }
     let (stop, bar) = stop_and_progress(eps.len(), a.quiet)?;
     let cfg = RunConfig {

@@ -266,7 +266,8 @@ fn probe_patch_is_exact_at_the_identity_and_the_whole_route() {
 
 /// The wording subspace on a tiny checkpoint (5 task-disjoint folds, k = 4): the directions
 /// and the feature shift left recomputed in numpy from the written features; no removal
-/// leaves the chunks as they are; policies and points without features are refused by name.
+/// leaves the chunks as they are; `eval --remove-subspace` runs closed loop under the
+/// directions as a run of its own; policies and points without features are refused by name.
 #[test]
 fn probe_subspace_matches_numpy_and_is_exact_without_removal() {
     let d = tmp("probe-subspace");
@@ -342,6 +343,42 @@ fn probe_subspace_matches_numpy_and_is_exact_without_removal() {
         .unwrap()
         .contains("| wording | 4 | 10 |"));
     let err = |o: std::process::Output| String::from_utf8_lossy(&o.stderr).to_string();
+    // closed loop: the episode runs under its fold's directions, a run of its own
+    let results = d.join("removed.jsonl");
+    let eval = |extra: &[&str]| {
+        let mut args = vec![
+            "eval",
+            "--suite",
+            "libero-goal",
+            "--limit",
+            "1",
+            "--max-steps",
+            "16",
+            "--envs",
+            "1",
+            "--policy",
+            ck.to_str().unwrap(),
+            "--out",
+            results.to_str().unwrap(),
+            "--quiet",
+        ];
+        args.extend_from_slice(extra);
+        in_scene(&args)
+    };
+    let e = err(eval(&[
+        "--remove-subspace",
+        out.to_str().unwrap(),
+        "--removal",
+        "words",
+    ]));
+    assert!(e.contains("wording, random or task"), "{e}");
+    ok(&eval(&["--remove-subspace", out.to_str().unwrap()]));
+    let meta = std::fs::read_to_string(d.join("removed.jsonl.meta.json")).unwrap();
+    assert!(meta.contains("text removal"), "{meta}");
+    assert!(
+        !eval(&[]).status.success(),
+        "a plain run resumed a results file made under a removal"
+    );
     let e = err(run(&["--point", "block0"]));
     assert!(e.contains("no feature point `block0`"), "{e}");
     let e = err(run(&["--folds", "1"]));

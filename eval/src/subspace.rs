@@ -530,3 +530,109 @@ pub fn write_directions(
     safetensors::serialize_to_file(views, Some(meta), path)
         .map_err(|e| Error::Invalid(format!("writing {}: {e}", path.display())))
 }
+
+/// One fold of a written subspace run, as closed-loop evaluation reads it back.
+#[derive(Clone, Debug)]
+pub struct RemovalFold {
+    pub held_out: Vec<usize>,
+    pub directions: Directions,
+}
+
+/// The feature point and, per fold, the held-out tasks and the `kind` directions (`wording`,
+/// `random` or `task`) of a `probe subspace` output folder.
+pub fn read_removal(dir: &std::path::Path, kind: &str) -> Result<(String, Vec<RemovalFold>)> {
+    if !["wording", "random", "task"].contains(&kind) {
+        return Err(Error::Invalid(format!(
+            "removal `{kind}`: wording, random or task"
+        )));
+    }
+    let json_path = dir.join("subspace.json");
+    let report: serde_json::Value = serde_json::from_slice(
+        &std::fs::read(&json_path)
+            .map_err(|e| Error::Invalid(format!("{}: {e}", json_path.display())))?,
+    )
+    .map_err(|e| Error::Invalid(format!("{}: {e}", json_path.display())))?;
+    let point = report["point"]
+        .as_str()
+        .ok_or_else(|| Error::Invalid(format!("{}: no `point`", json_path.display())))?
+        .to_string();
+    let st_path = dir.join("directions.safetensors");
+    let bytes = std::fs::read(&st_path)
+        .map_err(|e| Error::Invalid(format!("{}: {e}", st_path.display())))?;
+    let st = safetensors::SafeTensors::deserialize(&bytes)
+        .map_err(|e| Error::Invalid(format!("{}: {e}", st_path.display())))?;
+    let tensor = |name: &str| {
+        st.tensor(name)
+            .map_err(|e| Error::Invalid(format!("{}: tensor {name}: {e}", st_path.display())))
+    };
+    let mut folds = Vec::new();
+    for f in 0.. {
+        let held = format!("fold{f}.held_out");
+        if st.tensor(&held).is_err() {
+            break;
+        }
+        let h = tensor(&held)?;
+        let held_out = h
+            .data()
+            .chunks_exact(8)
+            .map(|c| i64::from_le_bytes(c.try_into().unwrap()) as usize)
+            .collect();
+        let name = format!("fold{f}.{kind}");
+        let t = tensor(&name)?;
+        let shape = t.shape().to_vec();
+        if t.dtype() != safetensors::Dtype::F64 || shape.len() != 2 {
+            return Err(Error::Invalid(format!(
+                "{}: {name} is {:?} {shape:?}, expected F64 (directions, width)",
+                st_path.display(),
+                t.dtype()
+            )));
+        }
+        let vals: Vec<f64> = t
+            .data()
+            .chunks_exact(8)
+            .map(|c| f64::from_le_bytes(c.try_into().unwrap()))
+            .collect();
+        let rows = if shape[1] == 0 {
+            Vec::new()
+        } else {
+            vals.chunks_exact(shape[1]).map(|r| r.to_vec()).collect()
+        };
+        folds.push(RemovalFold {
+            held_out,
+            directions: Arc::new(rows),
+        });
+    }
+    if folds.is_empty() {
+        return Err(Error::Invalid(format!(
+            "{}: no folds (fold0.held_out)",
+            st_path.display()
+        )));
+    }
+    Ok((point, folds))
+}
+
+/// Each episode's instruction → the directions of the fold where its task is held out (so no
+/// episode is under directions estimated from its own task). An instruction shared by tasks of
+/// different folds is refused.
+pub fn removal_map<'a>(
+    folds: &[RemovalFold],
+    episodes: impl IntoIterator<Item = (usize, &'a str)>,
+) -> Result<HashMap<String, Directions>> {
+    let mut map: HashMap<String, (usize, Directions)> = HashMap::new();
+    for (task, text) in episodes {
+        let f = folds
+            .iter()
+            .position(|f| f.held_out.contains(&task))
+            .ok_or_else(|| Error::Invalid(format!("task {task} is held out in no fold")))?;
+        if let Some((g, _)) = map.get(text) {
+            if *g != f {
+                return Err(Error::Invalid(format!(
+                    "`{text}` is an instruction of tasks held out in folds {g} and {f}"
+                )));
+            }
+            continue;
+        }
+        map.insert(text.to_string(), (f, folds[f].directions.clone()));
+    }
+    Ok(map.into_iter().map(|(k, (_, d))| (k, d)).collect())
+}
