@@ -341,29 +341,33 @@ impl ParaVla {
     }
 
     /// Each instruction's text-encoder output (its tokens' last hidden states), mean-pooled
-    /// over its tokens: the `text` feature point, without any removal. One submit.
+    /// over its tokens: the `text` feature point, without any removal. One submit per 32
+    /// instructions (a recording of hundreds of encoder passes exhausts software drivers).
     pub fn pooled_text_features(&mut self, instructions: &[String]) -> Result<Vec<Vec<f64>>> {
-        let mut rec = self.ctx.recorder("paravla text features");
-        let mut reads = Vec::with_capacity(instructions.len());
-        for text in instructions {
-            let ids = self.instruction_ids(text)?;
-            let (t, _) = self
-                .text
-                .forward(&mut rec, &TokenBatch::pad(&[ids]), false)?;
-            reads.push(rec.read(&t));
-        }
-        rec.submit();
         let w = self.text.width();
-        reads
-            .into_iter()
-            .map(|r| {
+        let mut out = Vec::with_capacity(instructions.len());
+        for batch in instructions.chunks(32) {
+            let mut rec = self.ctx.recorder("paravla text features");
+            let mut reads = Vec::with_capacity(batch.len());
+            for text in batch {
+                let ids = self.instruction_ids(text)?;
+                let (t, _) = self
+                    .text
+                    .forward(&mut rec, &TokenBatch::pad(&[ids]), false)?;
+                reads.push(rec.read(&t));
+            }
+            rec.submit();
+            for r in reads {
                 let h = r.wait()?;
                 let l = h.len() / w;
-                Ok((0..w)
-                    .map(|j| (0..l).map(|i| h[i * w + j] as f64).sum::<f64>() / l as f64)
-                    .collect())
-            })
-            .collect()
+                out.push(
+                    (0..w)
+                        .map(|j| (0..l).map(|i| h[i * w + j] as f64).sum::<f64>() / l as f64)
+                        .collect(),
+                );
+            }
+        }
+        Ok(out)
     }
 
     /// Records the frozen vision features of `b` environments' frames, laid out per
