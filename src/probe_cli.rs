@@ -8,6 +8,51 @@ use clap::{Args, Subcommand};
 use eval::probe::{self, AuditConfig, Scores};
 use serde_json::json;
 
+/// What every probe that runs a policy on Goal-100's fixed observations takes.
+#[derive(Args)]
+pub struct RunArgs {
+    /// The flow-noise seed of every call (the seed's 35), step 0.
+    #[arg(long, default_value_t = 35)]
+    seed: u64,
+    #[arg(long, default_value_t = 10)]
+    wait_steps: usize,
+    #[command(flatten)]
+    device: crate::DeviceArgs,
+    /// LIBERO asset folder (default $PARAVLA_LIBERO_ASSETS or third_party/libero-assets).
+    #[arg(long)]
+    assets: Option<PathBuf>,
+    #[arg(long)]
+    quiet: bool,
+}
+
+impl RunArgs {
+    /// The scene, the policy and the output folder (created).
+    fn open(
+        &self,
+        policy: &str,
+        out: &std::path::Path,
+    ) -> Result<(sim::Scene, Box<dyn policy::Policy>)> {
+        open(&self.assets, &self.device, policy, out)
+    }
+
+    /// `\r<what>: done/total <unit>` on stderr, unless quiet.
+    fn progress(&self, what: &'static str, unit: &'static str) -> impl FnMut(usize, usize) {
+        let quiet = self.quiet;
+        move |done, total| {
+            if !quiet {
+                eprint!("\r{what}: {done}/{total} {unit}");
+            }
+        }
+    }
+
+    /// Ends the progress line.
+    fn done(&self) {
+        if !self.quiet {
+            eprintln!();
+        }
+    }
+}
+
 #[derive(Subcommand)]
 pub enum ProbeCommand {
     /// The fixed-observation audit on Goal-100: Retrieval@1, R, Δpara, Δwrong, their ratio and
@@ -48,21 +93,11 @@ pub struct SubspaceArgs {
     /// At most this many LIBERO-Para paraphrases per task (default: all distinct ones).
     #[arg(long)]
     paraphrases_per_task: Option<usize>,
-    /// The flow-noise seed of every call (the seed's 35), step 0.
-    #[arg(long, default_value_t = 35)]
-    seed: u64,
     /// Seed of the random directions.
     #[arg(long, default_value_t = 1)]
     random_seed: u64,
-    #[arg(long, default_value_t = 10)]
-    wait_steps: usize,
     #[command(flatten)]
-    device: crate::DeviceArgs,
-    /// LIBERO asset folder (default $PARAVLA_LIBERO_ASSETS or third_party/libero-assets).
-    #[arg(long)]
-    assets: Option<PathBuf>,
-    #[arg(long)]
-    quiet: bool,
+    run: RunArgs,
 }
 
 #[derive(Args)]
@@ -79,18 +114,8 @@ pub struct PatchArgs {
     /// Only these patch points (comma-separated; default: every point the policy declares).
     #[arg(long, value_delimiter = ',')]
     points: Vec<String>,
-    /// The flow-noise seed of every call (the seed's 35), step 0.
-    #[arg(long, default_value_t = 35)]
-    seed: u64,
-    #[arg(long, default_value_t = 10)]
-    wait_steps: usize,
     #[command(flatten)]
-    device: crate::DeviceArgs,
-    /// LIBERO asset folder (default $PARAVLA_LIBERO_ASSETS or third_party/libero-assets).
-    #[arg(long)]
-    assets: Option<PathBuf>,
-    #[arg(long)]
-    quiet: bool,
+    run: RunArgs,
 }
 
 #[derive(Args)]
@@ -107,18 +132,8 @@ pub struct AuditArgs {
     /// Init states of the canonical corpus the mean chunk μ comes from (disjoint from --inits).
     #[arg(long, default_value = "10-19")]
     mean_inits: String,
-    /// The flow-noise seed of every call (the seed's 35), step 0.
-    #[arg(long, default_value_t = 35)]
-    seed: u64,
-    #[arg(long, default_value_t = 10)]
-    wait_steps: usize,
     #[command(flatten)]
-    device: crate::DeviceArgs,
-    /// LIBERO asset folder (default $PARAVLA_LIBERO_ASSETS or third_party/libero-assets).
-    #[arg(long)]
-    assets: Option<PathBuf>,
-    #[arg(long)]
-    quiet: bool,
+    run: RunArgs,
 }
 
 #[derive(Args)]
@@ -201,19 +216,17 @@ fn audit(a: AuditArgs) -> Result<()> {
     let cfg = AuditConfig {
         inits: index_list(&a.inits, "--inits")?,
         mean_inits: index_list(&a.mean_inits, "--mean-inits")?,
-        wait_steps: a.wait_steps,
-        seed: a.seed,
+        wait_steps: a.run.wait_steps,
+        seed: a.run.seed,
     };
-    let (scene, mut policy) = open(&a.assets, &a.device, &a.policy, &a.out)?;
-    let quiet = a.quiet;
-    let x = probe::audit(&scene, policy.as_mut(), &cfg, |done, total| {
-        if !quiet {
-            eprint!("\raudit: {done}/{total} observations");
-        }
-    })?;
-    if !quiet {
-        eprintln!();
-    }
+    let (scene, mut policy) = a.run.open(&a.policy, &a.out)?;
+    let x = probe::audit(
+        &scene,
+        policy.as_mut(),
+        &cfg,
+        a.run.progress("audit", "observations"),
+    )?;
+    a.run.done();
     let meta: HashMap<String, String> = [
         ("policy".to_string(), policy.id()),
         ("identity".to_string(), policy.identity()),
@@ -289,20 +302,18 @@ fn score(a: ScoreArgs) -> Result<()> {
 fn patch(a: PatchArgs) -> Result<()> {
     let cfg = probe::PatchConfig {
         inits: index_list(&a.inits, "--inits")?,
-        wait_steps: a.wait_steps,
-        seed: a.seed,
+        wait_steps: a.run.wait_steps,
+        seed: a.run.seed,
         points: a.points.clone(),
     };
-    let (scene, mut policy) = open(&a.assets, &a.device, &a.policy, &a.out)?;
-    let quiet = a.quiet;
-    let scores = probe::patch(&scene, policy.as_mut(), &cfg, |done, total| {
-        if !quiet {
-            eprint!("\rpatch: {done}/{total} observations");
-        }
-    })?;
-    if !quiet {
-        eprintln!();
-    }
+    let (scene, mut policy) = a.run.open(&a.policy, &a.out)?;
+    let scores = probe::patch(
+        &scene,
+        policy.as_mut(),
+        &cfg,
+        a.run.progress("patch", "observations"),
+    )?;
+    a.run.done();
     let mut md = format!(
         "# Activation patching of {} on Goal-100\n\nFixed observations (init states {:?}, noise seed {}); d(x, y) = mean ‖x − y‖₂ over raw action chunks.\n\n| point | recovery (canonical → paraphrase) | task control (wrong → canonical) | identity d | d(p, c) | d(p←c, c) | d(c, w) | d(c←w, w) |\n|---|---|---|---|---|---|---|---|\n",
         policy.id(),
@@ -347,21 +358,19 @@ fn subspace(a: SubspaceArgs) -> Result<()> {
         k: a.k,
         folds: a.folds,
         inits: index_list(&a.inits, "--inits")?,
-        wait_steps: a.wait_steps,
-        seed: a.seed,
+        wait_steps: a.run.wait_steps,
+        seed: a.run.seed,
         random_seed: a.random_seed,
         paraphrases_per_task: a.paraphrases_per_task,
     };
-    let (scene, mut policy) = open(&a.assets, &a.device, &a.policy, &a.out)?;
-    let quiet = a.quiet;
-    let s = subspace::subspace(&scene, policy.as_mut(), &cfg, |done, total| {
-        if !quiet {
-            eprint!("\rsubspace: {done}/{total} cases");
-        }
-    })?;
-    if !quiet {
-        eprintln!();
-    }
+    let (scene, mut policy) = a.run.open(&a.policy, &a.out)?;
+    let s = subspace::subspace(
+        &scene,
+        policy.as_mut(),
+        &cfg,
+        a.run.progress("subspace", "cases"),
+    )?;
+    a.run.done();
     let sizes = |v: &[usize]| {
         let (lo, hi) = (v.iter().min().unwrap_or(&0), v.iter().max().unwrap_or(&0));
         if lo == hi {

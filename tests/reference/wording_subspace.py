@@ -10,26 +10,11 @@ usage: wording_subspace.py DIR  -> prints JSON
 """
 
 import json
-import struct
 import sys
 
 import numpy as np
 
-DTYPES = {"F64": "<f8", "I64": "<i8"}
-
-
-def read_safetensors(path):
-    raw = open(path, "rb").read()
-    (n,) = struct.unpack("<Q", raw[:8])
-    header = json.loads(raw[8 : 8 + n])
-    data = raw[8 + n :]
-    out = {}
-    for name, t in header.items():
-        if name == "__metadata__":
-            continue
-        a, b = t["data_offsets"]
-        out[name] = np.frombuffer(data[a:b], dtype=DTYPES[t["dtype"]]).reshape(t["shape"])
-    return out
+from probe_score import read_safetensors  # the same hand-written safetensors reader
 
 
 def projector(rows):
