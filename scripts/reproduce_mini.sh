@@ -53,8 +53,9 @@ for t in ${TASKS//,/ }; do
 done
 
 echo "== 2. demonstrations from them (scripted expert, ${SIZE}px)"
-# the commit of each stage's build, for training.json
-commit() { git rev-parse --short HEAD 2>/dev/null || echo unknown; }
+# the source commit of the binary that runs each stage (built into it: `paravla --version`, e.g.
+# "commit 1a2b3c4d5e6f" or "commit ...+modified"), for training.json
+commit() { "$BIN" --version | sed -n 's/.*(commit \(.*\))$/\1/p' | grep . || echo unknown; }
 [ -f "$OUT/demos/commit" ] || commit > "$OUT/demos/commit"
 for t in ${TASKS//,/ }; do
   "$BIN" demos record --tasks "$t" --starts "$OUT/starts/task$t.json" \

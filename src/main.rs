@@ -17,7 +17,7 @@ mod train_cli;
 #[derive(Parser)]
 #[command(
     name = "paravla",
-    version,
+    version = concat!(env!("CARGO_PKG_VERSION"), " (", env!("PARAVLA_BUILD_COMMIT"), ")"),
     about = "GPU-first engine for language-robust robot policies (ParaVLA, GSR) and LIBERO-Para evaluation"
 )]
 struct Cli {

@@ -190,17 +190,6 @@ pub fn random_directions(d: usize, k: usize, seed: u64, fold: usize) -> Vec<Vec<
 }
 
 /// v − Σ_j (u_j·v) u_j
-fn remove(v: &[f64], dirs: &[Vec<f64>]) -> Vec<f64> {
-    let mut x = v.to_vec();
-    for u in dirs {
-        let dot: f64 = u.iter().zip(&x).map(|(a, b)| a * b).sum();
-        for (y, a) in x.iter_mut().zip(u) {
-            *y -= dot * a;
-        }
-    }
-    x
-}
-
 fn sq(v: &[f64]) -> f64 {
     v.iter().map(|x| x * x).sum()
 }
@@ -426,7 +415,9 @@ pub fn subspace(
                 progress(done, total);
             }
             for dlt in &held {
-                acc[ci][3] += sq(&remove(dlt, &dirs));
+                let mut left = dlt.clone();
+                policy::remove_directions(&mut left, &dirs);
+                acc[ci][3] += sq(&left);
                 acc[ci][4] += sq(dlt);
             }
         }

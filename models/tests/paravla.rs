@@ -201,7 +201,7 @@ fn text_feature_removal_is_exact_and_scoped() {
     assert_ne!(removed[1], plain[1], "the removal reaches the action");
     // the same removal by hand on the token features: pooling commutes with the projection
     let mut tokens: Vec<f32> = p.text_features(TEXTS[1]).unwrap();
-    models::paravla::remove_directions(&mut tokens, d, &dirs);
+    policy::remove_directions_rows(&mut tokens, d, &dirs);
     let l = tokens.len() / d;
     for (j, u) in [(0usize, &u0), (2, &u1)] {
         let along: f64 = (0..d)

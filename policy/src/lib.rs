@@ -65,6 +65,32 @@ pub struct ProbePoint {
 /// h ← h − Σ_j (u_j · h) u_j for every token (the wording-subspace probe, docs/probes.md).
 pub type Directions = std::sync::Arc<Vec<Vec<f64>>>;
 
+/// Removes orthonormal directions from `v` in place: v ← v − Σ_j (u_j · v) u_j, one direction
+/// after another (for orthonormal u_j the same as the projector I − UUᵀ, and stable in f64).
+/// The one definition that both a policy's removal and the probe's "feature shift left" use.
+pub fn remove_directions(v: &mut [f64], dirs: &[Vec<f64>]) {
+    for u in dirs {
+        let dot: f64 = u.iter().zip(v.iter()).map(|(a, b)| a * b).sum();
+        for (x, a) in v.iter_mut().zip(u) {
+            *x -= dot * a;
+        }
+    }
+}
+
+/// [`remove_directions`] on every row of `h` (rows of `width`, e.g. tokens), in f64.
+pub fn remove_directions_rows(h: &mut [f32], width: usize, dirs: &[Vec<f64>]) {
+    let mut v = vec![0f64; width];
+    for row in h.chunks_exact_mut(width) {
+        for (y, &x) in v.iter_mut().zip(row.iter()) {
+            *y = x as f64;
+        }
+        remove_directions(&mut v, dirs);
+        for (o, &y) in row.iter_mut().zip(&v) {
+            *o = y as f32;
+        }
+    }
+}
+
 #[derive(Debug, thiserror::Error)]
 #[error("{0}")]
 pub struct PolicyError(pub String);

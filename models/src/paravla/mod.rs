@@ -133,23 +133,6 @@ pub struct ParaVla {
     pub last_dispatches: u32,
 }
 
-/// Removes orthonormal directions from every row of `h` (rows of `width`):
-/// h ← h − Σ_j (u_j · h) u_j, accumulated in f64 (docs/probes.md, "Wording subspace").
-pub fn remove_directions(h: &mut [f32], width: usize, dirs: &[Vec<f64>]) {
-    for row in h.chunks_exact_mut(width) {
-        let mut v: Vec<f64> = row.iter().map(|&x| x as f64).collect();
-        for u in dirs {
-            let dot: f64 = u.iter().zip(&v).map(|(a, b)| a * b).sum();
-            for (x, a) in v.iter_mut().zip(u) {
-                *x -= dot * a;
-            }
-        }
-        for (o, x) in row.iter_mut().zip(v) {
-            *o = x as f32;
-        }
-    }
-}
-
 fn resolve(folder: &Path, p: &Path) -> PathBuf {
     if p.is_absolute() {
         p.to_path_buf()
@@ -304,21 +287,12 @@ impl ParaVla {
         if new.is_empty() {
             return Ok(0);
         }
-        let tok = self.tokenizer.as_ref().ok_or_else(|| {
-            file_err(
-                self.folder.display(),
-                "no tokenizer: set `tokenizer` in config.json (or give the text encoder folder a tokenizer.json)",
-            )
-        })?;
         let mut rec = self.ctx.recorder("paravla text");
         let mut submits = 1;
         let mut out = Vec::new();
         let w = self.text.width();
         for text in &new {
-            let ids = tok
-                .encode_instruction(text)
-                .map_err(|e| input_err("instruction", e))?
-                .ids;
+            let ids = self.instruction_ids(text)?;
             let (t, _) = self
                 .text
                 .forward(&mut rec, &TokenBatch::pad(&[ids]), false)?;
@@ -330,7 +304,7 @@ impl ParaVla {
                 std::mem::replace(&mut rec, self.ctx.recorder("paravla text")).submit();
                 submits += 1;
                 let mut h = r.wait()?;
-                remove_directions(&mut h, w, dirs);
+                policy::remove_directions_rows(&mut h, w, dirs);
                 t = self.ctx.upload_f32(&[l, w], &h)?;
             }
             out.push((text.to_string(), self.expert.text_kv(&mut rec, &t)?));
@@ -341,33 +315,20 @@ impl ParaVla {
     }
 
     /// Each instruction's text-encoder output (its tokens' last hidden states), mean-pooled
-    /// over its tokens: the `text` feature point, without any removal. One submit per 32
-    /// instructions (a recording of hundreds of encoder passes exhausts software drivers).
-    pub fn pooled_text_features(&mut self, instructions: &[String]) -> Result<Vec<Vec<f64>>> {
+    /// over its tokens: the `text` feature point, without any removal.
+    pub fn pooled_text_features(&self, instructions: &[String]) -> Result<Vec<Vec<f64>>> {
         let w = self.text.width();
-        let mut out = Vec::with_capacity(instructions.len());
-        for batch in instructions.chunks(32) {
-            let mut rec = self.ctx.recorder("paravla text features");
-            let mut reads = Vec::with_capacity(batch.len());
-            for text in batch {
-                let ids = self.instruction_ids(text)?;
-                let (t, _) = self
-                    .text
-                    .forward(&mut rec, &TokenBatch::pad(&[ids]), false)?;
-                reads.push(rec.read(&t));
-            }
-            rec.submit();
-            for r in reads {
-                let h = r.wait()?;
+        let texts: Vec<&str> = instructions.iter().map(|s| s.as_str()).collect();
+        Ok(self
+            .text_features_batch(&texts)?
+            .into_iter()
+            .map(|h| {
                 let l = h.len() / w;
-                out.push(
-                    (0..w)
-                        .map(|j| (0..l).map(|i| h[i * w + j] as f64).sum::<f64>() / l as f64)
-                        .collect(),
-                );
-            }
-        }
-        Ok(out)
+                (0..w)
+                    .map(|j| (0..l).map(|i| h[i * w + j] as f64).sum::<f64>() / l as f64)
+                    .collect()
+            })
+            .collect())
     }
 
     /// Records the frozen vision features of `b` environments' frames, laid out per
@@ -404,14 +365,30 @@ impl ParaVla {
 
     /// The frozen text features of an instruction (L, d_model), read back to the host.
     pub fn text_features(&self, instruction: &str) -> Result<Vec<f32>> {
-        let ids = self.instruction_ids(instruction)?;
-        let mut rec = self.ctx.recorder("paravla text features");
-        let (t, _) = self
-            .text
-            .forward(&mut rec, &TokenBatch::pad(&[ids]), false)?;
-        let r = rec.read(&t);
-        rec.submit();
-        Ok(r.wait()?)
+        Ok(self.text_features_batch(&[instruction])?.remove(0))
+    }
+
+    /// [`Self::text_features`] of each instruction (each encoded alone, unpadded, as `act`
+    /// encodes it), one submit per 32 instructions: a recording of hundreds of encoder passes
+    /// exhausts software drivers.
+    pub fn text_features_batch(&self, instructions: &[&str]) -> Result<Vec<Vec<f32>>> {
+        let mut out = Vec::with_capacity(instructions.len());
+        for batch in instructions.chunks(32) {
+            let mut rec = self.ctx.recorder("paravla text features");
+            let mut reads = Vec::with_capacity(batch.len());
+            for text in batch {
+                let ids = self.instruction_ids(text)?;
+                let (t, _) = self
+                    .text
+                    .forward(&mut rec, &TokenBatch::pad(&[ids]), false)?;
+                reads.push(rec.read(&t));
+            }
+            rec.submit();
+            for r in reads {
+                out.push(r.wait()?);
+            }
+        }
+        Ok(out)
     }
 
     /// The token ids the text encoder reads for `instruction`.
@@ -419,7 +396,7 @@ impl ParaVla {
         let tok = self.tokenizer.as_ref().ok_or_else(|| {
             file_err(
                 self.folder.display(),
-                "no tokenizer: set `tokenizer` in config.json",
+                "no tokenizer: set `tokenizer` in config.json (or give the text encoder folder a tokenizer.json)",
             )
         })?;
         Ok(tok
