@@ -6,7 +6,8 @@
 //
 // q:    (B, Lq, H, hd) f32 at q_offset, token row stride q_rs, batch stride q_bs (rows may be
 //       slices of a fused QKV projection)
-// k, v: (B, Lk, H, hd) f32, same addressing with their own offset/strides
+// k, v: (B, Lk, H / kv_group, hd) f32, same addressing with their own offset/strides; query
+//       head h reads key/value head h / kv_group (grouped-query attention; 1: multi-head)
 // bias: (B or 1, H, Lq, Lk) f32, batch stride bias_bs (0: shared)   (read only if HAS_BIAS)
 // mask: (B, Lk) u32, 1 = attend, 0 = padding                        (read only if HAS_MASK)
 // o:    (B, Lq, H, hd) f32 at o_offset, row stride o_rs, batch stride o_bs
@@ -29,6 +30,7 @@ struct Params {
     k_offset: u32, k_rs: u32, k_bs: u32, causal_offset: i32,
     v_offset: u32, v_rs: u32, v_bs: u32, bias_bs: u32,
     o_offset: u32, o_rs: u32, o_bs: u32, batch: u32,
+    kv_group: u32, _pad0: u32, _pad1: u32, _pad2: u32,
 }
 
 override HAS_BIAS: bool = false;
@@ -77,8 +79,8 @@ fn attention(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_in
     var l = array<f32, QT>(0.0, 0.0, 0.0, 0.0);
     var acc: array<f32, NOUT>;
     let nout = (QT * hd + WG - 1u) / WG;
-    let kb = P.k_offset + b * P.k_bs + h * hd;
-    let vb = P.v_offset + b * P.v_bs + h * hd;
+    let kb = P.k_offset + b * P.k_bs + (h / P.kv_group) * hd;
+    let vb = P.v_offset + b * P.v_bs + (h / P.kv_group) * hd;
 
     for (var j0 = 0u; j0 < P.lk; j0 = j0 + WG) {
         let j = j0 + t;
@@ -181,7 +183,7 @@ fn attention(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_in
     }
 }
 
-// ---- backward: one invocation per (row, head) ----
+// ---- backward: one invocation per (row, head); multi-head only (kv_group = 1) ----
 
 fn visible(b: u32, i: u32, j: u32) -> bool {
     if (HAS_MASK && mask[b * P.lk + j] == 0u) { return false; }

@@ -200,6 +200,7 @@ pub fn time_gpu(
                     lq,
                     lk,
                     heads,
+                    kv_heads: heads,
                     head_dim: hd,
                     q: View::contiguous(&inputs[0]),
                     k: View::contiguous(&inputs[1]),

@@ -32,12 +32,13 @@ pub enum Family {
     Image,
     Loss,
     Optim,
+    Rope,
 }
 
 const COMMON: &str = include_str!("../../shaders/common.wgsl");
 
 impl Family {
-    pub const ALL: [Family; 12] = [
+    pub const ALL: [Family; 13] = [
         Family::Matmul,
         Family::Attention,
         Family::Norm,
@@ -50,6 +51,7 @@ impl Family {
         Family::Image,
         Family::Loss,
         Family::Optim,
+        Family::Rope,
     ];
 
     pub fn file(self) -> &'static str {
@@ -66,6 +68,7 @@ impl Family {
             Family::Image => "image.wgsl",
             Family::Loss => "loss.wgsl",
             Family::Optim => "optim.wgsl",
+            Family::Rope => "rope.wgsl",
         }
     }
 
@@ -83,6 +86,7 @@ impl Family {
             Family::Image => include_str!("../../shaders/image.wgsl"),
             Family::Loss => include_str!("../../shaders/loss.wgsl"),
             Family::Optim => include_str!("../../shaders/optim.wgsl"),
+            Family::Rope => include_str!("../../shaders/rope.wgsl"),
         }
     }
 
@@ -162,6 +166,7 @@ pub fn registry() -> Vec<&'static KernelDef> {
         image::KERNELS,
         loss::KERNELS,
         optim::KERNELS,
+        rope::KERNELS,
     ]
     .concat()
 }

@@ -2,7 +2,7 @@
 //! `ops::<family>::cpu` and is collected here for tests. Weights are passed as the f32 values
 //! the GPU decodes (f16/bf16 widened exactly). The noise kernel's twin is [`crate::rng`].
 
-pub use crate::ops::attention::cpu::{attention, attention_backward};
+pub use crate::ops::attention::cpu::{attention, attention_backward, attention_grouped};
 pub use crate::ops::elementwise::cpu::{
     activate, activate_grad, activation_backward, binary, gate_rows, gated, unary,
 };
@@ -16,4 +16,5 @@ pub use crate::ops::norm::cpu::{
 };
 pub use crate::ops::optim::cpu::{adamw_step, clip_factor};
 pub use crate::ops::patch::cpu::im2col;
+pub use crate::ops::rope::cpu::rope;
 pub use crate::ops::softmax::cpu::{softmax, softmax_backward};

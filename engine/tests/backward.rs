@@ -629,6 +629,7 @@ fn attention_backward_self_cross_bias_mask_causal() {
                 lq: cs.lq,
                 lk: cs.lk,
                 heads: cs.heads,
+                kv_heads: cs.heads,
                 head_dim: cs.hd,
                 q: View::contiguous(&qt),
                 k: View::contiguous(&kt),
@@ -704,6 +705,7 @@ fn attention_backward_into_fused_qkv_and_shared_memory() {
             lq: l,
             lk: l,
             heads,
+            kv_heads: heads,
             head_dim: hd,
             q: q_view,
             k: View {
@@ -791,6 +793,7 @@ fn attention_backward_into_fused_qkv_and_shared_memory() {
             lq,
             lk,
             heads,
+            kv_heads: heads,
             head_dim: hd,
             q: View::contiguous(&qt),
             k: shared(&kt),

@@ -494,6 +494,7 @@ fn attention_case(cs: &AttnCase, seed: u64) {
         lq,
         lk,
         heads,
+        kv_heads: heads,
         head_dim: hd,
         q: View::contiguous(&qt),
         k: View::contiguous(&kt),
@@ -632,6 +633,7 @@ fn attention_reads_fused_qkv_columns() {
             lq: l,
             lk: l,
             heads,
+            kv_heads: heads,
             head_dim: hd,
             q,
             k: View { offset: w, ..q },
@@ -1220,5 +1222,202 @@ fn modulated_layer_norm_reads_strided_rows() {
                 .to_string()
                 .contains("does not hold")
         );
+    });
+}
+
+/// Grouped-query attention (SmolLM2: 15 query heads over 5 key/value heads) against the CPU
+/// twin, with the key mask and the causal offset, q/k/v read as column slices of one fused
+/// projection row `[Q | K | V]` of (H + 2·KV)·hd values.
+#[test]
+fn grouped_query_attention_matches_reference() {
+    on_each_adapter(|| {
+        // (batch, lq, lk, heads, kv_heads, hd, mask, causal)
+        let cases = [
+            (1, 1, 1, 2, 1, 2, false, false),
+            (2, 9, 9, 6, 2, 16, true, false),
+            (3, 5, 13, 15, 5, 8, true, true),
+            (1, 67, 67, 4, 4, 33, false, true),
+            (2, 7, 70, 9, 3, 64, true, false),
+        ];
+        for (n, &(batch, lq, lk, heads, kv, hd, masked, causal)) in cases.iter().enumerate() {
+            let mut r = rng(700 + n as u64);
+            let c = ctx();
+            let (w, kw) = (heads * hd, kv * hd);
+            let q = rand_vec(&mut r, batch * lq * w, 1.0);
+            let k = rand_vec(&mut r, batch * lk * kw, 1.0);
+            let v = rand_vec(&mut r, batch * lk * kw, 1.0);
+            let mask: Vec<u32> = (0..batch * lk)
+                .map(|i| (i % lk == 0 || i * 5 % 7 != 0) as u32)
+                .collect();
+            // q in a row of its own with 3 leading columns; k and v side by side in one row
+            let qrow = w + 3;
+            let mut qbuf = vec![0f32; batch * lq * qrow];
+            for (row, chunk) in q.chunks(w).enumerate() {
+                qbuf[row * qrow + 3..row * qrow + 3 + w].copy_from_slice(chunk);
+            }
+            let mut kvbuf = vec![0f32; batch * lk * 2 * kw];
+            for row in 0..batch * lk {
+                kvbuf[row * 2 * kw..row * 2 * kw + kw].copy_from_slice(&k[row * kw..][..kw]);
+                kvbuf[row * 2 * kw + kw..][..kw].copy_from_slice(&v[row * kw..][..kw]);
+            }
+            let qt = c.upload_f32(&[batch, lq, qrow], &qbuf).unwrap();
+            let kvt = c.upload_f32(&[batch, lk, 2 * kw], &kvbuf).unwrap();
+            let mt = c.upload_u32(&[batch, lk], &mask).unwrap();
+            let out = poisoned(&[batch, lq, w]);
+            let scale = 1.0 / (hd as f32).sqrt();
+            let kview = View {
+                tensor: &kvt,
+                offset: 0,
+                row_stride: 2 * kw,
+                batch_stride: lk * 2 * kw,
+            };
+            let spec = Attention {
+                batch,
+                lq,
+                lk,
+                heads,
+                kv_heads: kv,
+                head_dim: hd,
+                q: View {
+                    tensor: &qt,
+                    offset: 3,
+                    row_stride: qrow,
+                    batch_stride: lq * qrow,
+                },
+                k: kview,
+                v: View {
+                    offset: kw,
+                    ..kview
+                },
+                scale,
+                bias: None,
+                key_mask: masked.then_some(&mt),
+                causal,
+            };
+            let mut rec = c.recorder("gqa");
+            ops::attention_into(&mut rec, &spec, View::contiguous(&out)).unwrap();
+            rec.submit();
+            let want = cpu::attention_grouped(
+                &q,
+                &k,
+                &v,
+                batch,
+                lq,
+                lk,
+                heads,
+                kv,
+                hd,
+                scale,
+                None,
+                masked.then_some(&mask[..]),
+                causal,
+            );
+            assert_close(
+                &read(&out),
+                &want,
+                TOL,
+                &format!(
+                    "gqa B{batch} Lq{lq} Lk{lk} H{heads}/{kv} hd{hd} mask {masked} causal {causal}"
+                ),
+            );
+            // with kv_heads = heads it is the multi-head kernel: the twin agrees with itself
+            if kv == heads {
+                let mha = cpu::attention(
+                    &q,
+                    &k,
+                    &v,
+                    batch,
+                    lq,
+                    lk,
+                    heads,
+                    hd,
+                    scale,
+                    None,
+                    masked.then_some(&mask[..]),
+                    causal,
+                );
+                assert_eq!(mha, want);
+            }
+        }
+        // a group that does not divide is refused, naming the heads
+        let t = ctx().upload_f32(&[1, 1, 6], &[0.0; 6]).unwrap();
+        let bad = Attention {
+            batch: 1,
+            lq: 1,
+            lk: 1,
+            heads: 3,
+            kv_heads: 2,
+            head_dim: 2,
+            q: View::contiguous(&t),
+            k: View::contiguous(&t),
+            v: View::contiguous(&t),
+            scale: 1.0,
+            bias: None,
+            key_mask: None,
+            causal: false,
+        };
+        let mut rec = ctx().recorder("gqa bad");
+        let e = ops::attention(&mut rec, &bad).unwrap_err().to_string();
+        assert!(
+            e.contains("2 key/value heads do not divide 3 query heads"),
+            "{e}"
+        );
+    });
+}
+
+/// RoPE in place on the Q and K heads of a fused projection row (other columns untouched),
+/// against the twin; and the table against lerobot's formula evaluated here in f64.
+#[test]
+fn rope_rotates_heads_in_place_like_reference() {
+    on_each_adapter(|| {
+        // (rows, heads, hd, offset, row_stride)
+        let cases = [
+            (1, 1, 2, 0, 2),
+            (7, 3, 16, 5, 60),
+            (65, 20, 64, 0, 1600),
+            (33, 2, 6, 1, 20),
+        ];
+        for (n, &(rows, heads, hd, offset, rs)) in cases.iter().enumerate() {
+            let mut r = rng(800 + n as u64);
+            let x = rand_vec(&mut r, rows * rs, 1.0);
+            let positions: Vec<i64> = (0..rows as i64).map(|p| (p * 37) % 211).collect();
+            let table = ops::rope_table(&positions, hd, 10_000.0);
+            for (row, &p) in positions.iter().enumerate() {
+                for i in 0..hd / 2 {
+                    let theta = p as f64 / 10_000f64.powf(2.0 * i as f64 / hd as f64);
+                    let (c, s) = (
+                        table[row * hd + i] as f64,
+                        table[row * hd + hd / 2 + i] as f64,
+                    );
+                    assert!((c - theta.cos()).abs() < 1e-4 && (s - theta.sin()).abs() < 1e-4);
+                }
+            }
+            let c = ctx();
+            let xt = c.upload_f32(&[rows, rs], &x).unwrap();
+            let tt = c.upload_f32(&[rows, hd], &table).unwrap();
+            let mut rec = c.recorder("rope");
+            ops::rope(&mut rec, &xt, &tt, heads, hd, offset, rs).unwrap();
+            rec.submit();
+            let want = cpu::rope(&x, &table, heads, hd, offset, rs);
+            let got = read(&xt);
+            assert_close(
+                &got,
+                &want,
+                TOL,
+                &format!("rope {rows}x{heads}x{hd} at {offset}"),
+            );
+            for row in 0..rows {
+                for col in (0..rs).filter(|&j| j < offset || j >= offset + heads * hd) {
+                    assert_eq!(got[row * rs + col], x[row * rs + col], "column {col} moved");
+                }
+            }
+        }
+        let t = ctx().upload_f32(&[2, 8], &[0.0; 16]).unwrap();
+        let tab = ctx().upload_f32(&[2, 4], &[0.0; 8]).unwrap();
+        let mut rec = ctx().recorder("rope bad");
+        let e = ops::rope(&mut rec, &t, &tab, 2, 4, 1, 8)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("do not fit rows of 8"), "{e}");
     });
 }

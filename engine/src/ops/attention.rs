@@ -17,7 +17,12 @@ pub struct Attention<'a> {
     pub batch: usize,
     pub lq: usize,
     pub lk: usize,
+    /// Query heads.
     pub heads: usize,
+    /// Key/value heads: `heads` for multi-head attention, a divisor of it for grouped-query
+    /// attention (query head h reads key/value head h / (heads / kv_heads); k and v rows hold
+    /// `kv_heads · head_dim` values).
+    pub kv_heads: usize,
     pub head_dim: usize,
     pub q: View<'a>,
     pub k: View<'a>,
@@ -53,6 +58,8 @@ struct AttentionParams {
     o_rs: u32,
     o_bs: u32,
     batch: u32,
+    kv_group: u32,
+    _pad: [u32; 3],
 }
 
 /// The widest head the kernel's workgroup query tile holds (`const MAX_HD`).
@@ -84,6 +91,7 @@ impl<'a> Attention<'a> {
             lq: len,
             lk: len,
             heads,
+            kv_heads: heads,
             head_dim,
             q,
             k: View { offset: inner, ..q },
@@ -179,15 +187,25 @@ fn params(op: &'static str, s: &Attention<'_>, out: View<'_>) -> Result<Attentio
             ),
         ));
     }
+    if s.kv_heads == 0 || s.heads % s.kv_heads != 0 {
+        return Err(shape_err(
+            op,
+            format!(
+                "{} key/value heads do not divide {} query heads",
+                s.kv_heads, s.heads
+            ),
+        ));
+    }
     let width = s.heads * s.head_dim;
-    for (name, v, rows) in [
-        ("q", &s.q, s.lq),
-        ("k", &s.k, s.lk),
-        ("v", &s.v, s.lk),
-        ("out", &out, s.lq),
+    let kv_width = s.kv_heads * s.head_dim;
+    for (name, v, rows, w) in [
+        ("q", &s.q, s.lq, width),
+        ("k", &s.k, s.lk, kv_width),
+        ("v", &s.v, s.lk, kv_width),
+        ("out", &out, s.lq, width),
     ] {
         need_f32(op, name, v.tensor)?;
-        v.check(op, name, s.batch, rows, width)?;
+        v.check(op, name, s.batch, rows, w)?;
     }
     let mut bias_bs = 0;
     if let Some(bias) = s.bias {
@@ -246,6 +264,8 @@ fn params(op: &'static str, s: &Attention<'_>, out: View<'_>) -> Result<Attentio
         o_rs: u32_of(op, "out row stride", out.row_stride)?,
         o_bs: u32_of(op, "out batch stride", out.batch_stride)?,
         batch: u32_of(op, "batch", s.batch)?,
+        kv_group: (s.heads / s.kv_heads) as u32,
+        _pad: [0; 3],
     })
 }
 
@@ -344,6 +364,15 @@ pub fn attention_backward(
     grads: AttentionGrads<'_>,
 ) -> Result<()> {
     const OP: &str = "attention_backward";
+    if s.kv_heads != s.heads {
+        return Err(shape_err(
+            OP,
+            format!(
+                "grouped-query attention ({} query, {} key/value heads) has no backward yet",
+                s.heads, s.kv_heads
+            ),
+        ));
+    }
     let p = params(OP, s, out)?;
     check_stats(OP, s, stats)?;
     need_f32(OP, "dout", dout)?;
@@ -432,7 +461,32 @@ pub mod cpu {
         mask: Option<&[u32]>,
         causal: bool,
     ) -> Vec<f32> {
+        attention_grouped(
+            q, k, v, batch, lq, lk, heads, heads, hd, scale, bias, mask, causal,
+        )
+    }
+
+    /// [`attention`] with `kv_heads` key/value heads (k and v (B, Lk, kv_heads·hd)): query
+    /// head h reads key/value head h / (heads / kv_heads).
+    #[allow(clippy::too_many_arguments)]
+    pub fn attention_grouped(
+        q: &[f32],
+        k: &[f32],
+        v: &[f32],
+        batch: usize,
+        lq: usize,
+        lk: usize,
+        heads: usize,
+        kv_heads: usize,
+        hd: usize,
+        scale: f32,
+        bias: Option<&[f32]>,
+        mask: Option<&[u32]>,
+        causal: bool,
+    ) -> Vec<f32> {
         let w = heads * hd;
+        let kw = kv_heads * hd;
+        let group = heads / kv_heads;
         let mut out = vec![0f32; batch * lq * w];
         let per = heads * lq * lk;
         for b in 0..batch {
@@ -449,7 +503,7 @@ pub mod cpu {
                         let mut dot = 0f64;
                         for d in 0..hd {
                             dot += q[(b * lq + i) * w + h * hd + d] as f64
-                                * k[(b * lk + j) * w + h * hd + d] as f64;
+                                * k[(b * lk + j) * kw + (h / group) * hd + d] as f64;
                         }
                         let mut val = scale as f64 * dot;
                         if let Some(bb) = bias {
@@ -473,7 +527,7 @@ pub mod cpu {
                     for d in 0..hd {
                         let mut acc = 0f64;
                         for j in 0..lk {
-                            acc += p[j] * v[(b * lk + j) * w + h * hd + d] as f64;
+                            acc += p[j] * v[(b * lk + j) * kw + (h / group) * hd + d] as f64;
                         }
                         out[(b * lq + i) * w + h * hd + d] =
                             if l > 0.0 { (acc / l) as f32 } else { 0.0 };

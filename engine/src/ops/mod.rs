@@ -20,6 +20,7 @@ pub mod norm;
 pub mod optim;
 pub mod patch;
 pub mod rng;
+pub mod rope;
 pub mod softmax;
 
 pub use attention::{
@@ -45,6 +46,7 @@ pub use norm::{
 pub use optim::{adamw_step, clip_factor, AdamW};
 pub use patch::{im2col, patch_embed};
 pub use rng::{normal, normal_into, randn};
+pub use rope::{rope, rope_table};
 pub use softmax::{softmax, softmax_backward, softmax_into};
 
 /// A boolean pipeline constant.

@@ -275,6 +275,7 @@ impl Attention {
             lq,
             lk: memory.len,
             heads: self.heads,
+            kv_heads: self.heads,
             head_dim: self.head_dim,
             q: View::contiguous(q),
             k,
