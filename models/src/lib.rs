@@ -17,6 +17,7 @@ pub mod preprocess;
 pub mod random;
 pub mod registry;
 pub mod resample;
+pub mod smolvla;
 pub mod t5;
 pub mod text;
 pub mod text_cache;

@@ -18,6 +18,10 @@ pub fn f64s(st: &SafeTensors, name: &str) -> Vec<f64> {
     bytemuck_free(data(st, name, Dtype::F64), f64::from_le_bytes)
 }
 
+pub fn u8s(st: &SafeTensors, name: &str) -> Vec<u8> {
+    data(st, name, Dtype::U8).to_vec()
+}
+
 pub fn i64s(st: &SafeTensors, name: &str) -> Vec<i64> {
     bytemuck_free(data(st, name, Dtype::I64), i64::from_le_bytes)
 }

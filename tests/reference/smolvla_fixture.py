@@ -33,6 +33,10 @@ io.safetensors (f32 unless named):
   loss                     (1,) its mean loss
   grad.<name>              the gradient of every trainable tensor (lerobot's train_expert_only)
 
+and position_buckets.json: for n = 1..64 patches per side, the position-embedding row of each
+patch row/column that transformers' SmolVLMVisionEmbeddings computes at full resolution
+(bucketize of i / n * (1 - 1e-6) against arange(1/n, 1, 1/n), f32).
+
   third_party/torch-reference/bin/python tests/reference/smolvla_fixture.py
 """
 import json
@@ -144,8 +148,19 @@ def randomise(module, seed):
                 p.copy_(torch.randn(p.shape, generator=g) * (1.5 / fan_in ** 0.5))
 
 
+def position_buckets():
+    out = {}
+    for n in range(1, 65):
+        boundaries = torch.arange(1 / n, 1.0, 1 / n)
+        f = torch.arange(n, dtype=torch.float32) / torch.tensor(n) * (1 - 1e-6)
+        out[n] = torch.bucketize(f, boundaries, right=True).tolist()
+    os.makedirs(OUT, exist_ok=True)
+    json.dump(out, open(os.path.join(OUT, "position_buckets.json"), "w"))
+
+
 def main():
     torch.set_grad_enabled(True)
+    position_buckets()
     for name, c in CONFIGS.items():
         root = os.path.join(OUT, name)
         shutil.rmtree(root, ignore_errors=True)

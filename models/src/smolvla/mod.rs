@@ -1,0 +1,736 @@
+//! SmolVLA on the engine, exact to lerobot 0.4.4's `SmolVLAPolicy` (lerobot/policies/smolvla/
+//! modeling_smolvla.py and smolvlm_with_expert.py; docs/models/smolvla.md):
+//!
+//! ```text
+//! per camera:  v = connector(SigLIP(resize_with_pad(img)·2 − 1))          (B, T, D)
+//! prefix     = [v₁·√D ; v₂·√D ; embed(lang)·√D ; state_proj(pad₃₂(state))]
+//!              image and language tokens attend each other; the state token attends all
+//! VLM layer l (first num_vlm_layers of SmolLM2): x += o(attn(RoPE(q), RoPE(k), v)) with
+//!              q, k, v = proj(RMSNorm(x)); x += down(silu(gate(h)) ⊙ up(h)), h = RMSNorm(x);
+//!              its RoPE'd K and V are cached
+//! Euler from x₁ = noise, dt = −1/steps:   x ← x + dt · v_θ(x, t)
+//! v_θ:  s = mlp_out(silu(mlp_in([action_in(x) ; sincos(t)])))             (B, chunk, W)
+//!       expert layer l (where it has one): self-attention layers attend [cached K/V of VLM
+//!       layer l ; their own K/V] (actions causal among themselves); cross-attention layers
+//!       attend k_proj(K_l), v_proj(V_l) of the prefix; then the SwiGLU MLP;
+//!       v = action_out(RMSNorm(s))
+//! ```
+//! RoPE positions count the prefix's valid tokens (cumsum of the pad mask − 1); the actions
+//! continue them in self-attention layers and restart at 0 in cross-attention layers, as
+//! lerobot does. One recording (one submit) per control step: the prefix once, then every Euler
+//! step reusing its K/V.
+
+pub mod config;
+pub mod vision;
+
+use std::path::Path;
+
+use engine::ops::{self, Activation, Attention as AttentionSpec, Epilogue, Matmul, Strided, View};
+use engine::{Context, DType, Tensor};
+
+pub use config::{load_config, SmolVlaConfig};
+use vision::Vision;
+
+use crate::checkpoint::{Checkpoint, Weights};
+use crate::error::{file_err, input_err, Result};
+use crate::nn::{LayerNorm, Linear, Mlp};
+
+/// One decoder layer's weights (the VLM's and the expert's have the same parts; a
+/// cross-attention expert layer's K/V projections read the VLM's K/V width instead of its own).
+struct DecoderLayer {
+    norm1: LayerNorm,
+    /// Q, K, V stacked (self-attention), or Q alone (cross-attention).
+    q: Linear,
+    /// Cross-attention: K and V projections of the prefix's cached K and V.
+    k: Option<Linear>,
+    v: Option<Linear>,
+    o: Linear,
+    norm2: LayerNorm,
+    mlp: Mlp,
+}
+
+/// A tensor name inside the checkpoint, whatever its top prefix (`model.` as lerobot saves it,
+/// `model._orig_mod.` from a compiled model).
+struct Names {
+    prefix: String,
+}
+
+impl Names {
+    fn of(&self, s: &str) -> String {
+        format!("{}{s}", self.prefix)
+    }
+}
+
+fn load_layer(
+    w: &Weights,
+    n: &Names,
+    base: &str,
+    c: &SmolVlaConfig,
+    hidden: usize,
+    intermediate: usize,
+    cross: bool,
+) -> Result<DecoderLayer> {
+    let t = &c.text;
+    let p = |s: &str| n.of(&format!("{base}.{s}"));
+    let (qd, kvd) = (t.heads * t.head_dim, t.kv_heads * t.head_dim);
+    let (q, k, v) = if cross {
+        (
+            Linear::load_no_bias(w, &p("self_attn.q_proj"), qd, hidden)?,
+            Some(Linear::load_no_bias(w, &p("self_attn.k_proj"), kvd, kvd)?),
+            Some(Linear::load_no_bias(w, &p("self_attn.v_proj"), kvd, kvd)?),
+        )
+    } else {
+        let names: Vec<String> = ["q_proj", "k_proj", "v_proj"]
+            .iter()
+            .map(|s| p(&format!("self_attn.{s}")))
+            .collect();
+        (Linear::fused(w, &names, hidden, false)?, None, None)
+    };
+    Ok(DecoderLayer {
+        norm1: LayerNorm::t5_rms(w, &p("input_layernorm.weight"), hidden, t.eps)?,
+        q,
+        k,
+        v,
+        o: Linear::load_no_bias(w, &p("self_attn.o_proj"), hidden, qd)?,
+        norm2: LayerNorm::t5_rms(w, &p("post_attention_layernorm.weight"), hidden, t.eps)?,
+        mlp: Mlp::Gated {
+            up: Linear::fused(w, &[p("mlp.gate_proj"), p("mlp.up_proj")], hidden, false)?,
+            down: Linear::load_no_bias(w, &p("mlp.down_proj"), hidden, intermediate)?,
+            act: Activation::Silu,
+        },
+    })
+}
+
+pub struct SmolVla {
+    pub config: SmolVlaConfig,
+    ctx: Context,
+    vision: Vision,
+    /// The token embedding (V, D), on the device.
+    embed: Tensor,
+    vlm: Vec<DecoderLayer>,
+    /// The expert layer of each VLM layer (None where it has none).
+    expert: Vec<Option<DecoderLayer>>,
+    expert_norm: LayerNorm,
+    state_proj: Linear,
+    action_in: Linear,
+    action_out: Linear,
+    time_in: Linear,
+    time_out: Linear,
+    /// Digest of the checkpoint's weights.
+    pub fingerprint: u64,
+}
+
+/// One batch of policy inputs as lerobot's `SmolVLAPolicy` takes them after its processor:
+/// frames float in [0, 1], the state normalised, the instruction tokenised.
+pub struct SmolVlaBatch<'a> {
+    pub batch: usize,
+    /// Per camera (config order): (B, 3, H, W) f32 in [0, 1].
+    pub images: Vec<&'a [f32]>,
+    pub image_size: (usize, usize),
+    /// (B, state_dim), normalised.
+    pub state: &'a [f32],
+    /// (B, L) token ids and their mask (1 = token, 0 = padding).
+    pub tokens: &'a [u32],
+    pub token_mask: &'a [u32],
+    pub tokens_len: usize,
+    /// (B, chunk, max_action_dim) initial noise.
+    pub noise: &'a [f32],
+}
+
+/// What [`SmolVla::sample_actions`] returns: the chunk and, when traced, the intermediates
+/// lerobot's fixtures hold.
+#[derive(Default)]
+pub struct Sampled {
+    /// (B, chunk, action_dim), normalised.
+    pub actions: Vec<f32>,
+    /// Per camera (B, T, D): the connector's output before the √D scaling.
+    pub vision: Vec<Vec<f32>>,
+    /// (B, L_prefix, D).
+    pub prefix: Vec<f32>,
+    pub prefix_len: usize,
+    /// Per VLM layer: (B, L_prefix, kv_heads·hd) keys (after RoPE) and values.
+    pub keys: Vec<Vec<f32>>,
+    pub values: Vec<Vec<f32>>,
+    /// Per Euler step: (B, chunk, max_action_dim).
+    pub velocities: Vec<Vec<f32>>,
+    pub submits: usize,
+    pub dispatches: u32,
+}
+
+/// lerobot's `resize_with_pad` then `·2 − 1` of float frames (B, 3, H, W) in [0, 1] into
+/// (B, 3, S_h, S_w): bilinear (align_corners = False, no antialias) to fit, padded on the left
+/// and top with 0 before the scaling (−1 after), on the host in f64.
+pub fn resize_with_pad(img: &[f32], b: usize, h: usize, w: usize, out: (usize, usize)) -> Vec<f32> {
+    let (ow, oh) = out;
+    let ratio = (w as f64 / ow as f64).max(h as f64 / oh as f64);
+    let (rh, rw) = ((h as f64 / ratio) as usize, (w as f64 / ratio) as usize);
+    let (pad_h, pad_w) = (oh.saturating_sub(rh), ow.saturating_sub(rw));
+    let rows = crate::resample::bilinear(h, rh);
+    let cols = crate::resample::bilinear(w, rw);
+    let mut y = vec![-1f32; b * 3 * oh * ow];
+    for p in 0..b * 3 {
+        let plane: Vec<f64> = img[p * h * w..(p + 1) * h * w]
+            .iter()
+            .map(|&x| x as f64)
+            .collect();
+        let r = crate::resample::resample_plane(&plane, w, &rows, &cols);
+        for y0 in 0..rh.min(oh) {
+            for x0 in 0..rw.min(ow) {
+                // F.interpolate's f32 result, then ·2 − 1 in f32 as lerobot computes it
+                let v = r[y0 * rw + x0] as f32;
+                y[p * oh * ow + (y0 + pad_h) * ow + x0 + pad_w] = v * 2.0 - 1.0;
+            }
+        }
+    }
+    y
+}
+
+/// `create_sinusoidal_pos_embedding` (f64, then f32): [sin(2π t / p_i) ; cos(2π t / p_i)],
+/// p_i = min·(max/min)^(i / (dim/2 − 1)).
+pub fn time_embedding(t: f32, dim: usize, min_period: f64, max_period: f64) -> Vec<f32> {
+    let half = dim / 2;
+    let frac = |i: usize| {
+        if half == 1 {
+            0.0
+        } else {
+            i as f64 / (half - 1) as f64
+        }
+    };
+    let x: Vec<f64> = (0..half)
+        .map(|i| {
+            let period = min_period * (max_period / min_period).powf(frac(i));
+            1.0 / period * 2.0 * std::f64::consts::PI * t as f64
+        })
+        .collect();
+    x.iter()
+        .map(|v| v.sin() as f32)
+        .chain(x.iter().map(|v| v.cos() as f32))
+        .collect()
+}
+
+impl SmolVla {
+    /// Loads a SmolVLA policy folder (config.json + model.safetensors in lerobot's layout).
+    pub fn load(ctx: &Context, folder: &Path) -> Result<SmolVla> {
+        let config = load_config(folder)?;
+        let ck = Checkpoint::open(folder)?;
+        let prefix = ["model.", "model._orig_mod."]
+            .into_iter()
+            .find(|p| ck.has(&format!("{p}state_proj.weight")))
+            .ok_or_else(|| {
+                file_err(
+                    folder.display(),
+                    "no `model.state_proj.weight` (nor `model._orig_mod.state_proj.weight`): not a SmolVLA checkpoint",
+                )
+            })?;
+        let n = Names {
+            prefix: prefix.to_string(),
+        };
+        let w = Weights::new(ctx, &ck);
+        let c = &config;
+        let vlm_base = "vlm_with_expert.vlm.model";
+        let vision = Vision::load(ctx, &w, &n.of(vlm_base), c)?;
+        let t = &c.text;
+        if let Some(name) = (c.vlm_layers..c.vlm_layers + 1)
+            .map(|l| {
+                n.of(&format!(
+                    "{vlm_base}.text_model.layers.{l}.input_layernorm.weight"
+                ))
+            })
+            .find(|name| ck.has(name))
+        {
+            // lerobot saves the truncated backbone; more layers means another num_vlm_layers
+            return Err(file_err(
+                folder.display(),
+                format!("`{name}` exists but num_vlm_layers is {}", c.vlm_layers),
+            ));
+        }
+        let vlm = (0..c.vlm_layers)
+            .map(|l| {
+                load_layer(
+                    &w,
+                    &n,
+                    &format!("{vlm_base}.text_model.layers.{l}"),
+                    c,
+                    t.hidden,
+                    t.intermediate,
+                    false,
+                )
+            })
+            .collect::<Result<Vec<_>>>()?;
+        let expert = (0..c.vlm_layers)
+            .map(|l| {
+                c.expert_index(l)
+                    .map(|e| {
+                        load_layer(
+                            &w,
+                            &n,
+                            &format!("vlm_with_expert.lm_expert.layers.{e}"),
+                            c,
+                            c.expert_hidden,
+                            c.expert_intermediate,
+                            !c.self_attends(l),
+                        )
+                    })
+                    .transpose()
+            })
+            .collect::<Result<Vec<_>>>()?;
+        let we = c.expert_hidden;
+        Ok(SmolVla {
+            embed: w.tensor(
+                &n.of(&format!("{vlm_base}.text_model.embed_tokens.weight")),
+                &[t.vocab, t.hidden],
+            )?,
+            vision,
+            vlm,
+            expert,
+            expert_norm: LayerNorm::t5_rms(
+                &w,
+                &n.of("vlm_with_expert.lm_expert.norm.weight"),
+                we,
+                t.eps,
+            )?,
+            state_proj: Linear::load(&w, &n.of("state_proj"), t.hidden, c.max_state_dim)?,
+            action_in: Linear::load(&w, &n.of("action_in_proj"), we, c.max_action_dim)?,
+            action_out: Linear::load(&w, &n.of("action_out_proj"), c.max_action_dim, we)?,
+            time_in: Linear::load(&w, &n.of("action_time_mlp_in"), we, 2 * we)?,
+            time_out: Linear::load(&w, &n.of("action_time_mlp_out"), we, we)?,
+            fingerprint: ck.fingerprint,
+            ctx: ctx.clone(),
+            config,
+        })
+    }
+
+    pub fn context(&self) -> &Context {
+        &self.ctx
+    }
+
+    fn check(&self, x: &SmolVlaBatch) -> Result<()> {
+        let c = &self.config;
+        let b = x.batch;
+        let (h, w) = x.image_size;
+        let want = |name: &str, got: usize, n: usize| -> Result<()> {
+            if got != n {
+                return Err(input_err(
+                    name,
+                    format!("{got} values, expected {n} (batch {b})"),
+                ));
+            }
+            Ok(())
+        };
+        if x.images.len() != c.cameras.len() {
+            return Err(input_err(
+                "images",
+                format!(
+                    "{} cameras, the policy takes {} ({})",
+                    x.images.len(),
+                    c.cameras.len(),
+                    c.cameras.join(", ")
+                ),
+            ));
+        }
+        for (img, name) in x.images.iter().zip(&c.cameras) {
+            want(name, img.len(), b * 3 * h * w)?;
+        }
+        want("observation.state", x.state.len(), b * c.state_dim)?;
+        want("language tokens", x.tokens.len(), b * x.tokens_len)?;
+        want("language mask", x.token_mask.len(), b * x.tokens_len)?;
+        want("noise", x.noise.len(), b * c.chunk * c.max_action_dim)?;
+        if let Some(id) = x.tokens.iter().find(|&&id| id as usize >= c.text.vocab) {
+            return Err(input_err(
+                "language tokens",
+                format!(
+                    "token id {id} is outside the vocabulary of {}",
+                    c.text.vocab
+                ),
+            ));
+        }
+        Ok(())
+    }
+
+    /// `sample_actions`: the action chunk for `x` (normalised), recorded as one submit;
+    /// `trace` also reads back the intermediates.
+    pub fn sample_actions(&self, x: &SmolVlaBatch, trace: bool) -> Result<Sampled> {
+        self.check(x)?;
+        let c = &self.config;
+        let t = &c.text;
+        let (b, d) = (x.batch, t.hidden);
+        let (hq, kv, hd) = (t.heads, t.kv_heads, t.head_dim);
+        let (qd, kvd) = (hq * hd, kv * hd);
+        let ctx = &self.ctx;
+        let mut rec = ctx.recorder("smolvla");
+        let sqrt_d = (d as f64).sqrt() as f32;
+
+        // ---- prefix embeddings
+        let (ih, iw) = x.image_size;
+        let (sw, sh) = c.resize;
+        let mut parts = Vec::new();
+        let mut vision_out = Vec::new();
+        for img in &x.images {
+            let px = resize_with_pad(img, b, ih, iw, c.resize);
+            let px = ctx.upload_f32(&[b, 3, sh, sw], &px)?;
+            let v = self.vision.forward(&mut rec, &px)?; // (B, T, D)
+            parts.push(ops::scale(&mut rec, &v, sqrt_d, 0.0)?);
+            vision_out.push(v);
+        }
+        let lt = x.tokens_len;
+        let lang = ops::embedding(&mut rec, x.tokens, &self.embed)?.reshape(&[b, lt, d])?;
+        parts.push(ops::scale(&mut rec, &lang, (d as f64).sqrt() as f32, 0.0)?);
+        let mut state = vec![0f32; b * c.max_state_dim];
+        for i in 0..b {
+            state[i * c.max_state_dim..][..c.state_dim]
+                .copy_from_slice(&x.state[i * c.state_dim..][..c.state_dim]);
+        }
+        let state = ctx.upload_f32(&[b, c.max_state_dim], &state)?;
+        let state = self
+            .state_proj
+            .forward(&mut rec, &state, Epilogue::default())?
+            .reshape(&[b, 1, d])?;
+        parts.push(state);
+        let refs: Vec<&Tensor> = parts.iter().collect();
+        let mut h = ops::concat(&mut rec, &refs, 1)?; // (B, Lp, D)
+        let prefix = h.clone();
+        let n_img = c.cameras.len() * c.tokens_per_image();
+        let lp = n_img + lt + 1;
+
+        // masks and positions (host): pad = [images 1; language mask; state 1]
+        let mut pad = vec![1u32; b * lp];
+        for i in 0..b {
+            pad[i * lp + n_img..][..lt].copy_from_slice(&x.token_mask[i * lt..][..lt]);
+        }
+        let positions: Vec<i64> = (0..b)
+            .flat_map(|i| {
+                let mut acc = 0i64;
+                pad[i * lp..(i + 1) * lp]
+                    .iter()
+                    .map(move |&m| {
+                        acc += m as i64;
+                        acc - 1
+                    })
+                    .collect::<Vec<_>>()
+            })
+            .collect();
+        let valid: Vec<i64> = (0..b)
+            .map(|i| pad[i * lp..(i + 1) * lp].iter().map(|&m| m as i64).sum())
+            .collect();
+        let pad_t = ctx.upload_u32(&[b, lp], &pad)?;
+        let no_state: Vec<u32> = (0..b)
+            .flat_map(|i| pad[i * lp..i * lp + lp - 1].to_vec())
+            .collect();
+        let no_state_t = ctx.upload_u32(&[b, lp - 1], &no_state)?;
+        let rope_prefix =
+            ctx.upload_f32(&[b * lp, hd], &ops::rope_table(&positions, hd, 10_000.0))?;
+
+        // ---- the VLM over the prefix, caching each layer's K/V
+        let qkv_w = qd + 2 * kvd;
+        let scale = 1.0 / (hd as f32).sqrt();
+        let mut caches: Vec<Tensor> = Vec::with_capacity(c.vlm_layers);
+        for (l, layer) in self.vlm.iter().enumerate() {
+            let hn = layer.norm1.forward(&mut rec, &h)?;
+            let qkv = layer.q.forward(&mut rec, &hn, Epilogue::default())?; // (B, Lp, qkv_w)
+            ops::rope(&mut rec, &qkv, &rope_prefix, hq + kv, hd, 0, qkv_w)?;
+            caches.push(qkv.clone());
+            if l + 1 == c.vlm_layers {
+                break; // the last layer's output is unused: only its K/V are read
+            }
+            let att = ctx.empty(&[b, lp, qd], DType::F32)?;
+            let view = |off: usize| View {
+                tensor: &qkv,
+                offset: off,
+                row_stride: qkv_w,
+                batch_stride: lp * qkv_w,
+            };
+            // image and language rows attend the image and language keys (not the state)
+            ops::attention_into(
+                &mut rec,
+                &AttentionSpec {
+                    batch: b,
+                    lq: lp - 1,
+                    lk: lp - 1,
+                    heads: hq,
+                    kv_heads: kv,
+                    head_dim: hd,
+                    q: view(0),
+                    k: view(qd),
+                    v: view(qd + kvd),
+                    scale,
+                    bias: None,
+                    key_mask: Some(&no_state_t),
+                    causal: false,
+                },
+                View::contiguous(&att),
+            )?;
+            // the state row attends every valid key
+            ops::attention_into(
+                &mut rec,
+                &AttentionSpec {
+                    batch: b,
+                    lq: 1,
+                    lk: lp,
+                    heads: hq,
+                    kv_heads: kv,
+                    head_dim: hd,
+                    q: View {
+                        offset: (lp - 1) * qkv_w,
+                        ..view(0)
+                    },
+                    k: view(qd),
+                    v: view(qd + kvd),
+                    scale,
+                    bias: None,
+                    key_mask: Some(&pad_t),
+                    causal: false,
+                },
+                View {
+                    tensor: &att,
+                    offset: (lp - 1) * qd,
+                    row_stride: qd,
+                    batch_stride: lp * qd,
+                },
+            )?;
+            h = layer.o.forward(&mut rec, &att, Epilogue::residual(&h))?;
+            let hn = layer.norm2.forward(&mut rec, &h)?;
+            h = layer.mlp.forward(&mut rec, &hn, Epilogue::residual(&h))?;
+        }
+
+        // ---- per control step: the expert's view of the prefix K/V
+        let ch = c.chunk;
+        let we = c.expert_hidden;
+        let mut memories: Vec<Option<Tensor>> = Vec::with_capacity(c.vlm_layers);
+        for (l, e) in self.expert.iter().enumerate() {
+            let Some(e) = e else {
+                memories.push(None);
+                continue;
+            };
+            let cache = &caches[l];
+            let col = |off: usize| View {
+                tensor: cache,
+                offset: off,
+                row_stride: qkv_w,
+                batch_stride: lp * qkv_w,
+            };
+            if c.self_attends(l) {
+                // [prefix K | V ; the actions' K | V], rows 0..Lp copied now
+                let mem = ctx.empty(&[b, lp + ch, 2 * kvd], DType::F32)?;
+                ops::copy_strided_into(
+                    &mut rec,
+                    cache,
+                    Strided {
+                        offset: qd,
+                        strides: [lp * qkv_w, qkv_w, 1, 0],
+                    },
+                    &mem,
+                    Strided {
+                        offset: 0,
+                        strides: [(lp + ch) * 2 * kvd, 2 * kvd, 1, 0],
+                    },
+                    [b, lp, 2 * kvd, 1],
+                )?;
+                memories.push(Some(mem));
+            } else {
+                // k_proj(K), v_proj(V) of the prefix: (B, Lp, [K' | V'])
+                let mem = ctx.empty(&[b, lp, 2 * kvd], DType::F32)?;
+                for (proj, off, out) in [
+                    (e.k.as_ref().expect("cross layer"), qd, 0),
+                    (e.v.as_ref().expect("cross layer"), qd + kvd, kvd),
+                ] {
+                    ops::matmul_into(
+                        &mut rec,
+                        &Matmul::nt(
+                            b,
+                            lp,
+                            kvd,
+                            kvd,
+                            col(off),
+                            View {
+                                tensor: &proj.w,
+                                offset: 0,
+                                row_stride: kvd,
+                                batch_stride: 0,
+                            },
+                        ),
+                        View {
+                            tensor: &mem,
+                            offset: out,
+                            row_stride: 2 * kvd,
+                            batch_stride: lp * 2 * kvd,
+                        },
+                    )?;
+                }
+                memories.push(Some(mem));
+            }
+        }
+        let self_mask: Vec<u32> = (0..b)
+            .flat_map(|i| {
+                pad[i * lp..(i + 1) * lp]
+                    .iter()
+                    .copied()
+                    .chain(std::iter::repeat_n(1, ch))
+                    .collect::<Vec<_>>()
+            })
+            .collect();
+        let self_mask = ctx.upload_u32(&[b, lp + ch], &self_mask)?;
+        let pos_self: Vec<i64> = valid
+            .iter()
+            .flat_map(|&n| (0..ch as i64).map(move |j| n + j))
+            .collect();
+        let pos_cross: Vec<i64> = (0..b).flat_map(|_| 0..ch as i64).collect();
+        let rope_self = ctx.upload_f32(&[b * ch, hd], &ops::rope_table(&pos_self, hd, 10_000.0))?;
+        let rope_cross =
+            ctx.upload_f32(&[b * ch, hd], &ops::rope_table(&pos_cross, hd, 10_000.0))?;
+
+        // ---- Euler steps
+        let steps = c.num_steps;
+        let dt = -1.0 / steps as f64;
+        let mut xt = ctx.upload_f32(&[b, ch, c.max_action_dim], x.noise)?;
+        let mut velocities = Vec::new();
+        for s in 0..steps {
+            let time = (1.0 + s as f64 * dt) as f32;
+            let a = self.action_in.forward(&mut rec, &xt, Epilogue::default())?;
+            let temb = time_embedding(time, we, c.min_period, c.max_period);
+            let temb: Vec<f32> = (0..b * ch).flat_map(|_| temb.iter().copied()).collect();
+            let temb = ctx.upload_f32(&[b, ch, we], &temb)?;
+            let at = ops::concat(&mut rec, &[&a, &temb], 2)?;
+            let at = self
+                .time_in
+                .forward(&mut rec, &at, Epilogue::act(Activation::Silu))?;
+            let mut sfx = self.time_out.forward(&mut rec, &at, Epilogue::default())?;
+            for (l, e) in self.expert.iter().enumerate() {
+                let Some(e) = e else { continue };
+                let mem = memories[l].as_ref().expect("a memory per expert layer");
+                let hn = e.norm1.forward(&mut rec, &sfx)?;
+                let att = ctx.empty(&[b, ch, qd], DType::F32)?;
+                let kview = |lk: usize| View {
+                    tensor: mem,
+                    offset: 0,
+                    row_stride: 2 * kvd,
+                    batch_stride: lk * 2 * kvd,
+                };
+                if c.self_attends(l) {
+                    let qkv = e.q.forward(&mut rec, &hn, Epilogue::default())?;
+                    ops::rope(&mut rec, &qkv, &rope_self, hq + kv, hd, 0, qkv_w)?;
+                    ops::copy_strided_into(
+                        &mut rec,
+                        &qkv,
+                        Strided {
+                            offset: qd,
+                            strides: [ch * qkv_w, qkv_w, 1, 0],
+                        },
+                        mem,
+                        Strided {
+                            offset: lp * 2 * kvd,
+                            strides: [(lp + ch) * 2 * kvd, 2 * kvd, 1, 0],
+                        },
+                        [b, ch, 2 * kvd, 1],
+                    )?;
+                    let k = kview(lp + ch);
+                    ops::attention_into(
+                        &mut rec,
+                        &AttentionSpec {
+                            batch: b,
+                            lq: ch,
+                            lk: lp + ch,
+                            heads: hq,
+                            kv_heads: kv,
+                            head_dim: hd,
+                            q: View {
+                                tensor: &qkv,
+                                offset: 0,
+                                row_stride: qkv_w,
+                                batch_stride: ch * qkv_w,
+                            },
+                            k,
+                            v: View { offset: kvd, ..k },
+                            scale,
+                            bias: None,
+                            key_mask: Some(&self_mask),
+                            // action j sees the prefix and the actions up to j (j ≤ i + Lp)
+                            causal: true,
+                        },
+                        View::contiguous(&att),
+                    )?;
+                } else {
+                    let q = e.q.forward(&mut rec, &hn, Epilogue::default())?;
+                    ops::rope(&mut rec, &q, &rope_cross, hq, hd, 0, qd)?;
+                    let k = kview(lp);
+                    ops::attention_into(
+                        &mut rec,
+                        &AttentionSpec {
+                            batch: b,
+                            lq: ch,
+                            lk: lp,
+                            heads: hq,
+                            kv_heads: kv,
+                            head_dim: hd,
+                            q: View::contiguous(&q),
+                            k,
+                            v: View { offset: kvd, ..k },
+                            scale,
+                            bias: None,
+                            key_mask: Some(&pad_t),
+                            causal: false,
+                        },
+                        View::contiguous(&att),
+                    )?;
+                }
+                sfx = e.o.forward(&mut rec, &att, Epilogue::residual(&sfx))?;
+                let hn = e.norm2.forward(&mut rec, &sfx)?;
+                sfx = e.mlp.forward(&mut rec, &hn, Epilogue::residual(&sfx))?;
+            }
+            let out = self.expert_norm.forward(&mut rec, &sfx)?;
+            let v = self
+                .action_out
+                .forward(&mut rec, &out, Epilogue::default())?;
+            let step = ops::scale(&mut rec, &v, dt as f32, 0.0)?;
+            xt = ops::add(&mut rec, &xt, &step)?;
+            if trace {
+                velocities.push(rec.read(&v));
+            }
+        }
+        let dispatches = rec.dispatches();
+        let final_read = rec.read(&xt);
+        let vision_reads: Vec<_> = if trace {
+            vision_out.iter().map(|v| rec.read(v)).collect()
+        } else {
+            vec![]
+        };
+        let prefix_read = trace.then(|| rec.read(&prefix));
+        let cache_reads: Vec<_> = if trace {
+            caches.iter().map(|c| rec.read(c)).collect()
+        } else {
+            vec![]
+        };
+        rec.submit();
+        let full = final_read.wait()?;
+        let mut out = Sampled {
+            prefix_len: lp,
+            submits: 1,
+            dispatches,
+            ..Default::default()
+        };
+        let ad = c.max_action_dim;
+        out.actions = full
+            .chunks(ad)
+            .flat_map(|row| row[..c.action_dim].to_vec())
+            .collect();
+        if trace {
+            for r in vision_reads {
+                out.vision.push(r.wait()?);
+            }
+            out.prefix = prefix_read.expect("traced").wait()?;
+            for r in cache_reads {
+                let qkv = r.wait()?;
+                let cols = |off: usize| -> Vec<f32> {
+                    qkv.chunks(qkv_w)
+                        .flat_map(|row| row[off..off + kvd].to_vec())
+                        .collect()
+                };
+                out.keys.push(cols(qd));
+                out.values.push(cols(qd + kvd));
+            }
+            for r in velocities {
+                out.velocities.push(r.wait()?);
+            }
+        }
+        Ok(out)
+    }
+}

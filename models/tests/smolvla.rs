@@ -1,0 +1,175 @@
+//! SmolVLA parity against lerobot 0.4.4's own PyTorch code on two tiny random policies saved in
+//! the smolvla_base layout (models/tests/fixtures/smolvla, written by
+//! tests/reference/smolvla_fixture.py): given the same frames, state, tokens and initial
+//! noise, the connector's vision tokens, the prefix embeddings, every VLM layer's cached K/V
+//! (valid positions), the velocity of every Euler step and the action chunk agree within 1e-4
+//! of max |ref| (f32), in one submit.
+
+use std::path::PathBuf;
+
+use models::smolvla::{SmolVla, SmolVlaBatch};
+use safetensors::SafeTensors;
+use testkit::ctx;
+use testkit::st::{f32s, i64s, shape, u8s};
+
+fn fixture(name: &str) -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/fixtures/smolvla")
+        .join(name)
+}
+
+/// max |got − want| / max |want| over the rows (of `d` values) that `keep` selects.
+fn rel_err(got: &[f32], want: &[f32], d: usize, keep: impl Fn(usize) -> bool) -> f32 {
+    assert_eq!(got.len(), want.len(), "lengths");
+    let (mut scale, mut err) = (0f32, 0f32);
+    for r in (0..want.len() / d).filter(|&r| keep(r)) {
+        for k in 0..d {
+            let (g, w) = (got[r * d + k], want[r * d + k]);
+            assert!(g.is_finite(), "non-finite at row {r}");
+            scale = scale.max(w.abs());
+            err = err.max((g - w).abs());
+        }
+    }
+    assert!(scale > 0.0, "an all-zero reference");
+    err / scale
+}
+
+fn parity(name: &str) {
+    let dir = fixture(name);
+    let p = SmolVla::load(ctx(), &dir.join("policy")).unwrap();
+    let c = p.config.clone();
+    let bytes = std::fs::read(dir.join("io.safetensors")).unwrap();
+    let io = SafeTensors::deserialize(&bytes).unwrap();
+    let img = shape(&io, "image");
+    let (b, h, w) = (img[0], img[2], img[3]);
+    let lt = shape(&io, "lang_tokens")[1];
+    let tokens: Vec<u32> = i64s(&io, "lang_tokens").iter().map(|&x| x as u32).collect();
+    let mask: Vec<u32> = u8s(&io, "lang_mask").iter().map(|&x| x as u32).collect();
+    let (image, image2, state, noise) = (
+        f32s(&io, "image"),
+        f32s(&io, "image2"),
+        f32s(&io, "state"),
+        f32s(&io, "noise"),
+    );
+    let batch = SmolVlaBatch {
+        batch: b,
+        images: vec![&image, &image2],
+        image_size: (h, w),
+        state: &state,
+        tokens: &tokens,
+        token_mask: &mask,
+        tokens_len: lt,
+        noise: &noise,
+    };
+    let out = p.sample_actions(&batch, true).unwrap();
+    assert_eq!(out.submits, 1);
+    let tol = 1e-4;
+    let d = c.text.hidden;
+    let mut report = vec![];
+    let mut check = |what: String, e: f32| {
+        report.push(format!("{what} {e:.2e}"));
+        assert!(e < tol, "{name}: {what}: {e:.3e} of max |ref|");
+    };
+    for (cam, got) in ["image", "image2"].iter().zip(&out.vision) {
+        let want = f32s(&io, &format!("vision_{cam}"));
+        check(format!("vision {cam}"), rel_err(got, &want, d, |_| true));
+    }
+    let lp = shape(&io, "prefix_embs")[1];
+    assert_eq!(out.prefix_len, lp);
+    let pad = u8s(&io, "prefix_pad");
+    let valid = |r: usize| pad[r] == 1;
+    check(
+        "prefix".into(),
+        rel_err(&out.prefix, &f32s(&io, "prefix_embs"), d, valid),
+    );
+    let kvd = c.text.kv_heads * c.text.head_dim;
+    for l in 0..c.vlm_layers {
+        let (k, v) = (
+            f32s(&io, &format!("key_{l}")),
+            f32s(&io, &format!("value_{l}")),
+        );
+        check(format!("key {l}"), rel_err(&out.keys[l], &k, kvd, valid));
+        check(
+            format!("value {l}"),
+            rel_err(&out.values[l], &v, kvd, valid),
+        );
+    }
+    for (s, got) in out.velocities.iter().enumerate() {
+        let want = f32s(&io, &format!("velocity_{s}"));
+        check(
+            format!("velocity {s}"),
+            rel_err(got, &want, c.max_action_dim, |_| true),
+        );
+    }
+    assert_eq!(out.velocities.len(), c.num_steps);
+    check(
+        "actions".into(),
+        rel_err(&out.actions, &f32s(&io, "actions"), c.action_dim, |_| true),
+    );
+    println!(
+        "{name} ({} dispatches): {}",
+        out.dispatches,
+        report.join(", ")
+    );
+}
+
+#[test]
+fn tiny_a_matches_lerobot() {
+    testkit::on_each_adapter(|| parity("tiny_a"));
+}
+
+#[test]
+fn tiny_b_matches_lerobot() {
+    testkit::on_each_adapter(|| parity("tiny_b"));
+}
+
+#[test]
+fn position_buckets_are_transformers_own() {
+    let raw = std::fs::read_to_string(fixture("position_buckets.json")).unwrap();
+    let want: std::collections::BTreeMap<String, Vec<usize>> = serde_json::from_str(&raw).unwrap();
+    assert_eq!(want.len(), 64);
+    for (n, ids) in want {
+        let n: usize = n.parse().unwrap();
+        assert_eq!(models::smolvla::vision::position_buckets(n), ids, "n = {n}");
+    }
+}
+
+#[test]
+fn expert_sizes_and_config_errors_follow_lerobot() {
+    use models::smolvla::config::expert_intermediate;
+    // SmolVLA base: expert 0.75 × 960 = 720 wide, get_intermediate_size(720) = 2048
+    assert_eq!(expert_intermediate(720), 2048);
+    assert_eq!(expert_intermediate(36), 256);
+    let c = models::smolvla::load_config(&fixture("tiny_b").join("policy")).unwrap();
+    assert_eq!((c.vlm_layers, c.expert_layers, c.expert_hidden), (4, 2, 32));
+    assert_eq!(
+        (0..4).map(|i| c.expert_index(i)).collect::<Vec<_>>(),
+        [Some(0), None, Some(1), None]
+    );
+    assert_eq!(
+        (0..4).map(|i| c.self_attends(i)).collect::<Vec<_>>(),
+        [true, false, true, false]
+    );
+    assert_eq!(
+        c.cameras,
+        ["observation.images.image", "observation.images.image2"]
+    );
+    // a config that is not SmolVLA's, and a backbone that cannot be found, are named
+    let dir = std::env::temp_dir().join(format!("paravla-smolvla-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let raw = std::fs::read_to_string(fixture("tiny_a").join("policy/config.json")).unwrap();
+    std::fs::write(
+        dir.join("config.json"),
+        raw.replace("\"smolvla\"", "\"pi0\""),
+    )
+    .unwrap();
+    let e = models::smolvla::load_config(&dir).unwrap_err().to_string();
+    assert!(
+        e.contains("config.json") && e.contains("not \"smolvla\""),
+        "{e}"
+    );
+    std::fs::write(dir.join("config.json"), &raw).unwrap();
+    let e = models::smolvla::load_config(&dir).unwrap_err().to_string();
+    assert!(e.contains("`vlm_model_name` \"../vlm\""), "{e}");
+    std::fs::remove_dir_all(&dir).ok();
+}
