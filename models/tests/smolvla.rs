@@ -173,3 +173,39 @@ fn expert_sizes_and_config_errors_follow_lerobot() {
     assert!(e.contains("`vlm_model_name` \"../vlm\""), "{e}");
     std::fs::remove_dir_all(&dir).ok();
 }
+
+#[test]
+fn instructions_tokenise_as_lerobots_processor() {
+    for name in ["tiny_a", "tiny_b"] {
+        let dir = fixture(name);
+        let tok = models::smolvla::tokens::SmolVlaTokenizer::find(
+            &[&dir.join("policy"), &dir.join("vlm")],
+            48,
+        )
+        .unwrap();
+        let meta: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(dir.join("io.json")).unwrap()).unwrap();
+        let tasks: Vec<&str> = meta["instructions"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_str().unwrap())
+            .collect();
+        let bytes = std::fs::read(dir.join("io.safetensors")).unwrap();
+        let io = SafeTensors::deserialize(&bytes).unwrap();
+        let got = tok.encode(&tasks).unwrap();
+        let ids: Vec<u32> = i64s(&io, "lang_tokens").iter().map(|&x| x as u32).collect();
+        let mask: Vec<u32> = u8s(&io, "lang_mask").iter().map(|&x| x as u32).collect();
+        assert_eq!(
+            (got.ids, got.mask, got.len),
+            (ids, mask, shape(&io, "lang_tokens")[1]),
+            "{name}"
+        );
+        // truncation keeps the first max_length tokens
+        let short =
+            models::smolvla::tokens::SmolVlaTokenizer::find(&[&dir.join("vlm")], 3).unwrap();
+        let t = short.encode(&tasks).unwrap();
+        assert_eq!(t.len, 3);
+        assert!(t.mask.iter().all(|&m| m == 1));
+    }
+}

@@ -21,6 +21,7 @@
 //! step reusing its K/V.
 
 pub mod config;
+pub mod tokens;
 pub mod vision;
 
 use std::path::Path;
