@@ -9,20 +9,27 @@ use policy::{Factory, Policy, PolicyError};
 
 use crate::error::{file_err, Result};
 use crate::paravla::ParaVla;
+use crate::smolvla::SmolVlaPolicy;
 
-/// The model types a checkpoint folder may hold.
-pub const MODEL_TYPES: &[&str] = &["paravla"];
+/// The model types a checkpoint folder may hold (ParaVLA's `model_type`; lerobot's `type`).
+pub const MODEL_TYPES: &[&str] = &["paravla", "smolvla"];
 
 /// Loads the policy a checkpoint folder holds.
 pub fn load_policy(ctx: &Context, dir: &Path) -> Result<Box<dyn Policy>> {
     let cfg = dir.join("config.json");
     // an unreadable config is reported by the model's own loader, which names the field
-    let model_type = std::fs::read_to_string(&cfg)
+    let json = std::fs::read_to_string(&cfg)
         .ok()
-        .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
-        .and_then(|v| v["model_type"].as_str().map(String::from));
+        .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok());
+    let model_type = json.as_ref().and_then(|v| {
+        v["model_type"]
+            .as_str()
+            .or_else(|| v["type"].as_str())
+            .map(String::from)
+    });
     match model_type.as_deref() {
         Some("paravla") | None => Ok(Box::new(ParaVla::load(ctx, dir)?)),
+        Some("smolvla") => Ok(Box::new(SmolVlaPolicy::load(ctx, dir)?)),
         Some(other) => Err(file_err(
             cfg.display(),
             format!(
@@ -37,7 +44,7 @@ pub fn load_policy(ctx: &Context, dir: &Path) -> Result<Box<dyn Policy>> {
 /// `device` when the first folder is loaded (built-in policies need none).
 pub fn register(f: &mut Factory, device: ContextOptions) {
     f.folder(
-        "a ParaVLA checkpoint folder",
+        "a ParaVLA or SmolVLA (lerobot) checkpoint folder",
         Box::new(move |dir| {
             let ctx = Context::new(&device).map_err(PolicyError::new)?;
             load_policy(&ctx, Path::new(dir)).map_err(PolicyError::new)

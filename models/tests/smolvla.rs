@@ -209,3 +209,61 @@ fn instructions_tokenise_as_lerobots_processor() {
         assert!(t.mask.iter().all(|&m| m == 1));
     }
 }
+
+/// lerobot's whole pipeline (preprocessor with its saved statistics and tokenizer step, the
+/// policy, the postprocessor) against the policy as the evaluator drives it: uint8 frames, the
+/// raw state and the instructions in, unnormalised actions out.
+#[test]
+fn the_policy_runs_lerobots_pipeline() {
+    use policy::{Frames, Observation};
+    testkit::on_each_adapter(|| {
+        let dir = fixture("tiny_b");
+        let mut p = models::smolvla::SmolVlaPolicy::load(ctx(), &dir.join("policy")).unwrap();
+        let bytes = std::fs::read(dir.join("io.safetensors")).unwrap();
+        let io = SafeTensors::deserialize(&bytes).unwrap();
+        let meta: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(dir.join("io.json")).unwrap()).unwrap();
+        let f = shape(&io, "pipeline_frames_image");
+        let (b, side) = (f[0], f[1]);
+        let (agent, wrist) = (
+            u8s(&io, "pipeline_frames_image"),
+            u8s(&io, "pipeline_frames_image2"),
+        );
+        let state = f32s(&io, "pipeline_state");
+        let obs: Vec<Observation> = (0..b)
+            .map(|i| Observation {
+                env: i,
+                episode_seed: 0,
+                step: 0,
+                task_id: 0,
+                instruction: meta["instructions"][i].as_str().unwrap().into(),
+                state: std::array::from_fn(|j| state[i * 8 + j] as f64),
+                frames: Some(Frames {
+                    size: side,
+                    agentview: agent[i * side * side * 3..][..side * side * 3].to_vec(),
+                    wrist: wrist[i * side * side * 3..][..side * side * 3].to_vec(),
+                }),
+                privileged: None,
+            })
+            .collect();
+        let got = p
+            .chunks_with_noise(&obs, &f32s(&io, "pipeline_noise"))
+            .unwrap();
+        let want = f32s(&io, "pipeline_actions");
+        let e = rel_err(&got, &want, 7, |_| true);
+        assert!(e < 1e-4, "pipeline actions: {e:.3e} of max |ref|");
+        assert_eq!(p.last_submits, 1);
+        // as a Policy: n_action_steps actions per observation, finite, from seeded noise
+        use policy::Policy;
+        let acts = p.act(&obs).unwrap();
+        assert_eq!(acts.len(), b);
+        assert!(acts
+            .iter()
+            .all(|a| a.len() == 7 && a.iter().flatten().all(|v| v.is_finite())));
+        assert_eq!(
+            p.act(&obs).unwrap(),
+            acts,
+            "the same seed and step give the same actions"
+        );
+    });
+}

@@ -32,6 +32,12 @@ io.safetensors (f32 unless named):
                            a training batch for SmolVLAPolicy.forward(batch, noise, time)
   loss                     (1,) its mean loss
   grad.<name>              the gradient of every trainable tensor (lerobot's train_expert_only)
+  pipeline_frames_<cam> (U8), pipeline_state, pipeline_noise, pipeline_actions
+                           the whole processor pipeline (make_smolvla_pre_post_processors with
+                           random dataset stats, saved beside the policy as lerobot saves it):
+                           frames (B, H, W, 3) uint8 as a simulator gives them (taken as
+                           float / 255), the raw state and the instructions in, the
+                           unnormalised actions (B, chunk, action_dim) out
 
 and position_buckets.json: for n = 1..64 patches per side, the position-embedding row of each
 patch row/column that transformers' SmolVLMVisionEmbeddings computes at full resolution
@@ -53,6 +59,7 @@ from transformers.models.smolvlm.video_processing_smolvlm import SmolVLMVideoPro
 from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.policies.smolvla.configuration_smolvla import SmolVLAConfig
 from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
+from lerobot.policies.smolvla.processor_smolvla import make_smolvla_pre_post_processors
 
 OUT = os.path.join(os.path.dirname(__file__), "..", "..", "models", "tests", "fixtures", "smolvla")
 
@@ -96,7 +103,7 @@ CONFIGS = {
         text=dict(hidden_size=64, intermediate_size=80, num_hidden_layers=4, num_attention_heads=4,
                   num_key_value_heads=2, head_dim=16),
         scale_factor=3, num_vlm_layers=4, num_expert_layers=2, self_attn_every_n_layers=2,
-        expert_width_multiplier=0.5, chunk=7, steps=4, batch=3, frame=(33, 29), state_dim=8,
+        expert_width_multiplier=0.5, chunk=7, steps=4, batch=3, frame=(33, 33), state_dim=8,
         action_dim=7, texts=[7, 2, 5], seed=2,
     ),
 }
@@ -275,12 +282,41 @@ def main():
                 io[f"grad.{pname}"] = (p.grad if p.grad is not None else torch.zeros_like(p))
         policy.eval()
 
+        # the whole pipeline: raw observations -> preprocessor -> policy -> postprocessor
+        sd, ad = c["state_dim"], c["action_dim"]
+        stats = {
+            "observation.state": {"mean": torch.randn((sd,), generator=g), "std": torch.rand((sd,), generator=g) + 0.5},
+            "action": {"mean": torch.randn((ad,), generator=g), "std": torch.rand((ad,), generator=g) + 0.5},
+        }
+        pre, post = make_smolvla_pre_post_processors(cfg, stats)
+        frames = {cam: torch.randint(0, 256, (b, h, w, 3), generator=g, dtype=torch.uint8)
+                  for cam in ["image", "image2"]}
+        io["pipeline_state"] = torch.randn((b, sd), generator=g) * 2.0
+        io["pipeline_noise"] = torch.randn((b, c["chunk"], cfg.max_action_dim), generator=g)
+        raw = {f"observation.images.{cam}": f.permute(0, 3, 1, 2).float() / 255.0 for cam, f in frames.items()}
+        raw["observation.state"] = io["pipeline_state"].clone()
+        raw["task"] = texts
+        with torch.no_grad():
+            processed = pre(raw)
+            chunk = policy.predict_action_chunk(processed, noise=io["pipeline_noise"].clone())
+            io["pipeline_actions"] = post(chunk)
+        for cam, f in frames.items():
+            io[f"pipeline_frames_{cam}"] = f
+
         policy.save_pretrained(os.path.join(root, "policy"))
+        pre.save_pretrained(os.path.join(root, "policy"))
+        post.save_pretrained(os.path.join(root, "policy"))
         # the saved config names the backbone relative to the policy folder
         pc = os.path.join(root, "policy", "config.json")
         saved = json.load(open(pc))
         saved["vlm_model_name"] = "../vlm"
         json.dump(saved, open(pc, "w"), indent=4)
+        pp = os.path.join(root, "policy", "policy_preprocessor.json")
+        saved = json.load(open(pp))
+        for step in saved["steps"]:
+            if step["registry_name"] == "tokenizer_processor":
+                step["config"]["tokenizer_name"] = "../vlm"
+        json.dump(saved, open(pp, "w"), indent=2)
 
         save_file({k: v.detach().contiguous() for k, v in io.items()}, os.path.join(root, "io.safetensors"))
         json.dump({"instructions": texts, "trainable": trainable,

@@ -66,6 +66,8 @@ pub struct SmolVlaConfig {
     pub max_period: f64,
     /// Image feature keys in the order the prefix takes them.
     pub cameras: Vec<String>,
+    /// (height, width) of the first camera's feature (3, H, W): the frames a simulator gives.
+    pub frame_size: (usize, usize),
     pub state_dim: usize,
     pub action_dim: usize,
     /// Where the backbone's config and tokenizer were found (None: the vendored preset).
@@ -352,6 +354,18 @@ pub fn load_config(folder: &Path) -> Result<SmolVlaConfig> {
             "`input_features` has no VISUAL feature",
         ));
     }
+    let frame_size = match p.input_features[&cameras[0]].shape.as_slice() {
+        [3, h, w] => (*h, *w),
+        s => {
+            return Err(file_err(
+                path.display(),
+                format!(
+                    "`input_features.{}.shape` {s:?} is not (3, H, W)",
+                    cameras[0]
+                ),
+            ))
+        }
+    };
     let state_dim = p
         .input_features
         .iter()
@@ -466,6 +480,7 @@ pub fn load_config(folder: &Path) -> Result<SmolVlaConfig> {
         min_period: p.min_period,
         max_period: p.max_period,
         cameras,
+        frame_size,
         state_dim,
         action_dim,
         vlm_folder: vlm_dir,

@@ -21,6 +21,7 @@
 //! step reusing its K/V.
 
 pub mod config;
+pub mod policy;
 pub mod tokens;
 pub mod vision;
 
@@ -30,6 +31,7 @@ use engine::ops::{self, Activation, Attention as AttentionSpec, Epilogue, Matmul
 use engine::{Context, DType, Tensor};
 
 pub use config::{load_config, SmolVlaConfig};
+pub use policy::SmolVlaPolicy;
 use vision::Vision;
 
 use crate::checkpoint::{Checkpoint, Weights};

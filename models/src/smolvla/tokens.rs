@@ -82,6 +82,11 @@ impl SmolVlaTokenizer {
         })
     }
 
+    /// Digest of the tokenizer.json bytes.
+    pub fn fingerprint(&self) -> u64 {
+        self.inner.fingerprint
+    }
+
     /// The tokens of a batch of tasks.
     pub fn encode(&self, tasks: &[&str]) -> Result<Tokens> {
         let mut rows = Vec::with_capacity(tasks.len());

@@ -1,0 +1,358 @@
+//! A SmolVLA checkpoint as a [`Policy`]: lerobot 0.4.4's whole inference pipeline around
+//! [`SmolVla`], read from the files lerobot saves beside the weights:
+//!
+//! - `policy_preprocessor.json`: the tokenizer step (its `tokenizer_name`, `max_length`) and the
+//!   normaliser (`eps`, `norm_map`, its `state_file` with `observation.state.{mean,std}`):
+//!   state ← (state − mean) / (std + eps);
+//! - `policy_postprocessor.json`: the unnormaliser (`action.{mean,std}`): a ← a·std + mean.
+//!
+//! Observations map as lerobot's LIBERO environment feeds SmolVLA: the cameras in the config's
+//! order take the agent view then the wrist view (already rotated 180°, [`policy::Frames`]),
+//! uint8 / 255; the state is LIBERO's 8-d `[eef_pos, axis_angle, gripper_qpos]`. Each call
+//! samples a chunk from the flow noise of (episode seed, step) and returns its first
+//! `n_action_steps` actions (lerobot's action queue).
+
+use std::path::{Path, PathBuf};
+
+use engine::Context;
+use policy::{Action, Observation, Policy, PolicyError};
+use safetensors::SafeTensors;
+
+use super::tokens::SmolVlaTokenizer;
+use super::{SmolVla, SmolVlaBatch};
+use crate::error::{file_err, input_err, Result};
+
+/// Mean/std statistics of one feature (`MEAN_STD`), or none (`IDENTITY`).
+#[derive(Clone, Debug, PartialEq)]
+pub struct MeanStd {
+    pub mean: Vec<f32>,
+    pub std: Vec<f32>,
+    pub eps: f32,
+}
+
+impl MeanStd {
+    pub fn normalize(&self, x: &[f32]) -> Vec<f32> {
+        x.iter()
+            .zip(self.mean.iter().zip(&self.std))
+            .map(|(&v, (&m, &s))| (v - m) / (s + self.eps))
+            .collect()
+    }
+
+    pub fn unnormalize(&self, x: &[f32]) -> Vec<f32> {
+        x.iter()
+            .zip(self.mean.iter().zip(&self.std))
+            .map(|(&v, (&m, &s))| v * s + m)
+            .collect()
+    }
+}
+
+/// The processors' statistics and the tokenizer's location.
+pub struct Processors {
+    pub state: Option<MeanStd>,
+    pub action: Option<MeanStd>,
+    pub tokenizer_name: Option<String>,
+    pub max_length: usize,
+}
+
+fn read_json(path: &Path) -> Result<serde_json::Value> {
+    let raw = std::fs::read_to_string(path).map_err(|e| file_err(path.display(), e))?;
+    serde_json::from_str(&raw).map_err(|e| file_err(path.display(), e))
+}
+
+/// The statistics of `feature` (of kind `kind`: STATE, ACTION) from a normaliser step.
+fn stats(
+    folder: &Path,
+    json: &Path,
+    step: &serde_json::Value,
+    feature: &str,
+    kind: &str,
+    dim: usize,
+) -> Result<Option<MeanStd>> {
+    let cfg = &step["config"];
+    let mode = cfg["norm_map"][kind].as_str().unwrap_or("IDENTITY");
+    match mode {
+        "IDENTITY" => return Ok(None),
+        "MEAN_STD" => {}
+        other => {
+            return Err(file_err(
+                json.display(),
+                format!("`norm_map.{kind}` {other:?} is not supported yet (MEAN_STD, IDENTITY)"),
+            ))
+        }
+    }
+    let eps = cfg["eps"].as_f64().unwrap_or(1e-8) as f32;
+    let file = step["state_file"].as_str().ok_or_else(|| {
+        file_err(
+            json.display(),
+            format!("the {} step has no `state_file`", step["registry_name"]),
+        )
+    })?;
+    let path = folder.join(file);
+    let bytes = std::fs::read(&path).map_err(|e| file_err(path.display(), e))?;
+    let st = SafeTensors::deserialize(&bytes).map_err(|e| file_err(path.display(), e))?;
+    let get = |name: &str| -> Result<Vec<f32>> {
+        let t = st
+            .tensor(name)
+            .map_err(|_| file_err(path.display(), format!("tensor `{name}` is missing")))?;
+        if t.dtype() != safetensors::Dtype::F32 || t.shape() != [dim] {
+            return Err(file_err(
+                path.display(),
+                format!(
+                    "tensor `{name}` is {:?} {:?}, expected F32 [{dim}]",
+                    t.dtype(),
+                    t.shape()
+                ),
+            ));
+        }
+        Ok(t.data()
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes(c.try_into().expect("4 bytes")))
+            .collect())
+    };
+    Ok(Some(MeanStd {
+        mean: get(&format!("{feature}.mean"))?,
+        std: get(&format!("{feature}.std"))?,
+        eps,
+    }))
+}
+
+impl Processors {
+    /// Reads lerobot's processor files in `folder` (both must exist).
+    pub fn load(folder: &Path, state_dim: usize, action_dim: usize) -> Result<Processors> {
+        let pre_path = folder.join("policy_preprocessor.json");
+        let post_path = folder.join("policy_postprocessor.json");
+        let pre = read_json(&pre_path)?;
+        let post = read_json(&post_path)?;
+        let steps = |v: &serde_json::Value, p: &Path| -> Result<Vec<serde_json::Value>> {
+            v["steps"]
+                .as_array()
+                .cloned()
+                .ok_or_else(|| file_err(p.display(), "no `steps` list"))
+        };
+        let find = |steps: &[serde_json::Value], name: &str| {
+            steps.iter().find(|s| s["registry_name"] == name).cloned()
+        };
+        let pre_steps = steps(&pre, &pre_path)?;
+        let post_steps = steps(&post, &post_path)?;
+        let tok = find(&pre_steps, "tokenizer_processor");
+        let state = match find(&pre_steps, "normalizer_processor") {
+            Some(s) => stats(
+                folder,
+                &pre_path,
+                &s,
+                "observation.state",
+                "STATE",
+                state_dim,
+            )?,
+            None => None,
+        };
+        let action = match find(&post_steps, "unnormalizer_processor") {
+            Some(s) => stats(folder, &post_path, &s, "action", "ACTION", action_dim)?,
+            None => None,
+        };
+        Ok(Processors {
+            state,
+            action,
+            tokenizer_name: tok
+                .as_ref()
+                .and_then(|t| t["config"]["tokenizer_name"].as_str().map(String::from)),
+            max_length: tok
+                .as_ref()
+                .and_then(|t| t["config"]["max_length"].as_u64())
+                .map_or(48, |v| v as usize),
+        })
+    }
+}
+
+pub struct SmolVlaPolicy {
+    pub model: SmolVla,
+    pub tokenizer: SmolVlaTokenizer,
+    pub processors: Processors,
+    folder: PathBuf,
+    /// Submits and dispatches of the last call.
+    pub last_submits: usize,
+    pub last_dispatches: u32,
+}
+
+impl SmolVlaPolicy {
+    pub fn load(ctx: &Context, folder: &Path) -> Result<SmolVlaPolicy> {
+        let model = SmolVla::load(ctx, folder)?;
+        let c = &model.config;
+        let processors = Processors::load(folder, c.state_dim, c.action_dim)?;
+        // the tokenizer the processor names (a folder relative to the policy), else the
+        // policy folder's own, else the backbone folder's
+        let mut dirs: Vec<PathBuf> = Vec::new();
+        if let Some(name) = &processors.tokenizer_name {
+            dirs.push(folder.join(name));
+        }
+        dirs.push(folder.to_path_buf());
+        if let Some(v) = &c.vlm_folder {
+            dirs.push(v.clone());
+        }
+        let refs: Vec<&Path> = dirs.iter().map(PathBuf::as_path).collect();
+        let tokenizer = SmolVlaTokenizer::find(&refs, processors.max_length)?;
+        Ok(SmolVlaPolicy {
+            model,
+            tokenizer,
+            processors,
+            folder: folder.to_path_buf(),
+            last_submits: 0,
+            last_dispatches: 0,
+        })
+    }
+
+    /// The (square) frame side the cameras' features declare.
+    fn frame_side(&self) -> Option<usize> {
+        let c = &self.model.config;
+        (c.frame_size.0 == c.frame_size.1).then_some(c.frame_size.0)
+    }
+
+    /// Whole chunks (B, chunk, action_dim) unnormalised, from the given initial noise
+    /// (B, chunk, max_action_dim).
+    pub fn chunks_with_noise(&mut self, obs: &[Observation], noise: &[f32]) -> Result<Vec<f32>> {
+        let c = &self.model.config;
+        let b = obs.len();
+        if c.cameras.len() > 2 {
+            return Err(input_err(
+                "observation",
+                format!("{} cameras; LIBERO gives two", c.cameras.len()),
+            ));
+        }
+        let side = self.frame_side().ok_or_else(|| {
+            input_err(
+                "observation",
+                format!("the policy's frames are {:?}, not square", c.frame_size),
+            )
+        })?;
+        let mut images = vec![Vec::with_capacity(b * 3 * side * side); c.cameras.len()];
+        let mut state = Vec::with_capacity(b * c.state_dim);
+        for o in obs {
+            let f = o
+                .frames
+                .as_ref()
+                .ok_or_else(|| input_err(format!("observation of env {}", o.env), "no frames"))?;
+            if f.size != side {
+                return Err(input_err(
+                    format!("observation of env {}", o.env),
+                    format!("frames of {}px, the policy takes {side}px", f.size),
+                ));
+            }
+            for (cam, img) in images.iter_mut().enumerate() {
+                let hwc = if cam == 0 { &f.agentview } else { &f.wrist };
+                for ch in 0..3 {
+                    img.extend((0..side * side).map(|p| hwc[p * 3 + ch] as f32 / 255.0));
+                }
+            }
+            let s: Vec<f32> = o.state[..c.state_dim.min(8)]
+                .iter()
+                .map(|&v| v as f32)
+                .collect();
+            if s.len() != c.state_dim {
+                return Err(input_err(
+                    "observation.state",
+                    format!("the policy takes {} values, LIBERO gives 8", c.state_dim),
+                ));
+            }
+            state.extend(match &self.processors.state {
+                Some(n) => n.normalize(&s),
+                None => s,
+            });
+        }
+        let tasks: Vec<&str> = obs.iter().map(|o| o.instruction.as_str()).collect();
+        let tokens = self.tokenizer.encode(&tasks)?;
+        let batch = SmolVlaBatch {
+            batch: b,
+            images: images.iter().map(Vec::as_slice).collect(),
+            image_size: (side, side),
+            state: &state,
+            tokens: &tokens.ids,
+            token_mask: &tokens.mask,
+            tokens_len: tokens.len,
+            noise,
+        };
+        let out = self.model.sample_actions(&batch, false)?;
+        self.last_submits = out.submits;
+        self.last_dispatches = out.dispatches;
+        Ok(match &self.processors.action {
+            Some(n) => out
+                .actions
+                .chunks(c.action_dim)
+                .flat_map(|a| n.unnormalize(a))
+                .collect(),
+            None => out.actions,
+        })
+    }
+
+    fn chunks(&mut self, obs: &[Observation], keep: usize) -> Result<Vec<Vec<Action>>> {
+        let c = &self.model.config;
+        if c.action_dim != 7 {
+            return Err(input_err(
+                "action",
+                format!(
+                    "the policy acts in {} dimensions, LIBERO in 7",
+                    c.action_dim
+                ),
+            ));
+        }
+        let per = c.chunk * c.max_action_dim;
+        let (ch, a) = (c.chunk, c.action_dim);
+        let noise: Vec<f32> = obs
+            .iter()
+            .flat_map(|o| crate::paravla::flow_noise(o.episode_seed, o.step, per))
+            .collect();
+        let flat = self.chunks_with_noise(obs, &noise)?;
+        Ok(flat
+            .chunks(ch * a)
+            .map(|chunk| {
+                chunk
+                    .chunks(a)
+                    .take(keep)
+                    .map(|v| std::array::from_fn(|j| v[j] as f64))
+                    .collect()
+            })
+            .collect())
+    }
+}
+
+impl Policy for SmolVlaPolicy {
+    fn id(&self) -> String {
+        self.folder.display().to_string()
+    }
+
+    fn identity(&self) -> String {
+        let c = &self.model.config;
+        format!(
+            "smolvla checkpoint {:016x}; tokenizer {:016x}; chunk {}, execute {}, flow steps {}",
+            self.model.fingerprint,
+            self.tokenizer.fingerprint(),
+            c.chunk,
+            c.n_action_steps,
+            c.num_steps
+        )
+    }
+
+    fn frame_size(&self) -> Option<usize> {
+        Some(self.model.config.frame_size.0)
+    }
+
+    fn chunk_len(&self) -> Option<usize> {
+        Some(self.model.config.chunk)
+    }
+
+    fn execute_len(&self) -> Option<usize> {
+        Some(self.model.config.n_action_steps)
+    }
+
+    fn act(&mut self, obs: &[Observation]) -> std::result::Result<Vec<Vec<Action>>, PolicyError> {
+        let keep = self.model.config.n_action_steps;
+        self.chunks(obs, keep).map_err(PolicyError::new)
+    }
+
+    fn raw_chunks(
+        &mut self,
+        obs: &[Observation],
+    ) -> std::result::Result<Vec<Vec<Action>>, PolicyError> {
+        let keep = self.model.config.chunk;
+        self.chunks(obs, keep).map_err(PolicyError::new)
+    }
+}
