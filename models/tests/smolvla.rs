@@ -45,6 +45,16 @@ fn parity(name: &str) {
     let lt = shape(&io, "lang_tokens")[1];
     let tokens: Vec<u32> = i64s(&io, "lang_tokens").iter().map(|&x| x as u32).collect();
     let mask: Vec<u32> = u8s(&io, "lang_mask").iter().map(|&x| x as u32).collect();
+    let text = io.tensor("text_features").is_ok().then(|| {
+        (
+            f32s(&io, "text_features"),
+            u8s(&io, "text_mask")
+                .iter()
+                .map(|&x| x as u32)
+                .collect::<Vec<u32>>(),
+            shape(&io, "text_mask")[1],
+        )
+    });
     let (image, image2, state, noise) = (
         f32s(&io, "image"),
         f32s(&io, "image2"),
@@ -60,6 +70,13 @@ fn parity(name: &str) {
         token_mask: &mask,
         tokens_len: lt,
         noise: &noise,
+        text: text
+            .as_ref()
+            .map(|(f, m, l)| models::smolvla::TextFeatures {
+                features: f,
+                mask: m,
+                len: *l,
+            }),
     };
     let out = p.sample_actions(&batch, true).unwrap();
     assert_eq!(out.submits, 1);
@@ -121,6 +138,18 @@ fn tiny_a_matches_lerobot() {
 #[test]
 fn tiny_b_matches_lerobot() {
     testkit::on_each_adapter(|| parity("tiny_b"));
+}
+
+/// GSR (the neutral prompt in the VLM, the instruction through T5 and the grounding) and
+/// Native+T5 (the instruction in both) against the reference module around lerobot's SmolVLA
+/// (tests/reference/smolvla_gsr.py), on both tiny configurations.
+#[test]
+fn gsr_and_native_t5_match_the_reference() {
+    testkit::on_each_adapter(|| {
+        for name in ["tiny_a_gsr", "tiny_b_gsr", "tiny_a_t5", "tiny_b_t5"] {
+            parity(name);
+        }
+    });
 }
 
 #[test]

@@ -53,8 +53,12 @@ import sys
 import torch
 from safetensors.torch import save_file
 from tokenizers import Tokenizer, decoders, models, pre_tokenizers, processors, trainers
-from transformers import PreTrainedTokenizerFast, SmolVLMConfig, SmolVLMImageProcessor, SmolVLMProcessor
+from transformers import (PreTrainedTokenizerFast, SmolVLMConfig, SmolVLMImageProcessor, SmolVLMProcessor,
+                          T5EncoderModel)
 from transformers.models.smolvlm.video_processing_smolvlm import SmolVLMVideoProcessor
+
+sys.path.insert(0, os.path.dirname(__file__))
+import smolvla_gsr  # noqa: E402
 
 from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.policies.smolvla.configuration_smolvla import SmolVLAConfig
@@ -165,15 +169,34 @@ def position_buckets():
     json.dump(out, open(os.path.join(OUT, "position_buckets.json"), "w"))
 
 
+# (folder, base configuration, variant): the GSR and Native+T5 fixtures reuse their base's
+# backbone folder, weights and batch, with the grounding module added (tests/reference/
+# smolvla_gsr.py) and the vendored tiny T5 (t5_tiny/) as the text encoder
+FIXTURES = [
+    ("tiny_a", "tiny_a", "native"),
+    ("tiny_b", "tiny_b", "native"),
+    ("tiny_a_gsr", "tiny_a", "gsr"),
+    ("tiny_b_gsr", "tiny_b", "gsr"),
+    ("tiny_a_t5", "tiny_a", "native-t5"),
+    ("tiny_b_t5", "tiny_b", "native-t5"),
+]
+T5_DIR = os.path.join(OUT, "t5_tiny")
+
+
 def main():
     torch.set_grad_enabled(True)
     position_buckets()
-    for name, c in CONFIGS.items():
+    tokenizers = {}
+    for name, base, variant in FIXTURES:
+        c = CONFIGS[base]
         root = os.path.join(OUT, name)
         shutil.rmtree(root, ignore_errors=True)
-        vlm = os.path.join(root, "vlm")
-        os.makedirs(vlm)
-        tokenizer = write_vlm(vlm, c)
+        vlm = os.path.join(OUT, base, "vlm")
+        os.makedirs(root)
+        if variant == "native":
+            os.makedirs(vlm)
+            tokenizers[base] = write_vlm(vlm, c)
+        tokenizer = tokenizers[base]
         h, w = c["frame"]
         size = c["vision"]["image_size"]
         cfg = SmolVLAConfig(
@@ -198,13 +221,23 @@ def main():
         torch.manual_seed(c["seed"])
         policy = SmolVLAPolicy(cfg)
         randomise(policy, c["seed"])
+        if variant != "native":
+            t5 = T5EncoderModel.from_pretrained(T5_DIR).eval()
+            t5_tok = PreTrainedTokenizerFast(tokenizer_file=os.path.join(T5_DIR, "tokenizer.json"),
+                                             pad_token="<pad>", eos_token="</s>")
+            gsr = smolvla_gsr.attach(policy, t5.config.d_model)
+            randomise(gsr, 50 + c["seed"])
+            with torch.no_grad():
+                gsr.gate.fill_(0.7)
         policy.eval()
         m = policy.model
 
         b = c["batch"]
         g = torch.Generator().manual_seed(100 + c["seed"])
         texts = [INSTRUCTIONS[i] for i in c["texts"]]
-        enc = tokenizer([t + "\n" for t in texts], padding="longest", padding_side="right",
+        # the native route reads the neutral prompt under GSR, the instruction otherwise
+        routed = [smolvla_gsr.PROMPT] * b if variant == "gsr" else texts
+        enc = tokenizer([t + "\n" for t in routed], padding="longest", padding_side="right",
                         max_length=48, truncation=True, return_tensors="pt")
         io = {
             "image": torch.rand((b, 3, h, w), generator=g),
@@ -214,6 +247,14 @@ def main():
             "lang_mask": enc["attention_mask"].to(torch.uint8),
             "noise": torch.randn((b, c["chunk"], cfg.max_action_dim), generator=g),
         }
+        if variant != "native":
+            t5_enc = t5_tok(texts, padding="longest", return_tensors="pt")
+            with torch.no_grad():
+                text = t5(input_ids=t5_enc["input_ids"], attention_mask=t5_enc["attention_mask"]).last_hidden_state
+            smolvla_gsr.set_text(policy, text, t5_enc["attention_mask"])
+            io["text_ids"] = t5_enc["input_ids"].to(torch.int64)
+            io["text_mask"] = t5_enc["attention_mask"].to(torch.uint8)
+            io["text_features"] = text
         batch = {
             "observation.images.image": io["image"],
             "observation.images.image2": io["image2"],
@@ -295,7 +336,7 @@ def main():
         io["pipeline_noise"] = torch.randn((b, c["chunk"], cfg.max_action_dim), generator=g)
         raw = {f"observation.images.{cam}": f.permute(0, 3, 1, 2).float() / 255.0 for cam, f in frames.items()}
         raw["observation.state"] = io["pipeline_state"].clone()
-        raw["task"] = texts
+        raw["task"] = routed
         with torch.no_grad():
             processed = pre(raw)
             chunk = policy.predict_action_chunk(processed, noise=io["pipeline_noise"].clone())
@@ -309,17 +350,21 @@ def main():
         # the saved config names the backbone relative to the policy folder
         pc = os.path.join(root, "policy", "config.json")
         saved = json.load(open(pc))
-        saved["vlm_model_name"] = "../vlm"
+        saved["vlm_model_name"] = f"../../{base}/vlm" if variant != "native" else "../vlm"
+        if variant != "native":
+            saved["gsr"] = {"variant": variant, "text_encoder": {"path": "../../t5_tiny"},
+                            "heads": 8, "prompt": smolvla_gsr.PROMPT}
         json.dump(saved, open(pc, "w"), indent=4)
+        saved_vlm = f"../../{base}/vlm" if variant != "native" else "../vlm"
         pp = os.path.join(root, "policy", "policy_preprocessor.json")
         saved = json.load(open(pp))
         for step in saved["steps"]:
             if step["registry_name"] == "tokenizer_processor":
-                step["config"]["tokenizer_name"] = "../vlm"
+                step["config"]["tokenizer_name"] = saved_vlm
         json.dump(saved, open(pp, "w"), indent=2)
 
         save_file({k: v.detach().contiguous() for k, v in io.items()}, os.path.join(root, "io.safetensors"))
-        json.dump({"instructions": texts, "trainable": trainable,
+        json.dump({"instructions": texts, "variant": variant, "trainable": trainable,
                    "versions": {"torch": torch.__version__,
                                 "transformers": __import__("transformers").__version__,
                                 "lerobot": __import__("importlib.metadata").metadata.version("lerobot")}},

@@ -148,7 +148,7 @@ fn unknown_preset(folder: &Path, field: &str, preset: &str, known: &str) -> crat
     )
 }
 
-fn load_text(ctx: &Context, folder: &Path, src: &EncoderSource) -> Result<TextEncoder> {
+pub(crate) fn load_text(ctx: &Context, folder: &Path, src: &EncoderSource) -> Result<TextEncoder> {
     match src {
         EncoderSource::Folder { path } => TextEncoder::load(ctx, &resolve(folder, path)),
         EncoderSource::Random { preset, seed } => {

@@ -10,6 +10,45 @@ use engine::ops::Activation;
 use serde::Deserialize;
 
 use crate::error::{file_err, parse_config, Result};
+use crate::paravla::EncoderSource;
+
+/// Which of the seed's SmolVLA rows a checkpoint is (config.json `gsr.variant`; no `gsr` block:
+/// native, lerobot's own).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Deserialize)]
+pub enum GsrVariant {
+    /// The native prompt replaced by a neutral one; the instruction reaches the policy only
+    /// through the frozen text encoder's grounding.
+    #[serde(rename = "gsr")]
+    Gsr,
+    /// The instruction kept in the VLM, the grounding added.
+    #[serde(rename = "native-t5")]
+    NativeT5,
+}
+
+fn d_heads() -> usize {
+    8
+}
+fn d_prompt() -> String {
+    "perform the task.".into()
+}
+
+/// The `gsr` block of a GSR-SmolVLA config.json (spec §5.2; tests/reference/smolvla_gsr.py):
+/// h~ = h + g·MHA(LN_q(h), LN_kv(P), LN_kv(P)), P = proj(text encoder(instruction)).
+#[derive(Clone, Debug, PartialEq, Deserialize)]
+pub struct GsrConfig {
+    pub variant: GsrVariant,
+    /// As ParaVLA names its encoders: `{"path": DIR}` (relative to the policy folder) or
+    /// `{"random": PRESET, "seed": N}`.
+    pub text_encoder: EncoderSource,
+    /// The text encoder's tokenizer.json when its folder has none (relative to the policy).
+    #[serde(default)]
+    pub tokenizer: Option<PathBuf>,
+    #[serde(default = "d_heads")]
+    pub heads: usize,
+    /// The native route's prompt under `gsr`.
+    #[serde(default = "d_prompt")]
+    pub prompt: String,
+}
 
 /// The SigLIP vision tower of SmolVLM (`SmolVLMVisionTransformer`).
 #[derive(Clone, Debug, PartialEq)]
@@ -73,6 +112,8 @@ pub struct SmolVlaConfig {
     /// Where the backbone's config and tokenizer were found (None: the vendored preset).
     pub vlm_folder: Option<PathBuf>,
     pub vlm_model_name: String,
+    /// GSR or Native+T5; None: native.
+    pub gsr: Option<GsrConfig>,
 }
 
 /// `get_intermediate_size` of lerobot's smolvlm_with_expert.py: ⌈4·⌊2h/3⌋ / 256⌉·256.
@@ -310,6 +351,14 @@ pub fn load_config(folder: &Path) -> Result<SmolVlaConfig> {
     let text = std::fs::read_to_string(&path).map_err(|e| file_err(path.display(), e))?;
     let v: serde_json::Value =
         serde_json::from_str(&text).map_err(|e| file_err(path.display(), e))?;
+    let gsr: Option<GsrConfig> = match v.get("gsr") {
+        None | Some(serde_json::Value::Null) => None,
+        Some(g) => Some(parse_config(&path, serde_json::json!({ "gsr": g })).map(
+            |w: std::collections::HashMap<String, GsrConfig>| {
+                w.into_values().next().expect("one key")
+            },
+        )?),
+    };
     let p: PolicyJson = parse_config(&path, v)?;
     if p.kind != "smolvla" {
         return Err(file_err(
@@ -485,6 +534,7 @@ pub fn load_config(folder: &Path) -> Result<SmolVlaConfig> {
         action_dim,
         vlm_folder: vlm_dir,
         vlm_model_name: p.vlm_model_name,
+        gsr,
     };
     // lerobot's forward needs an expert layer wherever the expert self-attends
     if let Some(i) =

@@ -104,8 +104,128 @@ fn load_layer(
     })
 }
 
+/// The grounding of GSR and Native+T5 (spec §5.2; tests/reference/smolvla_gsr.py):
+/// h~ = h + g·out(attn(q(LN_q(h)), kv(LN_kv(proj(T))))), 8 heads by default, over the language
+/// slots of the prefix after the √D scaling.
+struct Grounding {
+    proj: Linear,
+    ln_q: LayerNorm,
+    ln_kv: LayerNorm,
+    /// nn.MultiheadAttention's in_proj split: Q rows, then K and V rows (one GEMM).
+    q: Linear,
+    kv: Linear,
+    o: Linear,
+    /// g broadcast over the width (the out projection's per-column factor).
+    gate: Tensor,
+    heads: usize,
+    text_width: usize,
+}
+
+impl Grounding {
+    fn load(
+        ctx: &Context,
+        w: &Weights,
+        ck: &Checkpoint,
+        n: &Names,
+        width: usize,
+        heads: usize,
+    ) -> Result<Grounding> {
+        let name = n.of("gsr.proj.weight");
+        let text_width = match ck.shape(&name).as_deref() {
+            Some([o, t]) if *o == width => *t,
+            other => {
+                return Err(file_err(
+                    ck.folder.display(),
+                    format!("`{name}` is {other:?}, expected ({width}, text width): a GSR checkpoint needs its grounding tensors"),
+                ))
+            }
+        };
+        if heads == 0 || width % heads != 0 {
+            return Err(file_err(
+                ck.folder.display(),
+                format!("`gsr.heads` {heads} does not divide the width {width}"),
+            ));
+        }
+        let inw = w.host(&n.of("gsr.attn.in_proj_weight"), &[3 * width, width])?;
+        let inb = w.host(&n.of("gsr.attn.in_proj_bias"), &[3 * width])?;
+        let split = |rows: std::ops::Range<usize>| -> Result<Linear> {
+            Ok(Linear {
+                w: ctx.upload_f32(
+                    &[rows.len(), width],
+                    &inw[rows.start * width..rows.end * width],
+                )?,
+                b: Some(ctx.upload_f32(&[rows.len()], &inb[rows.clone()])?),
+            })
+        };
+        let g = w.host(&n.of("gsr.gate"), &[1])?[0];
+        Ok(Grounding {
+            proj: Linear::load(w, &n.of("gsr.proj"), width, text_width)?,
+            ln_q: LayerNorm::load(w, &n.of("gsr.ln_q"), width, 1e-5)?,
+            ln_kv: LayerNorm::load(w, &n.of("gsr.ln_kv"), width, 1e-5)?,
+            q: split(0..width)?,
+            kv: split(width..3 * width)?,
+            o: Linear::load(w, &n.of("gsr.attn.out_proj"), width, width)?,
+            gate: ctx.upload_f32(&[width], &vec![g; width])?,
+            heads,
+            text_width,
+        })
+    }
+
+    /// The grounded language slots (B, L, W) of `h` (B, L, W) given the text features.
+    fn forward(
+        &self,
+        rec: &mut engine::Recorder,
+        h: &Tensor,
+        text: &Tensor,
+        mask: &Tensor,
+    ) -> Result<Tensor> {
+        let (b, l, wd) = (h.shape()[0], h.shape()[1], h.shape()[2]);
+        let lt = text.shape()[1];
+        let hd = wd / self.heads;
+        let hn = self.ln_q.forward(rec, h)?;
+        let q = self.q.forward(rec, &hn, Epilogue::default())?;
+        let p = self.proj.forward(rec, text, Epilogue::default())?;
+        let pn = self.ln_kv.forward(rec, &p)?;
+        let kv = self.kv.forward(rec, &pn, Epilogue::default())?;
+        let k = View {
+            tensor: &kv,
+            offset: 0,
+            row_stride: 2 * wd,
+            batch_stride: lt * 2 * wd,
+        };
+        let a = ops::attention(
+            rec,
+            &AttentionSpec {
+                batch: b,
+                lq: l,
+                lk: lt,
+                heads: self.heads,
+                kv_heads: self.heads,
+                head_dim: hd,
+                q: View::contiguous(&q),
+                k,
+                v: View { offset: wd, ..k },
+                scale: 1.0 / (hd as f32).sqrt(),
+                bias: None,
+                key_mask: Some(mask),
+                causal: false,
+            },
+        )?;
+        self.o.forward(
+            rec,
+            &a,
+            Epilogue {
+                scale: Some(&self.gate),
+                residual: Some(h),
+                ..Default::default()
+            },
+        )
+    }
+}
+
 pub struct SmolVla {
     pub config: SmolVlaConfig,
+    gsr: Option<Grounding>,
     ctx: Context,
     vision: Vision,
     /// The token embedding (V, D), on the device.
@@ -138,6 +258,16 @@ pub struct SmolVlaBatch<'a> {
     pub tokens_len: usize,
     /// (B, chunk, max_action_dim) initial noise.
     pub noise: &'a [f32],
+    /// GSR and Native+T5: the text encoder's token features of each instruction.
+    pub text: Option<TextFeatures<'a>>,
+}
+
+/// Token features (B, L, width) f32 of the instructions, right-padded, with their mask (B, L).
+#[derive(Clone, Copy)]
+pub struct TextFeatures<'a> {
+    pub features: &'a [f32],
+    pub mask: &'a [u32],
+    pub len: usize,
 }
 
 /// What [`SmolVla::sample_actions`] returns: the chunk and, when traced, the intermediates
@@ -278,7 +408,12 @@ impl SmolVla {
             })
             .collect::<Result<Vec<_>>>()?;
         let we = c.expert_hidden;
+        let gsr = match &c.gsr {
+            Some(g) => Some(Grounding::load(ctx, &w, &ck, &n, t.hidden, g.heads)?),
+            None => None,
+        };
         Ok(SmolVla {
+            gsr,
             embed: w.tensor(
                 &n.of(&format!("{vlm_base}.text_model.embed_tokens.weight")),
                 &[t.vocab, t.hidden],
@@ -338,6 +473,22 @@ impl SmolVla {
         want("language tokens", x.tokens.len(), b * x.tokens_len)?;
         want("language mask", x.token_mask.len(), b * x.tokens_len)?;
         want("noise", x.noise.len(), b * c.chunk * c.max_action_dim)?;
+        match (&self.gsr, &x.text) {
+            (Some(g), Some(t)) => {
+                want("text features", t.features.len(), b * t.len * g.text_width)?;
+                want("text mask", t.mask.len(), b * t.len)?;
+            }
+            (Some(_), None) => {
+                return Err(input_err(
+                    "text features",
+                    "a GSR policy needs the text encoder's features of the instructions",
+                ))
+            }
+            (None, Some(_)) => {
+                return Err(input_err("text features", "a native SmolVLA takes none"))
+            }
+            (None, None) => {}
+        }
         if let Some(id) = x.tokens.iter().find(|&&id| id as usize >= c.text.vocab) {
             return Err(input_err(
                 "language tokens",
@@ -377,7 +528,13 @@ impl SmolVla {
         }
         let lt = x.tokens_len;
         let lang = ops::embedding(&mut rec, x.tokens, &self.embed)?.reshape(&[b, lt, d])?;
-        parts.push(ops::scale(&mut rec, &lang, (d as f64).sqrt() as f32, 0.0)?);
+        let mut lang = ops::scale(&mut rec, &lang, (d as f64).sqrt() as f32, 0.0)?;
+        if let (Some(g), Some(t)) = (&self.gsr, &x.text) {
+            let feats = ctx.upload_f32(&[b, t.len, g.text_width], t.features)?;
+            let mask = ctx.upload_u32(&[b, t.len], t.mask)?;
+            lang = g.forward(&mut rec, &lang, &feats, &mask)?;
+        }
+        parts.push(lang);
         let mut state = vec![0f32; b * c.max_state_dim];
         for i in 0..b {
             state[i * c.max_state_dim..][..c.state_dim]

@@ -269,6 +269,7 @@ impl SmolVlaPolicy {
             token_mask: &tokens.mask,
             tokens_len: tokens.len,
             noise,
+            text: None,
         };
         let out = self.model.sample_actions(&batch, false)?;
         self.last_submits = out.submits;
