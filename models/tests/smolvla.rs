@@ -244,9 +244,17 @@ fn instructions_tokenise_as_lerobots_processor() {
 /// raw state and the instructions in, unnormalised actions out.
 #[test]
 fn the_policy_runs_lerobots_pipeline() {
-    use policy::{Frames, Observation};
     testkit::on_each_adapter(|| {
-        let dir = fixture("tiny_b");
+        for name in ["tiny_b", "tiny_b_gsr", "tiny_b_t5"] {
+            pipeline(name);
+        }
+    });
+}
+
+fn pipeline(name: &str) {
+    use policy::{Frames, Observation};
+    {
+        let dir = fixture(name);
         let mut p = models::smolvla::SmolVlaPolicy::load(ctx(), &dir.join("policy")).unwrap();
         let bytes = std::fs::read(dir.join("io.safetensors")).unwrap();
         let io = SafeTensors::deserialize(&bytes).unwrap();
@@ -294,5 +302,5 @@ fn the_policy_runs_lerobots_pipeline() {
             acts,
             "the same seed and step give the same actions"
         );
-    });
+    }
 }

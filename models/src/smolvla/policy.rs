@@ -18,9 +18,59 @@ use engine::Context;
 use policy::{Action, Observation, Policy, PolicyError};
 use safetensors::SafeTensors;
 
+use super::config::GsrVariant;
 use super::tokens::SmolVlaTokenizer;
-use super::{SmolVla, SmolVlaBatch};
+use super::{SmolVla, SmolVlaBatch, TextFeatures};
 use crate::error::{file_err, input_err, Result};
+use crate::paravla::EncoderSource;
+use crate::t5::TokenBatch;
+use crate::text::TextEncoder;
+use crate::tokenizer::TextTokenizer;
+
+/// GSR's frozen text encoder with its tokenizer, and each instruction's token features
+/// (computed once per instruction, then reused: the grounding's input is per task).
+pub struct GroundingText {
+    ctx: Context,
+    pub encoder: TextEncoder,
+    pub tokenizer: TextTokenizer,
+    cache: std::collections::HashMap<String, Vec<f32>>,
+}
+
+impl GroundingText {
+    /// The token features (L, width) of each instruction, encoding the new ones in one submit.
+    pub fn features(&mut self, instructions: &[&str]) -> Result<Vec<Vec<f32>>> {
+        let mut new: Vec<&str> = instructions
+            .iter()
+            .copied()
+            .filter(|i| !self.cache.contains_key(*i))
+            .collect();
+        new.sort();
+        new.dedup();
+        if !new.is_empty() {
+            let mut rec = self.ctx.recorder("smolvla text");
+            let mut reads = Vec::new();
+            for text in &new {
+                let ids = self
+                    .tokenizer
+                    .encode_instruction(text)
+                    .map_err(|e| input_err("instruction", e))?
+                    .ids;
+                let (t, _) = self
+                    .encoder
+                    .forward(&mut rec, &TokenBatch::pad(&[ids]), false)?;
+                reads.push(rec.read(&t));
+            }
+            rec.submit();
+            for (text, r) in new.iter().zip(reads) {
+                self.cache.insert(text.to_string(), r.wait()?);
+            }
+        }
+        Ok(instructions
+            .iter()
+            .map(|i| self.cache[*i].clone())
+            .collect())
+    }
+}
 
 /// Mean/std statistics of one feature (`MEAN_STD`), or none (`IDENTITY`).
 #[derive(Clone, Debug, PartialEq)]
@@ -167,6 +217,8 @@ impl Processors {
 pub struct SmolVlaPolicy {
     pub model: SmolVla,
     pub tokenizer: SmolVlaTokenizer,
+    /// GSR and Native+T5: the text encoder the grounding reads.
+    pub text: Option<GroundingText>,
     pub processors: Processors,
     folder: PathBuf,
     /// Submits and dispatches of the last call.
@@ -191,9 +243,36 @@ impl SmolVlaPolicy {
         }
         let refs: Vec<&Path> = dirs.iter().map(PathBuf::as_path).collect();
         let tokenizer = SmolVlaTokenizer::find(&refs, processors.max_length)?;
+        let text = match &c.gsr {
+            None => None,
+            Some(g) => {
+                let encoder = crate::paravla::load_text(ctx, folder, &g.text_encoder)?;
+                let tok_path = match (&g.tokenizer, &g.text_encoder) {
+                    (Some(p), _) => folder.join(p),
+                    (None, EncoderSource::Folder { path }) => {
+                        folder.join(path).join("tokenizer.json")
+                    }
+                    (None, EncoderSource::Random { .. }) => {
+                        return Err(file_err(
+                            folder.join("config.json").display(),
+                            "`gsr.tokenizer` is needed with a random text encoder",
+                        ))
+                    }
+                };
+                let tokenizer = TextTokenizer::from_file(&tok_path)
+                    .map_err(|e| file_err(tok_path.display(), e))?;
+                Some(GroundingText {
+                    ctx: ctx.clone(),
+                    encoder,
+                    tokenizer,
+                    cache: Default::default(),
+                })
+            }
+        };
         Ok(SmolVlaPolicy {
             model,
             tokenizer,
+            text,
             processors,
             folder: folder.to_path_buf(),
             last_submits: 0,
@@ -210,6 +289,18 @@ impl SmolVlaPolicy {
     /// Whole chunks (B, chunk, action_dim) unnormalised, from the given initial noise
     /// (B, chunk, max_action_dim).
     pub fn chunks_with_noise(&mut self, obs: &[Observation], noise: &[f32]) -> Result<Vec<f32>> {
+        self.chunks_routed(obs, None, noise)
+    }
+
+    /// [`Self::chunks_with_noise`] with the native route (the VLM's language tokens) reading
+    /// `native[i]` instead of what the variant gives it, while the text encoder reads each
+    /// observation's instruction: the route-conflict input of the diagnostics.
+    pub fn chunks_routed(
+        &mut self,
+        obs: &[Observation],
+        native: Option<&[&str]>,
+        noise: &[f32],
+    ) -> Result<Vec<f32>> {
         let c = &self.model.config;
         let b = obs.len();
         if c.cameras.len() > 2 {
@@ -258,8 +349,35 @@ impl SmolVlaPolicy {
                 None => s,
             });
         }
-        let tasks: Vec<&str> = obs.iter().map(|o| o.instruction.as_str()).collect();
+        let instructions: Vec<&str> = obs.iter().map(|o| o.instruction.as_str()).collect();
+        let prompt = c.gsr.as_ref().map(|g| (g.variant, g.prompt.clone()));
+        let tasks: Vec<&str> = match (native, &prompt) {
+            (Some(n), _) if n.len() == b => n.to_vec(),
+            (Some(n), _) => {
+                return Err(input_err(
+                    "native route",
+                    format!("{} instructions for {b} observations", n.len()),
+                ))
+            }
+            (None, Some((GsrVariant::Gsr, p))) => vec![p.as_str(); b],
+            (None, _) => instructions.clone(),
+        };
         let tokens = self.tokenizer.encode(&tasks)?;
+        let text = match &mut self.text {
+            None => None,
+            Some(t) => {
+                let feats = t.features(&instructions)?;
+                let w = t.encoder.width();
+                let len = feats.iter().map(|f| f.len() / w).max().unwrap_or(0);
+                let mut flat = vec![0f32; b * len * w];
+                let mut mask = vec![0u32; b * len];
+                for (i, f) in feats.iter().enumerate() {
+                    flat[i * len * w..][..f.len()].copy_from_slice(f);
+                    mask[i * len..][..f.len() / w].fill(1);
+                }
+                Some((flat, mask, len))
+            }
+        };
         let batch = SmolVlaBatch {
             batch: b,
             images: images.iter().map(Vec::as_slice).collect(),
@@ -269,7 +387,11 @@ impl SmolVlaPolicy {
             token_mask: &tokens.mask,
             tokens_len: tokens.len,
             noise,
-            text: None,
+            text: text.as_ref().map(|(f, m, l)| TextFeatures {
+                features: f,
+                mask: m,
+                len: *l,
+            }),
         };
         let out = self.model.sample_actions(&batch, false)?;
         self.last_submits = out.submits;
