@@ -14,6 +14,67 @@ use crate::{DeviceArgs, WeightDtype};
 pub enum InitCommand {
     /// A random-initialised ParaVLA checkpoint (docs/paravla-checkpoint.md).
     Paravla(InitParavlaArgs),
+    /// A random-initialised SmolVLA policy in lerobot's layout, native, Native+T5 or GSR
+    /// (docs/models/smolvla.md).
+    Smolvla(InitSmolvlaArgs),
+}
+
+#[derive(Args)]
+pub struct InitSmolvlaArgs {
+    /// base (smolvla_base's sizes: SmolVLM2-500M, 16 VLM layers, a 720-wide expert) or tiny.
+    #[arg(long, default_value = "base")]
+    config: String,
+    /// native (lerobot's), native-t5 (the instruction in the VLM and the grounding) or gsr (the
+    /// neutral prompt in the VLM, the instruction through the frozen text encoder).
+    #[arg(long, default_value = "native")]
+    variant: String,
+    #[arg(long)]
+    out: PathBuf,
+    /// Hugging Face text encoder folder for native-t5 / gsr (default: random T5-large for base,
+    /// a small random T5 written beside the policy for tiny).
+    #[arg(long)]
+    text_encoder: Option<PathBuf>,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Storage dtype of the weights (lerobot's smolvla_base: bf16).
+    #[arg(long, value_enum, default_value = "bf16")]
+    dtype: WeightDtype,
+    /// Side of the square camera frames (lerobot's LIBERO datasets: 256).
+    #[arg(long, default_value_t = 256)]
+    frame: usize,
+}
+
+fn init_smolvla(a: InitSmolvlaArgs) -> Result<()> {
+    use models::smolvla::config::GsrVariant;
+    use models::smolvla::init::{init, SmolVlaInit, SmolVlaPreset};
+    let preset = SmolVlaPreset::parse(&a.config)
+        .with_context(|| format!("--config {:?}: base or tiny", a.config))?;
+    let variant = match a.variant.as_str() {
+        "native" => None,
+        "native-t5" => Some(GsrVariant::NativeT5),
+        "gsr" => Some(GsrVariant::Gsr),
+        v => bail!("--variant {v:?}: native, native-t5 or gsr"),
+    };
+    let t = Instant::now();
+    init(
+        &a.out,
+        &SmolVlaInit {
+            preset,
+            variant,
+            text_encoder: a.text_encoder,
+            seed: a.seed,
+            dtype: a.dtype.into(),
+            frame: a.frame,
+        },
+    )?;
+    println!(
+        "wrote {} (SmolVLA {}, {}) in {:.1} s",
+        a.out.display(),
+        a.config,
+        a.variant,
+        t.elapsed().as_secs_f64()
+    );
+    Ok(())
 }
 
 #[derive(Args)]
@@ -61,7 +122,10 @@ pub fn preset(name: &str) -> Result<Preset> {
 }
 
 pub fn init(c: InitCommand) -> Result<()> {
-    let InitCommand::Paravla(a) = c;
+    let a = match c {
+        InitCommand::Paravla(a) => a,
+        InitCommand::Smolvla(a) => return init_smolvla(a),
+    };
     let preset = preset(&a.config)?;
     let text_scratch = match &a.text_encoder_scratch {
         None => None,

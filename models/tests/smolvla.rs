@@ -304,3 +304,66 @@ fn pipeline(name: &str) {
         );
     }
 }
+
+/// `init smolvla --config tiny` in each variant gives a policy that loads unmodified, acts on
+/// LIBERO observations (finite actions, n_action_steps per call, one submit once the
+/// instruction's text features are cached) and is deterministic by seed and step.
+#[test]
+fn random_policies_of_every_variant_run() {
+    use models::smolvla::config::GsrVariant;
+    use models::smolvla::init::{init, SmolVlaInit, SmolVlaPreset};
+    use policy::{Frames, Observation, Policy};
+    testkit::on_each_adapter(|| {
+        for variant in [None, Some(GsrVariant::NativeT5), Some(GsrVariant::Gsr)] {
+            let dir = std::env::temp_dir().join(format!(
+                "paravla-smolvla-init-{}-{variant:?}",
+                std::process::id()
+            ));
+            init(
+                &dir,
+                &SmolVlaInit {
+                    preset: SmolVlaPreset::Tiny,
+                    variant,
+                    text_encoder: None,
+                    seed: 3,
+                    dtype: engine::DType::BF16,
+                    frame: 32,
+                },
+            )
+            .unwrap();
+            let mut p = models::smolvla::SmolVlaPolicy::load(ctx(), &dir).unwrap();
+            assert_eq!(p.model.config.gsr.as_ref().map(|g| g.variant), variant);
+            let obs: Vec<Observation> = (0..3)
+                .map(|i| Observation {
+                    env: i,
+                    episode_seed: 11 + i as u64,
+                    step: 0,
+                    task_id: i,
+                    instruction: [
+                        "put the bowl on the plate",
+                        "turn on the stove",
+                        "open the top drawer",
+                    ][i]
+                        .into(),
+                    state: [0.1 * i as f64; 8],
+                    frames: Some(Frames {
+                        size: 32,
+                        agentview: (0..32 * 32 * 3).map(|k| (k * 7 + i) as u8).collect(),
+                        wrist: (0..32 * 32 * 3).map(|k| (k * 3 + i) as u8).collect(),
+                    }),
+                    privileged: None,
+                })
+                .collect();
+            let a = p.act(&obs).unwrap();
+            assert_eq!(a.len(), 3);
+            assert!(a
+                .iter()
+                .all(|c| c.len() == 10 && c.iter().flatten().all(|v| v.is_finite())));
+            assert_ne!(a[0], a[1], "{variant:?}: different observations act alike");
+            let again = p.act(&obs).unwrap();
+            assert_eq!(a, again, "{variant:?}");
+            assert_eq!(p.last_submits, 1);
+            std::fs::remove_dir_all(&dir).ok();
+        }
+    });
+}

@@ -21,6 +21,7 @@
 //! step reusing its K/V.
 
 pub mod config;
+pub mod init;
 pub mod policy;
 pub mod tokens;
 pub mod vision;
@@ -164,7 +165,17 @@ impl Grounding {
             ln_kv: LayerNorm::load(w, &n.of("gsr.ln_kv"), width, 1e-5)?,
             q: split(0..width)?,
             kv: split(width..3 * width)?,
-            o: Linear::load(w, &n.of("gsr.attn.out_proj"), width, width)?,
+            // f32 like the gate it is scaled by (a matmul's bias and column factor share a dtype)
+            o: Linear {
+                w: ctx.upload_f32(
+                    &[width, width],
+                    &w.host(&n.of("gsr.attn.out_proj.weight"), &[width, width])?,
+                )?,
+                b: Some(ctx.upload_f32(
+                    &[width],
+                    &w.host(&n.of("gsr.attn.out_proj.bias"), &[width])?,
+                )?),
+            },
             gate: ctx.upload_f32(&[width], &vec![g; width])?,
             heads,
             text_width,
