@@ -322,9 +322,14 @@ fn dinov2(a: BenchDinoArgs) -> Result<()> {
 
 #[derive(Args)]
 pub struct BenchPolicyArgs {
-    /// paper-a or paper-b (random weights, real sizes: DINOv2-L + the expert), tiny or mini.
+    /// paper-a or paper-b (random weights, real sizes: DINOv2-L + the expert), tiny or mini;
+    /// smolvla (smolvla_base's sizes, random bf16 weights) or smolvla-tiny; or a SmolVLA policy
+    /// folder (lerobot's layout) to time as it is.
     #[arg(long, default_value = "paper-a")]
     config: String,
+    /// SmolVLA only: native, native-t5 or gsr.
+    #[arg(long, default_value = "native")]
+    variant: String,
     /// Side of the camera frames (a multiple of 14; default: the preset's, 224 or mini's 98).
     #[arg(long)]
     image_size: Option<usize>,
@@ -353,6 +358,9 @@ pub struct BenchPolicyArgs {
 }
 
 fn policy(a: BenchPolicyArgs) -> Result<()> {
+    if a.config.starts_with("smolvla") || std::path::Path::new(&a.config).is_dir() {
+        return smolvla_policy(a);
+    }
     let preset = crate::policy_cli::preset(&a.config)?;
     let ctx = a.device.context()?;
     let info = ctx.adapter_info().clone();
@@ -421,6 +429,114 @@ fn policy(a: BenchPolicyArgs) -> Result<()> {
             "expert_params": ec.params(), "flop_per_env": b.flop_per_env, "results": rows,
         });
         println!("{}", serde_json::to_string_pretty(&v)?);
+    }
+    Ok(())
+}
+
+/// `bench policy --config smolvla`: a control step of a SmolVLA policy (the prefix once, then
+/// its Euler steps) on LIBERO-shaped observations, timed per batch size.
+fn smolvla_policy(a: BenchPolicyArgs) -> Result<()> {
+    use models::smolvla::config::GsrVariant;
+    use models::smolvla::init::{init, SmolVlaInit, SmolVlaPreset};
+    use models::smolvla::SmolVlaPolicy;
+    use policy::{Frames, Observation, Policy};
+    let ctx = a.device.context()?;
+    let info = ctx.adapter_info().clone();
+    let t0 = std::time::Instant::now();
+    let (dir, temp) = if std::path::Path::new(&a.config).is_dir() {
+        (std::path::PathBuf::from(&a.config), false)
+    } else {
+        let preset = match a.config.as_str() {
+            "smolvla" => SmolVlaPreset::Base,
+            "smolvla-tiny" => SmolVlaPreset::Tiny,
+            c => anyhow::bail!("--config {c:?}: smolvla, smolvla-tiny or a SmolVLA folder"),
+        };
+        let variant = match a.variant.as_str() {
+            "native" => None,
+            "native-t5" => Some(GsrVariant::NativeT5),
+            "gsr" => Some(GsrVariant::Gsr),
+            v => anyhow::bail!("--variant {v:?}: native, native-t5 or gsr"),
+        };
+        let dir =
+            std::env::temp_dir().join(format!("paravla-bench-smolvla-{}", std::process::id()));
+        init(
+            &dir,
+            &SmolVlaInit {
+                preset,
+                variant,
+                text_encoder: None,
+                seed: 0,
+                dtype: a.dtype.into(),
+                frame: a.image_size.unwrap_or(256),
+            },
+        )?;
+        (dir, true)
+    };
+    let mut p = SmolVlaPolicy::load(&ctx, &dir)?;
+    let setup = t0.elapsed().as_secs_f64();
+    let c = p.model.config.clone();
+    let side = c.frame_size.0;
+    if !a.json {
+        println!(
+            "SmolVLA {} ({}) on {} ({:?}); {} cameras {side}px -> {}px, {} VLM layers, expert {} wide, chunk {}, {} Euler steps; setup {setup:.1} s",
+            a.config, a.variant, info.name, info.backend, c.cameras.len(), c.resize.0,
+            c.vlm_layers, c.expert_hidden, c.chunk, c.num_steps
+        );
+        println!(
+            "{:>5} {:>11} {:>10} {:>8} {:>8}",
+            "batch", "ms/step", "ms/env", "submits", "disp"
+        );
+    }
+    let mut rows = Vec::new();
+    for &n in &a.batch {
+        let obs: Vec<Observation> = (0..n)
+            .map(|i| Observation {
+                env: i,
+                episode_seed: i as u64,
+                step: 0,
+                task_id: i % 10,
+                instruction: "put the bowl on the plate".into(),
+                state: [0.1; 8],
+                frames: Some(Frames {
+                    size: side,
+                    agentview: (0..side * side * 3).map(|k| (k * 7 + i) as u8).collect(),
+                    wrist: (0..side * side * 3).map(|k| (k * 3 + i) as u8).collect(),
+                }),
+                privileged: None,
+            })
+            .collect();
+        if !a.no_warmup {
+            p.act(&obs).map_err(|e| anyhow::anyhow!("{e}"))?;
+        }
+        let mut times = Vec::new();
+        for _ in 0..a.repeat.max(1) {
+            let t = std::time::Instant::now();
+            p.act(&obs).map_err(|e| anyhow::anyhow!("{e}"))?;
+            times.push(t.elapsed().as_secs_f64() * 1e3);
+        }
+        times.sort_by(f64::total_cmp);
+        let ms = times[times.len() / 2];
+        if !a.json {
+            println!(
+                "{n:>5} {ms:>11.1} {:>10.1} {:>8} {:>8}",
+                ms / n as f64,
+                p.last_submits,
+                p.last_dispatches
+            );
+        }
+        rows.push(
+            json!({"batch": n, "ms_per_step": ms, "ms_per_env": ms / n as f64,
+                         "submits": p.last_submits, "dispatches": p.last_dispatches}),
+        );
+    }
+    if a.json {
+        let v = json!({"config": a.config, "variant": a.variant, "adapter": info.name,
+                       "backend": format!("{:?}", info.backend), "setup_seconds": setup,
+                       "results": rows});
+        println!("{}", serde_json::to_string_pretty(&v)?);
+    }
+    if temp {
+        std::fs::remove_dir_all(&dir).ok();
     }
     Ok(())
 }
