@@ -320,3 +320,77 @@ fn the_mini_preset_reads_a_pretrained_text_encoder_at_98_px() {
     assert_eq!(shape, [128, 384]);
     let _ = std::fs::remove_dir_all(&d);
 }
+
+/// `init smolvla` then `eval --policy DIR` and `bench policy --config DIR`: a lerobot-layout
+/// SmolVLA folder (GSR, the smallest preset) runs closed loop on LIBERO through the CLI, one
+/// submit per control step.
+#[test]
+fn a_smolvla_folder_evaluates_and_benchmarks() {
+    let d = tmp("smolvla");
+    let ck = d.join("gsr");
+    ok(&paravla(&[
+        "init",
+        "smolvla",
+        "--config",
+        "tiny",
+        "--variant",
+        "gsr",
+        "--frame",
+        "64",
+        "--out",
+        ck.to_str().unwrap(),
+    ]));
+    let out = d.join("r.jsonl");
+    let assets = common::assets();
+    ok(&paravla(&[
+        "eval",
+        "--suite",
+        "libero-goal",
+        "--task",
+        "8",
+        "--limit",
+        "2",
+        "--envs",
+        "2",
+        "--max-steps",
+        "12",
+        "--policy",
+        ck.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--assets",
+        &assets,
+        "--quiet",
+    ]));
+    let lines: Vec<serde_json::Value> = std::fs::read_to_string(&out)
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(lines.len(), 2);
+    assert!(
+        lines
+            .iter()
+            .all(|l| l["status"] == "ok" && l["steps"] == 12),
+        "{lines:?}"
+    );
+    let meta = std::fs::read_to_string(d.join("r.jsonl.meta.json")).unwrap();
+    assert!(meta.contains("smolvla checkpoint"), "{meta}");
+    let o = paravla(&[
+        "bench",
+        "policy",
+        "--config",
+        ck.to_str().unwrap(),
+        "--batch",
+        "1,2",
+        "--repeat",
+        "1",
+        "--json",
+    ]);
+    let v: serde_json::Value = serde_json::from_str(&ok(&o)).unwrap();
+    for r in v["results"].as_array().unwrap() {
+        assert_eq!(r["submits"], 1, "{r}");
+        assert!(r["dispatches"].as_u64().unwrap() > 100, "{r}");
+    }
+    let _ = std::fs::remove_dir_all(&d);
+}
