@@ -183,7 +183,10 @@ fn attention(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_in
     }
 }
 
-// ---- backward: one invocation per (row, head); multi-head only (kv_group = 1) ----
+// ---- backward: one invocation per (row, head); dk and dv per (key row, key/value head),
+// summed over the kv_group query heads that read it ----
+
+fn kv_head(h: u32) -> u32 { return h / P.kv_group; }
 
 fn visible(b: u32, i: u32, j: u32) -> bool {
     if (HAS_MASK && mask[b * P.lk + j] == 0u) { return false; }
@@ -195,7 +198,7 @@ fn visible(b: u32, i: u32, j: u32) -> bool {
 fn prob(b: u32, h: u32, i: u32, j: u32) -> f32 {
     let hd = P.hd;
     let qb = P.q_offset + b * P.q_bs + i * P.q_rs + h * hd;
-    let kb = P.k_offset + b * P.k_bs + j * P.k_rs + h * hd;
+    let kb = P.k_offset + b * P.k_bs + j * P.k_rs + kv_head(h) * hd;
     var s = 0.0;
     for (var d = 0u; d < hd; d = d + 1u) { s = fma(q[qb + d], k[kb + d], s); }
     s = P.scale * s;
@@ -206,22 +209,23 @@ fn prob(b: u32, h: u32, i: u32, j: u32) -> f32 {
 fn dscore(b: u32, h: u32, i: u32, j: u32) -> f32 {
     let hd = P.hd;
     let ob = P.o_offset + b * P.o_bs + i * P.o_rs + h * hd;
-    let vb = P.v_offset + b * P.v_bs + j * P.v_rs + h * hd;
+    let vb = P.v_offset + b * P.v_bs + j * P.v_rs + kv_head(h) * hd;
     var dp = 0.0;
     for (var d = 0u; d < hd; d = d + 1u) { dp = fma(dout[ob + d], v[vb + d], dp); }
     return dp - stats[((b * P.heads + h) * P.lq + i) * 2u + 1u];
 }
 
-// invocation (row, head) of `rows` rows per sequence, grid (rows·heads / WG, 1, B)
-fn row_head(wid: vec3<u32>, nwg: vec3<u32>, t: u32, rows: u32) -> vec2<u32> {
+// invocation (row, head) of `rows` rows per sequence over `heads` heads, grid
+// (rows·heads / WG, 1, B)
+fn row_head(wid: vec3<u32>, nwg: vec3<u32>, t: u32, heads: u32) -> vec2<u32> {
     let e = linear_workgroup(vec3<u32>(wid.x, wid.y, 0u), nwg) * WG + t;
-    return vec2<u32>(e / P.heads, e % P.heads);
+    return vec2<u32>(e / heads, e % heads);
 }
 
 @compute @workgroup_size(WG, 1, 1)
 fn attention_delta(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
                    @builtin(local_invocation_index) t: u32) {
-    let rh = row_head(wid, nwg, t, P.lq);
+    let rh = row_head(wid, nwg, t, P.heads);
     let i = rh.x;
     let h = rh.y;
     let b = wid.z;
@@ -235,7 +239,7 @@ fn attention_delta(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroup
 @compute @workgroup_size(WG, 1, 1)
 fn attention_dq(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
                 @builtin(local_invocation_index) t: u32) {
-    let rh = row_head(wid, nwg, t, P.lq);
+    let rh = row_head(wid, nwg, t, P.heads);
     let i = rh.x;
     let h = rh.y;
     let b = wid.z;
@@ -246,22 +250,23 @@ fn attention_dq(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) 
     for (var j = 0u; j < P.lk; j = j + 1u) {
         if (!visible(b, i, j)) { continue; }
         let ds = prob(b, h, i, j) * dscore(b, h, i, j) * P.scale;
-        let kb = P.k_offset + b * P.k_bs + j * P.k_rs + h * hd;
+        let kb = P.k_offset + b * P.k_bs + j * P.k_rs + kv_head(h) * hd;
         for (var d = 0u; d < hd; d = d + 1u) { grad[gb + d] = fma(ds, k[kb + d], grad[gb + d]); }
     }
 }
 
-// dk (DK = true) or dv of key row j: over the queries of sequence b, or of every sequence when
-// the keys are shared.
-fn key_grad(j: u32, h: u32, b: u32, dk: bool) {
+// dk (DK = true) or dv of key row j of key/value head hk: over the queries of sequence b (or of
+// every sequence when the keys are shared) of each query head that reads hk.
+fn key_grad(j: u32, hk: u32, b: u32, dk: bool) {
     let hd = P.hd;
-    var gb = P.v_offset + b * P.v_bs + j * P.v_rs + h * hd;
-    if (dk) { gb = P.k_offset + b * P.k_bs + j * P.k_rs + h * hd; }
+    var gb = P.v_offset + b * P.v_bs + j * P.v_rs + hk * hd;
+    if (dk) { gb = P.k_offset + b * P.k_bs + j * P.k_rs + hk * hd; }
     for (var d = 0u; d < hd; d = d + 1u) { grad[gb + d] = 0.0; }
     let shared_kv = P.k_bs == 0u && P.v_bs == 0u;
     var b0 = b;
     var b1 = b + 1u;
     if (shared_kv) { b0 = 0u; b1 = P.batch; }
+    for (var h = hk * P.kv_group; h < (hk + 1u) * P.kv_group; h = h + 1u) {
     for (var bb = b0; bb < b1; bb = bb + 1u) {
         for (var i = 0u; i < P.lq; i = i + 1u) {
             if (!visible(bb, i, j)) { continue; }
@@ -276,12 +281,13 @@ fn key_grad(j: u32, h: u32, b: u32, dk: bool) {
             }
         }
     }
+    }
 }
 
 @compute @workgroup_size(WG, 1, 1)
 fn attention_dk(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
                 @builtin(local_invocation_index) t: u32) {
-    let rh = row_head(wid, nwg, t, P.lk);
+    let rh = row_head(wid, nwg, t, P.heads / P.kv_group);
     if (rh.x >= P.lk) { return; }
     key_grad(rh.x, rh.y, wid.z, true);
 }
@@ -289,7 +295,7 @@ fn attention_dk(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) 
 @compute @workgroup_size(WG, 1, 1)
 fn attention_dv(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
                 @builtin(local_invocation_index) t: u32) {
-    let rh = row_head(wid, nwg, t, P.lk);
+    let rh = row_head(wid, nwg, t, P.heads / P.kv_group);
     if (rh.x >= P.lk) { return; }
     key_grad(rh.x, rh.y, wid.z, false);
 }

@@ -9,11 +9,14 @@
 //        `offset` (e.g. the Q and K columns of a fused QKV projection, side by side)
 // table: (rows, hd) f32: cos(θ) then sin(θ) of each row's position for each of the hd/2
 //        frequencies (computed on the host from the positions: ops::rope_table)
+// INVERSE rotates by −θ (x1·c + x2·s, x2·c − x1·s): the backward, since the rotation's
+// transpose is its inverse.
 // One invocation per (row, head, i), 2-D workgroup grid.
 
 struct Params { rows: u32, heads: u32, hd: u32, offset: u32, rs: u32, _p0: u32, _p1: u32, _p2: u32, }
 
 override WG: u32;
+override INVERSE: bool = false;
 
 @group(0) @binding(0) var<uniform> P: Params;
 @group(0) @binding(1) var<storage, read> table: array<f32>;
@@ -30,7 +33,7 @@ fn rope(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
     let r = e / (half * P.heads);
     let base = r * P.rs + P.offset + h * P.hd;
     let c = table[r * P.hd + i];
-    let s = table[r * P.hd + half + i];
+    let s = select(table[r * P.hd + half + i], -table[r * P.hd + half + i], INVERSE);
     let x1 = x[base + i];
     let x2 = x[base + half + i];
     x[base + i] = x1 * c - x2 * s;

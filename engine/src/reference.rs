@@ -2,7 +2,9 @@
 //! `ops::<family>::cpu` and is collected here for tests. Weights are passed as the f32 values
 //! the GPU decodes (f16/bf16 widened exactly). The noise kernel's twin is [`crate::rng`].
 
-pub use crate::ops::attention::cpu::{attention, attention_backward, attention_grouped};
+pub use crate::ops::attention::cpu::{
+    attention, attention_backward, attention_backward_grouped, attention_grouped,
+};
 pub use crate::ops::elementwise::cpu::{
     activate, activate_grad, activation_backward, binary, gate_rows, gated, unary,
 };

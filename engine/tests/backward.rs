@@ -1006,3 +1006,171 @@ fn embedding_backward_sums_rows_per_token_id() {
         assert!(err.contains("token id 11 at position 1"), "{err}");
     });
 }
+
+/// Grouped-query attention's backward (SmolLM2: 15 query heads over 5 key/value heads): dk and
+/// dv sum over the query heads that read each key/value head. The twin against central
+/// differences of the f64 forward (keys and values expanded to every head), the kernels
+/// against the twin, with the key mask and the causal offset.
+#[test]
+fn grouped_query_attention_backward_matches_finite_differences() {
+    on_each_adapter(|| {
+        // (batch, lq, lk, heads, kv_heads, hd, mask, causal)
+        let cases = [
+            (2, 4, 6, 4, 2, 3, true, false),
+            (1, 5, 9, 6, 2, 4, false, true),
+            (2, 7, 11, 15, 5, 8, true, true),
+        ];
+        for (ci, &(batch, lq, lk, heads, kv, hd, masked, causal)) in cases.iter().enumerate() {
+            let (w, kw, group) = (heads * hd, kv * hd, heads / kv);
+            let mut r = rng(900 + ci as u64);
+            let q = rand_vec(&mut r, batch * lq * w, 1.0);
+            let k = rand_vec(&mut r, batch * lk * kw, 1.0);
+            let v = rand_vec(&mut r, batch * lk * kw, 1.0);
+            let dout = rand_vec(&mut r, batch * lq * w, 1.0);
+            let mask: Option<Vec<u32>> = masked.then(|| {
+                (0..batch * lk)
+                    .map(|i| u32::from(i % lk == 0 || (i * 5) % 4 != 0))
+                    .collect()
+            });
+            let scale = 1.0 / (hd as f32).sqrt();
+            let (dq, dk, dv) = cpu::attention_backward_grouped(
+                &q,
+                &k,
+                &v,
+                batch,
+                lq,
+                lk,
+                heads,
+                kv,
+                hd,
+                scale,
+                None,
+                mask.as_deref(),
+                causal,
+                &dout,
+            );
+            // every query head's copy of its key/value head
+            let expand = |x: &[f64]| -> Vec<f64> {
+                let mut y = vec![0f64; batch * lk * w];
+                for row in 0..batch * lk {
+                    for h in 0..heads {
+                        for d in 0..hd {
+                            y[row * w + h * hd + d] = x[row * kw + (h / group) * hd + d];
+                        }
+                    }
+                }
+                y
+            };
+            let dims = (batch, lq, lk, heads, hd);
+            let f = |qq: &[f64], kk: &[f64], vv: &[f64]| {
+                dot(
+                    &attention64(
+                        qq,
+                        &expand(kk),
+                        &expand(vv),
+                        dims,
+                        scale as f64,
+                        None,
+                        mask.as_deref(),
+                        causal,
+                        false,
+                    ),
+                    &dout,
+                )
+            };
+            let (q64, k64, v64) = (f64s(&q), f64s(&k), f64s(&v));
+            assert_matches_numeric(&dq, &numeric_grad(&q64, |x| f(x, &k64, &v64)), "gqa dq");
+            assert_matches_numeric(&dk, &numeric_grad(&k64, |x| f(&q64, x, &v64)), "gqa dk");
+            assert_matches_numeric(&dv, &numeric_grad(&v64, |x| f(&q64, &k64, x)), "gqa dv");
+
+            let c = ctx();
+            let qt = c.upload_f32(&[batch, lq, w], &q).unwrap();
+            let kt = c.upload_f32(&[batch, lk, kw], &k).unwrap();
+            let vt = c.upload_f32(&[batch, lk, kw], &v).unwrap();
+            let dot_ = c.upload_f32(&[batch, lq, w], &dout).unwrap();
+            let mt = mask
+                .as_ref()
+                .map(|m| c.upload_u32(&[batch, lk], m).unwrap());
+            let spec = Attention {
+                batch,
+                lq,
+                lk,
+                heads,
+                kv_heads: kv,
+                head_dim: hd,
+                q: View::contiguous(&qt),
+                k: View::contiguous(&kt),
+                v: View::contiguous(&vt),
+                scale,
+                bias: None,
+                key_mask: mt.as_ref(),
+                causal,
+            };
+            let out = poisoned(&[batch, lq, w]);
+            let stats = poisoned(&[batch, heads, lq, 2]);
+            let (dqt, dkt, dvt) = (
+                poisoned(&[batch, lq, w]),
+                poisoned(&[batch, lk, kw]),
+                poisoned(&[batch, lk, kw]),
+            );
+            let mut rec = c.recorder("gqa backward");
+            ops::attention_with_stats_into(&mut rec, &spec, View::contiguous(&out), &stats)
+                .unwrap();
+            ops::attention_backward(
+                &mut rec,
+                &spec,
+                View::contiguous(&out),
+                &stats,
+                &dot_,
+                AttentionGrads {
+                    dq: Some(&dqt),
+                    dk: Some(&dkt),
+                    dv: Some(&dvt),
+                },
+            )
+            .unwrap();
+            rec.submit();
+            let what = format!("gqa case {ci}");
+            assert_close(&read(&dqt), &f32s(&dq), TOL, &format!("{what} dq"));
+            assert_close(&read(&dkt), &f32s(&dk), TOL, &format!("{what} dk"));
+            assert_close(&read(&dvt), &f32s(&dv), TOL, &format!("{what} dv"));
+        }
+    });
+}
+
+/// RoPE's backward is the rotation's transpose: ⟨R x, y⟩ = ⟨x, Rᵀ y⟩ (f64 twin) and Rᵀ R x = x,
+/// on the device against the twin, other columns untouched.
+#[test]
+fn rope_backward_is_the_transpose() {
+    on_each_adapter(|| {
+        for (n, &(rows, heads, hd, offset, rs)) in
+            [(3, 2, 4, 1, 12), (17, 20, 64, 0, 1600), (5, 3, 6, 2, 23)]
+                .iter()
+                .enumerate()
+        {
+            let mut r = rng(950 + n as u64);
+            let x = rand_vec(&mut r, rows * rs, 1.0);
+            let y = rand_vec(&mut r, rows * rs, 1.0);
+            let pos: Vec<i64> = (0..rows as i64).map(|p| 3 * p + 1).collect();
+            let table = ops::rope_table(&pos, hd, 10_000.0);
+            let rx = cpu::rope(&x, &table, heads, hd, offset, rs, false);
+            let rty = cpu::rope(&y, &table, heads, hd, offset, rs, true);
+            let a: f64 = rx.iter().zip(&y).map(|(p, q)| *p as f64 * *q as f64).sum();
+            let b: f64 = x.iter().zip(&rty).map(|(p, q)| *p as f64 * *q as f64).sum();
+            assert!((a - b).abs() < 1e-4 * a.abs().max(1.0), "{a} vs {b}");
+            let c = ctx();
+            let gt = c.upload_f32(&[rows, rs], &y).unwrap();
+            let tt = c.upload_f32(&[rows, hd], &table).unwrap();
+            let mut rec = c.recorder("rope backward");
+            ops::rope_backward(&mut rec, &gt, &tt, heads, hd, offset, rs).unwrap();
+            rec.submit();
+            assert_close(&read(&gt), &rty, TOL, "rope backward");
+            let xt = c.upload_f32(&[rows, rs], &x).unwrap();
+            let mut rec = c.recorder("rope round trip");
+            ops::rope(&mut rec, &xt, &tt, heads, hd, offset, rs).unwrap();
+            ops::rope_backward(&mut rec, &xt, &tt, heads, hd, offset, rs).unwrap();
+            rec.submit();
+            assert_close(&read(&xt), &x, TOL, "rope then its transpose");
+        }
+    });
+}

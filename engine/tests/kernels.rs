@@ -1398,7 +1398,7 @@ fn rope_rotates_heads_in_place_like_reference() {
             let mut rec = c.recorder("rope");
             ops::rope(&mut rec, &xt, &tt, heads, hd, offset, rs).unwrap();
             rec.submit();
-            let want = cpu::rope(&x, &table, heads, hd, offset, rs);
+            let want = cpu::rope(&x, &table, heads, hd, offset, rs, false);
             let got = read(&xt);
             assert_close(
                 &got,

@@ -364,15 +364,6 @@ pub fn attention_backward(
     grads: AttentionGrads<'_>,
 ) -> Result<()> {
     const OP: &str = "attention_backward";
-    if s.kv_heads != s.heads {
-        return Err(shape_err(
-            OP,
-            format!(
-                "grouped-query attention ({} query, {} key/value heads) has no backward yet",
-                s.heads, s.kv_heads
-            ),
-        ));
-    }
     let p = params(OP, s, out)?;
     check_stats(OP, s, stats)?;
     need_f32(OP, "dout", dout)?;
@@ -390,8 +381,8 @@ pub fn attention_backward(
         ));
     }
     let overrides = flags(s);
-    let launch = |rows: usize, batches: usize| -> [u32; 3] {
-        let g = super::grid((rows * s.heads).div_ceil(BACKWARD_WG));
+    let launch = |rows: usize, heads: usize, batches: usize| -> [u32; 3] {
+        let g = super::grid((rows * heads).div_ceil(BACKWARD_WG));
         [g[0], g[1], batches as u32]
     };
     rec.dispatch(
@@ -408,7 +399,7 @@ pub fn attention_backward(
             Arg::T(stats),
             Arg::T(dout),
         ],
-        launch(s.lq, s.batch),
+        launch(s.lq, s.heads, s.batch),
     )?;
     let inputs = [
         Arg::T(s.q.tensor),
@@ -418,17 +409,35 @@ pub fn attention_backward(
         opt(s.key_mask),
     ];
     let key_batches = if shared { 1 } else { s.batch };
-    for (kernel, view, grad, rows, batches) in [
-        (&ATTENTION_DQ, &s.q, grads.dq, s.lq, s.batch),
-        (&ATTENTION_DK, &s.k, grads.dk, s.lk, key_batches),
-        (&ATTENTION_DV, &s.v, grads.dv, s.lk, key_batches),
+    // dq per (query row, query head); dk and dv per (key row, key/value head)
+    let kv_width = s.kv_heads * s.head_dim;
+    for (kernel, view, grad, rows, heads, w, batches) in [
+        (&ATTENTION_DQ, &s.q, grads.dq, s.lq, s.heads, width, s.batch),
+        (
+            &ATTENTION_DK,
+            &s.k,
+            grads.dk,
+            s.lk,
+            s.kv_heads,
+            kv_width,
+            key_batches,
+        ),
+        (
+            &ATTENTION_DV,
+            &s.v,
+            grads.dv,
+            s.lk,
+            s.kv_heads,
+            kv_width,
+            key_batches,
+        ),
     ] {
         let Some(g) = grad else { continue };
         need_f32(OP, "gradient", g)?;
-        View { tensor: g, ..*view }.check(OP, "gradient", batches, rows, width)?;
+        View { tensor: g, ..*view }.check(OP, "gradient", batches, rows, w)?;
         let mut args = inputs.to_vec();
         args.extend([Arg::Unused, Arg::T(stats), Arg::T(dout), Arg::T(g)]);
-        rec.dispatch(kernel, &overrides, &p, &args, launch(rows, batches))?;
+        rec.dispatch(kernel, &overrides, &p, &args, launch(rows, heads, batches))?;
     }
     Ok(())
 }
@@ -555,15 +564,45 @@ pub mod cpu {
         causal: bool,
         dout: &[f32],
     ) -> (Vec<f64>, Vec<f64>, Vec<f64>) {
+        attention_backward_grouped(
+            q, k, v, batch, lq, lk, heads, heads, hd, scale, bias, mask, causal, dout,
+        )
+    }
+
+    /// [`attention_backward`] with `kv_heads` key/value heads: dk and dv (B, Lk, kv_heads·hd)
+    /// sum over the query heads that read each key/value head.
+    #[allow(clippy::too_many_arguments)]
+    pub fn attention_backward_grouped(
+        q: &[f32],
+        k: &[f32],
+        v: &[f32],
+        batch: usize,
+        lq: usize,
+        lk: usize,
+        heads: usize,
+        kv_heads: usize,
+        hd: usize,
+        scale: f32,
+        bias: Option<&[f32]>,
+        mask: Option<&[u32]>,
+        causal: bool,
+        dout: &[f32],
+    ) -> (Vec<f64>, Vec<f64>, Vec<f64>) {
         let w = heads * hd;
+        let kw = kv_heads * hd;
+        let group = heads / kv_heads;
         let per = heads * lq * lk;
         let (mut dq, mut dk, mut dv) = (
             vec![0f64; batch * lq * w],
-            vec![0f64; batch * lk * w],
-            vec![0f64; batch * lk * w],
+            vec![0f64; batch * lk * kw],
+            vec![0f64; batch * lk * kw],
         );
+        // q and dout rows hold every query head; k and v rows the key/value heads
         let at = |t: &[f32], b: usize, l: usize, r: usize, h: usize, d: usize| {
             t[(b * l + r) * w + h * hd + d] as f64
+        };
+        let kat = |t: &[f32], b: usize, l: usize, r: usize, h: usize, d: usize| {
+            t[(b * l + r) * kw + (h / group) * hd + d] as f64
         };
         for b in 0..batch {
             for h in 0..heads {
@@ -578,7 +617,7 @@ pub mod cpu {
                                 return f64::NEG_INFINITY;
                             }
                             let dot: f64 = (0..hd)
-                                .map(|d| at(q, b, lq, i, h, d) * at(k, b, lk, j, h, d))
+                                .map(|d| at(q, b, lq, i, h, d) * kat(k, b, lk, j, h, d))
                                 .sum();
                             let bs = bias.map_or(0.0, |bb| {
                                 let off = if bb.len() == per { 0 } else { b * per };
@@ -606,7 +645,7 @@ pub mod cpu {
                     let dp: Vec<f64> = (0..lk)
                         .map(|j| {
                             (0..hd)
-                                .map(|d| at(dout, b, lq, i, h, d) * at(v, b, lk, j, h, d))
+                                .map(|d| at(dout, b, lq, i, h, d) * kat(v, b, lk, j, h, d))
                                 .sum()
                         })
                         .collect();
@@ -614,9 +653,10 @@ pub mod cpu {
                     for j in 0..lk {
                         let ds = p[j] * (dp[j] - delta) * scale as f64;
                         for d in 0..hd {
-                            dq[(b * lq + i) * w + h * hd + d] += ds * at(k, b, lk, j, h, d);
-                            dk[(b * lk + j) * w + h * hd + d] += ds * at(q, b, lq, i, h, d);
-                            dv[(b * lk + j) * w + h * hd + d] += p[j] * at(dout, b, lq, i, h, d);
+                            let kv = (b * lk + j) * kw + (h / group) * hd + d;
+                            dq[(b * lq + i) * w + h * hd + d] += ds * kat(k, b, lk, j, h, d);
+                            dk[kv] += ds * at(q, b, lq, i, h, d);
+                            dv[kv] += p[j] * at(dout, b, lq, i, h, d);
                         }
                     }
                 }

@@ -46,7 +46,7 @@ pub use norm::{
 pub use optim::{adamw_step, clip_factor, AdamW};
 pub use patch::{im2col, patch_embed};
 pub use rng::{normal, normal_into, randn};
-pub use rope::{rope, rope_table};
+pub use rope::{rope, rope_backward, rope_table};
 pub use softmax::{softmax, softmax_backward, softmax_into};
 
 /// A boolean pipeline constant.

@@ -26,7 +26,7 @@ const WG: usize = 256;
 
 // binding:                       table  x
 const SLOTS: &[crate::kernels::Slot] = &[Uniform, Read, ReadWrite];
-const ROPE: Kernel<RopeParams> = Kernel::new(Family::Rope, "rope", SLOTS, &[], &["WG"]);
+const ROPE: Kernel<RopeParams> = Kernel::new(Family::Rope, "rope", SLOTS, &[], &["WG", "INVERSE"]);
 pub(crate) const KERNELS: &[&KernelDef] = &[&ROPE.def];
 
 /// The angles' table of [`rope`] for `positions` (one per row): per row, cos θ_i then sin θ_i
@@ -57,6 +57,33 @@ pub fn rope(
     hd: usize,
     offset: usize,
     row_stride: usize,
+) -> Result<()> {
+    record(rec, x, table, heads, hd, offset, row_stride, false)
+}
+
+/// The backward of [`rope`], in place on the gradient: the rotation by −θ (its transpose).
+pub fn rope_backward(
+    rec: &mut Recorder,
+    grad: &Tensor,
+    table: &Tensor,
+    heads: usize,
+    hd: usize,
+    offset: usize,
+    row_stride: usize,
+) -> Result<()> {
+    record(rec, grad, table, heads, hd, offset, row_stride, true)
+}
+
+#[allow(clippy::too_many_arguments)]
+fn record(
+    rec: &mut Recorder,
+    x: &Tensor,
+    table: &Tensor,
+    heads: usize,
+    hd: usize,
+    offset: usize,
+    row_stride: usize,
+    inverse: bool,
 ) -> Result<()> {
     const OP: &str = "rope";
     need_f32(OP, "x", x)?;
@@ -95,7 +122,7 @@ pub fn rope(
     u32_of(OP, "elements", n)?;
     rec.dispatch(
         &ROPE,
-        &[("WG", WG as f64)],
+        &[("WG", WG as f64), ("INVERSE", super::flag(inverse))],
         &p,
         &[Arg::T(table), Arg::T(x)],
         grid(n.div_ceil(WG)),
@@ -104,7 +131,8 @@ pub fn rope(
 
 /// CPU twin in f64.
 pub mod cpu {
-    /// Twin of [`super::rope`]: the rotated copy of `x`.
+    /// Twin of [`super::rope`] (`inverse`: of [`super::rope_backward`]): the rotated copy of
+    /// `x`.
     pub fn rope(
         x: &[f32],
         table: &[f32],
@@ -112,14 +140,19 @@ pub mod cpu {
         hd: usize,
         offset: usize,
         row_stride: usize,
+        inverse: bool,
     ) -> Vec<f32> {
+        let sign = if inverse { -1.0 } else { 1.0 };
         let half = hd / 2;
         let mut y = x.to_vec();
         for r in 0..x.len() / row_stride {
             for h in 0..heads {
                 let base = r * row_stride + offset + h * hd;
                 for i in 0..half {
-                    let (c, s) = (table[r * hd + i] as f64, table[r * hd + half + i] as f64);
+                    let (c, s) = (
+                        table[r * hd + i] as f64,
+                        sign * table[r * hd + half + i] as f64,
+                    );
                     let (x1, x2) = (x[base + i] as f64, x[base + half + i] as f64);
                     y[base + i] = (x1 * c - x2 * s) as f32;
                     y[base + half + i] = (x2 * c + x1 * s) as f32;
