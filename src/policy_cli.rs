@@ -175,9 +175,14 @@ pub fn init(c: InitCommand) -> Result<()> {
 
 #[derive(Args)]
 pub struct ActArgs {
-    /// ParaVLA checkpoint folder.
+    /// ParaVLA checkpoint folder, or a SmolVLA folder in lerobot's layout.
     #[arg(long)]
     policy: PathBuf,
+    /// SmolVLA: the initial noise (safetensors `noise` F32 (B, chunk, max_action_dim)) instead
+    /// of drawing it from (episode_seed, step), to compare with lerobot's
+    /// `predict_action_chunk(batch, noise=...)`.
+    #[arg(long)]
+    noise: Option<PathBuf>,
     /// Observations (docs/act-format.md): safetensors with `state` F32 (B, 8), `agentview` and
     /// `wrist` U8 (B, S, S, 3) in the policy's orientation, optional `episode_seed` and `step`
     /// I64 (B,), and metadata `instructions` (a JSON list of B strings).
@@ -192,6 +197,16 @@ pub struct ActArgs {
 
 pub fn act(a: ActArgs) -> Result<()> {
     let ctx = a.device.context()?;
+    let is_smolvla = std::fs::read_to_string(a.policy.join("config.json"))
+        .ok()
+        .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
+        .is_some_and(|v| v["type"] == "smolvla");
+    if is_smolvla {
+        return act_smolvla(&ctx, &a);
+    }
+    if a.noise.is_some() {
+        bail!("--noise is read for SmolVLA policies only");
+    }
     let obs = act_file::read_observations(&a.obs)?;
     let mut p = ParaVla::load(&ctx, &a.policy)?;
     let t = Instant::now();
@@ -223,6 +238,175 @@ pub fn act(a: ActArgs) -> Result<()> {
         "{} observation(s) → {} ({c}×{ad} chunks, {exec} executed); {:.1} ms, {} submit(s), {} dispatches",
         obs.len(),
         a.out.display(),
+        secs * 1e3,
+        p.last_submits,
+        p.last_dispatches
+    );
+    Ok(())
+}
+
+/// `paravla act` on a SmolVLA folder (docs/act-format.md, "SmolVLA"): frames as lerobot's
+/// policies take them or as the simulator gives them, the raw state, the instructions.
+fn act_smolvla(ctx: &engine::Context, a: &ActArgs) -> Result<()> {
+    use models::smolvla::policy::FloatFrames;
+    use models::smolvla::SmolVlaPolicy;
+    use safetensors::{Dtype, SafeTensors};
+    let name = a.obs.display().to_string();
+    let bytes = std::fs::read(&a.obs).with_context(|| name.clone())?;
+    let (_, meta) = SafeTensors::read_metadata(&bytes)
+        .map_err(|_| anyhow::anyhow!("{name}: not a safetensors file"))?;
+    let st = SafeTensors::deserialize(&bytes).map_err(|e| anyhow::anyhow!("{name}: {e}"))?;
+    let instructions: Vec<String> = meta
+        .metadata()
+        .as_ref()
+        .and_then(|m| m.get("instructions"))
+        .and_then(|s| serde_json::from_str(s).ok())
+        .with_context(|| {
+            format!("{name}: metadata `instructions` (a JSON list of strings) is missing")
+        })?;
+    let b = instructions.len();
+    let f32_of = |t: &safetensors::tensor::TensorView| -> Vec<f32> {
+        t.data()
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes(c.try_into().expect("4 bytes")))
+            .collect()
+    };
+    let mut p = SmolVlaPolicy::load(ctx, &a.policy)?;
+    let c = p.model.config.clone();
+    // frames: the policy's camera keys as F32 (B, 3, H, W), or agentview/wrist U8 (B, S, S, 3)
+    let mut images: Vec<Vec<f32>> = Vec::new();
+    let mut size = None;
+    for (i, key) in c.cameras.iter().enumerate() {
+        let f = if let Ok(t) = st.tensor(key) {
+            match (t.dtype(), t.shape()) {
+                (Dtype::F32, [bb, 3, h, w]) if *bb == b => {
+                    size = Some((*h, *w));
+                    f32_of(&t)
+                }
+                (d, s) => bail!(
+                    "{name}: tensor `{key}` is {d:?} {s:?}, expected F32 ({b}, 3, H, W) in [0, 1]"
+                ),
+            }
+        } else {
+            let alt = ["agentview", "wrist"].get(i).copied().unwrap_or("");
+            let t = st.tensor(alt).map_err(|_| {
+                anyhow::anyhow!(
+                    "{name}: neither `{key}` (F32 (B, 3, H, W)) nor `{alt}` (U8 (B, S, S, 3))"
+                )
+            })?;
+            match (t.dtype(), t.shape()) {
+                (Dtype::U8, [bb, h, w, 3]) if *bb == b => {
+                    size = Some((*h, *w));
+                    let (h, w) = (*h, *w);
+                    let d = t.data();
+                    let mut out = Vec::with_capacity(b * 3 * h * w);
+                    for n in 0..b {
+                        for ch in 0..3 {
+                            out.extend(
+                                (0..h * w).map(|px| d[(n * h * w + px) * 3 + ch] as f32 / 255.0),
+                            );
+                        }
+                    }
+                    out
+                }
+                (d, s) => {
+                    bail!("{name}: tensor `{alt}` is {d:?} {s:?}, expected U8 ({b}, S, S, 3)")
+                }
+            }
+        };
+        images.push(f);
+    }
+    let size = size.context("no cameras")?;
+    let state_key = if st.tensor("observation.state").is_ok() {
+        "observation.state"
+    } else {
+        "state"
+    };
+    let t = st.tensor(state_key).map_err(|_| {
+        anyhow::anyhow!("{name}: no `observation.state` (or `state`) F32 (B, state_dim)")
+    })?;
+    let width = match (t.dtype(), t.shape()) {
+        (Dtype::F32, [bb, w]) if *bb == b => *w,
+        (d, s) => {
+            bail!("{name}: tensor `{state_key}` is {d:?} {s:?}, expected F32 ({b}, state_dim)")
+        }
+    };
+    let state = f32_of(&t);
+    let per = c.chunk * c.max_action_dim;
+    let noise: Vec<f32> = match &a.noise {
+        Some(path) => {
+            let nb = std::fs::read(path).with_context(|| path.display().to_string())?;
+            let ns = SafeTensors::deserialize(&nb)
+                .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+            let t = ns
+                .tensor("noise")
+                .map_err(|_| anyhow::anyhow!("{}: tensor `noise` is missing", path.display()))?;
+            if t.dtype() != Dtype::F32 || t.shape() != [b, c.chunk, c.max_action_dim] {
+                bail!(
+                    "{}: tensor `noise` is {:?} {:?}, expected F32 ({b}, {}, {})",
+                    path.display(),
+                    t.dtype(),
+                    t.shape(),
+                    c.chunk,
+                    c.max_action_dim
+                );
+            }
+            f32_of(&t)
+        }
+        None => {
+            let ints = |key: &str| -> Vec<u64> {
+                st.tensor(key)
+                    .ok()
+                    .filter(|t| t.dtype() == Dtype::I64)
+                    .map(|t| {
+                        t.data()
+                            .chunks_exact(8)
+                            .map(|c| i64::from_le_bytes(c.try_into().unwrap()) as u64)
+                            .collect()
+                    })
+                    .unwrap_or_else(|| vec![0; b])
+            };
+            let (seeds, steps) = (ints("episode_seed"), ints("step"));
+            (0..b)
+                .flat_map(|i| models::paravla::flow_noise(seeds[i], steps[i], per))
+                .collect()
+        }
+    };
+    let refs: Vec<&str> = instructions.iter().map(String::as_str).collect();
+    let frames = FloatFrames {
+        images: images.iter().map(Vec::as_slice).collect(),
+        size,
+    };
+    let t0 = Instant::now();
+    let flat = p.chunks_from_frames(&frames, &state, width, &refs, None, &noise)?;
+    let secs = t0.elapsed().as_secs_f64();
+    let ad = c.action_dim;
+    if let Some(i) = flat.iter().position(|v| !v.is_finite()) {
+        bail!(
+            "tensor `chunk`: value {i} is {}; refusing to write {}",
+            flat[i],
+            a.out.display()
+        );
+    }
+    let chunks: Vec<Vec<Vec<f64>>> = flat
+        .chunks(c.chunk * ad)
+        .map(|ch| {
+            ch.chunks(ad)
+                .map(|v| v.iter().map(|&x| x as f64).collect())
+                .collect()
+        })
+        .collect();
+    let meta: HashMap<String, String> = [
+        ("policy".to_string(), a.policy.display().to_string()),
+        ("adapter".to_string(), ctx.adapter_info().name.clone()),
+    ]
+    .into();
+    act_file::write_actions(&a.out, &chunks, c.n_action_steps, meta)?;
+    println!(
+        "{b} observation(s) → {} ({}×{ad} chunks, {} executed); {:.1} ms, {} submit(s), {} dispatches",
+        a.out.display(),
+        c.chunk,
+        c.n_action_steps,
         secs * 1e3,
         p.last_submits,
         p.last_dispatches

@@ -394,3 +394,96 @@ fn a_smolvla_folder_evaluates_and_benchmarks() {
     }
     let _ = std::fs::remove_dir_all(&d);
 }
+
+/// `paravla act --noise` on lerobot's tiny SmolVLA policies (models/tests/fixtures/smolvla):
+/// frames as lerobot's policies take them (F32 (B, 3, H, W) in [0, 1], 40×56: padded by
+/// resize_with_pad), the raw state, the instructions and lerobot's noise in; the chunk equals
+/// lerobot's whole pipeline (preprocessor, predict_action_chunk, postprocessor) within 1e-4 of
+/// max |ref|, native and GSR.
+#[test]
+fn act_runs_lerobots_smolvla_pipeline_from_files() {
+    use testkit::st::{shape, u8s, write, Data};
+    let io_f32 = testkit::st::f32s;
+    let d = tmp("smolvla-act");
+    for name in ["tiny_a", "tiny_a_gsr"] {
+        let fx = Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("models/tests/fixtures/smolvla")
+            .join(name);
+        let bytes = std::fs::read(fx.join("io.safetensors")).unwrap();
+        let io = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+        let meta: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(fx.join("io.json")).unwrap()).unwrap();
+        let s = shape(&io, "pipeline_frames_image");
+        let (b, h, w) = (s[0], s[1], s[2]);
+        let chw = |key: &str| -> Vec<f32> {
+            let hwc = u8s(&io, key);
+            let mut out = Vec::with_capacity(b * 3 * h * w);
+            for n in 0..b {
+                for c in 0..3 {
+                    out.extend((0..h * w).map(|p| hwc[(n * h * w + p) * 3 + c] as f32 / 255.0));
+                }
+            }
+            out
+        };
+        let obs = d.join(format!("{name}-obs.safetensors"));
+        let noise = d.join(format!("{name}-noise.safetensors"));
+        let out = d.join(format!("{name}-actions.safetensors"));
+        let instructions = serde_json::to_string(&meta["instructions"]).unwrap();
+        write(
+            &obs,
+            vec![
+                (
+                    "observation.images.image",
+                    vec![b, 3, h, w],
+                    Data::F32(chw("pipeline_frames_image")),
+                ),
+                (
+                    "observation.images.image2",
+                    vec![b, 3, h, w],
+                    Data::F32(chw("pipeline_frames_image2")),
+                ),
+                (
+                    "observation.state",
+                    vec![b, 8],
+                    Data::F32(io_f32(&io, "pipeline_state")),
+                ),
+            ],
+            Some([("instructions".to_string(), instructions)].into()),
+        );
+        let n = shape(&io, "pipeline_noise");
+        write(
+            &noise,
+            vec![("noise", n, Data::F32(io_f32(&io, "pipeline_noise")))],
+            None,
+        );
+        ok(&paravla(&[
+            "act",
+            "--policy",
+            fx.join("policy").to_str().unwrap(),
+            "--obs",
+            obs.to_str().unwrap(),
+            "--noise",
+            noise.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ]));
+        let (cs, chunk) = f32s(&out, "chunk");
+        let want = {
+            let bytes = std::fs::read(fx.join("io.safetensors")).unwrap();
+            let io = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+            testkit::st::f32s(&io, "pipeline_actions")
+        };
+        assert_eq!(cs[0], b);
+        let scale = want.iter().fold(0f32, |m, v| m.max(v.abs()));
+        let err = chunk
+            .iter()
+            .zip(&want)
+            .fold(0f32, |m, (g, w)| m.max((g - w).abs()));
+        assert!(
+            err / scale < 1e-4,
+            "{name}: act chunk {:.3e} of max |ref|",
+            err / scale
+        );
+    }
+    let _ = std::fs::remove_dir_all(&d);
+}

@@ -214,6 +214,13 @@ impl Processors {
     }
 }
 
+/// Camera frames as lerobot's policies take them: per camera (config order) (B, 3, H, W) f32
+/// in [0, 1].
+pub struct FloatFrames<'a> {
+    pub images: Vec<&'a [f32]>,
+    pub size: (usize, usize),
+}
+
 pub struct SmolVlaPolicy {
     pub model: SmolVla,
     pub tokenizer: SmolVlaTokenizer,
@@ -316,7 +323,7 @@ impl SmolVlaPolicy {
             )
         })?;
         let mut images = vec![Vec::with_capacity(b * 3 * side * side); c.cameras.len()];
-        let mut state = Vec::with_capacity(b * c.state_dim);
+        let mut state = Vec::with_capacity(b * 8);
         for o in obs {
             let f = o
                 .frames
@@ -334,22 +341,49 @@ impl SmolVlaPolicy {
                     img.extend((0..side * side).map(|p| hwc[p * 3 + ch] as f32 / 255.0));
                 }
             }
-            let s: Vec<f32> = o.state[..c.state_dim.min(8)]
-                .iter()
-                .map(|&v| v as f32)
-                .collect();
-            if s.len() != c.state_dim {
-                return Err(input_err(
-                    "observation.state",
-                    format!("the policy takes {} values, LIBERO gives 8", c.state_dim),
-                ));
-            }
-            state.extend(match &self.processors.state {
-                Some(n) => n.normalize(&s),
-                None => s,
-            });
+            state.extend(o.state.iter().map(|&v| v as f32));
         }
         let instructions: Vec<&str> = obs.iter().map(|o| o.instruction.as_str()).collect();
+        let frames = FloatFrames {
+            images: images.iter().map(Vec::as_slice).collect(),
+            size: (side, side),
+        };
+        self.chunks_from_frames(&frames, &state, 8, &instructions, native, noise)
+    }
+
+    /// The chunks (B, chunk, action_dim), unnormalised, of frames as lerobot's policies take
+    /// them (per camera (B, 3, H, W) float in [0, 1]), the raw state (B, `state_width`; its
+    /// first state_dim values are the policy's) and the instructions, from `noise`.
+    pub fn chunks_from_frames(
+        &mut self,
+        frames: &FloatFrames,
+        raw_state: &[f32],
+        state_width: usize,
+        instructions: &[&str],
+        native: Option<&[&str]>,
+        noise: &[f32],
+    ) -> Result<Vec<f32>> {
+        let c = &self.model.config;
+        let b = instructions.len();
+        if state_width < c.state_dim || raw_state.len() != b * state_width {
+            return Err(input_err(
+                "observation.state",
+                format!(
+                    "{} values for {b} observations of {state_width}; the policy reads {} each",
+                    raw_state.len(),
+                    c.state_dim
+                ),
+            ));
+        }
+        let mut state = Vec::with_capacity(b * c.state_dim);
+        for row in raw_state.chunks(state_width) {
+            let s = &row[..c.state_dim];
+            state.extend(match &self.processors.state {
+                Some(n) => n.normalize(s),
+                None => s.to_vec(),
+            });
+        }
+        let instructions = instructions.to_vec();
         let prompt = c.gsr.as_ref().map(|g| (g.variant, g.prompt.clone()));
         let tasks: Vec<&str> = match (native, &prompt) {
             (Some(n), _) if n.len() == b => n.to_vec(),
@@ -380,8 +414,8 @@ impl SmolVlaPolicy {
         };
         let batch = SmolVlaBatch {
             batch: b,
-            images: images.iter().map(Vec::as_slice).collect(),
-            image_size: (side, side),
+            images: frames.images.clone(),
+            image_size: frames.size,
             state: &state,
             tokens: &tokens.ids,
             token_mask: &tokens.mask,
