@@ -89,6 +89,12 @@ pub struct EvalArgs {
     /// Which directions --remove-subspace removes: wording, random or task.
     #[arg(long, default_value = "wording", requires = "remove_subspace")]
     removal: String,
+    /// Route conflict (policies with two language routes: GSR, Native+T5): NATIVE/TEXT, what
+    /// the VLM's language input and the text encoder read: c (the episode's instruction), w (a
+    /// wrong one: another task's of the same rewrite type), neutral (native: the neutral
+    /// prompt), off (text: the grounding off). The seed's: c/c, w/c, c/w, w/w, neutral/off.
+    #[arg(long, value_name = "NATIVE/TEXT")]
+    routes: Option<String>,
     #[arg(long, default_value_t = 10)]
     wait_steps: usize,
     /// The GPU of model policies (built-in policies need none).
@@ -249,7 +255,19 @@ pub fn eval(a: EvalArgs) -> Result<()> {
         results: a.out.clone(),
         patch: a.patch.clone(),
     };
-    let summary = runner::run(&scene, policy.as_mut(), &eps, &cfg, &stop, |p| {
+    let mut routed = match &a.routes {
+        None => None,
+        Some(r) => {
+            let routes = eval::routes::Routes::parse(r).context("--routes")?;
+            let wrong = eval::routes::wrong_instructions(&eps).context("--routes")?;
+            Some(eval::routes::Routed::new(policy.as_mut(), routes, wrong).context("--routes")?)
+        }
+    };
+    let run_policy: &mut dyn policy::Policy = match routed.as_mut() {
+        Some(r) => r,
+        None => policy.as_mut(),
+    };
+    let summary = runner::run(&scene, run_policy, &eps, &cfg, &stop, |p| {
         bar.set_position(p.finished as u64);
         bar.set_message(format!("{} successes this run", p.successes));
     })

@@ -487,3 +487,77 @@ fn act_runs_lerobots_smolvla_pipeline_from_files() {
     }
     let _ = std::fs::remove_dir_all(&d);
 }
+
+/// `eval --routes`: a GSR policy runs each route-conflict condition closed loop, its results
+/// file named by the condition; a single-route policy and a malformed condition are refused.
+#[test]
+fn eval_routes_runs_route_conflict_conditions() {
+    let d = tmp("routes");
+    let ck = d.join("gsr");
+    ok(&paravla(&[
+        "init",
+        "smolvla",
+        "--config",
+        "tiny",
+        "--variant",
+        "gsr",
+        "--frame",
+        "64",
+        "--out",
+        ck.to_str().unwrap(),
+    ]));
+    let assets = common::assets();
+    let eval = |routes: &str, policy: &Path, out: &Path| {
+        paravla(&[
+            "eval",
+            "--suite",
+            "libero-goal",
+            "--task",
+            "1,8",
+            "--trials-per-task",
+            "1",
+            "--envs",
+            "2",
+            "--max-steps",
+            "8",
+            "--policy",
+            policy.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--assets",
+            &assets,
+            "--quiet",
+            "--routes",
+            routes,
+        ])
+    };
+    for cond in ["w/c", "neutral/off"] {
+        let out = d.join(format!("{}.jsonl", cond.replace('/', "-")));
+        ok(&eval(cond, &ck, &out));
+        assert_eq!(std::fs::read_to_string(&out).unwrap().lines().count(), 2);
+        let meta = std::fs::read_to_string(out.with_extension("jsonl.meta.json")).unwrap();
+        assert!(meta.contains(&format!("routes {cond}")), "{meta}");
+    }
+    let o = eval("x/c", &ck, &d.join("bad.jsonl"));
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("NATIVE/TEXT"));
+    let native = d.join("native");
+    ok(&paravla(&[
+        "init",
+        "smolvla",
+        "--config",
+        "tiny",
+        "--frame",
+        "64",
+        "--out",
+        native.to_str().unwrap(),
+    ]));
+    let o = eval("w/c", &native, &d.join("native.jsonl"));
+    assert!(!o.status.success());
+    assert!(
+        String::from_utf8_lossy(&o.stderr).contains("one language route"),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let _ = std::fs::remove_dir_all(&d);
+}

@@ -8,6 +8,7 @@ pub mod error;
 pub mod metrics;
 pub mod report;
 pub mod results;
+pub mod routes;
 
 pub use episodes::{Episode, Filter, Suite};
 pub use error::{Error, Result};

@@ -77,6 +77,7 @@ fn parity(name: &str) {
                 mask: m,
                 len: *l,
             }),
+        grounding_off: false,
     };
     let out = p.sample_actions(&batch, true).unwrap();
     assert_eq!(out.submits, 1);
@@ -363,6 +364,39 @@ fn random_policies_of_every_variant_run() {
             let again = p.act(&obs).unwrap();
             assert_eq!(a, again, "{variant:?}");
             assert_eq!(p.last_submits, 1);
+            // the routes: the policy's own reading is one condition of route conflict
+            let own: Vec<String> = obs.iter().map(|o| o.instruction.clone()).collect();
+            let wrong: Vec<String> = own.iter().rev().cloned().collect();
+            match variant {
+                None => {
+                    assert!(p.language_routes().is_none());
+                    let e = p.act_routed(&obs, &own, Some(&own)).unwrap_err().0;
+                    assert!(e.contains("one language route"), "{e}");
+                }
+                Some(v) => {
+                    let neutral = p.language_routes().unwrap();
+                    let native = if v == GsrVariant::Gsr {
+                        vec![neutral.clone(); 3]
+                    } else {
+                        own.clone()
+                    };
+                    assert_eq!(
+                        p.act_routed(&obs, &native, Some(&own)).unwrap(),
+                        a,
+                        "{v:?} own routes"
+                    );
+                    let w = p.act_routed(&obs, &native, Some(&wrong)).unwrap();
+                    assert_ne!(w[0], a[0], "{v:?}: the text route changes nothing");
+                    assert_eq!(
+                        w[1], a[1],
+                        "{v:?}: the middle instruction is its own wrong one"
+                    );
+                    let off = p.act_routed(&obs, &native, None).unwrap();
+                    assert_ne!(off[0], a[0], "{v:?}: the grounding off changes nothing");
+                    let n = p.act_routed(&obs, &wrong, Some(&own)).unwrap();
+                    assert_ne!(n[0], a[0], "{v:?}: the native route changes nothing");
+                }
+            }
             std::fs::remove_dir_all(&dir).ok();
         }
     });

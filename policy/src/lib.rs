@@ -206,6 +206,25 @@ pub trait Policy {
             self.id()
         )))
     }
+    /// The neutral prompt of a policy with two language routes (GSR and Native+T5: the VLM's
+    /// own language input and a frozen text encoder's grounding), None for one route.
+    fn language_routes(&self) -> Option<String> {
+        None
+    }
+    /// [`Policy::act`] with the native route reading `native[i]` and the text encoder reading
+    /// `text[i]` for observation i (`text` None: the text route off), whatever the
+    /// observations' instructions: the route-conflict probe (docs/probes.md).
+    fn act_routed(
+        &mut self,
+        _obs: &[Observation],
+        _native: &[String],
+        _text: Option<&[String]>,
+    ) -> Result<Vec<Vec<Action>>, PolicyError> {
+        Err(PolicyError(format!(
+            "{} has one language route; route conflict needs GSR or Native+T5",
+            self.id()
+        )))
+    }
     /// [`Policy::act`] with one result per environment, for policies where one environment can
     /// fail alone (a remote server's connection lost mid-episode): the runner records that
     /// episode as an error and goes on. An `Err` of the whole call stops the run.

@@ -271,6 +271,8 @@ pub struct SmolVlaBatch<'a> {
     pub noise: &'a [f32],
     /// GSR and Native+T5: the text encoder's token features of each instruction.
     pub text: Option<TextFeatures<'a>>,
+    /// GSR and Native+T5 without their text route (`text` None): h~ = h.
+    pub grounding_off: bool,
 }
 
 /// Token features (B, L, width) f32 of the instructions, right-padded, with their mask (B, L).
@@ -489,6 +491,7 @@ impl SmolVla {
                 want("text features", t.features.len(), b * t.len * g.text_width)?;
                 want("text mask", t.mask.len(), b * t.len)?;
             }
+            (Some(_), None) if x.grounding_off => {}
             (Some(_), None) => {
                 return Err(input_err(
                     "text features",

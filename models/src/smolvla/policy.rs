@@ -308,6 +308,19 @@ impl SmolVlaPolicy {
         native: Option<&[&str]>,
         noise: &[f32],
     ) -> Result<Vec<f32>> {
+        let instructions: Vec<String> = obs.iter().map(|o| o.instruction.clone()).collect();
+        self.chunks_two_routes(obs, native, Some(&instructions), noise)
+    }
+
+    /// The chunks with the native route reading `native` (None: the variant's) and the text
+    /// route reading `text` (None: off).
+    pub fn chunks_two_routes(
+        &mut self,
+        obs: &[Observation],
+        native: Option<&[&str]>,
+        text: Option<&[String]>,
+        noise: &[f32],
+    ) -> Result<Vec<f32>> {
         let c = &self.model.config;
         let b = obs.len();
         if c.cameras.len() > 2 {
@@ -343,12 +356,30 @@ impl SmolVlaPolicy {
             }
             state.extend(o.state.iter().map(|&v| v as f32));
         }
-        let instructions: Vec<&str> = obs.iter().map(|o| o.instruction.as_str()).collect();
+        let own: Vec<&str> = obs.iter().map(|o| o.instruction.as_str()).collect();
+        let instructions: Vec<&str> = match text {
+            Some(t) if t.len() == obs.len() => t.iter().map(String::as_str).collect(),
+            Some(t) => {
+                return Err(input_err(
+                    "text route",
+                    format!("{} instructions for {} observations", t.len(), obs.len()),
+                ))
+            }
+            None => own,
+        };
         let frames = FloatFrames {
             images: images.iter().map(Vec::as_slice).collect(),
             size: (side, side),
         };
-        self.chunks_from_frames(&frames, &state, 8, &instructions, native, noise)
+        self.chunks_with_routes(
+            &frames,
+            &state,
+            8,
+            &instructions,
+            native,
+            text.is_some(),
+            noise,
+        )
     }
 
     /// The chunks (B, chunk, action_dim), unnormalised, of frames as lerobot's policies take
@@ -361,6 +392,30 @@ impl SmolVlaPolicy {
         state_width: usize,
         instructions: &[&str],
         native: Option<&[&str]>,
+        noise: &[f32],
+    ) -> Result<Vec<f32>> {
+        self.chunks_with_routes(
+            frames,
+            raw_state,
+            state_width,
+            instructions,
+            native,
+            true,
+            noise,
+        )
+    }
+
+    /// [`Self::chunks_from_frames`] with the text route reading `instructions` (or off, without
+    /// `ground`) and the native route reading `native` (None: what the variant gives it).
+    #[allow(clippy::too_many_arguments)]
+    pub fn chunks_with_routes(
+        &mut self,
+        frames: &FloatFrames,
+        raw_state: &[f32],
+        state_width: usize,
+        instructions: &[&str],
+        native: Option<&[&str]>,
+        ground: bool,
         noise: &[f32],
     ) -> Result<Vec<f32>> {
         let c = &self.model.config;
@@ -399,6 +454,7 @@ impl SmolVlaPolicy {
         let tokens = self.tokenizer.encode(&tasks)?;
         let text = match &mut self.text {
             None => None,
+            Some(_) if !ground => None,
             Some(t) => {
                 let feats = t.features(&instructions)?;
                 let w = t.encoder.width();
@@ -426,6 +482,7 @@ impl SmolVlaPolicy {
                 mask: m,
                 len: *l,
             }),
+            grounding_off: !ground,
         };
         let out = self.model.sample_actions(&batch, false)?;
         self.last_submits = out.submits;
@@ -441,6 +498,17 @@ impl SmolVlaPolicy {
     }
 
     fn chunks(&mut self, obs: &[Observation], keep: usize) -> Result<Vec<Vec<Action>>> {
+        let own: Vec<String> = obs.iter().map(|o| o.instruction.clone()).collect();
+        self.routed_actions(obs, None, Some(&own), keep)
+    }
+
+    fn routed_actions(
+        &mut self,
+        obs: &[Observation],
+        native: Option<&[&str]>,
+        text: Option<&[String]>,
+        keep: usize,
+    ) -> Result<Vec<Vec<Action>>> {
         let c = &self.model.config;
         if c.action_dim != 7 {
             return Err(input_err(
@@ -457,7 +525,7 @@ impl SmolVlaPolicy {
             .iter()
             .flat_map(|o| crate::paravla::flow_noise(o.episode_seed, o.step, per))
             .collect();
-        let flat = self.chunks_with_noise(obs, &noise)?;
+        let flat = self.chunks_two_routes(obs, native, text, &noise)?;
         Ok(flat
             .chunks(ch * a)
             .map(|chunk| {
@@ -511,5 +579,27 @@ impl Policy for SmolVlaPolicy {
     ) -> std::result::Result<Vec<Vec<Action>>, PolicyError> {
         let keep = self.model.config.chunk;
         self.chunks(obs, keep).map_err(PolicyError::new)
+    }
+
+    fn language_routes(&self) -> Option<String> {
+        self.model.config.gsr.as_ref().map(|g| g.prompt.clone())
+    }
+
+    fn act_routed(
+        &mut self,
+        obs: &[Observation],
+        native: &[String],
+        text: Option<&[String]>,
+    ) -> std::result::Result<Vec<Vec<Action>>, PolicyError> {
+        if self.text.is_none() {
+            return Err(PolicyError(format!(
+                "{} is native SmolVLA (one language route); route conflict needs GSR or Native+T5",
+                self.id()
+            )));
+        }
+        let keep = self.model.config.n_action_steps;
+        let native: Vec<&str> = native.iter().map(String::as_str).collect();
+        self.routed_actions(obs, Some(&native), text, keep)
+            .map_err(PolicyError::new)
     }
 }
