@@ -124,8 +124,23 @@ fn parity(name: &str) {
         "actions".into(),
         rel_err(&out.actions, &f32s(&io, "actions"), c.action_dim, |_| true),
     );
+    // lerobot's training loss on the fixture's training batch
+    let train_noise = f32s(&io, "train_noise");
+    let loss = p
+        .flow_loss(
+            &SmolVlaBatch {
+                noise: &train_noise,
+                ..batch
+            },
+            &f32s(&io, "train_actions"),
+            &f32s(&io, "train_time"),
+        )
+        .unwrap();
+    let want = f32s(&io, "loss")[0] as f64;
+    let rel = (loss - want).abs() / want;
+    assert!(rel < 1e-5, "{name}: loss {loss} vs lerobot's {want}");
     println!(
-        "{name} ({} dispatches): {}",
+        "{name} ({} dispatches): {}, loss {rel:.1e}",
         out.dispatches,
         report.join(", ")
     );

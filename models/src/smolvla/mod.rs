@@ -254,6 +254,28 @@ pub struct SmolVla {
     pub fingerprint: u64,
 }
 
+/// What the expert reads of the prefix, per control step: each expert layer's keys and values
+/// (self-attention layers: [prefix ; the actions' rows, rewritten per step]; cross-attention:
+/// the projected prefix K/V), the key masks and the actions' RoPE tables.
+/// The recorded prefix: the expert's memory and, for traces, the vision tokens, the prefix
+/// embeddings and each VLM layer's fused Q/K/V (K after RoPE).
+struct Prefixed {
+    memory: ExpertMemory,
+    vision: Vec<Tensor>,
+    prefix: Tensor,
+    caches: Vec<Tensor>,
+}
+
+struct ExpertMemory {
+    memories: Vec<Option<Tensor>>,
+    self_mask: Tensor,
+    pad: Tensor,
+    rope_self: Tensor,
+    rope_cross: Tensor,
+    batch: usize,
+    prefix_len: usize,
+}
+
 /// One batch of policy inputs as lerobot's `SmolVLAPolicy` takes them after its processor:
 /// frames float in [0, 1], the state normalised, the instruction tokenised.
 pub struct SmolVlaBatch<'a> {
@@ -515,9 +537,177 @@ impl SmolVla {
         Ok(())
     }
 
+    /// The expert's velocity v_θ(x_t, t) (B, chunk, max_action_dim) over the prefix `m`, each
+    /// sample at its own time.
+    fn velocity(
+        &self,
+        rec: &mut engine::Recorder,
+        m: &ExpertMemory,
+        xt: &Tensor,
+        times: &[f32],
+    ) -> Result<Tensor> {
+        let c = &self.config;
+        let t = &c.text;
+        let ctx = &self.ctx;
+        let (b, lp, ch, we) = (m.batch, m.prefix_len, c.chunk, c.expert_hidden);
+        let (hq, kv, hd) = (t.heads, t.kv_heads, t.head_dim);
+        let (qd, kvd) = (hq * hd, kv * hd);
+        let qkv_w = qd + 2 * kvd;
+        let scale = 1.0 / (hd as f32).sqrt();
+        let a = self.action_in.forward(rec, xt, Epilogue::default())?;
+        // each sample's time, for each of its chunk's tokens
+        let temb: Vec<f32> = times
+            .iter()
+            .flat_map(|&t| {
+                let e = time_embedding(t, we, c.min_period, c.max_period);
+                (0..ch).flat_map(move |_| e.clone())
+            })
+            .collect();
+        let temb = ctx.upload_f32(&[b, ch, we], &temb)?;
+        let at = ops::concat(rec, &[&a, &temb], 2)?;
+        let at = self
+            .time_in
+            .forward(rec, &at, Epilogue::act(Activation::Silu))?;
+        let mut sfx = self.time_out.forward(rec, &at, Epilogue::default())?;
+        for (l, e) in self.expert.iter().enumerate() {
+            let Some(e) = e else { continue };
+            let mem = m.memories[l].as_ref().expect("a memory per expert layer");
+            let hn = e.norm1.forward(rec, &sfx)?;
+            let att = ctx.empty(&[b, ch, qd], DType::F32)?;
+            let kview = |lk: usize| View {
+                tensor: mem,
+                offset: 0,
+                row_stride: 2 * kvd,
+                batch_stride: lk * 2 * kvd,
+            };
+            if c.self_attends(l) {
+                let qkv = e.q.forward(rec, &hn, Epilogue::default())?;
+                ops::rope(rec, &qkv, &m.rope_self, hq + kv, hd, 0, qkv_w)?;
+                ops::copy_strided_into(
+                    rec,
+                    &qkv,
+                    Strided {
+                        offset: qd,
+                        strides: [ch * qkv_w, qkv_w, 1, 0],
+                    },
+                    mem,
+                    Strided {
+                        offset: lp * 2 * kvd,
+                        strides: [(lp + ch) * 2 * kvd, 2 * kvd, 1, 0],
+                    },
+                    [b, ch, 2 * kvd, 1],
+                )?;
+                let k = kview(lp + ch);
+                ops::attention_into(
+                    rec,
+                    &AttentionSpec {
+                        batch: b,
+                        lq: ch,
+                        lk: lp + ch,
+                        heads: hq,
+                        kv_heads: kv,
+                        head_dim: hd,
+                        q: View {
+                            tensor: &qkv,
+                            offset: 0,
+                            row_stride: qkv_w,
+                            batch_stride: ch * qkv_w,
+                        },
+                        k,
+                        v: View { offset: kvd, ..k },
+                        scale,
+                        bias: None,
+                        key_mask: Some(&m.self_mask),
+                        // action j sees the prefix and the actions up to j (j ≤ i + Lp)
+                        causal: true,
+                    },
+                    View::contiguous(&att),
+                )?;
+            } else {
+                let q = e.q.forward(rec, &hn, Epilogue::default())?;
+                ops::rope(rec, &q, &m.rope_cross, hq, hd, 0, qd)?;
+                let k = kview(lp);
+                ops::attention_into(
+                    rec,
+                    &AttentionSpec {
+                        batch: b,
+                        lq: ch,
+                        lk: lp,
+                        heads: hq,
+                        kv_heads: kv,
+                        head_dim: hd,
+                        q: View::contiguous(&q),
+                        k,
+                        v: View { offset: kvd, ..k },
+                        scale,
+                        bias: None,
+                        key_mask: Some(&m.pad),
+                        causal: false,
+                    },
+                    View::contiguous(&att),
+                )?;
+            }
+            sfx = e.o.forward(rec, &att, Epilogue::residual(&sfx))?;
+            let hn = e.norm2.forward(rec, &sfx)?;
+            sfx = e.mlp.forward(rec, &hn, Epilogue::residual(&sfx))?;
+        }
+        let out = self.expert_norm.forward(rec, &sfx)?;
+        let v = self.action_out.forward(rec, &out, Epilogue::default())?;
+        Ok(v)
+    }
+
+    /// lerobot's training loss, `SmolVLAPolicy.forward(batch, noise, time)` with the "mean"
+    /// reduction, in one submit: the actions (B, chunk, action_dim) padded with zeros to
+    /// max_action_dim, x_t = t·ε + (1 − t)·a, u = ε − a, and the mean of (u − v_θ(x_t, t))² over
+    /// (B, chunk, max_action_dim), `x.noise` being ε and `time` each sample's t. lerobot 0.4.4
+    /// reads its padding mask from the key `actions_id_pad`, which datasets never provide, so no
+    /// step is masked (../shared/spec/models.md §4.1).
+    pub fn flow_loss(&self, x: &SmolVlaBatch, actions: &[f32], time: &[f32]) -> Result<f64> {
+        let c = &self.config;
+        let (b, ch, ad, pd) = (x.batch, c.chunk, c.action_dim, c.max_action_dim);
+        if actions.len() != b * ch * ad || time.len() != b {
+            return Err(input_err(
+                "training batch",
+                format!(
+                    "{} action values and {} times for batch {b} of ({ch}, {ad}) chunks",
+                    actions.len(),
+                    time.len()
+                ),
+            ));
+        }
+        let mut a = vec![0f32; b * ch * pd];
+        for (row, src) in a.chunks_mut(pd).zip(actions.chunks(ad)) {
+            row[..ad].copy_from_slice(src);
+        }
+        let (mut xt, mut u) = (vec![0f32; a.len()], vec![0f32; a.len()]);
+        for (k, (&eps, &av)) in x.noise.iter().zip(&a).enumerate() {
+            let t = time[k / (ch * pd)];
+            xt[k] = t * eps + (1.0 - t) * av;
+            u[k] = eps - av;
+        }
+        let mut rec = self.ctx.recorder("smolvla loss");
+        let p = self.record_prefix(&mut rec, x)?;
+        let xt = self.ctx.upload_f32(&[b, ch, pd], &xt)?;
+        let v = self.velocity(&mut rec, &p.memory, &xt, time)?;
+        let r = rec.read(&v);
+        rec.submit();
+        let v = r.wait()?;
+        let sum: f64 = v
+            .iter()
+            .zip(&u)
+            .map(|(&v, &u)| {
+                let d = (u - v) as f64;
+                d * d
+            })
+            .sum();
+        Ok(sum / v.len() as f64)
+    }
+
     /// `sample_actions`: the action chunk for `x` (normalised), recorded as one submit;
     /// `trace` also reads back the intermediates.
-    pub fn sample_actions(&self, x: &SmolVlaBatch, trace: bool) -> Result<Sampled> {
+    /// Records the prefix (vision, language, state through the VLM) and what the expert reads
+    /// of it.
+    fn record_prefix(&self, rec: &mut engine::Recorder, x: &SmolVlaBatch) -> Result<Prefixed> {
         self.check(x)?;
         let c = &self.config;
         let t = &c.text;
@@ -525,7 +715,6 @@ impl SmolVla {
         let (hq, kv, hd) = (t.heads, t.kv_heads, t.head_dim);
         let (qd, kvd) = (hq * hd, kv * hd);
         let ctx = &self.ctx;
-        let mut rec = ctx.recorder("smolvla");
         let sqrt_d = (d as f64).sqrt() as f32;
 
         // ---- prefix embeddings
@@ -536,17 +725,17 @@ impl SmolVla {
         for img in &x.images {
             let px = resize_with_pad(img, b, ih, iw, c.resize);
             let px = ctx.upload_f32(&[b, 3, sh, sw], &px)?;
-            let v = self.vision.forward(&mut rec, &px)?; // (B, T, D)
-            parts.push(ops::scale(&mut rec, &v, sqrt_d, 0.0)?);
+            let v = self.vision.forward(rec, &px)?; // (B, T, D)
+            parts.push(ops::scale(rec, &v, sqrt_d, 0.0)?);
             vision_out.push(v);
         }
         let lt = x.tokens_len;
-        let lang = ops::embedding(&mut rec, x.tokens, &self.embed)?.reshape(&[b, lt, d])?;
-        let mut lang = ops::scale(&mut rec, &lang, (d as f64).sqrt() as f32, 0.0)?;
+        let lang = ops::embedding(rec, x.tokens, &self.embed)?.reshape(&[b, lt, d])?;
+        let mut lang = ops::scale(rec, &lang, (d as f64).sqrt() as f32, 0.0)?;
         if let (Some(g), Some(t)) = (&self.gsr, &x.text) {
             let feats = ctx.upload_f32(&[b, t.len, g.text_width], t.features)?;
             let mask = ctx.upload_u32(&[b, t.len], t.mask)?;
-            lang = g.forward(&mut rec, &lang, &feats, &mask)?;
+            lang = g.forward(rec, &lang, &feats, &mask)?;
         }
         parts.push(lang);
         let mut state = vec![0f32; b * c.max_state_dim];
@@ -557,11 +746,11 @@ impl SmolVla {
         let state = ctx.upload_f32(&[b, c.max_state_dim], &state)?;
         let state = self
             .state_proj
-            .forward(&mut rec, &state, Epilogue::default())?
+            .forward(rec, &state, Epilogue::default())?
             .reshape(&[b, 1, d])?;
         parts.push(state);
         let refs: Vec<&Tensor> = parts.iter().collect();
-        let mut h = ops::concat(&mut rec, &refs, 1)?; // (B, Lp, D)
+        let mut h = ops::concat(rec, &refs, 1)?; // (B, Lp, D)
         let prefix = h.clone();
         let n_img = c.cameras.len() * c.tokens_per_image();
         let lp = n_img + lt + 1;
@@ -599,9 +788,9 @@ impl SmolVla {
         let scale = 1.0 / (hd as f32).sqrt();
         let mut caches: Vec<Tensor> = Vec::with_capacity(c.vlm_layers);
         for (l, layer) in self.vlm.iter().enumerate() {
-            let hn = layer.norm1.forward(&mut rec, &h)?;
-            let qkv = layer.q.forward(&mut rec, &hn, Epilogue::default())?; // (B, Lp, qkv_w)
-            ops::rope(&mut rec, &qkv, &rope_prefix, hq + kv, hd, 0, qkv_w)?;
+            let hn = layer.norm1.forward(rec, &h)?;
+            let qkv = layer.q.forward(rec, &hn, Epilogue::default())?; // (B, Lp, qkv_w)
+            ops::rope(rec, &qkv, &rope_prefix, hq + kv, hd, 0, qkv_w)?;
             caches.push(qkv.clone());
             if l + 1 == c.vlm_layers {
                 break; // the last layer's output is unused: only its K/V are read
@@ -615,7 +804,7 @@ impl SmolVla {
             };
             // image and language rows attend the image and language keys (not the state)
             ops::attention_into(
-                &mut rec,
+                rec,
                 &AttentionSpec {
                     batch: b,
                     lq: lp - 1,
@@ -635,7 +824,7 @@ impl SmolVla {
             )?;
             // the state row attends every valid key
             ops::attention_into(
-                &mut rec,
+                rec,
                 &AttentionSpec {
                     batch: b,
                     lq: 1,
@@ -661,14 +850,14 @@ impl SmolVla {
                     batch_stride: lp * qd,
                 },
             )?;
-            h = layer.o.forward(&mut rec, &att, Epilogue::residual(&h))?;
-            let hn = layer.norm2.forward(&mut rec, &h)?;
-            h = layer.mlp.forward(&mut rec, &hn, Epilogue::residual(&h))?;
+            h = layer.o.forward(rec, &att, Epilogue::residual(&h))?;
+            let hn = layer.norm2.forward(rec, &h)?;
+            h = layer.mlp.forward(rec, &hn, Epilogue::residual(&h))?;
         }
 
         // ---- per control step: the expert's view of the prefix K/V
         let ch = c.chunk;
-        let we = c.expert_hidden;
+
         let mut memories: Vec<Option<Tensor>> = Vec::with_capacity(c.vlm_layers);
         for (l, e) in self.expert.iter().enumerate() {
             let Some(e) = e else {
@@ -686,7 +875,7 @@ impl SmolVla {
                 // [prefix K | V ; the actions' K | V], rows 0..Lp copied now
                 let mem = ctx.empty(&[b, lp + ch, 2 * kvd], DType::F32)?;
                 ops::copy_strided_into(
-                    &mut rec,
+                    rec,
                     cache,
                     Strided {
                         offset: qd,
@@ -708,7 +897,7 @@ impl SmolVla {
                     (e.v.as_ref().expect("cross layer"), qd + kvd, kvd),
                 ] {
                     ops::matmul_into(
-                        &mut rec,
+                        rec,
                         &Matmul::nt(
                             b,
                             lp,
@@ -751,6 +940,39 @@ impl SmolVla {
         let rope_self = ctx.upload_f32(&[b * ch, hd], &ops::rope_table(&pos_self, hd, 10_000.0))?;
         let rope_cross =
             ctx.upload_f32(&[b * ch, hd], &ops::rope_table(&pos_cross, hd, 10_000.0))?;
+        let memory = ExpertMemory {
+            memories,
+            self_mask,
+            pad: pad_t,
+            rope_self,
+            rope_cross,
+            batch: b,
+            prefix_len: lp,
+        };
+
+        Ok(Prefixed {
+            memory,
+            vision: vision_out,
+            prefix,
+            caches,
+        })
+    }
+
+    pub fn sample_actions(&self, x: &SmolVlaBatch, trace: bool) -> Result<Sampled> {
+        let c = &self.config;
+        let t = &c.text;
+        let b = x.batch;
+        let (qd, kvd) = (t.heads * t.head_dim, t.kv_heads * t.head_dim);
+        let qkv_w = qd + 2 * kvd;
+        let ctx = &self.ctx;
+        let mut rec = ctx.recorder("smolvla");
+        let Prefixed {
+            memory,
+            vision: vision_out,
+            prefix,
+            caches,
+        } = self.record_prefix(&mut rec, x)?;
+        let (lp, ch) = (memory.prefix_len, c.chunk);
 
         // ---- Euler steps
         let steps = c.num_steps;
@@ -759,101 +981,7 @@ impl SmolVla {
         let mut velocities = Vec::new();
         for s in 0..steps {
             let time = (1.0 + s as f64 * dt) as f32;
-            let a = self.action_in.forward(&mut rec, &xt, Epilogue::default())?;
-            let temb = time_embedding(time, we, c.min_period, c.max_period);
-            let temb: Vec<f32> = (0..b * ch).flat_map(|_| temb.iter().copied()).collect();
-            let temb = ctx.upload_f32(&[b, ch, we], &temb)?;
-            let at = ops::concat(&mut rec, &[&a, &temb], 2)?;
-            let at = self
-                .time_in
-                .forward(&mut rec, &at, Epilogue::act(Activation::Silu))?;
-            let mut sfx = self.time_out.forward(&mut rec, &at, Epilogue::default())?;
-            for (l, e) in self.expert.iter().enumerate() {
-                let Some(e) = e else { continue };
-                let mem = memories[l].as_ref().expect("a memory per expert layer");
-                let hn = e.norm1.forward(&mut rec, &sfx)?;
-                let att = ctx.empty(&[b, ch, qd], DType::F32)?;
-                let kview = |lk: usize| View {
-                    tensor: mem,
-                    offset: 0,
-                    row_stride: 2 * kvd,
-                    batch_stride: lk * 2 * kvd,
-                };
-                if c.self_attends(l) {
-                    let qkv = e.q.forward(&mut rec, &hn, Epilogue::default())?;
-                    ops::rope(&mut rec, &qkv, &rope_self, hq + kv, hd, 0, qkv_w)?;
-                    ops::copy_strided_into(
-                        &mut rec,
-                        &qkv,
-                        Strided {
-                            offset: qd,
-                            strides: [ch * qkv_w, qkv_w, 1, 0],
-                        },
-                        mem,
-                        Strided {
-                            offset: lp * 2 * kvd,
-                            strides: [(lp + ch) * 2 * kvd, 2 * kvd, 1, 0],
-                        },
-                        [b, ch, 2 * kvd, 1],
-                    )?;
-                    let k = kview(lp + ch);
-                    ops::attention_into(
-                        &mut rec,
-                        &AttentionSpec {
-                            batch: b,
-                            lq: ch,
-                            lk: lp + ch,
-                            heads: hq,
-                            kv_heads: kv,
-                            head_dim: hd,
-                            q: View {
-                                tensor: &qkv,
-                                offset: 0,
-                                row_stride: qkv_w,
-                                batch_stride: ch * qkv_w,
-                            },
-                            k,
-                            v: View { offset: kvd, ..k },
-                            scale,
-                            bias: None,
-                            key_mask: Some(&self_mask),
-                            // action j sees the prefix and the actions up to j (j ≤ i + Lp)
-                            causal: true,
-                        },
-                        View::contiguous(&att),
-                    )?;
-                } else {
-                    let q = e.q.forward(&mut rec, &hn, Epilogue::default())?;
-                    ops::rope(&mut rec, &q, &rope_cross, hq, hd, 0, qd)?;
-                    let k = kview(lp);
-                    ops::attention_into(
-                        &mut rec,
-                        &AttentionSpec {
-                            batch: b,
-                            lq: ch,
-                            lk: lp,
-                            heads: hq,
-                            kv_heads: kv,
-                            head_dim: hd,
-                            q: View::contiguous(&q),
-                            k,
-                            v: View { offset: kvd, ..k },
-                            scale,
-                            bias: None,
-                            key_mask: Some(&pad_t),
-                            causal: false,
-                        },
-                        View::contiguous(&att),
-                    )?;
-                }
-                sfx = e.o.forward(&mut rec, &att, Epilogue::residual(&sfx))?;
-                let hn = e.norm2.forward(&mut rec, &sfx)?;
-                sfx = e.mlp.forward(&mut rec, &hn, Epilogue::residual(&sfx))?;
-            }
-            let out = self.expert_norm.forward(&mut rec, &sfx)?;
-            let v = self
-                .action_out
-                .forward(&mut rec, &out, Epilogue::default())?;
+            let v = self.velocity(&mut rec, &memory, &xt, &vec![time; b])?;
             let step = ops::scale(&mut rec, &v, dt as f32, 0.0)?;
             xt = ops::add(&mut rec, &xt, &step)?;
             if trace {
