@@ -5,7 +5,7 @@ float32, random weights at smolvla_base's sizes (SmolVLM2-500M backbone config b
 as tests/reference/smolvla_fixture.py builds its tiny ones), LIBERO-shaped inputs: two 256 x 256
 cameras, an 8-d state, one instruction.
 
-  third_party/torch-reference/bin/python benches/smolvla_torch.py [--batch 1,4] [--repeat 3] [--threads 2]
+  third_party/torch-reference/bin/python benches/smolvla_torch.py [--config base|tiny] [--batch 1,4] [--repeat 3] [--threads 2]
 
 Prints one JSON object: ms per control step for each batch.
 """
@@ -35,17 +35,20 @@ BASE = dict(
 
 def main():
     ap = argparse.ArgumentParser()
+    ap.add_argument("--config", default="base", choices=["base", "tiny"])
     ap.add_argument("--batch", default="1")
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--threads", type=int, default=os.cpu_count())
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     vlm = tempfile.mkdtemp()
-    tok = fx.write_vlm(vlm, BASE)
+    sizes = BASE if a.config == "base" else fx.CONFIGS["tiny_a"]
+    tok = fx.write_vlm(vlm, sizes)
     # the real vocabulary's size (the tokenizer here is small; ids stay below it)
     cfgp = os.path.join(vlm, "config.json")
     c = json.load(open(cfgp))
-    c["text_config"]["vocab_size"] = 49280
+    if a.config == "base":
+        c["text_config"]["vocab_size"] = 49280
     json.dump(c, open(cfgp, "w"))
     cfg = SmolVLAConfig(
         input_features={
@@ -55,6 +58,7 @@ def main():
         },
         output_features={"action": PolicyFeature(FeatureType.ACTION, (7,))},
         vlm_model_name=vlm, load_vlm_weights=False, device="cpu",
+        resize_imgs_with_padding=(sizes["vision"]["image_size"],) * 2,
     )
     t0 = time.time()
     policy = SmolVLAPolicy(cfg).eval()
