@@ -370,15 +370,23 @@ impl Mlp {
         })
     }
 
-    /// `u = fc2(act(fc1(n)))` keeping the pre-activation (plain MLPs).
+    /// `u = fc2(act(fc1(n)))` keeping the pre-activation; gated: `u = down(act(a) ⊙ b)` with
+    /// `[a | b] = up(n)` kept.
     pub fn forward_train(&self, rec: &mut Recorder, n: &Tensor) -> Result<(Tensor, MlpTape)> {
-        let Mlp::Plain { fc1, fc2, act } = self else {
-            unimplemented!("training a gated MLP")
-        };
-        let z = fc1.forward(rec, n, Epilogue::default())?;
-        let h = ops::activation(rec, &z, *act)?;
-        let u = fc2.forward(rec, &h, Epilogue::default())?;
-        Ok((u, MlpTape { n: n.clone(), z, h }))
+        match self {
+            Mlp::Plain { fc1, fc2, act } => {
+                let z = fc1.forward(rec, n, Epilogue::default())?;
+                let h = ops::activation(rec, &z, *act)?;
+                let u = fc2.forward(rec, &h, Epilogue::default())?;
+                Ok((u, MlpTape { n: n.clone(), z, h }))
+            }
+            Mlp::Gated { up, down, act } => {
+                let z = up.forward(rec, n, Epilogue::default())?;
+                let h = ops::gated(rec, &z, *act)?;
+                let u = down.forward(rec, &h, Epilogue::default())?;
+                Ok((u, MlpTape { n: n.clone(), z, h }))
+            }
+        }
     }
 
     pub fn backward(
@@ -388,18 +396,38 @@ impl Mlp {
         du: &Tensor,
         grad: &Mlp,
     ) -> Result<Tensor> {
-        let (
-            Mlp::Plain { fc1, fc2, act },
-            Mlp::Plain {
-                fc1: g1, fc2: g2, ..
-            },
-        ) = (self, grad)
-        else {
-            unimplemented!("training a gated MLP")
-        };
-        let dh = fc2.backward_dx(rec, &tape.h, du, g2)?;
-        let dz = ops::activation_backward(rec, &tape.z, &dh, *act)?;
-        fc1.backward_dx(rec, &tape.n, &dz, g1)
+        match (self, grad) {
+            (
+                Mlp::Plain { fc1, fc2, act },
+                Mlp::Plain {
+                    fc1: g1, fc2: g2, ..
+                },
+            ) => {
+                let dh = fc2.backward_dx(rec, &tape.h, du, g2)?;
+                let dz = ops::activation_backward(rec, &tape.z, &dh, *act)?;
+                fc1.backward_dx(rec, &tape.n, &dz, g1)
+            }
+            (
+                Mlp::Gated { up, down, act },
+                Mlp::Gated {
+                    up: gu, down: gd, ..
+                },
+            ) => {
+                // h = act(a) ⊙ b:  da = dh ⊙ b ⊙ act'(a),  db = dh ⊙ act(a)
+                let dh = down.backward_dx(rec, &tape.h, du, gd)?;
+                let last = tape.z.shape().len() - 1;
+                let f = tape.z.shape()[last] / 2;
+                let a = ops::slice(rec, &tape.z, last, 0, f)?;
+                let b = ops::slice(rec, &tape.z, last, f, f)?;
+                let dhb = ops::mul(rec, &dh, &b)?;
+                let da = ops::activation_backward(rec, &a, &dhb, *act)?;
+                let act_a = ops::activation(rec, &a, *act)?;
+                let db = ops::mul(rec, &dh, &act_a)?;
+                let dz = ops::concat(rec, &[&da, &db], last)?;
+                up.backward_dx(rec, &tape.n, &dz, gu)
+            }
+            _ => unreachable!("a gradient holder of another MLP kind"),
+        }
     }
 }
 
