@@ -546,8 +546,17 @@ impl Policy for SmolVlaPolicy {
 
     fn identity(&self) -> String {
         let c = &self.model.config;
+        let routes = match (&c.gsr, &self.text) {
+            (Some(g), Some(t)) => format!(
+                "; {:?} grounding, text encoder {:016x}, prompt {:?}",
+                g.variant,
+                t.encoder.fingerprint(),
+                g.prompt
+            ),
+            _ => String::new(),
+        };
         format!(
-            "smolvla checkpoint {:016x}; tokenizer {:016x}; chunk {}, execute {}, flow steps {}",
+            "smolvla checkpoint {:016x}; tokenizer {:016x}; chunk {}, execute {}, flow steps {}{routes}",
             self.model.fingerprint,
             self.tokenizer.fingerprint(),
             c.chunk,
