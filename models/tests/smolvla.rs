@@ -379,6 +379,32 @@ fn random_policies_of_every_variant_run() {
             let again = p.act(&obs).unwrap();
             assert_eq!(a, again, "{variant:?}");
             assert_eq!(p.last_submits, 1);
+            // the probes' reading: the trace and every expert capture point, reproducible
+            let probe = p.probe(&obs).unwrap().unwrap();
+            assert_eq!(probe.trace_dims, (10, 7));
+            assert_eq!(probe.trace.len(), 3);
+            let names: Vec<&str> = probe.points.iter().map(|q| q.name.as_str()).collect();
+            assert_eq!(
+                names,
+                [
+                    "expert.0",
+                    "expert.1",
+                    "expert.2",
+                    "expert.3",
+                    "expert.norm"
+                ]
+            );
+            for q in &probe.points {
+                assert_eq!(q.dims, (10, p.model.config.expert_hidden));
+                assert!(q
+                    .values
+                    .iter()
+                    .all(|v| v.len() == 10 * q.dims.1 && v.iter().all(|x| x.is_finite())));
+            }
+            assert_ne!(probe.trace[0], probe.trace[1]);
+            let again = p.probe(&obs).unwrap().unwrap();
+            assert_eq!(again.trace, probe.trace);
+            assert_eq!(again.points[4].values, probe.points[4].values);
             // the routes: the policy's own reading is one condition of route conflict
             let own: Vec<String> = obs.iter().map(|o| o.instruction.clone()).collect();
             let wrong: Vec<String> = own.iter().rev().cloned().collect();

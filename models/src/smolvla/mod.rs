@@ -546,6 +546,19 @@ impl SmolVla {
         xt: &Tensor,
         times: &[f32],
     ) -> Result<Tensor> {
+        self.velocity_captured(rec, m, xt, times, None)
+    }
+
+    /// [`Self::velocity`], keeping the expert's hidden states at its capture points
+    /// ([`Self::capture_points`]: each expert layer's output, then the final norm's).
+    fn velocity_captured(
+        &self,
+        rec: &mut engine::Recorder,
+        m: &ExpertMemory,
+        xt: &Tensor,
+        times: &[f32],
+        mut capture: Option<&mut Vec<Tensor>>,
+    ) -> Result<Tensor> {
         let c = &self.config;
         let t = &c.text;
         let ctx = &self.ctx;
@@ -650,10 +663,57 @@ impl SmolVla {
             sfx = e.o.forward(rec, &att, Epilogue::residual(&sfx))?;
             let hn = e.norm2.forward(rec, &sfx)?;
             sfx = e.mlp.forward(rec, &hn, Epilogue::residual(&sfx))?;
+            if let Some(c) = capture.as_deref_mut() {
+                c.push(sfx.clone());
+            }
         }
         let out = self.expert_norm.forward(rec, &sfx)?;
+        if let Some(c) = capture.as_deref_mut() {
+            c.push(out.clone());
+        }
         let v = self.action_out.forward(rec, &out, Epilogue::default())?;
         Ok(v)
+    }
+
+    /// The expert's capture points in depth order: `expert.L` after the expert layer of VLM
+    /// layer L, then `expert.norm` (each (chunk, expert width) per observation).
+    pub fn capture_points(&self) -> Vec<String> {
+        self.expert
+            .iter()
+            .enumerate()
+            .filter(|(_, e)| e.is_some())
+            .map(|(l, _)| format!("expert.{l}"))
+            .chain(["expert.norm".to_string()])
+            .collect()
+    }
+
+    /// The probes' reading (docs/probes.md): one velocity evaluation at x = `x.noise`, t = `t`
+    /// (B, chunk, max_action_dim) and the hidden states at [`Self::capture_points`]
+    /// (B, chunk, expert width each), in one submit.
+    pub fn probe_velocity(&self, x: &SmolVlaBatch, t: f32) -> Result<(Vec<f32>, Vec<Vec<f32>>)> {
+        let c = &self.config;
+        let mut rec = self.ctx.recorder("smolvla probe");
+        let p = self.record_prefix(&mut rec, x)?;
+        let xt = self
+            .ctx
+            .upload_f32(&[x.batch, c.chunk, c.max_action_dim], x.noise)?;
+        let mut points = Vec::new();
+        let v = self.velocity_captured(
+            &mut rec,
+            &p.memory,
+            &xt,
+            &vec![t; x.batch],
+            Some(&mut points),
+        )?;
+        let rv = rec.read(&v);
+        let rp: Vec<_> = points.iter().map(|t| rec.read(t)).collect();
+        rec.submit();
+        let v = rv.wait()?;
+        let points = rp
+            .into_iter()
+            .map(|r| r.wait())
+            .collect::<std::result::Result<Vec<_>, _>>()?;
+        Ok((v, points))
     }
 
     /// lerobot's training loss, `SmolVLAPolicy.forward(batch, noise, time)` with the "mean"

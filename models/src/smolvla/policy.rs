@@ -214,6 +214,12 @@ impl Processors {
     }
 }
 
+enum RouteOut {
+    Chunks(Vec<f32>),
+    /// The velocity (B, chunk, max_action_dim) and each capture point's (B, chunk, width).
+    Probe(Vec<f32>, Vec<Vec<f32>>),
+}
+
 /// Camera frames as lerobot's policies take them: per camera (config order) (B, 3, H, W) f32
 /// in [0, 1].
 pub struct FloatFrames<'a> {
@@ -321,6 +327,20 @@ impl SmolVlaPolicy {
         text: Option<&[String]>,
         noise: &[f32],
     ) -> Result<Vec<f32>> {
+        match self.obs_routes(obs, native, text, noise, None)? {
+            RouteOut::Chunks(c) => Ok(c),
+            RouteOut::Probe(..) => unreachable!("no probe time was given"),
+        }
+    }
+
+    fn obs_routes(
+        &mut self,
+        obs: &[Observation],
+        native: Option<&[&str]>,
+        text: Option<&[String]>,
+        noise: &[f32],
+        probe: Option<f32>,
+    ) -> Result<RouteOut> {
         let c = &self.model.config;
         let b = obs.len();
         if c.cameras.len() > 2 {
@@ -371,7 +391,7 @@ impl SmolVlaPolicy {
             images: images.iter().map(Vec::as_slice).collect(),
             size: (side, side),
         };
-        self.chunks_with_routes(
+        self.run_routes(
             &frames,
             &state,
             8,
@@ -379,6 +399,7 @@ impl SmolVlaPolicy {
             native,
             text.is_some(),
             noise,
+            probe,
         )
     }
 
@@ -418,6 +439,36 @@ impl SmolVlaPolicy {
         ground: bool,
         noise: &[f32],
     ) -> Result<Vec<f32>> {
+        match self.run_routes(
+            frames,
+            raw_state,
+            state_width,
+            instructions,
+            native,
+            ground,
+            noise,
+            None,
+        )? {
+            RouteOut::Chunks(c) => Ok(c),
+            RouteOut::Probe(..) => unreachable!("no probe time was given"),
+        }
+    }
+
+    /// The batch of [`Self::chunks_with_routes`], sampled (`probe` None) or read at one
+    /// velocity evaluation at time `probe` from x = noise (the probes' trace, normalised units)
+    /// with the expert's capture points.
+    #[allow(clippy::too_many_arguments)]
+    fn run_routes(
+        &mut self,
+        frames: &FloatFrames,
+        raw_state: &[f32],
+        state_width: usize,
+        instructions: &[&str],
+        native: Option<&[&str]>,
+        ground: bool,
+        noise: &[f32],
+        probe: Option<f32>,
+    ) -> Result<RouteOut> {
         let c = &self.model.config;
         let b = instructions.len();
         if state_width < c.state_dim || raw_state.len() != b * state_width {
@@ -484,17 +535,21 @@ impl SmolVlaPolicy {
             }),
             grounding_off: !ground,
         };
+        if let Some(t) = probe {
+            let (v, points) = self.model.probe_velocity(&batch, t)?;
+            return Ok(RouteOut::Probe(v, points));
+        }
         let out = self.model.sample_actions(&batch, false)?;
         self.last_submits = out.submits;
         self.last_dispatches = out.dispatches;
-        Ok(match &self.processors.action {
+        Ok(RouteOut::Chunks(match &self.processors.action {
             Some(n) => out
                 .actions
                 .chunks(c.action_dim)
                 .flat_map(|a| n.unnormalize(a))
                 .collect(),
             None => out.actions,
-        })
+        }))
     }
 
     fn chunks(&mut self, obs: &[Observation], keep: usize) -> Result<Vec<Vec<Action>>> {
@@ -588,6 +643,52 @@ impl Policy for SmolVlaPolicy {
     ) -> std::result::Result<Vec<Vec<Action>>, PolicyError> {
         let keep = self.model.config.chunk;
         self.chunks(obs, keep).map_err(PolicyError::new)
+    }
+
+    /// The seed's trace (one velocity evaluation at x = ε, t = 0.5, in normalised units,
+    /// (chunk, action_dim)) and the expert's hidden states at its capture points.
+    fn probe(
+        &mut self,
+        obs: &[Observation],
+    ) -> Option<std::result::Result<policy::Probe, PolicyError>> {
+        let c = self.model.config.clone();
+        let per = c.chunk * c.max_action_dim;
+        let noise: Vec<f32> = obs
+            .iter()
+            .flat_map(|o| crate::paravla::flow_noise(o.episode_seed, o.step, per))
+            .collect();
+        let own: Vec<String> = obs.iter().map(|o| o.instruction.clone()).collect();
+        let names = self.model.capture_points();
+        Some(
+            match self.obs_routes(obs, None, Some(&own), &noise, Some(0.5)) {
+                Ok(RouteOut::Probe(v, points)) => Ok(policy::Probe {
+                    trace: v
+                        .chunks(per)
+                        .map(|chunk| {
+                            chunk
+                                .chunks(c.max_action_dim)
+                                .flat_map(|row| row[..c.action_dim].iter().map(|&x| x as f64))
+                                .collect()
+                        })
+                        .collect(),
+                    trace_dims: (c.chunk, c.action_dim),
+                    points: names
+                        .into_iter()
+                        .zip(points)
+                        .map(|(name, values)| policy::ProbePoint {
+                            name,
+                            dims: (c.chunk, c.expert_hidden),
+                            values: values
+                                .chunks(c.chunk * c.expert_hidden)
+                                .map(|r| r.iter().map(|&x| x as f64).collect())
+                                .collect(),
+                        })
+                        .collect(),
+                }),
+                Ok(RouteOut::Chunks(_)) => unreachable!("a probe time was given"),
+                Err(e) => Err(PolicyError::new(e)),
+            },
+        )
     }
 
     fn language_routes(&self) -> Option<String> {
