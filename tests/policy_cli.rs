@@ -321,6 +321,22 @@ fn the_mini_preset_reads_a_pretrained_text_encoder_at_98_px() {
     let _ = std::fs::remove_dir_all(&d);
 }
 
+/// `init smolvla --config tiny --frame 64` of `variant` at `dir`.
+fn init_smolvla(dir: &Path, variant: &str) {
+    ok(&paravla(&[
+        "init",
+        "smolvla",
+        "--config",
+        "tiny",
+        "--variant",
+        variant,
+        "--frame",
+        "64",
+        "--out",
+        dir.to_str().unwrap(),
+    ]));
+}
+
 /// `init smolvla` then `eval --policy DIR` and `bench policy --config DIR`: a lerobot-layout
 /// SmolVLA folder (GSR, the smallest preset) runs closed loop on LIBERO through the CLI, one
 /// submit per control step.
@@ -328,18 +344,7 @@ fn the_mini_preset_reads_a_pretrained_text_encoder_at_98_px() {
 fn a_smolvla_folder_evaluates_and_benchmarks() {
     let d = tmp("smolvla");
     let ck = d.join("gsr");
-    ok(&paravla(&[
-        "init",
-        "smolvla",
-        "--config",
-        "tiny",
-        "--variant",
-        "gsr",
-        "--frame",
-        "64",
-        "--out",
-        ck.to_str().unwrap(),
-    ]));
+    init_smolvla(&ck, "gsr");
     let out = d.join("r.jsonl");
     let assets = common::assets();
     ok(&paravla(&[
@@ -494,18 +499,7 @@ fn act_runs_lerobots_smolvla_pipeline_from_files() {
 fn eval_routes_runs_route_conflict_conditions() {
     let d = tmp("routes");
     let ck = d.join("gsr");
-    ok(&paravla(&[
-        "init",
-        "smolvla",
-        "--config",
-        "tiny",
-        "--variant",
-        "gsr",
-        "--frame",
-        "64",
-        "--out",
-        ck.to_str().unwrap(),
-    ]));
+    init_smolvla(&ck, "gsr");
     let assets = common::assets();
     let eval = |routes: &str, policy: &Path, out: &Path| {
         paravla(&[
@@ -542,16 +536,7 @@ fn eval_routes_runs_route_conflict_conditions() {
     assert!(!o.status.success());
     assert!(String::from_utf8_lossy(&o.stderr).contains("NATIVE/TEXT"));
     let native = d.join("native");
-    ok(&paravla(&[
-        "init",
-        "smolvla",
-        "--config",
-        "tiny",
-        "--frame",
-        "64",
-        "--out",
-        native.to_str().unwrap(),
-    ]));
+    init_smolvla(&native, "native");
     let o = eval("w/c", &native, &d.join("native.jsonl"));
     assert!(!o.status.success());
     assert!(

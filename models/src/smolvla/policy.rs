@@ -302,37 +302,17 @@ impl SmolVlaPolicy {
     /// Whole chunks (B, chunk, action_dim) unnormalised, from the given initial noise
     /// (B, chunk, max_action_dim).
     pub fn chunks_with_noise(&mut self, obs: &[Observation], noise: &[f32]) -> Result<Vec<f32>> {
-        self.chunks_routed(obs, None, noise)
-    }
-
-    /// [`Self::chunks_with_noise`] with the native route (the VLM's language tokens) reading
-    /// `native[i]` instead of what the variant gives it, while the text encoder reads each
-    /// observation's instruction: the route-conflict input of the diagnostics.
-    pub fn chunks_routed(
-        &mut self,
-        obs: &[Observation],
-        native: Option<&[&str]>,
-        noise: &[f32],
-    ) -> Result<Vec<f32>> {
-        let instructions: Vec<String> = obs.iter().map(|o| o.instruction.clone()).collect();
-        self.chunks_two_routes(obs, native, Some(&instructions), noise)
-    }
-
-    /// The chunks with the native route reading `native` (None: the variant's) and the text
-    /// route reading `text` (None: off).
-    pub fn chunks_two_routes(
-        &mut self,
-        obs: &[Observation],
-        native: Option<&[&str]>,
-        text: Option<&[String]>,
-        noise: &[f32],
-    ) -> Result<Vec<f32>> {
-        match self.obs_routes(obs, native, text, noise, None)? {
+        let own: Vec<String> = obs.iter().map(|o| o.instruction.clone()).collect();
+        match self.obs_routes(obs, None, Some(&own), noise, None)? {
             RouteOut::Chunks(c) => Ok(c),
             RouteOut::Probe(..) => unreachable!("no probe time was given"),
         }
     }
 
+    /// The chunks (`probe` None) or the probes' reading at time `probe` of observations, the
+    /// native route reading `native` (None: what the variant gives it: the instruction, or the
+    /// neutral prompt under GSR) and the text route `text` (None: the grounding off), whatever
+    /// the observations' own instructions (route conflict).
     fn obs_routes(
         &mut self,
         obs: &[Observation],
@@ -415,37 +395,13 @@ impl SmolVlaPolicy {
         native: Option<&[&str]>,
         noise: &[f32],
     ) -> Result<Vec<f32>> {
-        self.chunks_with_routes(
-            frames,
-            raw_state,
-            state_width,
-            instructions,
-            native,
-            true,
-            noise,
-        )
-    }
-
-    /// [`Self::chunks_from_frames`] with the text route reading `instructions` (or off, without
-    /// `ground`) and the native route reading `native` (None: what the variant gives it).
-    #[allow(clippy::too_many_arguments)]
-    pub fn chunks_with_routes(
-        &mut self,
-        frames: &FloatFrames,
-        raw_state: &[f32],
-        state_width: usize,
-        instructions: &[&str],
-        native: Option<&[&str]>,
-        ground: bool,
-        noise: &[f32],
-    ) -> Result<Vec<f32>> {
         match self.run_routes(
             frames,
             raw_state,
             state_width,
             instructions,
             native,
-            ground,
+            true,
             noise,
             None,
         )? {
@@ -454,9 +410,10 @@ impl SmolVlaPolicy {
         }
     }
 
-    /// The batch of [`Self::chunks_with_routes`], sampled (`probe` None) or read at one
-    /// velocity evaluation at time `probe` from x = noise (the probes' trace, normalised units)
-    /// with the expert's capture points.
+    /// [`Self::chunks_from_frames`] with the text route reading `instructions` (or off, without
+    /// `ground`) and the native route `native` (None: the variant's), sampled (`probe` None) or
+    /// read at one velocity evaluation at time `probe` from x = noise (the probes' trace, in
+    /// normalised units) with the expert's capture points.
     #[allow(clippy::too_many_arguments)]
     fn run_routes(
         &mut self,
@@ -580,7 +537,10 @@ impl SmolVlaPolicy {
             .iter()
             .flat_map(|o| crate::paravla::flow_noise(o.episode_seed, o.step, per))
             .collect();
-        let flat = self.chunks_two_routes(obs, native, text, &noise)?;
+        let flat = match self.obs_routes(obs, native, text, &noise, None)? {
+            RouteOut::Chunks(c) => c,
+            RouteOut::Probe(..) => unreachable!("no probe time was given"),
+        };
         Ok(flat
             .chunks(ch * a)
             .map(|chunk| {
