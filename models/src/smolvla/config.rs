@@ -294,7 +294,7 @@ struct VlmJson {
 }
 
 /// SmolVLM2-500M-Video-Instruct's sizes (its config.json on the Hub).
-fn smolvlm2_500m() -> (VisionConfig, TextConfig, usize) {
+pub(crate) fn smolvlm2_500m() -> (VisionConfig, TextConfig, usize) {
     (
         VisionConfig {
             hidden: 768,

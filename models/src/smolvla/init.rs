@@ -61,34 +61,21 @@ struct Sizes {
 fn sizes(p: SmolVlaPreset) -> Sizes {
     use engine::ops::Activation::GeluTanh;
     match p {
-        SmolVlaPreset::Base => Sizes {
-            vision: VisionConfig {
-                hidden: 768,
-                intermediate: 3072,
-                layers: 12,
-                heads: 12,
-                image_size: 512,
-                patch: 16,
-                eps: 1e-6,
-                act: GeluTanh,
-            },
-            text: TextConfig {
-                hidden: 960,
-                intermediate: 2560,
-                heads: 15,
-                kv_heads: 5,
-                head_dim: 64,
-                eps: 1e-5,
-                vocab: 49280,
-                layers: 16,
-            },
-            scale_factor: 4,
-            vlm_layers: 16,
-            width_multiplier: 0.75,
-            chunk: 50,
-            steps: 10,
-            resize: 512,
-        },
+        SmolVlaPreset::Base => {
+            // SmolVLM2-500M's sizes, its text model truncated to SmolVLA's 16 layers
+            let (vision, mut text, scale_factor) = super::config::smolvlm2_500m();
+            text.layers = 16;
+            Sizes {
+                vision,
+                text,
+                scale_factor,
+                vlm_layers: 16,
+                width_multiplier: 0.75,
+                chunk: 50,
+                steps: 10,
+                resize: 512,
+            }
+        }
         SmolVlaPreset::Tiny => Sizes {
             vision: VisionConfig {
                 hidden: 32,
@@ -293,6 +280,11 @@ fn tensors(s: &Sizes, gsr_text_width: Option<usize>, seed: u64) -> Vec<NamedTens
     r.tensors
 }
 
+/// An f32 as the shortest decimal that reads back as it (1e-5, not 9.999999747378752e-6).
+fn decimal(x: f32) -> f64 {
+    x.to_string().parse().expect("a float prints as a float")
+}
+
 fn write_json(path: &Path, v: &serde_json::Value) -> Result<()> {
     std::fs::write(path, serde_json::to_string_pretty(v).expect("json") + "\n")
         .map_err(|e| file_err(path.display(), e))
@@ -315,13 +307,13 @@ pub fn init(out: &Path, o: &SmolVlaInit) -> Result<()> {
                 "model_type": "smolvlm_vision", "hidden_size": v.hidden,
                 "intermediate_size": v.intermediate, "num_hidden_layers": v.layers,
                 "num_attention_heads": v.heads, "image_size": v.image_size,
-                "patch_size": v.patch, "layer_norm_eps": v.eps, "hidden_act": "gelu_pytorch_tanh",
+                "patch_size": v.patch, "layer_norm_eps": decimal(v.eps), "hidden_act": "gelu_pytorch_tanh",
             },
             "text_config": {
                 "model_type": "llama", "hidden_size": t.hidden,
                 "intermediate_size": t.intermediate, "num_hidden_layers": t.layers,
                 "num_attention_heads": t.heads, "num_key_value_heads": t.kv_heads,
-                "head_dim": t.head_dim, "rms_norm_eps": t.eps, "vocab_size": t.vocab,
+                "head_dim": t.head_dim, "rms_norm_eps": decimal(t.eps), "vocab_size": t.vocab,
             },
         }),
     )?;
