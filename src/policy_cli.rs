@@ -253,23 +253,11 @@ fn act_smolvla(ctx: &engine::Context, a: &ActArgs) -> Result<()> {
     use safetensors::{Dtype, SafeTensors};
     let name = a.obs.display().to_string();
     let bytes = std::fs::read(&a.obs).with_context(|| name.clone())?;
-    let (_, meta) = SafeTensors::read_metadata(&bytes)
-        .map_err(|_| anyhow::anyhow!("{name}: not a safetensors file"))?;
+    let instructions = act_file::read_instructions(&name, &bytes)?;
     let st = SafeTensors::deserialize(&bytes).map_err(|e| anyhow::anyhow!("{name}: {e}"))?;
-    let instructions: Vec<String> = meta
-        .metadata()
-        .as_ref()
-        .and_then(|m| m.get("instructions"))
-        .and_then(|s| serde_json::from_str(s).ok())
-        .with_context(|| {
-            format!("{name}: metadata `instructions` (a JSON list of strings) is missing")
-        })?;
     let b = instructions.len();
     let f32_of = |t: &safetensors::tensor::TensorView| -> Vec<f32> {
-        t.data()
-            .chunks_exact(4)
-            .map(|c| f32::from_le_bytes(c.try_into().expect("4 bytes")))
-            .collect()
+        bytemuck::pod_collect_to_vec(t.data())
     };
     let mut p = SmolVlaPolicy::load(ctx, &a.policy)?;
     let c = p.model.config.clone();
@@ -298,16 +286,7 @@ fn act_smolvla(ctx: &engine::Context, a: &ActArgs) -> Result<()> {
                 (Dtype::U8, [bb, h, w, 3]) if *bb == b => {
                     size = Some((*h, *w));
                     let (h, w) = (*h, *w);
-                    let d = t.data();
-                    let mut out = Vec::with_capacity(b * 3 * h * w);
-                    for n in 0..b {
-                        for ch in 0..3 {
-                            out.extend(
-                                (0..h * w).map(|px| d[(n * h * w + px) * 3 + ch] as f32 / 255.0),
-                            );
-                        }
-                    }
-                    out
+                    models::smolvla::policy::unit_chw(t.data(), b, h, w)
                 }
                 (d, s) => {
                     bail!("{name}: tensor `{alt}` is {d:?} {s:?}, expected U8 ({b}, S, S, 3)")

@@ -13,12 +13,18 @@ pub fn euler_times(steps: usize) -> Vec<f64> {
 /// openpi `create_sinusoidal_pos_embedding(t, dim, 4e-3, 4.0)`: `[sin(ω·t), cos(ω·t)]` (sin
 /// half first), ω_i = 2π / (4e-3·(4/4e-3)^(i/(dim/2−1))), computed in f64 then cast.
 pub fn sinusoidal_time_embedding(t: f64, dim: usize) -> Vec<f32> {
+    sinusoidal_embedding(t, dim, 4e-3, 4.0)
+}
+
+/// [`sinusoidal_time_embedding`] with the periods ranging over [min_period, max_period]
+/// (lerobot SmolVLA's `min_period`/`max_period`).
+pub fn sinusoidal_embedding(t: f64, dim: usize, min_period: f64, max_period: f64) -> Vec<f32> {
     assert!(
         dim % 2 == 0 && dim >= 4,
         "time embedding width must be even and >= 4"
     );
     let half = dim / 2;
-    let (min_p, max_p) = (4e-3f64, 4.0f64);
+    let (min_p, max_p) = (min_period, max_period);
     let mut out = vec![0f32; dim];
     for i in 0..half {
         let frac = i as f64 / (half - 1) as f64;

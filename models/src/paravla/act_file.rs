@@ -15,23 +15,27 @@ use safetensors::{Dtype, SafeTensors};
 
 use crate::error::{file_err, Result};
 
+/// The metadata `instructions` (a JSON list of strings) of an observation file's bytes.
+pub fn read_instructions(name: &str, bytes: &[u8]) -> Result<Vec<String>> {
+    let err = |m: &str| file_err(name, m);
+    let (_, meta) = SafeTensors::read_metadata(bytes).map_err(|_| err("not a safetensors file"))?;
+    meta.metadata()
+        .as_ref()
+        .and_then(|m| m.get("instructions"))
+        .ok_or_else(|| err("metadata `instructions` is missing"))
+        .and_then(|s| {
+            serde_json::from_str(s)
+                .map_err(|_| err("metadata `instructions` is not a JSON list of strings"))
+        })
+}
+
 /// Reads a batch of observations (one per instruction).
 pub fn read_observations(path: &Path) -> Result<Vec<Observation>> {
     let name = path.display().to_string();
     let err = |m: String| file_err(&name, m);
     let bytes = std::fs::read(path).map_err(|e| err(e.to_string()))?;
-    let (_, meta) =
-        SafeTensors::read_metadata(&bytes).map_err(|_| err("not a safetensors file".into()))?;
+    let instr = read_instructions(&name, &bytes)?;
     let st = SafeTensors::deserialize(&bytes).map_err(|e| err(e.to_string()))?;
-    let instr: Vec<String> = meta
-        .metadata()
-        .as_ref()
-        .and_then(|m| m.get("instructions"))
-        .ok_or_else(|| err("metadata `instructions` is missing".into()))
-        .and_then(|s| {
-            serde_json::from_str(s)
-                .map_err(|_| err("metadata `instructions` is not a JSON list of strings".into()))
-        })?;
     let tensor = |n: &str| {
         st.tensor(n)
             .map_err(|_| err(format!("tensor `{n}` is missing")))

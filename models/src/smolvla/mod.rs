@@ -353,29 +353,6 @@ pub fn resize_with_pad(img: &[f32], b: usize, h: usize, w: usize, out: (usize, u
     y
 }
 
-/// `create_sinusoidal_pos_embedding` (f64, then f32): [sin(2π t / p_i) ; cos(2π t / p_i)],
-/// p_i = min·(max/min)^(i / (dim/2 − 1)).
-pub fn time_embedding(t: f32, dim: usize, min_period: f64, max_period: f64) -> Vec<f32> {
-    let half = dim / 2;
-    let frac = |i: usize| {
-        if half == 1 {
-            0.0
-        } else {
-            i as f64 / (half - 1) as f64
-        }
-    };
-    let x: Vec<f64> = (0..half)
-        .map(|i| {
-            let period = min_period * (max_period / min_period).powf(frac(i));
-            1.0 / period * 2.0 * std::f64::consts::PI * t as f64
-        })
-        .collect();
-    x.iter()
-        .map(|v| v.sin() as f32)
-        .chain(x.iter().map(|v| v.cos() as f32))
-        .collect()
-}
-
 impl SmolVla {
     /// Loads a SmolVLA policy folder (config.json + model.safetensors in lerobot's layout).
     pub fn load(ctx: &Context, folder: &Path) -> Result<SmolVla> {
@@ -572,7 +549,7 @@ impl SmolVla {
         let temb: Vec<f32> = times
             .iter()
             .flat_map(|&t| {
-                let e = time_embedding(t, we, c.min_period, c.max_period);
+                let e = crate::flow::sinusoidal_embedding(t as f64, we, c.min_period, c.max_period);
                 (0..ch).flat_map(move |_| e.clone())
             })
             .collect();

@@ -220,6 +220,19 @@ enum RouteOut {
     Probe(Vec<f32>, Vec<Vec<f32>>),
 }
 
+/// uint8 frames (B, H, W, 3) as a simulator gives them → (B, 3, H, W) f32 in [0, 1], as
+/// lerobot's environments hand them to its policies (`/ 255`).
+pub fn unit_chw(hwc: &[u8], b: usize, h: usize, w: usize) -> Vec<f32> {
+    let mut out = Vec::with_capacity(b * 3 * h * w);
+    for n in 0..b {
+        let img = &hwc[n * h * w * 3..(n + 1) * h * w * 3];
+        for ch in 0..3 {
+            out.extend((0..h * w).map(|p| img[p * 3 + ch] as f32 / 255.0));
+        }
+    }
+    out
+}
+
 /// Camera frames as lerobot's policies take them: per camera (config order) (B, 3, H, W) f32
 /// in [0, 1].
 pub struct FloatFrames<'a> {
@@ -350,9 +363,7 @@ impl SmolVlaPolicy {
             }
             for (cam, img) in images.iter_mut().enumerate() {
                 let hwc = if cam == 0 { &f.agentview } else { &f.wrist };
-                for ch in 0..3 {
-                    img.extend((0..side * side).map(|p| hwc[p * 3 + ch] as f32 / 255.0));
-                }
+                img.extend(unit_chw(hwc, 1, side, side));
             }
             state.extend(o.state.iter().map(|&v| v as f32));
         }
