@@ -34,51 +34,74 @@ fn rel_err(got: &[f32], want: &[f32], d: usize, keep: impl Fn(usize) -> bool) ->
     err / scale
 }
 
+/// A fixture's policy inputs (io.safetensors), owned.
+struct Inputs {
+    b: usize,
+    size: (usize, usize),
+    lt: usize,
+    tokens: Vec<u32>,
+    mask: Vec<u32>,
+    text: Option<(Vec<f32>, Vec<u32>, usize)>,
+    image: Vec<f32>,
+    image2: Vec<f32>,
+    state: Vec<f32>,
+}
+
+impl Inputs {
+    fn read(io: &SafeTensors) -> Inputs {
+        let img = shape(io, "image");
+        let text = io.tensor("text_features").is_ok().then(|| {
+            (
+                f32s(io, "text_features"),
+                u8s(io, "text_mask").iter().map(|&x| x as u32).collect(),
+                shape(io, "text_mask")[1],
+            )
+        });
+        Inputs {
+            b: img[0],
+            size: (img[2], img[3]),
+            lt: shape(io, "lang_tokens")[1],
+            tokens: i64s(io, "lang_tokens").iter().map(|&x| x as u32).collect(),
+            mask: u8s(io, "lang_mask").iter().map(|&x| x as u32).collect(),
+            text,
+            image: f32s(io, "image"),
+            image2: f32s(io, "image2"),
+            state: f32s(io, "state"),
+        }
+    }
+
+    fn batch<'a>(&'a self, noise: &'a [f32]) -> SmolVlaBatch<'a> {
+        SmolVlaBatch {
+            batch: self.b,
+            images: vec![&self.image, &self.image2],
+            image_size: self.size,
+            state: &self.state,
+            tokens: &self.tokens,
+            token_mask: &self.mask,
+            tokens_len: self.lt,
+            noise,
+            text: self
+                .text
+                .as_ref()
+                .map(|(f, m, l)| models::smolvla::TextFeatures {
+                    features: f,
+                    mask: m,
+                    len: *l,
+                }),
+            grounding_off: false,
+        }
+    }
+}
+
 fn parity(name: &str) {
     let dir = fixture(name);
     let p = SmolVla::load(ctx(), &dir.join("policy")).unwrap();
     let c = p.config.clone();
     let bytes = std::fs::read(dir.join("io.safetensors")).unwrap();
     let io = SafeTensors::deserialize(&bytes).unwrap();
-    let img = shape(&io, "image");
-    let (b, h, w) = (img[0], img[2], img[3]);
-    let lt = shape(&io, "lang_tokens")[1];
-    let tokens: Vec<u32> = i64s(&io, "lang_tokens").iter().map(|&x| x as u32).collect();
-    let mask: Vec<u32> = u8s(&io, "lang_mask").iter().map(|&x| x as u32).collect();
-    let text = io.tensor("text_features").is_ok().then(|| {
-        (
-            f32s(&io, "text_features"),
-            u8s(&io, "text_mask")
-                .iter()
-                .map(|&x| x as u32)
-                .collect::<Vec<u32>>(),
-            shape(&io, "text_mask")[1],
-        )
-    });
-    let (image, image2, state, noise) = (
-        f32s(&io, "image"),
-        f32s(&io, "image2"),
-        f32s(&io, "state"),
-        f32s(&io, "noise"),
-    );
-    let batch = SmolVlaBatch {
-        batch: b,
-        images: vec![&image, &image2],
-        image_size: (h, w),
-        state: &state,
-        tokens: &tokens,
-        token_mask: &mask,
-        tokens_len: lt,
-        noise: &noise,
-        text: text
-            .as_ref()
-            .map(|(f, m, l)| models::smolvla::TextFeatures {
-                features: f,
-                mask: m,
-                len: *l,
-            }),
-        grounding_off: false,
-    };
+    let inputs = Inputs::read(&io);
+    let noise = f32s(&io, "noise");
+    let batch = inputs.batch(&noise);
     let out = p.sample_actions(&batch, true).unwrap();
     assert_eq!(out.submits, 1);
     let tol = 1e-4;
@@ -144,6 +167,71 @@ fn parity(name: &str) {
         out.dispatches,
         report.join(", ")
     );
+}
+
+/// lerobot's training step (`SmolVLAPolicy.forward(batch, noise, time)` then `backward()`,
+/// train_expert_only): the loss within 1e-5 relative and the gradient of every trainable
+/// tensor within 1e-3 of its max |ref|, the gradients of the state projection and the
+/// grounding having come back through the frozen SmolLM2 layers.
+fn gradients(name: &str) {
+    let dir = fixture(name);
+    let p = SmolVla::load(ctx(), &dir.join("policy")).unwrap();
+    let bytes = std::fs::read(dir.join("io.safetensors")).unwrap();
+    let io = SafeTensors::deserialize(&bytes).unwrap();
+    let inputs = Inputs::read(&io);
+    let noise = f32s(&io, "train_noise");
+    let (loss, grads) = p
+        .loss_and_gradients(
+            &inputs.batch(&noise),
+            &f32s(&io, "train_actions"),
+            &f32s(&io, "train_time"),
+        )
+        .unwrap();
+    let want = f32s(&io, "loss")[0] as f64;
+    let rel = (loss - want).abs() / want;
+    assert!(rel < 1e-5, "{name}: loss {loss} vs lerobot's {want}");
+    let mut expected: Vec<String> = io
+        .names()
+        .iter()
+        .filter_map(|n| n.strip_prefix("grad.").map(str::to_string))
+        .collect();
+    expected.sort();
+    let mut got: Vec<String> = grads.iter().map(|g| g.name.clone()).collect();
+    got.sort();
+    assert_eq!(got, expected, "{name}: the trainable tensors");
+    let mut worst = (0f32, String::new());
+    for g in &grads {
+        let r = format!("grad.{}", g.name);
+        assert_eq!(g.shape, shape(&io, &r), "{name}: {}", g.name);
+        let want = f32s(&io, &r);
+        let e = rel_err(&g.data, &want, 1, |_| true);
+        assert!(e < 1e-3, "{name}: {}: {e:.3e} of max |ref|", g.name);
+        if e > worst.0 {
+            worst = (e, g.name.clone());
+        }
+    }
+    println!(
+        "{name}: loss {rel:.1e}, {} gradients, worst {:.2e} ({})",
+        grads.len(),
+        worst.0,
+        worst.1
+    );
+}
+
+#[test]
+fn gradients_match_lerobot() {
+    testkit::on_each_adapter(|| {
+        for name in [
+            "tiny_a",
+            "tiny_b",
+            "tiny_a_gsr",
+            "tiny_b_gsr",
+            "tiny_a_t5",
+            "tiny_b_t5",
+        ] {
+            gradients(name);
+        }
+    });
 }
 
 #[test]

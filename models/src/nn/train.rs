@@ -53,6 +53,14 @@ impl Linear {
         Ok(ops::linear_backward(rec, x, &self.w, dy, g, want_dx)?)
     }
 
+    /// The backward through a frozen layer: dx alone, no parameter gradient.
+    pub fn backward_input(&self, rec: &mut Recorder, x: &Tensor, dy: &Tensor) -> Result<Tensor> {
+        Ok(
+            ops::linear_backward(rec, x, &self.w, dy, LinearGrads::default(), true)?
+                .expect("dx was asked for"),
+        )
+    }
+
     /// The backward when dx is wanted.
     pub fn backward_dx(
         &self,
@@ -85,9 +93,24 @@ impl LayerNorm {
         dy: &Tensor,
         grad: &LayerNorm,
     ) -> Result<Tensor> {
+        self.backward_into(rec, x, dy, Some(grad))
+    }
+
+    /// The backward through a frozen norm: dx alone.
+    pub fn backward_input(&self, rec: &mut Recorder, x: &Tensor, dy: &Tensor) -> Result<Tensor> {
+        self.backward_into(rec, x, dy, None)
+    }
+
+    fn backward_into(
+        &self,
+        rec: &mut Recorder,
+        x: &Tensor,
+        dy: &Tensor,
+        grad: Option<&LayerNorm>,
+    ) -> Result<Tensor> {
         let g = NormGrads {
-            dw: grad.w.as_ref(),
-            db: grad.b.as_ref(),
+            dw: grad.and_then(|g| g.w.as_ref()),
+            db: grad.and_then(|g| g.b.as_ref()),
         };
         Ok(ops::norm_backward(
             rec,
@@ -373,20 +396,45 @@ impl Mlp {
     /// `u = fc2(act(fc1(n)))` keeping the pre-activation; gated: `u = down(act(a) ⊙ b)` with
     /// `[a | b] = up(n)` kept.
     pub fn forward_train(&self, rec: &mut Recorder, n: &Tensor) -> Result<(Tensor, MlpTape)> {
-        match self {
-            Mlp::Plain { fc1, fc2, act } => {
-                let z = fc1.forward(rec, n, Epilogue::default())?;
-                let h = ops::activation(rec, &z, *act)?;
-                let u = fc2.forward(rec, &h, Epilogue::default())?;
-                Ok((u, MlpTape { n: n.clone(), z, h }))
-            }
-            Mlp::Gated { up, down, act } => {
-                let z = up.forward(rec, n, Epilogue::default())?;
-                let h = ops::gated(rec, &z, *act)?;
-                let u = down.forward(rec, &h, Epilogue::default())?;
-                Ok((u, MlpTape { n: n.clone(), z, h }))
-            }
-        }
+        self.forward_train_with(rec, n, None)
+    }
+
+    /// [`Mlp::forward_train`] with a residual added to the output in the last linear's
+    /// epilogue: `x + u` (the residual's gradient is the output's).
+    pub fn forward_train_residual(
+        &self,
+        rec: &mut Recorder,
+        n: &Tensor,
+        residual: &Tensor,
+    ) -> Result<(Tensor, MlpTape)> {
+        self.forward_train_with(rec, n, Some(residual))
+    }
+
+    fn forward_train_with(
+        &self,
+        rec: &mut Recorder,
+        n: &Tensor,
+        residual: Option<&Tensor>,
+    ) -> Result<(Tensor, MlpTape)> {
+        let (fc1, fc2, act) = match self {
+            Mlp::Plain { fc1, fc2, act }
+            | Mlp::Gated {
+                up: fc1,
+                down: fc2,
+                act,
+            } => (fc1, fc2, *act),
+        };
+        let z = fc1.forward(rec, n, Epilogue::default())?;
+        let h = match self {
+            Mlp::Plain { .. } => ops::activation(rec, &z, act)?,
+            Mlp::Gated { .. } => ops::gated(rec, &z, act)?,
+        };
+        let epi = Epilogue {
+            residual,
+            ..Default::default()
+        };
+        let y = fc2.forward(rec, &h, epi)?;
+        Ok((y, MlpTape { n: n.clone(), z, h }))
     }
 
     pub fn backward(
@@ -396,25 +444,51 @@ impl Mlp {
         du: &Tensor,
         grad: &Mlp,
     ) -> Result<Tensor> {
+        self.backward_into(rec, tape, du, Some(grad))
+    }
+
+    /// The backward through a frozen MLP: dn alone.
+    pub fn backward_input(
+        &self,
+        rec: &mut Recorder,
+        tape: &MlpTape,
+        du: &Tensor,
+    ) -> Result<Tensor> {
+        self.backward_into(rec, tape, du, None)
+    }
+
+    fn backward_into(
+        &self,
+        rec: &mut Recorder,
+        tape: &MlpTape,
+        du: &Tensor,
+        grad: Option<&Mlp>,
+    ) -> Result<Tensor> {
+        // a frozen linear's backward: dx alone
+        let back =
+            |rec: &mut Recorder, l: &Linear, x: &Tensor, dy: &Tensor, g: Option<&Linear>| match g {
+                Some(g) => l.backward_dx(rec, x, dy, g),
+                None => l.backward_input(rec, x, dy),
+            };
         match (self, grad) {
-            (
-                Mlp::Plain { fc1, fc2, act },
-                Mlp::Plain {
-                    fc1: g1, fc2: g2, ..
-                },
-            ) => {
-                let dh = fc2.backward_dx(rec, &tape.h, du, g2)?;
+            (Mlp::Plain { fc1, fc2, act }, g) => {
+                let (g1, g2) = match g {
+                    Some(Mlp::Plain { fc1, fc2, .. }) => (Some(fc1), Some(fc2)),
+                    None => (None, None),
+                    Some(_) => unreachable!("a gradient holder of another MLP kind"),
+                };
+                let dh = back(rec, fc2, &tape.h, du, g2)?;
                 let dz = ops::activation_backward(rec, &tape.z, &dh, *act)?;
-                fc1.backward_dx(rec, &tape.n, &dz, g1)
+                back(rec, fc1, &tape.n, &dz, g1)
             }
-            (
-                Mlp::Gated { up, down, act },
-                Mlp::Gated {
-                    up: gu, down: gd, ..
-                },
-            ) => {
+            (Mlp::Gated { up, down, act }, g) => {
+                let (gu, gd) = match g {
+                    Some(Mlp::Gated { up, down, .. }) => (Some(up), Some(down)),
+                    None => (None, None),
+                    Some(_) => unreachable!("a gradient holder of another MLP kind"),
+                };
                 // h = act(a) ⊙ b:  da = dh ⊙ b ⊙ act'(a),  db = dh ⊙ act(a)
-                let dh = down.backward_dx(rec, &tape.h, du, gd)?;
+                let dh = back(rec, down, &tape.h, du, gd)?;
                 let last = tape.z.shape().len() - 1;
                 let f = tape.z.shape()[last] / 2;
                 let a = ops::slice(rec, &tape.z, last, 0, f)?;
@@ -424,9 +498,8 @@ impl Mlp {
                 let act_a = ops::activation(rec, &a, *act)?;
                 let db = ops::mul(rec, &dh, &act_a)?;
                 let dz = ops::concat(rec, &[&da, &db], last)?;
-                up.backward_dx(rec, &tape.n, &dz, gu)
+                back(rec, up, &tape.n, &dz, gu)
             }
-            _ => unreachable!("a gradient holder of another MLP kind"),
         }
     }
 }

@@ -24,6 +24,7 @@ pub mod config;
 pub mod init;
 pub mod policy;
 pub mod tokens;
+pub mod train;
 pub mod vision;
 
 use std::path::Path;
@@ -38,6 +39,7 @@ use vision::Vision;
 use crate::checkpoint::{Checkpoint, Weights};
 use crate::error::{file_err, input_err, Result};
 use crate::nn::{LayerNorm, Linear, Mlp};
+use train::{ExpertLayerTape, ExpertTape, GroundingTape, PrefixTape, VlmLayerTape};
 
 /// One decoder layer's weights (the VLM's and the expert's have the same parts; a
 /// cross-attention expert layer's K/V projections read the VLM's K/V width instead of its own).
@@ -182,47 +184,37 @@ impl Grounding {
         })
     }
 
-    /// The grounded language slots (B, L, W) of `h` (B, L, W) given the text features.
+    /// The grounded language slots (B, L, W) of `h` (B, L, W) given the text features; with a
+    /// tape, what the backward needs (train.rs).
     fn forward(
         &self,
         rec: &mut engine::Recorder,
         h: &Tensor,
         text: &Tensor,
         mask: &Tensor,
+        tape: Option<&mut Option<GroundingTape>>,
     ) -> Result<Tensor> {
         let (b, l, wd) = (h.shape()[0], h.shape()[1], h.shape()[2]);
         let lt = text.shape()[1];
-        let hd = wd / self.heads;
         let hn = self.ln_q.forward(rec, h)?;
         let q = self.q.forward(rec, &hn, Epilogue::default())?;
         let p = self.proj.forward(rec, text, Epilogue::default())?;
         let pn = self.ln_kv.forward(rec, &p)?;
         let kv = self.kv.forward(rec, &pn, Epilogue::default())?;
-        let k = View {
-            tensor: &kv,
-            offset: 0,
-            row_stride: 2 * wd,
-            batch_stride: lt * 2 * wd,
+        let spec = self.attention_spec(&q, &kv, mask, b, l, lt, wd);
+        let a = self.ctx_empty(rec, &[b, l, wd])?;
+        let stats = match tape {
+            Some(_) => {
+                let stats = self.ctx_empty(rec, &[b, self.heads, l, 2])?;
+                ops::attention_with_stats_into(rec, &spec, View::contiguous(&a), &stats)?;
+                Some(stats)
+            }
+            None => {
+                ops::attention_into(rec, &spec, View::contiguous(&a))?;
+                None
+            }
         };
-        let a = ops::attention(
-            rec,
-            &AttentionSpec {
-                batch: b,
-                lq: l,
-                lk: lt,
-                heads: self.heads,
-                kv_heads: self.heads,
-                head_dim: hd,
-                q: View::contiguous(&q),
-                k,
-                v: View { offset: wd, ..k },
-                scale: 1.0 / (hd as f32).sqrt(),
-                bias: None,
-                key_mask: Some(mask),
-                causal: false,
-            },
-        )?;
-        self.o.forward(
+        let out = self.o.forward(
             rec,
             &a,
             Epilogue {
@@ -230,7 +222,65 @@ impl Grounding {
                 residual: Some(h),
                 ..Default::default()
             },
-        )
+        )?;
+        if let (Some(slot), Some(stats)) = (tape, stats) {
+            // the ungated output u, for the gate's gradient Σ dy ⊙ u
+            let u = self.o.forward(rec, &a, Epilogue::default())?;
+            *slot = Some(GroundingTape {
+                h: h.clone(),
+                hn,
+                q,
+                text: text.clone(),
+                p,
+                pn,
+                kv,
+                a,
+                stats,
+                u,
+                mask: mask.clone(),
+            });
+        }
+        Ok(out)
+    }
+
+    /// The slots' queries `q` (B, L, W) over the text's keys and values `kv` (B, Lt, [K | V]).
+    #[allow(clippy::too_many_arguments)]
+    fn attention_spec<'a>(
+        &self,
+        q: &'a Tensor,
+        kv: &'a Tensor,
+        mask: &'a Tensor,
+        b: usize,
+        l: usize,
+        lt: usize,
+        wd: usize,
+    ) -> AttentionSpec<'a> {
+        let hd = wd / self.heads;
+        let k = View {
+            tensor: kv,
+            offset: 0,
+            row_stride: 2 * wd,
+            batch_stride: lt * 2 * wd,
+        };
+        AttentionSpec {
+            batch: b,
+            lq: l,
+            lk: lt,
+            heads: self.heads,
+            kv_heads: self.heads,
+            head_dim: hd,
+            q: View::contiguous(q),
+            k,
+            v: View { offset: wd, ..k },
+            scale: 1.0 / (hd as f32).sqrt(),
+            bias: None,
+            key_mask: Some(mask),
+            causal: false,
+        }
+    }
+
+    fn ctx_empty(&self, rec: &engine::Recorder, shape: &[usize]) -> Result<Tensor> {
+        Ok(rec.context().empty(shape, DType::F32)?)
     }
 }
 
@@ -252,6 +302,8 @@ pub struct SmolVla {
     time_out: Linear,
     /// Digest of the checkpoint's weights.
     pub fingerprint: u64,
+    /// The tensor names' top prefix (`model.` or `model._orig_mod.`).
+    names_prefix: String,
 }
 
 /// What the expert reads of the prefix, per control step: each expert layer's keys and values
@@ -353,6 +405,109 @@ pub fn resize_with_pad(img: &[f32], b: usize, h: usize, w: usize, out: (usize, u
     y
 }
 
+/// A VLM layer's two attentions over the prefix (lerobot's prefix mask), each with the view
+/// of `att` (B, Lp, H·hd) it writes: the image and language rows attend the image and language
+/// keys (not the state's); the state row (the last) attends every valid key. `qkv` is the
+/// layer's fused projection (B, Lp, [Q | K | V]) after RoPE.
+fn prefix_attentions<'a>(
+    c: &SmolVlaConfig,
+    qkv: &'a Tensor,
+    att: &'a Tensor,
+    b: usize,
+    lp: usize,
+    no_state: &'a Tensor,
+    pad: &'a Tensor,
+) -> [(AttentionSpec<'a>, View<'a>); 2] {
+    let t = &c.text;
+    let (qd, kvd) = (t.heads * t.head_dim, t.kv_heads * t.head_dim);
+    let qkv_w = qd + 2 * kvd;
+    let view = |off: usize| View {
+        tensor: qkv,
+        offset: off,
+        row_stride: qkv_w,
+        batch_stride: lp * qkv_w,
+    };
+    let spec = |lq: usize, q: View<'a>, key_mask: &'a Tensor| AttentionSpec {
+        batch: b,
+        lq,
+        lk: lp,
+        heads: t.heads,
+        kv_heads: t.kv_heads,
+        head_dim: t.head_dim,
+        q,
+        k: view(qd),
+        v: view(qd + kvd),
+        scale: 1.0 / (t.head_dim as f32).sqrt(),
+        bias: None,
+        key_mask: Some(key_mask),
+        causal: false,
+    };
+    let rows = AttentionSpec {
+        lk: lp - 1,
+        ..spec(lp - 1, view(0), no_state)
+    };
+    let state_q = View {
+        offset: (lp - 1) * qkv_w,
+        ..view(0)
+    };
+    let state_out = View {
+        tensor: att,
+        offset: (lp - 1) * qd,
+        row_stride: qd,
+        batch_stride: lp * qd,
+    };
+    [
+        (rows, View::contiguous(att)),
+        (spec(1, state_q, pad), state_out),
+    ]
+}
+
+/// The attention of the expert layer of VLM layer `l` given its query projection `proj` (the
+/// fused Q | K | V of a self-attention layer, after RoPE, whose K | V are already in the
+/// memory; a cross-attention layer's Q): self-attention layers attend [prefix ; actions], the
+/// actions causal among themselves (action j sees the prefix and the actions up to j);
+/// cross-attention layers attend the projected prefix.
+fn expert_attention<'a>(
+    c: &SmolVlaConfig,
+    m: &'a ExpertMemory,
+    l: usize,
+    proj: &'a Tensor,
+) -> AttentionSpec<'a> {
+    let t = &c.text;
+    let (qd, kvd) = (t.heads * t.head_dim, t.kv_heads * t.head_dim);
+    let (lp, ch) = (m.prefix_len, c.chunk);
+    let mem = m.memories[l].as_ref().expect("a memory per expert layer");
+    let own = c.self_attends(l);
+    let lk = if own { lp + ch } else { lp };
+    let k = View {
+        tensor: mem,
+        offset: 0,
+        row_stride: 2 * kvd,
+        batch_stride: lk * 2 * kvd,
+    };
+    let q_w = if own { qd + 2 * kvd } else { qd };
+    AttentionSpec {
+        batch: m.batch,
+        lq: ch,
+        lk,
+        heads: t.heads,
+        kv_heads: t.kv_heads,
+        head_dim: t.head_dim,
+        q: View {
+            tensor: proj,
+            offset: 0,
+            row_stride: q_w,
+            batch_stride: ch * q_w,
+        },
+        k,
+        v: View { offset: kvd, ..k },
+        scale: 1.0 / (t.head_dim as f32).sqrt(),
+        bias: None,
+        key_mask: Some(if own { &m.self_mask } else { &m.pad }),
+        causal: own,
+    }
+}
+
 impl SmolVla {
     /// Loads a SmolVLA policy folder (config.json + model.safetensors in lerobot's layout).
     pub fn load(ctx: &Context, folder: &Path) -> Result<SmolVla> {
@@ -445,6 +600,7 @@ impl SmolVla {
             time_in: Linear::load(&w, &n.of("action_time_mlp_in"), we, 2 * we)?,
             time_out: Linear::load(&w, &n.of("action_time_mlp_out"), we, we)?,
             fingerprint: ck.fingerprint,
+            names_prefix: n.prefix.clone(),
             ctx: ctx.clone(),
             config,
         })
@@ -523,7 +679,7 @@ impl SmolVla {
         xt: &Tensor,
         times: &[f32],
     ) -> Result<Tensor> {
-        self.velocity_captured(rec, m, xt, times, None)
+        self.velocity_captured(rec, m, xt, times, None, None)
     }
 
     /// [`Self::velocity`], keeping the expert's hidden states at its capture points
@@ -535,6 +691,7 @@ impl SmolVla {
         xt: &Tensor,
         times: &[f32],
         mut capture: Option<&mut Vec<Tensor>>,
+        mut tape: Option<&mut ExpertTape>,
     ) -> Result<Tensor> {
         let c = &self.config;
         let t = &c.text;
@@ -543,7 +700,6 @@ impl SmolVla {
         let (hq, kv, hd) = (t.heads, t.kv_heads, t.head_dim);
         let (qd, kvd) = (hq * hd, kv * hd);
         let qkv_w = qd + 2 * kvd;
-        let scale = 1.0 / (hd as f32).sqrt();
         let a = self.action_in.forward(rec, xt, Epilogue::default())?;
         // each sample's time, for each of its chunk's tokens
         let temb: Vec<f32> = times
@@ -555,24 +711,47 @@ impl SmolVla {
             .collect();
         let temb = ctx.upload_f32(&[b, ch, we], &temb)?;
         let at = ops::concat(rec, &[&a, &temb], 2)?;
-        let at = self
-            .time_in
-            .forward(rec, &at, Epilogue::act(Activation::Silu))?;
-        let mut sfx = self.time_out.forward(rec, &at, Epilogue::default())?;
+        let at2 = match tape.as_deref_mut() {
+            Some(tp) => {
+                // the pre-activation kept for the SiLU's backward
+                let z = self.time_in.forward(rec, &at, Epilogue::default())?;
+                let at2 = crate::nn::train::silu(rec, &z)?;
+                tp.xt = Some(xt.clone());
+                tp.time_cat = Some(at);
+                tp.time_z = Some(z);
+                tp.time_act = Some(at2.clone());
+                at2
+            }
+            None => self
+                .time_in
+                .forward(rec, &at, Epilogue::act(Activation::Silu))?,
+        };
+        let mut sfx = self.time_out.forward(rec, &at2, Epilogue::default())?;
         for (l, e) in self.expert.iter().enumerate() {
             let Some(e) = e else { continue };
             let mem = m.memories[l].as_ref().expect("a memory per expert layer");
+            let sfx_in = sfx.clone();
             let hn = e.norm1.forward(rec, &sfx)?;
             let att = ctx.empty(&[b, ch, qd], DType::F32)?;
-            let kview = |lk: usize| View {
-                tensor: mem,
-                offset: 0,
-                row_stride: 2 * kvd,
-                batch_stride: lk * 2 * kvd,
+            let stats = if tape.is_some() {
+                Some(ctx.empty(&[b, hq, ch, 2], DType::F32)?)
+            } else {
+                None
             };
-            if c.self_attends(l) {
+            // the attention, keeping its softmax statistics when training
+            let attend = |rec: &mut engine::Recorder, spec: &AttentionSpec| -> Result<()> {
+                match &stats {
+                    Some(st) => {
+                        ops::attention_with_stats_into(rec, spec, View::contiguous(&att), st)?
+                    }
+                    None => ops::attention_into(rec, spec, View::contiguous(&att))?,
+                }
+                Ok(())
+            };
+            let proj = if c.self_attends(l) {
                 let qkv = e.q.forward(rec, &hn, Epilogue::default())?;
                 ops::rope(rec, &qkv, &m.rope_self, hq + kv, hd, 0, qkv_w)?;
+                // the actions' K | V after the prefix's in this layer's memory
                 ops::copy_strided_into(
                     rec,
                     &qkv,
@@ -587,59 +766,33 @@ impl SmolVla {
                     },
                     [b, ch, 2 * kvd, 1],
                 )?;
-                let k = kview(lp + ch);
-                ops::attention_into(
-                    rec,
-                    &AttentionSpec {
-                        batch: b,
-                        lq: ch,
-                        lk: lp + ch,
-                        heads: hq,
-                        kv_heads: kv,
-                        head_dim: hd,
-                        q: View {
-                            tensor: &qkv,
-                            offset: 0,
-                            row_stride: qkv_w,
-                            batch_stride: ch * qkv_w,
-                        },
-                        k,
-                        v: View { offset: kvd, ..k },
-                        scale,
-                        bias: None,
-                        key_mask: Some(&m.self_mask),
-                        // action j sees the prefix and the actions up to j (j ≤ i + Lp)
-                        causal: true,
-                    },
-                    View::contiguous(&att),
-                )?;
+                qkv
             } else {
                 let q = e.q.forward(rec, &hn, Epilogue::default())?;
                 ops::rope(rec, &q, &m.rope_cross, hq, hd, 0, qd)?;
-                let k = kview(lp);
-                ops::attention_into(
-                    rec,
-                    &AttentionSpec {
-                        batch: b,
-                        lq: ch,
-                        lk: lp,
-                        heads: hq,
-                        kv_heads: kv,
-                        head_dim: hd,
-                        q: View::contiguous(&q),
-                        k,
-                        v: View { offset: kvd, ..k },
-                        scale,
-                        bias: None,
-                        key_mask: Some(&m.pad),
-                        causal: false,
-                    },
-                    View::contiguous(&att),
-                )?;
-            }
+                q
+            };
+            attend(rec, &expert_attention(c, m, l, &proj))?;
             sfx = e.o.forward(rec, &att, Epilogue::residual(&sfx))?;
-            let hn = e.norm2.forward(rec, &sfx)?;
-            sfx = e.mlp.forward(rec, &hn, Epilogue::residual(&sfx))?;
+            let hn2 = e.norm2.forward(rec, &sfx)?;
+            match tape.as_deref_mut() {
+                Some(tp) => {
+                    let sfx_mid = sfx.clone();
+                    let (out, mlp) = e.mlp.forward_train_residual(rec, &hn2, &sfx)?;
+                    sfx = out;
+                    tp.layers.push(ExpertLayerTape {
+                        layer: l,
+                        sfx_in,
+                        n1: hn,
+                        proj,
+                        att,
+                        stats: stats.expect("kept when training"),
+                        sfx_mid,
+                        mlp,
+                    });
+                }
+                None => sfx = e.mlp.forward(rec, &hn2, Epilogue::residual(&sfx))?,
+            }
             if let Some(c) = capture.as_deref_mut() {
                 c.push(sfx.clone());
             }
@@ -647,6 +800,10 @@ impl SmolVla {
         let out = self.expert_norm.forward(rec, &sfx)?;
         if let Some(c) = capture.as_deref_mut() {
             c.push(out.clone());
+        }
+        if let Some(tp) = tape {
+            tp.last = Some(sfx);
+            tp.normed = Some(out.clone());
         }
         let v = self.action_out.forward(rec, &out, Epilogue::default())?;
         Ok(v)
@@ -670,7 +827,7 @@ impl SmolVla {
     pub fn probe_velocity(&self, x: &SmolVlaBatch, t: f32) -> Result<(Vec<f32>, Vec<Vec<f32>>)> {
         let c = &self.config;
         let mut rec = self.ctx.recorder("smolvla probe");
-        let p = self.record_prefix(&mut rec, x)?;
+        let p = self.record_prefix(&mut rec, x, None)?;
         let xt = self
             .ctx
             .upload_f32(&[x.batch, c.chunk, c.max_action_dim], x.noise)?;
@@ -681,6 +838,7 @@ impl SmolVla {
             &xt,
             &vec![t; x.batch],
             Some(&mut points),
+            None,
         )?;
         let rv = rec.read(&v);
         let rp: Vec<_> = points.iter().map(|t| rec.read(t)).collect();
@@ -701,30 +859,12 @@ impl SmolVla {
     /// step is masked (../shared/spec/models.md §4.1).
     pub fn flow_loss(&self, x: &SmolVlaBatch, actions: &[f32], time: &[f32]) -> Result<f64> {
         let c = &self.config;
-        let (b, ch, ad, pd) = (x.batch, c.chunk, c.action_dim, c.max_action_dim);
-        if actions.len() != b * ch * ad || time.len() != b {
-            return Err(input_err(
-                "training batch",
-                format!(
-                    "{} action values and {} times for batch {b} of ({ch}, {ad}) chunks",
-                    actions.len(),
-                    time.len()
-                ),
-            ));
-        }
-        let mut a = vec![0f32; b * ch * pd];
-        for (row, src) in a.chunks_mut(pd).zip(actions.chunks(ad)) {
-            row[..ad].copy_from_slice(src);
-        }
-        let (mut xt, mut u) = (vec![0f32; a.len()], vec![0f32; a.len()]);
-        for (k, (&eps, &av)) in x.noise.iter().zip(&a).enumerate() {
-            let t = time[k / (ch * pd)];
-            xt[k] = t * eps + (1.0 - t) * av;
-            u[k] = eps - av;
-        }
+        let (xt, u) = self.flow_targets(x, actions, time)?;
         let mut rec = self.ctx.recorder("smolvla loss");
-        let p = self.record_prefix(&mut rec, x)?;
-        let xt = self.ctx.upload_f32(&[b, ch, pd], &xt)?;
+        let p = self.record_prefix(&mut rec, x, None)?;
+        let xt = self
+            .ctx
+            .upload_f32(&[x.batch, c.chunk, c.max_action_dim], &xt)?;
         let v = self.velocity(&mut rec, &p.memory, &xt, time)?;
         let r = rec.read(&v);
         rec.submit();
@@ -740,11 +880,56 @@ impl SmolVla {
         Ok(sum / v.len() as f64)
     }
 
+    /// The flow-matching pair of a training batch: x_t = t·ε + (1 − t)·a and u = ε − a, the
+    /// actions padded with zeros to max_action_dim, (B, chunk, max_action_dim) each.
+    fn flow_targets(
+        &self,
+        x: &SmolVlaBatch,
+        actions: &[f32],
+        time: &[f32],
+    ) -> Result<(Vec<f32>, Vec<f32>)> {
+        let c = &self.config;
+        let (b, ch, ad, pd) = (x.batch, c.chunk, c.action_dim, c.max_action_dim);
+        if actions.len() != b * ch * ad || time.len() != b {
+            return Err(input_err(
+                "training batch",
+                format!(
+                    "{} action values and {} times for batch {b} of ({ch}, {ad}) chunks",
+                    actions.len(),
+                    time.len()
+                ),
+            ));
+        }
+        let mut a = vec![0f32; b * ch * pd];
+        for (row, src) in a.chunks_mut(pd).zip(actions.chunks(ad)) {
+            row[..ad].copy_from_slice(src);
+        }
+        if x.noise.len() != a.len() {
+            return Err(input_err(
+                "noise",
+                format!("{} values, expected {}", x.noise.len(), a.len()),
+            ));
+        }
+        let (mut xt, mut u) = (vec![0f32; a.len()], vec![0f32; a.len()]);
+        for (k, (&eps, &av)) in x.noise.iter().zip(&a).enumerate() {
+            let t = time[k / (ch * pd)];
+            xt[k] = t * eps + (1.0 - t) * av;
+            u[k] = eps - av;
+        }
+        Ok((xt, u))
+    }
+
     /// `sample_actions`: the action chunk for `x` (normalised), recorded as one submit;
     /// `trace` also reads back the intermediates.
     /// Records the prefix (vision, language, state through the VLM) and what the expert reads
     /// of it.
-    fn record_prefix(&self, rec: &mut engine::Recorder, x: &SmolVlaBatch) -> Result<Prefixed> {
+    /// With a tape, also what the backward needs (train.rs).
+    fn record_prefix(
+        &self,
+        rec: &mut engine::Recorder,
+        x: &SmolVlaBatch,
+        mut tape: Option<&mut PrefixTape>,
+    ) -> Result<Prefixed> {
         self.check(x)?;
         let c = &self.config;
         let t = &c.text;
@@ -772,7 +957,8 @@ impl SmolVla {
         if let (Some(g), Some(t)) = (&self.gsr, &x.text) {
             let feats = ctx.upload_f32(&[b, t.len, g.text_width], t.features)?;
             let mask = ctx.upload_u32(&[b, t.len], t.mask)?;
-            lang = g.forward(rec, &lang, &feats, &mask)?;
+            let slot = tape.as_deref_mut().map(|t| &mut t.grounding);
+            lang = g.forward(rec, &lang, &feats, &mask, slot)?;
         }
         parts.push(lang);
         let mut state = vec![0f32; b * c.max_state_dim];
@@ -781,6 +967,9 @@ impl SmolVla {
                 .copy_from_slice(&x.state[i * c.state_dim..][..c.state_dim]);
         }
         let state = ctx.upload_f32(&[b, c.max_state_dim], &state)?;
+        if let Some(tp) = tape.as_deref_mut() {
+            tp.state = Some(state.clone());
+        }
         let state = self
             .state_proj
             .forward(rec, &state, Epilogue::default())?
@@ -822,74 +1011,73 @@ impl SmolVla {
 
         // ---- the VLM over the prefix, caching each layer's K/V
         let qkv_w = qd + 2 * kvd;
-        let scale = 1.0 / (hd as f32).sqrt();
         let mut caches: Vec<Tensor> = Vec::with_capacity(c.vlm_layers);
         for (l, layer) in self.vlm.iter().enumerate() {
             let hn = layer.norm1.forward(rec, &h)?;
             let qkv = layer.q.forward(rec, &hn, Epilogue::default())?; // (B, Lp, qkv_w)
             ops::rope(rec, &qkv, &rope_prefix, hq + kv, hd, 0, qkv_w)?;
             caches.push(qkv.clone());
+            let mut layer_tape = tape.as_ref().map(|_| VlmLayerTape {
+                h: h.clone(),
+                n1: hn.clone(),
+                qkv: qkv.clone(),
+                rest: None,
+            });
             if l + 1 == c.vlm_layers {
+                if let (Some(tp), Some(t)) = (tape.as_deref_mut(), layer_tape.take()) {
+                    tp.layers.push(t);
+                }
                 break; // the last layer's output is unused: only its K/V are read
             }
             let att = ctx.empty(&[b, lp, qd], DType::F32)?;
-            let view = |off: usize| View {
-                tensor: &qkv,
-                offset: off,
-                row_stride: qkv_w,
-                batch_stride: lp * qkv_w,
+            // the softmax statistics of both attentions, kept when training
+            let stats = if tape.is_some() {
+                Some((
+                    ctx.empty(&[b, hq, lp - 1, 2], DType::F32)?,
+                    ctx.empty(&[b, hq, 1, 2], DType::F32)?,
+                ))
+            } else {
+                None
             };
-            // image and language rows attend the image and language keys (not the state)
-            ops::attention_into(
-                rec,
-                &AttentionSpec {
-                    batch: b,
-                    lq: lp - 1,
-                    lk: lp - 1,
-                    heads: hq,
-                    kv_heads: kv,
-                    head_dim: hd,
-                    q: view(0),
-                    k: view(qd),
-                    v: view(qd + kvd),
-                    scale,
-                    bias: None,
-                    key_mask: Some(&no_state_t),
-                    causal: false,
-                },
-                View::contiguous(&att),
-            )?;
-            // the state row attends every valid key
-            ops::attention_into(
-                rec,
-                &AttentionSpec {
-                    batch: b,
-                    lq: 1,
-                    lk: lp,
-                    heads: hq,
-                    kv_heads: kv,
-                    head_dim: hd,
-                    q: View {
-                        offset: (lp - 1) * qkv_w,
-                        ..view(0)
-                    },
-                    k: view(qd),
-                    v: view(qd + kvd),
-                    scale,
-                    bias: None,
-                    key_mask: Some(&pad_t),
-                    causal: false,
-                },
-                View {
-                    tensor: &att,
-                    offset: (lp - 1) * qd,
-                    row_stride: qd,
-                    batch_stride: lp * qd,
-                },
-            )?;
+            let attend = |rec: &mut engine::Recorder,
+                          spec: &AttentionSpec,
+                          out: View,
+                          st: Option<&Tensor>|
+             -> Result<()> {
+                match st {
+                    Some(st) => ops::attention_with_stats_into(rec, spec, out, st)?,
+                    None => ops::attention_into(rec, spec, out)?,
+                }
+                Ok(())
+            };
+            let [(rows, rows_out), (state_row, state_out)] =
+                prefix_attentions(c, &qkv, &att, b, lp, &no_state_t, &pad_t);
+            attend(rec, &rows, rows_out, stats.as_ref().map(|s| &s.0))?;
+            attend(rec, &state_row, state_out, stats.as_ref().map(|s| &s.1))?;
             h = layer.o.forward(rec, &att, Epilogue::residual(&h))?;
             let hn = layer.norm2.forward(rec, &h)?;
-            h = layer.mlp.forward(rec, &hn, Epilogue::residual(&h))?;
+            match (tape.as_deref_mut(), layer_tape, stats) {
+                (Some(tp), Some(mut t), Some(stats)) => {
+                    let h_mid = h.clone();
+                    let (out, mlp) = layer.mlp.forward_train_residual(rec, &hn, &h)?;
+                    h = out;
+                    t.rest = Some(train::VlmLayerRest {
+                        att,
+                        stats,
+                        h_mid,
+                        mlp,
+                    });
+                    tp.layers.push(t);
+                }
+                _ => h = layer.mlp.forward(rec, &hn, Epilogue::residual(&h))?,
+            }
+        }
+        if let Some(tp) = tape.as_deref_mut() {
+            tp.rope = Some(rope_prefix.clone());
+            tp.no_state = Some(no_state_t.clone());
+            tp.pad = Some(pad_t.clone());
+            tp.image_tokens = n_img;
+            tp.tokens_len = lt;
         }
 
         // ---- per control step: the expert's view of the prefix K/V
@@ -1008,7 +1196,7 @@ impl SmolVla {
             vision: vision_out,
             prefix,
             caches,
-        } = self.record_prefix(&mut rec, x)?;
+        } = self.record_prefix(&mut rec, x, None)?;
         let (lp, ch) = (memory.prefix_len, c.chunk);
 
         // ---- Euler steps
