@@ -69,7 +69,10 @@ struct RunArgs {
 struct GradArgs {
     #[arg(long)]
     policy: PathBuf,
-    /// The batch (safetensors): vis, text, text_mask, state, actions, noise, t[, action_is_pad].
+    /// The batch (safetensors). ParaVLA: vis, text, text_mask, state, actions, noise, t
+    /// [, action_is_pad]; SmolVLA: lerobot's keys (observation.images.*, observation.state,
+    /// observation.language.tokens/attention_mask, action, noise, time[, text_features,
+    /// text_mask]) (docs/training.md).
     #[arg(long)]
     batch: PathBuf,
     /// Where `loss` and `grad.<name>` are written (safetensors).

@@ -150,6 +150,120 @@ fn train_grad_matches_a_jax_float64_reference() {
     );
 }
 
+/// `train grad` on a SmolVLA checkpoint (GSR on the tiny_b fixture) takes lerobot's batch
+/// keys and gives lerobot's loss and gradients (`SmolVLAPolicy.forward(batch, noise, time)`,
+/// train_expert_only; models/tests/fixtures/smolvla, written by
+/// tests/reference/smolvla_fixture.py).
+#[test]
+fn train_grad_of_a_smolvla_checkpoint_matches_lerobot() {
+    let dir =
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("models/tests/fixtures/smolvla/tiny_b_gsr");
+    let bytes = st::read(&dir.join("io.safetensors"));
+    let io = SafeTensors::deserialize(&bytes).unwrap();
+    let d = tmp("smolvla-grad");
+    let batch = d.join("batch.safetensors");
+    let f = |name: &str| Data::F32(st::f32s(&io, name));
+    st::write(
+        &batch,
+        vec![
+            (
+                "observation.images.image",
+                st::shape(&io, "image"),
+                f("image"),
+            ),
+            (
+                "observation.images.image2",
+                st::shape(&io, "image2"),
+                f("image2"),
+            ),
+            ("observation.state", st::shape(&io, "state"), f("state")),
+            (
+                "observation.language.tokens",
+                st::shape(&io, "lang_tokens"),
+                Data::I64(st::i64s(&io, "lang_tokens")),
+            ),
+            (
+                "observation.language.attention_mask",
+                st::shape(&io, "lang_mask"),
+                Data::U8(st::u8s(&io, "lang_mask")),
+            ),
+            (
+                "action",
+                st::shape(&io, "train_actions"),
+                f("train_actions"),
+            ),
+            ("noise", st::shape(&io, "train_noise"), f("train_noise")),
+            ("time", st::shape(&io, "train_time"), f("train_time")),
+            (
+                "text_features",
+                st::shape(&io, "text_features"),
+                f("text_features"),
+            ),
+            (
+                "text_mask",
+                st::shape(&io, "text_mask"),
+                Data::U8(st::u8s(&io, "text_mask")),
+            ),
+        ],
+        None,
+    );
+    let grads = d.join("grads.safetensors");
+    let policy = dir.join("policy");
+    let args = [
+        "train",
+        "grad",
+        "--policy",
+        policy.to_str().unwrap(),
+        "--batch",
+        batch.to_str().unwrap(),
+        "--out",
+        grads.to_str().unwrap(),
+    ];
+    let out = ok(&cli().output(&args));
+    assert!(out.contains("gradients written"), "{out}");
+    let gb = st::read(&grads);
+    let got = SafeTensors::deserialize(&gb).unwrap();
+    let loss = st::f32s(&got, "loss")[0];
+    let want = st::f32s(&io, "loss")[0];
+    assert!(
+        (loss - want).abs() / want < 1e-5,
+        "loss {loss} vs lerobot's {want}"
+    );
+    let names: Vec<&str> = io
+        .names()
+        .into_iter()
+        .filter(|n| n.starts_with("grad."))
+        .collect();
+    assert!(names.iter().any(|n| n.contains("gsr.gate")) && names.len() > 30);
+    for name in names {
+        let (g, w) = (st::f32s(&got, name), st::f32s(&io, name));
+        assert_eq!(st::shape(&got, name), st::shape(&io, name), "{name}");
+        let scale = w.iter().fold(0f32, |m, x| m.max(x.abs()));
+        let err = g
+            .iter()
+            .zip(&w)
+            .fold(0f32, |m, (a, b)| m.max((a - b).abs()));
+        assert!(err <= 1e-3 * scale, "{name}: {err} of max {scale}");
+    }
+
+    // a batch without the grounding's text features is named
+    let without: Vec<(&str, Vec<usize>, Data)> = ["image", "image2", "state"]
+        .iter()
+        .zip([
+            "observation.images.image",
+            "observation.images.image2",
+            "observation.state",
+        ])
+        .map(|(k, name)| (name, st::shape(&io, k), f(k)))
+        .collect();
+    st::write(&batch, without, None);
+    let err = cli().fails(&args);
+    assert!(
+        err.contains("batch.safetensors") && err.contains("observation.language.tokens"),
+        "{err}"
+    );
+}
+
 /// The control of the mini reproduction: a BERT text encoder trained from scratch with the
 /// expert. `train grad` with token ids differentiates through it; the JAX reference runs
 /// transformers' BertModel equations on the same ids.

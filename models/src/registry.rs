@@ -14,20 +14,23 @@ use crate::smolvla::SmolVlaPolicy;
 /// The model types a checkpoint folder may hold (ParaVLA's `model_type`; lerobot's `type`).
 pub const MODEL_TYPES: &[&str] = &["paravla", "smolvla"];
 
+/// The model type a checkpoint folder's config.json names (`model_type`, or lerobot's
+/// `type`); None where it names none or cannot be read (the model's own loader then reports
+/// the file and field).
+pub fn model_type(dir: &Path) -> Option<String> {
+    let json = std::fs::read_to_string(dir.join("config.json"))
+        .ok()
+        .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())?;
+    json["model_type"]
+        .as_str()
+        .or_else(|| json["type"].as_str())
+        .map(String::from)
+}
+
 /// Loads the policy a checkpoint folder holds.
 pub fn load_policy(ctx: &Context, dir: &Path) -> Result<Box<dyn Policy>> {
     let cfg = dir.join("config.json");
-    // an unreadable config is reported by the model's own loader, which names the field
-    let json = std::fs::read_to_string(&cfg)
-        .ok()
-        .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok());
-    let model_type = json.as_ref().and_then(|v| {
-        v["model_type"]
-            .as_str()
-            .or_else(|| v["type"].as_str())
-            .map(String::from)
-    });
-    match model_type.as_deref() {
+    match model_type(dir).as_deref() {
         Some("paravla") | None => Ok(Box::new(ParaVla::load(ctx, dir)?)),
         Some("smolvla") => Ok(Box::new(SmolVlaPolicy::load(ctx, dir)?)),
         Some(other) => Err(file_err(

@@ -48,12 +48,149 @@ fn tensor(
     Ok((bytemuck::pod_collect_to_vec(t.data()), t.shape().to_vec()))
 }
 
-/// The loss and the gradients of the policy folder's expert on the batch file.
+/// Integer-valued tensors (token ids, masks) as i64, from any integer, bool or f32 dtype.
+fn integers(
+    file: &str,
+    st: &SafeTensors<'_>,
+    name: &str,
+    rank: usize,
+) -> Result<(Vec<i64>, Vec<usize>)> {
+    use safetensors::Dtype;
+    let t = st
+        .tensor(name)
+        .map_err(|_| file_err(file, format!("tensor `{name}` is missing")))?;
+    if t.shape().len() != rank {
+        return Err(file_err(
+            file,
+            format!("tensor `{name}` is {:?}; expected rank {rank}", t.shape()),
+        ));
+    }
+    let d = t.data();
+    let v: Vec<i64> = match t.dtype() {
+        Dtype::I64 => bytemuck::pod_collect_to_vec(d),
+        Dtype::I32 => bytemuck::pod_collect_to_vec::<u8, i32>(d)
+            .into_iter()
+            .map(i64::from)
+            .collect(),
+        Dtype::U8 | Dtype::BOOL => d.iter().map(|&x| x as i64).collect(),
+        Dtype::F32 => {
+            let f: Vec<f32> = bytemuck::pod_collect_to_vec(d);
+            if let Some(x) = f.iter().find(|x| x.fract() != 0.0 || !x.is_finite()) {
+                return Err(file_err(
+                    file,
+                    format!("tensor `{name}` holds {x}, not an integer"),
+                ));
+            }
+            f.into_iter().map(|x| x as i64).collect()
+        }
+        other => {
+            return Err(file_err(
+                file,
+                format!("tensor `{name}` is {other:?}; expected I64, I32, U8, BOOL or F32"),
+            ))
+        }
+    };
+    Ok((v, t.shape().to_vec()))
+}
+
+/// SmolVLA's batch as lerobot 0.4.4's `SmolVLAPolicy.forward(batch, noise, time)` takes it
+/// after its processor (docs/training.md, "SmolVLA"): per camera of the config
+/// `observation.images.<name>` (N, 3, H, W) f32 in [0, 1]; `observation.state` (N, state_dim)
+/// normalised; `observation.language.tokens` and `observation.language.attention_mask`
+/// (N, L) (any integer dtype); `action` (N, chunk, action_dim) normalised; `noise` (N, chunk,
+/// max_action_dim); `time` (N); GSR and Native+T5 also `text_features` (N, Lt, Dt) and
+/// `text_mask` (N, Lt).
+fn smolvla(ctx: &Context, policy: &Path, batch: &Path) -> Result<(f64, Vec<NamedTensor>)> {
+    let p = models::smolvla::SmolVla::load(ctx, policy)?;
+    let c = &p.config;
+    let file = batch.display().to_string();
+    let bytes = std::fs::read(batch).map_err(|e| file_err(&file, e))?;
+    let st = SafeTensors::deserialize(&bytes).map_err(|e| file_err(&file, e))?;
+    let mut images = Vec::new();
+    let mut size = None;
+    for cam in &c.cameras {
+        let (img, s) = tensor(&file, &st, cam, 4)?;
+        if s[1] != 3 || size.is_some_and(|z| z != (s[0], s[2], s[3])) {
+            return Err(file_err(
+                &file,
+                format!("tensor `{cam}` is {s:?}; every camera is (N, 3, H, W) of one size"),
+            ));
+        }
+        size = Some((s[0], s[2], s[3]));
+        images.push(img);
+    }
+    let (n, h, w) = size.ok_or_else(|| file_err(policy.display(), "the policy has no camera"))?;
+    let (state, _) = tensor(&file, &st, "observation.state", 2)?;
+    let (tokens, ts) = integers(&file, &st, "observation.language.tokens", 2)?;
+    let (mask, ms) = integers(&file, &st, "observation.language.attention_mask", 2)?;
+    if ms != ts || ts[0] != n {
+        return Err(file_err(
+            &file,
+            format!("the language tokens {ts:?} and mask {ms:?} are not (N = {n}, L) both"),
+        ));
+    }
+    let (actions, _) = tensor(&file, &st, "action", 3)?;
+    let (noise, _) = tensor(&file, &st, "noise", 3)?;
+    let (time, _) = tensor(&file, &st, "time", 1)?;
+    let text = if st.names().iter().any(|k| *k == "text_features") {
+        let (f, fs) = tensor(&file, &st, "text_features", 3)?;
+        let (m, mshape) = integers(&file, &st, "text_mask", 2)?;
+        if mshape != fs[..2] {
+            return Err(file_err(
+                &file,
+                format!("`text_mask` is {mshape:?}, the features {fs:?}"),
+            ));
+        }
+        Some((
+            f,
+            m.iter().map(|&x| (x != 0) as u32).collect::<Vec<_>>(),
+            fs[1],
+        ))
+    } else {
+        None
+    };
+    let as_ids = |v: &[i64], name: &str| -> Result<Vec<u32>> {
+        v.iter()
+            .map(|&x| u32::try_from(x).map_err(|_| file_err(&file, format!("`{name}` holds {x}"))))
+            .collect()
+    };
+    let tokens = as_ids(&tokens, "observation.language.tokens")?;
+    let mask: Vec<u32> = mask.iter().map(|&x| (x != 0) as u32).collect();
+    let x = models::smolvla::SmolVlaBatch {
+        batch: n,
+        images: images.iter().map(|v| v.as_slice()).collect(),
+        image_size: (h, w),
+        state: &state,
+        tokens: &tokens,
+        token_mask: &mask,
+        tokens_len: ts[1],
+        noise: &noise,
+        text: text
+            .as_ref()
+            .map(|(f, m, l)| models::smolvla::TextFeatures {
+                features: f,
+                mask: m,
+                len: *l,
+            }),
+        grounding_off: false,
+    };
+    let (loss, mut grads) = p.loss_and_gradients(&x, &actions, &time)?;
+    for g in &mut grads {
+        g.name = format!("grad.{}", g.name);
+    }
+    Ok((loss, grads))
+}
+
+/// The loss and the gradients of the policy folder's trainable tensors on the batch file
+/// (ParaVLA's expert, or SmolVLA's in lerobot's batch format).
 pub fn loss_and_gradients(
     ctx: &Context,
     policy: &Path,
     batch: &Path,
 ) -> Result<(f64, Vec<NamedTensor>)> {
+    if models::registry::model_type(policy).as_deref() == Some("smolvla") {
+        return smolvla(ctx, policy, batch);
+    }
     let (cfg, expert, norm) = models::paravla::load_expert(ctx, policy, true)?;
     let c = expert.config.clone();
     let file = batch.display().to_string();
