@@ -75,7 +75,7 @@ pub struct SubspaceArgs {
     /// A policy that declares feature points (a ParaVLA checkpoint folder).
     #[arg(long)]
     policy: String,
-    /// Output folder: subspace.json, subspace.md, directions.safetensors.
+    /// Output folder: subspace.json, subspace.md, subspace.svg, directions.safetensors.
     #[arg(long)]
     out: PathBuf,
     /// The feature point (default: the policy's first; ParaVLA: text).
@@ -105,7 +105,7 @@ pub struct PatchArgs {
     /// A policy that declares patch points (a ParaVLA checkpoint folder).
     #[arg(long)]
     policy: String,
-    /// Output folder: patch.json, patch.md.
+    /// Output folder: patch.json, patch.md, patch.svg.
     #[arg(long)]
     out: PathBuf,
     /// Init states of the test cases (Goal-100: 0-9), as A-B or a comma list.
@@ -347,6 +347,7 @@ fn patch(a: PatchArgs) -> Result<()> {
         serde_json::to_string_pretty(&report)? + "\n",
     )?;
     std::fs::write(a.out.join("patch.md"), &md)?;
+    std::fs::write(a.out.join("patch.svg"), probe::patch_svg(&scores))?;
     eprintln!("patching of {} -> {}", policy.id(), a.out.display());
     Ok(())
 }
@@ -432,6 +433,7 @@ fn subspace(a: SubspaceArgs) -> Result<()> {
         serde_json::to_string_pretty(&report)? + "\n",
     )?;
     std::fs::write(a.out.join("subspace.md"), &md)?;
+    std::fs::write(a.out.join("subspace.svg"), subspace::subspace_svg(&s))?;
     let meta = HashMap::from([
         ("policy".to_string(), policy.id()),
         ("point".to_string(), s.point.clone()),

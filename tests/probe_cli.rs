@@ -237,6 +237,8 @@ fn probe_patch_is_exact_at_the_identity_and_the_whole_route() {
     assert!(std::fs::read_to_string(out.join("patch.md"))
         .unwrap()
         .contains("| block1.text_kv |"));
+    let svg = std::fs::read_to_string(out.join("patch.svg")).unwrap();
+    assert!(svg.contains("<rect") && svg.contains(">block1.text_kv</text>"));
     let o = in_scene(&[
         "probe",
         "patch",
@@ -342,6 +344,8 @@ fn probe_subspace_matches_numpy_and_is_exact_without_removal() {
     assert!(std::fs::read_to_string(out.join("subspace.md"))
         .unwrap()
         .contains("| wording | 4 | 10 |"));
+    let svg = std::fs::read_to_string(out.join("subspace.svg")).unwrap();
+    assert!(svg.contains("<rect") && svg.contains(">wording</text>"));
     let err = |o: std::process::Output| String::from_utf8_lossy(&o.stderr).to_string();
     // closed loop: the episode runs under its fold's directions, a run of its own
     let results = d.join("removed.jsonl");

@@ -761,8 +761,8 @@ pub fn depth_svg(points: &[(String, Scores)]) -> String {
     }
     type Series = (&'static str, &'static str, fn(&Scores) -> f64);
     let series: [Series; 2] = [
-        ("R", "#b54a4a", |s| s.r),
-        ("Retrieval@1", "#4a78b5", |s| s.retrieval_at_1),
+        ("R", RED, |s| s.r),
+        ("Retrieval@1", BLUE, |s| s.retrieval_at_1),
     ];
     for (metric, colour, get) in series {
         let line: Vec<String> = hidden
@@ -796,9 +796,146 @@ pub fn depth_svg(points: &[(String, Scores)]) -> String {
     s + "</svg>\n"
 }
 
+/// One series of a [`bars_svg`] chart: its name, colour and one value per category.
+pub struct BarSeries<'a> {
+    pub name: &'a str,
+    pub colour: &'a str,
+    pub values: Vec<f64>,
+}
+
+/// A grouped bar chart (SVG): one group of bars per category, one bar per series, the value
+/// axis spanning 0 and every finite value; non-finite values draw no bar.
+pub fn bars_svg(title: &str, categories: &[String], series: &[BarSeries<'_>]) -> String {
+    let (w, h, pad, bottom) = (640.0, 340.0, 50.0, 80.0);
+    let finite = || {
+        series
+            .iter()
+            .flat_map(|s| s.values.iter().copied().filter(|v| v.is_finite()))
+    };
+    let lo = finite().fold(0.0f64, f64::min);
+    let hi = finite().fold(0.0f64, f64::max);
+    let (lo, hi) = if hi - lo < 1e-12 {
+        (lo, lo + 1.0)
+    } else {
+        (lo, hi)
+    };
+    let y = |v: f64| pad + (h - pad - bottom) * (hi - v) / (hi - lo);
+    let slot = (w - 2.0 * pad) / categories.len().max(1) as f64;
+    let bar = slot * 0.8 / series.len().max(1) as f64;
+    let mut s = format!(
+        "<svg xmlns=\"http://www.w3.org/2000/svg\" width=\"{w}\" height=\"{h}\" font-family=\"sans-serif\" font-size=\"11\">\n"
+    );
+    let legend: Vec<String> = series
+        .iter()
+        .map(|b| format!("{} ({})", b.name, b.colour_name()))
+        .collect();
+    s += &format!(
+        "<text x=\"{pad}\" y=\"20\">{title}: {}</text>\n",
+        legend.join(", ")
+    );
+    s += &format!(
+        "<line x1=\"{pad}\" y1=\"{:.1}\" x2=\"{:.1}\" y2=\"{:.1}\" stroke=\"#888\"/>\n",
+        y(0.0),
+        w - pad,
+        y(0.0)
+    );
+    for v in [lo, hi] {
+        s += &format!("<text x=\"4\" y=\"{:.1}\">{v:.3}</text>\n", y(v) + 4.0);
+    }
+    for (i, cat) in categories.iter().enumerate() {
+        let x0 = pad + i as f64 * slot + slot * 0.1;
+        for (j, b) in series.iter().enumerate() {
+            let v = b.values.get(i).copied().unwrap_or(f64::NAN);
+            if !v.is_finite() {
+                continue;
+            }
+            let (top, bot) = (y(v.max(0.0)), y(v.min(0.0)));
+            s += &format!(
+                "<rect x=\"{:.1}\" y=\"{top:.1}\" width=\"{:.1}\" height=\"{:.1}\" fill=\"{}\"><title>{cat} {}: {v:.4}</title></rect>\n",
+                x0 + j as f64 * bar,
+                bar * 0.95,
+                (bot - top).max(0.5),
+                b.colour,
+                b.name
+            );
+        }
+        let (lx, ly) = (x0, h - bottom + 14.0);
+        s += &format!(
+            "<text x=\"{lx:.1}\" y=\"{ly:.1}\" transform=\"rotate(30 {lx:.1} {ly:.1})\">{cat}</text>\n"
+        );
+    }
+    s + "</svg>\n"
+}
+
+impl BarSeries<'_> {
+    fn colour_name(&self) -> &'static str {
+        match self.colour {
+            RED => "red",
+            BLUE => "blue",
+            GREY => "grey",
+            GREEN => "green",
+            _ => "see bars",
+        }
+    }
+}
+
+/// The probes' figure colours.
+pub const RED: &str = "#b54a4a";
+pub const BLUE: &str = "#4a78b5";
+pub const GREY: &str = "#8a8a8a";
+pub const GREEN: &str = "#4a9a5a";
+
+/// `probe patch`'s figure: recovery (canonical → paraphrase) and task control (wrong →
+/// canonical) per patch point.
+pub fn patch_svg(scores: &[PatchScores]) -> String {
+    let points: Vec<String> = scores.iter().map(|s| s.point.clone()).collect();
+    bars_svg(
+        "Activation patching on Goal-100",
+        &points,
+        &[
+            BarSeries {
+                name: "recovery",
+                colour: RED,
+                values: scores.iter().map(|s| s.recovery).collect(),
+            },
+            BarSeries {
+                name: "task control",
+                colour: BLUE,
+                values: scores.iter().map(|s| s.task_control).collect(),
+            },
+        ],
+    )
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// One bar per finite value, zero inside the axis, labels for every category.
+    #[test]
+    fn bar_charts_draw_every_finite_value() {
+        let cats = vec!["a".to_string(), "b".to_string(), "c".to_string()];
+        let svg = bars_svg(
+            "t",
+            &cats,
+            &[
+                BarSeries {
+                    name: "x",
+                    colour: RED,
+                    values: vec![0.5, -0.25, f64::NAN],
+                },
+                BarSeries {
+                    name: "y",
+                    colour: BLUE,
+                    values: vec![1.0, 0.0, 2.0],
+                },
+            ],
+        );
+        assert_eq!(svg.matches("<rect").count(), 5);
+        assert!(svg.contains("x (red), y (blue)") && svg.contains(">c</text>"));
+        assert!(svg.contains("a x: 0.5000") && svg.contains("b x: -0.2500"));
+        assert!(svg.trim_end().ends_with("</svg>"));
+    }
 
     /// M cases, K = 3, C = 1, A = 2 from explicit chunks.
     fn arrays(

@@ -114,6 +114,27 @@ pub struct Subspace {
 
 pub const CONDITIONS: [&str; 4] = ["none", "wording", "random", "task"];
 
+/// `probe subspace`'s figure: per removal condition, the action gap, the canonical shift and
+/// the feature shift left.
+pub fn subspace_svg(s: &Subspace) -> String {
+    use crate::probe::{bars_svg, BarSeries, BLUE, GREY, RED};
+    let conditions: Vec<String> = s.scores.iter().map(|c| c.condition.clone()).collect();
+    let series = |name, colour, get: fn(&ConditionScores) -> f64| BarSeries {
+        name,
+        colour,
+        values: s.scores.iter().map(get).collect(),
+    };
+    bars_svg(
+        &format!("Wording subspace at {}", s.point),
+        &conditions,
+        &[
+            series("action gap", RED, |c| c.gap),
+            series("canonical shift", GREY, |c| c.shift),
+            series("feature shift left", BLUE, |c| c.left),
+        ],
+    )
+}
+
 /// The k leading eigenvectors (largest eigenvalue first) of the symmetric `s` (d × d), and the
 /// share of the trace they hold.
 pub fn leading_eigenvectors(s: &DMatrix<f64>, k: usize) -> (Vec<Vec<f64>>, f64) {
