@@ -28,7 +28,8 @@ enum TrainCommand {
 
 #[derive(Args)]
 struct RunArgs {
-    /// The initial checkpoint folder (`paravla init paravla`).
+    /// The initial checkpoint folder (`paravla init paravla`, or a SmolVLA one in lerobot's
+    /// layout: `paravla init smolvla`).
     #[arg(long, required = true)]
     policy: Option<PathBuf>,
     /// A demonstrations folder (`paravla demos record`).
@@ -181,13 +182,20 @@ fn train(a: RunArgs) -> Result<()> {
     })?;
     bar.finish_and_clear();
     let fmt = |l: Option<f64>| l.map_or("-".into(), |l| format!("{l:.5}"));
+    // a SmolVLA run caches no features
+    let features = if s.encoded + s.reused > 0 {
+        format!(
+            "; frozen features of {} episodes encoded, {} from the cache",
+            s.encoded, s.reused
+        )
+    } else {
+        String::new()
+    };
     println!(
-        "{} steps; loss {} → {}; frozen features of {} episodes encoded, {} from the cache; {}",
+        "{} steps; loss {} → {}{features}; {}",
         s.steps,
         fmt(s.first_loss),
         fmt(s.last_loss),
-        s.encoded,
-        s.reused,
         match (&s.final_dir, s.interrupted) {
             (Some(d), _) => format!("policy in {}", d.display()),
             (None, true) => format!("stopped; resume with --resume --out {}", out.display()),

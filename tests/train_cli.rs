@@ -448,6 +448,17 @@ fn records(path: &Path) -> Vec<serde_json::Value> {
 /// The chunk `paravla act` samples for step `t` of the demonstration, and the demonstrated
 /// actions from t, in units of the policy's action std.
 fn act_on_demo(policy: &Path, t: usize, dir: &Path) -> f64 {
+    let wb = st::read(&policy.join("model.safetensors"));
+    let std = st::f32s(
+        &SafeTensors::deserialize(&wb).unwrap(),
+        "normalization.action.std",
+    );
+    act_error(policy, t, dir, &std)
+}
+
+/// The mean |error| / std of `policy`'s chunk at step t of the recorded demonstration (`act`
+/// on its frames, state and instruction) against the demonstration's actions.
+fn act_error(policy: &Path, t: usize, dir: &Path, std: &[f32]) -> f64 {
     let file = std::fs::read_dir(demo().join("episodes"))
         .unwrap()
         .next()
@@ -494,14 +505,9 @@ fn act_on_demo(policy: &Path, t: usize, dir: &Path) -> f64 {
     ]));
     let ab = st::read(&out);
     let chunk = st::f32s(&SafeTensors::deserialize(&ab).unwrap(), "chunk");
-    let wb = st::read(&policy.join("model.safetensors"));
-    let std = st::f32s(
-        &SafeTensors::deserialize(&wb).unwrap(),
-        "normalization.action.std",
-    );
     let steps = action.len() / 7;
     let (mut err, mut count) = (0.0, 0);
-    for k in 0..16 {
+    for k in 0..(chunk.len() / 7).min(16) {
         if t + k >= steps {
             break;
         }
@@ -511,6 +517,101 @@ fn act_on_demo(policy: &Path, t: usize, dir: &Path) -> f64 {
         }
     }
     err / count as f64
+}
+
+/// A tiny GSR SmolVLA in lerobot's layout trains on the recorded demonstration as lerobot's
+/// train_expert_only does (the frames through the frozen VLM every step, the instruction
+/// through the frozen text encoder): the loss falls, the trained checkpoint (lerobot's layout,
+/// the data's statistics in its processors) loads and acts in the data's units, and a run
+/// resumed from its middle checkpoint writes the same records.
+#[test]
+fn a_tiny_gsr_smolvla_learns_its_demonstration_and_resumes() {
+    let d = tmp("smolvla-train");
+    let init = d.join("init");
+    ok(&cli().output(&[
+        "init",
+        "smolvla",
+        "--config",
+        "tiny",
+        "--variant",
+        "gsr",
+        "--frame",
+        "112",
+        "--out",
+        init.to_str().unwrap(),
+    ]));
+    let run = train_fast(&d, &init, 1e-3, 4, 24, 6, &["--save-every", "12"]);
+    let recs = records(&run.join("metrics.jsonl"));
+    assert_eq!(recs.len(), 24);
+    let loss = |r: &[serde_json::Value]| {
+        r.iter().map(|v| v["loss"].as_f64().unwrap()).sum::<f64>() / r.len() as f64
+    };
+    let (first, last) = (loss(&recs[..4]), loss(&recs[20..]));
+    println!("loss {first:.4} → {last:.4}");
+    assert!(last < 0.75 * first, "loss {first} → {last}");
+    // the data's action statistics, lerobot's postprocessor file
+    let fin = run.join("final");
+    let post = st::read(&fin.join("policy_postprocessor_unnormalizer_processor.safetensors"));
+    let std = st::f32s(&SafeTensors::deserialize(&post).unwrap(), "action.std");
+    assert!(std.iter().all(|s| *s > 0.0) && std.iter().any(|s| (*s - 1.0).abs() > 1e-3));
+    let (before, after) = (
+        act_error(&init, 10, &d, &std),
+        act_error(&fin, 10, &d, &std),
+    );
+    // the random checkpoint's identity statistics leave its chunk in normalised units; the
+    // trained one acts in the data's (24 steps do not make it a good policy: that takes the
+    // recipe's thousands)
+    println!("chunk error / std at step 10: {before:.3} → {after:.3}");
+    assert!(after.is_finite() && after < 3.0 && before > 10.0 * after, "{before} → {after}");
+    // resumed from step 12: the same records as the uninterrupted run
+    let cut = d.join("cut");
+    std::fs::create_dir_all(cut.join("checkpoints")).unwrap();
+    for f in ["run.json", "train.toml"] {
+        std::fs::copy(run.join(f), cut.join(f)).unwrap();
+    }
+    let src = run.join("checkpoints/step-12");
+    let dst = cut.join("checkpoints/step-12");
+    std::fs::create_dir_all(&dst).unwrap();
+    for e in std::fs::read_dir(&src).unwrap() {
+        let e = e.unwrap();
+        std::fs::copy(e.path(), dst.join(e.file_name())).unwrap();
+    }
+    let lines: Vec<String> = std::fs::read_to_string(run.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .take(12)
+        .map(|l| l.to_string() + "\n")
+        .collect();
+    std::fs::write(cut.join("metrics.jsonl"), lines.concat()).unwrap();
+    ok(&cli().output(&[
+        "train",
+        "--policy",
+        init.to_str().unwrap(),
+        "--data",
+        demo().to_str().unwrap(),
+        "--steps",
+        "24",
+        "--batch",
+        "6",
+        "--save-every",
+        "12",
+        "--out",
+        cut.to_str().unwrap(),
+        "--resume",
+        "--quiet",
+    ]));
+    let strip = |mut v: Vec<serde_json::Value>| {
+        for r in &mut v {
+            r.as_object_mut().unwrap().remove("elapsed_s");
+            r.as_object_mut().unwrap().remove("samples_per_s");
+        }
+        v
+    };
+    assert_eq!(
+        strip(records(&cut.join("metrics.jsonl"))),
+        strip(recs),
+        "the resumed run's records"
+    );
 }
 
 #[test]

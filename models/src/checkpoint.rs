@@ -138,6 +138,12 @@ impl Checkpoint {
             .map_err(|e| file_err(&p, e))
     }
 
+    /// The stored dtype of `name` (None: no such tensor, or a dtype this crate does not read).
+    pub fn dtype_of(&self, name: &str) -> Option<DType> {
+        let (v, _) = self.view(name).ok()?;
+        to_dtype(name, v.dtype(), &self.folder).ok()
+    }
+
     pub fn has(&self, name: &str) -> bool {
         self.index.contains_key(name)
     }

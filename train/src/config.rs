@@ -23,6 +23,10 @@ pub struct TrainConfig {
     /// features recomputed every step instead of cached (the control of docs/reproduction.md:
     /// a text tower trained from scratch). False: the text encoder is frozen.
     pub train_text_encoder: bool,
+    /// SmolVLA checkpoints: whose loss, `lerobot-0.4.4` (the mean over every padded action
+    /// dim, nothing masked) or `lerobot-0.6.1` (padded steps and dims left out)
+    /// (docs/models/smolvla.md). ParaVLA declares its own (docs/training.md, "The loss").
+    pub smolvla_loss: String,
     pub optimizer: OptimizerConfig,
     pub schedule: ScheduleConfig,
     pub flow: FlowConfig,
@@ -69,6 +73,7 @@ impl Default for TrainConfig {
             micro_batch: 0,
             save_every: 1_000,
             train_text_encoder: false,
+            smolvla_loss: "lerobot-0.4.4".into(),
             optimizer: OptimizerConfig::default(),
             schedule: ScheduleConfig::default(),
             flow: FlowConfig::default(),
@@ -133,6 +138,12 @@ impl TrainConfig {
             return bad(format!(
                 "micro_batch {} exceeds batch {}",
                 self.micro_batch, self.batch
+            ));
+        }
+        if models::smolvla::train::LossConvention::parse(&self.smolvla_loss).is_none() {
+            return bad(format!(
+                "smolvla_loss {:?} is not lerobot-0.4.4 or lerobot-0.6.1",
+                self.smolvla_loss
             ));
         }
         let f = &self.flow;

@@ -9,6 +9,7 @@
 //! - [`features`]: the frozen encoders' outputs, in memory or in an f16 cache on disk;
 //! - [`trainer`]: one optimiser step in one submit (forward, backward, clip, AdamW);
 //! - [`run`]: the resumable run folder behind `paravla train`;
+//! - [`smolvla`]: the same for SmolVLA checkpoints (lerobot's train_expert_only);
 //! - [`grad`]: `paravla train grad`, one batch's loss and gradients.
 
 pub mod bench;
@@ -20,6 +21,7 @@ pub mod grad;
 pub mod run;
 pub mod sampler;
 pub mod schedule;
+pub mod smolvla;
 pub mod trainer;
 
 pub use config::TrainConfig;

@@ -24,6 +24,7 @@ use crate::config::TrainConfig;
 use crate::dataset::Dataset;
 use crate::error::{file_err, invalid, Result};
 use crate::features::Features;
+use crate::smolvla::SmolVlaTrainer;
 use crate::trainer::{StepStats, Trainer};
 
 pub const FORMAT: &str = "paravla-train/1";
@@ -168,10 +169,53 @@ pub fn loss_svg(losses: &[f64]) -> String {
     s
 }
 
-fn save(t: &Trainer, dir: &Path) -> Result<()> {
+/// What trains: a ParaVLA expert over its frozen features, or a SmolVLA checkpoint.
+enum Learner {
+    ParaVla(Box<Trainer>, Features),
+    SmolVla(Box<SmolVlaTrainer>),
+}
+
+impl Learner {
+    fn step(&mut self, ds: &Dataset) -> Result<StepStats> {
+        match self {
+            Learner::ParaVla(t, f) => t.step(ds, f),
+            Learner::SmolVla(t) => t.step(ds),
+        }
+    }
+
+    fn steps(&self) -> u64 {
+        match self {
+            Learner::ParaVla(t, _) => t.step,
+            Learner::SmolVla(t) => t.step,
+        }
+    }
+
+    fn save_policy(&self, dir: &Path) -> Result<()> {
+        match self {
+            Learner::ParaVla(t, _) => t.save_policy(dir),
+            Learner::SmolVla(t) => t.save_policy(dir),
+        }
+    }
+
+    fn optimizer_tensors(&self) -> Result<Vec<models::checkpoint::NamedTensor>> {
+        match self {
+            Learner::ParaVla(t, _) => t.optimizer_tensors(),
+            Learner::SmolVla(t) => t.optimizer_tensors(),
+        }
+    }
+
+    fn restore(&mut self, optimizer: &Path, step: u64) -> Result<()> {
+        match self {
+            Learner::ParaVla(t, _) => t.restore(optimizer, step),
+            Learner::SmolVla(t) => t.restore(optimizer, step),
+        }
+    }
+}
+
+fn save(t: &Learner, seed: u64, dir: &Path) -> Result<()> {
     t.save_policy(dir)?;
     models::checkpoint::write_tensors(&dir.join("optimizer.safetensors"), &t.optimizer_tensors()?)?;
-    let state = serde_json::json!({ "format": FORMAT, "step": t.step, "seed": t.config.seed });
+    let state = serde_json::json!({ "format": FORMAT, "step": t.steps(), "seed": seed });
     write(
         &dir.join("trainer_state.json"),
         &(serde_json::to_string_pretty(&state).expect("json") + "\n"),
@@ -238,23 +282,36 @@ pub fn run(
     let policy_dir = resume_from
         .as_ref()
         .map_or(o.policy.clone(), |(_, d)| d.clone());
-    let policy = ParaVla::load_as(ctx, &policy_dir, true)?;
-    let normalization = match &resume_from {
-        Some(_) => policy.normalization.clone(),
-        None => ds.normalization(),
+    let smolvla = models::registry::model_type(&policy_dir).as_deref() == Some("smolvla");
+    let (mut t, encoded, reused) = if smolvla {
+        if c.train_text_encoder || o.feature_cache.is_some() {
+            return Err(invalid(
+                "a SmolVLA checkpoint trains without train_text_encoder or a feature cache (its frames go through the frozen VLM every step)",
+            ));
+        }
+        let t = SmolVlaTrainer::new(ctx, &policy_dir, c.clone(), &ds, resume_from.is_none())?;
+        (Learner::SmolVla(Box::new(t)), 0, 0)
+    } else {
+        let policy = ParaVla::load_as(ctx, &policy_dir, true)?;
+        let normalization = match &resume_from {
+            Some(_) => policy.normalization.clone(),
+            None => ds.normalization(),
+        };
+        let feats = Features::compute(
+            &policy,
+            &ds,
+            16,
+            o.feature_cache.as_deref(),
+            |done, total| on(Event::Features { done, total }),
+        )?;
+        on(Event::FeaturesReady {
+            encoded: feats.encoded,
+            reused: feats.reused,
+        });
+        let (encoded, reused) = (feats.encoded, feats.reused);
+        let t = Trainer::new(policy, c.clone(), normalization, ds.samples.len())?;
+        (Learner::ParaVla(Box::new(t), feats), encoded, reused)
     };
-    let feats = Features::compute(
-        &policy,
-        &ds,
-        16,
-        o.feature_cache.as_deref(),
-        |done, total| on(Event::Features { done, total }),
-    )?;
-    on(Event::FeaturesReady {
-        encoded: feats.encoded,
-        reused: feats.reused,
-    });
-    let mut t = Trainer::new(policy, c.clone(), normalization, ds.samples.len())?;
     let metrics = o.out.join("metrics.jsonl");
     let mut losses = match &resume_from {
         Some((step, dir)) => {
@@ -275,8 +332,8 @@ pub fn run(
     let start = std::time::Instant::now();
     let mut first = losses.first().copied();
     let mut interrupted = false;
-    while t.step < c.steps {
-        let s = t.step(&ds, &feats)?;
+    while t.steps() < c.steps {
+        let s = t.step(&ds)?;
         let line = metrics_record(&s, start.elapsed().as_secs_f64()).to_string() + "\n";
         log.write_all(line.as_bytes())
             .and_then(|_| log.flush())
@@ -287,14 +344,14 @@ pub fn run(
         let stopping = stop.load(Ordering::Relaxed);
         if s.step % c.save_every == 0 || s.step == c.steps || stopping {
             let dir = o.out.join("checkpoints").join(format!("step-{}", s.step));
-            save(&t, &dir)?;
+            save(&t, c.seed, &dir)?;
             write(&o.out.join("loss.svg"), &loss_svg(&losses))?;
             on(Event::Saved {
                 step: s.step,
                 dir: &dir,
             });
         }
-        if stopping && t.step < c.steps {
+        if stopping && t.steps() < c.steps {
             interrupted = true;
             break;
         }
@@ -311,12 +368,12 @@ pub fn run(
         return Err(invalid("no steps were run"));
     }
     Ok(RunSummary {
-        steps: t.step,
+        steps: t.steps(),
         first_loss: first,
         last_loss: losses.last().copied(),
         final_dir,
         interrupted,
-        encoded: feats.encoded,
-        reused: feats.reused,
+        encoded,
+        reused,
     })
 }

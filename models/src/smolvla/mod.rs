@@ -120,6 +120,8 @@ struct Grounding {
     o: Linear,
     /// g broadcast over the width (the out projection's per-column factor).
     gate: Tensor,
+    /// g itself (1,), the trained parameter ([`Grounding::refresh_gate`] broadcasts it).
+    gate_scalar: Tensor,
     heads: usize,
     text_width: usize,
 }
@@ -179,6 +181,7 @@ impl Grounding {
                 )?),
             },
             gate: ctx.upload_f32(&[width], &vec![g; width])?,
+            gate_scalar: ctx.upload_f32(&[1], &[g])?,
             heads,
             text_width,
         })
@@ -511,8 +514,15 @@ fn expert_attention<'a>(
 impl SmolVla {
     /// Loads a SmolVLA policy folder (config.json + model.safetensors in lerobot's layout).
     pub fn load(ctx: &Context, folder: &Path) -> Result<SmolVla> {
+        Self::load_as(ctx, folder, false)
+    }
+
+    /// [`SmolVla::load`], every tensor uploaded as f32 when `f32` (for training: AdamW updates
+    /// f32 weights in place).
+    pub fn load_as(ctx: &Context, folder: &Path, f32: bool) -> Result<SmolVla> {
         let config = load_config(folder)?;
         let ck = Checkpoint::open(folder)?;
+        let ck = if f32 { ck.as_f32() } else { ck };
         let prefix = ["model.", "model._orig_mod."]
             .into_iter()
             .find(|p| ck.has(&format!("{p}state_proj.weight")))

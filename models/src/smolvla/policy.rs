@@ -240,6 +240,41 @@ pub struct FloatFrames<'a> {
     pub size: (usize, usize),
 }
 
+/// A batch's host inputs after lerobot's processor ([`SmolVlaPolicy::prepare`]).
+pub struct Prepared {
+    pub batch: usize,
+    /// (B, state_dim), normalised.
+    pub state: Vec<f32>,
+    pub tokens: Vec<u32>,
+    pub token_mask: Vec<u32>,
+    pub tokens_len: usize,
+    /// The text features (B, L, width), their mask and L.
+    pub text: Option<(Vec<f32>, Vec<u32>, usize)>,
+    pub ground: bool,
+}
+
+impl Prepared {
+    /// The model's batch over `frames` with the flow noise `noise`.
+    pub fn batch<'a>(&'a self, frames: &FloatFrames<'a>, noise: &'a [f32]) -> SmolVlaBatch<'a> {
+        SmolVlaBatch {
+            batch: self.batch,
+            images: frames.images.clone(),
+            image_size: frames.size,
+            state: &self.state,
+            tokens: &self.tokens,
+            token_mask: &self.token_mask,
+            tokens_len: self.tokens_len,
+            noise,
+            text: self.text.as_ref().map(|(f, m, l)| TextFeatures {
+                features: f,
+                mask: m,
+                len: *l,
+            }),
+            grounding_off: !self.ground,
+        }
+    }
+}
+
 pub struct SmolVlaPolicy {
     pub model: SmolVla,
     pub tokenizer: SmolVlaTokenizer,
@@ -254,7 +289,12 @@ pub struct SmolVlaPolicy {
 
 impl SmolVlaPolicy {
     pub fn load(ctx: &Context, folder: &Path) -> Result<SmolVlaPolicy> {
-        let model = SmolVla::load(ctx, folder)?;
+        Self::load_as(ctx, folder, false)
+    }
+
+    /// [`SmolVlaPolicy::load`] with every weight f32 when `f32` (for training).
+    pub fn load_as(ctx: &Context, folder: &Path, f32: bool) -> Result<SmolVlaPolicy> {
+        let model = SmolVla::load_as(ctx, folder, f32)?;
         let c = &model.config;
         let processors = Processors::load(folder, c.state_dim, c.action_dim)?;
         // the tokenizer the processor names (a folder relative to the policy), else the
@@ -306,8 +346,13 @@ impl SmolVlaPolicy {
         })
     }
 
+    /// The folder the policy was loaded from.
+    pub fn folder(&self) -> &Path {
+        &self.folder
+    }
+
     /// The (square) frame side the cameras' features declare.
-    fn frame_side(&self) -> Option<usize> {
+    pub fn frame_side(&self) -> Option<usize> {
         let c = &self.model.config;
         (c.frame_size.0 == c.frame_size.1).then_some(c.frame_size.0)
     }
@@ -421,22 +466,19 @@ impl SmolVlaPolicy {
         }
     }
 
-    /// [`Self::chunks_from_frames`] with the text route reading `instructions` (or off, without
-    /// `ground`) and the native route `native` (None: the variant's), sampled (`probe` None) or
-    /// read at one velocity evaluation at time `probe` from x = noise (the probes' trace, in
-    /// normalised units) with the expert's capture points.
-    #[allow(clippy::too_many_arguments)]
-    fn run_routes(
+    /// The host inputs of B observations after lerobot's processor: the state normalised
+    /// (from the raw state, B × `state_width`, the first state_dim values the policy's), the
+    /// native route's tokens (`native`, None: the variant's: the instruction, or the neutral
+    /// prompt under GSR) and, for GSR and Native+T5 with `ground`, the text encoder's features
+    /// of `instructions`.
+    pub fn prepare(
         &mut self,
-        frames: &FloatFrames,
         raw_state: &[f32],
         state_width: usize,
         instructions: &[&str],
         native: Option<&[&str]>,
         ground: bool,
-        noise: &[f32],
-        probe: Option<f32>,
-    ) -> Result<RouteOut> {
+    ) -> Result<Prepared> {
         let c = &self.model.config;
         let b = instructions.len();
         if state_width < c.state_dim || raw_state.len() != b * state_width {
@@ -487,22 +529,36 @@ impl SmolVlaPolicy {
                 Some((flat, mask, len))
             }
         };
-        let batch = SmolVlaBatch {
+        Ok(Prepared {
             batch: b,
-            images: frames.images.clone(),
-            image_size: frames.size,
-            state: &state,
-            tokens: &tokens.ids,
-            token_mask: &tokens.mask,
+            state,
+            tokens: tokens.ids,
+            token_mask: tokens.mask,
             tokens_len: tokens.len,
-            noise,
-            text: text.as_ref().map(|(f, m, l)| TextFeatures {
-                features: f,
-                mask: m,
-                len: *l,
-            }),
-            grounding_off: !ground,
-        };
+            text,
+            ground,
+        })
+    }
+
+    /// [`Self::chunks_from_frames`] with the text route reading `instructions` (or off, without
+    /// `ground`) and the native route `native` (None: the variant's), sampled (`probe` None) or
+    /// read at one velocity evaluation at time `probe` from x = noise (the probes' trace, in
+    /// normalised units) with the expert's capture points.
+    #[allow(clippy::too_many_arguments)]
+    fn run_routes(
+        &mut self,
+        frames: &FloatFrames,
+        raw_state: &[f32],
+        state_width: usize,
+        instructions: &[&str],
+        native: Option<&[&str]>,
+        ground: bool,
+        noise: &[f32],
+        probe: Option<f32>,
+    ) -> Result<RouteOut> {
+        let p = self.prepare(raw_state, state_width, instructions, native, ground)?;
+        let c = &self.model.config;
+        let batch = p.batch(frames, noise);
         if let Some(t) = probe {
             let (v, points) = self.model.probe_velocity(&batch, t)?;
             return Ok(RouteOut::Probe(v, points));

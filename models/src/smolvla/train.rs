@@ -22,6 +22,35 @@ use crate::error::Result;
 use crate::nn::train::{silu_backward, MlpTape};
 use crate::nn::{LayerNorm, Linear};
 
+/// lerobot's SmolVLA training loss, by release (docs/models/smolvla.md, "lerobot 0.4.4
+/// against the newest release").
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub enum LossConvention {
+    /// 0.4.4: the mean of (u − v)² over (B, chunk, max_action_dim), nothing masked.
+    #[default]
+    Lerobot044,
+    /// 0.6.1: the steps past the episode's end (`action_is_pad`) and the padded action dims
+    /// left out: the sum over the remaining (step, dim < action_dim) entries over their count.
+    Lerobot061,
+}
+
+impl LossConvention {
+    pub fn parse(s: &str) -> Option<LossConvention> {
+        match s {
+            "lerobot-0.4.4" => Some(LossConvention::Lerobot044),
+            "lerobot-0.6.1" => Some(LossConvention::Lerobot061),
+            _ => None,
+        }
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            LossConvention::Lerobot044 => "lerobot-0.4.4",
+            LossConvention::Lerobot061 => "lerobot-0.6.1",
+        }
+    }
+}
+
 /// What the grounding's backward needs.
 pub(super) struct GroundingTape {
     pub h: Tensor,
@@ -225,15 +254,38 @@ impl SmolVla {
         })
     }
 
+    /// Each (sample, chunk step, padded action dim)'s weight in the loss and their sum, by
+    /// `convention`; `pad` (B, chunk) flags the steps past the episode's end.
+    pub fn loss_weights(&self, pad: &[bool], convention: LossConvention) -> (Vec<f32>, f64) {
+        let c = &self.config;
+        let pd = c.max_action_dim;
+        let w: Vec<f32> = pad
+            .iter()
+            .flat_map(|&p| {
+                (0..pd).map(move |d| match convention {
+                    LossConvention::Lerobot044 => 1.0,
+                    LossConvention::Lerobot061 => (!p && d < c.action_dim) as u8 as f32,
+                })
+            })
+            .collect();
+        let denom = w.iter().map(|&v| v as f64).sum();
+        (w, denom)
+    }
+
     /// Records lerobot's training loss on `x` (its `noise` ε) with the actions (B, chunk,
-    /// action_dim) and each sample's time, and its backward, adding every trainable tensor's
-    /// gradient into `grads`; returns the loss (1,) on the device.
+    /// action_dim) and each sample's time, weighted by `weights` ([`Self::loss_weights`]) over
+    /// `denom` (the whole batch's, when this is one micro-batch of it), and its backward,
+    /// adding every trainable tensor's gradient into `grads`; returns the loss (1,) on the
+    /// device.
+    #[allow(clippy::too_many_arguments)]
     pub fn record_loss_and_grads(
         &self,
         rec: &mut Recorder,
         x: &SmolVlaBatch,
         actions: &[f32],
         time: &[f32],
+        weights: &[f32],
+        denom: f64,
         grads: &SmolVlaGrads,
     ) -> Result<Tensor> {
         let c = &self.config;
@@ -245,8 +297,14 @@ impl SmolVla {
         let u = self.ctx.upload_f32(&shape, &u)?;
         let mut expert_tape = ExpertTape::default();
         let v = self.velocity_captured(rec, &p.memory, &xt, time, None, Some(&mut expert_tape))?;
-        let ones = self.ctx.upload_f32(v.shape(), &vec![1.0; v.len()])?;
-        let (loss, dv) = ops::mse_weighted(rec, &v, &u, &ones, v.len() as f64)?;
+        if weights.len() != v.len() {
+            return Err(crate::error::input_err(
+                "loss weights",
+                format!("{} for {} values", weights.len(), v.len()),
+            ));
+        }
+        let w = self.ctx.upload_f32(v.shape(), weights)?;
+        let (loss, dv) = ops::mse_weighted(rec, &v, &u, &w, denom)?;
         let dkv = self.expert_backward(rec, &p, &expert_tape, &dv, grads)?;
         self.prefix_backward(rec, &prefix_tape, dkv, grads)?;
         Ok(loss)
@@ -262,7 +320,9 @@ impl SmolVla {
     ) -> Result<(f64, Vec<NamedTensor>)> {
         let grads = self.zero_grads()?;
         let mut rec = self.ctx.recorder("smolvla train grad");
-        let loss = self.record_loss_and_grads(&mut rec, x, actions, time, &grads)?;
+        let pad = vec![false; x.batch * self.config.chunk];
+        let (w, denom) = self.loss_weights(&pad, LossConvention::Lerobot044);
+        let loss = self.record_loss_and_grads(&mut rec, x, actions, time, &w, denom, &grads)?;
         let r = rec.read(&loss);
         rec.submit();
         let loss = r.wait()?[0] as f64;
@@ -499,101 +559,68 @@ impl SmolVla {
 
     /// Every trainable tensor's gradient under lerobot's parameter name, read back.
     pub fn named_gradients(&self, g: &SmolVlaGrads) -> Result<Vec<NamedTensor>> {
-        let c = &self.config;
-        let t = &c.text;
-        let (qd, kvd) = (t.heads * t.head_dim, t.kv_heads * t.head_dim);
-        let n = |s: &str| format!("{}{s}", self.names_prefix);
-        fn whole(name: String, x: &Tensor) -> Entry<'_> {
-            Entry {
-                name,
-                parts: vec![(x, 0..x.shape()[0])],
-            }
+        self.read_named(&g.parts())
+    }
+
+    /// The trainable tensors' current values under lerobot's parameter names.
+    pub fn named_trainables(&self) -> Result<Vec<NamedTensor>> {
+        self.read_named(&self.parts())
+    }
+
+    /// The trainable tensors themselves, in the order of [`SmolVlaGrads::tensors`].
+    pub fn trainable_tensors(&self) -> Vec<&Tensor> {
+        self.parts().tensors()
+    }
+
+    /// Broadcasts the grounding's trained gate g into the per-column factor its forward reads
+    /// (after an optimiser step changed g).
+    pub fn record_gate_refresh(&self, rec: &mut Recorder) -> Result<()> {
+        if let Some(g) = &self.gsr {
+            let w = g.gate.len();
+            ops::copy_strided_into(
+                rec,
+                &g.gate_scalar,
+                Strided {
+                    offset: 0,
+                    strides: [0; 4],
+                },
+                &g.gate,
+                Strided {
+                    offset: 0,
+                    strides: [w, 1, 1, 1],
+                },
+                [1, w, 1, 1],
+            )?;
         }
-        fn bias(l: &Linear) -> &Tensor {
-            l.b.as_ref().expect("in_proj has a bias")
+        Ok(())
+    }
+
+    fn parts(&self) -> Parts<'_> {
+        Parts {
+            expert: &self.expert,
+            expert_norm: &self.expert_norm,
+            linears: [
+                &self.state_proj,
+                &self.action_in,
+                &self.action_out,
+                &self.time_in,
+                &self.time_out,
+            ],
+            gsr: self.gsr.as_ref().map(|g| GsrParts {
+                proj: &g.proj,
+                ln_q: &g.ln_q,
+                ln_kv: &g.ln_kv,
+                q: &g.q,
+                kv: &g.kv,
+                o: &g.o,
+                gate: &g.gate_scalar,
+            }),
         }
-        let mut entries: Vec<Entry> = Vec::new();
-        fn linear<'a>(entries: &mut Vec<Entry<'a>>, name: String, l: &'a Linear) {
-            entries.push(whole(format!("{name}.weight"), &l.w));
-            if let Some(b) = &l.b {
-                entries.push(whole(format!("{name}.bias"), b));
-            }
-        }
-        for (l, e) in g.expert.iter().enumerate() {
-            let Some(e) = e else { continue };
-            let idx = c.expert_index(l).expect("an expert layer");
-            let base = format!("vlm_with_expert.lm_expert.layers.{idx}");
-            let rows = |name: &str, x, r| Entry {
-                name: n(&format!("{base}.{name}.weight")),
-                parts: vec![(x, r)],
-            };
-            match (&e.k, &e.v) {
-                (Some(k), Some(v)) => {
-                    entries.push(whole(n(&format!("{base}.self_attn.q_proj.weight")), &e.q.w));
-                    entries.push(whole(n(&format!("{base}.self_attn.k_proj.weight")), &k.w));
-                    entries.push(whole(n(&format!("{base}.self_attn.v_proj.weight")), &v.w));
-                }
-                _ => {
-                    entries.push(rows("self_attn.q_proj", &e.q.w, 0..qd));
-                    entries.push(rows("self_attn.k_proj", &e.q.w, qd..qd + kvd));
-                    entries.push(rows("self_attn.v_proj", &e.q.w, qd + kvd..qd + 2 * kvd));
-                }
-            }
-            entries.push(whole(n(&format!("{base}.self_attn.o_proj.weight")), &e.o.w));
-            let crate::nn::Mlp::Gated { up, down, .. } = &e.mlp else {
-                unreachable!("SmolLM2's MLP is gated")
-            };
-            let f = up.w.shape()[0] / 2;
-            entries.push(rows("mlp.gate_proj", &up.w, 0..f));
-            entries.push(rows("mlp.up_proj", &up.w, f..2 * f));
-            entries.push(whole(n(&format!("{base}.mlp.down_proj.weight")), &down.w));
-            for (name, norm) in [
-                ("input_layernorm", &e.norm1),
-                ("post_attention_layernorm", &e.norm2),
-            ] {
-                let w = norm.w.as_ref().expect("RMSNorm has a weight");
-                entries.push(whole(n(&format!("{base}.{name}.weight")), w));
-            }
-        }
-        let w = g.expert_norm.w.as_ref().expect("RMSNorm has a weight");
-        entries.push(whole(n("vlm_with_expert.lm_expert.norm.weight"), w));
-        for (base, l) in [
-            ("state_proj", &g.state_proj),
-            ("action_in_proj", &g.action_in),
-            ("action_out_proj", &g.action_out),
-            ("action_time_mlp_in", &g.time_in),
-            ("action_time_mlp_out", &g.time_out),
-        ] {
-            linear(&mut entries, n(base), l);
-        }
-        if let Some(gg) = &g.gsr {
-            linear(&mut entries, n("gsr.proj"), &gg.proj);
-            for (base, norm) in [("gsr.ln_q", &gg.ln_q), ("gsr.ln_kv", &gg.ln_kv)] {
-                for (s, x) in [("weight", &norm.w), ("bias", &norm.b)] {
-                    let x = x.as_ref().expect("LayerNorm is affine");
-                    entries.push(whole(n(&format!("{base}.{s}")), x));
-                }
-            }
-            // nn.MultiheadAttention's in_proj: the Q rows, then K and V
-            entries.push(Entry {
-                name: n("gsr.attn.in_proj_weight"),
-                parts: vec![
-                    (&gg.q.w, 0..gg.q.w.shape()[0]),
-                    (&gg.kv.w, 0..gg.kv.w.shape()[0]),
-                ],
-            });
-            entries.push(Entry {
-                name: n("gsr.attn.in_proj_bias"),
-                parts: vec![
-                    (bias(&gg.q), 0..gg.q.w.shape()[0]),
-                    (bias(&gg.kv), 0..gg.kv.w.shape()[0]),
-                ],
-            });
-            linear(&mut entries, n("gsr.attn.out_proj"), &gg.o);
-            entries.push(whole(n("gsr.gate"), &gg.gate));
-        }
-        let mut out = Vec::with_capacity(entries.len());
-        for e in entries {
+    }
+
+    fn read_named(&self, parts: &Parts<'_>) -> Result<Vec<NamedTensor>> {
+        let mut out = Vec::new();
+        for e in parts.entries(&self.config, &self.names_prefix) {
             let mut data = Vec::new();
             let mut shape = e.parts[0].0.shape().to_vec();
             shape[0] = 0;
@@ -610,5 +637,202 @@ impl SmolVla {
             });
         }
         Ok(out)
+    }
+}
+
+/// The trainable layers of a model or of its gradient (the same structure).
+struct Parts<'a> {
+    expert: &'a [Option<DecoderLayer>],
+    expert_norm: &'a LayerNorm,
+    /// state_proj, action_in_proj, action_out_proj, action_time_mlp_in, action_time_mlp_out.
+    linears: [&'a Linear; 5],
+    gsr: Option<GsrParts<'a>>,
+}
+
+struct GsrParts<'a> {
+    proj: &'a Linear,
+    ln_q: &'a LayerNorm,
+    ln_kv: &'a LayerNorm,
+    q: &'a Linear,
+    kv: &'a Linear,
+    o: &'a Linear,
+    /// (1,).
+    gate: &'a Tensor,
+}
+
+const LINEAR_NAMES: [&str; 5] = [
+    "state_proj",
+    "action_in_proj",
+    "action_out_proj",
+    "action_time_mlp_in",
+    "action_time_mlp_out",
+];
+
+fn norm_tensors(n: &LayerNorm) -> impl Iterator<Item = &Tensor> {
+    n.w.iter().chain(n.b.iter())
+}
+
+fn linear_tensors(l: &Linear) -> impl Iterator<Item = &Tensor> {
+    std::iter::once(&l.w).chain(l.b.iter())
+}
+
+impl<'a> Parts<'a> {
+    /// Every tensor once, in a fixed order (AdamW pairs parameters, gradients and moments by
+    /// it).
+    fn tensors(&self) -> Vec<&'a Tensor> {
+        let mut out: Vec<&'a Tensor> = Vec::new();
+        for e in self.expert.iter().flatten() {
+            out.extend(norm_tensors(&e.norm1));
+            out.extend(linear_tensors(&e.q));
+            for l in e.k.iter().chain(e.v.iter()) {
+                out.extend(linear_tensors(l));
+            }
+            out.extend(linear_tensors(&e.o));
+            out.extend(norm_tensors(&e.norm2));
+            let crate::nn::Mlp::Gated { up, down, .. } = &e.mlp else {
+                unreachable!("SmolLM2's MLP is gated")
+            };
+            out.extend(linear_tensors(up));
+            out.extend(linear_tensors(down));
+        }
+        out.extend(norm_tensors(self.expert_norm));
+        for l in self.linears {
+            out.extend(linear_tensors(l));
+        }
+        if let Some(g) = &self.gsr {
+            for l in [g.proj, g.q, g.kv, g.o] {
+                out.extend(linear_tensors(l));
+            }
+            out.extend(norm_tensors(g.ln_q));
+            out.extend(norm_tensors(g.ln_kv));
+            out.push(g.gate);
+        }
+        out
+    }
+
+    /// Each tensor as lerobot names it (`prefix`: the checkpoint's top prefix): fused
+    /// projections split into their rows, nn.MultiheadAttention's in_proj stacked.
+    fn entries(&self, c: &super::SmolVlaConfig, prefix: &str) -> Vec<Entry<'a>> {
+        let t = &c.text;
+        let (qd, kvd) = (t.heads * t.head_dim, t.kv_heads * t.head_dim);
+        let n = |s: &str| format!("{prefix}{s}");
+        fn whole(name: String, x: &Tensor) -> Entry<'_> {
+            Entry {
+                name,
+                parts: vec![(x, 0..x.shape()[0])],
+            }
+        }
+        fn linear<'a>(entries: &mut Vec<Entry<'a>>, name: String, l: &'a Linear) {
+            entries.push(whole(format!("{name}.weight"), &l.w));
+            if let Some(b) = &l.b {
+                entries.push(whole(format!("{name}.bias"), b));
+            }
+        }
+        fn bias(l: &Linear) -> &Tensor {
+            l.b.as_ref().expect("in_proj has a bias")
+        }
+        let mut entries: Vec<Entry<'a>> = Vec::new();
+        for (l, e) in self.expert.iter().enumerate() {
+            let Some(e) = e else { continue };
+            let idx = c.expert_index(l).expect("an expert layer");
+            let base = format!("vlm_with_expert.lm_expert.layers.{idx}");
+            let rows = |name: &str, x: &'a Tensor, r: std::ops::Range<usize>| Entry {
+                name: n(&format!("{base}.{name}.weight")),
+                parts: vec![(x, r)],
+            };
+            let attn = |s: &str| n(&format!("{base}.self_attn.{s}.weight"));
+            match (&e.k, &e.v) {
+                (Some(k), Some(v)) => {
+                    entries.push(whole(attn("q_proj"), &e.q.w));
+                    entries.push(whole(attn("k_proj"), &k.w));
+                    entries.push(whole(attn("v_proj"), &v.w));
+                }
+                _ => {
+                    entries.push(rows("self_attn.q_proj", &e.q.w, 0..qd));
+                    entries.push(rows("self_attn.k_proj", &e.q.w, qd..qd + kvd));
+                    entries.push(rows("self_attn.v_proj", &e.q.w, qd + kvd..qd + 2 * kvd));
+                }
+            }
+            entries.push(whole(attn("o_proj"), &e.o.w));
+            let crate::nn::Mlp::Gated { up, down, .. } = &e.mlp else {
+                unreachable!("SmolLM2's MLP is gated")
+            };
+            let f = up.w.shape()[0] / 2;
+            entries.push(rows("mlp.gate_proj", &up.w, 0..f));
+            entries.push(rows("mlp.up_proj", &up.w, f..2 * f));
+            entries.push(whole(n(&format!("{base}.mlp.down_proj.weight")), &down.w));
+            for (name, norm) in [
+                ("input_layernorm", &e.norm1),
+                ("post_attention_layernorm", &e.norm2),
+            ] {
+                let w = norm.w.as_ref().expect("RMSNorm has a weight");
+                entries.push(whole(n(&format!("{base}.{name}.weight")), w));
+            }
+        }
+        let w = self.expert_norm.w.as_ref().expect("RMSNorm has a weight");
+        entries.push(whole(n("vlm_with_expert.lm_expert.norm.weight"), w));
+        for (base, l) in LINEAR_NAMES.iter().zip(self.linears) {
+            linear(&mut entries, n(base), l);
+        }
+        if let Some(g) = &self.gsr {
+            linear(&mut entries, n("gsr.proj"), g.proj);
+            for (base, norm) in [("gsr.ln_q", g.ln_q), ("gsr.ln_kv", g.ln_kv)] {
+                for (s, x) in [("weight", &norm.w), ("bias", &norm.b)] {
+                    let x = x.as_ref().expect("LayerNorm is affine");
+                    entries.push(whole(n(&format!("{base}.{s}")), x));
+                }
+            }
+            // nn.MultiheadAttention's in_proj: the Q rows, then K and V
+            let (qr, kvr) = (g.q.w.shape()[0], g.kv.w.shape()[0]);
+            entries.push(Entry {
+                name: n("gsr.attn.in_proj_weight"),
+                parts: vec![(&g.q.w, 0..qr), (&g.kv.w, 0..kvr)],
+            });
+            entries.push(Entry {
+                name: n("gsr.attn.in_proj_bias"),
+                parts: vec![(bias(g.q), 0..qr), (bias(g.kv), 0..kvr)],
+            });
+            linear(&mut entries, n("gsr.attn.out_proj"), g.o);
+            entries.push(whole(n("gsr.gate"), g.gate));
+        }
+        entries
+    }
+}
+
+impl SmolVlaGrads {
+    fn parts(&self) -> Parts<'_> {
+        Parts {
+            expert: &self.expert,
+            expert_norm: &self.expert_norm,
+            linears: [
+                &self.state_proj,
+                &self.action_in,
+                &self.action_out,
+                &self.time_in,
+                &self.time_out,
+            ],
+            gsr: self.gsr.as_ref().map(|g| GsrParts {
+                proj: &g.proj,
+                ln_q: &g.ln_q,
+                ln_kv: &g.ln_kv,
+                q: &g.q,
+                kv: &g.kv,
+                o: &g.o,
+                gate: &g.gate,
+            }),
+        }
+    }
+
+    /// Every gradient tensor, in the order of [`SmolVla::trainable_tensors`].
+    pub fn tensors(&self) -> Vec<&Tensor> {
+        self.parts().tensors()
+    }
+
+    /// Records zeroing every gradient (before a step accumulates into them).
+    pub fn record_zero(&self, rec: &mut Recorder) -> Result<()> {
+        for t in self.tensors() {
+            ops::fill(rec, t, 0.0)?;
+        }
+        Ok(())
     }
 }
