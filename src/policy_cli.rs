@@ -197,11 +197,7 @@ pub struct ActArgs {
 
 pub fn act(a: ActArgs) -> Result<()> {
     let ctx = a.device.context()?;
-    let is_smolvla = std::fs::read_to_string(a.policy.join("config.json"))
-        .ok()
-        .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
-        .is_some_and(|v| v["type"] == "smolvla");
-    if is_smolvla {
+    if models::registry::model_type(&a.policy).as_deref() == Some("smolvla") {
         return act_smolvla(&ctx, &a);
     }
     if a.noise.is_some() {

@@ -562,7 +562,10 @@ fn a_tiny_gsr_smolvla_learns_its_demonstration_and_resumes() {
     // trained one acts in the data's (24 steps do not make it a good policy: that takes the
     // recipe's thousands)
     println!("chunk error / std at step 10: {before:.3} → {after:.3}");
-    assert!(after.is_finite() && after < 3.0 && before > 10.0 * after, "{before} → {after}");
+    assert!(
+        after.is_finite() && after < 3.0 && before > 10.0 * after,
+        "{before} → {after}"
+    );
     // resumed from step 12: the same records as the uninterrupted run
     let cut = d.join("cut");
     std::fs::create_dir_all(cut.join("checkpoints")).unwrap();

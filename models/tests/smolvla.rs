@@ -218,6 +218,88 @@ fn gradients(name: &str) {
     );
 }
 
+/// lerobot 0.6.1's loss convention (docs/models/smolvla.md): the steps past the episode's end
+/// and the padded action dims leave the mean; checked against the velocity read at the same
+/// x_t and t and the masked mean formed here.
+#[test]
+fn the_lerobot_061_loss_leaves_out_padded_steps_and_dims() {
+    use models::smolvla::train::LossConvention;
+    testkit::on_each_adapter(|| {
+        let dir = fixture("tiny_a");
+        let p = SmolVla::load(ctx(), &dir.join("policy")).unwrap();
+        let c = p.config.clone();
+        let bytes = std::fs::read(dir.join("io.safetensors")).unwrap();
+        let io = SafeTensors::deserialize(&bytes).unwrap();
+        let inputs = Inputs::read(&io);
+        let (b, ch, ad, pd) = (inputs.b, c.chunk, c.action_dim, c.max_action_dim);
+        let (actions, noise) = (f32s(&io, "train_actions"), f32s(&io, "train_noise"));
+        let t = 0.37f32;
+        // sample 0's last two steps are past its episode's end
+        let pad: Vec<bool> = (0..b * ch)
+            .map(|i| i / ch == 0 && i % ch >= ch - 2)
+            .collect();
+        let (mut xt, mut u) = (vec![0f32; b * ch * pd], vec![0f32; b * ch * pd]);
+        for r in 0..b * ch {
+            for d in 0..pd {
+                let a = if d < ad { actions[r * ad + d] } else { 0.0 };
+                let e = noise[r * pd + d];
+                xt[r * pd + d] = t * e + (1.0 - t) * a;
+                u[r * pd + d] = e - a;
+            }
+        }
+        let (v, _) = p.probe_velocity(&inputs.batch(&xt), t).unwrap();
+        let (mut sum, mut count) = (0f64, 0usize);
+        for r in (0..b * ch).filter(|&r| !pad[r]) {
+            for d in 0..ad {
+                let e = (u[r * pd + d] - v[r * pd + d]) as f64;
+                sum += e * e;
+                count += 1;
+            }
+        }
+        let want = sum / count as f64;
+        let (w, denom) = p.loss_weights(&pad, LossConvention::Lerobot061);
+        assert_eq!(denom, count as f64);
+        let grads = p.zero_grads().unwrap();
+        let mut rec = p.context().recorder("loss 0.6.1");
+        let loss = p
+            .record_loss_and_grads(
+                &mut rec,
+                &inputs.batch(&noise),
+                &actions,
+                &vec![t; b],
+                &w,
+                denom,
+                &grads,
+            )
+            .unwrap();
+        let r = rec.read(&loss);
+        rec.submit();
+        let got = r.wait().unwrap()[0] as f64;
+        assert!((got - want).abs() / want < 1e-5, "{got} vs {want}");
+        // the masked entries move no parameter: the action_out bias gradient is 2/denom times
+        // the masked sum of (v − u) per real dim and 0 for the padded dims
+        let named = p.named_gradients(&grads).unwrap();
+        let db = &named
+            .iter()
+            .find(|g| g.name.ends_with("action_out_proj.bias"))
+            .unwrap()
+            .data;
+        for d in 0..pd {
+            let mut want = 0f64;
+            if d < ad {
+                for r in (0..b * ch).filter(|&r| !pad[r]) {
+                    want += 2.0 * (v[r * pd + d] - u[r * pd + d]) as f64 / denom;
+                }
+            }
+            assert!(
+                (db[d] as f64 - want).abs() < 1e-5,
+                "dim {d}: {} vs {want}",
+                db[d]
+            );
+        }
+    });
+}
+
 #[test]
 fn gradients_match_lerobot() {
     testkit::on_each_adapter(|| {
