@@ -89,6 +89,7 @@ impl Inputs {
                     len: *l,
                 }),
             grounding_off: false,
+            lang_slots: None,
         }
     }
 }

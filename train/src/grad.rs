@@ -173,6 +173,7 @@ fn smolvla(ctx: &Context, policy: &Path, batch: &Path) -> Result<(f64, Vec<Named
                 len: *l,
             }),
         grounding_off: false,
+        lang_slots: None,
     };
     let (loss, mut grads) = p.loss_and_gradients(&x, &actions, &time)?;
     for g in &mut grads {

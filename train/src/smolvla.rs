@@ -75,6 +75,8 @@ impl SmolVlaTrainer {
         fresh: bool,
     ) -> Result<SmolVlaTrainer> {
         let mut policy = SmolVlaPolicy::load_as(ctx, folder, true)?;
+        // the grounding trains: its slots are formed every step
+        policy.cache_language = false;
         let c = &policy.model.config;
         let side = policy.frame_side();
         if c.cameras.len() != 2 || side.is_none() {

@@ -350,6 +350,10 @@ pub struct SmolVlaBatch<'a> {
     pub text: Option<TextFeatures<'a>>,
     /// GSR and Native+T5 without their text route (`text` None): h~ = h.
     pub grounding_off: bool,
+    /// The language slots (B, tokens_len, D) as the prefix takes them, from
+    /// [`SmolVla::language_slots`] (a per-task cache), in place of embedding and grounding the
+    /// tokens here; training ignores them (it forms the slots to train the grounding).
+    pub lang_slots: Option<&'a [f32]>,
 }
 
 /// Token features (B, L, width) f32 of the instructions, right-padded, with their mask (B, L).
@@ -933,6 +937,56 @@ impl SmolVla {
     /// `trace` also reads back the intermediates.
     /// Records the prefix (vision, language, state through the VLM) and what the expert reads
     /// of it.
+    /// The language slots (B, L, D) of the prefix: the tokens' embeddings ×√D, grounded in the
+    /// text features under GSR and Native+T5.
+    fn record_language(
+        &self,
+        rec: &mut engine::Recorder,
+        tokens: &[u32],
+        lt: usize,
+        text: Option<&TextFeatures>,
+        tape: Option<&mut Option<GroundingTape>>,
+    ) -> Result<Tensor> {
+        let d = self.config.text.hidden;
+        let b = tokens.len() / lt.max(1);
+        let lang = ops::embedding(rec, tokens, &self.embed)?.reshape(&[b, lt, d])?;
+        let mut lang = ops::scale(rec, &lang, (d as f64).sqrt() as f32, 0.0)?;
+        if let (Some(g), Some(t)) = (&self.gsr, text) {
+            let feats = self.ctx.upload_f32(&[b, t.len, g.text_width], t.features)?;
+            let mask = self.ctx.upload_u32(&[b, t.len], t.mask)?;
+            lang = g.forward(rec, &lang, &feats, &mask, tape)?;
+        }
+        Ok(lang)
+    }
+
+    /// The language slots (B, L, D) the prefix takes for these tokens (B, L) and text features
+    /// (embedded, ×√D, grounded), in one submit: they depend on the instruction alone, so a
+    /// policy computes them once per task and passes them as [`SmolVlaBatch::lang_slots`].
+    pub fn language_slots(
+        &self,
+        tokens: &[u32],
+        tokens_len: usize,
+        text: Option<&TextFeatures>,
+    ) -> Result<Vec<f32>> {
+        if let Some(id) = tokens
+            .iter()
+            .find(|&&id| id as usize >= self.config.text.vocab)
+        {
+            return Err(input_err(
+                "language tokens",
+                format!(
+                    "token id {id} is outside the vocabulary of {}",
+                    self.config.text.vocab
+                ),
+            ));
+        }
+        let mut rec = self.ctx.recorder("smolvla language");
+        let lang = self.record_language(&mut rec, tokens, tokens_len, text, None)?;
+        let r = rec.read(&lang);
+        rec.submit();
+        Ok(r.wait()?)
+    }
+
     /// With a tape, also what the backward needs (train.rs).
     fn record_prefix(
         &self,
@@ -962,14 +1016,22 @@ impl SmolVla {
             vision_out.push(v);
         }
         let lt = x.tokens_len;
-        let lang = ops::embedding(rec, x.tokens, &self.embed)?.reshape(&[b, lt, d])?;
-        let mut lang = ops::scale(rec, &lang, (d as f64).sqrt() as f32, 0.0)?;
-        if let (Some(g), Some(t)) = (&self.gsr, &x.text) {
-            let feats = ctx.upload_f32(&[b, t.len, g.text_width], t.features)?;
-            let mask = ctx.upload_u32(&[b, t.len], t.mask)?;
-            let slot = tape.as_deref_mut().map(|t| &mut t.grounding);
-            lang = g.forward(rec, &lang, &feats, &mask, slot)?;
-        }
+        let lang = match (x.lang_slots, tape.is_some()) {
+            // precomputed slots (a policy's per-task cache); training forms them to train them
+            (Some(slots), false) => {
+                if slots.len() != b * lt * d {
+                    return Err(input_err(
+                        "language slots",
+                        format!("{} values, expected {}", slots.len(), b * lt * d),
+                    ));
+                }
+                ctx.upload_f32(&[b, lt, d], slots)?
+            }
+            _ => {
+                let slot = tape.as_deref_mut().map(|t| &mut t.grounding);
+                self.record_language(rec, x.tokens, lt, x.text.as_ref(), slot)?
+            }
+        };
         parts.push(lang);
         let mut state = vec![0f32; b * c.max_state_dim];
         for i in 0..b {

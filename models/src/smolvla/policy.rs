@@ -251,6 +251,8 @@ pub struct Prepared {
     /// The text features (B, L, width), their mask and L.
     pub text: Option<(Vec<f32>, Vec<u32>, usize)>,
     pub ground: bool,
+    /// The language slots from the policy's per-task cache (B, tokens_len, D).
+    pub lang_slots: Option<Vec<f32>>,
 }
 
 impl Prepared {
@@ -271,6 +273,7 @@ impl Prepared {
                 len: *l,
             }),
             grounding_off: !self.ground,
+            lang_slots: self.lang_slots.as_deref(),
         }
     }
 }
@@ -282,6 +285,11 @@ pub struct SmolVlaPolicy {
     pub text: Option<GroundingText>,
     pub processors: Processors,
     folder: PathBuf,
+    /// The prefix's language slots per (native-route text, text-route instruction): embedded,
+    /// ×√D and grounded once per task (spec §5.2's per-task cache), (L_task, D) each.
+    slots: std::collections::HashMap<(String, String), Vec<f32>>,
+    /// Whether [`Self::prepare`] gives cached language slots (off while the grounding trains).
+    pub cache_language: bool,
     /// Submits and dispatches of the last call.
     pub last_submits: usize,
     pub last_dispatches: u32,
@@ -341,6 +349,8 @@ impl SmolVlaPolicy {
             text,
             processors,
             folder: folder.to_path_buf(),
+            slots: Default::default(),
+            cache_language: true,
             last_submits: 0,
             last_dispatches: 0,
         })
@@ -529,6 +539,15 @@ impl SmolVlaPolicy {
                 Some((flat, mask, len))
             }
         };
+        let lang_slots = if self.cache_language {
+            let texts: Vec<&str> = match &text {
+                Some(_) => instructions.clone(),
+                None => vec![""; b],
+            };
+            Some(self.language_slots(&tasks, &texts, &tokens, text.as_ref())?)
+        } else {
+            None
+        };
         Ok(Prepared {
             batch: b,
             state,
@@ -537,7 +556,72 @@ impl SmolVlaPolicy {
             tokens_len: tokens.len,
             text,
             ground,
+            lang_slots,
         })
+    }
+
+    /// The batch's language slots (B, L, D), each task's from the cache or computed now (one
+    /// submit for the new ones); rows past a sample's tokens are zeros (padding: no query
+    /// reads them).
+    fn language_slots(
+        &mut self,
+        tasks: &[&str],
+        texts: &[&str],
+        tokens: &super::tokens::Tokens,
+        text: Option<&(Vec<f32>, Vec<u32>, usize)>,
+    ) -> Result<Vec<f32>> {
+        let (b, lt, d) = (tasks.len(), tokens.len, self.model.config.text.hidden);
+        let keys: Vec<(String, String)> = tasks
+            .iter()
+            .zip(texts)
+            .map(|(t, x)| (t.to_string(), x.to_string()))
+            .collect();
+        let mut missing: Vec<usize> = Vec::new();
+        for (i, k) in keys.iter().enumerate() {
+            if !self.slots.contains_key(k) && !missing.iter().any(|&j| keys[j] == *k) {
+                missing.push(i);
+            }
+        }
+        let valid = |i: usize| {
+            tokens.mask[i * lt..(i + 1) * lt]
+                .iter()
+                .filter(|&&m| m != 0)
+                .count()
+        };
+        if !missing.is_empty() {
+            let ids: Vec<u32> = missing
+                .iter()
+                .flat_map(|&i| tokens.ids[i * lt..(i + 1) * lt].to_vec())
+                .collect();
+            let sub = text.map(|(f, m, l)| {
+                let w = f.len() / (b * l).max(1);
+                let feats: Vec<f32> = missing
+                    .iter()
+                    .flat_map(|&i| f[i * l * w..(i + 1) * l * w].to_vec())
+                    .collect();
+                let mask: Vec<u32> = missing
+                    .iter()
+                    .flat_map(|&i| m[i * l..(i + 1) * l].to_vec())
+                    .collect();
+                (feats, mask, *l)
+            });
+            let tf = sub.as_ref().map(|(f, m, l)| TextFeatures {
+                features: f,
+                mask: m,
+                len: *l,
+            });
+            let slots = self.model.language_slots(&ids, lt, tf.as_ref())?;
+            for (k, &i) in missing.iter().enumerate() {
+                let rows = &slots[k * lt * d..(k * lt + valid(i)) * d];
+                self.slots.insert(keys[i].clone(), rows.to_vec());
+            }
+        }
+        let mut out = vec![0f32; b * lt * d];
+        for (i, k) in keys.iter().enumerate() {
+            let rows = &self.slots[k];
+            out[i * lt * d..][..rows.len()].copy_from_slice(rows);
+        }
+        Ok(out)
     }
 
     /// [`Self::chunks_from_frames`] with the text route reading `instructions` (or off, without
