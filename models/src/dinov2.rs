@@ -315,10 +315,23 @@ impl Dinov2 {
         gh: usize,
         gw: usize,
     ) -> Result<Tensor> {
+        Ok(self.embeddings_with(rec, pixels, gh, gw, &self.patch)?.0)
+    }
+
+    /// [`Self::embeddings`] through the patch embedding `patch` (a trained copy, or the
+    /// encoder's own), with the im2col columns it read (B, N, C·P·P) for its backward.
+    pub(crate) fn embeddings_with(
+        &self,
+        rec: &mut Recorder,
+        pixels: &Tensor,
+        gh: usize,
+        gw: usize,
+        patch: &Linear,
+    ) -> Result<(Tensor, Tensor)> {
         let (c, d, b, n) = (&self.config, self.config.hidden, pixels.shape()[0], gh * gw);
         let pos = self.position_table(gh, gw);
         let cols = ops::im2col(rec, pixels, c.patch)?;
-        let patches = self.patch.forward(rec, &cols, Epilogue::default())?; // (B, N, D)
+        let patches = patch.forward(rec, &cols, Epilogue::default())?; // (B, N, D)
         let pos_patches = self.ctx.upload_f32(&[n, d], &pos[d..])?;
         let patches = ops::add(rec, &patches, &pos_patches)?;
         // CLS (+ its position) and the registers (no position), per image, from the host
@@ -329,7 +342,24 @@ impl Dinov2 {
             head.extend_from_slice(&self.registers);
         }
         let head = self.ctx.upload_f32(&[b, lead, d], &head)?;
-        Ok(ops::concat(rec, &[&head, &patches], 1)?)
+        Ok((ops::concat(rec, &[&head, &patches], 1)?, cols))
+    }
+
+    /// The patch grid of `pixels` (B, C, H, W), checked.
+    pub(crate) fn grid_of(&self, pixels: &Tensor) -> Result<(usize, usize, usize)> {
+        let c = &self.config;
+        match pixels.shape() {
+            [b, ch, h, w] if *ch == c.channels && h % c.patch == 0 && w % c.patch == 0 => {
+                Ok((*b, h / c.patch, w / c.patch))
+            }
+            s => Err(input_err(
+                "pixel_values",
+                format!(
+                    "shape {s:?} is not (B, {}, H, W) with H and W multiples of {}",
+                    c.channels, c.patch
+                ),
+            )),
+        }
     }
 
     /// Records the encoder for `pixels` (B, C, H, W) f32 (already normalised). Returns

@@ -8,6 +8,7 @@ pub mod bert;
 pub mod bert_train;
 pub mod checkpoint;
 pub mod dinov2;
+pub mod dinov2_train;
 pub mod error;
 pub mod expert;
 pub mod flow;

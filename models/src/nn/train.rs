@@ -289,7 +289,32 @@ impl Attention {
         du: &Tensor,
         grad: &Attention,
     ) -> Result<Tensor> {
-        let da = self.o.backward_dx(rec, &tape.a, du, &grad.o)?;
+        self.self_attention_backward_into(rec, tape, mask, du, Some(grad))
+    }
+
+    /// The backward through a frozen self-attention: dn alone.
+    pub fn self_attention_backward_input(
+        &self,
+        rec: &mut Recorder,
+        tape: &AttentionTape,
+        mask: Option<&Tensor>,
+        du: &Tensor,
+    ) -> Result<Tensor> {
+        self.self_attention_backward_into(rec, tape, mask, du, None)
+    }
+
+    fn self_attention_backward_into(
+        &self,
+        rec: &mut Recorder,
+        tape: &AttentionTape,
+        mask: Option<&Tensor>,
+        du: &Tensor,
+        grad: Option<&Attention>,
+    ) -> Result<Tensor> {
+        let da = match grad {
+            Some(g) => self.o.backward_dx(rec, &tape.a, du, &g.o)?,
+            None => self.o.backward_input(rec, &tape.a, du)?,
+        };
         let spec = self.self_spec(&tape.proj, tape.batch, tape.lq, None, mask);
         let dqkv = rec.context().empty(tape.proj.shape(), DType::F32)?;
         let g = Some(&dqkv);
@@ -306,7 +331,10 @@ impl Attention {
             &da,
             grads,
         )?;
-        self.q.backward_dx(rec, &tape.n, &dqkv, &grad.q)
+        match grad {
+            Some(g) => self.q.backward_dx(rec, &tape.n, &dqkv, &g.q),
+            None => self.q.backward_input(rec, &tape.n, &dqkv),
+        }
     }
 
     /// `u = o(Attn(q(n), memory))` (no residual) and the tape of its backward.
