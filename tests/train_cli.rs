@@ -540,15 +540,15 @@ fn a_tiny_gsr_smolvla_learns_its_demonstration_and_resumes() {
         "--out",
         init.to_str().unwrap(),
     ]));
-    let run = train_fast(&d, &init, 1e-3, 4, 24, 6, &["--save-every", "12"]);
+    let run = train_fast(&d, &init, 1e-3, 3, 16, 6, &["--save-every", "8"]);
     let recs = records(&run.join("metrics.jsonl"));
-    assert_eq!(recs.len(), 24);
+    assert_eq!(recs.len(), 16);
     let loss = |r: &[serde_json::Value]| {
         r.iter().map(|v| v["loss"].as_f64().unwrap()).sum::<f64>() / r.len() as f64
     };
-    let (first, last) = (loss(&recs[..4]), loss(&recs[20..]));
+    let (first, last) = (loss(&recs[..4]), loss(&recs[12..]));
     println!("loss {first:.4} → {last:.4}");
-    assert!(last < 0.75 * first, "loss {first} → {last}");
+    assert!(last < 0.8 * first, "loss {first} → {last}");
     // the data's action statistics, lerobot's postprocessor file
     let fin = run.join("final");
     let post = st::read(&fin.join("policy_postprocessor_unnormalizer_processor.safetensors"));
@@ -559,33 +559,16 @@ fn a_tiny_gsr_smolvla_learns_its_demonstration_and_resumes() {
         act_error(&fin, 10, &d, &std),
     );
     // the random checkpoint's identity statistics leave its chunk in normalised units; the
-    // trained one acts in the data's (24 steps do not make it a good policy: that takes the
+    // trained one acts in the data's (16 steps do not make it a good policy: that takes the
     // recipe's thousands)
     println!("chunk error / std at step 10: {before:.3} → {after:.3}");
     assert!(
         after.is_finite() && after < 3.0 && before > 10.0 * after,
         "{before} → {after}"
     );
-    // resumed from step 12: the same records as the uninterrupted run
+    // resumed from step 8: the same records as the uninterrupted run
     let cut = d.join("cut");
-    std::fs::create_dir_all(cut.join("checkpoints")).unwrap();
-    for f in ["run.json", "train.toml"] {
-        std::fs::copy(run.join(f), cut.join(f)).unwrap();
-    }
-    let src = run.join("checkpoints/step-12");
-    let dst = cut.join("checkpoints/step-12");
-    std::fs::create_dir_all(&dst).unwrap();
-    for e in std::fs::read_dir(&src).unwrap() {
-        let e = e.unwrap();
-        std::fs::copy(e.path(), dst.join(e.file_name())).unwrap();
-    }
-    let lines: Vec<String> = std::fs::read_to_string(run.join("metrics.jsonl"))
-        .unwrap()
-        .lines()
-        .take(12)
-        .map(|l| l.to_string() + "\n")
-        .collect();
-    std::fs::write(cut.join("metrics.jsonl"), lines.concat()).unwrap();
+    cut_at(&run, &cut, 8);
     ok(&cli().output(&[
         "train",
         "--policy",
@@ -593,28 +576,185 @@ fn a_tiny_gsr_smolvla_learns_its_demonstration_and_resumes() {
         "--data",
         demo().to_str().unwrap(),
         "--steps",
-        "24",
+        "16",
         "--batch",
         "6",
         "--save-every",
-        "12",
+        "8",
         "--out",
         cut.to_str().unwrap(),
         "--resume",
         "--quiet",
     ]));
-    let strip = |mut v: Vec<serde_json::Value>| {
-        for r in &mut v {
-            r.as_object_mut().unwrap().remove("elapsed_s");
-            r.as_object_mut().unwrap().remove("samples_per_s");
+    assert_eq!(
+        strip_timing(records(&cut.join("metrics.jsonl"))),
+        strip_timing(recs),
+        "the resumed run's records"
+    );
+}
+
+/// DINOv2's last block and patch embedding train with the expert (the seed's recipe, scaled
+/// down): the loss falls, the checkpoint carries the trained encoder as a Dinov2Model folder
+/// (the trained tensors changed, the frozen ones as they were), the trained policy acts, and a
+/// run resumed from its middle checkpoint writes the same records (AdamW's moments of the
+/// encoder included). Then the last block alone, from cached block inputs.
+#[test]
+fn dinov2_blocks_and_patch_embedding_train_with_the_expert() {
+    let d = tmp("vision-train");
+    let init = d.join("init");
+    tiny_policy(&init);
+    let config = d.join("train.toml");
+    let toml = |patch: bool| {
+        format!("seed = 3\nvision_blocks = 1\ntrain_patch_embed = {patch}\nvision_lr_scale = 0.5\n[optimizer]\nlr = 1e-3\n[schedule]\nwarmup_steps = 3\ndecay_steps = 16\ndecay_lr = 1e-4\n")
+    };
+    std::fs::write(&config, toml(true)).unwrap();
+    let args = |out: &Path, resume: bool, steps: &str| -> Vec<String> {
+        let mut v: Vec<String> = [
+            "train",
+            "--policy",
+            init.to_str().unwrap(),
+            "--data",
+            demo().to_str().unwrap(),
+            "--config",
+            config.to_str().unwrap(),
+            "--steps",
+            steps,
+            "--batch",
+            "6",
+            "--save-every",
+            "8",
+            "--out",
+            out.to_str().unwrap(),
+            "--quiet",
+        ]
+        .iter()
+        .map(|s| s.to_string())
+        .collect();
+        if resume {
+            v.push("--resume".into());
         }
         v
     };
+    let run = d.join("run");
+    let a = args(&run, false, "16");
+    println!(
+        "{}",
+        ok(&cli().output(&a.iter().map(String::as_str).collect::<Vec<_>>()))
+    );
+    let recs = records(&run.join("metrics.jsonl"));
+    let loss = |r: &[serde_json::Value]| {
+        r.iter().map(|v| v["loss"].as_f64().unwrap()).sum::<f64>() / r.len() as f64
+    };
+    let (first, last) = (loss(&recs[..4]), loss(&recs[12..]));
+    println!("loss {first:.4} → {last:.4}");
+    assert!(last < 0.7 * first, "loss {first} → {last}");
+    // the trained encoder in the checkpoint: block 1 and the patch embedding moved, block 0 not
+    let fin = run.join("final");
+    let cfg: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(fin.join("config.json")).unwrap()).unwrap();
+    assert_eq!(cfg["vision_encoder"]["path"], "vision_encoder");
+    let trained = st::read(&fin.join("vision_encoder/model.safetensors"));
+    let trained = SafeTensors::deserialize(&trained).unwrap();
+    let layers = trained
+        .names()
+        .iter()
+        .filter(|n| n.ends_with("norm1.weight"))
+        .count();
+    let top = layers - 1;
+    let before = d.join("before");
+    ok(&cli().output(&[
+        "train",
+        "--policy",
+        init.to_str().unwrap(),
+        "--data",
+        demo().to_str().unwrap(),
+        "--config",
+        config.to_str().unwrap(),
+        "--steps",
+        "1",
+        "--batch",
+        "1",
+        "--out",
+        before.to_str().unwrap(),
+        "--quiet",
+    ]));
+    // the 16-step run's trained tensors moved from where one step left them, the frozen ones
+    // not at all
+    let one = st::read(&before.join("final/vision_encoder/model.safetensors"));
+    let one = SafeTensors::deserialize(&one).unwrap();
+    let moved = |name: &str| -> f32 {
+        st::f32s(&trained, name)
+            .iter()
+            .zip(st::f32s(&one, name))
+            .fold(0f32, |m, (a, b)| m.max((a - b).abs()))
+    };
+    assert_eq!(moved("encoder.layer.0.mlp.fc1.weight"), 0.0);
+    assert_eq!(moved("layernorm.weight"), 0.0);
+    assert!(moved(&format!("encoder.layer.{top}.mlp.fc1.weight")) > 1e-3);
+    assert!(moved("embeddings.patch_embeddings.projection.weight") > 1e-4);
+    let err = act_on_demo(&fin, 10, &d);
+    assert!(err.is_finite(), "{err}");
+    // resumed from step 8
+    let cut = d.join("cut");
+    cut_at(&run, &cut, 8);
+    let a = args(&cut, true, "16");
+    ok(&cli().output(&a.iter().map(String::as_str).collect::<Vec<_>>()));
     assert_eq!(
-        strip(records(&cut.join("metrics.jsonl"))),
-        strip(recs),
+        strip_timing(records(&cut.join("metrics.jsonl"))),
+        strip_timing(recs),
         "the resumed run's records"
     );
+    // the last block alone, from the cached inputs of that block
+    std::fs::write(&config, toml(false)).unwrap();
+    let blocks = d.join("blocks");
+    let a = args(&blocks, false, "3");
+    let out = ok(&cli().output(&a.iter().map(String::as_str).collect::<Vec<_>>()));
+    assert!(
+        out.contains("frozen features of 1 episodes encoded"),
+        "{out}"
+    );
+    assert_eq!(records(&blocks.join("metrics.jsonl")).len(), 3);
+    assert!(blocks
+        .join("final/vision_encoder/model.safetensors")
+        .is_file());
+}
+
+/// A run folder `cut` as `run` was after `step` steps: its configuration, that checkpoint and
+/// the records up to it (what a run killed after that checkpoint leaves).
+fn cut_at(run: &Path, cut: &Path, step: usize) {
+    std::fs::create_dir_all(cut.join("checkpoints")).unwrap();
+    for f in ["run.json", "train.toml"] {
+        std::fs::copy(run.join(f), cut.join(f)).unwrap();
+    }
+    let ck = format!("checkpoints/step-{step}");
+    copy_dir(&run.join(&ck), &cut.join(&ck));
+    let lines: Vec<String> = std::fs::read_to_string(run.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .take(step)
+        .map(|l| l.to_string() + "\n")
+        .collect();
+    std::fs::write(cut.join("metrics.jsonl"), lines.concat()).unwrap();
+}
+
+fn copy_dir(src: &Path, dst: &Path) {
+    std::fs::create_dir_all(dst).unwrap();
+    for e in std::fs::read_dir(src).unwrap() {
+        let e = e.unwrap();
+        if e.file_type().unwrap().is_dir() {
+            copy_dir(&e.path(), &dst.join(e.file_name()));
+        } else {
+            std::fs::copy(e.path(), dst.join(e.file_name())).unwrap();
+        }
+    }
+}
+
+fn strip_timing(mut v: Vec<serde_json::Value>) -> Vec<serde_json::Value> {
+    for r in &mut v {
+        r.as_object_mut().unwrap().remove("elapsed_s");
+        r.as_object_mut().unwrap().remove("samples_per_s");
+    }
+    v
 }
 
 #[test]

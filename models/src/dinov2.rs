@@ -371,6 +371,28 @@ impl Dinov2 {
         pixels: &Tensor,
         keep_hidden: bool,
     ) -> Result<(Tensor, Vec<Tensor>)> {
+        self.forward_blocks(rec, pixels, keep_hidden, None)
+    }
+
+    /// The input of block `block` (B, 1 + R + N, D): the embeddings through the blocks before
+    /// it (the cached features of a training whose blocks from `block` on train).
+    pub fn forward_until(
+        &self,
+        rec: &mut Recorder,
+        pixels: &Tensor,
+        block: usize,
+    ) -> Result<Tensor> {
+        Ok(self.forward_blocks(rec, pixels, false, Some(block))?.0)
+    }
+
+    /// [`Self::forward`], or with `until` the hidden state before that block (no final norm).
+    fn forward_blocks(
+        &self,
+        rec: &mut Recorder,
+        pixels: &Tensor,
+        keep_hidden: bool,
+        until: Option<usize>,
+    ) -> Result<(Tensor, Vec<Tensor>)> {
         let c = &self.config;
         let (b, h, w) = match pixels.shape() {
             [b, ch, h, w] if *ch == c.channels => (*b, *h, *w),
@@ -394,14 +416,14 @@ impl Dinov2 {
         let t = 1 + c.registers + gh * gw;
         let fit = self.images_per_pass(t);
         if b > fit {
-            return self.forward_in_parts(rec, pixels, fit, keep_hidden);
+            return self.forward_in_parts(rec, pixels, fit, keep_hidden, until);
         }
         let mut x = self.embeddings(rec, pixels, gh, gw)?;
         let mut hidden = Vec::new();
         if keep_hidden {
             hidden.push(x.clone());
         }
-        for l in &self.layers {
+        for l in &self.layers[..until.unwrap_or(self.layers.len()).min(self.layers.len())] {
             let hn = l.norm1.forward(rec, &x)?;
             let out = Epilogue {
                 scale: Some(&l.ls1),
@@ -420,6 +442,9 @@ impl Dinov2 {
                 hidden.push(x.clone());
             }
         }
+        if until.is_some() {
+            return Ok((x, hidden));
+        }
         let y = self.norm.forward(rec, &x)?;
         Ok((y, hidden))
     }
@@ -432,6 +457,7 @@ impl Dinov2 {
         pixels: &Tensor,
         fit: usize,
         keep_hidden: bool,
+        until: Option<usize>,
     ) -> Result<(Tensor, Vec<Tensor>)> {
         let b = pixels.shape()[0];
         let mut outs = Vec::new();
@@ -439,7 +465,7 @@ impl Dinov2 {
         for start in (0..b).step_by(fit) {
             let len = fit.min(b - start);
             let part = ops::slice(rec, pixels, 0, start, len)?;
-            let (y, hs) = self.forward(rec, &part, keep_hidden)?;
+            let (y, hs) = self.forward_blocks(rec, &part, keep_hidden, until)?;
             outs.push(y);
             hidden.push(hs);
         }
@@ -451,6 +477,11 @@ impl Dinov2 {
             joined.push(ops::concat(rec, &refs, 0)?);
         }
         Ok((y, joined))
+    }
+
+    /// The number of blocks.
+    pub fn layers(&self) -> usize {
+        self.layers.len()
     }
 
     /// Bytes of weights on the device.

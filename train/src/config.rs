@@ -27,6 +27,16 @@ pub struct TrainConfig {
     /// dim, nothing masked) or `lerobot-0.6.1` (padded steps and dims left out)
     /// (docs/models/smolvla.md). ParaVLA declares its own (docs/training.md, "The loss").
     pub smolvla_loss: String,
+    /// ParaVLA: train DINOv2's last this many blocks with the expert (the seed trains the last
+    /// four of DINOv2-L); 0: the vision encoder is frozen. The input of the first trained block
+    /// is what is computed once (and cached) per frame.
+    pub vision_blocks: usize,
+    /// ParaVLA: train DINOv2's patch embedding too; the gradient then runs back through the
+    /// frozen blocks and every step encodes its frames (nothing visual is cached).
+    pub train_patch_embed: bool,
+    /// Learning-rate multipliers of the trained DINOv2 blocks and of the patch embedding.
+    pub vision_lr_scale: f64,
+    pub patch_lr_scale: f64,
     pub optimizer: OptimizerConfig,
     pub schedule: ScheduleConfig,
     pub flow: FlowConfig,
@@ -74,6 +84,10 @@ impl Default for TrainConfig {
             save_every: 1_000,
             train_text_encoder: false,
             smolvla_loss: "lerobot-0.4.4".into(),
+            vision_blocks: 0,
+            train_patch_embed: false,
+            vision_lr_scale: 0.1,
+            patch_lr_scale: 0.1,
             optimizer: OptimizerConfig::default(),
             schedule: ScheduleConfig::default(),
             flow: FlowConfig::default(),
@@ -115,6 +129,11 @@ impl Default for FlowConfig {
 }
 
 impl TrainConfig {
+    /// Whether any part of the vision encoder trains.
+    pub fn trains_vision(&self) -> bool {
+        self.vision_blocks > 0 || self.train_patch_embed
+    }
+
     /// Reads a `train.toml` (every field optional; unknown fields are errors naming the key).
     pub fn from_toml(text: &str, file: &str) -> Result<TrainConfig> {
         let c: TrainConfig = toml::from_str(text).map_err(|e| invalid(format!("{file}: {e}")))?;
@@ -144,6 +163,12 @@ impl TrainConfig {
             return bad(format!(
                 "smolvla_loss {:?} is not lerobot-0.4.4 or lerobot-0.6.1",
                 self.smolvla_loss
+            ));
+        }
+        if !(self.vision_lr_scale > 0.0 && self.patch_lr_scale > 0.0) {
+            return bad(format!(
+                "vision_lr_scale {} and patch_lr_scale {} must be > 0",
+                self.vision_lr_scale, self.patch_lr_scale
             ));
         }
         let f = &self.flow;

@@ -27,6 +27,38 @@ enum Store {
     Disk(Vec<(RefCell<File>, PathBuf, u64)>),
 }
 
+/// Which visual features the training reads per step.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum VisionInput {
+    /// The frozen encoder's output.
+    Output,
+    /// The input of DINOv2 block k (the blocks from k on train).
+    Block(usize),
+    /// None: the patch embedding trains, so every step encodes its frames.
+    Frames,
+}
+
+impl VisionInput {
+    /// What `config` trains of the vision encoder of `layers` blocks reads.
+    pub fn of(config: &crate::TrainConfig, layers: usize) -> VisionInput {
+        if config.train_patch_embed {
+            VisionInput::Frames
+        } else if config.vision_blocks > 0 {
+            VisionInput::Block(layers.saturating_sub(config.vision_blocks))
+        } else {
+            VisionInput::Output
+        }
+    }
+
+    fn name(self) -> String {
+        match self {
+            VisionInput::Output => "output".into(),
+            VisionInput::Block(k) => format!("block {k} input"),
+            VisionInput::Frames => "frames".into(),
+        }
+    }
+}
+
 pub struct Features {
     /// (L, txt_dim) per instruction.
     pub text: HashMap<String, Vec<f32>>,
@@ -39,7 +71,11 @@ pub struct Features {
 }
 
 /// What identifies an episode's features.
-fn identity(policy: &ParaVla, source: &Source) -> Result<(u64, HashMap<String, String>)> {
+fn identity(
+    policy: &ParaVla,
+    source: &Source,
+    input: VisionInput,
+) -> Result<(u64, HashMap<String, String>)> {
     let (name, bytes_digest) = match source {
         Source::Demo(f) => {
             let b = std::fs::read(f).map_err(|e| file_err(f.display(), e))?;
@@ -58,6 +94,7 @@ fn identity(policy: &ParaVla, source: &Source) -> Result<(u64, HashMap<String, S
             format!("{:016x}", policy.dinov2.fingerprint),
         ),
         ("resize", policy.config.resize.name().to_string()),
+        ("vision_features", input.name()),
         ("image_size", policy.config.image_size.to_string()),
         ("source", name),
         ("source_digest", format!("{bytes_digest:016x}")),
@@ -68,6 +105,7 @@ fn identity(policy: &ParaVla, source: &Source) -> Result<(u64, HashMap<String, S
     let mut key = 0x5eed_f00d_u64;
     for k in [
         "vision_fingerprint",
+        "vision_features",
         "resize",
         "image_size",
         "source_digest",
@@ -111,13 +149,15 @@ fn open_cached(path: &Path, meta: &HashMap<String, String>) -> Option<(File, u64
 
 impl Features {
     /// Runs the policy's T5 over the instructions and its DINOv2 over the dataset's frames
-    /// (`frames_per_submit` steps per recording), or reads the cached episodes under `cache`;
-    /// `progress(done, total)` in steps.
+    /// (`frames_per_submit` steps per recording) up to `input`, or reads the cached episodes
+    /// under `cache`; `progress(done, total)` in steps. With [`VisionInput::Frames`] only the
+    /// text features are computed.
     pub fn compute(
         policy: &ParaVla,
         ds: &Dataset,
         frames_per_submit: usize,
         cache: Option<&Path>,
+        input: VisionInput,
         mut progress: impl FnMut(usize, usize),
     ) -> Result<Features> {
         let mut text = HashMap::new();
@@ -125,6 +165,15 @@ impl Features {
             if !text.contains_key(&e.instruction) {
                 text.insert(e.instruction.clone(), policy.text_features(&e.instruction)?);
             }
+        }
+        if input == VisionInput::Frames {
+            return Ok(Features {
+                text,
+                per_step: 0,
+                encoded: 0,
+                reused: 0,
+                store: Store::Memory(vec![]),
+            });
         }
         if let Some(dir) = cache {
             std::fs::create_dir_all(dir).map_err(|e| file_err(dir.display(), e))?;
@@ -136,7 +185,7 @@ impl Features {
             let steps = e.action.len();
             let cached = match cache {
                 Some(dir) => {
-                    let (key, meta) = identity(policy, &e.source)?;
+                    let (key, meta) = identity(policy, &e.source, input)?;
                     let path = dir.join(format!("{key:016x}.safetensors"));
                     Some((path, meta))
                 }
@@ -176,7 +225,16 @@ impl Features {
                     pixels.extend_from_slice(wr);
                 }
                 let mut rec = policy.context().recorder("frozen vision features");
-                let v = policy.record_vision(&mut rec, &pixels, end - start, frames.size)?;
+                let v = match input {
+                    VisionInput::Block(k) => policy.record_vision_until(
+                        &mut rec,
+                        &pixels,
+                        end - start,
+                        frames.size,
+                        k,
+                    )?,
+                    _ => policy.record_vision(&mut rec, &pixels, end - start, frames.size)?,
+                };
                 per_step = v.len() / (end - start);
                 nv = v.shape()[1];
                 let r = rec.read(&v);

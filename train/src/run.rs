@@ -297,11 +297,13 @@ pub fn run(
             Some(_) => policy.normalization.clone(),
             None => ds.normalization(),
         };
+        let input = crate::features::VisionInput::of(c, policy.dinov2.layers());
         let feats = Features::compute(
             &policy,
             &ds,
             16,
             o.feature_cache.as_deref(),
+            input,
             |done, total| on(Event::Features { done, total }),
         )?;
         on(Event::FeaturesReady {

@@ -10,10 +10,13 @@ use std::path::{Path, PathBuf};
 
 use std::collections::HashMap;
 
+use data::demos::DemoFrames;
 use engine::ops::{self, AdamW};
 use engine::{DType, Recorder, Tensor};
 use models::bert_train::BertTrainable;
 use models::checkpoint::{self, Checkpoint, NamedTensor};
+use models::dinov2::Dinov2;
+use models::dinov2_train::Dinov2Trainable;
 use models::expert::{Expert, Sample, TrainBatch};
 use models::paravla::{EncoderSource, Normalization, ParaVla};
 use models::t5::TokenBatch;
@@ -59,13 +62,47 @@ impl TextTraining {
     }
 }
 
+/// DINOv2's trained blocks and patch embedding (`vision_blocks`, `train_patch_embed`), their
+/// gradient and AdamW's moments, and their learning-rate multipliers.
+pub struct VisionTraining {
+    pub model: Dinov2Trainable,
+    pub grads: Dinov2Trainable,
+    pub m: Dinov2Trainable,
+    pub v: Dinov2Trainable,
+    pub blocks_lr_scale: f64,
+    pub patch_lr_scale: f64,
+}
+
+impl VisionTraining {
+    pub fn new(encoder: &Dinov2, c: &TrainConfig) -> Result<VisionTraining> {
+        let model = Dinov2Trainable::new(encoder, c.vision_blocks, c.train_patch_embed)?;
+        Ok(VisionTraining {
+            grads: model.zeros_like()?,
+            m: model.zeros_like()?,
+            v: model.zeros_like()?,
+            model,
+            blocks_lr_scale: c.vision_lr_scale,
+            patch_lr_scale: c.patch_lr_scale,
+        })
+    }
+}
+
+/// What a step's vision encoder reads: the encoder, and per micro-batch the preprocessed
+/// pixels (2·B, C, S, S) when the patch embedding trains (else the samples' `vis` are the first
+/// trained block's inputs).
+pub struct VisionStep<'a> {
+    pub encoder: &'a Dinov2,
+    pub pixels: Option<Vec<Tensor>>,
+}
+
 /// The gradients and AdamW's moments of an expert (experts of the same shape), those of a text
-/// encoder that trains with it, and one recorded update.
+/// encoder and of DINOv2's blocks that train with it, and one recorded update.
 pub struct Optimizer {
     pub grads: Expert,
     pub m: Expert,
     pub v: Expert,
     pub text: Option<TextTraining>,
+    pub vision: Option<VisionTraining>,
     pub adamw: AdamW,
     pub clip_norm: f32,
     /// Samples per recorded micro-batch (0: all at once).
@@ -79,6 +116,7 @@ impl Optimizer {
             m: expert.zeros_like()?,
             v: expert.zeros_like()?,
             text: None,
+            vision: None,
             adamw: AdamW {
                 beta1: c.betas[0],
                 beta2: c.betas[1],
@@ -103,6 +141,21 @@ impl Optimizer {
         lr: f64,
         step: u64,
     ) -> Result<(Tensor, Tensor)> {
+        self.record_step_with(rec, expert, samples, ids, None, lr, step)
+    }
+
+    /// [`Self::record_step`] with DINOv2's trained part (`vision`: what it reads this step).
+    #[allow(clippy::too_many_arguments)]
+    pub fn record_step_with(
+        &self,
+        rec: &mut Recorder,
+        expert: &Expert,
+        samples: &[Sample<'_>],
+        ids: &[Vec<u32>],
+        vision: Option<&VisionStep<'_>>,
+        lr: f64,
+        step: u64,
+    ) -> Result<(Tensor, Tensor)> {
         let ctx = rec.context().clone();
         let c = &expert.config;
         let micro = match self.micro_batch {
@@ -114,6 +167,16 @@ impl Optimizer {
             .map(|s| (s.pad.iter().filter(|p| !**p).count() * c.action_dim) as f64)
             .sum();
         self.grads.zero(rec)?;
+        if let Some(vt) = &self.vision {
+            vt.grads.zero(rec)?;
+        }
+        let vision = match (&self.vision, vision) {
+            (Some(vt), Some(vs)) => Some((vt, vs)),
+            (None, _) => None,
+            (Some(_), None) => {
+                return Err(invalid("DINOv2 trains but the step has no vision input"))
+            }
+        };
         if let Some(tt) = &self.text {
             tt.grads.zero(rec)?;
             if ids.len() != samples.len() {
@@ -129,18 +192,41 @@ impl Optimizer {
         for (k, part) in samples.chunks(micro).enumerate() {
             let mut batch = TrainBatch::new(&ctx, c, part)?;
             batch.denom = denom;
-            let l = match &self.text {
-                None => expert.loss_and_grads(rec, &batch, &self.grads)?,
-                Some(tt) => {
-                    // the text features of this micro-batch from the encoder that trains
-                    let tokens = TokenBatch::pad(&ids[k * micro..k * micro + part.len()]);
-                    let (y, tape) = tt.model.forward_train(rec, &tokens)?;
-                    batch.set_text(y)?;
-                    let (l, dtext) = expert.loss_and_grads_with_text(rec, &batch, &self.grads)?;
-                    tt.model.backward(rec, tape, &dtext, &tt.grads)?;
-                    l
-                }
-            };
+            let mut text_tape = None;
+            if let Some(tt) = &self.text {
+                // the text features of this micro-batch from the encoder that trains
+                let tokens = TokenBatch::pad(&ids[k * micro..k * micro + part.len()]);
+                let (y, tape) = tt.model.forward_train(rec, &tokens)?;
+                batch.set_text(y)?;
+                text_tape = Some((tt, tape));
+            }
+            let mut vision_tape = None;
+            if let Some((vt, vs)) = vision {
+                // the visual features of this micro-batch from DINOv2's trained part: the two
+                // cameras' images of each sample, (2·B, T, D), then (B, 2·T, D)
+                let nb = part.len();
+                let input = match &vs.pixels {
+                    Some(p) => p[k].clone(),
+                    None => {
+                        let nv = batch.vis.shape()[1];
+                        batch
+                            .vis
+                            .reshape(&[c.cameras * nb, nv / c.cameras, c.vis_dim])?
+                    }
+                };
+                let (y, tape) = vt.model.forward_train(rec, vs.encoder, &input)?;
+                let t = y.shape()[1];
+                batch.set_vis(y.reshape(&[nb, c.cameras * t, c.vis_dim])?)?;
+                vision_tape = Some((vt, vs, tape, t));
+            }
+            let (l, dtext, dvis) = expert.loss_and_grads_with_inputs(rec, &batch, &self.grads)?;
+            if let Some((tt, tape)) = text_tape {
+                tt.model.backward(rec, tape, &dtext, &tt.grads)?;
+            }
+            if let Some((vt, vs, tape, t)) = vision_tape {
+                let dvis = dvis.reshape(&[c.cameras * part.len(), t, c.vis_dim])?;
+                vt.model.backward(rec, vs.encoder, tape, &dvis, &vt.grads)?;
+            }
             loss = Some(match loss {
                 Some(acc) => ops::add(rec, &acc, &l)?,
                 None => l,
@@ -156,9 +242,24 @@ impl Optimizer {
             mp.extend(tt.m.params());
             vp.extend(tt.v.params());
         }
+        let mut scales = vec![1.0; pp.len()];
+        if let Some(vt) = &self.vision {
+            for p in vt.model.params() {
+                let patch = p.names[0].starts_with("embeddings.");
+                scales.push(if patch {
+                    vt.patch_lr_scale
+                } else {
+                    vt.blocks_lr_scale
+                });
+            }
+            pp.extend(vt.model.params());
+            gp.extend(vt.grads.params());
+            mp.extend(vt.m.params());
+            vp.extend(vt.v.params());
+        }
         let grads: Vec<&Tensor> = gp.iter().map(|p| p.tensor).collect();
         let coef = ops::clip_factor(rec, &grads, self.clip_norm)?;
-        for (((p, g), m), v) in pp.iter().zip(&gp).zip(&mp).zip(&vp) {
+        for ((((p, g), m), v), scale) in pp.iter().zip(&gp).zip(&mp).zip(&vp).zip(&scales) {
             ops::adamw_step(
                 rec,
                 p.tensor,
@@ -167,7 +268,7 @@ impl Optimizer {
                 v.tensor,
                 &coef,
                 &self.adamw,
-                lr as f32,
+                (lr * scale) as f32,
                 step,
             )?;
         }
@@ -187,11 +288,16 @@ pub struct Trainer {
     pub normalization: Normalization,
     /// Token ids per instruction (a text encoder that trains).
     ids: HashMap<String, Vec<u32>>,
+    /// Decoded frames per episode (the patch embedding trains: frames are encoded every step).
+    frames: HashMap<usize, DemoFrames>,
 }
 
 /// Host copies of a step's samples.
 struct Host {
     ids: Vec<Vec<u32>>,
+    /// Each sample's two frames (agent view, wrist), when the patch embedding trains.
+    frames: Vec<u8>,
+    frame_size: usize,
     vis: Vec<Vec<f32>>,
     text: Vec<Vec<f32>>,
     state: Vec<Vec<f32>>,
@@ -248,6 +354,9 @@ impl Trainer {
             };
             optimizer.text = Some(TextTraining::load(policy.context(), &folder)?);
         }
+        if config.trains_vision() {
+            optimizer.vision = Some(VisionTraining::new(&policy.dinov2, &config)?);
+        }
         policy.normalization = normalization.clone();
         Ok(Trainer {
             optimizer,
@@ -258,6 +367,7 @@ impl Trainer {
             normalization,
             policy,
             ids: HashMap::new(),
+            frames: HashMap::new(),
         })
     }
 
@@ -267,8 +377,11 @@ impl Trainer {
         let idx = self.sampler.batch(self.step, self.config.batch);
         let n = &self.normalization;
         let fl = &self.config.flow;
+        let from_frames = self.config.train_patch_embed;
         let mut h = Host {
             ids: vec![],
+            frames: vec![],
+            frame_size: 0,
             vis: vec![],
             text: vec![],
             state: vec![],
@@ -279,7 +392,21 @@ impl Trainer {
         };
         for (i, &s) in idx.iter().enumerate() {
             let (chunk, pad) = ds.chunk(s, cc);
-            h.vis.push(f.vis(ds, s)?);
+            if from_frames {
+                // the step encodes the frames; one placeholder token per camera until then
+                let (e, t) = ds.samples[s];
+                if let std::collections::hash_map::Entry::Vacant(slot) = self.frames.entry(e) {
+                    slot.insert(ds.episodes[e].frames()?);
+                }
+                let fr = &self.frames[&e];
+                let (av, wr) = fr.at(t);
+                h.frames.extend_from_slice(av);
+                h.frames.extend_from_slice(wr);
+                h.frame_size = fr.size;
+                h.vis.push(vec![0.0; c.cameras * c.vis_dim]);
+            } else {
+                h.vis.push(f.vis(ds, s)?);
+            }
             // with a text encoder that trains, these frozen features only give the token count:
             // the step replaces them on the device
             h.text.push(f.text[ds.instruction(s)].clone());
@@ -317,7 +444,8 @@ impl Trainer {
         let host = self.host_batch(ds, f)?;
         let samples = host.samples();
         let lr = self.schedule.lr(self.step);
-        let (loss, grad_norm) = self.apply(&samples, &host.ids, lr)?;
+        let frames = (!host.frames.is_empty()).then_some((&host.frames[..], host.frame_size));
+        let (loss, grad_norm) = self.apply(&samples, &host.ids, frames, lr)?;
         self.step += 1;
         if !loss.is_finite() || !grad_norm.is_finite() {
             return Err(invalid(format!(
@@ -336,13 +464,52 @@ impl Trainer {
     }
 
     /// Loss and gradient norm of one update with `samples` at learning rate `lr`.
-    fn apply(&mut self, samples: &[Sample<'_>], ids: &[Vec<u32>], lr: f64) -> Result<(f64, f64)> {
+    fn apply(
+        &mut self,
+        samples: &[Sample<'_>],
+        ids: &[Vec<u32>],
+        frames: Option<(&[u8], usize)>,
+        lr: f64,
+    ) -> Result<(f64, f64)> {
         let mut rec = self.policy.context().recorder("train step");
-        let (loss, coef) = self.optimizer.record_step(
+        let vision = match &self.optimizer.vision {
+            None => None,
+            Some(_) => {
+                // the pixels of each micro-batch, when the patch embedding trains
+                let pixels = match frames {
+                    None => None,
+                    Some((bytes, size)) => {
+                        let micro = match self.optimizer.micro_batch {
+                            0 => samples.len(),
+                            m => m,
+                        }
+                        .max(1);
+                        let per = 2 * size * size * 3;
+                        let mut out = Vec::new();
+                        for start in (0..samples.len()).step_by(micro) {
+                            let end = (start + micro).min(samples.len());
+                            out.push(self.policy.record_pixels(
+                                &mut rec,
+                                &bytes[start * per..end * per],
+                                end - start,
+                                size,
+                            )?);
+                        }
+                        Some(out)
+                    }
+                };
+                Some(VisionStep {
+                    encoder: &self.policy.dinov2,
+                    pixels,
+                })
+            }
+        };
+        let (loss, coef) = self.optimizer.record_step_with(
             &mut rec,
             &self.policy.expert,
             samples,
             ids,
+            vision.as_ref(),
             lr,
             self.step + 1,
         )?;
@@ -386,6 +553,13 @@ impl Trainer {
             };
         }
         config.vision_encoder = absolute(&p.config.vision_encoder)?;
+        if let Some(vt) = &self.optimizer.vision {
+            // the trained DINOv2 lives in the checkpoint, as a Dinov2Model folder
+            vt.model.save(&p.dinov2, &dir.join("vision_encoder"))?;
+            config.vision_encoder = EncoderSource::Folder {
+                path: PathBuf::from("vision_encoder"),
+            };
+        }
         std::fs::create_dir_all(dir).map_err(|e| file_err(dir.display(), e))?;
         let tokenizer = match (&p.config.tokenizer, &p.config.text_encoder) {
             (Some(t), _) => Some(p.folder.join(t)),
@@ -421,6 +595,18 @@ impl Trainer {
                 for mut t in e.tensors()? {
                     t.name = format!("{prefix}.text_encoder.{}", t.name);
                     out.push(t);
+                }
+            }
+        }
+        if let Some(vt) = &self.optimizer.vision {
+            let ctx = self.policy.context();
+            for (prefix, e) in [("m", &vt.m), ("v", &vt.v)] {
+                for p in e.params() {
+                    out.push(NamedTensor {
+                        name: format!("{prefix}.vision_encoder.{}", p.names.join("+")),
+                        shape: vec![p.tensor.len()],
+                        data: ctx.read_f32(p.tensor)?,
+                    });
                 }
             }
         }
@@ -482,6 +668,23 @@ impl Trainer {
                         ));
                     }
                     ctx.write_f32(p.tensor, &data)?;
+                }
+            }
+        }
+        if let Some(vt) = &self.optimizer.vision {
+            for (prefix, e) in [("m", &vt.m), ("v", &vt.v)] {
+                for p in e.params() {
+                    let key = format!("{prefix}.vision_encoder.{}", p.names.join("+"));
+                    let v = st.tensor(&key).map_err(|_| {
+                        file_err(optimizer.display(), format!("tensor `{key}` is missing"))
+                    })?;
+                    if v.dtype() != safetensors::Dtype::F32 || v.shape() != [p.tensor.len()] {
+                        return Err(file_err(
+                            optimizer.display(),
+                            format!("tensor `{key}` is not F32 [{}]", p.tensor.len()),
+                        ));
+                    }
+                    ctx.write_f32(p.tensor, &bytemuck::pod_collect_to_vec::<u8, f32>(v.data()))?;
                 }
             }
         }

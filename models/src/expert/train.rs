@@ -174,6 +174,21 @@ impl TrainBatch {
         self.text = text;
         Ok(())
     }
+
+    /// Replaces the visual features with `vis` (B, cameras·Tv, vis_dim) computed on the device
+    /// (a vision encoder that trains; the samples' own `vis` may then be empty).
+    pub fn set_vis(&mut self, vis: Tensor) -> Result<()> {
+        match vis.shape() {
+            [b, _, _] if *b == self.batch => {
+                self.vis = vis;
+                Ok(())
+            }
+            s => Err(input_err(
+                "training batch",
+                format!("visual features {s:?} for {} samples", self.batch),
+            )),
+        }
+    }
 }
 
 /// A trainable tensor and the checkpoint names of its rows: one name, or several when layers
@@ -519,10 +534,22 @@ impl Expert {
         batch: &TrainBatch,
         grad: &Expert,
     ) -> Result<(Tensor, Tensor)> {
+        let (loss, dtext, _) = self.loss_and_grads_with_inputs(rec, batch, grad)?;
+        Ok((loss, dtext))
+    }
+
+    /// [`Expert::loss_and_grads`], and the gradients of the text features and of the visual
+    /// features `batch.vis` (B, cameras·Tv, vis_dim), for encoders that train with the expert.
+    pub fn loss_and_grads_with_inputs(
+        &self,
+        rec: &mut Recorder,
+        batch: &TrainBatch,
+        grad: &Expert,
+    ) -> Result<(Tensor, Tensor, Tensor)> {
         let f = self.forward_train(rec, batch)?;
         let loss = f.loss.clone();
-        let dtext = self.backward(rec, batch, f, grad)?;
-        Ok((loss, dtext))
+        let (dtext, dvis) = self.backward(rec, batch, f, grad)?;
+        Ok((loss, dtext, dvis))
     }
 
     /// Records the training forward of `batch`: the loss, and what the backward needs.
@@ -652,14 +679,15 @@ impl Expert {
     }
 
     /// Records the backward of [`Expert::forward_train`], adding every tensor's gradient into
-    /// `grad`; returns the gradient of the text features `batch.text`.
+    /// `grad`; returns the gradients of the text features `batch.text` and of the visual
+    /// features `batch.vis` (the cameras' embedding is added to them: its gradient is theirs).
     pub fn backward(
         &self,
         rec: &mut Recorder,
         batch: &TrainBatch,
         f: Forward,
         grad: &Expert,
-    ) -> Result<Tensor> {
+    ) -> Result<(Tensor, Tensor)> {
         let Forward {
             dv,
             v0,
@@ -797,7 +825,7 @@ impl Expert {
             batch_stride: 0,
         };
         ops::row_group_sums_into(rec, per_env, b, c.cameras * vd, 1, cam_out, true)?;
-        Ok(dtext)
+        Ok((dtext, dv0))
     }
 
     /// Sets every tensor to zero (a gradient before accumulating into it).

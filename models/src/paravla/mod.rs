@@ -342,6 +342,21 @@ impl ParaVla {
         b: usize,
         frame_size: usize,
     ) -> Result<Tensor> {
+        let pixels = self.record_pixels(rec, frames, b, frame_size)?;
+        let (vis, _) = self.dinov2.forward(rec, &pixels, false)?;
+        let t = vis.shape()[1];
+        Ok(vis.reshape(&[b, 2 * t, self.dinov2.config.hidden])?)
+    }
+
+    /// The preprocessed pixels (2B, 3, S, S) of B observations' two frames (uint8 RGB, each
+    /// observation's agent view then wrist view).
+    pub fn record_pixels(
+        &self,
+        rec: &mut engine::Recorder,
+        frames: &[u8],
+        b: usize,
+        frame_size: usize,
+    ) -> Result<Tensor> {
         let size = frame_size;
         if frames.len() != 2 * b * size * size * 3 {
             return Err(input_err(
@@ -353,10 +368,23 @@ impl ParaVla {
             ));
         }
         let frames_t = self.ctx.upload_rgb8(2 * b, size, size, frames)?;
-        let pixels = self.preprocess.record(rec, &frames_t, 2 * b, size, size)?;
-        let (vis, _) = self.dinov2.forward(rec, &pixels, false)?;
-        let t = vis.shape()[1];
-        Ok(vis.reshape(&[b, 2 * t, self.dinov2.config.hidden])?)
+        Ok(self.preprocess.record(rec, &frames_t, 2 * b, size, size)?)
+    }
+
+    /// The input of DINOv2 block `block` for B observations' two frames, (B, 2·T, D): the
+    /// cached visual features of a training whose blocks from `block` on train.
+    pub fn record_vision_until(
+        &self,
+        rec: &mut engine::Recorder,
+        frames: &[u8],
+        b: usize,
+        frame_size: usize,
+        block: usize,
+    ) -> Result<Tensor> {
+        let pixels = self.record_pixels(rec, frames, b, frame_size)?;
+        let x = self.dinov2.forward_until(rec, &pixels, block)?;
+        let t = x.shape()[1];
+        Ok(x.reshape(&[b, 2 * t, self.dinov2.config.hidden])?)
     }
 
     pub fn context(&self) -> &Context {
