@@ -694,6 +694,45 @@ fn dinov2_blocks_and_patch_embedding_train_with_the_expert() {
     assert!(moved("embeddings.patch_embeddings.projection.weight") > 1e-4);
     let err = act_on_demo(&fin, 10, &d);
     assert!(err.is_finite(), "{err}");
+    // the data's 1st and 99th percentiles beside mean and std, as numpy computes them
+    let (mut states, mut actions) = (Vec::new(), Vec::new());
+    for e in std::fs::read_dir(demo().join("episodes")).unwrap() {
+        let bytes = st::read(&e.unwrap().path());
+        let ep = SafeTensors::deserialize(&bytes).unwrap();
+        let (s, a) = (st::f32s(&ep, "state"), st::f64s(&ep, "action"));
+        states.extend(
+            s.chunks(8)
+                .map(|r| r.iter().map(|v| *v as f64).collect::<Vec<_>>()),
+        );
+        actions.extend(a.chunks(7).map(|r| r.to_vec()));
+    }
+    let rows = d.join("rows.json");
+    std::fs::write(
+        &rows,
+        serde_json::json!({"state": states, "action": actions}).to_string(),
+    )
+    .unwrap();
+    let r = reference_python("quantiles.py", &[&rows]);
+    assert!(r.status.success(), "{}", text(&r));
+    let want: serde_json::Value = serde_json::from_slice(&r.stdout).unwrap();
+    let wb = st::read(&fin.join("model.safetensors"));
+    let weights = SafeTensors::deserialize(&wb).unwrap();
+    for name in ["state.q01", "state.q99", "action.q01", "action.q99"] {
+        let got = st::f32s(&weights, &format!("normalization.{name}"));
+        let want: Vec<f64> = want[name]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_f64().unwrap())
+            .collect();
+        assert_eq!(got.len(), want.len(), "{name}");
+        for (g, w) in got.iter().zip(&want) {
+            assert!(
+                (*g as f64 - w).abs() <= 1e-6 * w.abs().max(1.0),
+                "{name}: {g} vs {w}"
+            );
+        }
+    }
     // resumed from step 8
     let cut = d.join("cut");
     cut_at(&run, &cut, 8);

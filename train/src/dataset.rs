@@ -11,7 +11,7 @@ use std::sync::Arc;
 
 use data::demos::{self, DemoFolder, DemoFrames, ACTION_DIM, STATE_DIM};
 use data::lerobot::LeRobotDataset;
-use models::paravla::Normalization;
+use models::paravla::{Normalization, Quantiles};
 
 use crate::error::{invalid, Result};
 
@@ -51,6 +51,18 @@ pub struct Dataset {
     pub episodes: Vec<Episode>,
     /// (episode, step) of every sample.
     pub samples: Vec<(usize, usize)>,
+}
+
+/// The q-quantile of `v` (sorted in place), interpolating linearly between the order
+/// statistics around position q·(n − 1) (numpy's default `linear` method); NaN if empty.
+pub fn quantile(v: &mut [f64], q: f64) -> f64 {
+    if v.is_empty() {
+        return f64::NAN;
+    }
+    v.sort_by(f64::total_cmp);
+    let pos = q.clamp(0.0, 1.0) * (v.len() - 1) as f64;
+    let (lo, hi) = (pos.floor() as usize, pos.ceil() as usize);
+    v[lo] + (v[hi] - v[lo]) * (pos - lo as f64)
 }
 
 /// `A-B` (inclusive) or `A`: episode indices (lines of a demonstration folder's index.jsonl
@@ -167,7 +179,8 @@ impl Dataset {
     }
 
     /// Mean and std of every state and action dimension over all steps (std as lerobot
-    /// normalises: the population std plus 1e-8, so constant dimensions stay finite).
+    /// normalises: the population std plus 1e-8, so constant dimensions stay finite), and the
+    /// 1st and 99th percentiles ([`quantile`]).
     pub fn normalization(&self) -> Normalization {
         fn stats<const N: usize>(rows: impl Iterator<Item = [f64; N]>) -> (Vec<f32>, Vec<f32>) {
             let (mut s, mut s2, mut n) = ([0f64; N], [0f64; N], 0f64);
@@ -189,13 +202,30 @@ impl Dataset {
             .iter()
             .flat_map(|e| e.state.iter().map(|s| s.map(|v| v as f64)));
         let actions = self.episodes.iter().flat_map(|e| e.action.iter().copied());
-        let (state_mean, state_std) = stats(states);
-        let (action_mean, action_std) = stats(actions);
+        let (state_mean, state_std) = stats(states.clone());
+        let (action_mean, action_std) = stats(actions.clone());
+        let columns = |rows: Vec<Vec<f64>>, q: f64| -> Vec<f32> {
+            let dims = rows.first().map_or(0, Vec::len);
+            (0..dims)
+                .map(|i| {
+                    let mut col: Vec<f64> = rows.iter().map(|r| r[i]).collect();
+                    quantile(&mut col, q) as f32
+                })
+                .collect()
+        };
+        let s_rows: Vec<Vec<f64>> = states.map(|r| r.to_vec()).collect();
+        let a_rows: Vec<Vec<f64>> = actions.map(|r| r.to_vec()).collect();
         Normalization {
             state_mean,
             state_std,
             action_mean,
             action_std,
+            quantiles: Some(Quantiles {
+                state_q01: columns(s_rows.clone(), 0.01),
+                state_q99: columns(s_rows, 0.99),
+                action_q01: columns(a_rows.clone(), 0.01),
+                action_q99: columns(a_rows, 0.99),
+            }),
         }
     }
 
@@ -218,5 +248,22 @@ impl Dataset {
 
     pub fn instruction(&self, s: usize) -> &str {
         &self.episodes[self.samples[s].0].instruction
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::quantile;
+
+    /// numpy.quantile's linear interpolation on constructed cases.
+    #[test]
+    fn quantiles_interpolate_between_order_statistics() {
+        let mut v = vec![5.0, 1.0, 4.0, 2.0, 3.0];
+        assert_eq!(quantile(&mut v, 0.25), 2.0);
+        // np.quantile([1, 2, 3, 4, 5], 0.01) = 1.04, 0.99 → 4.96
+        assert!((quantile(&mut v, 0.01) - 1.04).abs() < 1e-12);
+        assert!((quantile(&mut v, 0.99) - 4.96).abs() < 1e-12);
+        assert_eq!(quantile(&mut [7.0], 0.99), 7.0);
+        assert!(quantile(&mut [], 0.5).is_nan());
     }
 }

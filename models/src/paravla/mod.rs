@@ -37,14 +37,29 @@ pub use config::{EncoderSource, Ensembling, ParaVlaConfig, FORMAT_VERSION};
 pub use init::{init, InitOptions, Preset};
 pub use pack::{pack, PackOptions};
 
-/// Mean/std normalisation of states and actions (`normalization.{state,action}.{mean,std}`).
+/// Mean/std normalisation of states and actions (`normalization.{state,action}.{mean,std}`),
+/// with the training data's 1st and 99th percentiles where training wrote them.
 #[derive(Clone, Debug)]
 pub struct Normalization {
     pub state_mean: Vec<f32>,
     pub state_std: Vec<f32>,
     pub action_mean: Vec<f32>,
     pub action_std: Vec<f32>,
+    pub quantiles: Option<Quantiles>,
 }
+
+/// `normalization.{state,action}.{q01,q99}`: per dimension, the 1st and 99th percentiles of
+/// the training data (the statistics of quantile normalisation, as openpi's pi0.5 uses;
+/// ParaVLA normalises by mean and std and only carries them).
+#[derive(Clone, Debug, PartialEq)]
+pub struct Quantiles {
+    pub state_q01: Vec<f32>,
+    pub state_q99: Vec<f32>,
+    pub action_q01: Vec<f32>,
+    pub action_q99: Vec<f32>,
+}
+
+const QUANTILE_NAMES: [&str; 4] = ["state.q01", "state.q99", "action.q01", "action.q99"];
 
 impl Normalization {
     pub fn identity(state_dim: usize, action_dim: usize) -> Normalization {
@@ -53,6 +68,7 @@ impl Normalization {
             state_std: vec![1.0; state_dim],
             action_mean: vec![0.0; action_dim],
             action_std: vec![1.0; action_dim],
+            quantiles: None,
         }
     }
 
@@ -62,20 +78,43 @@ impl Normalization {
             shape: vec![v.len()],
             data: v.to_vec(),
         };
-        vec![
+        let mut v = vec![
             t("state.mean", &self.state_mean),
             t("state.std", &self.state_std),
             t("action.mean", &self.action_mean),
             t("action.std", &self.action_std),
-        ]
+        ];
+        if let Some(q) = &self.quantiles {
+            for (name, x) in QUANTILE_NAMES.iter().zip([
+                &q.state_q01,
+                &q.state_q99,
+                &q.action_q01,
+                &q.action_q99,
+            ]) {
+                v.push(t(name, x));
+            }
+        }
+        v
     }
 
     fn load(ck: &Checkpoint, s: usize, a: usize) -> Result<Normalization> {
+        let full = |n: &str| format!("normalization.{n}");
+        let quantiles = if QUANTILE_NAMES.iter().all(|n| ck.has(&full(n))) {
+            Some(Quantiles {
+                state_q01: ck.f32s(&full("state.q01"), &[s])?,
+                state_q99: ck.f32s(&full("state.q99"), &[s])?,
+                action_q01: ck.f32s(&full("action.q01"), &[a])?,
+                action_q99: ck.f32s(&full("action.q99"), &[a])?,
+            })
+        } else {
+            None
+        };
         let n = Normalization {
             state_mean: ck.f32s("normalization.state.mean", &[s])?,
             state_std: ck.f32s("normalization.state.std", &[s])?,
             action_mean: ck.f32s("normalization.action.mean", &[a])?,
             action_std: ck.f32s("normalization.action.std", &[a])?,
+            quantiles,
         };
         for (name, v) in [("state.std", &n.state_std), ("action.std", &n.action_std)] {
             if let Some(x) = v.iter().find(|x| !(**x > 0.0 && x.is_finite())) {

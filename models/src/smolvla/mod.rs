@@ -120,7 +120,7 @@ struct Grounding {
     o: Linear,
     /// g broadcast over the width (the out projection's per-column factor).
     gate: Tensor,
-    /// g itself (1,), the trained parameter ([`Grounding::refresh_gate`] broadcasts it).
+    /// g itself (1,), the trained parameter ([`SmolVla::record_gate_refresh`] broadcasts it).
     gate_scalar: Tensor,
     heads: usize,
     text_width: usize,

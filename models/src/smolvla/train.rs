@@ -22,6 +22,33 @@ use crate::error::Result;
 use crate::nn::train::{silu_backward, MlpTape};
 use crate::nn::{LayerNorm, Linear};
 
+/// The [`Parts`] of a model or of its gradient (fields of the same names; the grounding's
+/// scalar gate is the field `$gate`).
+macro_rules! parts {
+    ($m:expr, $gate:ident) => {
+        Parts {
+            expert: &$m.expert,
+            expert_norm: &$m.expert_norm,
+            linears: [
+                &$m.state_proj,
+                &$m.action_in,
+                &$m.action_out,
+                &$m.time_in,
+                &$m.time_out,
+            ],
+            gsr: $m.gsr.as_ref().map(|g| GsrParts {
+                proj: &g.proj,
+                ln_q: &g.ln_q,
+                ln_kv: &g.ln_kv,
+                q: &g.q,
+                kv: &g.kv,
+                o: &g.o,
+                gate: &g.$gate,
+            }),
+        }
+    };
+}
+
 /// lerobot's SmolVLA training loss, by release (docs/models/smolvla.md, "lerobot 0.4.4
 /// against the newest release").
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
@@ -596,26 +623,7 @@ impl SmolVla {
     }
 
     fn parts(&self) -> Parts<'_> {
-        Parts {
-            expert: &self.expert,
-            expert_norm: &self.expert_norm,
-            linears: [
-                &self.state_proj,
-                &self.action_in,
-                &self.action_out,
-                &self.time_in,
-                &self.time_out,
-            ],
-            gsr: self.gsr.as_ref().map(|g| GsrParts {
-                proj: &g.proj,
-                ln_q: &g.ln_q,
-                ln_kv: &g.ln_kv,
-                q: &g.q,
-                kv: &g.kv,
-                o: &g.o,
-                gate: &g.gate_scalar,
-            }),
-        }
+        parts!(self, gate_scalar)
     }
 
     fn read_named(&self, parts: &Parts<'_>) -> Result<Vec<NamedTensor>> {
@@ -801,26 +809,7 @@ impl<'a> Parts<'a> {
 
 impl SmolVlaGrads {
     fn parts(&self) -> Parts<'_> {
-        Parts {
-            expert: &self.expert,
-            expert_norm: &self.expert_norm,
-            linears: [
-                &self.state_proj,
-                &self.action_in,
-                &self.action_out,
-                &self.time_in,
-                &self.time_out,
-            ],
-            gsr: self.gsr.as_ref().map(|g| GsrParts {
-                proj: &g.proj,
-                ln_q: &g.ln_q,
-                ln_kv: &g.ln_kv,
-                q: &g.q,
-                kv: &g.kv,
-                o: &g.o,
-                gate: &g.gate,
-            }),
-        }
+        parts!(self, gate)
     }
 
     /// Every gradient tensor, in the order of [`SmolVla::trainable_tensors`].
