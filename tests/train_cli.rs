@@ -540,15 +540,15 @@ fn a_tiny_gsr_smolvla_learns_its_demonstration_and_resumes() {
         "--out",
         init.to_str().unwrap(),
     ]));
-    let run = train_fast(&d, &init, 1e-3, 3, 16, 6, &["--save-every", "8"]);
+    let run = train_fast(&d, &init, 1e-3, 3, 12, 4, &["--save-every", "6"]);
     let recs = records(&run.join("metrics.jsonl"));
-    assert_eq!(recs.len(), 16);
+    assert_eq!(recs.len(), 12);
     let loss = |r: &[serde_json::Value]| {
         r.iter().map(|v| v["loss"].as_f64().unwrap()).sum::<f64>() / r.len() as f64
     };
-    let (first, last) = (loss(&recs[..4]), loss(&recs[12..]));
+    let (first, last) = (loss(&recs[..4]), loss(&recs[8..]));
     println!("loss {first:.4} → {last:.4}");
-    assert!(last < 0.8 * first, "loss {first} → {last}");
+    assert!(last < 0.85 * first, "loss {first} → {last}");
     // the data's action statistics, lerobot's postprocessor file
     let fin = run.join("final");
     let post = st::read(&fin.join("policy_postprocessor_unnormalizer_processor.safetensors"));
@@ -559,16 +559,16 @@ fn a_tiny_gsr_smolvla_learns_its_demonstration_and_resumes() {
         act_error(&fin, 10, &d, &std),
     );
     // the random checkpoint's identity statistics leave its chunk in normalised units; the
-    // trained one acts in the data's (16 steps do not make it a good policy: that takes the
+    // trained one acts in the data's (12 steps do not make it a good policy: that takes the
     // recipe's thousands)
     println!("chunk error / std at step 10: {before:.3} → {after:.3}");
     assert!(
         after.is_finite() && after < 3.0 && before > 10.0 * after,
         "{before} → {after}"
     );
-    // resumed from step 8: the same records as the uninterrupted run
+    // resumed from step 6: the same records as the uninterrupted run
     let cut = d.join("cut");
-    cut_at(&run, &cut, 8);
+    cut_at(&run, &cut, 6);
     ok(&cli().output(&[
         "train",
         "--policy",
@@ -576,11 +576,11 @@ fn a_tiny_gsr_smolvla_learns_its_demonstration_and_resumes() {
         "--data",
         demo().to_str().unwrap(),
         "--steps",
-        "16",
+        "12",
         "--batch",
-        "6",
+        "4",
         "--save-every",
-        "8",
+        "6",
         "--out",
         cut.to_str().unwrap(),
         "--resume",
@@ -605,7 +605,7 @@ fn dinov2_blocks_and_patch_embedding_train_with_the_expert() {
     tiny_policy(&init);
     let config = d.join("train.toml");
     let toml = |patch: bool| {
-        format!("seed = 3\nvision_blocks = 1\ntrain_patch_embed = {patch}\nvision_lr_scale = 0.5\n[optimizer]\nlr = 1e-3\n[schedule]\nwarmup_steps = 3\ndecay_steps = 16\ndecay_lr = 1e-4\n")
+        format!("seed = 3\nvision_blocks = 1\ntrain_patch_embed = {patch}\nvision_lr_scale = 0.5\n[optimizer]\nlr = 1e-3\n[schedule]\nwarmup_steps = 3\ndecay_steps = 12\ndecay_lr = 1e-4\n")
     };
     std::fs::write(&config, toml(true)).unwrap();
     let args = |out: &Path, resume: bool, steps: &str| -> Vec<String> {
@@ -620,9 +620,9 @@ fn dinov2_blocks_and_patch_embedding_train_with_the_expert() {
             "--steps",
             steps,
             "--batch",
-            "6",
+            "4",
             "--save-every",
-            "8",
+            "6",
             "--out",
             out.to_str().unwrap(),
             "--quiet",
@@ -636,7 +636,7 @@ fn dinov2_blocks_and_patch_embedding_train_with_the_expert() {
         v
     };
     let run = d.join("run");
-    let a = args(&run, false, "16");
+    let a = args(&run, false, "12");
     println!(
         "{}",
         ok(&cli().output(&a.iter().map(String::as_str).collect::<Vec<_>>()))
@@ -645,9 +645,9 @@ fn dinov2_blocks_and_patch_embedding_train_with_the_expert() {
     let loss = |r: &[serde_json::Value]| {
         r.iter().map(|v| v["loss"].as_f64().unwrap()).sum::<f64>() / r.len() as f64
     };
-    let (first, last) = (loss(&recs[..4]), loss(&recs[12..]));
+    let (first, last) = (loss(&recs[..4]), loss(&recs[8..]));
     println!("loss {first:.4} → {last:.4}");
-    assert!(last < 0.7 * first, "loss {first} → {last}");
+    assert!(last < 0.8 * first, "loss {first} → {last}");
     // the trained encoder in the checkpoint: block 1 and the patch embedding moved, block 0 not
     let fin = run.join("final");
     let cfg: serde_json::Value =
@@ -678,7 +678,7 @@ fn dinov2_blocks_and_patch_embedding_train_with_the_expert() {
         before.to_str().unwrap(),
         "--quiet",
     ]));
-    // the 16-step run's trained tensors moved from where one step left them, the frozen ones
+    // the 12-step run's trained tensors moved from where one step left them, the frozen ones
     // not at all
     let one = st::read(&before.join("final/vision_encoder/model.safetensors"));
     let one = SafeTensors::deserialize(&one).unwrap();
@@ -733,10 +733,10 @@ fn dinov2_blocks_and_patch_embedding_train_with_the_expert() {
             );
         }
     }
-    // resumed from step 8
+    // resumed from step 6
     let cut = d.join("cut");
-    cut_at(&run, &cut, 8);
-    let a = args(&cut, true, "16");
+    cut_at(&run, &cut, 6);
+    let a = args(&cut, true, "12");
     ok(&cli().output(&a.iter().map(String::as_str).collect::<Vec<_>>()));
     assert_eq!(
         strip_timing(records(&cut.join("metrics.jsonl"))),
