@@ -205,44 +205,38 @@ impl Grounding {
         let pn = self.ln_kv.forward(rec, &p)?;
         let kv = self.kv.forward(rec, &pn, Epilogue::default())?;
         let spec = self.attention_spec(&q, &kv, mask, b, l, lt, wd);
-        let a = self.ctx_empty(rec, &[b, l, wd])?;
-        let stats = match tape {
-            Some(_) => {
-                let stats = self.ctx_empty(rec, &[b, self.heads, l, 2])?;
-                ops::attention_with_stats_into(rec, &spec, View::contiguous(&a), &stats)?;
-                Some(stats)
-            }
-            None => {
-                ops::attention_into(rec, &spec, View::contiguous(&a))?;
-                None
-            }
+        let ctx = rec.context().clone();
+        let a = ctx.empty(&[b, l, wd], DType::F32)?;
+        let Some(slot) = tape else {
+            ops::attention_into(rec, &spec, View::contiguous(&a))?;
+            return self.o.forward(
+                rec,
+                &a,
+                Epilogue {
+                    scale: Some(&self.gate),
+                    residual: Some(h),
+                    ..Default::default()
+                },
+            );
         };
-        let out = self.o.forward(
-            rec,
-            &a,
-            Epilogue {
-                scale: Some(&self.gate),
-                residual: Some(h),
-                ..Default::default()
-            },
-        )?;
-        if let (Some(slot), Some(stats)) = (tape, stats) {
-            // the ungated output u, for the gate's gradient Σ dy ⊙ u
-            let u = self.o.forward(rec, &a, Epilogue::default())?;
-            *slot = Some(GroundingTape {
-                h: h.clone(),
-                hn,
-                q,
-                text: text.clone(),
-                p,
-                pn,
-                kv,
-                a,
-                stats,
-                u,
-                mask: mask.clone(),
-            });
-        }
+        // training: the ungated output u is kept for the gate's gradient Σ dy ⊙ u
+        let stats = ctx.empty(&[b, self.heads, l, 2], DType::F32)?;
+        ops::attention_with_stats_into(rec, &spec, View::contiguous(&a), &stats)?;
+        let u = self.o.forward(rec, &a, Epilogue::default())?;
+        let out = crate::nn::train::gated_residual(rec, h, &u, Some(self.gate_columns()))?;
+        *slot = Some(GroundingTape {
+            h: h.clone(),
+            hn,
+            q,
+            text: text.clone(),
+            p,
+            pn,
+            kv,
+            a,
+            stats,
+            u,
+            mask: mask.clone(),
+        });
         Ok(out)
     }
 
@@ -282,8 +276,14 @@ impl Grounding {
         }
     }
 
-    fn ctx_empty(&self, rec: &engine::Recorder, shape: &[usize]) -> Result<Tensor> {
-        Ok(rec.context().empty(shape, DType::F32)?)
+    /// The gate g broadcast over the columns, as a per-row factor shared by every row.
+    fn gate_columns(&self) -> ops::Gate<'_> {
+        ops::Gate {
+            tensor: &self.gate,
+            offset: 0,
+            row_stride: 0,
+            group: 1,
+        }
     }
 }
 
@@ -672,13 +672,15 @@ impl SmolVla {
             }
             (None, None) => {}
         }
-        if let Some(id) = x.tokens.iter().find(|&&id| id as usize >= c.text.vocab) {
+        self.check_tokens(x.tokens)
+    }
+
+    fn check_tokens(&self, tokens: &[u32]) -> Result<()> {
+        let vocab = self.config.text.vocab;
+        if let Some(id) = tokens.iter().find(|&&id| id as usize >= vocab) {
             return Err(input_err(
                 "language tokens",
-                format!(
-                    "token id {id} is outside the vocabulary of {}",
-                    c.text.vocab
-                ),
+                format!("token id {id} is outside the vocabulary of {vocab}"),
             ));
         }
         Ok(())
@@ -933,10 +935,6 @@ impl SmolVla {
         Ok((xt, u))
     }
 
-    /// `sample_actions`: the action chunk for `x` (normalised), recorded as one submit;
-    /// `trace` also reads back the intermediates.
-    /// Records the prefix (vision, language, state through the VLM) and what the expert reads
-    /// of it.
     /// The language slots (B, L, D) of the prefix: the tokens' embeddings ×√D, grounded in the
     /// text features under GSR and Native+T5.
     fn record_language(
@@ -968,18 +966,7 @@ impl SmolVla {
         tokens_len: usize,
         text: Option<&TextFeatures>,
     ) -> Result<Vec<f32>> {
-        if let Some(id) = tokens
-            .iter()
-            .find(|&&id| id as usize >= self.config.text.vocab)
-        {
-            return Err(input_err(
-                "language tokens",
-                format!(
-                    "token id {id} is outside the vocabulary of {}",
-                    self.config.text.vocab
-                ),
-            ));
-        }
+        self.check_tokens(tokens)?;
         let mut rec = self.ctx.recorder("smolvla language");
         let lang = self.record_language(&mut rec, tokens, tokens_len, text, None)?;
         let r = rec.read(&lang);
@@ -987,7 +974,8 @@ impl SmolVla {
         Ok(r.wait()?)
     }
 
-    /// With a tape, also what the backward needs (train.rs).
+    /// Records the prefix (vision, language, state through the VLM) and what the expert reads
+    /// of it; with a tape, also what the backward needs (train.rs).
     fn record_prefix(
         &self,
         rec: &mut engine::Recorder,
@@ -1255,6 +1243,8 @@ impl SmolVla {
         })
     }
 
+    /// `sample_actions`: the action chunk for `x` (normalised), recorded as one submit;
+    /// `trace` also reads back the intermediates.
     pub fn sample_actions(&self, x: &SmolVlaBatch, trace: bool) -> Result<Sampled> {
         let c = &self.config;
         let t = &c.text;

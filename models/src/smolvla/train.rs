@@ -13,7 +13,7 @@
 //! The loss is lerobot 0.4.4's `forward(batch, noise, time)`: the mean of (u − v)² over
 //! (B, chunk, max_action_dim), nothing masked (see [`SmolVla::flow_loss`]).
 
-use engine::ops::{self, AttentionGrads, Gate, Strided, View};
+use engine::ops::{self, AttentionGrads, Strided, View};
 use engine::{DType, Recorder, Tensor};
 
 use super::{expert_attention, prefix_attentions, DecoderLayer, Grounding, SmolVla, SmolVlaBatch};
@@ -228,13 +228,7 @@ impl Grounding {
             View::shared(&g.gate, 1),
             true,
         )?;
-        let gate = Gate {
-            tensor: &self.gate,
-            offset: 0,
-            row_stride: 0,
-            group: 1,
-        };
-        let du = ops::gate_rows(rec, dy, gate)?;
+        let du = ops::gate_rows(rec, dy, self.gate_columns())?;
         let da = self.o.backward_dx(rec, &t.a, &du, &g.o)?;
         let spec = self.attention_spec(&t.q, &t.kv, &t.mask, b, l, lt, wd);
         let dq = rec.context().empty(t.q.shape(), DType::F32)?;
