@@ -34,6 +34,13 @@ fn rel_err(got: &[f32], want: &[f32], d: usize, keep: impl Fn(usize) -> bool) ->
     err / scale
 }
 
+/// A fixture's policy and the bytes of its io.safetensors.
+fn load(name: &str) -> (SmolVla, Vec<u8>) {
+    let dir = fixture(name);
+    let p = SmolVla::load(ctx(), &dir.join("policy")).unwrap();
+    (p, std::fs::read(dir.join("io.safetensors")).unwrap())
+}
+
 /// A fixture's policy inputs (io.safetensors), owned.
 struct Inputs {
     b: usize,
@@ -95,10 +102,8 @@ impl Inputs {
 }
 
 fn parity(name: &str) {
-    let dir = fixture(name);
-    let p = SmolVla::load(ctx(), &dir.join("policy")).unwrap();
+    let (p, bytes) = load(name);
     let c = p.config.clone();
-    let bytes = std::fs::read(dir.join("io.safetensors")).unwrap();
     let io = SafeTensors::deserialize(&bytes).unwrap();
     let inputs = Inputs::read(&io);
     let noise = f32s(&io, "noise");
@@ -175,9 +180,7 @@ fn parity(name: &str) {
 /// tensor within 1e-3 of its max |ref|, the gradients of the state projection and the
 /// grounding having come back through the frozen SmolLM2 layers.
 fn gradients(name: &str) {
-    let dir = fixture(name);
-    let p = SmolVla::load(ctx(), &dir.join("policy")).unwrap();
-    let bytes = std::fs::read(dir.join("io.safetensors")).unwrap();
+    let (p, bytes) = load(name);
     let io = SafeTensors::deserialize(&bytes).unwrap();
     let inputs = Inputs::read(&io);
     let noise = f32s(&io, "train_noise");
@@ -226,10 +229,8 @@ fn gradients(name: &str) {
 fn the_lerobot_061_loss_leaves_out_padded_steps_and_dims() {
     use models::smolvla::train::LossConvention;
     testkit::on_each_adapter(|| {
-        let dir = fixture("tiny_a");
-        let p = SmolVla::load(ctx(), &dir.join("policy")).unwrap();
+        let (p, bytes) = load("tiny_a");
         let c = p.config.clone();
-        let bytes = std::fs::read(dir.join("io.safetensors")).unwrap();
         let io = SafeTensors::deserialize(&bytes).unwrap();
         let inputs = Inputs::read(&io);
         let (b, ch, ad, pd) = (inputs.b, c.chunk, c.action_dim, c.max_action_dim);

@@ -128,6 +128,15 @@ impl Default for FlowConfig {
     }
 }
 
+/// Samples per recorded micro-batch of a step of `n` samples (`micro_batch` 0: the whole step).
+pub fn micro_batch_size(micro_batch: usize, n: usize) -> usize {
+    match micro_batch {
+        0 => n,
+        m => m,
+    }
+    .max(1)
+}
+
 impl TrainConfig {
     /// Whether any part of the vision encoder trains.
     pub fn trains_vision(&self) -> bool {

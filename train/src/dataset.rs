@@ -53,6 +53,25 @@ pub struct Dataset {
     pub samples: Vec<(usize, usize)>,
 }
 
+/// Each episode's frames decoded once, for trainings that encode frames every step.
+#[derive(Default)]
+pub struct FrameCache {
+    episodes: std::collections::HashMap<usize, DemoFrames>,
+}
+
+impl FrameCache {
+    /// Sample `s`'s two frames (agent view, wrist; RGB, `size`²·3 bytes each) and their side.
+    pub fn at(&mut self, ds: &Dataset, s: usize) -> Result<(&[u8], &[u8], usize)> {
+        let (e, t) = ds.samples[s];
+        if let std::collections::hash_map::Entry::Vacant(slot) = self.episodes.entry(e) {
+            slot.insert(ds.episodes[e].frames()?);
+        }
+        let f = &self.episodes[&e];
+        let (av, wr) = f.at(t);
+        Ok((av, wr, f.size))
+    }
+}
+
 /// The q-quantile of `v` (sorted in place), interpolating linearly between the order
 /// statistics around position q·(n − 1) (numpy's default `linear` method); NaN if empty.
 pub fn quantile(v: &mut [f64], q: f64) -> f64 {

@@ -10,10 +10,8 @@
 //! policy's processor statistics (lerobot's MEAN_STD normaliser and unnormaliser), saved with
 //! the checkpoint in lerobot's layout.
 
-use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
-use data::demos::DemoFrames;
 use engine::ops::{self, AdamW};
 use engine::{Context, DType, Tensor};
 use models::checkpoint::{self, Checkpoint, NamedTensor};
@@ -22,7 +20,7 @@ use models::smolvla::train::{LossConvention, SmolVlaGrads};
 use models::smolvla::SmolVlaPolicy;
 
 use crate::config::TrainConfig;
-use crate::dataset::Dataset;
+use crate::dataset::{Dataset, FrameCache};
 use crate::error::{file_err, invalid, Result};
 use crate::sampler::{flow_time, Sampler};
 use crate::schedule::Schedule;
@@ -41,8 +39,7 @@ pub struct SmolVlaTrainer {
     sampler: Sampler,
     /// Optimiser steps done.
     pub step: u64,
-    /// Decoded frames per episode (decoded once).
-    frames: HashMap<usize, DemoFrames>,
+    frames: FrameCache,
 }
 
 /// A step's host inputs.
@@ -126,7 +123,7 @@ impl SmolVlaTrainer {
             sampler: Sampler::new(config.seed, ds.samples.len()),
             step: 0,
             config,
-            frames: HashMap::new(),
+            frames: FrameCache::default(),
             policy,
         })
     }
@@ -153,20 +150,13 @@ impl SmolVlaTrainer {
             time: Vec::new(),
         };
         for (i, &s) in idx.iter().enumerate() {
-            let (e, t) = ds.samples[s];
-            if let std::collections::hash_map::Entry::Vacant(slot) = self.frames.entry(e) {
-                let f = ds.episodes[e].frames()?;
-                if f.size != side {
-                    return Err(invalid(format!(
-                        "{}: frames of {}px, the policy takes {side}px (init it with --frame {})",
-                        ds.episodes[e].name(),
-                        f.size,
-                        f.size
-                    )));
-                }
-                slot.insert(f);
+            let (av, wr, size) = self.frames.at(ds, s)?;
+            if size != side {
+                return Err(invalid(format!(
+                    "{}: frames of {size}px, the policy takes {side}px (init it with --frame {size})",
+                    ds.episodes[ds.samples[s].0].name()
+                )));
             }
-            let (av, wr) = self.frames[&e].at(t);
             h.images[0].extend(unit_chw(av, 1, side, side));
             h.images[1].extend(unit_chw(wr, 1, side, side));
             h.state.extend_from_slice(ds.state(s));
@@ -200,10 +190,7 @@ impl SmolVlaTrainer {
                 self.step + 1
             )));
         }
-        let micro = match self.config.micro_batch {
-            0 => b,
-            m => m,
-        };
+        let micro = crate::config::micro_batch_size(self.config.micro_batch, b);
         // the host inputs of every micro-batch (text features are encoded once per instruction)
         let mut parts = Vec::new();
         for start_i in (0..b).step_by(micro) {

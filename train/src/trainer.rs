@@ -10,7 +10,6 @@ use std::path::{Path, PathBuf};
 
 use std::collections::HashMap;
 
-use data::demos::DemoFrames;
 use engine::ops::{self, AdamW};
 use engine::{DType, Recorder, Tensor};
 use models::bert_train::BertTrainable;
@@ -22,7 +21,7 @@ use models::paravla::{EncoderSource, Normalization, ParaVla};
 use models::t5::TokenBatch;
 
 use crate::config::{OptimizerConfig, TrainConfig};
-use crate::dataset::Dataset;
+use crate::dataset::{Dataset, FrameCache};
 use crate::error::{file_err, invalid, Result};
 use crate::features::Features;
 use crate::sampler::{flow_time, Sampler};
@@ -128,6 +127,11 @@ impl Optimizer {
         })
     }
 
+    /// Samples per micro-batch of a step of `n` (the whole step when `micro_batch` is 0).
+    pub fn micro(&self, n: usize) -> usize {
+        crate::config::micro_batch_size(self.micro_batch, n)
+    }
+
     /// Records one update of `expert` (and of the text encoder that trains with it, reading
     /// each sample's token ids `ids`) on `samples` at learning rate `lr` (`step` ≥ 1 counts the
     /// updates, for AdamW's bias corrections): returns the loss (1,) and `[norm, factor]` of the
@@ -158,10 +162,7 @@ impl Optimizer {
     ) -> Result<(Tensor, Tensor)> {
         let ctx = rec.context().clone();
         let c = &expert.config;
-        let micro = match self.micro_batch {
-            0 => samples.len(),
-            m => m,
-        };
+        let micro = self.micro(samples.len());
         let denom: f64 = samples
             .iter()
             .map(|s| (s.pad.iter().filter(|p| !**p).count() * c.action_dim) as f64)
@@ -187,7 +188,6 @@ impl Optimizer {
                 )));
             }
         }
-        let micro = micro.max(1);
         let mut loss: Option<Tensor> = None;
         for (k, part) in samples.chunks(micro).enumerate() {
             let mut batch = TrainBatch::new(&ctx, c, part)?;
@@ -289,7 +289,7 @@ pub struct Trainer {
     /// Token ids per instruction (a text encoder that trains).
     ids: HashMap<String, Vec<u32>>,
     /// Decoded frames per episode (the patch embedding trains: frames are encoded every step).
-    frames: HashMap<usize, DemoFrames>,
+    frames: FrameCache,
 }
 
 /// Host copies of a step's samples.
@@ -367,7 +367,7 @@ impl Trainer {
             normalization,
             policy,
             ids: HashMap::new(),
-            frames: HashMap::new(),
+            frames: FrameCache::default(),
         })
     }
 
@@ -394,15 +394,10 @@ impl Trainer {
             let (chunk, pad) = ds.chunk(s, cc);
             if from_frames {
                 // the step encodes the frames; one placeholder token per camera until then
-                let (e, t) = ds.samples[s];
-                if let std::collections::hash_map::Entry::Vacant(slot) = self.frames.entry(e) {
-                    slot.insert(ds.episodes[e].frames()?);
-                }
-                let fr = &self.frames[&e];
-                let (av, wr) = fr.at(t);
+                let (av, wr, size) = self.frames.at(ds, s)?;
                 h.frames.extend_from_slice(av);
                 h.frames.extend_from_slice(wr);
-                h.frame_size = fr.size;
+                h.frame_size = size;
                 h.vis.push(vec![0.0; c.cameras * c.vis_dim]);
             } else {
                 h.vis.push(f.vis(ds, s)?);
@@ -479,11 +474,7 @@ impl Trainer {
                 let pixels = match frames {
                     None => None,
                     Some((bytes, size)) => {
-                        let micro = match self.optimizer.micro_batch {
-                            0 => samples.len(),
-                            m => m,
-                        }
-                        .max(1);
+                        let micro = self.optimizer.micro(samples.len());
                         let per = 2 * size * size * 3;
                         let mut out = Vec::new();
                         for start in (0..samples.len()).step_by(micro) {
