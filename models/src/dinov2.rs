@@ -348,18 +348,25 @@ impl Dinov2 {
     /// The patch grid of `pixels` (B, C, H, W), checked.
     pub(crate) fn grid_of(&self, pixels: &Tensor) -> Result<(usize, usize, usize)> {
         let c = &self.config;
-        match pixels.shape() {
-            [b, ch, h, w] if *ch == c.channels && h % c.patch == 0 && w % c.patch == 0 => {
-                Ok((*b, h / c.patch, w / c.patch))
+        let (b, h, w) = match pixels.shape() {
+            [b, ch, h, w] if *ch == c.channels => (*b, *h, *w),
+            s => {
+                return Err(input_err(
+                    "pixel_values",
+                    format!("shape {s:?} is not (B, {}, H, W)", c.channels),
+                ))
             }
-            s => Err(input_err(
+        };
+        if h % c.patch != 0 || w % c.patch != 0 {
+            return Err(input_err(
                 "pixel_values",
                 format!(
-                    "shape {s:?} is not (B, {}, H, W) with H and W multiples of {}",
-                    c.channels, c.patch
+                    "size {h}x{w} is not divisible by the patch size {}",
+                    c.patch
                 ),
-            )),
+            ));
         }
+        Ok((b, h / c.patch, w / c.patch))
     }
 
     /// Records the encoder for `pixels` (B, C, H, W) f32 (already normalised). Returns
@@ -394,25 +401,7 @@ impl Dinov2 {
         until: Option<usize>,
     ) -> Result<(Tensor, Vec<Tensor>)> {
         let c = &self.config;
-        let (b, h, w) = match pixels.shape() {
-            [b, ch, h, w] if *ch == c.channels => (*b, *h, *w),
-            s => {
-                return Err(input_err(
-                    "pixel_values",
-                    format!("shape {s:?} is not (B, {}, H, W)", c.channels),
-                ))
-            }
-        };
-        if h % c.patch != 0 || w % c.patch != 0 {
-            return Err(input_err(
-                "pixel_values",
-                format!(
-                    "size {h}x{w} is not divisible by the patch size {}",
-                    c.patch
-                ),
-            ));
-        }
-        let (gh, gw) = (h / c.patch, w / c.patch);
+        let (b, gh, gw) = self.grid_of(pixels)?;
         let t = 1 + c.registers + gh * gw;
         let fit = self.images_per_pass(t);
         if b > fit {
