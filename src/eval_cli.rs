@@ -67,9 +67,14 @@ pub struct EvalArgs {
     /// Worlds stepped in parallel.
     #[arg(long, default_value_t = 8)]
     envs: usize,
-    /// Simulation threads (0: all cores).
+    /// Simulation and render threads (0: all cores).
     #[arg(long, default_value_t = 0)]
     threads: usize,
+    /// Frames: `exact` (robosuite's), `fast` (no MSAA: about 2× faster on llvmpipe, 26–31 dB
+    /// PSNR from robosuite's) or `fast-msaa` (robosuite's frames in a size×size buffer); docs/sim.md
+    /// "Render modes".
+    #[arg(long, default_value = "exact", value_parser = crate::sim_cli::parse_render_mode)]
+    render_mode: sim::render::RenderMode,
     /// Base seed; each episode's seed derives from it and the episode key.
     #[arg(long, default_value_t = 7)]
     seed: u64,
@@ -254,6 +259,7 @@ pub fn eval(a: EvalArgs) -> Result<()> {
         max_steps: a.max_steps,
         results: a.out.clone(),
         patch: a.patch.clone(),
+        render_mode: a.render_mode,
     };
     let mut routed = match &a.routes {
         None => None,
@@ -440,8 +446,14 @@ pub struct DemosRecordArgs {
     size: usize,
     #[arg(long, default_value_t = 8)]
     envs: usize,
+    /// Simulation and render threads (0: all cores).
     #[arg(long, default_value_t = 0)]
     threads: usize,
+    /// Frames: `exact` (robosuite's), `fast` (no MSAA: about 2× faster on llvmpipe, 26–31 dB
+    /// PSNR from robosuite's) or `fast-msaa` (robosuite's frames in a size×size buffer); docs/sim.md
+    /// "Render modes".
+    #[arg(long, default_value = "exact", value_parser = crate::sim_cli::parse_render_mode)]
+    render_mode: sim::render::RenderMode,
     #[arg(long, default_value_t = 7)]
     seed: u64,
     #[arg(long, default_value_t = 300)]
@@ -516,6 +528,7 @@ pub fn demos(c: DemosCommand) -> Result<()> {
         max_steps: a.max_steps,
         results: a.out.join("results.jsonl"),
         patch: None,
+        render_mode: a.render_mode,
     };
     let mut policy = eval::scripted::Scripted::default();
     let s = eval::demos::record(

@@ -144,10 +144,18 @@ pub struct BenchArgs {
     /// Render every k-th control step (8 = at each replanning step of an 8-step chunk).
     #[arg(long, default_value_t = 1)]
     render_every: usize,
+    /// Render modes to time, comma-separated: exact, fast, fast-msaa (docs/sim.md).
+    #[arg(long, default_value = "exact", value_delimiter = ',', value_parser = parse_render_mode)]
+    render_mode: Vec<sim::render::RenderMode>,
     #[arg(long)]
     json: bool,
     #[command(flatten)]
     assets: AssetArgs,
+}
+
+/// clap's parser of `--render-mode`.
+pub fn parse_render_mode(s: &str) -> std::result::Result<sim::render::RenderMode, String> {
+    sim::render::RenderMode::parse(s).map_err(|e| e.to_string())
 }
 
 fn read_json(path: &Path) -> Result<Value> {
@@ -274,30 +282,44 @@ pub fn run(cmd: SimCommand) -> Result<()> {
         SimCommand::Bench(a) => {
             let scene = a.assets.scene()?;
             let mut rows = Vec::new();
-            for &n in &a.envs {
-                let b = sim::bench::run(
-                    &scene,
-                    n,
-                    a.steps,
-                    a.threads,
-                    a.render.map(|s| (s, a.render_every)),
-                )?;
-                if !a.json {
-                    let r = a
-                        .render
-                        .map(|s| format!("  render 2x{s}² every {} step(s)", a.render_every))
-                        .unwrap_or_default();
-                    println!(
-                        "envs {:>3}  threads {:>2}{r}  {:>8.1} control steps/s  ({:.1} per thread, {} steps in {:.2} s)",
-                        b.envs,
-                        b.threads,
-                        b.steps_per_second,
-                        b.steps_per_second / b.threads.min(b.envs) as f64,
-                        b.envs * b.steps,
-                        b.seconds
-                    );
+            let modes = if a.render.is_some() {
+                a.render_mode.clone()
+            } else {
+                vec![sim::render::RenderMode::Exact]
+            };
+            for &mode in &modes {
+                for &n in &a.envs {
+                    let b = sim::bench::run(
+                        &scene,
+                        n,
+                        a.steps,
+                        a.threads,
+                        a.render.map(|s| (s, a.render_every)),
+                        mode,
+                    )?;
+                    if !a.json {
+                        let r = a
+                            .render
+                            .map(|s| {
+                                format!(
+                                    "  render 2x{s}² every {} step(s), {}",
+                                    a.render_every,
+                                    mode.name()
+                                )
+                            })
+                            .unwrap_or_default();
+                        println!(
+                            "envs {:>3}  threads {:>2}{r}  {:>8.1} control steps/s  ({:.1} per thread, {} steps in {:.2} s)",
+                            b.envs,
+                            b.threads,
+                            b.steps_per_second,
+                            b.steps_per_second / b.threads.min(b.envs) as f64,
+                            b.envs * b.steps,
+                            b.seconds
+                        );
+                    }
+                    rows.push(json!({"envs": b.envs, "threads": b.threads, "steps": b.steps, "seconds": b.seconds, "steps_per_second": b.steps_per_second, "render_mode": a.render.map(|_| mode.name())}));
                 }
-                rows.push(json!({"envs": b.envs, "threads": b.threads, "steps": b.steps, "seconds": b.seconds, "steps_per_second": b.steps_per_second}));
             }
             if a.json {
                 println!(

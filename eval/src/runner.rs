@@ -15,6 +15,8 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
 
 use policy::{Action, Frames, Observation, Policy};
+use sim::observe::RenderConfig;
+use sim::render::RenderMode;
 use sim::{Batch, Observer, Scene, StepOutput, WAIT_ACTION};
 
 use crate::episodes::Episode;
@@ -35,6 +37,8 @@ pub struct RunConfig {
     /// episode's task's canonical instruction on the same observation and patches that run's
     /// state at this point into the episode's run ([`Policy::act_patched`]).
     pub patch: Option<String>,
+    /// How frames are rendered ([`sim::render::RenderMode`]); render threads follow `threads`.
+    pub render_mode: RenderMode,
 }
 
 /// Per-episode seed: SplitMix64 of the base seed xor the FNV-1a hash of the episode key, so it
@@ -87,7 +91,12 @@ pub fn identity(policy: &dyn Policy, episodes: &[Episode], cfg: &RunConfig) -> R
         seed: cfg.base_seed,
         max_steps: cfg.max_steps,
         wait_steps: cfg.wait_steps,
-        simulator: sim::SIMULATOR.into(),
+        // the fast mode with MSAA makes robosuite's frames (docs/sim.md, "Render modes"); frames
+        // without MSAA are another simulator's
+        simulator: match cfg.render_mode {
+            RenderMode::Fast { msaa: false } => format!("{}; frames without MSAA", sim::SIMULATOR),
+            _ => sim::SIMULATOR.into(),
+        },
         paravla: env!("CARGO_PKG_VERSION").into(),
     }
 }
@@ -159,7 +168,15 @@ pub fn run(
     let n = cfg.envs.clamp(1, pending.len());
     let start = |ep| episode_start(scene, ep);
     let mut batch = Batch::new(scene, start(pending[0].0)?.task, n, cfg.threads)?;
-    let mut observer = Observer::new(scene, policy.frame_size(), policy.privileged())?;
+    let mut observer = Observer::with_render(
+        scene,
+        policy.frame_size(),
+        policy.privileged(),
+        RenderConfig {
+            mode: cfg.render_mode,
+            threads: cfg.threads,
+        },
+    )?;
     let policy_id = policy.id();
     let mut slots: Vec<Option<Slot>> = (0..n).map(|_| None).collect();
     let mut next = 0;
@@ -200,12 +217,19 @@ pub fn run(
             })
             .collect();
         if !need.is_empty() {
+            let tasks: Vec<&sim::Task> = need
+                .iter()
+                .map(|&i| &scene.tasks[pending[slots[i].as_ref().unwrap().ep].0.task_id])
+                .collect();
+            let states: Vec<_> = need
+                .iter()
+                .map(|&i| slots[i].as_ref().unwrap().last.obs)
+                .collect();
+            let seen = observer.observe_many(&mut batch.worlds_mut(&need), &tasks, &states)?;
             let mut obs = Vec::with_capacity(need.len());
-            for &i in &need {
+            for (&i, seen) in need.iter().zip(seen) {
                 let s = slots[i].as_ref().unwrap();
                 let ep = pending[s.ep].0;
-                let seen =
-                    observer.observe(batch.world_mut(i), &scene.tasks[ep.task_id], s.last.obs)?;
                 obs.push(Observation {
                     env: i,
                     episode_seed: s.seed,

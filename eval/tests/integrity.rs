@@ -48,6 +48,7 @@ fn cfg(out: &Path, seed: u64) -> RunConfig {
         max_steps: 8,
         results: out.to_path_buf(),
         patch: None,
+        render_mode: Default::default(),
     }
 }
 

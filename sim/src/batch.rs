@@ -39,6 +39,25 @@ impl Batch {
         &mut self.worlds[i]
     }
 
+    /// Worlds `which` (ascending, distinct indices), mutably at once.
+    pub fn worlds_mut(&mut self, which: &[usize]) -> Vec<&mut World> {
+        assert!(
+            which.windows(2).all(|p| p[0] < p[1]),
+            "ascending, distinct worlds"
+        );
+        let mut want = which.iter().peekable();
+        self.worlds
+            .iter_mut()
+            .enumerate()
+            .filter_map(|(i, w)| {
+                (want.peek() == Some(&&i)).then(|| {
+                    want.next();
+                    w
+                })
+            })
+            .collect()
+    }
+
     /// Resets world `i` to a task's episode.
     pub fn reset(
         &mut self,

@@ -1,11 +1,12 @@
 //! Control-step throughput of batched worlds: seeded random actions, the task and init states an
-//! evaluation would use; optionally both cameras rendered every k-th step (on the calling
-//! thread, which holds the GL context).
+//! evaluation would use; optionally both cameras rendered every k-th step (on the render
+//! threads of a [`RenderPool`], as many as the simulation's).
 
 use std::time::Instant;
 
 use crate::batch::Batch;
 use crate::error::Result;
+use crate::render::{RenderMode, RenderPool};
 use crate::scene::Scene;
 
 #[derive(Clone, Debug)]
@@ -18,6 +19,7 @@ pub struct SimBench {
     pub steps_per_second: f64,
     /// Frame size rendered (both cameras of every world) every `render_every` steps, if any.
     pub render: Option<(usize, usize)>,
+    pub render_mode: RenderMode,
 }
 
 /// Steps `envs` worlds of task 0 (init states 0..envs) for `steps` control steps with actions
@@ -28,9 +30,10 @@ pub fn run(
     steps: usize,
     threads: usize,
     render: Option<(usize, usize)>,
+    render_mode: RenderMode,
 ) -> Result<SimBench> {
     let mut renderer = match render {
-        Some((size, _)) => Some(crate::render::Renderer::new(scene, size)?),
+        Some((size, _)) => Some(RenderPool::new(scene, size, render_mode, threads)?),
         None => None,
     };
     let task = &scene.tasks[0];
@@ -59,14 +62,8 @@ pub fn run(
         batch.step(a);
         if let (Some(r), Some((_, every))) = (renderer.as_mut(), render) {
             if t % every.max(1) == 0 {
-                for i in 0..envs {
-                    for cam in [
-                        crate::render::Camera::AgentView,
-                        crate::render::Camera::EyeInHand,
-                    ] {
-                        r.render(batch.world_mut(i), cam)?;
-                    }
-                }
+                let all: Vec<usize> = (0..envs).collect();
+                r.render(&mut batch.worlds_mut(&all))?;
             }
         }
     }
@@ -83,5 +80,6 @@ pub fn run(
         seconds,
         steps_per_second: (envs * steps) as f64 / seconds,
         render,
+        render_mode,
     })
 }

@@ -11,7 +11,7 @@
 use std::collections::BTreeMap;
 
 use crate::error::Result;
-use crate::render::{rotate_180, Camera, Renderer};
+use crate::render::{rotate_180, RenderMode, RenderPool};
 use crate::scene::Scene;
 use crate::tasks::Task;
 use crate::world::{Obs8, World};
@@ -34,16 +34,43 @@ pub struct WorldObservation {
 }
 
 /// Observes worlds for one policy: renders at the policy's frame size (if any) and gathers
-/// privileged positions (if the policy reads them). Holds a GL context: use it on one thread.
+/// privileged positions (if the policy reads them). Holds GL contexts: use it on one thread.
 pub struct Observer {
-    renderer: Option<Renderer>,
+    renderer: Option<RenderPool>,
     privileged: bool,
 }
 
+/// How an [`Observer`] renders: the mode and the render threads (0: all cores).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct RenderConfig {
+    pub mode: RenderMode,
+    pub threads: usize,
+}
+
 impl Observer {
+    /// robosuite's renderer on the calling thread.
     pub fn new(scene: &Scene, frame_size: Option<usize>, privileged: bool) -> Result<Observer> {
+        Observer::with_render(
+            scene,
+            frame_size,
+            privileged,
+            RenderConfig {
+                mode: RenderMode::Exact,
+                threads: 1,
+            },
+        )
+    }
+
+    pub fn with_render(
+        scene: &Scene,
+        frame_size: Option<usize>,
+        privileged: bool,
+        render: RenderConfig,
+    ) -> Result<Observer> {
         Ok(Observer {
-            renderer: frame_size.map(|s| Renderer::new(scene, s)).transpose()?,
+            renderer: frame_size
+                .map(|s| RenderPool::new(scene, s, render.mode, render.threads))
+                .transpose()?,
             privileged,
         })
     }
@@ -64,18 +91,38 @@ impl Observer {
         task: &Task,
         state: Obs8,
     ) -> Result<WorldObservation> {
-        let frames = match &mut self.renderer {
+        Ok(self
+            .observe_many(&mut [world], &[task], &[state])?
+            .pop()
+            .expect("one observation"))
+    }
+
+    /// The observations of several worlds at once (their frames rendered on the render
+    /// threads), in the order given.
+    pub fn observe_many(
+        &mut self,
+        worlds: &mut [&mut World],
+        tasks: &[&Task],
+        states: &[Obs8],
+    ) -> Result<Vec<WorldObservation>> {
+        assert!(worlds.len() == tasks.len() && worlds.len() == states.len());
+        let mut frames: Vec<Option<PolicyFrames>> = match &mut self.renderer {
             Some(r) => {
                 let size = r.size();
-                Some(PolicyFrames {
-                    size,
-                    agentview: rotate_180(&r.render(world, Camera::AgentView)?, size),
-                    wrist: rotate_180(&r.render(world, Camera::EyeInHand)?, size),
-                })
+                r.render(worlds)?
+                    .into_iter()
+                    .map(|[a, w]| {
+                        Some(PolicyFrames {
+                            size,
+                            agentview: rotate_180(&a, size),
+                            wrist: rotate_180(&w, size),
+                        })
+                    })
+                    .collect()
             }
-            None => None,
+            None => vec![None; worlds.len()],
         };
-        let privileged = self.privileged.then(|| {
+        let privileged = |world: &World, task: &Task| -> BTreeMap<String, [f64; 3]> {
             let objects = task
                 .objects
                 .iter()
@@ -85,11 +132,17 @@ impl Observer {
                 .keys()
                 .filter_map(|n| world.position(n).map(|p| (n.clone(), p)));
             objects.chain(sites).collect()
-        });
-        Ok(WorldObservation {
-            state,
-            frames,
-            privileged,
-        })
+        };
+        Ok(worlds
+            .iter()
+            .zip(tasks)
+            .zip(states)
+            .zip(frames.iter_mut())
+            .map(|(((w, t), s), f)| WorldObservation {
+                state: *s,
+                frames: f.take(),
+                privileged: self.privileged.then(|| privileged(w, t)),
+            })
+            .collect())
     }
 }
