@@ -16,13 +16,20 @@
 //        HAS_GATE; adaLN-zero gates, one row per environment)
 // res:   (B, M, N) f32, row stride r_rs, batch stride r_bs (read only if HAS_RES)
 // y:     (B, M, N) f32 at y_offset, row stride y_rs, batch stride y_bs
+// pro:   (M / pro_group, ·) f32 modulation rows as vec4s (read only if PRO = 1, matmul_vec4,
+//        B = 1): X's row r is first normalised, adaLN (DiT), X̂ = LN(X[r])·(1 + scale) + shift
+//        with shift at pro_shift + g·pro_rs and scale at pro_scale + g·pro_rs, g = r / pro_group
+//        (a multiple of 4, so the 4 rows of an invocation share their modulation row); the row
+//        statistics (mean, then the biased variance around it, in f32) are computed once per
+//        workgroup row; the same formula as shaders/norm.wgsl's norm_modulated
 
 struct Params {
     m: u32, n: u32, k: u32, alpha: f32,
     x_offset: u32, x_rs: u32, x_bs: u32, g_offset: u32,
     w_offset: u32, w_rs: u32, w_bs: u32, g_rs: u32,
     y_offset: u32, y_rs: u32, y_bs: u32, g_group: u32,
-    r_offset: u32, r_rs: u32, r_bs: u32, _p3: u32,
+    r_offset: u32, r_rs: u32, r_bs: u32, eps: f32,
+    pro_shift: u32, pro_scale: u32, pro_rs: u32, pro_group: u32,
 }
 
 override W_DTYPE: u32 = 0u;
@@ -35,6 +42,9 @@ override HAS_RES: bool = false;
 override HAS_GATE: bool = false;
 override TRANS_X: bool = false;
 override ACC: bool = false;
+// 1: the adaLN prologue of matmul_vec4 (above); 2: an affine LayerNorm prologue, γ at
+// pro_scale and β at pro_shift (pro_rs = 0): X̂ = LN(X[r])·γ + β
+override PRO: u32 = 0u;
 // Workgroup shape, set by the Rust side (8x8, or 16x4 for skinny M).
 override WG_X: u32;
 override WG_Y: u32;
@@ -49,6 +59,10 @@ const TILE: u32 = 4u;
 @group(0) @binding(5) var<storage, read> res: array<f32>;
 @group(0) @binding(6) var<storage, read_write> y: array<f32>;
 @group(0) @binding(7) var<storage, read> gate: array<f32>;
+@group(0) @binding(8) var<storage, read> pro: array<vec4<f32>>;
+
+// (mean, rsqrt(var + eps)) of each of the workgroup's rows (WG_Y * TILE of them)
+var<workgroup> stats_s: array<vec2<f32>, 64>;
 
 fn load_w(i: u32) -> f32 {
     return decode(w[word_index(i, W_DTYPE)], i, W_DTYPE);
@@ -150,11 +164,18 @@ fn fma_quad(a: vec4<f32>, x: vec4<f32>, w0: vec4<f32>, w1: vec4<f32>, w2: vec4<f
     return fma(vec4<f32>(x.w), vec4<f32>(w0.w, w1.w, w2.w, w3.w), r);
 }
 
+// The prologue's normalisation of one quad of K values of a row: ((x − mean)·rstd)·(1 + scale)
+// + shift, as norm_modulated computes it.
+fn pro_quad(x: vec4<f32>, st: vec2<f32>, scale: vec4<f32>, shift: vec4<f32>) -> vec4<f32> {
+    let n = (x - vec4<f32>(st.x)) * vec4<f32>(st.y);
+    if (PRO == 2u) { return fma(n, scale, shift); }
+    return fma(n, vec4<f32>(1.0) + scale, shift);
+}
+
 @compute @workgroup_size(WG_X, WG_Y, 1)
 fn matmul_vec4(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>) {
     let row0 = (wid.y * WG_Y + lid.y) * TILE;
     let col0 = (wid.x * WG_X + lid.x) * TILE;
-    if (row0 >= P.m || col0 >= P.n) { return; }
     let b = wid.z;
     // out-of-range rows/columns read the last valid one (clamped) and are not stored
     let xb = P.x_offset + b * P.x_bs;
@@ -162,6 +183,32 @@ fn matmul_vec4(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_
     let x1 = (xb + min(row0 + 1u, P.m - 1u) * P.x_rs) / 4u;
     let x2 = (xb + min(row0 + 2u, P.m - 1u) * P.x_rs) / 4u;
     let x3 = (xb + min(row0 + 3u, P.m - 1u) * P.x_rs) / 4u;
+    var st = array<vec2<f32>, 4>(vec2<f32>(0.0), vec2<f32>(0.0), vec2<f32>(0.0), vec2<f32>(0.0));
+    var mb_shift = 0u;
+    var mb_scale = 0u;
+    if (PRO != 0u) {
+        // the first TILE invocations of each workgroup row compute its TILE rows' statistics
+        if (lid.x < TILE) {
+            let xr = (xb + min(row0 + lid.x, P.m - 1u) * P.x_rs) / 4u;
+            let kq = P.k / 4u;
+            var s = vec4<f32>(0.0);
+            for (var q = 0u; q < kq; q = q + 1u) { s = s + xv[xr + q]; }
+            let mean = (s.x + s.y + s.z + s.w) / f32(P.k);
+            var s2 = vec4<f32>(0.0);
+            for (var q = 0u; q < kq; q = q + 1u) {
+                let c = xv[xr + q] - vec4<f32>(mean);
+                s2 = fma(c, c, s2);
+            }
+            let var_ = (s2.x + s2.y + s2.z + s2.w) / f32(P.k);
+            stats_s[lid.y * TILE + lid.x] = vec2<f32>(mean, inverseSqrt(var_ + P.eps));
+        }
+        workgroupBarrier();
+        for (var r = 0u; r < TILE; r = r + 1u) { st[r] = stats_s[lid.y * TILE + r]; }
+        let g = min(row0, P.m - 1u) / P.pro_group;
+        mb_shift = (P.pro_shift + g * P.pro_rs) / 4u;
+        mb_scale = (P.pro_scale + g * P.pro_rs) / 4u;
+    }
+    if (row0 >= P.m || col0 >= P.n) { return; }
     // elements per vec4 word of W
     var per = 4u;
     if (W_DTYPE != 0u) { per = 8u; }
@@ -182,16 +229,40 @@ fn matmul_vec4(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_
         let v3 = wv[w3 + q];
         // the first (f32: only) quad of K values in this word
         var xq = q * (per / 4u);
-        a0 = fma_quad(a0, xv[x0 + xq], w_quad(v0, false), w_quad(v1, false), w_quad(v2, false), w_quad(v3, false));
-        a1 = fma_quad(a1, xv[x1 + xq], w_quad(v0, false), w_quad(v1, false), w_quad(v2, false), w_quad(v3, false));
-        a2 = fma_quad(a2, xv[x2 + xq], w_quad(v0, false), w_quad(v1, false), w_quad(v2, false), w_quad(v3, false));
-        a3 = fma_quad(a3, xv[x3 + xq], w_quad(v0, false), w_quad(v1, false), w_quad(v2, false), w_quad(v3, false));
+        var y0 = xv[x0 + xq];
+        var y1 = xv[x1 + xq];
+        var y2 = xv[x2 + xq];
+        var y3 = xv[x3 + xq];
+        if (PRO != 0u) {
+            let sc = pro[mb_scale + xq];
+            let sh = pro[mb_shift + xq];
+            y0 = pro_quad(y0, st[0], sc, sh);
+            y1 = pro_quad(y1, st[1], sc, sh);
+            y2 = pro_quad(y2, st[2], sc, sh);
+            y3 = pro_quad(y3, st[3], sc, sh);
+        }
+        a0 = fma_quad(a0, y0, w_quad(v0, false), w_quad(v1, false), w_quad(v2, false), w_quad(v3, false));
+        a1 = fma_quad(a1, y1, w_quad(v0, false), w_quad(v1, false), w_quad(v2, false), w_quad(v3, false));
+        a2 = fma_quad(a2, y2, w_quad(v0, false), w_quad(v1, false), w_quad(v2, false), w_quad(v3, false));
+        a3 = fma_quad(a3, y3, w_quad(v0, false), w_quad(v1, false), w_quad(v2, false), w_quad(v3, false));
         if (W_DTYPE != 0u) {
             xq = xq + 1u;
-            a0 = fma_quad(a0, xv[x0 + xq], w_quad(v0, true), w_quad(v1, true), w_quad(v2, true), w_quad(v3, true));
-            a1 = fma_quad(a1, xv[x1 + xq], w_quad(v0, true), w_quad(v1, true), w_quad(v2, true), w_quad(v3, true));
-            a2 = fma_quad(a2, xv[x2 + xq], w_quad(v0, true), w_quad(v1, true), w_quad(v2, true), w_quad(v3, true));
-            a3 = fma_quad(a3, xv[x3 + xq], w_quad(v0, true), w_quad(v1, true), w_quad(v2, true), w_quad(v3, true));
+            y0 = xv[x0 + xq];
+            y1 = xv[x1 + xq];
+            y2 = xv[x2 + xq];
+            y3 = xv[x3 + xq];
+            if (PRO != 0u) {
+                let sc = pro[mb_scale + xq];
+                let sh = pro[mb_shift + xq];
+                y0 = pro_quad(y0, st[0], sc, sh);
+                y1 = pro_quad(y1, st[1], sc, sh);
+                y2 = pro_quad(y2, st[2], sc, sh);
+                y3 = pro_quad(y3, st[3], sc, sh);
+            }
+            a0 = fma_quad(a0, y0, w_quad(v0, true), w_quad(v1, true), w_quad(v2, true), w_quad(v3, true));
+            a1 = fma_quad(a1, y1, w_quad(v0, true), w_quad(v1, true), w_quad(v2, true), w_quad(v3, true));
+            a2 = fma_quad(a2, y2, w_quad(v0, true), w_quad(v1, true), w_quad(v2, true), w_quad(v3, true));
+            a3 = fma_quad(a3, y3, w_quad(v0, true), w_quad(v1, true), w_quad(v2, true), w_quad(v3, true));
         }
     }
     store_tile(array<vec4<f32>, 4>(a0, a1, a2, a3), row0, col0, b);

@@ -351,6 +351,10 @@ pub struct BenchPolicyArgs {
     /// Storage dtype of the expert's weights (the random DINOv2-L is f32).
     #[arg(long, value_enum, default_value = "f32")]
     dtype: WeightDtype,
+    /// Norms inside the GEMMs that read them (`fused`, the default), in their own dispatches
+    /// (`separate`, the previous kernels), or `fused,separate`: both, side by side in one run.
+    #[arg(long, default_value = "fused", value_delimiter = ',')]
+    norms: Vec<String>,
     #[arg(long)]
     json: bool,
     #[command(flatten)]
@@ -403,23 +407,35 @@ fn policy(a: BenchPolicyArgs) -> Result<()> {
         );
     }
     let mut rows = Vec::new();
-    for &n in &a.batch {
-        let r = b.control_step(n)?;
-        if !a.json {
-            println!(
-                "{:>5} {:>11.1} {:>10.1} {:>10.1} {:>10.1} {:>10.1} {:>8.2} {:>7} {:>8}",
-                r.batch,
-                r.ms_per_step,
-                r.dinov2_ms,
-                r.expert_ms,
-                r.overhead_ms,
-                r.ms_per_env,
-                r.gflops,
-                r.submits,
-                r.dispatches
-            );
+    for norms in &a.norms {
+        match norms.as_str() {
+            "fused" => ctx.set_norm_prologue(true),
+            "separate" => ctx.set_norm_prologue(false),
+            o => bail!("--norms: `{o}` is neither fused nor separate"),
         }
-        rows.push(r);
+        if !a.json && a.norms.len() > 1 {
+            println!("norms {norms}:");
+        }
+        for &n in &a.batch {
+            let r = b.control_step(n)?;
+            if !a.json {
+                println!(
+                    "{:>5} {:>11.1} {:>10.1} {:>10.1} {:>10.1} {:>10.1} {:>8.2} {:>7} {:>8}",
+                    r.batch,
+                    r.ms_per_step,
+                    r.dinov2_ms,
+                    r.expert_ms,
+                    r.overhead_ms,
+                    r.ms_per_env,
+                    r.gflops,
+                    r.submits,
+                    r.dispatches
+                );
+            }
+            let mut v = serde_json::to_value(&r)?;
+            v["norms"] = norms.clone().into();
+            rows.push(v);
+        }
     }
     if a.json {
         let v = json!({

@@ -95,6 +95,9 @@ pub(crate) struct Inner {
     /// Aligned NT products take `matmul_vec4` (on by default; off: always the scalar-load
     /// `matmul`, for benchmarks and the tests that hold the two to the same bits).
     pub vec4_matmul: std::sync::atomic::AtomicBool,
+    /// Norms run inside the GEMM that reads them (ops::Prologue; on by default except on CPU
+    /// adapters; off: the norm's own dispatch).
+    pub norm_prologue: std::sync::atomic::AtomicBool,
 }
 
 /// A device and queue plus paravla's caches. Cheap to clone.
@@ -208,6 +211,7 @@ impl Context {
             usage: wgpu::BufferUsages::STORAGE,
             mapped_at_creation: false,
         });
+        let gpu = info.device_type != wgpu::DeviceType::Cpu;
         Ok(Self {
             inner: Arc::new(Inner {
                 kernels: KernelCache::default(),
@@ -219,6 +223,9 @@ impl Context {
                 dummy,
                 ones: std::sync::Mutex::new(None),
                 vec4_matmul: std::sync::atomic::AtomicBool::new(true),
+                // on GPUs, where dispatches cost launch latency; on CPU adapters (lavapipe) the
+                // fused GEMM is 4–10% slower (docs/performance.md), so the norms stay apart
+                norm_prologue: std::sync::atomic::AtomicBool::new(gpu),
             }),
         })
     }
@@ -247,6 +254,21 @@ impl Context {
     pub fn set_vec4_matmul(&self, on: bool) {
         self.inner
             .vec4_matmul
+            .store(on, std::sync::atomic::Ordering::Relaxed);
+    }
+
+    /// Whether norms are fused into the GEMMs that read them (ops::Prologue).
+    pub fn norm_prologue(&self) -> bool {
+        self.inner
+            .norm_prologue
+            .load(std::sync::atomic::Ordering::Relaxed)
+    }
+
+    /// Turns the norm prologue on or off for what this context records from now on (the same
+    /// function either way, to f32 rounding).
+    pub fn set_norm_prologue(&self, on: bool) {
+        self.inner
+            .norm_prologue
             .store(on, std::sync::atomic::Ordering::Relaxed);
     }
 

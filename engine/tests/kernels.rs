@@ -158,6 +158,7 @@ fn batched_nn_and_strided_views() {
             act: Activation::Identity,
             alpha: 0.5,
             accumulate: false,
+            prologue: None,
         };
         ops::matmul_into(&mut rec, &spec, View::contiguous(&scores)).unwrap();
         let right = rand_vec(&mut r, bt * l * n, 1.0);
@@ -179,6 +180,7 @@ fn batched_nn_and_strided_views() {
             act: Activation::Identity,
             alpha: 1.0,
             accumulate: false,
+            prologue: None,
         };
         ops::matmul_into(
             &mut rec,
@@ -1162,6 +1164,7 @@ fn matmul_gate_rows_per_group() {
                 act: Activation::Identity,
                 alpha: 1.0,
                 accumulate: false,
+                prologue: None,
             };
             let mut rec = c.recorder("gate");
             ops::matmul_into(&mut rec, &spec, View::contiguous(&y)).unwrap();
@@ -1419,5 +1422,105 @@ fn rope_rotates_heads_in_place_like_reference() {
             .unwrap_err()
             .to_string();
         assert!(e.contains("do not fit rows of 8"), "{e}");
+    });
+}
+
+#[test]
+fn adaln_prologue_in_the_gemm_matches_norm_then_gemm() {
+    on_each_adapter(|| {
+        // linear_modulated: (LN(x)·(1 + scale) + shift)·Wᵀ + b, gated residual; the modulation
+        // rows of integration step `step` inside a (G, steps, width) tensor, as the expert reads
+        // them. Fused (one dispatch) where the shape allows, else norm + GEMM (two): both against
+        // the CPU twins, outputs poisoned.
+        let c = ctx();
+        for (i, &(groups, group, n, k, dtype, fused)) in [
+            (1, 4, 1, 4, DType::F32, true),
+            (3, 16, 65, 36, DType::F32, true),
+            (2, 8, 257, 136, DType::F16, true),
+            (5, 4, 37, 40, DType::BF16, true),
+            (2, 16, 33, 12, DType::F16, false), // K not a multiple of 8 for halves
+            (3, 6, 19, 20, DType::F32, false),  // group not a multiple of 4
+            (2, 7, 9, 13, DType::F32, false),   // K not a multiple of 4
+        ]
+        .iter()
+        .enumerate()
+        {
+            let mut r = rng(900 + i as u64);
+            let m = groups * group;
+            let x: Vec<f32> = rand_vec(&mut r, m * k, 1.0)
+                .iter()
+                .enumerate()
+                .map(|(e, v)| v + 3.0 * ((e / k) % 3) as f32) // rows with non-zero means
+                .collect();
+            let w = rand_vec(&mut r, n * k, 0.5);
+            let bias = rand_vec(&mut r, n, 0.5);
+            let res = rand_vec(&mut r, m * n, 2.0);
+            let (steps, step) = (3, 1);
+            // per step: [shift (k) | scale (k) | gate (n)], padded to a multiple of 4
+            let width = (2 * k + n).div_ceil(4) * 4;
+            let modv = rand_vec(&mut r, groups * steps * width, 0.7);
+            let (wt, wref) = match dtype {
+                DType::F32 => (c.upload_f32(&[n, k], &w).unwrap(), w.clone()),
+                d => {
+                    let (t, dec) = to_half(d, &w);
+                    (t.reshape(&[n, k]).unwrap(), dec)
+                }
+            };
+            let (xt, bt, rt, mt) = (
+                c.upload_f32(&[m, k], &x).unwrap(),
+                c.upload_f32(&[n], &bias).unwrap(),
+                c.upload_f32(&[m, n], &res).unwrap(),
+                c.upload_f32(&[groups, steps, width], &modv).unwrap(),
+            );
+            let rows = ModRows {
+                tensor: &mt,
+                offset: step * width,
+                row_stride: steps * width,
+            };
+            let mut rec = c.recorder("prologue");
+            let epi = Epilogue {
+                residual: Some(&rt),
+                gate: Some(Gate {
+                    tensor: &mt,
+                    offset: step * width + 2 * k,
+                    row_stride: steps * width,
+                    group,
+                }),
+                ..Default::default()
+            };
+            let y = poisoned(&[m, n]);
+            let p = ops::Prologue {
+                rows,
+                group,
+                shift_col: 0,
+                scale_col: k,
+                eps: 1e-6,
+                affine: false,
+            };
+            ops::linear_modulated_into(&mut rec, &xt, p, &wt, Some(&bt), epi, &y).unwrap();
+            let want_dispatches = if fused { 1 } else { 2 };
+            assert_eq!(rec.dispatches(), want_dispatches, "case {i}: dispatches");
+            rec.submit();
+            let picked: Vec<f32> = (0..groups)
+                .flat_map(|g| {
+                    modv[(g * steps + step) * width..(g * steps + step + 1) * width].to_vec()
+                })
+                .collect();
+            let h = cpu::modulated_layer_norm(&x, k, &picked, width, group, 0, k, 1e-6);
+            let core = cpu::linear(&h, m, k, &wref, n, Some(&bias), Activation::Identity);
+            let want: Vec<f32> = (0..m * n)
+                .map(|e| {
+                    let (row, col) = (e / n, e % n);
+                    (core[e] as f64 * picked[(row / group) * width + 2 * k + col] as f64
+                        + res[e] as f64) as f32
+                })
+                .collect();
+            assert_close(
+                &read(&y),
+                &want,
+                TOL,
+                &format!("prologue case {i}: {groups}x{group} n {n} k {k} {dtype:?}"),
+            );
+        }
     });
 }

@@ -413,20 +413,20 @@ impl Dinov2 {
             hidden.push(x.clone());
         }
         for l in &self.layers[..until.unwrap_or(self.layers.len()).min(self.layers.len())] {
-            let hn = l.norm1.forward(rec, &x)?;
+            // each norm inside the GEMM that reads it (nn::LayerNorm::linear)
+            let qkv = l.norm1.linear(rec, &x, &l.attn.q, Epilogue::default())?;
             let out = Epilogue {
                 scale: Some(&l.ls1),
                 residual: Some(&x),
                 ..Default::default()
             };
-            x = l.attn.self_attention(rec, &hn, b, t, None, None, out)?;
-            let hn = l.norm2.forward(rec, &x)?;
+            x = l.attn.self_attention_of(rec, &qkv, b, t, None, None, out)?;
             let out = Epilogue {
                 scale: Some(&l.ls2),
                 residual: Some(&x),
                 ..Default::default()
             };
-            x = l.mlp.forward(rec, &hn, out)?;
+            x = l.mlp.forward_layer_normed(rec, &x, &l.norm2, out)?;
             if keep_hidden {
                 hidden.push(x.clone());
             }

@@ -73,6 +73,7 @@ fn copy_layer(ctx: &Context, l: &Layer) -> Result<Layer> {
             w: n.w.as_ref().map(|t| f32_copy(ctx, t)).transpose()?,
             b: n.b.as_ref().map(|t| f32_copy(ctx, t)).transpose()?,
             eps: n.eps,
+            pair: Default::default(),
         })
     };
     let Mlp::Plain { fc1, fc2, act } = &l.mlp else {

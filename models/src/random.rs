@@ -336,6 +336,7 @@ pub fn t5_encoder(ctx: &Context, config: T5Config, seed: u64) -> Result<T5Encode
             w: Some(filled(ctx, d, 1.0)?),
             b: None,
             eps: c.eps,
+            pair: Default::default(),
         })
     };
     let no_bias = |w: Tensor| Linear { w, b: None };
@@ -401,6 +402,7 @@ pub fn dinov2(ctx: &Context, config: Dinov2Config, seed: u64) -> Result<Dinov2> 
             w: Some(filled(ctx, d, 1.0)?),
             b: Some(filled(ctx, d, 0.0)?),
             eps: c.eps,
+            pair: Default::default(),
         })
     };
     let mut layers = Vec::with_capacity(c.layers);

@@ -77,6 +77,29 @@ fn check(name: &str, interp: PosInterpolation, tokens: usize) {
         assert_eq!(r.wait().unwrap(), got[k], "{name}: sub-batched output {k}");
     }
     m.binding_limit = None;
+    // the GPU default: both LayerNorms of every layer inside the GEMMs that read them
+    let fctx = testkit::fused_ctx();
+    let f = Dinov2::load(fctx, &dir).unwrap();
+    let fpx = fctx
+        .upload_f32(&[2, 3, 224, 224], &f32s(&io, "pixel_values"))
+        .unwrap();
+    let mut rec = fctx.recorder("dinov2 fused norms");
+    let (fy, _) = f.forward(&mut rec, &fpx, false).unwrap();
+    let r = rec.read(&fy);
+    let fsub = rec.submit();
+    let e = rel(&r.wait().unwrap(), &f32s(&io, "last_hidden_state"));
+    eprintln!(
+        "{name} fused norms: last_hidden_state {e:.2e}, {} dispatches (separate: {})",
+        fsub.dispatches, sub.dispatches
+    );
+    assert!(e <= 1e-4, "{name} fused norms: {e:e}");
+    if !ctx.norm_prologue() {
+        assert_eq!(
+            sub.dispatches - fsub.dispatches,
+            2 * m.config.layers as u32,
+            "{name}: two norms fused per layer"
+        );
+    }
     let (_, pooler) = m.encode(&px).unwrap();
     assert!(rel(&pooler, &f32s(&io, "pooler_output")) <= 1e-4);
 }

@@ -53,9 +53,20 @@ fn inputs(c: &ExpertConfig, b: usize, tv: usize, text_lens: &[usize], seed: u64)
 
 /// GPU chunk (B, C, A) with the text K/V cached per environment.
 fn gpu_sample(e: &Expert, x: &Inputs, tv: usize, steps: usize, caching: Caching) -> Vec<f32> {
+    gpu_sample_on(ctx(), e, x, tv, steps, caching).0
+}
+
+/// [`gpu_sample`] on the context `e` was loaded on, with the recording's dispatch count.
+fn gpu_sample_on(
+    ctx: &engine::Context,
+    e: &Expert,
+    x: &Inputs,
+    tv: usize,
+    steps: usize,
+    caching: Caching,
+) -> (Vec<f32>, u32) {
     let c = &e.config;
     let b = x.texts.len();
-    let ctx = ctx();
     let vis = ctx
         .upload_f32(&[b, c.cameras * tv, c.vis_dim], &x.vis)
         .unwrap();
@@ -106,8 +117,8 @@ fn gpu_sample(e: &Expert, x: &Inputs, tv: usize, steps: usize, caching: Caching)
             .unwrap()
     };
     let r = rec.read(&out);
-    rec.submit();
-    r.wait().unwrap()
+    let n = rec.submit().dispatches;
+    (r.wait().unwrap(), n)
 }
 
 fn checkpoint(c: &ExpertConfig, seed: u64) -> Checkpoint {
@@ -158,6 +169,72 @@ fn expert_matches_the_cpu_reference() {
                 .zip(&x.noise)
                 .fold(0f32, |m, (a, b)| m.max((a - b).abs()));
             assert!(moved > 0.1);
+        }
+    });
+}
+
+#[test]
+fn norms_fused_into_the_gemms_match_the_cpu_reference() {
+    // the GPU default (ops::Prologue): adaLN and affine LayerNorm inside the GEMMs that read
+    // them; chunk 8 lets the adaLN fuse (groups of 4 rows), chunk 5 falls back to its own norm
+    testkit::on_each_adapter(|| {
+        for (i, (adaptive, chunk)) in [
+            ([true, false, false, true], 8),
+            ([true; 4], 8),
+            ([true, false, false, true], 5),
+        ]
+        .iter()
+        .enumerate()
+        {
+            let c = ExpertConfig {
+                chunk: *chunk,
+                ..small(*adaptive)
+            };
+            let ck = checkpoint(&c, 60 + i as u64);
+            let host = HostExpert::new(&ck, c.heads, c.eps).unwrap();
+            let (tv, steps) = (7, 3);
+            let x = inputs(&c, 3, tv, &[3, 5, 1], 70 + i as u64);
+            let sep = Expert::load(ctx(), &ck, c.heads, c.eps).unwrap();
+            let fused = Expert::load(testkit::fused_ctx(), &ck, c.heads, c.eps).unwrap();
+            let (a, na) = gpu_sample_on(ctx(), &sep, &x, tv, steps, Caching::default());
+            let (f, nf) = gpu_sample_on(
+                testkit::fused_ctx(),
+                &fused,
+                &x,
+                tv,
+                steps,
+                Caching::default(),
+            );
+            let per_vis = c.cameras * tv * c.vis_dim;
+            let (per_act, mut want) = (c.chunk * c.action_dim, vec![]);
+            for b in 0..3 {
+                want.extend(host.sample(
+                    &x.vis[b * per_vis..(b + 1) * per_vis],
+                    &x.texts[b],
+                    &x.state[b * c.state_dim..(b + 1) * c.state_dim],
+                    &x.noise[b * per_act..(b + 1) * per_act],
+                    steps,
+                ));
+            }
+            let scale = want.iter().fold(0f64, |m, v| m.max(v.abs()));
+            let err = f
+                .iter()
+                .zip(&want)
+                .fold(0f64, |m, (g, w)| m.max((*g as f64 - w).abs()));
+            println!("fused {adaptive:?} chunk {chunk}: max |err| {err:.3e} of {scale:.3}; dispatches {nf} vs {na}");
+            assert!(
+                err <= 1e-4 * scale,
+                "fused vs CPU reference: {err} > 1e-4 × {scale}"
+            );
+            assert!(
+                a != f || ctx().norm_prologue(),
+                "the fused run took the separate path"
+            );
+            // per Euler step and block: 4 norms fused where they can be, plus the final norm
+            let n_adaptive = adaptive.iter().filter(|a| **a).count();
+            let per_block = if *chunk % 4 == 0 { 4 } else { 4 - n_adaptive };
+            let saved = steps * (c.blocks * per_block + usize::from(*chunk % 4 == 0));
+            assert_eq!(na - nf, saved as u32, "dispatches saved");
         }
     });
 }

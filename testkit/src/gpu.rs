@@ -54,6 +54,35 @@ thread_local! {
     static CURRENT: Cell<usize> = const { Cell::new(0) };
 }
 
+/// A second context on the running test's adapter with the norm prologue on (fused into the
+/// GEMMs: the GPU default, off on CPU adapters), for tests of that path beside the default.
+pub fn fused_ctx() -> &'static Context {
+    static FUSED: OnceLock<Vec<Context>> = OnceLock::new();
+    let all = FUSED.get_or_init(|| {
+        adapters()
+            .iter()
+            .map(|c| {
+                let info = c.adapter_info();
+                let backend = match info.backend {
+                    engine::wgpu::Backend::Vulkan => BackendChoice::Vulkan,
+                    engine::wgpu::Backend::Metal => BackendChoice::Metal,
+                    engine::wgpu::Backend::Dx12 => BackendChoice::Dx12,
+                    engine::wgpu::Backend::Gl => BackendChoice::Gl,
+                    _ => BackendChoice::Auto,
+                };
+                let f = Context::new(&ContextOptions {
+                    backend,
+                    adapter_name: Some(info.name.clone()),
+                })
+                .expect("a second context on the same adapter");
+                f.set_norm_prologue(true);
+                f
+            })
+            .collect()
+    });
+    &all[CURRENT.with(Cell::get)]
+}
+
 /// The context of the adapter the running test is on (the first selected one outside
 /// [`on_each_adapter`]).
 pub fn ctx() -> &'static Context {

@@ -4,7 +4,7 @@
 
 use bytemuck::{Pod, Zeroable};
 
-use super::{flag, need_f32, need_float, opt, u32_of, Activation, View};
+use super::{flag, need_f32, need_float, opt, u32_of, Activation, ModRows, View};
 use crate::error::{shape_err, Result};
 use crate::kernels::{Family, Kernel, KernelDef, Slot::*};
 use crate::recorder::{Arg, Recorder};
@@ -32,6 +32,45 @@ pub struct Matmul<'a> {
     pub alpha: f32,
     /// Add the result to what `y` holds (gradient accumulation) instead of overwriting it.
     pub accumulate: bool,
+    /// adaLN applied to X's rows as they are read (batch 1; see [`Prologue`]).
+    pub prologue: Option<Prologue<'a>>,
+}
+
+/// The adaLN normalisation fused in front of a GEMM (DiT's `LN(x)·(1 + scale) + shift`, the
+/// same formula as [`super::modulated_layer_norm`]): X's row r reads shift and scale from
+/// modulation row `r / group` at columns `shift_col` and `scale_col`. Saves the norm's dispatch
+/// and its output; the row statistics are computed once per workgroup row. Runs fused on the
+/// vec4 path when K, the columns, the offset and the stride are multiples of 4 and `group` is
+/// too; otherwise [`linear_modulated`] falls back to the separate norm.
+#[derive(Clone, Copy, Debug)]
+pub struct Prologue<'a> {
+    pub rows: ModRows<'a>,
+    pub group: usize,
+    pub shift_col: usize,
+    pub scale_col: usize,
+    pub eps: f32,
+    /// An affine LayerNorm instead (`LN(x)·γ + β`): `rows` is one f32 row holding γ at
+    /// `scale_col` and β at `shift_col` (row stride 0, `group` unused); see
+    /// [`Prologue::layer_norm`].
+    pub affine: bool,
+}
+
+impl<'a> Prologue<'a> {
+    /// PyTorch's LayerNorm with γ and β side by side in `pair` ([γ | β], f32, 2·K values).
+    pub fn layer_norm(pair: &'a Tensor, k: usize, eps: f32) -> Self {
+        Prologue {
+            rows: ModRows {
+                tensor: pair,
+                offset: 0,
+                row_stride: 0,
+            },
+            group: TILE,
+            shift_col: k,
+            scale_col: 0,
+            eps,
+            affine: true,
+        }
+    }
 }
 
 impl<'a> Matmul<'a> {
@@ -53,6 +92,7 @@ impl<'a> Matmul<'a> {
             act: Activation::Identity,
             alpha: 1.0,
             accumulate: false,
+            prologue: None,
         }
     }
 }
@@ -89,7 +129,11 @@ struct MatmulParams {
     r_offset: u32,
     r_rs: u32,
     r_bs: u32,
-    _p3: u32,
+    eps: f32,
+    pro_shift: u32,
+    pro_scale: u32,
+    pro_rs: u32,
+    pro_group: u32,
 }
 
 /// Outputs per invocation along each axis (`const TILE` in shaders/matmul.wgsl: 4x4 registers).
@@ -111,8 +155,12 @@ const OVERRIDES: &[&str] = &[
     "ACC",
     "WG_X",
     "WG_Y",
+    "PRO",
 ];
+// binding:                                    x     w     bias  scale res   y          gate  pro
 const BINDINGS: &[crate::kernels::Slot] = &[Uniform, Read, Read, Read, Read, Read, ReadWrite, Read];
+const BINDINGS_VEC4: &[crate::kernels::Slot] =
+    &[Uniform, Read, Read, Read, Read, Read, ReadWrite, Read, Read];
 const MATMUL: Kernel<MatmulParams> = Kernel::new(
     Family::Matmul,
     "matmul",
@@ -125,7 +173,7 @@ const MATMUL: Kernel<MatmulParams> = Kernel::new(
 const MATMUL_VEC4: Kernel<MatmulParams> = Kernel::new(
     Family::Matmul,
     "matmul_vec4",
-    BINDINGS,
+    BINDINGS_VEC4,
     &[("TILE", TILE as u32)],
     OVERRIDES,
 );
@@ -208,6 +256,32 @@ pub fn matmul_into(rec: &mut Recorder, s: &Matmul<'_>, y: View<'_>) -> Result<()
         }
     }
     let w_bs = if s.batch == 1 { 0 } else { s.w.batch_stride };
+    let vec4 = rec.context().vec4_matmul() && vec4_aligned(s, w_bs);
+    if let Some(p) = &s.prologue {
+        if !vec4 || !prologue_fits(s, p) {
+            return Err(shape_err(
+                OP,
+                "the adaLN prologue needs batch 1, the vec4 path (K, offsets and strides multiples of 4), group a multiple of 4 dividing M, and modulation columns multiples of 4 (linear_modulated falls back)",
+            ));
+        }
+        need_f32(OP, "modulation", p.rows.tensor)?;
+        let groups = s.m / p.group;
+        let last =
+            p.rows.offset + (groups - 1) * p.rows.row_stride + p.shift_col.max(p.scale_col) + s.k
+                - 1;
+        if last >= p.rows.tensor.len() {
+            return Err(shape_err(
+                OP,
+                format!(
+                    "modulation {:?} does not hold {groups} rows of shift/scale at columns {}/{} (+{})",
+                    p.rows.tensor.shape(),
+                    p.shift_col,
+                    p.scale_col,
+                    s.k
+                ),
+            ));
+        }
+    }
     let res = s.residual.unwrap_or(View {
         tensor: y.tensor,
         offset: 0,
@@ -234,6 +308,23 @@ pub fn matmul_into(rec: &mut Recorder, s: &Matmul<'_>, y: View<'_>) -> Result<()
         g_offset: u32_of(OP, "gate offset", s.gate.map_or(0, |g| g.offset))?,
         g_rs: u32_of(OP, "gate row stride", s.gate.map_or(0, |g| g.row_stride))?,
         g_group: u32_of(OP, "gate group", s.gate.map_or(1, |g| g.group))?,
+        eps: s.prologue.map_or(0.0, |p| p.eps),
+        pro_shift: u32_of(
+            OP,
+            "shift offset",
+            s.prologue.map_or(0, |p| p.rows.offset + p.shift_col),
+        )?,
+        pro_scale: u32_of(
+            OP,
+            "scale offset",
+            s.prologue.map_or(0, |p| p.rows.offset + p.scale_col),
+        )?,
+        pro_rs: u32_of(
+            OP,
+            "modulation row stride",
+            s.prologue.map_or(0, |p| p.rows.row_stride),
+        )?,
+        pro_group: u32_of(OP, "modulation group", s.prologue.map_or(1, |p| p.group))?,
         ..Zeroable::zeroed()
     };
     // skinny products (the expert's 16 action tokens): a 16 x 64 tile keeps every invocation busy
@@ -260,31 +351,39 @@ pub fn matmul_into(rec: &mut Recorder, s: &Matmul<'_>, y: View<'_>) -> Result<()
             overrides.push((name, 1.0));
         }
     }
+    if let Some(p) = &s.prologue {
+        overrides.push(("PRO", if p.affine { 2.0 } else { 1.0 }));
+    }
     let groups = [
         s.n.div_ceil(TILE * wg_x) as u32,
         s.m.div_ceil(TILE * wg_y) as u32,
         s.batch as u32,
     ];
-    let kernel = if rec.context().vec4_matmul() && vec4_aligned(s, w_bs) {
-        &MATMUL_VEC4
-    } else {
-        &MATMUL
-    };
-    rec.dispatch(
-        kernel,
-        &overrides,
-        &p,
-        &[
-            Arg::T(s.x.tensor),
-            Arg::T(s.w.tensor),
-            opt(s.bias),
-            opt(s.scale),
-            opt(s.residual.map(|r| r.tensor)),
-            Arg::T(y.tensor),
-            opt(s.gate.map(|g| g.tensor)),
-        ],
-        groups,
-    )
+    let kernel = if vec4 { &MATMUL_VEC4 } else { &MATMUL };
+    let mut args = vec![
+        Arg::T(s.x.tensor),
+        Arg::T(s.w.tensor),
+        opt(s.bias),
+        opt(s.scale),
+        opt(s.residual.map(|r| r.tensor)),
+        Arg::T(y.tensor),
+        opt(s.gate.map(|g| g.tensor)),
+    ];
+    if vec4 {
+        args.push(opt(s.prologue.map(|p| p.rows.tensor)));
+    }
+    rec.dispatch(kernel, &overrides, &p, &args, groups)
+}
+
+/// Whether the fused prologue can serve `s` (the vec4 path is checked apart).
+fn prologue_fits(s: &Matmul<'_>, p: &Prologue<'_>) -> bool {
+    s.batch == 1
+        && p.group > 0
+        && p.group % TILE == 0
+        && (p.affine || s.m % p.group == 0)
+        && [p.rows.offset, p.rows.row_stride, p.shift_col, p.scale_col]
+            .iter()
+            .all(|v| v % 4 == 0)
 }
 
 /// Options fused into a linear layer's epilogue.
@@ -358,6 +457,163 @@ pub fn linear_into(
     epi: Epilogue<'_>,
     y: &Tensor,
 ) -> Result<()> {
+    linear_spec_into(rec, x, w, bias, epi, None, y)
+}
+
+/// `nn.Linear` of adaLN's output: `(LN(x)·(1 + scale) + shift)·wᵀ + bias` with a fused epilogue,
+/// the modulation as in [`super::modulated_layer_norm`]. One dispatch where [`Prologue`] allows
+/// (the norm inside the GEMM), else the norm then the GEMM.
+#[allow(clippy::too_many_arguments)]
+pub fn linear_modulated(
+    rec: &mut Recorder,
+    x: &Tensor,
+    modulation: ModRows<'_>,
+    group: usize,
+    shift_col: usize,
+    scale_col: usize,
+    eps: f32,
+    w: &Tensor,
+    bias: Option<&Tensor>,
+    epi: Epilogue<'_>,
+) -> Result<Tensor> {
+    let p = Prologue {
+        rows: modulation,
+        group,
+        shift_col,
+        scale_col,
+        eps,
+        affine: false,
+    };
+    linear_prologue(rec, x, p, w, bias, epi)
+}
+
+/// [`linear_modulated_into`] into a new tensor.
+pub fn linear_prologue(
+    rec: &mut Recorder,
+    x: &Tensor,
+    p: Prologue<'_>,
+    w: &Tensor,
+    bias: Option<&Tensor>,
+    epi: Epilogue<'_>,
+) -> Result<Tensor> {
+    let n = match w.shape() {
+        [n, _] => *n,
+        s => {
+            return Err(shape_err(
+                "linear",
+                format!("weight must be (N, K), got {s:?}"),
+            ))
+        }
+    };
+    let mut shape = x.shape().to_vec();
+    *shape
+        .last_mut()
+        .ok_or_else(|| shape_err("linear", "x is a scalar"))? = n;
+    let y = rec.context().empty(&shape, DType::F32)?;
+    linear_modulated_into(rec, x, p, w, bias, epi, &y)?;
+    Ok(y)
+}
+
+/// The adaLN (or affine, [`Prologue::layer_norm`]) norm then `nn.Linear`, into `y`: fused where
+/// [`prologue_fuses`], else (adaLN only) the norm then the GEMM; an affine prologue that does
+/// not fuse is refused (its caller holds γ and β apart and runs the norm itself).
+pub fn linear_modulated_into(
+    rec: &mut Recorder,
+    x: &Tensor,
+    p: Prologue<'_>,
+    w: &Tensor,
+    bias: Option<&Tensor>,
+    epi: Epilogue<'_>,
+    y: &Tensor,
+) -> Result<()> {
+    let (m, k) = (x.rows(), x.cols());
+    if !fusable(rec, x, m, k, w, &p) {
+        if p.affine {
+            return Err(shape_err(
+                "linear",
+                "this LayerNorm prologue cannot run fused",
+            ));
+        }
+        let h =
+            super::modulated_layer_norm(rec, x, p.rows, p.group, p.shift_col, p.scale_col, p.eps)?;
+        return linear_into(rec, &h, w, bias, epi, y);
+    }
+    linear_spec_into(rec, x, w, bias, epi, Some(p), y)
+}
+
+/// `s` (batch 1, X the contiguous rows of `x`, no prologue of its own) with adaLN `p` applied
+/// to X first: fused where [`Prologue`] allows, else [`super::modulated_layer_norm`] then `s`.
+pub fn matmul_modulated_into(
+    rec: &mut Recorder,
+    s: &Matmul<'_>,
+    x: &Tensor,
+    p: Prologue<'_>,
+    y: View<'_>,
+) -> Result<()> {
+    if s.batch != 1 || s.prologue.is_some() || x.rows() != s.m || x.cols() != s.k {
+        return Err(shape_err(
+            "matmul",
+            "an adaLN prologue reads the contiguous (M, K) rows of one batch",
+        ));
+    }
+    if fusable(rec, x, s.m, s.k, s.w.tensor, &p) {
+        return matmul_into(
+            rec,
+            &Matmul {
+                x: View::contiguous(x),
+                prologue: Some(p),
+                ..*s
+            },
+            y,
+        );
+    }
+    if p.affine {
+        return Err(shape_err(
+            "matmul",
+            "this LayerNorm prologue cannot run fused",
+        ));
+    }
+    let h = super::modulated_layer_norm(rec, x, p.rows, p.group, p.shift_col, p.scale_col, p.eps)?;
+    matmul_into(
+        rec,
+        &Matmul {
+            x: View::contiguous(&h),
+            ..*s
+        },
+        y,
+    )
+}
+
+/// Whether prologue `p` runs inside the GEMM of the contiguous rows `x` against `w` (N, K).
+pub fn prologue_fuses(rec: &Recorder, x: &Tensor, w: &Tensor, p: &Prologue<'_>) -> bool {
+    fusable(rec, x, x.rows(), x.cols(), w, p)
+}
+
+fn fusable(rec: &Recorder, x: &Tensor, m: usize, k: usize, w: &Tensor, p: &Prologue<'_>) -> bool {
+    x.dtype() == DType::F32
+        && p.rows.tensor.dtype() == DType::F32
+        && rec.context().vec4_matmul()
+        && rec.context().norm_prologue()
+        && k % 4 == 0
+        && (w.dtype() == DType::F32 || k % 8 == 0)
+        && m > 0
+        && p.group > 0
+        && p.group % TILE == 0
+        && (p.affine || m % p.group == 0)
+        && [p.rows.offset, p.rows.row_stride, p.shift_col, p.scale_col]
+            .iter()
+            .all(|v| v % 4 == 0)
+}
+
+fn linear_spec_into(
+    rec: &mut Recorder,
+    x: &Tensor,
+    w: &Tensor,
+    bias: Option<&Tensor>,
+    epi: Epilogue<'_>,
+    prologue: Option<Prologue<'_>>,
+    y: &Tensor,
+) -> Result<()> {
     let (n, k) = match w.shape() {
         [n, k] => (*n, *k),
         s => {
@@ -424,6 +680,7 @@ pub fn linear_into(
         act: epi.act,
         alpha: epi.alpha,
         accumulate: false,
+        prologue,
     };
     matmul_into(
         rec,

@@ -111,20 +111,27 @@ impl Block {
         chunk: usize,
     ) -> Result<Tensor> {
         let [sa, cv, ct, mlp] = &self.norms;
-        let n = sa.forward(rec, &x, m)?;
-        let x =
-            self.sa
-                .self_attention(rec, &n, batch, chunk, None, None, residual(&x, sa.gate(m)))?;
-        let n = cv.forward(rec, &x, m)?;
+        // each norm runs inside the GEMM that reads it (ops::linear_modulated)
+        let qkv = sa.linear(rec, &x, m, &self.sa.q, Epilogue::default())?;
+        let x = self.sa.self_attention_of(
+            rec,
+            &qkv,
+            batch,
+            chunk,
+            None,
+            None,
+            residual(&x, sa.gate(m)),
+        )?;
+        let q = cv.linear(rec, &x, m, &self.cv.q, Epilogue::default())?;
         let x = self
             .cv
-            .cross_attention(rec, &n, batch, chunk, vis, residual(&x, cv.gate(m)))?;
-        let n = ct.forward(rec, &x, m)?;
+            .cross_attention_of(rec, &q, batch, chunk, vis, residual(&x, cv.gate(m)))?;
+        let q = ct.linear(rec, &x, m, &self.ct.q, Epilogue::default())?;
         let x = self
             .ct
-            .cross_attention(rec, &n, batch, chunk, txt, residual(&x, ct.gate(m)))?;
-        let n = mlp.forward(rec, &x, m)?;
-        self.mlp.forward(rec, &n, residual(&x, mlp.gate(m)))
+            .cross_attention_of(rec, &q, batch, chunk, txt, residual(&x, ct.gate(m)))?;
+        self.mlp
+            .forward_normed(rec, &x, mlp, m, residual(&x, mlp.gate(m)))
     }
 
     pub fn bytes(&self) -> u64 {

@@ -145,6 +145,13 @@ impl Expert {
     pub fn clear_caches(&self) {
         self.cam_tables.borrow_mut().clear();
         self.time_tables.borrow_mut().clear();
+        for blk in &self.blocks {
+            for n in &blk.norms {
+                if let crate::nn::PreNorm::Affine(n) = n {
+                    n.forget_pair();
+                }
+            }
+        }
     }
 
     /// Keys and values of every block for the visual tokens `vis` (B, cameras·T, vis_dim), the
@@ -391,6 +398,7 @@ impl Expert {
         residual: bool,
         mut captures: Option<&mut Vec<(String, Tensor)>>,
     ) -> Result<Tensor> {
+        let capturing = captures.is_some();
         // a capture is a copy made in the pass at that point (later dispatches cannot touch it)
         let mut capture = |rec: &mut Recorder, name: String, t: &Tensor| -> Result<()> {
             if let Some(c) = captures.as_deref_mut() {
@@ -428,10 +436,15 @@ impl Expert {
             h = blk.forward(rec, h, m, vis.layer(l), txt.layer(l), b, cc)?;
             capture(rec, format!("block{l}"), &h)?;
         }
-        let n = self
-            .final_norm
-            .forward(rec, &h, Modulation::rows(&mods.fin, k, mods.nt))?;
-        capture(rec, "final_norm".into(), &n)?;
+        let fin = Modulation::rows(&mods.fin, k, mods.nt);
+        // the final norm inside the head's GEMM, unless its output is a capture
+        let n = if capturing {
+            let n = self.final_norm.forward(rec, &h, fin)?;
+            capture(rec, "final_norm".into(), &n)?;
+            Some(n)
+        } else {
+            None
+        };
         // x + dt·(n·headᵀ + b): dt as a gate row shared by every row
         let y = self.ctx.empty(x.shape(), DType::F32)?;
         let spec = Matmul {
@@ -451,7 +464,7 @@ impl Expert {
                 b * cc,
                 a,
                 d,
-                View::contiguous(&n),
+                View::contiguous(n.as_ref().unwrap_or(&h)),
                 View::contiguous(&self.head.w),
             )
         };
@@ -459,6 +472,10 @@ impl Expert {
             row_stride: a,
             ..View::contiguous(&y)
         };
+        if n.is_none() {
+            ops::matmul_modulated_into(rec, &spec, &h, self.final_norm.prologue(fin), y_rows)?;
+            return Ok(y);
+        }
         ops::matmul_into(rec, &spec, y_rows)?;
         Ok(y)
     }

@@ -69,7 +69,14 @@ pub struct LayerNorm {
     pub w: Option<Tensor>,
     pub b: Option<Tensor>,
     pub eps: f32,
+    /// [γ | β] in f32 for the GEMM prologue ([`LayerNorm::linear`]), made from `w` and `b` on
+    /// first use; [`LayerNorm::forget_pair`] after the weights change.
+    pub pair: PairCache,
 }
+
+/// See [`LayerNorm::pair`].
+#[derive(Default)]
+pub struct PairCache(std::cell::RefCell<Option<Tensor>>);
 
 impl LayerNorm {
     /// `nn.LayerNorm`: `{prefix}.weight` and `{prefix}.bias` (d).
@@ -79,6 +86,7 @@ impl LayerNorm {
             w: Some(w.tensor(&format!("{prefix}.weight"), &[d])?),
             b: Some(w.tensor(&format!("{prefix}.bias"), &[d])?),
             eps,
+            pair: Default::default(),
         })
     }
 
@@ -89,6 +97,7 @@ impl LayerNorm {
             w: Some(w.tensor(name, &[d])?),
             b: None,
             eps,
+            pair: Default::default(),
         })
     }
 
@@ -99,6 +108,7 @@ impl LayerNorm {
             w: Some(w.tensor(name, &[d])?),
             b: None,
             eps,
+            pair: Default::default(),
         })
     }
 
@@ -111,6 +121,45 @@ impl LayerNorm {
             self.b.as_ref(),
             self.eps,
         )?)
+    }
+
+    /// `lin(LN(x))` with its epilogue: PyTorch's affine LayerNorm inside the GEMM where the
+    /// engine allows ([`ops::prologue_fuses`]), else the norm then the GEMM.
+    pub fn linear(
+        &self,
+        rec: &mut Recorder,
+        x: &Tensor,
+        lin: &Linear,
+        epi: Epilogue<'_>,
+    ) -> Result<Tensor> {
+        if let (NormKind::LayerNorm, Some(w), Some(b)) = (self.kind, &self.w, &self.b) {
+            let mut cache = self.pair.0.borrow_mut();
+            if cache.is_none() {
+                let ctx = rec.context();
+                let mut v = ctx.read_f32(w)?;
+                v.extend(ctx.read_f32(b)?);
+                *cache = Some(ctx.upload_f32(&[v.len()], &v)?);
+            }
+            let pair = cache.as_ref().expect("made above");
+            let p = ops::Prologue::layer_norm(pair, x.cols(), self.eps);
+            if ops::prologue_fuses(rec, x, &lin.w, &p) {
+                return Ok(ops::linear_prologue(
+                    rec,
+                    x,
+                    p,
+                    &lin.w,
+                    lin.b.as_ref(),
+                    epi,
+                )?);
+            }
+        }
+        let n = self.forward(rec, x)?;
+        lin.forward(rec, &n, epi)
+    }
+
+    /// Drops the prologue's [γ | β] copy (after the weights change).
+    pub fn forget_pair(&self) {
+        self.pair.0.borrow_mut().take();
     }
 
     pub fn bytes(&self) -> u64 {
@@ -138,6 +187,42 @@ impl AdaLn {
         Ok(ops::modulated_layer_norm(
             rec, x, m, self.group, shift, scale, self.eps,
         )?)
+    }
+
+    /// `lin(adaLN(x))` with its epilogue: the norm inside the GEMM where the engine allows
+    /// ([`ops::linear_modulated`]).
+    pub fn linear(
+        &self,
+        rec: &mut Recorder,
+        x: &Tensor,
+        m: ModRows<'_>,
+        lin: &Linear,
+        epi: Epilogue<'_>,
+    ) -> Result<Tensor> {
+        Ok(ops::linear_modulated(
+            rec,
+            x,
+            m,
+            self.group,
+            self.col,
+            self.col + self.width,
+            self.eps,
+            &lin.w,
+            lin.b.as_ref(),
+            epi,
+        )?)
+    }
+
+    /// This norm as the prologue of a GEMM reading its rows.
+    pub fn prologue<'a>(&self, m: ModRows<'a>) -> ops::Prologue<'a> {
+        ops::Prologue {
+            rows: m,
+            group: self.group,
+            shift_col: self.col,
+            scale_col: self.col + self.width,
+            eps: self.eps,
+            affine: false,
+        }
     }
 
     /// The gate rows, for the epilogue of the sub-layer's output projection.
@@ -169,6 +254,22 @@ impl PreNorm {
         match (self, m) {
             (PreNorm::Affine(n), _) => n.forward(rec, x),
             (PreNorm::Adaptive(a), Some(m)) => a.forward(rec, x, m),
+            (PreNorm::Adaptive(_), None) => unreachable!("an adaptive norm needs modulation rows"),
+        }
+    }
+
+    /// `lin(norm(x))` with its epilogue, an adaptive norm fused into the GEMM where it can be.
+    pub fn linear(
+        &self,
+        rec: &mut Recorder,
+        x: &Tensor,
+        m: Option<ModRows<'_>>,
+        lin: &Linear,
+        epi: Epilogue<'_>,
+    ) -> Result<Tensor> {
+        match (self, m) {
+            (PreNorm::Adaptive(a), Some(m)) => a.linear(rec, x, m, lin, epi),
+            (PreNorm::Affine(n), _) => n.linear(rec, x, lin, epi),
             (PreNorm::Adaptive(_), None) => unreachable!("an adaptive norm needs modulation rows"),
         }
     }
@@ -230,7 +331,22 @@ impl Attention {
         out: Epilogue<'_>,
     ) -> Result<Tensor> {
         let qkv = self.q.forward(rec, x, Epilogue::default())?;
-        let a = ops::attention(rec, &self.self_spec(&qkv, batch, len, bias, mask))?;
+        self.self_attention_of(rec, &qkv, batch, len, bias, mask, out)
+    }
+
+    /// [`Attention::self_attention`] from its fused projection `qkv` (B·len, 3·inner).
+    #[allow(clippy::too_many_arguments)]
+    pub fn self_attention_of(
+        &self,
+        rec: &mut Recorder,
+        qkv: &Tensor,
+        batch: usize,
+        len: usize,
+        bias: Option<&Tensor>,
+        mask: Option<&Tensor>,
+        out: Epilogue<'_>,
+    ) -> Result<Tensor> {
+        let a = ops::attention(rec, &self.self_spec(qkv, batch, len, bias, mask))?;
         self.o.forward(rec, &a, out)
     }
 
@@ -308,6 +424,19 @@ impl Attention {
         out: Epilogue<'_>,
     ) -> Result<Tensor> {
         let q = self.q.forward(rec, x, Epilogue::default())?;
+        self.cross_attention_of(rec, &q, batch, lq, memory, out)
+    }
+
+    /// [`Attention::cross_attention`] from its projected queries `q` (B·lq, inner).
+    pub fn cross_attention_of(
+        &self,
+        rec: &mut Recorder,
+        q: &Tensor,
+        batch: usize,
+        lq: usize,
+        memory: Memory<'_>,
+        out: Epilogue<'_>,
+    ) -> Result<Tensor> {
         let q = q.reshape(&[batch, lq, self.inner()])?;
         let a = ops::attention(rec, &self.cross_spec(&q, batch, lq, memory))?;
         self.o.forward(rec, &a, out)
@@ -336,6 +465,49 @@ pub enum Mlp {
 }
 
 impl Mlp {
+    /// `forward(norm(x))`, the norm fused into the first GEMM where it can be.
+    pub fn forward_normed(
+        &self,
+        rec: &mut Recorder,
+        x: &Tensor,
+        norm: &PreNorm,
+        m: Option<ModRows<'_>>,
+        out: Epilogue<'_>,
+    ) -> Result<Tensor> {
+        self.forward_from(rec, |rec, lin, epi| norm.linear(rec, x, m, lin, epi), out)
+    }
+
+    /// `forward(LN(x))` for a plain LayerNorm, fused as [`Mlp::forward_normed`].
+    pub fn forward_layer_normed(
+        &self,
+        rec: &mut Recorder,
+        x: &Tensor,
+        norm: &LayerNorm,
+        out: Epilogue<'_>,
+    ) -> Result<Tensor> {
+        self.forward_from(rec, |rec, lin, epi| norm.linear(rec, x, lin, epi), out)
+    }
+
+    /// The block with its first projection made by `first(rec, layer, epilogue)`.
+    fn forward_from(
+        &self,
+        rec: &mut Recorder,
+        first: impl FnOnce(&mut Recorder, &Linear, Epilogue<'_>) -> Result<Tensor>,
+        out: Epilogue<'_>,
+    ) -> Result<Tensor> {
+        match self {
+            Mlp::Plain { fc1, fc2, act } => {
+                let h = first(rec, fc1, Epilogue::act(*act))?;
+                fc2.forward(rec, &h, out)
+            }
+            Mlp::Gated { up, down, act } => {
+                let g = first(rec, up, Epilogue::default())?;
+                let h = ops::gated(rec, &g, *act)?;
+                down.forward(rec, &h, out)
+            }
+        }
+    }
+
     /// The output projection ends in `out`.
     pub fn forward(&self, rec: &mut Recorder, x: &Tensor, out: Epilogue<'_>) -> Result<Tensor> {
         match self {

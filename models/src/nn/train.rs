@@ -83,6 +83,7 @@ impl LayerNorm {
             w: z(&self.w)?,
             b: z(&self.b)?,
             eps: self.eps,
+            pair: Default::default(),
         })
     }
 
