@@ -325,7 +325,6 @@ pub fn matmul_into(rec: &mut Recorder, s: &Matmul<'_>, y: View<'_>) -> Result<()
             s.prologue.map_or(0, |p| p.rows.row_stride),
         )?,
         pro_group: u32_of(OP, "modulation group", s.prologue.map_or(1, |p| p.group))?,
-        ..Zeroable::zeroed()
     };
     // skinny products (the expert's 16 action tokens): a 16 x 64 tile keeps every invocation busy
     let (wg_x, wg_y) = if s.m <= 16 {
