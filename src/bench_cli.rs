@@ -355,6 +355,10 @@ pub struct BenchPolicyArgs {
     /// (`separate`, the previous kernels), or `fused,separate`: both, side by side in one run.
     #[arg(long, default_value = "fused", value_delimiter = ',')]
     norms: Vec<String>,
+    /// Time every kernel of the control step with GPU timestamps and print the top kernels
+    /// (the step's total then includes the timestamps' cost).
+    #[arg(long)]
+    profile: bool,
     #[arg(long)]
     json: bool,
     #[command(flatten)]
@@ -379,6 +383,7 @@ fn policy(a: BenchPolicyArgs) -> Result<()> {
             warmup: !a.no_warmup,
             dtype,
             image_size: a.image_size.unwrap_or(preset.image_size()),
+            profile: a.profile,
         },
     )?;
     let ec = &b.config;
@@ -431,6 +436,9 @@ fn policy(a: BenchPolicyArgs) -> Result<()> {
                     r.submits,
                     r.dispatches
                 );
+                if let Some(p) = &r.profile {
+                    print_profile(p, r.ms_per_step);
+                }
             }
             let mut v = serde_json::to_value(&r)?;
             v["norms"] = norms.clone().into();
@@ -447,6 +455,25 @@ fn policy(a: BenchPolicyArgs) -> Result<()> {
         println!("{}", serde_json::to_string_pretty(&v)?);
     }
     Ok(())
+}
+
+/// The top kernels of a profiled step: GPU ms, share of the timed total, calls, mean µs.
+fn print_profile(p: &[models::bench::KernelTime], step_ms: f64) {
+    let total: f64 = p.iter().map(|k| k.ms).sum();
+    println!(
+        "      kernel (GPU timestamps; {total:.1} ms timed of {step_ms:.1} ms)   {:>10} {:>6} {:>7} {:>9}",
+        "ms", "%", "calls", "µs/call"
+    );
+    for k in p.iter().take(12) {
+        println!(
+            "      {:<52} {:>10.2} {:>6.1} {:>7} {:>9.1}",
+            k.kernel,
+            k.ms,
+            100.0 * k.ms / total.max(1e-12),
+            k.dispatches,
+            1e3 * k.ms / k.dispatches.max(1) as f64
+        );
+    }
 }
 
 /// `bench policy --config smolvla`: a control step of a SmolVLA policy (the prefix once, then

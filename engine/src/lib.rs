@@ -29,7 +29,7 @@ pub mod tensor;
 pub use context::{list_adapters, BackendChoice, Context, ContextOptions};
 pub use error::{Error, Result};
 pub use kernels::{check_kernel, validate_all_shaders, Family};
-pub use recorder::{Readback, Recorder, Submitted};
+pub use recorder::{Profile, Readback, Recorder, Submitted, PROFILE_QUERIES};
 pub use tensor::{DType, Tensor};
 /// The wgpu this engine is built on (host-provided devices and adapter queries use its types).
 pub use wgpu;

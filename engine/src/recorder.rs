@@ -67,6 +67,24 @@ pub struct Recorder {
     /// The entry point of every dispatch, in order (which kernel variant an op chose).
     entries: Vec<&'static str>,
     timestamps: Option<(wgpu::QuerySet, u32)>,
+    /// Per-dispatch timestamps ([`Recorder::enable_profile`]): query 0 at the pass's start,
+    /// query i + 1 after dispatch i, up to the query set's size.
+    profile: Option<wgpu::QuerySet>,
+}
+
+/// The most dispatches a profiled recording times (wgpu's limit on a query set's size, less
+/// the pass's start); later dispatches run untimed.
+pub const PROFILE_QUERIES: u32 = 4095;
+
+/// GPU time per kernel of a profiled recording ([`Recorder::submit_profiled`]): the time
+/// between the timestamps written after consecutive dispatches (in-order execution, as
+/// lavapipe runs them; on GPUs that overlap independent dispatches it is approximate).
+#[derive(Clone, Debug, Default)]
+pub struct Profile {
+    /// (entry point, dispatches, seconds), most time first.
+    pub kernels: Vec<(String, u32, f64)>,
+    pub timed_dispatches: u32,
+    pub seconds: f64,
 }
 
 impl Context {
@@ -101,6 +119,7 @@ impl Recorder {
             dispatches: 0,
             entries: Vec::new(),
             timestamps: None,
+            profile: None,
         }
     }
 
@@ -141,6 +160,29 @@ impl Recorder {
         true
     }
 
+    /// Times every dispatch with GPU timestamps (the device needs timestamps inside passes);
+    /// [`Recorder::submit_profiled`] returns the time per kernel. Call before the first
+    /// dispatch.
+    pub fn enable_profile(&mut self) -> bool {
+        let f = self.ctx.features();
+        if !f.contains(
+            wgpu::Features::TIMESTAMP_QUERY | wgpu::Features::TIMESTAMP_QUERY_INSIDE_PASSES,
+        ) || self.pass.is_some()
+        {
+            return false;
+        }
+        self.profile = Some(
+            self.ctx
+                .device()
+                .create_query_set(&wgpu::QuerySetDescriptor {
+                    label: Some("paravla profile"),
+                    ty: wgpu::QueryType::Timestamp,
+                    count: PROFILE_QUERIES + 1,
+                }),
+        );
+        true
+    }
+
     fn pass(&mut self) -> &mut wgpu::ComputePass<'static> {
         if self.pass.is_none() {
             let enc = self.encoder.as_mut().expect("recorder already submitted");
@@ -151,6 +193,9 @@ impl Recorder {
                 })
                 .forget_lifetime();
             if let Some((qs, _)) = &self.timestamps {
+                pass.write_timestamp(qs, 0);
+            }
+            if let Some(qs) = &self.profile {
                 pass.write_timestamp(qs, 0);
             }
             self.pass = Some(pass);
@@ -312,10 +357,18 @@ impl Recorder {
             }
         }
         self.keep.extend(scratch.into_iter().flatten());
+        let stamp = self
+            .profile
+            .clone()
+            .filter(|_| self.dispatches < PROFILE_QUERIES)
+            .map(|qs| (qs, self.dispatches + 1));
         let pass = self.pass();
         pass.set_pipeline(&pipeline.pipeline);
         pass.set_bind_group(0, &bind_group, &[]);
         pass.dispatch_workgroups(groups[0], groups[1], groups[2]);
+        if let Some((qs, i)) = stamp {
+            pass.write_timestamp(&qs, i);
+        }
         self.dispatches += 1;
         self.entries.push(k.entry);
         Ok(())
@@ -355,6 +408,69 @@ impl Recorder {
     /// timestamps were enabled.
     pub fn submit_timed(self) -> (Submitted, Option<f64>) {
         self.finish(true)
+    }
+
+    /// As [`Recorder::submit`], then waits and returns the GPU time per kernel when
+    /// [`Recorder::enable_profile`] was on.
+    pub fn submit_profiled(mut self) -> (Submitted, Option<Profile>) {
+        let Some(qs) = self.profile.take() else {
+            return (self.submit(), None);
+        };
+        let n = self.dispatches.min(PROFILE_QUERIES);
+        let entries = self.entries.clone();
+        if let Some(pass) = self.pass.take() {
+            drop(pass);
+        }
+        let bytes = 8 * (n as u64 + 1);
+        let resolve = self.ctx.device().create_buffer(&wgpu::BufferDescriptor {
+            label: Some("profile"),
+            size: bytes,
+            usage: wgpu::BufferUsages::QUERY_RESOLVE | wgpu::BufferUsages::COPY_SRC,
+            mapped_at_creation: false,
+        });
+        let out = self.ctx.device().create_buffer(&wgpu::BufferDescriptor {
+            label: Some("profile read"),
+            size: bytes,
+            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        {
+            let enc = self.encoder.as_mut().expect("recorder already submitted");
+            enc.resolve_query_set(&qs, 0..n + 1, &resolve, 0);
+            enc.copy_buffer_to_buffer(&resolve, 0, &out, 0, bytes);
+        }
+        let ctx = self.ctx.clone();
+        let (sub, _) = self.finish(false);
+        let slice = out.slice(..);
+        slice.map_async(wgpu::MapMode::Read, |_| {});
+        let _ = ctx.device().poll(wgpu::PollType::Wait {
+            submission_index: None,
+            timeout: None,
+        });
+        let view = match slice.get_mapped_range() {
+            Ok(v) => v,
+            Err(_) => return (sub, None),
+        };
+        let t: &[u64] = bytemuck::cast_slice(&view);
+        let period = ctx.queue().get_timestamp_period() as f64 * 1e-9;
+        let mut by: std::collections::HashMap<&str, (u32, f64)> = Default::default();
+        for i in 0..n as usize {
+            let dt = t[i + 1].saturating_sub(t[i]) as f64 * period;
+            let e = by.entry(entries[i]).or_default();
+            e.0 += 1;
+            e.1 += dt;
+        }
+        let mut kernels: Vec<(String, u32, f64)> = by
+            .into_iter()
+            .map(|(k, (c, s))| (k.to_string(), c, s))
+            .collect();
+        kernels.sort_by(|a, b| b.2.partial_cmp(&a.2).unwrap());
+        let profile = Profile {
+            seconds: t[n as usize].saturating_sub(t[0]) as f64 * period,
+            timed_dispatches: n,
+            kernels,
+        };
+        (sub, Some(profile))
     }
 
     fn finish(mut self, timed: bool) -> (Submitted, Option<f64>) {

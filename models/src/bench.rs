@@ -199,6 +199,28 @@ pub struct PolicyBenchOptions {
     pub dtype: DType,
     /// Side of the square camera frames (a multiple of 14; 224 at the paper's sizes).
     pub image_size: usize,
+    /// Time every dispatch of the control step's recording (GPU timestamps).
+    pub profile: bool,
+}
+
+/// One kernel's share of a profiled recording.
+#[derive(Clone, Debug, Serialize)]
+pub struct KernelTime {
+    pub kernel: String,
+    pub dispatches: u32,
+    pub ms: f64,
+}
+
+/// The kernels of a profiled recording, most time first.
+pub fn kernel_times(p: &engine::Profile) -> Vec<KernelTime> {
+    p.kernels
+        .iter()
+        .map(|(k, n, s)| KernelTime {
+            kernel: k.clone(),
+            dispatches: *n,
+            ms: s * 1e3,
+        })
+        .collect()
 }
 
 #[derive(Clone, Debug, Serialize)]
@@ -214,6 +236,9 @@ pub struct PolicyRow {
     pub gflops: f64,
     pub submits: u32,
     pub dispatches: u32,
+    /// Per kernel GPU time of the last control step (with `profile`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub profile: Option<Vec<KernelTime>>,
 }
 
 #[derive(Clone, Debug, Serialize)]
@@ -330,10 +355,12 @@ impl PolicyBench {
         let kvs = vec![self.text.as_slice(); b];
         let (mut full, mut dino_t, mut expert_t, mut record_t) = (vec![], vec![], vec![], vec![]);
         let mut dispatches = 0;
+        let mut profile = None;
         let skip = usize::from(o.warmup);
         for rep in 0..o.repeat.max(1) + skip {
             let t = Instant::now();
             let mut rec = ctx.recorder("control step");
+            let profiled = o.profile && rec.enable_profile();
             let text = self.expert.batch_text(&mut rec, &kvs, true)?;
             // the frame and noise uploads are part of a control step
             let f = ctx.upload_rgb8(2 * b, size, size, &frames)?;
@@ -341,7 +368,15 @@ impl PolicyBench {
             let noise = ctx.upload_f32(&[b, ec.chunk, ec.action_dim], &noise_host)?;
             let x = self.record_expert(&mut rec, &vis, &text, &noise, &state)?;
             let recorded = t.elapsed().as_secs_f64();
-            let (_, n) = run(rec, &x)?;
+            let n = if profiled {
+                let r = rec.read(&x);
+                let (sub, p) = rec.submit_profiled();
+                r.wait()?;
+                profile = p.as_ref().map(kernel_times);
+                sub.dispatches
+            } else {
+                run(rec, &x)?.1
+            };
             let total = t.elapsed().as_secs_f64();
             dispatches = n;
             let mut rec = ctx.recorder("dinov2 only");
@@ -379,6 +414,7 @@ impl PolicyBench {
             gflops: flop / tot * 1e-9,
             submits: 1,
             dispatches,
+            profile,
         })
     }
 }
