@@ -183,6 +183,58 @@ fn attention(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_in
     }
 }
 
+// attention_rows: the same forward, one invocation per (query row, head), an online softmax over
+// the keys in registers: no workgroup memory and no barriers. llvmpipe runs a workgroup's
+// invocations as SIMD lanes and splits a shader at every barrier, so on CPU adapters this beats
+// the key-parallel tiles above (docs/kernels.md, "Attention"); on GPUs the tiles keep more
+// threads busy. Consecutive invocations are consecutive queries of one head. hd <= ROW_HD.
+const ROW_HD: u32 = 64u;
+const ROW_WG: u32 = 64u;
+
+@compute @workgroup_size(ROW_WG, 1, 1)
+fn attention_rows(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+                  @builtin(local_invocation_index) t: u32) {
+    let e = linear_workgroup(vec3<u32>(wid.x, wid.y, 0u), nwg) * ROW_WG + t;
+    let h = e / P.lq;
+    let i = e % P.lq;
+    let b = wid.z;
+    if (h >= P.heads) { return; }
+    let hd = P.hd;
+    let qb = P.q_offset + b * P.q_bs + i * P.q_rs + h * hd;
+    let kb = P.k_offset + b * P.k_bs + (h / P.kv_group) * hd;
+    let vb = P.v_offset + b * P.v_bs + (h / P.kv_group) * hd;
+    var qr: array<f32, ROW_HD>;
+    var acc: array<f32, ROW_HD>;
+    for (var d = 0u; d < hd; d = d + 1u) {
+        qr[d] = q[qb + d];
+        acc[d] = 0.0;
+    }
+    var m = MASKED;
+    var l = 0.0;
+    for (var j = 0u; j < P.lk; j = j + 1u) {
+        if (HAS_MASK && mask[b * P.lk + j] == 0u) { continue; }
+        if (CAUSAL && i32(j) > i32(i) + P.causal_offset) { continue; }
+        let kr = kb + j * P.k_rs;
+        var dot = 0.0;
+        for (var d = 0u; d < hd; d = d + 1u) { dot = fma(qr[d], k[kr + d], dot); }
+        var sc = P.scale * dot;
+        if (HAS_BIAS) { sc = sc + bias[b * P.bias_bs + (h * P.lq + i) * P.lk + j]; }
+        let m_new = max(m, sc);
+        let corr = select(0.0, exp(m - m_new), m > MASKED);
+        let pj = exp(sc - m_new);
+        l = fma(l, corr, pj);
+        let vr = vb + j * P.v_rs;
+        for (var d = 0u; d < hd; d = d + 1u) { acc[d] = fma(pj, v[vr + d], acc[d] * corr); }
+        m = m_new;
+    }
+    if (HAS_LSE) {
+        stats[((b * P.heads + h) * P.lq + i) * 2u] = select(MASKED, m + log(l), l > 0.0);
+    }
+    let inv = select(0.0, 1.0 / l, l > 0.0);
+    let ob = P.o_offset + b * P.o_bs + i * P.o_rs + h * hd;
+    for (var d = 0u; d < hd; d = d + 1u) { o[ob + d] = acc[d] * inv; }
+}
+
 // ---- backward: one invocation per (row, head); dk and dv per (key row, key/value head),
 // summed over the kv_group query heads that read it ----
 

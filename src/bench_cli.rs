@@ -351,10 +351,14 @@ pub struct BenchPolicyArgs {
     /// Storage dtype of the expert's weights (the random DINOv2-L is f32).
     #[arg(long, value_enum, default_value = "f32")]
     dtype: WeightDtype,
-    /// Norms inside the GEMMs that read them (`fused`, the default), in their own dispatches
-    /// (`separate`, the previous kernels), or `fused,separate`: both, side by side in one run.
-    #[arg(long, default_value = "fused", value_delimiter = ',')]
+    /// Norms inside the GEMMs that read them (`fused`: the GPUs' default), in their own
+    /// dispatches (`separate`: the CPU adapters'), or `fused,separate`: both in one run.
+    #[arg(long, value_delimiter = ',')]
     norms: Vec<String>,
+    /// Attention forwards: `rows` (one invocation per query, no barriers: the CPU adapters'
+    /// default), `tiles` (key-parallel workgroups: the GPUs'), or both side by side.
+    #[arg(long, value_delimiter = ',')]
+    attention: Vec<String>,
     /// Time every kernel of the control step with GPU timestamps and print the top kernels
     /// (the step's total then includes the timestamps' cost).
     #[arg(long)]
@@ -412,14 +416,40 @@ fn policy(a: BenchPolicyArgs) -> Result<()> {
         );
     }
     let mut rows = Vec::new();
-    for norms in &a.norms {
+    let default_attention = vec![if ctx.row_attention() { "rows" } else { "tiles" }.to_string()];
+    let attentions = if a.attention.is_empty() {
+        &default_attention
+    } else {
+        &a.attention
+    };
+    let default_norms = vec![if ctx.norm_prologue() {
+        "fused"
+    } else {
+        "separate"
+    }
+    .to_string()];
+    let norms_list = if a.norms.is_empty() {
+        &default_norms
+    } else {
+        &a.norms
+    };
+    let modes: Vec<(&String, &String)> = attentions
+        .iter()
+        .flat_map(|at| norms_list.iter().map(move |n| (at, n)))
+        .collect();
+    for (attention, norms) in modes {
         match norms.as_str() {
             "fused" => ctx.set_norm_prologue(true),
             "separate" => ctx.set_norm_prologue(false),
             o => bail!("--norms: `{o}` is neither fused nor separate"),
         }
-        if !a.json && a.norms.len() > 1 {
-            println!("norms {norms}:");
+        match attention.as_str() {
+            "rows" => ctx.set_row_attention(true),
+            "tiles" => ctx.set_row_attention(false),
+            o => bail!("--attention: `{o}` is neither rows nor tiles"),
+        }
+        if !a.json && (norms_list.len() > 1 || attentions.len() > 1) {
+            println!("norms {norms}, attention {attention}:");
         }
         for &n in &a.batch {
             let r = b.control_step(n)?;
@@ -442,6 +472,7 @@ fn policy(a: BenchPolicyArgs) -> Result<()> {
             }
             let mut v = serde_json::to_value(&r)?;
             v["norms"] = norms.clone().into();
+            v["attention"] = attention.clone().into();
             rows.push(v);
         }
     }

@@ -98,6 +98,9 @@ pub(crate) struct Inner {
     /// Norms run inside the GEMM that reads them (ops::Prologue; on by default except on CPU
     /// adapters; off: the norm's own dispatch).
     pub norm_prologue: std::sync::atomic::AtomicBool,
+    /// Attention forwards take `attention_rows` (one invocation per query, no barriers; on by
+    /// default on CPU adapters) instead of the key-parallel tiles.
+    pub row_attention: std::sync::atomic::AtomicBool,
 }
 
 /// A device and queue plus paravla's caches. Cheap to clone.
@@ -226,6 +229,7 @@ impl Context {
                 // on GPUs, where dispatches cost launch latency; on CPU adapters (lavapipe) the
                 // fused GEMM is 4–10% slower (docs/performance.md), so the norms stay apart
                 norm_prologue: std::sync::atomic::AtomicBool::new(gpu),
+                row_attention: std::sync::atomic::AtomicBool::new(!gpu),
             }),
         })
     }
@@ -269,6 +273,20 @@ impl Context {
     pub fn set_norm_prologue(&self, on: bool) {
         self.inner
             .norm_prologue
+            .store(on, std::sync::atomic::Ordering::Relaxed);
+    }
+
+    /// Whether attention forwards use `attention_rows` (heads up to 64 wide).
+    pub fn row_attention(&self) -> bool {
+        self.inner
+            .row_attention
+            .load(std::sync::atomic::Ordering::Relaxed)
+    }
+
+    /// Chooses the attention forward for what this context records from now on.
+    pub fn set_row_attention(&self, on: bool) {
+        self.inner
+            .row_attention
             .store(on, std::sync::atomic::Ordering::Relaxed);
     }
 

@@ -456,7 +456,15 @@ struct AttnCase {
     causal: bool,
 }
 
+/// On the adapter's default kernels and on a GPU's choices (attention_rows on CPU adapters,
+/// the key-parallel tiles elsewhere: both run on every adapter).
 fn attention_case(cs: &AttnCase, seed: u64) {
+    for c in [ctx(), gpu_defaults_ctx()] {
+        attention_case_on(c, cs, seed);
+    }
+}
+
+fn attention_case_on(c: &engine::Context, cs: &AttnCase, seed: u64) {
     let AttnCase {
         batch,
         lq,
@@ -467,7 +475,6 @@ fn attention_case(cs: &AttnCase, seed: u64) {
     } = *cs;
     let w = heads * hd;
     let mut r = rng(seed);
-    let c = ctx();
     let q = rand_vec(&mut r, batch * lq * w, 1.0);
     let k = rand_vec(&mut r, batch * lk * w, 1.0);
     let v = rand_vec(&mut r, batch * lk * w, 1.0);
@@ -489,7 +496,9 @@ fn attention_case(cs: &AttnCase, seed: u64) {
     );
     let bt = c.upload_f32(&[batch, heads, lq, lk], &bias).unwrap();
     let mt = c.upload_u32(&[batch, lk], &mask).unwrap();
-    let out = poisoned(&[batch, lq, w]);
+    let out = c
+        .upload_f32(&[batch, lq, w], &vec![f32::NAN; batch * lq * w])
+        .unwrap();
     let scale = 1.0 / (hd as f32).sqrt();
     let spec = Attention {
         batch,
@@ -508,6 +517,9 @@ fn attention_case(cs: &AttnCase, seed: u64) {
     };
     let mut rec = c.recorder("attention");
     ops::attention_into(&mut rec, &spec, View::contiguous(&out)).unwrap();
+    let kernel = rec.dispatched_entries()[0];
+    let rows = c.row_attention() && hd <= ops::ROW_HEAD_DIM;
+    assert_eq!(kernel, if rows { "attention_rows" } else { "attention" });
     rec.submit();
     let want = cpu::attention(
         &q,
@@ -524,11 +536,11 @@ fn attention_case(cs: &AttnCase, seed: u64) {
         cs.causal,
     );
     assert_close(
-        &read(&out),
+        &c.read_f32(&out).unwrap(),
         &want,
         TOL,
         &format!(
-            "attention B{batch} Lq{lq} Lk{lk} H{heads} hd{hd} bias {} mask {} causal {}",
+            "{kernel} B{batch} Lq{lq} Lk{lk} H{heads} hd{hd} bias {} mask {} causal {}",
             cs.bias, cs.mask, cs.causal
         ),
     );
@@ -1432,95 +1444,107 @@ fn adaln_prologue_in_the_gemm_matches_norm_then_gemm() {
         // rows of integration step `step` inside a (G, steps, width) tensor, as the expert reads
         // them. Fused (one dispatch) where the shape allows, else norm + GEMM (two): both against
         // the CPU twins, outputs poisoned.
-        let c = ctx();
-        for (i, &(groups, group, n, k, dtype, fused)) in [
-            (1, 4, 1, 4, DType::F32, true),
-            (3, 16, 65, 36, DType::F32, true),
-            (2, 8, 257, 136, DType::F16, true),
-            (5, 4, 37, 40, DType::BF16, true),
-            (2, 16, 33, 12, DType::F16, false), // K not a multiple of 8 for halves
-            (3, 6, 19, 20, DType::F32, false),  // group not a multiple of 4
-            (2, 7, 9, 13, DType::F32, false),   // K not a multiple of 4
-        ]
-        .iter()
-        .enumerate()
-        {
-            let mut r = rng(900 + i as u64);
-            let m = groups * group;
-            let x: Vec<f32> = rand_vec(&mut r, m * k, 1.0)
-                .iter()
-                .enumerate()
-                .map(|(e, v)| v + 3.0 * ((e / k) % 3) as f32) // rows with non-zero means
-                .collect();
-            let w = rand_vec(&mut r, n * k, 0.5);
-            let bias = rand_vec(&mut r, n, 0.5);
-            let res = rand_vec(&mut r, m * n, 2.0);
-            let (steps, step) = (3, 1);
-            // per step: [shift (k) | scale (k) | gate (n)], padded to a multiple of 4
-            let width = (2 * k + n).div_ceil(4) * 4;
-            let modv = rand_vec(&mut r, groups * steps * width, 0.7);
-            let (wt, wref) = match dtype {
-                DType::F32 => (c.upload_f32(&[n, k], &w).unwrap(), w.clone()),
-                d => {
-                    let (t, dec) = to_half(d, &w);
-                    (t.reshape(&[n, k]).unwrap(), dec)
-                }
-            };
-            let (xt, bt, rt, mt) = (
-                c.upload_f32(&[m, k], &x).unwrap(),
-                c.upload_f32(&[n], &bias).unwrap(),
-                c.upload_f32(&[m, n], &res).unwrap(),
-                c.upload_f32(&[groups, steps, width], &modv).unwrap(),
-            );
-            let rows = ModRows {
-                tensor: &mt,
-                offset: step * width,
-                row_stride: steps * width,
-            };
-            let mut rec = c.recorder("prologue");
-            let epi = Epilogue {
-                residual: Some(&rt),
-                gate: Some(Gate {
+        for c in [ctx(), gpu_defaults_ctx()] {
+            for (i, &(groups, group, n, k, dtype, fused)) in [
+                (1, 4, 1, 4, DType::F32, true),
+                (3, 16, 65, 36, DType::F32, true),
+                (2, 8, 257, 136, DType::F16, true),
+                (5, 4, 37, 40, DType::BF16, true),
+                (2, 16, 33, 12, DType::F16, false), // K not a multiple of 8 for halves
+                (3, 6, 19, 20, DType::F32, false),  // group not a multiple of 4
+                (2, 7, 9, 13, DType::F32, false),   // K not a multiple of 4
+            ]
+            .iter()
+            .enumerate()
+            {
+                let mut r = rng(900 + i as u64);
+                let m = groups * group;
+                let x: Vec<f32> = rand_vec(&mut r, m * k, 1.0)
+                    .iter()
+                    .enumerate()
+                    .map(|(e, v)| v + 3.0 * ((e / k) % 3) as f32) // rows with non-zero means
+                    .collect();
+                let w = rand_vec(&mut r, n * k, 0.5);
+                let bias = rand_vec(&mut r, n, 0.5);
+                let res = rand_vec(&mut r, m * n, 2.0);
+                let (steps, step) = (3, 1);
+                // per step: [shift (k) | scale (k) | gate (n)], padded to a multiple of 4
+                let width = (2 * k + n).div_ceil(4) * 4;
+                let modv = rand_vec(&mut r, groups * steps * width, 0.7);
+                let (wt, wref) = match dtype {
+                    DType::F32 => (c.upload_f32(&[n, k], &w).unwrap(), w.clone()),
+                    DType::F16 => {
+                        let h: Vec<half::f16> = w.iter().map(|&v| half::f16::from_f32(v)).collect();
+                        (
+                            c.upload_f16(&[n, k], &h).unwrap(),
+                            h.iter().map(|v| v.to_f32()).collect(),
+                        )
+                    }
+                    _ => {
+                        let h: Vec<half::bf16> =
+                            w.iter().map(|&v| half::bf16::from_f32(v)).collect();
+                        (
+                            c.upload_bf16(&[n, k], &h).unwrap(),
+                            h.iter().map(|v| v.to_f32()).collect(),
+                        )
+                    }
+                };
+                let (xt, bt, rt, mt) = (
+                    c.upload_f32(&[m, k], &x).unwrap(),
+                    c.upload_f32(&[n], &bias).unwrap(),
+                    c.upload_f32(&[m, n], &res).unwrap(),
+                    c.upload_f32(&[groups, steps, width], &modv).unwrap(),
+                );
+                let rows = ModRows {
                     tensor: &mt,
-                    offset: step * width + 2 * k,
+                    offset: step * width,
                     row_stride: steps * width,
+                };
+                let mut rec = c.recorder("prologue");
+                let epi = Epilogue {
+                    residual: Some(&rt),
+                    gate: Some(Gate {
+                        tensor: &mt,
+                        offset: step * width + 2 * k,
+                        row_stride: steps * width,
+                        group,
+                    }),
+                    ..Default::default()
+                };
+                let y = c.upload_f32(&[m, n], &vec![f32::NAN; m * n]).unwrap();
+                let p = ops::Prologue {
+                    rows,
                     group,
-                }),
-                ..Default::default()
-            };
-            let y = poisoned(&[m, n]);
-            let p = ops::Prologue {
-                rows,
-                group,
-                shift_col: 0,
-                scale_col: k,
-                eps: 1e-6,
-                affine: false,
-            };
-            ops::linear_modulated_into(&mut rec, &xt, p, &wt, Some(&bt), epi, &y).unwrap();
-            let want_dispatches = if fused { 1 } else { 2 };
-            assert_eq!(rec.dispatches(), want_dispatches, "case {i}: dispatches");
-            rec.submit();
-            let picked: Vec<f32> = (0..groups)
-                .flat_map(|g| {
-                    modv[(g * steps + step) * width..(g * steps + step + 1) * width].to_vec()
-                })
-                .collect();
-            let h = cpu::modulated_layer_norm(&x, k, &picked, width, group, 0, k, 1e-6);
-            let core = cpu::linear(&h, m, k, &wref, n, Some(&bias), Activation::Identity);
-            let want: Vec<f32> = (0..m * n)
-                .map(|e| {
-                    let (row, col) = (e / n, e % n);
-                    (core[e] as f64 * picked[(row / group) * width + 2 * k + col] as f64
-                        + res[e] as f64) as f32
-                })
-                .collect();
-            assert_close(
-                &read(&y),
-                &want,
-                TOL,
-                &format!("prologue case {i}: {groups}x{group} n {n} k {k} {dtype:?}"),
-            );
+                    shift_col: 0,
+                    scale_col: k,
+                    eps: 1e-6,
+                    affine: false,
+                };
+                ops::linear_modulated_into(&mut rec, &xt, p, &wt, Some(&bt), epi, &y).unwrap();
+                let want_dispatches = if fused && c.norm_prologue() { 1 } else { 2 };
+                assert_eq!(rec.dispatches(), want_dispatches, "case {i}: dispatches");
+                rec.submit();
+                let picked: Vec<f32> = (0..groups)
+                    .flat_map(|g| {
+                        modv[(g * steps + step) * width..(g * steps + step + 1) * width].to_vec()
+                    })
+                    .collect();
+                let h = cpu::modulated_layer_norm(&x, k, &picked, width, group, 0, k, 1e-6);
+                let core = cpu::linear(&h, m, k, &wref, n, Some(&bias), Activation::Identity);
+                let want: Vec<f32> = (0..m * n)
+                    .map(|e| {
+                        let (row, col) = (e / n, e % n);
+                        (core[e] as f64 * picked[(row / group) * width + 2 * k + col] as f64
+                            + res[e] as f64) as f32
+                    })
+                    .collect();
+                assert_close(
+                    &c.read_f32(&y).unwrap(),
+                    &want,
+                    TOL,
+                    &format!("prologue case {i}: {groups}x{group} n {n} k {k} {dtype:?}"),
+                );
+            }
         }
     });
 }

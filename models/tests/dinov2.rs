@@ -78,7 +78,7 @@ fn check(name: &str, interp: PosInterpolation, tokens: usize) {
     }
     m.binding_limit = None;
     // the GPU default: both LayerNorms of every layer inside the GEMMs that read them
-    let fctx = testkit::fused_ctx();
+    let fctx = testkit::gpu_defaults_ctx();
     let f = Dinov2::load(fctx, &dir).unwrap();
     let fpx = fctx
         .upload_f32(&[2, 3, 224, 224], &f32s(&io, "pixel_values"))

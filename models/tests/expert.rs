@@ -195,10 +195,10 @@ fn norms_fused_into_the_gemms_match_the_cpu_reference() {
             let (tv, steps) = (7, 3);
             let x = inputs(&c, 3, tv, &[3, 5, 1], 70 + i as u64);
             let sep = Expert::load(ctx(), &ck, c.heads, c.eps).unwrap();
-            let fused = Expert::load(testkit::fused_ctx(), &ck, c.heads, c.eps).unwrap();
+            let fused = Expert::load(testkit::gpu_defaults_ctx(), &ck, c.heads, c.eps).unwrap();
             let (a, na) = gpu_sample_on(ctx(), &sep, &x, tv, steps, Caching::default());
             let (f, nf) = gpu_sample_on(
-                testkit::fused_ctx(),
+                testkit::gpu_defaults_ctx(),
                 &fused,
                 &x,
                 tv,

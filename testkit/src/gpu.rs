@@ -54,9 +54,10 @@ thread_local! {
     static CURRENT: Cell<usize> = const { Cell::new(0) };
 }
 
-/// A second context on the running test's adapter with the norm prologue on (fused into the
-/// GEMMs: the GPU default, off on CPU adapters), for tests of that path beside the default.
-pub fn fused_ctx() -> &'static Context {
+/// A second context on the running test's adapter with a GPU's kernel choices (the norm
+/// prologue fused into the GEMMs, key-parallel attention tiles) where the adapter is a CPU
+/// one, so both sets of paths are tested on every adapter.
+pub fn gpu_defaults_ctx() -> &'static Context {
     static FUSED: OnceLock<Vec<Context>> = OnceLock::new();
     let all = FUSED.get_or_init(|| {
         adapters()
@@ -76,6 +77,7 @@ pub fn fused_ctx() -> &'static Context {
                 })
                 .expect("a second context on the same adapter");
                 f.set_norm_prologue(true);
+                f.set_row_attention(false);
                 f
             })
             .collect()

@@ -131,6 +131,18 @@ const ATTENTION: Kernel<AttentionParams> = Kernel::new(
     CONSTANTS,
     OVERRIDES,
 );
+/// One invocation per (query, head), no barriers: the CPU adapters' forward.
+const ATTENTION_ROWS: Kernel<AttentionParams> = Kernel::new(
+    Family::Attention,
+    "attention_rows",
+    FORWARD,
+    ROW_CONSTANTS,
+    OVERRIDES,
+);
+const ROW_CONSTANTS: &[(&str, u32)] = &[("ROW_HD", ROW_HEAD_DIM as u32), ("ROW_WG", ROW_WG as u32)];
+/// The widest head `attention_rows` holds in registers (`const ROW_HD`).
+pub const ROW_HEAD_DIM: usize = 64;
+const ROW_WG: usize = 64;
 const ATTENTION_DELTA: Kernel<AttentionParams> = Kernel::new(
     Family::Attention,
     "attention_delta",
@@ -161,6 +173,7 @@ const ATTENTION_DV: Kernel<AttentionParams> = Kernel::new(
 );
 pub(crate) const KERNELS: &[&KernelDef] = &[
     &ATTENTION.def,
+    &ATTENTION_ROWS.def,
     &ATTENTION_DELTA.def,
     &ATTENTION_DQ.def,
     &ATTENTION_DK.def,
@@ -322,8 +335,27 @@ fn record_forward(
     if stats.is_some() {
         overrides.push(("HAS_LSE", 1.0));
     }
+    let rows = rec.context().row_attention() && s.head_dim <= ROW_HEAD_DIM;
+    let (kernel, grid) = if rows {
+        let n = (s.lq * s.heads).div_ceil(ROW_WG);
+        // 2-D over (x, y) past 65535 workgroups (linear_workgroup)
+        let x = n.min(32768);
+        (
+            &ATTENTION_ROWS,
+            [x as u32, n.div_ceil(x) as u32, s.batch as u32],
+        )
+    } else {
+        (
+            &ATTENTION,
+            [
+                u32_of(OP, "lq", s.lq.div_ceil(QUERY_TILE))?,
+                s.heads as u32,
+                s.batch as u32,
+            ],
+        )
+    };
     rec.dispatch(
-        &ATTENTION,
+        kernel,
         &overrides,
         &p,
         &[
@@ -335,11 +367,7 @@ fn record_forward(
             Arg::T(out.tensor),
             opt(stats),
         ],
-        [
-            u32_of(OP, "lq", s.lq.div_ceil(QUERY_TILE))?,
-            s.heads as u32,
-            s.batch as u32,
-        ],
+        grid,
     )
 }
 

@@ -25,7 +25,7 @@ pub mod softmax;
 
 pub use attention::{
     attention, attention_backward, attention_into, attention_with_stats_into, Attention,
-    AttentionGrads, MAX_HEAD_DIM,
+    AttentionGrads, MAX_HEAD_DIM, ROW_HEAD_DIM,
 };
 pub use elementwise::{
     activation, activation_backward, add, binary_into, fill, gate_rows, gated, mul, scale,
