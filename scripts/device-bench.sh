@@ -40,8 +40,9 @@ if [ "$mode" = prepare ]; then
   exit 0
 fi
 
-[ "$mode" = run ] || { echo "usage: $0 prepare | run [quick]" >&2; exit 2; }
+[ "$mode" = run ] || { echo "usage: $0 prepare | run [quick|--local]" >&2; exit 2; }
 quick=${2:-}
+[ "$quick" = --local ] && quick=quick   # the same steps on this machine's adapter, tiny sizes
 OUT=${OUT:-out/device-bench}
 mkdir -p "$OUT"
 [ -x "$DIR/paravla" ] || { echo "device-bench: no $DIR/paravla (run '$0 prepare' first and carry $DIR)" >&2; exit 1; }
@@ -72,7 +73,9 @@ nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader > 
 step info 60 info
 step kernels-f32 90 bench kernels --min-time 0.2
 step kernels-f16 90 bench kernels --min-time 0.2 --dtype f16
-step policy 120 bench policy --config "$cfg" --batch 1,8
+# both kernel choices side by side (GPUs default to fused norms and attention tiles), with the
+# per-kernel GPU time of each control step
+step policy 180 bench policy --config "$cfg" --batch 1,16 --repeat 2 --norms fused,separate --attention tiles,rows --profile
 step train 90 bench train --config "$cfg" --batch 8,32
 [ -n "$quick" ] || step dinov2 60 bench dinov2 --batch 1,8
 rm -rf /tmp/devbench-tiny

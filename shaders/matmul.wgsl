@@ -172,6 +172,18 @@ fn pro_quad(x: vec4<f32>, st: vec2<f32>, scale: vec4<f32>, shift: vec4<f32>) -> 
     return fma(n, vec4<f32>(1.0) + scale, shift);
 }
 
+// Quad xq of the invocation's four X rows (vec4 indices x[r]), normalised by the prologue when
+// there is one (statistics st, modulation quads at mb_scale / mb_shift).
+fn x_quads(x: array<u32, 4>, xq: u32, st: array<vec2<f32>, 4>, mb_scale: u32, mb_shift: u32) -> array<vec4<f32>, 4> {
+    var out = array<vec4<f32>, 4>(xv[x[0] + xq], xv[x[1] + xq], xv[x[2] + xq], xv[x[3] + xq]);
+    if (PRO != 0u) {
+        let sc = pro[mb_scale + xq];
+        let sh = pro[mb_shift + xq];
+        for (var r = 0u; r < 4u; r = r + 1u) { out[r] = pro_quad(out[r], st[r], sc, sh); }
+    }
+    return out;
+}
+
 @compute @workgroup_size(WG_X, WG_Y, 1)
 fn matmul_vec4(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>) {
     let row0 = (wid.y * WG_Y + lid.y) * TILE;
@@ -229,40 +241,18 @@ fn matmul_vec4(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_
         let v3 = wv[w3 + q];
         // the first (f32: only) quad of K values in this word
         var xq = q * (per / 4u);
-        var y0 = xv[x0 + xq];
-        var y1 = xv[x1 + xq];
-        var y2 = xv[x2 + xq];
-        var y3 = xv[x3 + xq];
-        if (PRO != 0u) {
-            let sc = pro[mb_scale + xq];
-            let sh = pro[mb_shift + xq];
-            y0 = pro_quad(y0, st[0], sc, sh);
-            y1 = pro_quad(y1, st[1], sc, sh);
-            y2 = pro_quad(y2, st[2], sc, sh);
-            y3 = pro_quad(y3, st[3], sc, sh);
-        }
-        a0 = fma_quad(a0, y0, w_quad(v0, false), w_quad(v1, false), w_quad(v2, false), w_quad(v3, false));
-        a1 = fma_quad(a1, y1, w_quad(v0, false), w_quad(v1, false), w_quad(v2, false), w_quad(v3, false));
-        a2 = fma_quad(a2, y2, w_quad(v0, false), w_quad(v1, false), w_quad(v2, false), w_quad(v3, false));
-        a3 = fma_quad(a3, y3, w_quad(v0, false), w_quad(v1, false), w_quad(v2, false), w_quad(v3, false));
+        var xs = x_quads(array<u32, 4>(x0, x1, x2, x3), xq, st, mb_scale, mb_shift);
+        a0 = fma_quad(a0, xs[0], w_quad(v0, false), w_quad(v1, false), w_quad(v2, false), w_quad(v3, false));
+        a1 = fma_quad(a1, xs[1], w_quad(v0, false), w_quad(v1, false), w_quad(v2, false), w_quad(v3, false));
+        a2 = fma_quad(a2, xs[2], w_quad(v0, false), w_quad(v1, false), w_quad(v2, false), w_quad(v3, false));
+        a3 = fma_quad(a3, xs[3], w_quad(v0, false), w_quad(v1, false), w_quad(v2, false), w_quad(v3, false));
         if (W_DTYPE != 0u) {
             xq = xq + 1u;
-            y0 = xv[x0 + xq];
-            y1 = xv[x1 + xq];
-            y2 = xv[x2 + xq];
-            y3 = xv[x3 + xq];
-            if (PRO != 0u) {
-                let sc = pro[mb_scale + xq];
-                let sh = pro[mb_shift + xq];
-                y0 = pro_quad(y0, st[0], sc, sh);
-                y1 = pro_quad(y1, st[1], sc, sh);
-                y2 = pro_quad(y2, st[2], sc, sh);
-                y3 = pro_quad(y3, st[3], sc, sh);
-            }
-            a0 = fma_quad(a0, y0, w_quad(v0, true), w_quad(v1, true), w_quad(v2, true), w_quad(v3, true));
-            a1 = fma_quad(a1, y1, w_quad(v0, true), w_quad(v1, true), w_quad(v2, true), w_quad(v3, true));
-            a2 = fma_quad(a2, y2, w_quad(v0, true), w_quad(v1, true), w_quad(v2, true), w_quad(v3, true));
-            a3 = fma_quad(a3, y3, w_quad(v0, true), w_quad(v1, true), w_quad(v2, true), w_quad(v3, true));
+            xs = x_quads(array<u32, 4>(x0, x1, x2, x3), xq, st, mb_scale, mb_shift);
+            a0 = fma_quad(a0, xs[0], w_quad(v0, true), w_quad(v1, true), w_quad(v2, true), w_quad(v3, true));
+            a1 = fma_quad(a1, xs[1], w_quad(v0, true), w_quad(v1, true), w_quad(v2, true), w_quad(v3, true));
+            a2 = fma_quad(a2, xs[2], w_quad(v0, true), w_quad(v1, true), w_quad(v2, true), w_quad(v3, true));
+            a3 = fma_quad(a3, xs[3], w_quad(v0, true), w_quad(v1, true), w_quad(v2, true), w_quad(v3, true));
         }
     }
     store_tile(array<vec4<f32>, 4>(a0, a1, a2, a3), row0, col0, b);

@@ -121,6 +121,29 @@ fn gpu_sample_on(
     (r.wait().unwrap(), n)
 }
 
+/// The f64 reference's chunks of every environment of `x`, in batch order.
+fn host_chunks(
+    host: &HostExpert,
+    c: &ExpertConfig,
+    x: &Inputs,
+    tv: usize,
+    steps: usize,
+) -> Vec<f64> {
+    let per_vis = c.cameras * tv * c.vis_dim;
+    let per_act = c.chunk * c.action_dim;
+    (0..x.texts.len())
+        .flat_map(|b| {
+            host.sample(
+                &x.vis[b * per_vis..(b + 1) * per_vis],
+                &x.texts[b],
+                &x.state[b * c.state_dim..(b + 1) * c.state_dim],
+                &x.noise[b * per_act..(b + 1) * per_act],
+                steps,
+            )
+        })
+        .collect()
+}
+
 fn checkpoint(c: &ExpertConfig, seed: u64) -> Checkpoint {
     Checkpoint::from_tensors(
         "random expert",
@@ -141,17 +164,7 @@ fn expert_matches_the_cpu_reference() {
             let (tv, steps) = (7, 4);
             let x = inputs(&c, 3, tv, &[3, 5, 1], 40 + i as u64);
             let got = gpu_sample(&e, &x, tv, steps, Caching::default());
-            let per_vis = c.cameras * tv * c.vis_dim;
-            let (per_act, mut want) = (c.chunk * c.action_dim, vec![]);
-            for b in 0..3 {
-                want.extend(host.sample(
-                    &x.vis[b * per_vis..(b + 1) * per_vis],
-                    &x.texts[b],
-                    &x.state[b * c.state_dim..(b + 1) * c.state_dim],
-                    &x.noise[b * per_act..(b + 1) * per_act],
-                    steps,
-                ));
-            }
+            let want = host_chunks(&host, &c, &x, tv, steps);
             let scale = want.iter().fold(0f64, |m, v| m.max(v.abs()));
             let err = got
                 .iter()
@@ -205,17 +218,7 @@ fn norms_fused_into_the_gemms_match_the_cpu_reference() {
                 steps,
                 Caching::default(),
             );
-            let per_vis = c.cameras * tv * c.vis_dim;
-            let (per_act, mut want) = (c.chunk * c.action_dim, vec![]);
-            for b in 0..3 {
-                want.extend(host.sample(
-                    &x.vis[b * per_vis..(b + 1) * per_vis],
-                    &x.texts[b],
-                    &x.state[b * c.state_dim..(b + 1) * c.state_dim],
-                    &x.noise[b * per_act..(b + 1) * per_act],
-                    steps,
-                ));
-            }
+            let want = host_chunks(&host, &c, &x, tv, steps);
             let scale = want.iter().fold(0f64, |m, v| m.max(v.abs()));
             let err = f
                 .iter()

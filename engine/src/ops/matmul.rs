@@ -527,14 +527,7 @@ pub fn linear_modulated_into(
 ) -> Result<()> {
     let (m, k) = (x.rows(), x.cols());
     if !fusable(rec, x, m, k, w, &p) {
-        if p.affine {
-            return Err(shape_err(
-                "linear",
-                "this LayerNorm prologue cannot run fused",
-            ));
-        }
-        let h =
-            super::modulated_layer_norm(rec, x, p.rows, p.group, p.shift_col, p.scale_col, p.eps)?;
+        let h = separate_norm(rec, x, &p)?;
         return linear_into(rec, &h, w, bias, epi, y);
     }
     linear_spec_into(rec, x, w, bias, epi, Some(p), y)
@@ -566,13 +559,7 @@ pub fn matmul_modulated_into(
             y,
         );
     }
-    if p.affine {
-        return Err(shape_err(
-            "matmul",
-            "this LayerNorm prologue cannot run fused",
-        ));
-    }
-    let h = super::modulated_layer_norm(rec, x, p.rows, p.group, p.shift_col, p.scale_col, p.eps)?;
+    let h = separate_norm(rec, x, &p)?;
     matmul_into(
         rec,
         &Matmul {
@@ -581,6 +568,18 @@ pub fn matmul_modulated_into(
         },
         y,
     )
+}
+
+/// The adaLN of a prologue that does not fuse, on its own; an affine one is refused (its caller
+/// holds γ and β apart and runs the norm itself).
+fn separate_norm(rec: &mut Recorder, x: &Tensor, p: &Prologue<'_>) -> Result<Tensor> {
+    if p.affine {
+        return Err(shape_err(
+            "linear",
+            "this LayerNorm prologue cannot run fused",
+        ));
+    }
+    super::modulated_layer_norm(rec, x, p.rows, p.group, p.shift_col, p.scale_col, p.eps)
 }
 
 /// Whether prologue `p` runs inside the GEMM of the contiguous rows `x` against `w` (N, K).
