@@ -632,6 +632,9 @@ pub struct BenchTrainArgs {
     /// Timed repetitions (the median is reported), after one untimed step.
     #[arg(long, default_value_t = 3)]
     repeat: usize,
+    /// Time every kernel of one more optimiser step with GPU timestamps; print the top ones.
+    #[arg(long)]
+    profile: bool,
     #[arg(long)]
     json: bool,
     #[command(flatten)]
@@ -662,7 +665,7 @@ fn train_bench(a: BenchTrainArgs) -> Result<()> {
     }
     let mut rows = Vec::new();
     for &n in &a.batch {
-        let r = b.step(&ctx, n)?;
+        let r = b.step_profiled(&ctx, n, a.profile)?;
         if !a.json {
             println!(
                 "{:>5} {:>10.1} {:>10.1} {:>10.1} {:>10.1} {:>10.2} {:>7} {:>6}",
@@ -675,6 +678,9 @@ fn train_bench(a: BenchTrainArgs) -> Result<()> {
                 r.submits,
                 r.dispatches
             );
+            if let Some(p) = &r.profile {
+                print_profile(p, r.ms_per_step);
+            }
         }
         rows.push(r);
     }

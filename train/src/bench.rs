@@ -29,6 +29,9 @@ pub struct TrainRow {
     pub samples_per_s: f64,
     pub dispatches: u32,
     pub submits: u32,
+    /// Per kernel GPU time of one more optimiser step (with `profile`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub profile: Option<Vec<models::bench::KernelTime>>,
 }
 
 pub struct TrainBench {
@@ -103,7 +106,14 @@ impl TrainBench {
             .collect()
     }
 
+    /// [`TrainBench::step_profiled`] without the profile.
     pub fn step(&self, ctx: &Context, b: usize) -> Result<TrainRow> {
+        self.step_profiled(ctx, b, false)
+    }
+
+    /// The step's timings; with `profile` one more whole step recorded with GPU timestamps
+    /// after every dispatch, its time per kernel in the row.
+    pub fn step_profiled(&self, ctx: &Context, b: usize, profile: bool) -> Result<TrainRow> {
         let data = self.batch(b);
         let pad = vec![false; self.config.chunk];
         let samples: Vec<Sample<'_>> = data
@@ -142,6 +152,19 @@ impl TrainBench {
             }
         }
         let (f, fb, s) = (median(fwd), median(both), median(all));
+        let mut kernels = None;
+        if profile {
+            let mut rec = ctx.recorder("bench step profiled");
+            if rec.enable_profile() {
+                let out = o
+                    .record_step(&mut rec, e, &samples, &[], 1e-9, self.repeat as u64 + 2)?
+                    .0;
+                let r = rec.read(&out);
+                let (_, p) = rec.submit_profiled();
+                r.wait()?;
+                kernels = p.as_ref().map(models::bench::kernel_times);
+            }
+        }
         Ok(TrainRow {
             batch: b,
             ms_per_step: s * 1e3,
@@ -151,6 +174,7 @@ impl TrainBench {
             samples_per_s: b as f64 / s,
             dispatches: disp,
             submits: 1,
+            profile: kernels,
         })
     }
 }
