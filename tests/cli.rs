@@ -14,6 +14,21 @@ fn info_reports_the_vulkan_adapter_as_json() {
         want
     );
     assert!(v["adapters"].as_array().unwrap().len() >= 1);
+    // the kernel choices (rows/separate on CPU adapters, tiles/fused on GPUs) are stated
+    let device = v["chosen"]["device type"].as_str().unwrap_or("");
+    let attention = v["chosen"]["attention"].as_str().unwrap();
+    let norms = v["chosen"]["norms"].as_str().unwrap();
+    if device == "Cpu" {
+        assert!(
+            attention.starts_with("rows") && norms.starts_with("separate"),
+            "{attention} / {norms}"
+        );
+    } else {
+        assert!(
+            attention.starts_with("tiles") && norms.starts_with("fused"),
+            "{attention} / {norms}"
+        );
+    }
     assert!(v["chosen"]["max storage binding"]
         .as_str()
         .unwrap()

@@ -215,6 +215,18 @@ impl Context {
             mapped_at_creation: false,
         });
         let gpu = info.device_type != wgpu::DeviceType::Cpu;
+        // the kernel choices follow the adapter type unless the environment names them (to rerun
+        // a result made with the other choice: closed-loop outcomes follow the rounding)
+        let choice = |var: &str, on: &str, off: &str, default: bool| -> Result<bool> {
+            match std::env::var(var) {
+                Err(_) => Ok(default),
+                Ok(v) if v == on => Ok(true),
+                Ok(v) if v == off => Ok(false),
+                Ok(v) => Err(Error::Limit(format!("{var}={v}: expected {on} or {off}"))),
+            }
+        };
+        let norm_prologue = choice("PARAVLA_NORMS", "fused", "separate", gpu)?;
+        let row_attention = choice("PARAVLA_ATTENTION", "rows", "tiles", !gpu)?;
         Ok(Self {
             inner: Arc::new(Inner {
                 kernels: KernelCache::default(),
@@ -228,8 +240,8 @@ impl Context {
                 vec4_matmul: std::sync::atomic::AtomicBool::new(true),
                 // on GPUs, where dispatches cost launch latency; on CPU adapters (lavapipe) the
                 // fused GEMM is 4–10% slower (docs/performance.md), so the norms stay apart
-                norm_prologue: std::sync::atomic::AtomicBool::new(gpu),
-                row_attention: std::sync::atomic::AtomicBool::new(!gpu),
+                norm_prologue: std::sync::atomic::AtomicBool::new(norm_prologue),
+                row_attention: std::sync::atomic::AtomicBool::new(row_attention),
             }),
         })
     }
@@ -348,6 +360,24 @@ impl Context {
             (
                 "timestamps".into(),
                 yes(f.contains(wgpu::Features::TIMESTAMP_QUERY)),
+            ),
+            (
+                "norms".into(),
+                if self.norm_prologue() {
+                    "fused into GEMMs (PARAVLA_NORMS)"
+                } else {
+                    "separate (PARAVLA_NORMS)"
+                }
+                .into(),
+            ),
+            (
+                "attention".into(),
+                if self.row_attention() {
+                    "rows (PARAVLA_ATTENTION)"
+                } else {
+                    "tiles (PARAVLA_ATTENTION)"
+                }
+                .into(),
             ),
             (
                 "max storage binding".into(),
