@@ -142,7 +142,8 @@ fn kernels(a: KernelArgs) -> Result<()> {
     if !a.json {
         println!(
             "adapter: {} ({:?}, {}); weights {:?}; CPU reference: gemm crate on {threads} thread(s); \
-             linear layers also timed with the scalar-load matmul (`scalar`), in the same run",
+             linear layers also timed with the scalar-load matmul and attention with the other \
+             attention kernel (`other`: tiles on CPU adapters, rows on GPUs), in the same run",
             info.name, info.backend, info.driver_info, wdtype
         );
         println!(
@@ -157,7 +158,7 @@ fn kernels(a: KernelArgs) -> Result<()> {
             "CPU ms",
             "GFLOP/s",
             "GPU/CPU",
-            "scalar",
+            "other",
             "speedup"
         );
     }
@@ -173,6 +174,13 @@ fn kernels(a: KernelArgs) -> Result<()> {
             let t = bench::time_gpu(&ctx, case, wdtype, a.min_time);
             ctx.set_vec4_matmul(true);
             let t = t.with_context(|| format!("{} {} (scalar matmul)", case.model, case.name))?;
+            Some(r.flop / t.gpu_seconds.unwrap_or(t.seconds) * 1e-9)
+        } else if matches!(case.op, bench::BenchOp::Attention { .. }) {
+            let rows = ctx.row_attention();
+            ctx.set_row_attention(!rows);
+            let t = bench::time_gpu(&ctx, case, wdtype, a.min_time);
+            ctx.set_row_attention(rows);
+            let t = t.with_context(|| format!("{} {} (other attention)", case.model, case.name))?;
             Some(r.flop / t.gpu_seconds.unwrap_or(t.seconds) * 1e-9)
         } else {
             None
@@ -202,7 +210,8 @@ fn kernels(a: KernelArgs) -> Result<()> {
             "gpu_gflops": r.gpu_gflops(), "gpu_gbps": r.gpu_gbps(),
             "reps": r.gpu.reps, "dispatches_per_op": r.gpu.dispatches_per_op,
             "cpu_ms": r.cpu_seconds * 1e3, "cpu_gflops": r.cpu_gflops(), "gpu_over_cpu": r.gpu_over_cpu(),
-            "scalar_matmul_gflops": scalar_gflops,
+            "scalar_matmul_gflops": scalar_gflops.filter(|_| matches!(case.op, bench::BenchOp::Linear { .. })),
+            "other_attention_gflops": scalar_gflops.filter(|_| matches!(case.op, bench::BenchOp::Attention { .. })),
         }));
     }
     if a.json {
