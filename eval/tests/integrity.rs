@@ -146,6 +146,19 @@ fn a_results_file_resumes_only_the_run_it_holds() {
     c.max_steps = 9;
     let e = err(&c, &mut still);
     assert!(e.contains("max_steps: 8 in the file, 9 now"), "{e}");
+    // frames without MSAA are another simulator's; robosuite's frames in a small buffer are not
+    let mut c = cfg(&out, 1);
+    c.render_mode = sim::render::RenderMode::Fast { msaa: false };
+    let e = err(&c, &mut still);
+    assert!(
+        e.contains("simulator:") && e.contains("frames without MSAA"),
+        "{e}"
+    );
+    c.render_mode = sim::render::RenderMode::Fast { msaa: true };
+    assert_eq!(
+        runner::identity(&still, &eps, &c),
+        runner::identity(&still, &eps, &cfg(&out, 1))
+    );
     let mut noop = eval::policies::Noop;
     let e = err(&cfg(&out, 1), &mut noop);
     assert!(
