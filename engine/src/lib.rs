@@ -31,6 +31,4 @@ pub use error::{Error, Result};
 pub use kernels::{check_kernel, validate_all_shaders, Family};
 pub use recorder::{Profile, Readback, Recorder, Submitted, PROFILE_QUERIES};
 pub use tensor::{DType, Tensor};
-/// The wgpu this engine is built on (host-provided devices and adapter queries use its types).
-pub use wgpu;
 pub mod bench;

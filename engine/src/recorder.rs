@@ -421,37 +421,15 @@ impl Recorder {
         if let Some(pass) = self.pass.take() {
             drop(pass);
         }
-        let bytes = 8 * (n as u64 + 1);
-        let resolve = self.ctx.device().create_buffer(&wgpu::BufferDescriptor {
-            label: Some("profile"),
-            size: bytes,
-            usage: wgpu::BufferUsages::QUERY_RESOLVE | wgpu::BufferUsages::COPY_SRC,
-            mapped_at_creation: false,
-        });
-        let out = self.ctx.device().create_buffer(&wgpu::BufferDescriptor {
-            label: Some("profile read"),
-            size: bytes,
-            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
-            mapped_at_creation: false,
-        });
-        {
+        let out = {
             let enc = self.encoder.as_mut().expect("recorder already submitted");
-            enc.resolve_query_set(&qs, 0..n + 1, &resolve, 0);
-            enc.copy_buffer_to_buffer(&resolve, 0, &out, 0, bytes);
-        }
+            resolve_timestamps(&self.ctx, enc, &qs, n + 1)
+        };
         let ctx = self.ctx.clone();
         let (sub, _) = self.finish(false);
-        let slice = out.slice(..);
-        slice.map_async(wgpu::MapMode::Read, |_| {});
-        let _ = ctx.device().poll(wgpu::PollType::Wait {
-            submission_index: None,
-            timeout: None,
-        });
-        let view = match slice.get_mapped_range() {
-            Ok(v) => v,
-            Err(_) => return (sub, None),
+        let Some(t) = read_timestamps(&ctx, &out) else {
+            return (sub, None);
         };
-        let t: &[u64] = bytemuck::cast_slice(&view);
         let period = ctx.queue().get_timestamp_period() as f64 * 1e-9;
         let mut by: std::collections::HashMap<&str, (u32, f64)> = Default::default();
         for i in 0..n as usize {
@@ -485,23 +463,9 @@ impl Recorder {
         for r in &self.reads {
             enc.copy_buffer_to_buffer(r.src.buffer(), 0, r.staging.buffer(), 0, r.bytes);
         }
-        let ts_read = ts.as_ref().map(|(qs, _)| {
-            let resolve = self.ctx.device().create_buffer(&wgpu::BufferDescriptor {
-                label: Some("timestamps"),
-                size: 16,
-                usage: wgpu::BufferUsages::QUERY_RESOLVE | wgpu::BufferUsages::COPY_SRC,
-                mapped_at_creation: false,
-            });
-            let out = self.ctx.device().create_buffer(&wgpu::BufferDescriptor {
-                label: Some("timestamps read"),
-                size: 16,
-                usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
-                mapped_at_creation: false,
-            });
-            enc.resolve_query_set(qs, 0..2, &resolve, 0);
-            enc.copy_buffer_to_buffer(&resolve, 0, &out, 0, 16);
-            out
-        });
+        let ts_read = ts
+            .as_ref()
+            .map(|(qs, _)| resolve_timestamps(&self.ctx, &mut enc, qs, 2));
         for c in &self.params {
             self.ctx
                 .queue()
@@ -524,18 +488,9 @@ impl Recorder {
                 submission_index: Some(index.clone()),
                 timeout: None,
             });
-            if let Some(out) = ts_read {
-                let slice = out.slice(..);
-                slice.map_async(wgpu::MapMode::Read, |_| {});
-                let _ = self.ctx.device().poll(wgpu::PollType::Wait {
-                    submission_index: None,
-                    timeout: None,
-                });
-                if let Ok(view) = slice.get_mapped_range() {
-                    let t: &[u64] = bytemuck::cast_slice(&view);
-                    let period = self.ctx.queue().get_timestamp_period() as f64;
-                    seconds = Some(t[1].saturating_sub(t[0]) as f64 * period * 1e-9);
-                }
+            if let Some(t) = ts_read.and_then(|out| read_timestamps(&self.ctx, &out)) {
+                let period = self.ctx.queue().get_timestamp_period() as f64;
+                seconds = Some(t[1].saturating_sub(t[0]) as f64 * period * 1e-9);
             }
         }
         // Bound buffers may return to the pool now: later writes are ordered after this submit.
@@ -548,6 +503,47 @@ impl Recorder {
             seconds,
         )
     }
+}
+
+/// Records the resolve of queries `0..count` of `qs` into a mappable buffer.
+fn resolve_timestamps(
+    ctx: &Context,
+    enc: &mut wgpu::CommandEncoder,
+    qs: &wgpu::QuerySet,
+    count: u32,
+) -> wgpu::Buffer {
+    let bytes = 8 * count as u64;
+    let buffer = |label, usage| {
+        ctx.device().create_buffer(&wgpu::BufferDescriptor {
+            label: Some(label),
+            size: bytes,
+            usage,
+            mapped_at_creation: false,
+        })
+    };
+    let resolve = buffer(
+        "timestamps",
+        wgpu::BufferUsages::QUERY_RESOLVE | wgpu::BufferUsages::COPY_SRC,
+    );
+    let out = buffer(
+        "timestamps read",
+        wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+    );
+    enc.resolve_query_set(qs, 0..count, &resolve, 0);
+    enc.copy_buffer_to_buffer(&resolve, 0, &out, 0, bytes);
+    out
+}
+
+/// The ticks [`resolve_timestamps`] copied out, once the submit that holds them is done.
+fn read_timestamps(ctx: &Context, out: &wgpu::Buffer) -> Option<Vec<u64>> {
+    let slice = out.slice(..);
+    slice.map_async(wgpu::MapMode::Read, |_| {});
+    let _ = ctx.device().poll(wgpu::PollType::Wait {
+        submission_index: None,
+        timeout: None,
+    });
+    let view = slice.get_mapped_range().ok()?;
+    Some(bytemuck::cast_slice(&view).to_vec())
 }
 
 impl Readback {

@@ -1440,7 +1440,7 @@ fn rope_rotates_heads_in_place_like_reference() {
 #[test]
 fn adaln_prologue_in_the_gemm_matches_norm_then_gemm() {
     on_each_adapter(|| {
-        // linear_modulated: (LN(x)·(1 + scale) + shift)·Wᵀ + b, gated residual; the modulation
+        // linear_modulated_into: (LN(x)·(1 + scale) + shift)·Wᵀ + b, gated residual; the modulation
         // rows of integration step `step` inside a (G, steps, width) tensor, as the expert reads
         // them. Fused (one dispatch) where the shape allows, else norm + GEMM (two): both against
         // the CPU twins, outputs poisoned.

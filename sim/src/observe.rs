@@ -106,7 +106,7 @@ impl Observer {
         states: &[Obs8],
     ) -> Result<Vec<WorldObservation>> {
         assert!(worlds.len() == tasks.len() && worlds.len() == states.len());
-        let mut frames: Vec<Option<PolicyFrames>> = match &mut self.renderer {
+        let frames: Vec<Option<PolicyFrames>> = match &mut self.renderer {
             Some(r) => {
                 let size = r.size();
                 r.render(worlds)?
@@ -137,10 +137,10 @@ impl Observer {
             .iter()
             .zip(tasks)
             .zip(states)
-            .zip(frames.iter_mut())
-            .map(|(((w, t), s), f)| WorldObservation {
+            .zip(frames)
+            .map(|(((w, t), s), frames)| WorldObservation {
                 state: *s,
-                frames: f.take(),
+                frames,
                 privileged: self.privileged.then(|| privileged(w, t)),
             })
             .collect())

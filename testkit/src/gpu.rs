@@ -58,19 +58,17 @@ thread_local! {
 /// prologue fused into the GEMMs, key-parallel attention tiles) where the adapter is a CPU
 /// one, so both sets of paths are tested on every adapter.
 pub fn gpu_defaults_ctx() -> &'static Context {
-    static FUSED: OnceLock<Vec<Context>> = OnceLock::new();
-    let all = FUSED.get_or_init(|| {
+    static GPU_DEFAULTS: OnceLock<Vec<Context>> = OnceLock::new();
+    let all = GPU_DEFAULTS.get_or_init(|| {
         adapters()
             .iter()
             .map(|c| {
                 let info = c.adapter_info();
-                let backend = match info.backend {
-                    engine::wgpu::Backend::Vulkan => BackendChoice::Vulkan,
-                    engine::wgpu::Backend::Metal => BackendChoice::Metal,
-                    engine::wgpu::Backend::Dx12 => BackendChoice::Dx12,
-                    engine::wgpu::Backend::Gl => BackendChoice::Gl,
-                    _ => BackendChoice::Auto,
-                };
+                // the same backend, named as `adapters` parses it
+                let backend = format!("{:?}", info.backend)
+                    .to_lowercase()
+                    .parse()
+                    .expect("a wgpu backend");
                 let f = Context::new(&ContextOptions {
                     backend,
                     adapter_name: Some(info.name.clone()),

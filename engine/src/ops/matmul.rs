@@ -41,7 +41,7 @@ pub struct Matmul<'a> {
 /// modulation row `r / group` at columns `shift_col` and `scale_col`. Saves the norm's dispatch
 /// and its output; the row statistics are computed once per workgroup row. Runs fused on the
 /// vec4 path when K, the columns, the offset and the stride are multiples of 4 and `group` is
-/// too; otherwise [`linear_modulated`] falls back to the separate norm.
+/// too; otherwise [`linear_prologue`] falls back to the separate norm.
 #[derive(Clone, Copy, Debug)]
 pub struct Prologue<'a> {
     pub rows: ModRows<'a>,
@@ -258,10 +258,10 @@ pub fn matmul_into(rec: &mut Recorder, s: &Matmul<'_>, y: View<'_>) -> Result<()
     let w_bs = if s.batch == 1 { 0 } else { s.w.batch_stride };
     let vec4 = rec.context().vec4_matmul() && vec4_aligned(s, w_bs);
     if let Some(p) = &s.prologue {
-        if !vec4 || !prologue_fits(s, p) {
+        if !vec4 || !prologue_fits(s.batch, s.m, p) {
             return Err(shape_err(
                 OP,
-                "the adaLN prologue needs batch 1, the vec4 path (K, offsets and strides multiples of 4), group a multiple of 4 dividing M, and modulation columns multiples of 4 (linear_modulated falls back)",
+                "the adaLN prologue needs batch 1, the vec4 path (K, offsets and strides multiples of 4), group a multiple of 4 dividing M, and modulation columns multiples of 4 (linear_prologue falls back)",
             ));
         }
         need_f32(OP, "modulation", p.rows.tensor)?;
@@ -374,12 +374,13 @@ pub fn matmul_into(rec: &mut Recorder, s: &Matmul<'_>, y: View<'_>) -> Result<()
     rec.dispatch(kernel, &overrides, &p, &args, groups)
 }
 
-/// Whether the fused prologue can serve `s` (the vec4 path is checked apart).
-fn prologue_fits(s: &Matmul<'_>, p: &Prologue<'_>) -> bool {
-    s.batch == 1
+/// Whether prologue `p` can serve `batch` products of `m` rows (the vec4 path is checked apart):
+/// batch 1, groups of a multiple of 4 rows dividing M (adaLN), modulation offsets on vec4 words.
+fn prologue_fits(batch: usize, m: usize, p: &Prologue<'_>) -> bool {
+    batch == 1
         && p.group > 0
         && p.group % TILE == 0
-        && (p.affine || s.m % p.group == 0)
+        && (p.affine || m % p.group == 0)
         && [p.rows.offset, p.rows.row_stride, p.shift_col, p.scale_col]
             .iter()
             .all(|v| v % 4 == 0)
@@ -439,13 +440,18 @@ pub fn linear(
             format!("weight must be (N, K), got {:?}", w.shape()),
         ));
     }
+    let y = linear_output(rec, x, w)?;
+    linear_into(rec, x, w, bias, epi, &y)?;
+    Ok(y)
+}
+
+/// The (.., N) output of `x` (.., K) through a linear layer of weight `w` (N, K).
+fn linear_output(rec: &Recorder, x: &Tensor, w: &Tensor) -> Result<Tensor> {
     let mut shape = x.shape().to_vec();
     *shape
         .last_mut()
         .ok_or_else(|| shape_err("linear", "x is a scalar"))? = w.shape()[0];
-    let y = rec.context().empty(&shape, DType::F32)?;
-    linear_into(rec, x, w, bias, epi, &y)?;
-    Ok(y)
+    Ok(rec.context().empty(&shape, DType::F32)?)
 }
 
 pub fn linear_into(
@@ -459,34 +465,10 @@ pub fn linear_into(
     linear_spec_into(rec, x, w, bias, epi, None, y)
 }
 
-/// `nn.Linear` of adaLN's output: `(LN(x)·(1 + scale) + shift)·wᵀ + bias` with a fused epilogue,
-/// the modulation as in [`super::modulated_layer_norm`]. One dispatch where [`Prologue`] allows
-/// (the norm inside the GEMM), else the norm then the GEMM.
-#[allow(clippy::too_many_arguments)]
-pub fn linear_modulated(
-    rec: &mut Recorder,
-    x: &Tensor,
-    modulation: ModRows<'_>,
-    group: usize,
-    shift_col: usize,
-    scale_col: usize,
-    eps: f32,
-    w: &Tensor,
-    bias: Option<&Tensor>,
-    epi: Epilogue<'_>,
-) -> Result<Tensor> {
-    let p = Prologue {
-        rows: modulation,
-        group,
-        shift_col,
-        scale_col,
-        eps,
-        affine: false,
-    };
-    linear_prologue(rec, x, p, w, bias, epi)
-}
-
-/// [`linear_modulated_into`] into a new tensor.
+/// `nn.Linear` of a norm's output, `norm(x)·wᵀ + bias` with a fused epilogue: adaLN
+/// (`LN(x)·(1 + scale) + shift`, the modulation as in [`super::modulated_layer_norm`]) or an
+/// affine LayerNorm ([`Prologue::layer_norm`]); one dispatch where [`prologue_fuses`]
+/// ([`linear_modulated_into`] into a new tensor).
 pub fn linear_prologue(
     rec: &mut Recorder,
     x: &Tensor,
@@ -495,20 +477,13 @@ pub fn linear_prologue(
     bias: Option<&Tensor>,
     epi: Epilogue<'_>,
 ) -> Result<Tensor> {
-    let n = match w.shape() {
-        [n, _] => *n,
-        s => {
-            return Err(shape_err(
-                "linear",
-                format!("weight must be (N, K), got {s:?}"),
-            ))
-        }
-    };
-    let mut shape = x.shape().to_vec();
-    *shape
-        .last_mut()
-        .ok_or_else(|| shape_err("linear", "x is a scalar"))? = n;
-    let y = rec.context().empty(&shape, DType::F32)?;
+    if w.shape().len() != 2 {
+        return Err(shape_err(
+            "linear",
+            format!("weight must be (N, K), got {:?}", w.shape()),
+        ));
+    }
+    let y = linear_output(rec, x, w)?;
     linear_modulated_into(rec, x, p, w, bias, epi, &y)?;
     Ok(y)
 }
@@ -595,12 +570,7 @@ fn fusable(rec: &Recorder, x: &Tensor, m: usize, k: usize, w: &Tensor, p: &Prolo
         && k % 4 == 0
         && (w.dtype() == DType::F32 || k % 8 == 0)
         && m > 0
-        && p.group > 0
-        && p.group % TILE == 0
-        && (p.affine || m % p.group == 0)
-        && [p.rows.offset, p.rows.row_stride, p.shift_col, p.scale_col]
-            .iter()
-            .all(|v| v % 4 == 0)
+        && prologue_fits(1, m, p)
 }
 
 fn linear_spec_into(

@@ -36,9 +36,9 @@ pub use image::{pack_taps, resample_normalize, Taps};
 pub use layout::{concat, copy_strided_into, slice, transpose, Strided};
 pub use loss::mse_weighted;
 pub use matmul::{
-    bmm_nn, bmm_nt, linear, linear_backward, linear_into, linear_modulated, linear_modulated_into,
-    linear_prologue, matmul_into, matmul_modulated_into, prologue_fuses, row_group_sums_into,
-    Epilogue, Gate, LinearGrads, Matmul, Prologue,
+    bmm_nn, bmm_nt, linear, linear_backward, linear_into, linear_modulated_into, linear_prologue,
+    matmul_into, matmul_modulated_into, prologue_fuses, row_group_sums_into, Epilogue, Gate,
+    LinearGrads, Matmul, Prologue,
 };
 pub use norm::{
     gemma_rms_norm, layer_norm, modulated_layer_norm, modulated_layer_norm_backward, norm,

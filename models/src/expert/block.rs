@@ -111,7 +111,7 @@ impl Block {
         chunk: usize,
     ) -> Result<Tensor> {
         let [sa, cv, ct, mlp] = &self.norms;
-        // each norm runs inside the GEMM that reads it (ops::linear_modulated)
+        // each norm runs inside the GEMM that reads it (ops::linear_prologue)
         let qkv = sa.linear(rec, &x, m, &self.sa.q, Epilogue::default())?;
         let x = self.sa.self_attention_of(
             rec,

@@ -472,11 +472,12 @@ impl Expert {
             row_stride: a,
             ..View::contiguous(&y)
         };
-        if n.is_none() {
-            ops::matmul_modulated_into(rec, &spec, &h, self.final_norm.prologue(fin), y_rows)?;
-            return Ok(y);
+        match n {
+            Some(_) => ops::matmul_into(rec, &spec, y_rows)?,
+            None => {
+                ops::matmul_modulated_into(rec, &spec, &h, self.final_norm.prologue(fin), y_rows)?
+            }
         }
-        ops::matmul_into(rec, &spec, y_rows)?;
         Ok(y)
     }
 

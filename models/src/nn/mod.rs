@@ -132,7 +132,10 @@ impl LayerNorm {
         lin: &Linear,
         epi: Epilogue<'_>,
     ) -> Result<Tensor> {
-        if let (NormKind::LayerNorm, Some(w), Some(b)) = (self.kind, &self.w, &self.b) {
+        // the [γ | β] copy only where the adapter fuses norms (its first use reads γ and β back)
+        let fuses = rec.context().norm_prologue();
+        if let (NormKind::LayerNorm, Some(w), Some(b), true) = (self.kind, &self.w, &self.b, fuses)
+        {
             let mut cache = self.pair.0.borrow_mut();
             if cache.is_none() {
                 let ctx = rec.context();
@@ -190,7 +193,7 @@ impl AdaLn {
     }
 
     /// `lin(adaLN(x))` with its epilogue: the norm inside the GEMM where the engine allows
-    /// ([`ops::linear_modulated`]).
+    /// ([`ops::linear_prologue`]).
     pub fn linear(
         &self,
         rec: &mut Recorder,
@@ -199,14 +202,10 @@ impl AdaLn {
         lin: &Linear,
         epi: Epilogue<'_>,
     ) -> Result<Tensor> {
-        Ok(ops::linear_modulated(
+        Ok(ops::linear_prologue(
             rec,
             x,
-            m,
-            self.group,
-            self.col,
-            self.col + self.width,
-            self.eps,
+            self.prologue(m),
             &lin.w,
             lin.b.as_ref(),
             epi,
@@ -403,7 +402,7 @@ impl Attention {
         }
     }
 
-    /// The keys and values of `source` (.., L, D_source) for [`Attention::cross_attention`].
+    /// The keys and values of `source` (.., L, D_source) for [`Attention::cross_attention_of`].
     pub fn keys_values(&self, rec: &mut Recorder, source: &Tensor) -> Result<Tensor> {
         let kv = self
             .kv
@@ -412,22 +411,9 @@ impl Attention {
         kv.forward(rec, source, Epilogue::default())
     }
 
-    /// `o(softmax(scale·Q·Kᵀ)·V)` of the `lq` query tokens of each of `batch` sequences in `x`
-    /// against `memory`, the output projection ending in `out`.
-    pub fn cross_attention(
-        &self,
-        rec: &mut Recorder,
-        x: &Tensor,
-        batch: usize,
-        lq: usize,
-        memory: Memory<'_>,
-        out: Epilogue<'_>,
-    ) -> Result<Tensor> {
-        let q = self.q.forward(rec, x, Epilogue::default())?;
-        self.cross_attention_of(rec, &q, batch, lq, memory, out)
-    }
-
-    /// [`Attention::cross_attention`] from its projected queries `q` (B·lq, inner).
+    /// `o(softmax(scale·Q·Kᵀ)·V)` of the projected queries `q` (B·lq, inner) of `batch`
+    /// sequences against `memory`, the output projection ending in `out` (the queries come
+    /// from `q`'s GEMM, with its norm fused where it can be: [`PreNorm::linear`]).
     pub fn cross_attention_of(
         &self,
         rec: &mut Recorder,
