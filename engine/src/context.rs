@@ -101,6 +101,9 @@ pub(crate) struct Inner {
     /// Attention forwards take `attention_rows` (one invocation per query, no barriers; on by
     /// default on CPU adapters) instead of the key-parallel tiles.
     pub row_attention: std::sync::atomic::AtomicBool,
+    /// Attention sub-layers (norm, projections, attention, gated residual) run as one dispatch
+    /// where they fit (ops::sublayer; on by default except on CPU adapters).
+    pub fused_sublayers: std::sync::atomic::AtomicBool,
 }
 
 /// A device and queue plus paravla's caches. Cheap to clone.
@@ -227,6 +230,7 @@ impl Context {
         };
         let norm_prologue = choice("PARAVLA_NORMS", "fused", "separate", gpu)?;
         let row_attention = choice("PARAVLA_ATTENTION", "rows", "tiles", !gpu)?;
+        let fused_sublayers = choice("PARAVLA_SUBLAYERS", "fused", "separate", gpu)?;
         Ok(Self {
             inner: Arc::new(Inner {
                 kernels: KernelCache::default(),
@@ -242,6 +246,9 @@ impl Context {
                 // fused GEMM is 4–10% slower (docs/performance.md), so the norms stay apart
                 norm_prologue: std::sync::atomic::AtomicBool::new(norm_prologue),
                 row_attention: std::sync::atomic::AtomicBool::new(row_attention),
+                // on GPUs, two dispatches fewer per attention sub-layer; on CPU adapters one
+                // workgroup per few query rows leaves lanes idle that the separate ops fill
+                fused_sublayers: std::sync::atomic::AtomicBool::new(fused_sublayers),
             }),
         })
     }
@@ -299,6 +306,21 @@ impl Context {
     pub fn set_row_attention(&self, on: bool) {
         self.inner
             .row_attention
+            .store(on, std::sync::atomic::Ordering::Relaxed);
+    }
+
+    /// Whether attention sub-layers run as one dispatch where they fit (ops::sublayer).
+    pub fn fused_sublayers(&self) -> bool {
+        self.inner
+            .fused_sublayers
+            .load(std::sync::atomic::Ordering::Relaxed)
+    }
+
+    /// Turns the fused sub-layers on or off for what this context records from now on (the
+    /// same function either way, to f32 rounding).
+    pub fn set_fused_sublayers(&self, on: bool) {
+        self.inner
+            .fused_sublayers
             .store(on, std::sync::atomic::Ordering::Relaxed);
     }
 
@@ -376,6 +398,15 @@ impl Context {
                     "rows (PARAVLA_ATTENTION)"
                 } else {
                     "tiles (PARAVLA_ATTENTION)"
+                }
+                .into(),
+            ),
+            (
+                "attention sub-layers".into(),
+                if self.fused_sublayers() {
+                    "one dispatch each where they fit (PARAVLA_SUBLAYERS)"
+                } else {
+                    "separate ops (PARAVLA_SUBLAYERS)"
                 }
                 .into(),
             ),

@@ -33,12 +33,13 @@ pub enum Family {
     Loss,
     Optim,
     Rope,
+    Sublayer,
 }
 
 const COMMON: &str = include_str!("../../shaders/common.wgsl");
 
 impl Family {
-    pub const ALL: [Family; 13] = [
+    pub const ALL: [Family; 14] = [
         Family::Matmul,
         Family::Attention,
         Family::Norm,
@@ -52,6 +53,7 @@ impl Family {
         Family::Loss,
         Family::Optim,
         Family::Rope,
+        Family::Sublayer,
     ];
 
     pub fn file(self) -> &'static str {
@@ -69,6 +71,7 @@ impl Family {
             Family::Loss => "loss.wgsl",
             Family::Optim => "optim.wgsl",
             Family::Rope => "rope.wgsl",
+            Family::Sublayer => "sublayer.wgsl",
         }
     }
 
@@ -87,6 +90,7 @@ impl Family {
             Family::Loss => include_str!("../../shaders/loss.wgsl"),
             Family::Optim => include_str!("../../shaders/optim.wgsl"),
             Family::Rope => include_str!("../../shaders/rope.wgsl"),
+            Family::Sublayer => include_str!("../../shaders/sublayer.wgsl"),
         }
     }
 
@@ -167,6 +171,7 @@ pub fn registry() -> Vec<&'static KernelDef> {
         loss::KERNELS,
         optim::KERNELS,
         rope::KERNELS,
+        sublayer::KERNELS,
     ]
     .concat()
 }

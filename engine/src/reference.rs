@@ -20,3 +20,4 @@ pub use crate::ops::optim::cpu::{adamw_step, clip_factor};
 pub use crate::ops::patch::cpu::im2col;
 pub use crate::ops::rope::cpu::rope;
 pub use crate::ops::softmax::cpu::{softmax, softmax_backward};
+pub use crate::ops::sublayer::cpu::{attention_sublayer, Norm as SublayerNorm};

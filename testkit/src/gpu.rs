@@ -76,6 +76,7 @@ pub fn gpu_defaults_ctx() -> &'static Context {
                 .expect("a second context on the same adapter");
                 f.set_norm_prologue(true);
                 f.set_row_attention(false);
+                f.set_fused_sublayers(true);
                 f
             })
             .collect()

@@ -22,6 +22,7 @@ pub mod patch;
 pub mod rng;
 pub mod rope;
 pub mod softmax;
+pub mod sublayer;
 
 pub use attention::{
     attention, attention_backward, attention_into, attention_with_stats_into, Attention,
@@ -49,6 +50,10 @@ pub use patch::{im2col, patch_embed};
 pub use rng::{normal, normal_into, randn};
 pub use rope::{rope, rope_backward, rope_table};
 pub use softmax::{softmax, softmax_backward, softmax_into};
+pub use sublayer::{
+    attention_sublayer, attention_sublayer_into, sublayer_fuses, AttentionSublayer, Queries,
+    SUBLAYER_HEAD_DIM,
+};
 
 /// A boolean pipeline constant.
 pub(crate) fn flag(v: bool) -> f64 {
