@@ -73,9 +73,9 @@ nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader > 
 step info 60 info
 step kernels-f32 90 bench kernels --min-time 0.2
 step kernels-f16 90 bench kernels --min-time 0.2 --dtype f16
-# both kernel choices side by side (GPUs default to fused norms and attention tiles), with the
-# per-kernel GPU time of each control step
-step policy 180 bench policy --config "$cfg" --batch 1,16 --repeat 2 --norms fused,separate --attention tiles,rows --profile
+# the kernel choices side by side (GPUs default to fused norms, attention tiles and fused
+# attention sub-layers), with the per-kernel GPU time of each control step
+step policy 240 bench policy --config "$cfg" --batch 1,16 --repeat 2 --norms fused,separate --attention tiles,rows --sublayers fused,separate --profile
 step train 90 bench train --config "$cfg" --batch 8,32 --profile
 [ -n "$quick" ] || step dinov2 60 bench dinov2 --batch 1,8
 rm -rf /tmp/devbench-tiny

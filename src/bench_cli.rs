@@ -368,6 +368,10 @@ pub struct BenchPolicyArgs {
     /// default), `tiles` (key-parallel workgroups: the GPUs'), or both side by side.
     #[arg(long, value_delimiter = ',')]
     attention: Vec<String>,
+    /// Attention sub-layers in one dispatch each (`fused`: the GPUs' default), as separate
+    /// ops (`separate`: the CPU adapters'), or `fused,separate`: both in one run.
+    #[arg(long, value_delimiter = ',')]
+    sublayers: Vec<String>,
     /// Time every kernel of the control step with GPU timestamps and print the top kernels
     /// (the step's total then includes the timestamps' cost).
     #[arg(long)]
@@ -442,11 +446,29 @@ fn policy(a: BenchPolicyArgs) -> Result<()> {
     } else {
         &a.norms
     };
-    let modes: Vec<(&String, &String)> = attentions
+    let default_sublayers = vec![if ctx.fused_sublayers() {
+        "fused"
+    } else {
+        "separate"
+    }
+    .to_string()];
+    let sublayers_list = if a.sublayers.is_empty() {
+        &default_sublayers
+    } else {
+        &a.sublayers
+    };
+    let modes: Vec<(&String, &String, &String)> = attentions
         .iter()
         .flat_map(|at| norms_list.iter().map(move |n| (at, n)))
+        .flat_map(|(at, n)| sublayers_list.iter().map(move |s| (at, n, s)))
         .collect();
-    for (attention, norms) in modes {
+    let several = modes.len() > 1;
+    for (attention, norms, sublayers) in modes {
+        match sublayers.as_str() {
+            "fused" => ctx.set_fused_sublayers(true),
+            "separate" => ctx.set_fused_sublayers(false),
+            o => bail!("--sublayers: `{o}` is neither fused nor separate"),
+        }
         match norms.as_str() {
             "fused" => ctx.set_norm_prologue(true),
             "separate" => ctx.set_norm_prologue(false),
@@ -457,8 +479,8 @@ fn policy(a: BenchPolicyArgs) -> Result<()> {
             "tiles" => ctx.set_row_attention(false),
             o => bail!("--attention: `{o}` is neither rows nor tiles"),
         }
-        if !a.json && (norms_list.len() > 1 || attentions.len() > 1) {
-            println!("norms {norms}, attention {attention}:");
+        if !a.json && several {
+            println!("norms {norms}, attention {attention}, sub-layers {sublayers}:");
         }
         for &n in &a.batch {
             let r = b.control_step(n)?;
@@ -482,6 +504,7 @@ fn policy(a: BenchPolicyArgs) -> Result<()> {
             let mut v = serde_json::to_value(&r)?;
             v["norms"] = norms.clone().into();
             v["attention"] = attention.clone().into();
+            v["sublayers"] = sublayers.clone().into();
             rows.push(v);
         }
     }

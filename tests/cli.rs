@@ -18,15 +18,20 @@ fn info_reports_the_vulkan_adapter_as_json() {
     let device = v["chosen"]["device type"].as_str().unwrap_or("");
     let attention = v["chosen"]["attention"].as_str().unwrap();
     let norms = v["chosen"]["norms"].as_str().unwrap();
+    let sublayers = v["chosen"]["attention sub-layers"].as_str().unwrap();
     if device == "Cpu" {
         assert!(
-            attention.starts_with("rows") && norms.starts_with("separate"),
-            "{attention} / {norms}"
+            attention.starts_with("rows")
+                && norms.starts_with("separate")
+                && sublayers.starts_with("separate"),
+            "{attention} / {norms} / {sublayers}"
         );
     } else {
         assert!(
-            attention.starts_with("tiles") && norms.starts_with("fused"),
-            "{attention} / {norms}"
+            attention.starts_with("tiles")
+                && norms.starts_with("fused")
+                && sublayers.starts_with("one dispatch"),
+            "{attention} / {norms} / {sublayers}"
         );
     }
     assert!(v["chosen"]["max storage binding"]

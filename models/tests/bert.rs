@@ -59,7 +59,7 @@ fn a_tiny_bert_matches_hugging_face() {
             .chain(std::iter::once(&y))
             .map(|t| rec.read(t))
             .collect();
-        rec.submit();
+        let separate = rec.submit().dispatches;
         let got: Vec<Vec<f32>> = reads.into_iter().map(|r| r.wait().unwrap()).collect();
         let n = enc.config.num_hidden_layers;
         assert_eq!(got.len(), n + 2);
@@ -70,6 +70,30 @@ fn a_tiny_bert_matches_hugging_face() {
         }
         let e = rel_err(&got[n + 1], &f32s(&io, "last_hidden_state"), &mask, d);
         assert!(e <= 1e-4, "last_hidden_state: {e:e}");
+
+        // the GPU defaults: each layer's masked attention, output projection and residual in
+        // one dispatch (ops::attention_sublayer)
+        let fctx = testkit::gpu_defaults_ctx();
+        let fused = BertEncoder::load(fctx, &dir).unwrap();
+        let mut rec = fctx.recorder("bert fused");
+        let (fy, _) = fused.forward(&mut rec, &batch, false).unwrap();
+        let r = rec.read(&fy);
+        let fdispatches = rec.submit().dispatches;
+        let e = rel_err(
+            &r.wait().unwrap(),
+            &f32s(&io, "last_hidden_state"),
+            &mask,
+            d,
+        );
+        eprintln!("fused sub-layers: last_hidden_state {e:.2e}, {fdispatches} dispatches (separate: {separate})");
+        assert!(e <= 1e-4, "fused sub-layers: last_hidden_state {e:e}");
+        if !ctx().fused_sublayers() {
+            assert_eq!(
+                separate - fdispatches,
+                n as u32,
+                "one dispatch saved per layer"
+            );
+        }
 
         // each sequence alone gives its rows of the padded batch
         for (s, (ids, m)) in batch.ids.iter().zip(&batch.mask).enumerate() {

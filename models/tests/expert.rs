@@ -188,8 +188,9 @@ fn expert_matches_the_cpu_reference() {
 
 #[test]
 fn norms_fused_into_the_gemms_match_the_cpu_reference() {
-    // the GPU default (ops::Prologue): adaLN and affine LayerNorm inside the GEMMs that read
-    // them; chunk 8 lets the adaLN fuse (groups of 4 rows), chunk 5 falls back to its own norm
+    // the GPU defaults: adaLN and affine LayerNorm inside the GEMMs that read them
+    // (ops::Prologue; chunk 8 lets the adaLN fuse, groups of 4 rows, chunk 5 falls back to its
+    // own norm) and each attention sub-layer in one dispatch (ops::attention_sublayer)
     testkit::on_each_adapter(|| {
         for (i, (adaptive, chunk)) in [
             ([true, false, false, true], 8),
@@ -233,9 +234,12 @@ fn norms_fused_into_the_gemms_match_the_cpu_reference() {
                 a != f || ctx().norm_prologue(),
                 "the fused run took the separate path"
             );
-            // per Euler step and block: 4 norms fused where they can be, plus the final norm
-            let n_adaptive = adaptive.iter().filter(|a| **a).count();
-            let per_block = if *chunk % 4 == 0 { 4 } else { 4 - n_adaptive };
+            // per Euler step and block, against norm + GEMM + attention + GEMM for each attention
+            // sub-layer: the self-attention's attention and output GEMM in one dispatch (one
+            // saved) and its norm in the QKV GEMM where it fuses; each cross-attention in one
+            // dispatch (three saved); the MLP's norm in fc1 where it fuses; plus the final norm
+            let norm_fuses = |s: usize| usize::from(!adaptive[s] || *chunk % 4 == 0);
+            let per_block = (1 + norm_fuses(0)) + 3 + 3 + norm_fuses(3);
             let saved = steps * (c.blocks * per_block + usize::from(*chunk % 4 == 0));
             assert_eq!(na - nf, saved as u32, "dispatches saved");
         }

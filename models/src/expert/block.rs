@@ -111,7 +111,8 @@ impl Block {
         chunk: usize,
     ) -> Result<Tensor> {
         let [sa, cv, ct, mlp] = &self.norms;
-        // each norm runs inside the GEMM that reads it (ops::linear_prologue)
+        // each norm runs inside the GEMM that reads it (ops::linear_prologue), each attention
+        // sub-layer in one dispatch where the context fuses them (ops::attention_sublayer)
         let qkv = sa.linear(rec, &x, m, &self.sa.q, Epilogue::default())?;
         let x = self.sa.self_attention_of(
             rec,
@@ -122,14 +123,8 @@ impl Block {
             None,
             residual(&x, sa.gate(m)),
         )?;
-        let q = cv.linear(rec, &x, m, &self.cv.q, Epilogue::default())?;
-        let x = self
-            .cv
-            .cross_attention_of(rec, &q, batch, chunk, vis, residual(&x, cv.gate(m)))?;
-        let q = ct.linear(rec, &x, m, &self.ct.q, Epilogue::default())?;
-        let x = self
-            .ct
-            .cross_attention_of(rec, &q, batch, chunk, txt, residual(&x, ct.gate(m)))?;
+        let x = self.cv.cross_sublayer(rec, &x, cv, m, batch, chunk, vis)?;
+        let x = self.ct.cross_sublayer(rec, &x, ct, m, batch, chunk, txt)?;
         self.mlp
             .forward_normed(rec, &x, mlp, m, residual(&x, mlp.gate(m)))
     }

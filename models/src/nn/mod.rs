@@ -133,31 +133,40 @@ impl LayerNorm {
         epi: Epilogue<'_>,
     ) -> Result<Tensor> {
         // the [γ | β] copy only where the adapter fuses norms (its first use reads γ and β back)
-        let fuses = rec.context().norm_prologue();
-        if let (NormKind::LayerNorm, Some(w), Some(b), true) = (self.kind, &self.w, &self.b, fuses)
-        {
-            let mut cache = self.pair.0.borrow_mut();
-            if cache.is_none() {
-                let ctx = rec.context();
-                let mut v = ctx.read_f32(w)?;
-                v.extend(ctx.read_f32(b)?);
-                *cache = Some(ctx.upload_f32(&[v.len()], &v)?);
-            }
-            let pair = cache.as_ref().expect("made above");
-            let p = ops::Prologue::layer_norm(pair, x.cols(), self.eps);
-            if ops::prologue_fuses(rec, x, &lin.w, &p) {
-                return Ok(ops::linear_prologue(
-                    rec,
-                    x,
-                    p,
-                    &lin.w,
-                    lin.b.as_ref(),
-                    epi,
-                )?);
+        if rec.context().norm_prologue() {
+            if let Some(pair) = self.prologue_pair(rec)? {
+                let p = ops::Prologue::layer_norm(&pair, x.cols(), self.eps);
+                if ops::prologue_fuses(rec, x, &lin.w, &p) {
+                    return Ok(ops::linear_prologue(
+                        rec,
+                        x,
+                        p,
+                        &lin.w,
+                        lin.b.as_ref(),
+                        epi,
+                    )?);
+                }
             }
         }
         let n = self.forward(rec, x)?;
         lin.forward(rec, &n, epi)
+    }
+
+    /// PyTorch's affine LayerNorm as one [γ | β] f32 row, for the kernels that apply it inside
+    /// another (a GEMM prologue, a fused sub-layer); made on first use (a read-back), then
+    /// cached. None for the other norms.
+    pub fn prologue_pair(&self, rec: &Recorder) -> Result<Option<Tensor>> {
+        let (NormKind::LayerNorm, Some(w), Some(b)) = (self.kind, &self.w, &self.b) else {
+            return Ok(None);
+        };
+        let mut cache = self.pair.0.borrow_mut();
+        if cache.is_none() {
+            let ctx = rec.context();
+            let mut v = ctx.read_f32(w)?;
+            v.extend(ctx.read_f32(b)?);
+            *cache = Some(ctx.upload_f32(&[v.len()], &v)?);
+        }
+        Ok(cache.clone())
     }
 
     /// Drops the prologue's [γ | β] copy (after the weights change).
@@ -345,6 +354,36 @@ impl Attention {
         mask: Option<&Tensor>,
         out: Epilogue<'_>,
     ) -> Result<Tensor> {
+        // attention, output projection and a plain (gated) residual as one dispatch where the
+        // context fuses sub-layers (ops::attention_sublayer)
+        let plain_residual =
+            out.act == Activation::Identity && out.scale.is_none() && out.alpha == 1.0;
+        if let (Some(x), Some(bo), None, true) =
+            (out.residual, self.o.b.as_ref(), bias, plain_residual)
+        {
+            if rec.context().fused_sublayers() {
+                let spec = self.self_spec(qkv, batch, len, None, mask);
+                let s = ops::AttentionSublayer {
+                    batch,
+                    lq: len,
+                    lk: len,
+                    heads: self.heads,
+                    head_dim: self.head_dim,
+                    scale: self.scale,
+                    x,
+                    queries: ops::Queries::Given(spec.q),
+                    k: spec.k,
+                    v: spec.v,
+                    key_mask: mask,
+                    wo: &self.o.w,
+                    bo,
+                    gate: out.gate,
+                };
+                if ops::sublayer_fuses(rec, &s) {
+                    return Ok(ops::attention_sublayer(rec, &s)?);
+                }
+            }
+        }
         let a = ops::attention(rec, &self.self_spec(qkv, batch, len, bias, mask))?;
         self.o.forward(rec, &a, out)
     }
@@ -426,6 +465,77 @@ impl Attention {
         let q = q.reshape(&[batch, lq, self.inner()])?;
         let a = ops::attention(rec, &self.cross_spec(&q, batch, lq, memory))?;
         self.o.forward(rec, &a, out)
+    }
+
+    /// The whole pre-norm cross-attention sub-layer, `x + g ⊙ o(attn(q(norm(x)), memory))`
+    /// (g from the norm's modulation, 1 for an affine norm): one dispatch where the context
+    /// fuses sub-layers and the shapes fit (ops::attention_sublayer), else the query GEMM (its
+    /// norm fused where it can be) and [`Attention::cross_attention_of`].
+    #[allow(clippy::too_many_arguments)]
+    pub fn cross_sublayer(
+        &self,
+        rec: &mut Recorder,
+        x: &Tensor,
+        norm: &PreNorm,
+        m: Option<ModRows<'_>>,
+        batch: usize,
+        lq: usize,
+        memory: Memory<'_>,
+    ) -> Result<Tensor> {
+        let gate = norm.gate(m);
+        if rec.context().fused_sublayers() {
+            let pair = match norm {
+                PreNorm::Affine(n) => n.prologue_pair(rec)?,
+                PreNorm::Adaptive(_) => None,
+            };
+            let prologue = match (norm, m, &pair) {
+                (PreNorm::Adaptive(a), Some(m), _) => Some(a.prologue(m)),
+                (PreNorm::Affine(n), _, Some(p)) => {
+                    Some(ops::Prologue::layer_norm(p, x.cols(), n.eps))
+                }
+                _ => None,
+            };
+            if let (Some(p), Some(bq), Some(bo)) = (prologue, self.q.b.as_ref(), self.o.b.as_ref())
+            {
+                let inner = self.inner();
+                let k = View {
+                    tensor: memory.kv,
+                    offset: 0,
+                    row_stride: 2 * inner,
+                    batch_stride: memory.batch_stride,
+                };
+                let s = ops::AttentionSublayer {
+                    batch,
+                    lq,
+                    lk: memory.len,
+                    heads: self.heads,
+                    head_dim: self.head_dim,
+                    scale: self.scale,
+                    x,
+                    queries: ops::Queries::Projected {
+                        norm: p,
+                        w: &self.q.w,
+                        b: bq,
+                    },
+                    k,
+                    v: View { offset: inner, ..k },
+                    key_mask: memory.mask,
+                    wo: &self.o.w,
+                    bo,
+                    gate,
+                };
+                if ops::sublayer_fuses(rec, &s) {
+                    return Ok(ops::attention_sublayer(rec, &s)?);
+                }
+            }
+        }
+        let q = norm.linear(rec, x, m, &self.q, Epilogue::default())?;
+        let out = Epilogue {
+            residual: Some(x),
+            gate,
+            ..Default::default()
+        };
+        self.cross_attention_of(rec, &q, batch, lq, memory, out)
     }
 
     pub fn bytes(&self) -> u64 {
