@@ -76,6 +76,8 @@ step kernels-f16 90 bench kernels --min-time 0.2 --dtype f16
 # the kernel choices side by side (GPUs default to fused norms, attention tiles and fused
 # attention sub-layers), with the per-kernel GPU time of each control step
 step policy 240 bench policy --config "$cfg" --batch 1,16 --repeat 2 --norms fused,separate --attention tiles,rows --sublayers fused,separate --profile
+# the GPUs' default weight storage for checkpoints (f32 matrices as f16), timed against the f32 above
+step policy-f16 90 bench policy --config "$cfg" --batch 1,16 --repeat 2 --dtype f16
 step train 90 bench train --config "$cfg" --batch 8,32 --profile
 [ -n "$quick" ] || step dinov2 60 bench dinov2 --batch 1,8
 rm -rf /tmp/devbench-tiny
@@ -95,7 +97,7 @@ print("adapter:", json.dumps(info.get("chosen", info))[:300])
 smi = (out / "nvidia-smi.txt")
 if smi.exists():
     print("nvidia-smi:", smi.read_text().strip())
-for n in ["kernels-f32", "kernels-f16", "policy", "train", "dinov2", "serve"]:
+for n in ["kernels-f32", "kernels-f16", "policy", "policy-f16", "train", "dinov2", "serve"]:
     v = load(n)
     print(f"--- {n}:", json.dumps(v)[:1500] if v is not None else "missing")
 PY

@@ -248,6 +248,9 @@ pub struct BenchT5Args {
 
 fn t5(a: BenchT5Args) -> Result<()> {
     let ctx = a.device.context()?;
+    // random f32 weights, kept f32 on every adapter (a GPU's default f16 storage is timed by
+    // bench policy --dtype f16)
+    ctx.set_half_weights(false);
     let cfg = T5Config::preset(&a.config)
         .with_context(|| format!("unknown --config `{}` ({})", a.config, T5Config::PRESETS))?;
     let mut b = T5Bench::new(&ctx, &cfg)?;
@@ -298,6 +301,9 @@ pub struct BenchDinoArgs {
 
 fn dinov2(a: BenchDinoArgs) -> Result<()> {
     let ctx = a.device.context()?;
+    // random f32 weights, kept f32 on every adapter (a GPU's default f16 storage is timed by
+    // bench policy --dtype f16)
+    ctx.set_half_weights(false);
     let mut b = Dinov2Bench::new(&ctx)?;
     let info = ctx.adapter_info().clone();
     if !a.json {
@@ -388,6 +394,8 @@ fn policy(a: BenchPolicyArgs) -> Result<()> {
     }
     let preset = crate::policy_cli::preset(&a.config)?;
     let ctx = a.device.context()?;
+    // the weights' storage is what --dtype names (the GPUs' default f16 storage: --dtype f16)
+    ctx.set_half_weights(false);
     let info = ctx.adapter_info().clone();
     let dtype: DType = a.dtype.into();
     let b = PolicyBench::new(
@@ -547,6 +555,8 @@ fn smolvla_policy(a: BenchPolicyArgs) -> Result<()> {
     use models::smolvla::SmolVlaPolicy;
     use policy::{Frames, Observation, Policy};
     let ctx = a.device.context()?;
+    // the weights' storage is what --dtype names (the GPUs' default f16 storage: --dtype f16)
+    ctx.set_half_weights(false);
     let info = ctx.adapter_info().clone();
     let t0 = std::time::Instant::now();
     let (dir, temp) = if std::path::Path::new(&a.config).is_dir() {

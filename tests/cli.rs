@@ -19,7 +19,9 @@ fn info_reports_the_vulkan_adapter_as_json() {
     let attention = v["chosen"]["attention"].as_str().unwrap();
     let norms = v["chosen"]["norms"].as_str().unwrap();
     let sublayers = v["chosen"]["attention sub-layers"].as_str().unwrap();
+    let weights = v["chosen"]["weights"].as_str().unwrap();
     if device == "Cpu" {
+        assert!(weights.starts_with("as stored"), "{weights}");
         assert!(
             attention.starts_with("rows")
                 && norms.starts_with("separate")

@@ -104,6 +104,9 @@ pub(crate) struct Inner {
     /// Attention sub-layers (norm, projections, attention, gated residual) run as one dispatch
     /// where they fit (ops::sublayer; on by default except on CPU adapters).
     pub fused_sublayers: std::sync::atomic::AtomicBool,
+    /// Checkpoints' f32 weight matrices are stored on the device as f16 (f32 accumulation; on
+    /// by default on GPUs with shader-f16, off on CPU adapters).
+    pub half_weights: std::sync::atomic::AtomicBool,
 }
 
 /// A device and queue plus paravla's caches. Cheap to clone.
@@ -231,6 +234,8 @@ impl Context {
         let norm_prologue = choice("PARAVLA_NORMS", "fused", "separate", gpu)?;
         let row_attention = choice("PARAVLA_ATTENTION", "rows", "tiles", !gpu)?;
         let fused_sublayers = choice("PARAVLA_SUBLAYERS", "fused", "separate", gpu)?;
+        let f16 = device.features().contains(wgpu::Features::SHADER_F16);
+        let half_weights = choice("PARAVLA_WEIGHTS", "f16", "stored", gpu && f16)?;
         Ok(Self {
             inner: Arc::new(Inner {
                 kernels: KernelCache::default(),
@@ -246,9 +251,12 @@ impl Context {
                 // fused GEMM is 4–10% slower (docs/performance.md), so the norms stay apart
                 norm_prologue: std::sync::atomic::AtomicBool::new(norm_prologue),
                 row_attention: std::sync::atomic::AtomicBool::new(row_attention),
-                // on GPUs, two dispatches fewer per attention sub-layer; on CPU adapters one
-                // workgroup per few query rows leaves lanes idle that the separate ops fill
+                // on GPUs, up to three dispatches fewer per attention sub-layer; on CPU
+                // adapters 1.2-1.7x slower than the separate ops (docs/performance.md)
                 fused_sublayers: std::sync::atomic::AtomicBool::new(fused_sublayers),
+                // half the weight bytes a GPU streams per GEMM; not on CPU adapters (lavapipe
+                // reports shader-f16 too), whose numerics CI's references hold
+                half_weights: std::sync::atomic::AtomicBool::new(half_weights),
             }),
         })
     }
@@ -321,6 +329,22 @@ impl Context {
     pub fn set_fused_sublayers(&self, on: bool) {
         self.inner
             .fused_sublayers
+            .store(on, std::sync::atomic::Ordering::Relaxed);
+    }
+
+    /// Whether checkpoints' f32 weight matrices (the W of each GEMM) are uploaded as f16 for
+    /// inference (`PARAVLA_WEIGHTS=f16|stored`; models' `Checkpoint::matrix`). Training copies
+    /// stay f32.
+    pub fn half_weights(&self) -> bool {
+        self.inner
+            .half_weights
+            .load(std::sync::atomic::Ordering::Relaxed)
+    }
+
+    /// Turns f16 storage of f32 weight matrices on or off for what is loaded from now on.
+    pub fn set_half_weights(&self, on: bool) {
+        self.inner
+            .half_weights
             .store(on, std::sync::atomic::Ordering::Relaxed);
     }
 
@@ -407,6 +431,15 @@ impl Context {
                     "one dispatch each where they fit (PARAVLA_SUBLAYERS)"
                 } else {
                     "separate ops (PARAVLA_SUBLAYERS)"
+                }
+                .into(),
+            ),
+            (
+                "weights".into(),
+                if self.half_weights() {
+                    "f32 matrices stored as f16 (PARAVLA_WEIGHTS)"
+                } else {
+                    "as stored (PARAVLA_WEIGHTS)"
                 }
                 .into(),
             ),

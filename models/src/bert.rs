@@ -197,7 +197,7 @@ impl BertEncoder {
             layers,
             config: cfg,
             ctx: ctx.clone(),
-            fingerprint: ck.fingerprint,
+            fingerprint: ck.model_fingerprint(ctx),
         })
     }
 

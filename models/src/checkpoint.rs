@@ -191,7 +191,36 @@ impl Checkpoint {
         Ok(ctx.upload_view(name, &v)?)
     }
 
-    /// Several same-dtype tensors concatenated along dim 0 into one (e.g. fused Q/K/V).
+    /// A weight matrix (the W of a GEMM), shape checked: a stored f32 matrix is uploaded as
+    /// f16 where the context stores weights in half precision ([`Context::half_weights`]; not
+    /// with `upload_f32`), else as [`Checkpoint::tensor`].
+    pub fn matrix(&self, ctx: &Context, name: &str, shape: &[usize]) -> Result<Tensor> {
+        let (v, _) = self.view(name)?;
+        self.check_shape(name, v.shape(), shape)?;
+        if self.halves(ctx, to_dtype(name, v.dtype(), &self.folder)?) {
+            return upload_halves(ctx, shape, &self.f32s(name, shape)?);
+        }
+        self.tensor(ctx, name, shape)
+    }
+
+    /// The fingerprint of what a model loaded from here on `ctx` computes: the contents', or
+    /// another where its f32 matrices are stored as f16 (caches of its outputs then differ).
+    pub fn model_fingerprint(&self, ctx: &Context) -> u64 {
+        if !self.upload_f32 && ctx.half_weights() {
+            digest(self.fingerprint, b"f32 matrices stored as f16")
+        } else {
+            self.fingerprint
+        }
+    }
+
+    /// Whether a tensor stored as `stored` is uploaded as f16 (a matrix, on a half-weight
+    /// context, not an f32 master copy).
+    fn halves(&self, ctx: &Context, stored: DType) -> bool {
+        !self.upload_f32 && stored == DType::F32 && ctx.half_weights()
+    }
+
+    /// Several same-dtype tensors concatenated along dim 0 into one (e.g. fused Q/K/V); rows
+    /// of a matrix (a non-empty `row_shape`) as [`Checkpoint::matrix`] stores them.
     pub fn concat_rows(
         &self,
         ctx: &Context,
@@ -232,7 +261,11 @@ impl Checkpoint {
             dtype = Some(DType::F32);
         }
         let shape: Vec<usize> = [&[rows][..], row_shape].concat();
-        Ok(ctx.upload_bytes(&shape, dtype.unwrap_or(DType::F32), &bytes)?)
+        let dtype = dtype.unwrap_or(DType::F32);
+        if !row_shape.is_empty() && self.halves(ctx, dtype) {
+            return upload_halves(ctx, &shape, &bytemuck::pod_collect_to_vec(&bytes));
+        }
+        Ok(ctx.upload_bytes(&shape, dtype, &bytes)?)
     }
 
     /// A tensor decoded to f32 with its stored shape.
@@ -366,6 +399,12 @@ pub fn write_folder(
     std::fs::rename(&tmp, &st).map_err(|e| file_err(&st, e))
 }
 
+/// `v` rounded to f16 (to nearest even) on the device.
+fn upload_halves(ctx: &Context, shape: &[usize], v: &[f32]) -> Result<Tensor> {
+    let h: Vec<half::f16> = v.iter().map(|&x| half::f16::from_f32(x)).collect();
+    Ok(ctx.upload_f16(shape, &h)?)
+}
+
 /// Where layers read their weights: a checkpoint, and the device its tensors are uploaded to
 /// (in their stored dtype).
 #[derive(Clone, Copy)]
@@ -382,6 +421,12 @@ impl<'a> Weights<'a> {
     /// A tensor on the device, shape checked.
     pub fn tensor(&self, name: &str, shape: &[usize]) -> Result<Tensor> {
         self.ck.tensor(self.ctx, name, shape)
+    }
+
+    /// A GEMM's weight matrix on the device ([`Checkpoint::matrix`]: f16 on half-weight
+    /// contexts).
+    pub fn matrix(&self, name: &str, shape: &[usize]) -> Result<Tensor> {
+        self.ck.matrix(self.ctx, name, shape)
     }
 
     /// Tensors stacked along dim 0 into one on the device (fused projections).

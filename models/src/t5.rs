@@ -314,7 +314,7 @@ impl T5Encoder {
             final_norm: LayerNorm::t5_rms(&w, "encoder.final_layer_norm.weight", d, cfg.eps)?,
             config: cfg,
             ctx: ctx.clone(),
-            fingerprint: ck.fingerprint,
+            fingerprint: ck.model_fingerprint(ctx),
         })
     }
 

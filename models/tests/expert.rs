@@ -247,6 +247,52 @@ fn norms_fused_into_the_gemms_match_the_cpu_reference() {
 }
 
 #[test]
+fn f16_weight_storage_halves_the_matrices_and_holds_f16_bounds() {
+    // the GPUs' default (Context::half_weights): every f32 GEMM matrix of the checkpoint
+    // uploaded as f16, biases, norms and embeddings as stored; the chunks within f16's bound of
+    // the f64 reference (1e-2 of max |ref|, as half_checkpoints.rs), and not the f32 run's
+    testkit::on_each_adapter(|| {
+        let c = small([true, false, false, true]);
+        let ck = checkpoint(&c, 91);
+        let host = HostExpert::new(&ck, c.heads, c.eps).unwrap();
+        let (tv, steps) = (7, 3);
+        let x = inputs(&c, 2, tv, &[3, 5], 92);
+        let half = testkit::fresh_ctx();
+        half.set_half_weights(true);
+        // what a model computes there is another model's (text caches keyed by it)
+        assert_ne!(ck.model_fingerprint(&half), ck.model_fingerprint(ctx()));
+        let e32 = Expert::load(ctx(), &ck, c.heads, c.eps).unwrap();
+        let e16 = Expert::load(&half, &ck, c.heads, c.eps).unwrap();
+        let (b32, b16) = (e32.weight_bytes(), e16.weight_bytes());
+        assert!(
+            b16 * 10 < b32 * 6,
+            "f16 matrices: {b16} bytes against {b32} in f32"
+        );
+        let (a, _) = gpu_sample_on(ctx(), &e32, &x, tv, steps, Caching::default());
+        let (h, _) = gpu_sample_on(&half, &e16, &x, tv, steps, Caching::default());
+        let want = host_chunks(&host, &c, &x, tv, steps);
+        let scale = want.iter().fold(0f64, |m, v| m.max(v.abs()));
+        let err = |g: &[f32]| {
+            g.iter()
+                .zip(&want)
+                .fold(0f64, |m, (g, w)| m.max((*g as f64 - w).abs()))
+        };
+        println!(
+            "f16 weights: max |err| {:.3e} (f32: {:.3e}) of {scale:.3}; {b16} / {b32} bytes",
+            err(&h),
+            err(&a)
+        );
+        assert!(
+            err(&h) <= 1e-2 * scale,
+            "f16 weights: {} > 1e-2 × {scale}",
+            err(&h)
+        );
+        assert!(err(&a) <= 1e-4 * scale);
+        assert!(err(&h) > err(&a), "the f16 context ran f32 weights");
+    });
+}
+
+#[test]
 fn one_velocity_evaluation_matches_the_cpu_reference() {
     // the probe trace: v(x = ε, t = 0.5), text given as features (projected in the call)
     testkit::on_each_adapter(|| {

@@ -8,14 +8,18 @@ use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 
 /// The adapters the suites run on (`PARAVLA_TEST_ADAPTERS`), one context each, opened once
-/// per test binary (device creation is the slow part on lavapipe).
+/// per test binary (device creation is the slow part on lavapipe). Weights stay as stored on
+/// every test context (a GPU's default f16 storage would move outputs past the f32 references'
+/// bounds); the tests that check the f16 storage turn it on themselves.
 pub fn adapters() -> &'static [Context] {
     static ALL: OnceLock<Vec<Context>> = OnceLock::new();
     ALL.get_or_init(|| {
         let want = std::env::var("PARAVLA_TEST_ADAPTERS").unwrap_or_default();
         if want.is_empty() {
-            return vec![Context::new(&ContextOptions::default())
-                .expect("a wgpu adapter (install mesa-vulkan-drivers)")];
+            let c = Context::new(&ContextOptions::default())
+                .expect("a wgpu adapter (install mesa-vulkan-drivers)");
+            c.set_half_weights(false);
+            return vec![c];
         }
         // an adapter is "name (backend)": lavapipe is listed under Vulkan and GL
         let picked: Vec<(String, BackendChoice)> = engine::list_adapters(BackendChoice::Auto)
@@ -44,7 +48,10 @@ pub fn adapters() -> &'static [Context] {
                     backend,
                     adapter_name: Some(name.clone()),
                 };
-                Context::new(&opts).unwrap_or_else(|e| panic!("adapter {name} ({backend}): {e}"))
+                let c = Context::new(&opts)
+                    .unwrap_or_else(|e| panic!("adapter {name} ({backend}): {e}"));
+                c.set_half_weights(false);
+                c
             })
             .collect()
     })
@@ -57,6 +64,23 @@ thread_local! {
 /// A second context on the running test's adapter with a GPU's kernel choices (the norm
 /// prologue fused into the GEMMs, key-parallel attention tiles) where the adapter is a CPU
 /// one, so both sets of paths are tested on every adapter.
+/// A new context on the running test's adapter, for a test that changes the context's
+/// choices (the shared ones serve tests running in parallel). Weights as stored.
+pub fn fresh_ctx() -> Context {
+    let info = ctx().adapter_info();
+    let backend = format!("{:?}", info.backend)
+        .to_lowercase()
+        .parse()
+        .expect("a wgpu backend");
+    let c = Context::new(&ContextOptions {
+        backend,
+        adapter_name: Some(info.name.clone()),
+    })
+    .expect("a second context on the same adapter");
+    c.set_half_weights(false);
+    c
+}
+
 pub fn gpu_defaults_ctx() -> &'static Context {
     static GPU_DEFAULTS: OnceLock<Vec<Context>> = OnceLock::new();
     let all = GPU_DEFAULTS.get_or_init(|| {
@@ -77,6 +101,7 @@ pub fn gpu_defaults_ctx() -> &'static Context {
                 f.set_norm_prologue(true);
                 f.set_row_attention(false);
                 f.set_fused_sublayers(true);
+                f.set_half_weights(false);
                 f
             })
             .collect()

@@ -72,7 +72,7 @@ impl TrainBench {
         repeat: usize,
     ) -> Result<TrainBench> {
         let tensors = models::random::expert_tensors(&config, 3, 0.02, 0.02);
-        let ck = Checkpoint::from_tensors("random expert", &tensors)?;
+        let ck = Checkpoint::from_tensors("random expert", &tensors)?.as_f32();
         let expert = Expert::load(ctx, &ck, config.heads, config.eps)?;
         let optimizer = Optimizer::new(&expert, &OptimizerConfig::default(), 0)?;
         Ok(TrainBench {

@@ -631,7 +631,7 @@ impl Trainer {
                     data: bytemuck::pod_collect_to_vec(v.data()),
                 });
             }
-            let ck = Checkpoint::from_tensors(&optimizer.display().to_string(), &tensors)?;
+            let ck = Checkpoint::from_tensors(&optimizer.display().to_string(), &tensors)?.as_f32();
             Ok(Expert::load(&ctx, &ck, heads, eps)?)
         };
         self.optimizer.m = load("m")?;

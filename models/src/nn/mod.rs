@@ -25,7 +25,7 @@ impl Linear {
     /// `{prefix}.weight` (n, k) and `{prefix}.bias` (n).
     pub fn load(w: &Weights, prefix: &str, n: usize, k: usize) -> Result<Linear> {
         Ok(Linear {
-            w: w.tensor(&format!("{prefix}.weight"), &[n, k])?,
+            w: w.matrix(&format!("{prefix}.weight"), &[n, k])?,
             b: Some(w.tensor(&format!("{prefix}.bias"), &[n])?),
         })
     }
@@ -33,7 +33,7 @@ impl Linear {
     /// `{prefix}.weight` (n, k), no bias.
     pub fn load_no_bias(w: &Weights, prefix: &str, n: usize, k: usize) -> Result<Linear> {
         Ok(Linear {
-            w: w.tensor(&format!("{prefix}.weight"), &[n, k])?,
+            w: w.matrix(&format!("{prefix}.weight"), &[n, k])?,
             b: None,
         })
     }

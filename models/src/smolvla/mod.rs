@@ -613,7 +613,7 @@ impl SmolVla {
             action_out: Linear::load(&w, &n.of("action_out_proj"), c.max_action_dim, we)?,
             time_in: Linear::load(&w, &n.of("action_time_mlp_in"), we, 2 * we)?,
             time_out: Linear::load(&w, &n.of("action_time_mlp_out"), we, we)?,
-            fingerprint: ck.fingerprint,
+            fingerprint: ck.model_fingerprint(ctx),
             names_prefix: n.prefix.clone(),
             ctx: ctx.clone(),
             config,
