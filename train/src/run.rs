@@ -231,6 +231,10 @@ pub fn run(
 ) -> Result<RunSummary> {
     let c = &o.config;
     c.validate("training configuration")?;
+    // training reads and saves the checkpoint's weights as stored: no f16 copies of f32
+    // matrices (a GPU's inference default), neither in the frozen encoders it saves nor in the
+    // master copies of the blocks it trains
+    ctx.set_half_weights(false);
     let (toml_path, run_path) = (o.out.join("train.toml"), o.out.join("run.json"));
     // one process per run folder, for the whole run
     std::fs::create_dir_all(&o.out).map_err(|e| file_err(o.out.display(), e))?;
