@@ -99,8 +99,14 @@ failed=0
 # one step: NAME TIMEOUT_S paravla-args... (its stdout, with --json, is NAME.json)
 step() {
   local name=$1 limit=$2; shift 2
+  run_step "$name" "$limit" "$P" "$@" --json
+}
+
+# one step: NAME TIMEOUT_S command... (its stdout, one JSON object, is NAME.json)
+run_step() {
+  local name=$1 limit=$2; shift 2
   local t0=$SECONDS status=ok
-  if ! timeout "$limit" "$P" "$@" --json > "$OUT/$name.json" 2> "$OUT/$name.err"; then
+  if ! timeout "$limit" "$@" > "$OUT/$name.json" 2> "$OUT/$name.err"; then
     status=failed; failed=$((failed + 1))
   fi
   printf '%s\t%s\t%s\n' "$name" "$status" "$((SECONDS - t0))" >> "$OUT/steps.tsv"
@@ -145,6 +151,14 @@ step train 90 bench train --config "$cfg" --batch "$tbatches" --profile
 step serve 90 bench serve --policy "$WORK/tiny" --calls "$calls" --clients 8
 eval_step eval-scripted 90 scripted
 eval_step eval-paravla 120 "$WORK/tiny"
+# the same control step in PyTorch eager (benches/policy_torch.py), where the machine has it
+PYTHON=${PYTHON:-python3}
+if "$PYTHON" -c 'import torch' 2>/dev/null; then
+  run_step torch-policy 150 "$PYTHON" benches/policy_torch.py --config "$cfg" --batch "$batches" --repeat "$repeat"
+else
+  printf 'torch-policy\tskipped (no torch)\t0\n' >> "$OUT/steps.tsv"
+  echo "device-bench: torch-policy skipped ($PYTHON has no torch)"
+fi
 
 # summary.json (every step's JSON and status) and summary.md (the figures to commit)
 python3 - "$OUT" <<'PY' || failed=$((failed + 1))
@@ -176,6 +190,19 @@ for name in ("policy", "policy-f16"):
     for r in v.get("results", []):
         md.append(f"| {r.get('batch')} | {r.get('norms', '')} | {r.get('attention', '')} | {r.get('sublayers', '')} "
                   f"| {r.get('ms_per_step', 0):.1f} | {r.get('dispatches')} |")
+t = load("torch-policy")
+p = load("policy")
+if t and p:
+    # paravla with this adapter's default kernel choices (paravla info) against PyTorch eager
+    want = {"norms": "fused" if info.get("norms", "").startswith("fused") else "separate",
+            "attention": "rows" if info.get("attention", "").startswith("rows") else "tiles",
+            "sublayers": "fused" if info.get("attention sub-layers", "").startswith("one dispatch") else "separate"}
+    md += ["", f"**paravla (default choices: {want}) vs {t['implementation']} on {t['device']}** ({t['config']}, f32):", "",
+           "| batch | paravla ms | PyTorch ms | PyTorch / paravla |", "|---:|---:|---:|---:|"]
+    for tr in t["rows"]:
+        pr = [r for r in p.get("results", []) if r.get("batch") == tr["batch"] and all(r.get(k) == v for k, v in want.items())]
+        if pr:
+            md.append(f"| {tr['batch']} | {pr[0]['ms_per_step']:.1f} | {tr['ms_per_step']:.1f} | {tr['ms_per_step'] / pr[0]['ms_per_step']:.2f} |")
 for name in ("eval-scripted", "eval-paravla"):
     v = load(name)
     if v:
