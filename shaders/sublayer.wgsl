@@ -164,3 +164,167 @@ fn attention_sublayer(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invo
         y[xb + e] = x[xb + e] + v;
     }
 }
+
+// attention_sublayer_vec4: the same sub-layer with x, the weights, the keys/values (and given
+// queries) and the rows in workgroup memory read as vec4 words, for d, H·hd and hd multiples
+// of 4 (of 8 for f16/bf16 weights) and every key/value/query offset and stride a multiple of 4
+// (engine/src/ops/sublayer.rs checks). On lavapipe a storage load is a loop over the SIMD lanes
+// whatever its width (docs/kernels.md, "Matmul"), so one vec4 load does the work of four. Sums
+// run four products at a time (`dot`), so the bits differ from attention_sublayer's, not the
+// function (both are held to the CPU twin).
+//
+// xv:  x as vec4s;  wqv, wov: (·, ·) words of W_DTYPE as vec4<u32> (4 f32 or 8 halves);
+// kvv: the kv binding as vec4s
+@group(0) @binding(1) var<storage, read> xv: array<vec4<f32>>;
+@group(0) @binding(3) var<storage, read> wqv: array<vec4<u32>>;
+@group(0) @binding(5) var<storage, read> kvv: array<vec4<f32>>;
+@group(0) @binding(7) var<storage, read> wov: array<vec4<u32>>;
+
+var<workgroup> xs4: array<vec4<f32>, XS4>;
+// quads of xs4 (XS / 4)
+const XS4: u32 = 992u;
+
+// Four consecutive weights of a row from its vec4 word: f32: the word; 16-bit: its low (x, y)
+// or high (z, w) pair.
+fn w_quad4(v: vec4<u32>, high: bool) -> vec4<f32> {
+    if (W_DTYPE == 0u) { return bitcast<vec4<f32>>(v); }
+    let h = select(v.xy, v.zw, high);
+    if (W_DTYPE == 1u) { return vec4<f32>(unpack2x16float(h.x), unpack2x16float(h.y)); }
+    return vec4<f32>(bitcast<f32>(h.x << 16u), bitcast<f32>(h.x & 0xffff0000u),
+                     bitcast<f32>(h.y << 16u), bitcast<f32>(h.y & 0xffff0000u));
+}
+
+// Σ_c rows4[a + c/4] · W[row n][c] over c < len, W's row n starting at word (n·len) / epw
+fn row_dot_wq(a: u32, n: u32, len: u32) -> f32 {
+    var s = 0.0;
+    if (W_DTYPE == 0u) {
+        let wb = n * len / 4u;
+        for (var q = 0u; q < len / 4u; q = q + 1u) { s = s + dot(xs4[a + q], w_quad4(wqv[wb + q], false)); }
+    } else {
+        let wb = n * len / 8u;
+        for (var q = 0u; q < len / 8u; q = q + 1u) {
+            let w = wqv[wb + q];
+            s = s + dot(xs4[a + 2u * q], w_quad4(w, false)) + dot(xs4[a + 2u * q + 1u], w_quad4(w, true));
+        }
+    }
+    return s;
+}
+
+fn row_dot_wo(a: u32, n: u32, len: u32) -> f32 {
+    var s = 0.0;
+    if (W_DTYPE == 0u) {
+        let wb = n * len / 4u;
+        for (var q = 0u; q < len / 4u; q = q + 1u) { s = s + dot(xs4[a + q], w_quad4(wov[wb + q], false)); }
+    } else {
+        let wb = n * len / 8u;
+        for (var q = 0u; q < len / 8u; q = q + 1u) {
+            let w = wov[wb + q];
+            s = s + dot(xs4[a + 2u * q], w_quad4(w, false)) + dot(xs4[a + 2u * q + 1u], w_quad4(w, true));
+        }
+    }
+    return s;
+}
+
+@compute @workgroup_size(WG, 1, 1)
+fn attention_sublayer_vec4(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) t: u32) {
+    let b = wid.y;
+    let i0 = wid.x * P.rows;
+    let nrows = min(P.rows, P.lq - i0);
+    let d = P.d;
+    let d4 = d / 4u;
+    let hd4 = P.hd / 4u;
+    let inner = P.heads * P.hd;
+    let xb = (b * P.lq + i0) * d;
+
+    if (QPROJ) {
+        if (t < nrows) {
+            let xr = (xb + t * d) / 4u;
+            var s = vec4<f32>(0.0);
+            for (var q = 0u; q < d4; q = q + 1u) { s = s + xv[xr + q]; }
+            let mean = (s.x + s.y + s.z + s.w) / f32(d);
+            var s2 = vec4<f32>(0.0);
+            for (var q = 0u; q < d4; q = q + 1u) {
+                let e = xv[xr + q] - vec4<f32>(mean);
+                s2 = fma(e, e, s2);
+            }
+            st[t] = vec2<f32>(mean, inverseSqrt((s2.x + s2.y + s2.z + s2.w) / f32(d) + P.eps));
+        }
+        workgroupBarrier();
+        for (var e = t; e < nrows * d4; e = e + WG) {
+            let r = e / d4;
+            let c = (e % d4) * 4u;
+            let n = (xv[xb / 4u + e] - vec4<f32>(st[r].x)) * vec4<f32>(st[r].y);
+            var sc: vec4<f32>;
+            var sh: vec4<f32>;
+            if (NORM == 1u) {
+                let m = P.n_scale + b * P.n_rs + c;
+                let k = P.n_shift + b * P.n_rs + c;
+                sc = vec4<f32>(1.0) + vec4<f32>(modu[m], modu[m + 1u], modu[m + 2u], modu[m + 3u]);
+                sh = vec4<f32>(modu[k], modu[k + 1u], modu[k + 2u], modu[k + 3u]);
+            } else {
+                let m = P.n_scale + c;
+                let k = P.n_shift + c;
+                sc = vec4<f32>(modu[m], modu[m + 1u], modu[m + 2u], modu[m + 3u]);
+                sh = vec4<f32>(modu[k], modu[k + 1u], modu[k + 2u], modu[k + 3u]);
+            }
+            xs4[e] = fma(n, sc, sh);
+        }
+        workgroupBarrier();
+    }
+
+    let r = t / P.heads;
+    let h = t % P.heads;
+    let owns_pair = t < nrows * P.heads;
+    let i = i0 + r;
+    var qr: array<vec4<f32>, 16>;
+    var acc: array<vec4<f32>, 16>;
+    if (owns_pair) {
+        for (var j = 0u; j < hd4; j = j + 1u) {
+            if (QPROJ) {
+                var q4: vec4<f32>;
+                for (var l = 0u; l < 4u; l = l + 1u) {
+                    let n = h * P.hd + 4u * j + l;
+                    q4[l] = row_dot_wq(r * d4, n, d) + decode(bq[word_index(n, B_DTYPE)], n, B_DTYPE);
+                }
+                qr[j] = q4;
+            } else {
+                qr[j] = kvv[(P.q_offset + b * P.q_bs + i * P.q_rs + h * P.hd) / 4u + j];
+            }
+            acc[j] = vec4<f32>(0.0);
+        }
+    }
+    workgroupBarrier();
+    if (owns_pair) {
+        let kb = (P.k_offset + b * P.k_bs + h * P.hd) / 4u;
+        let vb = (P.v_offset + b * P.v_bs + h * P.hd) / 4u;
+        var m = MASKED;
+        var l = 0.0;
+        for (var j = 0u; j < P.lk; j = j + 1u) {
+            if (HAS_MASK && mask[b * P.lk + j] == 0u) { continue; }
+            let kr = kb + j * P.k_rs / 4u;
+            var dk = 0.0;
+            for (var c = 0u; c < hd4; c = c + 1u) { dk = dk + dot(qr[c], kvv[kr + c]); }
+            let sc = P.scale * dk;
+            let m_new = max(m, sc);
+            let corr = select(0.0, exp(m - m_new), m > MASKED);
+            let pj = exp(sc - m_new);
+            l = fma(l, corr, pj);
+            let vr = vb + j * P.v_rs / 4u;
+            for (var c = 0u; c < hd4; c = c + 1u) { acc[c] = fma(vec4<f32>(pj), kvv[vr + c], acc[c] * corr); }
+            m = m_new;
+        }
+        let inv = select(0.0, 1.0 / l, l > 0.0);
+        for (var c = 0u; c < hd4; c = c + 1u) { xs4[(r * inner + h * P.hd) / 4u + c] = acc[c] * inv; }
+    }
+    workgroupBarrier();
+
+    for (var e = t; e < nrows * d; e = e + WG) {
+        let rr = e / d;
+        let n = e % d;
+        var v = row_dot_wo(rr * inner / 4u, n, inner) + decode(bo[word_index(n, B_DTYPE)], n, B_DTYPE);
+        if (HAS_GATE) { v = v * modu[P.g_offset + b * P.g_rs + n]; }
+        y[xb + e] = x_at(xb + e) + v;
+    }
+}
+
+fn x_at(i: u32) -> f32 { return xv[i / 4u][i % 4u]; }

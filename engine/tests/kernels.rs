@@ -1588,211 +1588,220 @@ fn attention_sublayer_matches_its_ops() {
             Affine,
             Given,
         }
-        let c = gpu_defaults_ctx();
-        for (i, &(batch, lq, lk, heads, hd, d, q_kind, gate, mask, shared_kv, dtype)) in [
-            (3, 30, 7, 3, 5, 300, Q::AdaLn, true, true, false, DType::F32),
-            (
-                2,
-                9,
-                11,
-                2,
-                64,
-                40,
-                Q::Affine,
-                false,
-                false,
-                true,
-                DType::BF16,
-            ),
-            (
-                2,
-                70,
-                70,
-                4,
-                8,
-                24,
-                Q::Given,
-                true,
-                false,
-                false,
-                DType::F16,
-            ),
-            (1, 5, 3, 16, 4, 33, Q::AdaLn, false, true, false, DType::F16),
-            (4, 17, 17, 5, 3, 7, Q::Given, false, true, false, DType::F32),
-        ]
-        .iter()
-        .enumerate()
-        {
-            let mut r = rng(1600 + i as u64);
-            let inner = heads * hd;
-            let x: Vec<f32> = rand_vec(&mut r, batch * lq * d, 1.0)
-                .iter()
-                .enumerate()
-                .map(|(e, v)| v + 2.0 * ((e / d) % 3) as f32) // rows with non-zero means
-                .collect();
-            let xt = c.upload_f32(&[batch * lq, d], &x).unwrap();
-            let (wo, wo_ref) =
-                upload_weights(c, dtype, &[d, inner], &rand_vec(&mut r, d * inner, 0.4));
-            let (bo, bo_ref) = upload_weights(c, dtype, &[d], &rand_vec(&mut r, d, 0.3));
-            let (wq, wq_ref) =
-                upload_weights(c, dtype, &[inner, d], &rand_vec(&mut r, inner * d, 0.4));
-            let (bq, bq_ref) = upload_weights(c, dtype, &[inner], &rand_vec(&mut r, inner, 0.3));
-            // per sequence: [shift (d) | scale (d) | gate (d) | pad]; for the affine norm, one
-            // [γ | β] row
-            let width = 3 * d + 1;
-            let modv = rand_vec(&mut r, batch * width, 0.6);
-            let pair: Vec<f32> = rand_vec(&mut r, 2 * d, 0.5)
-                .iter()
-                .enumerate()
-                .map(|(e, v)| if e < d { 1.0 + v } else { *v })
-                .collect();
-            let mt = c.upload_f32(&[batch, width], &modv).unwrap();
-            let pt = c.upload_f32(&[2 * d], &pair).unwrap();
-            // keys and values: the K and V columns of (B, lk, 3·inner) (Q first, read if Given);
-            // shared: one (lk, 3·inner) for every sequence
-            let kv_batches = if shared_kv { 1 } else { batch };
-            let kv = rand_vec(&mut r, kv_batches * lk * 3 * inner, 1.0);
-            let kvt = c.upload_f32(&[kv_batches * lk, 3 * inner], &kv).unwrap();
-            let base = View {
-                tensor: &kvt,
-                offset: 0,
-                row_stride: 3 * inner,
-                batch_stride: if shared_kv { 0 } else { lk * 3 * inner },
-            };
-            let maskv: Vec<u32> = (0..batch * lk)
-                .map(|e| u32::from(e % lk == 0 || (e * 7 + i) % 3 != 0))
-                .collect();
-            let maskt = c.upload_u32(&[batch, lk], &maskv).unwrap();
-            let queries = match q_kind {
-                Q::AdaLn => ops::Queries::Projected {
-                    norm: ops::Prologue {
-                        rows: ModRows {
-                            tensor: &mt,
-                            offset: 0,
-                            row_stride: width,
+        // both kernels: vec4 loads where the widths allow (the default), scalar loads
+        let scalar = testkit::fresh_ctx();
+        scalar.set_fused_sublayers(true);
+        scalar.set_vec4_matmul(false);
+        for c in [gpu_defaults_ctx(), &scalar] {
+            for (i, &(batch, lq, lk, heads, hd, d, q_kind, gate, mask, shared_kv, dtype)) in [
+                (3, 30, 7, 3, 5, 300, Q::AdaLn, true, true, false, DType::F32),
+                (
+                    2,
+                    9,
+                    11,
+                    2,
+                    64,
+                    40,
+                    Q::Affine,
+                    false,
+                    false,
+                    true,
+                    DType::BF16,
+                ),
+                (
+                    2,
+                    70,
+                    70,
+                    4,
+                    8,
+                    24,
+                    Q::Given,
+                    true,
+                    false,
+                    false,
+                    DType::F16,
+                ),
+                (1, 5, 3, 16, 4, 33, Q::AdaLn, false, true, false, DType::F16),
+                (4, 17, 17, 5, 3, 7, Q::Given, false, true, false, DType::F32),
+                (2, 40, 9, 4, 8, 36, Q::AdaLn, true, true, false, DType::F32),
+            ]
+            .iter()
+            .enumerate()
+            {
+                let mut r = rng(1600 + i as u64);
+                let inner = heads * hd;
+                let x: Vec<f32> = rand_vec(&mut r, batch * lq * d, 1.0)
+                    .iter()
+                    .enumerate()
+                    .map(|(e, v)| v + 2.0 * ((e / d) % 3) as f32) // rows with non-zero means
+                    .collect();
+                let xt = c.upload_f32(&[batch * lq, d], &x).unwrap();
+                let (wo, wo_ref) =
+                    upload_weights(c, dtype, &[d, inner], &rand_vec(&mut r, d * inner, 0.4));
+                let (bo, bo_ref) = upload_weights(c, dtype, &[d], &rand_vec(&mut r, d, 0.3));
+                let (wq, wq_ref) =
+                    upload_weights(c, dtype, &[inner, d], &rand_vec(&mut r, inner * d, 0.4));
+                let (bq, bq_ref) =
+                    upload_weights(c, dtype, &[inner], &rand_vec(&mut r, inner, 0.3));
+                // per sequence: [shift (d) | scale (d) | gate (d) | pad]; for the affine norm, one
+                // [γ | β] row
+                let width = 3 * d + 1;
+                let modv = rand_vec(&mut r, batch * width, 0.6);
+                let pair: Vec<f32> = rand_vec(&mut r, 2 * d, 0.5)
+                    .iter()
+                    .enumerate()
+                    .map(|(e, v)| if e < d { 1.0 + v } else { *v })
+                    .collect();
+                let mt = c.upload_f32(&[batch, width], &modv).unwrap();
+                let pt = c.upload_f32(&[2 * d], &pair).unwrap();
+                // keys and values: the K and V columns of (B, lk, 3·inner) (Q first, read if Given);
+                // shared: one (lk, 3·inner) for every sequence
+                let kv_batches = if shared_kv { 1 } else { batch };
+                let kv = rand_vec(&mut r, kv_batches * lk * 3 * inner, 1.0);
+                let kvt = c.upload_f32(&[kv_batches * lk, 3 * inner], &kv).unwrap();
+                let base = View {
+                    tensor: &kvt,
+                    offset: 0,
+                    row_stride: 3 * inner,
+                    batch_stride: if shared_kv { 0 } else { lk * 3 * inner },
+                };
+                let maskv: Vec<u32> = (0..batch * lk)
+                    .map(|e| u32::from(e % lk == 0 || (e * 7 + i) % 3 != 0))
+                    .collect();
+                let maskt = c.upload_u32(&[batch, lk], &maskv).unwrap();
+                let queries = match q_kind {
+                    Q::AdaLn => ops::Queries::Projected {
+                        norm: ops::Prologue {
+                            rows: ModRows {
+                                tensor: &mt,
+                                offset: 0,
+                                row_stride: width,
+                            },
+                            group: lq,
+                            shift_col: 0,
+                            scale_col: d,
+                            eps: 1e-6,
+                            affine: false,
                         },
+                        w: &wq,
+                        b: &bq,
+                    },
+                    Q::Affine => ops::Queries::Projected {
+                        norm: ops::Prologue::layer_norm(&pt, d, 1e-5),
+                        w: &wq,
+                        b: &bq,
+                    },
+                    Q::Given => ops::Queries::Given(base),
+                };
+                let s = ops::AttentionSublayer {
+                    batch,
+                    lq,
+                    lk,
+                    heads,
+                    head_dim: hd,
+                    scale: 0.37,
+                    x: &xt,
+                    queries,
+                    k: View {
+                        offset: inner,
+                        ..base
+                    },
+                    v: View {
+                        offset: 2 * inner,
+                        ..base
+                    },
+                    key_mask: mask.then_some(&maskt),
+                    wo: &wo,
+                    bo: &bo,
+                    gate: gate.then_some(Gate {
+                        tensor: &mt,
+                        offset: 2 * d,
+                        row_stride: width,
                         group: lq,
-                        shift_col: 0,
-                        scale_col: d,
-                        eps: 1e-6,
-                        affine: false,
-                    },
-                    w: &wq,
-                    b: &bq,
-                },
-                Q::Affine => ops::Queries::Projected {
-                    norm: ops::Prologue::layer_norm(&pt, d, 1e-5),
-                    w: &wq,
-                    b: &bq,
-                },
-                Q::Given => ops::Queries::Given(base),
-            };
-            let s = ops::AttentionSublayer {
-                batch,
-                lq,
-                lk,
-                heads,
-                head_dim: hd,
-                scale: 0.37,
-                x: &xt,
-                queries,
-                k: View {
-                    offset: inner,
-                    ..base
-                },
-                v: View {
-                    offset: 2 * inner,
-                    ..base
-                },
-                key_mask: mask.then_some(&maskt),
-                wo: &wo,
-                bo: &bo,
-                gate: gate.then_some(Gate {
-                    tensor: &mt,
-                    offset: 2 * d,
-                    row_stride: width,
-                    group: lq,
-                }),
-            };
-            let mut rec = c.recorder("sublayer");
-            assert!(ops::sublayer_fuses(&rec, &s), "case {i} fuses");
-            let y = c
-                .upload_f32(&[batch * lq, d], &vec![f32::NAN; batch * lq * d])
-                .unwrap();
-            ops::attention_sublayer_into(&mut rec, &s, &y).unwrap();
-            assert_eq!(rec.dispatches(), 1, "case {i}: one dispatch");
-            rec.submit();
+                    }),
+                };
+                // cases 1, 2 and 5 have whole quads (vec4 kernel), the others not (scalar)
+                assert_eq!(s.vec4_fits(), [1, 2, 5].contains(&i), "case {i}: vec4 fit");
+                let mut rec = c.recorder("sublayer");
+                assert!(ops::sublayer_fuses(&rec, &s), "case {i} fuses");
+                let y = c
+                    .upload_f32(&[batch * lq, d], &vec![f32::NAN; batch * lq * d])
+                    .unwrap();
+                ops::attention_sublayer_into(&mut rec, &s, &y).unwrap();
+                assert_eq!(rec.dispatches(), 1, "case {i}: one dispatch");
+                rec.submit();
 
-            let cols = |part: usize, batches: usize, len: usize| -> Vec<f32> {
-                (0..batch)
-                    .flat_map(|b| {
-                        let b = if batches == 1 { 0 } else { b };
-                        (0..len).flat_map(move |j| {
-                            let row = (b * len + j) * 3 * inner;
-                            row + part * inner..row + (part + 1) * inner
+                let cols = |part: usize, batches: usize, len: usize| -> Vec<f32> {
+                    (0..batch)
+                        .flat_map(|b| {
+                            let b = if batches == 1 { 0 } else { b };
+                            (0..len).flat_map(move |j| {
+                                let row = (b * len + j) * 3 * inner;
+                                row + part * inner..row + (part + 1) * inner
+                            })
                         })
-                    })
-                    .map(|e| kv[e])
-                    .collect()
-            };
-            let shift: Vec<f32> = (0..batch)
-                .flat_map(|b| modv[b * width..][..d].to_vec())
-                .collect();
-            let scale: Vec<f32> = (0..batch)
-                .flat_map(|b| modv[b * width + d..][..d].to_vec())
-                .collect();
-            let gates: Vec<f32> = (0..batch)
-                .flat_map(|b| modv[b * width + 2 * d..][..d].to_vec())
-                .collect();
-            let (gamma, beta) = pair.split_at(d);
-            let given = cols(0, kv_batches, lk);
-            let projected = match q_kind {
-                Q::AdaLn => Some((
-                    cpu::SublayerNorm::AdaLn {
-                        shift: &shift,
-                        scale: &scale,
-                    },
-                    1e-6,
-                    &wq_ref[..],
-                    &bq_ref[..],
-                )),
-                Q::Affine => Some((
-                    cpu::SublayerNorm::Affine { gamma, beta },
-                    1e-5,
-                    &wq_ref[..],
-                    &bq_ref[..],
-                )),
-                Q::Given => None,
-            };
-            let want = cpu::attention_sublayer(
-                &x,
-                projected,
-                (q_kind == Q::Given).then_some(&given[..]),
-                &cols(1, kv_batches, lk),
-                &cols(2, kv_batches, lk),
-                mask.then_some(&maskv[..]),
-                &wo_ref,
-                &bo_ref,
-                gate.then_some(&gates[..]),
-                (batch, lq, lk, heads, hd, d),
-                0.37,
-            );
-            assert_close(
-                &c.read_f32(&y).unwrap(),
-                &want,
-                TOL,
-                &format!("sublayer case {i}"),
-            );
+                        .map(|e| kv[e])
+                        .collect()
+                };
+                let shift: Vec<f32> = (0..batch)
+                    .flat_map(|b| modv[b * width..][..d].to_vec())
+                    .collect();
+                let scale: Vec<f32> = (0..batch)
+                    .flat_map(|b| modv[b * width + d..][..d].to_vec())
+                    .collect();
+                let gates: Vec<f32> = (0..batch)
+                    .flat_map(|b| modv[b * width + 2 * d..][..d].to_vec())
+                    .collect();
+                let (gamma, beta) = pair.split_at(d);
+                let given = cols(0, kv_batches, lk);
+                let projected = match q_kind {
+                    Q::AdaLn => Some((
+                        cpu::SublayerNorm::AdaLn {
+                            shift: &shift,
+                            scale: &scale,
+                        },
+                        1e-6,
+                        &wq_ref[..],
+                        &bq_ref[..],
+                    )),
+                    Q::Affine => Some((
+                        cpu::SublayerNorm::Affine { gamma, beta },
+                        1e-5,
+                        &wq_ref[..],
+                        &bq_ref[..],
+                    )),
+                    Q::Given => None,
+                };
+                let want = cpu::attention_sublayer(
+                    &x,
+                    projected,
+                    (q_kind == Q::Given).then_some(&given[..]),
+                    &cols(1, kv_batches, lk),
+                    &cols(2, kv_batches, lk),
+                    mask.then_some(&maskv[..]),
+                    &wo_ref,
+                    &bo_ref,
+                    gate.then_some(&gates[..]),
+                    (batch, lq, lk, heads, hd, d),
+                    0.37,
+                );
+                assert_close(
+                    &c.read_f32(&y).unwrap(),
+                    &want,
+                    TOL,
+                    &format!("sublayer case {i}"),
+                );
 
-            // the separate ops stay the default where the context says so, and a head wider than
-            // the kernel's registers never fuses
-            let plain = ctx().recorder("plain");
-            assert_eq!(ops::sublayer_fuses(&plain, &s), ctx().fused_sublayers());
-            let wide = ops::AttentionSublayer {
-                head_dim: ops::SUBLAYER_HEAD_DIM + 1,
-                ..s
-            };
-            assert!(!ops::sublayer_fuses(&rec_for(c), &wide));
+                // the separate ops stay the default where the context says so, and a head wider than
+                // the kernel's registers never fuses
+                let plain = ctx().recorder("plain");
+                assert_eq!(ops::sublayer_fuses(&plain, &s), ctx().fused_sublayers());
+                let wide = ops::AttentionSublayer {
+                    head_dim: ops::SUBLAYER_HEAD_DIM + 1,
+                    ..s
+                };
+                assert!(!ops::sublayer_fuses(&rec_for(c), &wide));
+            }
         }
     });
 }

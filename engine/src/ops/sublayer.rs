@@ -109,7 +109,18 @@ const SUBLAYER: Kernel<SublayerParams> = Kernel::new(
     ],
     OVERRIDES,
 );
-pub(crate) const KERNELS: &[&KernelDef] = &[&SUBLAYER.def];
+const SUBLAYER_VEC4: Kernel<SublayerParams> = Kernel::new(
+    Family::Sublayer,
+    "attention_sublayer_vec4",
+    BINDINGS,
+    &[
+        ("WG", WG as u32),
+        ("MAX_HD", SUBLAYER_HEAD_DIM as u32),
+        ("XS4", (XS / 4) as u32),
+    ],
+    OVERRIDES,
+);
+pub(crate) const KERNELS: &[&KernelDef] = &[&SUBLAYER.def, &SUBLAYER_VEC4.def];
 
 impl AttentionSublayer<'_> {
     fn d(&self) -> usize {
@@ -122,6 +133,25 @@ impl AttentionSublayer<'_> {
         (WG / self.heads.max(1))
             .min(XS / widest.max(1))
             .min(self.lq)
+    }
+
+    /// Whether the vec4 kernel reads this sub-layer: widths in whole vec4 words (4 f32 or 8
+    /// halves of weights), heads of whole quads, every key/value/query offset and stride a
+    /// multiple of 4.
+    pub fn vec4_fits(&self) -> bool {
+        let epw = if self.wo.dtype() == DType::F32 { 4 } else { 8 };
+        let quads =
+            |v: &View<'_>| v.offset % 4 == 0 && v.row_stride % 4 == 0 && v.batch_stride % 4 == 0;
+        let queries = match &self.queries {
+            Queries::Given(q) => quads(q),
+            Queries::Projected { .. } => true,
+        };
+        self.d() % epw == 0
+            && (self.heads * self.head_dim) % epw == 0
+            && self.head_dim % 4 == 0
+            && quads(&self.k)
+            && quads(&self.v)
+            && queries
     }
 
     fn norm(&self) -> Option<&Prologue<'_>> {
@@ -349,8 +379,14 @@ pub fn attention_sublayer_into(
             format!("y {:?} must be a fresh ({b}·{lq}, {d}) tensor", y.shape()),
         ));
     }
+    // the vec4 kernel where the widths allow, as the GEMMs pick matmul_vec4
+    let kernel = if rec.context().vec4_matmul() && s.vec4_fits() {
+        &SUBLAYER_VEC4
+    } else {
+        &SUBLAYER
+    };
     rec.dispatch(
-        &SUBLAYER,
+        kernel,
         &overrides,
         &p,
         &[
