@@ -194,31 +194,23 @@ fn w_quad4(v: vec4<u32>, high: bool) -> vec4<f32> {
                      bitcast<f32>(h.y << 16u), bitcast<f32>(h.y & 0xffff0000u));
 }
 
-// Σ_c rows4[a + c/4] · W[row n][c] over c < len, W's row n starting at word (n·len) / epw
-fn row_dot_wq(a: u32, n: u32, len: u32) -> f32 {
-    var s = 0.0;
-    if (W_DTYPE == 0u) {
-        let wb = n * len / 4u;
-        for (var q = 0u; q < len / 4u; q = q + 1u) { s = s + dot(xs4[a + q], w_quad4(wqv[wb + q], false)); }
-    } else {
-        let wb = n * len / 8u;
-        for (var q = 0u; q < len / 8u; q = q + 1u) {
-            let w = wqv[wb + q];
-            s = s + dot(xs4[a + 2u * q], w_quad4(w, false)) + dot(xs4[a + 2u * q + 1u], w_quad4(w, true));
-        }
-    }
-    return s;
+// Word i of the query (o false) or output (o true) projection.
+fn w_word(o: bool, i: u32) -> vec4<u32> {
+    if (o) { return wov[i]; }
+    return wqv[i];
 }
 
-fn row_dot_wo(a: u32, n: u32, len: u32) -> f32 {
+// Σ_c xs4 row at quad a, element c · W[row n][c] over c < len, W (the query projection, or the
+// output projection when o) with row n starting at word (n·len) / (elements per word)
+fn row_dot(a: u32, n: u32, len: u32, o: bool) -> f32 {
     var s = 0.0;
     if (W_DTYPE == 0u) {
         let wb = n * len / 4u;
-        for (var q = 0u; q < len / 4u; q = q + 1u) { s = s + dot(xs4[a + q], w_quad4(wov[wb + q], false)); }
+        for (var q = 0u; q < len / 4u; q = q + 1u) { s = s + dot(xs4[a + q], w_quad4(w_word(o, wb + q), false)); }
     } else {
         let wb = n * len / 8u;
         for (var q = 0u; q < len / 8u; q = q + 1u) {
-            let w = wov[wb + q];
+            let w = w_word(o, wb + q);
             s = s + dot(xs4[a + 2u * q], w_quad4(w, false)) + dot(xs4[a + 2u * q + 1u], w_quad4(w, true));
         }
     }
@@ -284,7 +276,7 @@ fn attention_sublayer_vec4(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local
                 var q4: vec4<f32>;
                 for (var l = 0u; l < 4u; l = l + 1u) {
                     let n = h * P.hd + 4u * j + l;
-                    q4[l] = row_dot_wq(r * d4, n, d) + decode(bq[word_index(n, B_DTYPE)], n, B_DTYPE);
+                    q4[l] = row_dot(r * d4, n, d, false) + decode(bq[word_index(n, B_DTYPE)], n, B_DTYPE);
                 }
                 qr[j] = q4;
             } else {
@@ -321,7 +313,7 @@ fn attention_sublayer_vec4(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local
     for (var e = t; e < nrows * d; e = e + WG) {
         let rr = e / d;
         let n = e % d;
-        var v = row_dot_wo(rr * inner / 4u, n, inner) + decode(bo[word_index(n, B_DTYPE)], n, B_DTYPE);
+        var v = row_dot(rr * inner / 4u, n, inner, true) + decode(bo[word_index(n, B_DTYPE)], n, B_DTYPE);
         if (HAS_GATE) { v = v * modu[P.g_offset + b * P.g_rs + n]; }
         y[xb + e] = x_at(xb + e) + v;
     }

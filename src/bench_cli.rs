@@ -437,34 +437,17 @@ fn policy(a: BenchPolicyArgs) -> Result<()> {
         );
     }
     let mut rows = Vec::new();
-    let default_attention = vec![if ctx.row_attention() { "rows" } else { "tiles" }.to_string()];
-    let attentions = if a.attention.is_empty() {
-        &default_attention
-    } else {
-        &a.attention
+    // each kernel choice as given, or the context's current one
+    let chosen = |given: &[String], on: bool, yes: &str, no: &str| -> Vec<String> {
+        if given.is_empty() {
+            vec![if on { yes } else { no }.to_string()]
+        } else {
+            given.to_vec()
+        }
     };
-    let default_norms = vec![if ctx.norm_prologue() {
-        "fused"
-    } else {
-        "separate"
-    }
-    .to_string()];
-    let norms_list = if a.norms.is_empty() {
-        &default_norms
-    } else {
-        &a.norms
-    };
-    let default_sublayers = vec![if ctx.fused_sublayers() {
-        "fused"
-    } else {
-        "separate"
-    }
-    .to_string()];
-    let sublayers_list = if a.sublayers.is_empty() {
-        &default_sublayers
-    } else {
-        &a.sublayers
-    };
+    let attentions = &chosen(&a.attention, ctx.row_attention(), "rows", "tiles");
+    let norms_list = &chosen(&a.norms, ctx.norm_prologue(), "fused", "separate");
+    let sublayers_list = &chosen(&a.sublayers, ctx.fused_sublayers(), "fused", "separate");
     let modes: Vec<(&String, &String, &String)> = attentions
         .iter()
         .flat_map(|at| norms_list.iter().map(move |n| (at, n)))

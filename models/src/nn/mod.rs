@@ -307,6 +307,19 @@ pub struct Memory<'a> {
     pub mask: Option<&'a Tensor>,
 }
 
+impl<'a> Memory<'a> {
+    /// The keys, (B or 1, L, inner) at the front of each `[K | V]` row; the values are the
+    /// same view `inner` columns on.
+    pub fn keys(&self, inner: usize) -> View<'a> {
+        View {
+            tensor: self.kv,
+            offset: 0,
+            row_stride: 2 * inner,
+            batch_stride: self.batch_stride,
+        }
+    }
+}
+
 /// Multi-head attention with its projections. Self-attention: `q` projects Q, K and V at once
 /// (stacked rows) and `kv` is None. Cross-attention: `q` projects Q, and `kv` (K and V stacked)
 /// turns the attended tokens into a [`Memory`] once, for every query that reads them.
@@ -418,12 +431,7 @@ impl Attention {
         memory: Memory<'a>,
     ) -> AttentionSpec<'a> {
         let inner = self.inner();
-        let k = View {
-            tensor: memory.kv,
-            offset: 0,
-            row_stride: 2 * inner,
-            batch_stride: memory.batch_stride,
-        };
+        let k = memory.keys(inner);
         AttentionSpec {
             batch,
             lq,
@@ -498,12 +506,7 @@ impl Attention {
             if let (Some(p), Some(bq), Some(bo)) = (prologue, self.q.b.as_ref(), self.o.b.as_ref())
             {
                 let inner = self.inner();
-                let k = View {
-                    tensor: memory.kv,
-                    offset: 0,
-                    row_stride: 2 * inner,
-                    batch_stride: memory.batch_stride,
-                };
+                let k = memory.keys(inner);
                 let s = ops::AttentionSublayer {
                     batch,
                     lq,
