@@ -61,47 +61,43 @@ thread_local! {
     static CURRENT: Cell<usize> = const { Cell::new(0) };
 }
 
-/// A second context on the running test's adapter with a GPU's kernel choices (the norm
-/// prologue fused into the GEMMs, key-parallel attention tiles) where the adapter is a CPU
-/// one, so both sets of paths are tested on every adapter.
-/// A new context on the running test's adapter, for a test that changes the context's
-/// choices (the shared ones serve tests running in parallel). Weights as stored.
-pub fn fresh_ctx() -> Context {
-    let info = ctx().adapter_info();
+/// A new context on `c`'s adapter and backend (named as `adapters` parses it), weights as
+/// stored.
+fn context_like(c: &Context) -> Context {
+    let info = c.adapter_info();
     let backend = format!("{:?}", info.backend)
         .to_lowercase()
         .parse()
         .expect("a wgpu backend");
-    let c = Context::new(&ContextOptions {
+    let f = Context::new(&ContextOptions {
         backend,
         adapter_name: Some(info.name.clone()),
     })
     .expect("a second context on the same adapter");
-    c.set_half_weights(false);
-    c
+    f.set_half_weights(false);
+    f
 }
 
+/// A new context on the running test's adapter, for a test that changes the context's
+/// choices (the shared ones serve tests running in parallel). Weights as stored.
+pub fn fresh_ctx() -> Context {
+    context_like(ctx())
+}
+
+/// A second context on the running test's adapter with a GPU's kernel choices (the norm
+/// prologue fused into the GEMMs, key-parallel attention tiles, fused attention sub-layers)
+/// where the adapter is a CPU one, so both sets of paths are tested on every adapter. Weights
+/// as stored (the f16 storage has its own test).
 pub fn gpu_defaults_ctx() -> &'static Context {
     static GPU_DEFAULTS: OnceLock<Vec<Context>> = OnceLock::new();
     let all = GPU_DEFAULTS.get_or_init(|| {
         adapters()
             .iter()
             .map(|c| {
-                let info = c.adapter_info();
-                // the same backend, named as `adapters` parses it
-                let backend = format!("{:?}", info.backend)
-                    .to_lowercase()
-                    .parse()
-                    .expect("a wgpu backend");
-                let f = Context::new(&ContextOptions {
-                    backend,
-                    adapter_name: Some(info.name.clone()),
-                })
-                .expect("a second context on the same adapter");
+                let f = context_like(c);
                 f.set_norm_prologue(true);
                 f.set_row_attention(false);
                 f.set_fused_sublayers(true);
-                f.set_half_weights(false);
                 f
             })
             .collect()
