@@ -77,6 +77,11 @@ fn a_tiny_bert_matches_hugging_face() {
         let fused = BertEncoder::load(fctx, &dir).unwrap();
         let mut rec = fctx.recorder("bert fused");
         let (fy, _) = fused.forward(&mut rec, &batch, false).unwrap();
+        assert_eq!(
+            fy.shape(),
+            [batch.ids.len(), l, d],
+            "last_hidden_state's shape"
+        );
         let r = rec.read(&fy);
         let fdispatches = rec.submit().dispatches;
         let e = rel_err(

@@ -230,3 +230,50 @@ fn text_feature_removal_is_exact_and_scoped() {
     assert_eq!(p.identity(), plain_id);
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[test]
+fn the_gpu_defaults_give_the_same_policy() {
+    // the whole policy on a GPU's choices (norms in the GEMMs, attention tiles, fused attention
+    // sub-layers) and then also with f16 weight matrices, against the CPU adapters' choices:
+    // the same chunks to f32 rounding (f16's bound with f16 matrices), fewer dispatches, the
+    // same shapes through the T5/DINOv2/expert chain
+    testkit::on_each_adapter(|| {
+        let dir = tiny_checkpoint("gpu-defaults");
+        let batch: Vec<Observation> = (0..3)
+            .map(|e| obs(e, 300 + e as u64, 0, TEXTS[e]))
+            .collect();
+        let mut p = ParaVla::load(ctx(), &dir).unwrap();
+        let want = p.chunks(&batch).unwrap();
+        let n_ctx = p.last_dispatches;
+        let gpu = testkit::fresh_ctx();
+        gpu.set_norm_prologue(true);
+        gpu.set_row_attention(false);
+        gpu.set_fused_sublayers(true);
+        let mut f = ParaVla::load(&gpu, &dir).unwrap();
+        let got = f.chunks(&batch).unwrap();
+        let n_gpu = f.last_dispatches;
+        gpu.set_half_weights(true);
+        let mut h = ParaVla::load(&gpu, &dir).unwrap();
+        let half = h.chunks(&batch).unwrap();
+        let flat = |c: &Vec<Vec<Vec<f64>>>| -> Vec<f64> {
+            c.iter().flatten().flatten().copied().collect()
+        };
+        let (w, g, hf) = (flat(&want), flat(&got), flat(&half));
+        let scale = w.iter().fold(0f64, |m, v| m.max(v.abs()));
+        let err = |a: &[f64]| {
+            a.iter()
+                .zip(&w)
+                .fold(0f64, |m, (a, b)| m.max((a - b).abs()))
+        };
+        println!(
+            "GPU defaults: max |Δ| {:.2e}, with f16 matrices {:.2e}, of {scale:.3}; dispatches {n_gpu} vs {n_ctx}",
+            err(&g),
+            err(&hf)
+        );
+        assert!(err(&g) <= 1e-4 * scale, "GPU defaults: {}", err(&g));
+        assert!(err(&hf) <= 2e-2 * scale, "f16 matrices: {}", err(&hf));
+        if !ctx().fused_sublayers() {
+            assert!(n_gpu < n_ctx, "{n_gpu} dispatches against {n_ctx}");
+        }
+    });
+}

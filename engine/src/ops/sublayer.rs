@@ -27,7 +27,7 @@ pub enum Queries<'a> {
     Given(View<'a>),
 }
 
-/// One attention sub-layer over the residual stream `x` (B·lq, d).
+/// One attention sub-layer over the residual stream `x` (B·lq rows of d; any shape with d last).
 #[derive(Clone, Copy, Debug)]
 pub struct AttentionSublayer<'a> {
     pub batch: usize,
@@ -188,10 +188,10 @@ pub fn sublayer_fuses(rec: &Recorder, s: &AttentionSublayer<'_>) -> bool {
         && s.gate.is_none_or(|g| g.group == s.lq)
 }
 
-/// Records the sub-layer as one dispatch into a fresh (B·lq, d) tensor; errors when
-/// [`sublayer_fuses`] is false.
+/// Records the sub-layer as one dispatch into a fresh tensor of `x`'s shape (as the output
+/// GEMM with a residual gives); errors when [`sublayer_fuses`] is false.
 pub fn attention_sublayer(rec: &mut Recorder, s: &AttentionSublayer<'_>) -> Result<Tensor> {
-    let y = rec.context().empty(&[s.batch * s.lq, s.d()], DType::F32)?;
+    let y = rec.context().empty(s.x.shape(), DType::F32)?;
     attention_sublayer_into(rec, s, &y)?;
     Ok(y)
 }
