@@ -42,7 +42,6 @@ const WG: u32 = 64u;
 const QT: u32 = 4u;         // query rows per workgroup
 const MAX_HD: u32 = 256u;
 const NOUT: u32 = 16u;      // QT * MAX_HD / WG outputs per invocation at most
-const MASKED: f32 = -3.0e38;
 
 @group(0) @binding(0) var<uniform> P: Params;
 @group(0) @binding(1) var<storage, read> q: array<f32>;
@@ -219,13 +218,13 @@ fn attention_rows(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups
         for (var d = 0u; d < hd; d = d + 1u) { dot = fma(qr[d], k[kr + d], dot); }
         var sc = P.scale * dot;
         if (HAS_BIAS) { sc = sc + bias[b * P.bias_bs + (h * P.lq + i) * P.lk + j]; }
-        let m_new = max(m, sc);
-        let corr = select(0.0, exp(m - m_new), m > MASKED);
-        let pj = exp(sc - m_new);
-        l = fma(l, corr, pj);
+        let u = online_softmax(m, l, sc);
+        let corr = u.z;
+        let pj = u.w;
         let vr = vb + j * P.v_rs;
         for (var d = 0u; d < hd; d = d + 1u) { acc[d] = fma(pj, v[vr + d], acc[d] * corr); }
-        m = m_new;
+        m = u.x;
+        l = u.y;
     }
     if (HAS_LSE) {
         stats[((b * P.heads + h) * P.lq + i) * 2u] = select(MASKED, m + log(l), l > 0.0);

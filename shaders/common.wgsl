@@ -17,6 +17,19 @@ fn decode(word: u32, i: u32, dtype: u32) -> f32 {
     return bitcast<f32>(word & 0xffff0000u);
 }
 
+// A masked attention score: a finite stand-in for -inf (exp of differences stays finite).
+const MASKED: f32 = -3.0e38;
+
+// One score `sc` into a one-pass (online) softmax with running max m and denominator l:
+// returns (m', l', corr, p): the values accumulated so far are rescaled by corr, the new one
+// weighed by p (attention_rows and the fused sub-layers).
+fn online_softmax(m: f32, l: f32, sc: f32) -> vec4<f32> {
+    let m_new = max(m, sc);
+    let corr = select(0.0, exp(m - m_new), m > MASKED);
+    let p = exp(sc - m_new);
+    return vec4<f32>(m_new, fma(l, corr, p), corr, p);
+}
+
 // Abramowitz-Stegun 7.1.26 (|error| <= 1.5e-7); WGSL has no erf.
 fn erf_f32(x: f32) -> f32 {
     let a = abs(x);

@@ -49,7 +49,6 @@ const WG: u32 = 64u;
 const MAX_HD: u32 = 64u;
 // floats of xs: with the 64 row statistics, 16 KiB of workgroup memory (WebGPU's default limit)
 const XS: u32 = 3968u;
-const MASKED: f32 = -3.0e38;
 
 @group(0) @binding(0) var<uniform> P: Params;
 @group(0) @binding(1) var<storage, read> x: array<f32>;
@@ -140,13 +139,13 @@ fn attention_sublayer(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invo
             var dot = 0.0;
             for (var c = 0u; c < hd; c = c + 1u) { dot = fma(qr[c], kv[kr + c], dot); }
             let sc = P.scale * dot;
-            let m_new = max(m, sc);
-            let corr = select(0.0, exp(m - m_new), m > MASKED);
-            let pj = exp(sc - m_new);
-            l = fma(l, corr, pj);
+            let u = online_softmax(m, l, sc);
+            let corr = u.z;
+            let pj = u.w;
             let vr = vb + j * P.v_rs;
             for (var c = 0u; c < hd; c = c + 1u) { acc[c] = fma(pj, kv[vr + c], acc[c] * corr); }
-            m = m_new;
+            m = u.x;
+            l = u.y;
         }
         let inv = select(0.0, 1.0 / l, l > 0.0);
         for (var c = 0u; c < hd; c = c + 1u) { xs[r * inner + h * hd + c] = acc[c] * inv; }
@@ -297,13 +296,13 @@ fn attention_sublayer_vec4(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local
             var dk = 0.0;
             for (var c = 0u; c < hd4; c = c + 1u) { dk = dk + dot(qr[c], kvv[kr + c]); }
             let sc = P.scale * dk;
-            let m_new = max(m, sc);
-            let corr = select(0.0, exp(m - m_new), m > MASKED);
-            let pj = exp(sc - m_new);
-            l = fma(l, corr, pj);
+            let u = online_softmax(m, l, sc);
+            let corr = u.z;
+            let pj = u.w;
             let vr = vb + j * P.v_rs / 4u;
             for (var c = 0u; c < hd4; c = c + 1u) { acc[c] = fma(vec4<f32>(pj), kvv[vr + c], acc[c] * corr); }
-            m = m_new;
+            m = u.x;
+            l = u.y;
         }
         let inv = select(0.0, 1.0 / l, l > 0.0);
         for (var c = 0u; c < hd4; c = c + 1u) { xs4[(r * inner + h * P.hd) / 4u + c] = acc[c] * inv; }

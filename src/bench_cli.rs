@@ -246,11 +246,17 @@ pub struct BenchT5Args {
     device: DeviceArgs,
 }
 
-fn t5(a: BenchT5Args) -> Result<()> {
-    let ctx = a.device.context()?;
-    // random f32 weights, kept f32 on every adapter (a GPU's default f16 storage is timed by
-    // bench policy --dtype f16)
+/// The device for the model benches: their random weights stay in the dtype they are made in
+/// (what `--dtype` names), not the f16 storage GPUs give checkpoints by default (timed with
+/// `bench policy --dtype f16`).
+fn model_context(device: &DeviceArgs) -> Result<engine::Context> {
+    let ctx = device.context()?;
     ctx.set_half_weights(false);
+    Ok(ctx)
+}
+
+fn t5(a: BenchT5Args) -> Result<()> {
+    let ctx = model_context(&a.device)?;
     let cfg = T5Config::preset(&a.config)
         .with_context(|| format!("unknown --config `{}` ({})", a.config, T5Config::PRESETS))?;
     let mut b = T5Bench::new(&ctx, &cfg)?;
@@ -300,10 +306,7 @@ pub struct BenchDinoArgs {
 }
 
 fn dinov2(a: BenchDinoArgs) -> Result<()> {
-    let ctx = a.device.context()?;
-    // random f32 weights, kept f32 on every adapter (a GPU's default f16 storage is timed by
-    // bench policy --dtype f16)
-    ctx.set_half_weights(false);
+    let ctx = model_context(&a.device)?;
     let mut b = Dinov2Bench::new(&ctx)?;
     let info = ctx.adapter_info().clone();
     if !a.json {
@@ -393,9 +396,29 @@ fn policy(a: BenchPolicyArgs) -> Result<()> {
         return smolvla_policy(a);
     }
     let preset = crate::policy_cli::preset(&a.config)?;
-    let ctx = a.device.context()?;
-    // the weights' storage is what --dtype names (the GPUs' default f16 storage: --dtype f16)
-    ctx.set_half_weights(false);
+    let ctx = model_context(&a.device)?;
+    // the kernel choices to run, checked before the (slow) setup
+    let attentions = choices(
+        "attention",
+        &a.attention,
+        ctx.row_attention(),
+        "rows",
+        "tiles",
+    )?;
+    let norms_list = choices("norms", &a.norms, ctx.norm_prologue(), "fused", "separate")?;
+    let sublayers_list = choices(
+        "sublayers",
+        &a.sublayers,
+        ctx.fused_sublayers(),
+        "fused",
+        "separate",
+    )?;
+    let modes: Vec<_> = attentions
+        .iter()
+        .flat_map(|at| norms_list.iter().map(move |n| (at, n)))
+        .flat_map(|(at, n)| sublayers_list.iter().map(move |s| (at, n, s)))
+        .collect();
+    let several = modes.len() > 1;
     let info = ctx.adapter_info().clone();
     let dtype: DType = a.dtype.into();
     let b = PolicyBench::new(
@@ -437,39 +460,10 @@ fn policy(a: BenchPolicyArgs) -> Result<()> {
         );
     }
     let mut rows = Vec::new();
-    // each kernel choice as given, or the context's current one
-    let chosen = |given: &[String], on: bool, yes: &str, no: &str| -> Vec<String> {
-        if given.is_empty() {
-            vec![if on { yes } else { no }.to_string()]
-        } else {
-            given.to_vec()
-        }
-    };
-    let attentions = &chosen(&a.attention, ctx.row_attention(), "rows", "tiles");
-    let norms_list = &chosen(&a.norms, ctx.norm_prologue(), "fused", "separate");
-    let sublayers_list = &chosen(&a.sublayers, ctx.fused_sublayers(), "fused", "separate");
-    let modes: Vec<(&String, &String, &String)> = attentions
-        .iter()
-        .flat_map(|at| norms_list.iter().map(move |n| (at, n)))
-        .flat_map(|(at, n)| sublayers_list.iter().map(move |s| (at, n, s)))
-        .collect();
-    let several = modes.len() > 1;
-    for (attention, norms, sublayers) in modes {
-        match sublayers.as_str() {
-            "fused" => ctx.set_fused_sublayers(true),
-            "separate" => ctx.set_fused_sublayers(false),
-            o => bail!("--sublayers: `{o}` is neither fused nor separate"),
-        }
-        match norms.as_str() {
-            "fused" => ctx.set_norm_prologue(true),
-            "separate" => ctx.set_norm_prologue(false),
-            o => bail!("--norms: `{o}` is neither fused nor separate"),
-        }
-        match attention.as_str() {
-            "rows" => ctx.set_row_attention(true),
-            "tiles" => ctx.set_row_attention(false),
-            o => bail!("--attention: `{o}` is neither rows nor tiles"),
-        }
+    for ((attention, row_attention), (norms, fused_norms), (sublayers, fused_sublayers)) in modes {
+        ctx.set_row_attention(*row_attention);
+        ctx.set_norm_prologue(*fused_norms);
+        ctx.set_fused_sublayers(*fused_sublayers);
         if !a.json && several {
             println!("norms {norms}, attention {attention}, sub-layers {sublayers}:");
         }
@@ -511,6 +505,28 @@ fn policy(a: BenchPolicyArgs) -> Result<()> {
     Ok(())
 }
 
+/// A kernel choice's values as `--flag` names them (`yes` on, `no` off), or the context's
+/// current one when none is given.
+fn choices(
+    flag: &str,
+    given: &[String],
+    on: bool,
+    yes: &str,
+    no: &str,
+) -> Result<Vec<(String, bool)>> {
+    if given.is_empty() {
+        return Ok(vec![(if on { yes } else { no }.to_string(), on)]);
+    }
+    given
+        .iter()
+        .map(|g| match g.as_str() {
+            v if v == yes => Ok((g.clone(), true)),
+            v if v == no => Ok((g.clone(), false)),
+            o => bail!("--{flag}: `{o}` is neither {yes} nor {no}"),
+        })
+        .collect()
+}
+
 /// The top kernels of a profiled step: GPU ms, share of the timed total, calls, mean µs.
 fn print_profile(p: &[models::bench::KernelTime], step_ms: f64) {
     let total: f64 = p.iter().map(|k| k.ms).sum();
@@ -537,9 +553,7 @@ fn smolvla_policy(a: BenchPolicyArgs) -> Result<()> {
     use models::smolvla::init::{init, SmolVlaInit, SmolVlaPreset};
     use models::smolvla::SmolVlaPolicy;
     use policy::{Frames, Observation, Policy};
-    let ctx = a.device.context()?;
-    // the weights' storage is what --dtype names (the GPUs' default f16 storage: --dtype f16)
-    ctx.set_half_weights(false);
+    let ctx = model_context(&a.device)?;
     let info = ctx.adapter_info().clone();
     let t0 = std::time::Instant::now();
     let (dir, temp) = if std::path::Path::new(&a.config).is_dir() {

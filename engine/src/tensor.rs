@@ -36,6 +36,10 @@ impl DType {
     pub fn is_float(self) -> bool {
         !matches!(self, DType::U32)
     }
+    /// Elements in one vec4<u32> word as the vec4 kernels read weights: 4 of 4 bytes, 8 halves.
+    pub fn per_vec4_word(self) -> usize {
+        16 / self.size()
+    }
 }
 
 pub(crate) const STORAGE_USAGE: wgpu::BufferUsages = wgpu::BufferUsages::STORAGE

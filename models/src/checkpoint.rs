@@ -206,7 +206,7 @@ impl Checkpoint {
     /// The fingerprint of what a model loaded from here on `ctx` computes: the contents', or
     /// another where its f32 matrices are stored as f16 (caches of its outputs then differ).
     pub fn model_fingerprint(&self, ctx: &Context) -> u64 {
-        if !self.upload_f32 && ctx.half_weights() {
+        if self.halves(ctx, DType::F32) {
             digest(self.fingerprint, b"f32 matrices stored as f16")
         } else {
             self.fingerprint

@@ -186,11 +186,7 @@ fn vec4_aligned(s: &Matmul<'_>, w_bs: usize) -> bool {
     if s.w_transposed || s.x_transposed {
         return false;
     }
-    let per_w = if s.w.tensor.dtype() == DType::F32 {
-        4
-    } else {
-        8
-    };
+    let per_w = s.w.tensor.dtype().per_vec4_word();
     let x_bs = if s.batch == 1 { 0 } else { s.x.batch_stride };
     let x_ok = [s.k, s.x.offset, s.x.row_stride, x_bs]
         .iter()
@@ -567,8 +563,7 @@ fn fusable(rec: &Recorder, x: &Tensor, m: usize, k: usize, w: &Tensor, p: &Prolo
         && p.rows.tensor.dtype() == DType::F32
         && rec.context().vec4_matmul()
         && rec.context().norm_prologue()
-        && k % 4 == 0
-        && (w.dtype() == DType::F32 || k % 8 == 0)
+        && k % w.dtype().per_vec4_word() == 0
         && m > 0
         && prologue_fits(1, m, p)
 }

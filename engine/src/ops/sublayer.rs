@@ -139,7 +139,7 @@ impl AttentionSublayer<'_> {
     /// halves of weights), heads of whole quads, every key/value/query offset and stride a
     /// multiple of 4.
     pub fn vec4_fits(&self) -> bool {
-        let epw = if self.wo.dtype() == DType::F32 { 4 } else { 8 };
+        let epw = self.wo.dtype().per_vec4_word();
         let quads =
             |v: &View<'_>| v.offset % 4 == 0 && v.row_stride % 4 == 0 && v.batch_stride % 4 == 0;
         let queries = match &self.queries {

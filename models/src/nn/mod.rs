@@ -308,14 +308,21 @@ pub struct Memory<'a> {
 }
 
 impl<'a> Memory<'a> {
-    /// The keys, (B or 1, L, inner) at the front of each `[K | V]` row; the values are the
-    /// same view `inner` columns on.
+    /// The keys, (B or 1, L, inner) at the front of each `[K | V]` row.
     pub fn keys(&self, inner: usize) -> View<'a> {
         View {
             tensor: self.kv,
             offset: 0,
             row_stride: 2 * inner,
             batch_stride: self.batch_stride,
+        }
+    }
+
+    /// The values: the same rows, `inner` columns on.
+    pub fn values(&self, inner: usize) -> View<'a> {
+        View {
+            offset: inner,
+            ..self.keys(inner)
         }
     }
 }
@@ -374,27 +381,25 @@ impl Attention {
         if let (Some(x), Some(bo), None, true) =
             (out.residual, self.o.b.as_ref(), bias, plain_residual)
         {
-            if rec.context().fused_sublayers() {
-                let spec = self.self_spec(qkv, batch, len, None, mask);
-                let s = ops::AttentionSublayer {
-                    batch,
-                    lq: len,
-                    lk: len,
-                    heads: self.heads,
-                    head_dim: self.head_dim,
-                    scale: self.scale,
-                    x,
-                    queries: ops::Queries::Given(spec.q),
-                    k: spec.k,
-                    v: spec.v,
-                    key_mask: mask,
-                    wo: &self.o.w,
-                    bo,
-                    gate: out.gate,
-                };
-                if ops::sublayer_fuses(rec, &s) {
-                    return Ok(ops::attention_sublayer(rec, &s)?);
-                }
+            let spec = self.self_spec(qkv, batch, len, None, mask);
+            let s = ops::AttentionSublayer {
+                batch,
+                lq: len,
+                lk: len,
+                heads: self.heads,
+                head_dim: self.head_dim,
+                scale: self.scale,
+                x,
+                queries: ops::Queries::Given(spec.q),
+                k: spec.k,
+                v: spec.v,
+                key_mask: mask,
+                wo: &self.o.w,
+                bo,
+                gate: out.gate,
+            };
+            if ops::sublayer_fuses(rec, &s) {
+                return Ok(ops::attention_sublayer(rec, &s)?);
             }
         }
         let a = ops::attention(rec, &self.self_spec(qkv, batch, len, bias, mask))?;
@@ -431,7 +436,6 @@ impl Attention {
         memory: Memory<'a>,
     ) -> AttentionSpec<'a> {
         let inner = self.inner();
-        let k = memory.keys(inner);
         AttentionSpec {
             batch,
             lq,
@@ -440,8 +444,8 @@ impl Attention {
             kv_heads: self.heads,
             head_dim: self.head_dim,
             q: View::contiguous(q),
-            k,
-            v: View { offset: inner, ..k },
+            k: memory.keys(inner),
+            v: memory.values(inner),
             scale: self.scale,
             bias: None,
             key_mask: memory.mask,
@@ -506,7 +510,6 @@ impl Attention {
             if let (Some(p), Some(bq), Some(bo)) = (prologue, self.q.b.as_ref(), self.o.b.as_ref())
             {
                 let inner = self.inner();
-                let k = memory.keys(inner);
                 let s = ops::AttentionSublayer {
                     batch,
                     lq,
@@ -520,8 +523,8 @@ impl Attention {
                         w: &self.q.w,
                         b: bq,
                     },
-                    k,
-                    v: View { offset: inner, ..k },
+                    k: memory.keys(inner),
+                    v: memory.values(inner),
                     key_mask: memory.mask,
                     wo: &self.o.w,
                     bo,
