@@ -6,8 +6,9 @@
 #                                       loader packages into .devbench/ (git-ignored, < 64 MiB)
 #   scripts/device-bench.sh run         there (carry .devbench): unpacks them, then runs info,
 #                                       bench kernels (f32, f16), bench policy (the kernel
-#                                       choices side by side; f16 weights), bench train, bench
-#                                       dinov2, bench serve, and eval episodes per minute with
+#                                       choices side by side; f16 weights), bench train, the
+#                                       subgroup reductions against the tree (policy, train) where
+#                                       the adapter has subgroups, bench dinov2, bench serve, and eval episodes per minute with
 #                                       the scripted expert and a ParaVLA checkpoint at 16
 #                                       worlds, each under its own timeout; every step's JSON
 #                                       into $OUT (default out/device-bench), then summary.json
@@ -146,6 +147,15 @@ step policy 240 bench policy --config "$cfg" --batch "$batches" --repeat "$repea
 # the GPUs' default weight storage for checkpoints (f32 matrices as f16), timed against the f32 above
 step policy-f16 90 bench policy --config "$cfg" --batch "$batches" --repeat "$repeat" --dtype f16
 step train 90 bench train --config "$cfg" --batch "$tbatches" --profile
+# the workgroup reductions (norms, softmax, losses) by subgroup operations against the barrier
+# tree, where the adapter has subgroups (the GPUs' default then)
+if grep -q '"subgroups": *"yes"' "$OUT/info.json" 2>/dev/null; then
+  step policy-reductions 90 bench policy --config "$cfg" --batch "$batches" --repeat "$repeat" --reductions subgroups,tree
+  step train-reductions 90 bench train --config "$cfg" --batch "$tbatches" --reductions subgroups,tree
+else
+  printf 'policy-reductions\tskipped (no subgroups)\t0\n' >> "$OUT/steps.tsv"
+  echo "device-bench: policy-reductions skipped (the adapter has no subgroups)"
+fi
 [ -n "$quick" ] || step dinov2 60 bench dinov2 --batch 1,8
 "$P" init paravla --config tiny --out "$WORK/tiny" > "$OUT/init-tiny.err" 2>&1 || true
 step serve 90 bench serve --policy "$WORK/tiny" --calls "$calls" --clients 8
@@ -181,22 +191,28 @@ md = [f"# device-bench on {info.get('adapter', '?')} ({info.get('backend', '?')}
 if summary["nvidia_smi"]:
     md += [f"nvidia-smi: {summary['nvidia_smi']}", ""]
 md += ["| step | status | s |", "|---|---|---:|"] + [f"| {n} | {st} | {s} |" for n, st, s in steps]
-for name in ("policy", "policy-f16"):
+for name in ("policy", "policy-f16", "policy-reductions"):
     v = load(name)
     if not v:
         continue
     md += ["", f"**{name}** ({v.get('config')}, {v.get('dtype')}, {v.get('steps')} Euler steps):", "",
-           "| batch | norms | attention | sub-layers | ms per step | dispatches |", "|---:|---|---|---|---:|---:|"]
+           "| batch | norms | attention | sub-layers | reductions | ms per step | dispatches |", "|---:|---|---|---|---|---:|---:|"]
     for r in v.get("results", []):
         md.append(f"| {r.get('batch')} | {r.get('norms', '')} | {r.get('attention', '')} | {r.get('sublayers', '')} "
-                  f"| {r.get('ms_per_step', 0):.1f} | {r.get('dispatches')} |")
+                  f"| {r.get('reductions', '')} | {r.get('ms_per_step', 0):.1f} | {r.get('dispatches')} |")
+v = load("train-reductions")
+if v:
+    md += ["", f"**train-reductions** ({v.get('config')}):", "", "| batch | reductions | ms per step |", "|---:|---|---:|"]
+    for r in v.get("rows", []):
+        md.append(f"| {r.get('batch')} | {r.get('reductions', '')} | {r.get('ms_per_step', 0):.1f} |")
 t = load("torch-policy")
 p = load("policy")
 if t and p:
     # paravla with this adapter's default kernel choices (paravla info) against PyTorch eager
     want = {"norms": "fused" if info.get("norms", "").startswith("fused") else "separate",
             "attention": "rows" if info.get("attention", "").startswith("rows") else "tiles",
-            "sublayers": "fused" if info.get("attention sub-layers", "").startswith("one dispatch") else "separate"}
+            "sublayers": "fused" if info.get("attention sub-layers", "").startswith("one dispatch") else "separate",
+            "reductions": "subgroups" if info.get("reductions", "").startswith("subgroup") else "tree"}
     md += ["", f"**paravla (default choices: {want}) vs {t['implementation']} on {t['device']}** ({t['config']}, f32):", "",
            "| batch | paravla ms | PyTorch ms | PyTorch / paravla |", "|---:|---:|---:|---:|"]
     for tr in t["rows"]:

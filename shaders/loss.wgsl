@@ -1,4 +1,5 @@
-// Losses, one workgroup for the whole batch (the flow-matching losses are small).
+// Losses, one workgroup for the whole batch (the flow-matching losses are small); the sum by a
+// workgroup reduction (reduce.wgsl or reduce_subgroup.wgsl).
 //
 // mse_weighted: with per-element weights w (0 = padding):
 //   loss = inv_denom · Σ_i w_i (v_i − u_i)²          written to out[0]
@@ -20,7 +21,8 @@ const WG: u32 = 256u;
 var<workgroup> red: array<f32, WG>;
 
 @compute @workgroup_size(WG, 1, 1)
-fn mse_weighted(@builtin(local_invocation_index) t: u32) {
+fn mse_weighted(id: Invocation) {
+    let t = id.index;
     var s = 0.0;
     for (var i = t; i < P.n; i = i + WG) {
         let e = v[i] - u[i];
@@ -28,11 +30,6 @@ fn mse_weighted(@builtin(local_invocation_index) t: u32) {
         dv[i] = 2.0 * P.inv_denom * we;
         s = fma(we, e, s);
     }
-    red[t] = s;
-    workgroupBarrier();
-    for (var k = WG / 2u; k > 0u; k = k >> 1u) {
-        if (t < k) { red[t] = red[t] + red[t + k]; }
-        workgroupBarrier();
-    }
-    if (t == 0u) { out[0] = red[0] * P.inv_denom; }
+    let total = workgroup_sum(s, id);
+    if (t == 0u) { out[0] = total * P.inv_denom; }
 }

@@ -1,4 +1,5 @@
-// Row normalisation, one workgroup per row, statistics in f32 with a workgroup tree reduction.
+// Row normalisation, one workgroup per row, statistics in f32 with a workgroup reduction
+// (reduce.wgsl, or reduce_subgroup.wgsl where the context uses subgroups).
 //   MODE 0 LayerNorm (PyTorch):  y = (x - mean) * rsqrt(var + eps) * w + b   (biased variance)
 //   MODE 1 T5 RMSNorm:           y = w * x * rsqrt(mean(x²) + eps)
 //   MODE 2 Gemma RMSNorm:        y = (1 + w) * x * rsqrt(mean(x²) + eps)
@@ -38,21 +39,10 @@ const WG: u32 = 64u;
 
 var<workgroup> red: array<f32, WG>;
 
-fn workgroup_sum(v: f32, t: u32) -> f32 {
-    red[t] = v;
-    workgroupBarrier();
-    for (var s = WG / 2u; s > 0u; s = s >> 1u) {
-        if (t < s) { red[t] = red[t] + red[t + s]; }
-        workgroupBarrier();
-    }
-    let total = red[0];
-    workgroupBarrier();
-    return total;
-}
-
 @compute @workgroup_size(WG, 1, 1)
 fn norm(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
-        @builtin(local_invocation_index) t: u32) {
+        id: Invocation) {
+    let t = id.index;
     let row = linear_workgroup(wid, nwg);
     if (row >= P.rows) { return; } // uniform per workgroup: barriers stay in uniform control flow
     let xb = P.x_offset + row * P.x_rs;
@@ -63,14 +53,14 @@ fn norm(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
     if (MODE == 0u || MODE == 3u) {
         var s = 0.0;
         for (var j = t; j < P.d; j = j + WG) { s = s + x[xb + j]; }
-        mean = workgroup_sum(s, t) / n;
+        mean = workgroup_sum(s, id) / n;
     }
     var s2 = 0.0;
     for (var j = t; j < P.d; j = j + WG) {
         let c = x[xb + j] - mean;
         s2 = fma(c, c, s2);
     }
-    let inv = inverseSqrt(workgroup_sum(s2, t) / n + P.eps);
+    let inv = inverseSqrt(workgroup_sum(s2, id) / n + P.eps);
 
     for (var j = t; j < P.d; j = j + WG) {
         var v = (x[xb + j] - mean) * inv;
@@ -85,7 +75,8 @@ fn norm(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
 
 @compute @workgroup_size(WG, 1, 1)
 fn norm_modulated(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
-                  @builtin(local_invocation_index) t: u32) {
+                  id: Invocation) {
+    let t = id.index;
     let row = linear_workgroup(wid, nwg);
     if (row >= P.rows) { return; }
     let xb = P.x_offset + row * P.x_rs;
@@ -93,13 +84,13 @@ fn norm_modulated(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups
     let n = f32(P.d);
     var s = 0.0;
     for (var j = t; j < P.d; j = j + WG) { s = s + x[xb + j]; }
-    let mean = workgroup_sum(s, t) / n;
+    let mean = workgroup_sum(s, id) / n;
     var s2 = 0.0;
     for (var j = t; j < P.d; j = j + WG) {
         let c = x[xb + j] - mean;
         s2 = fma(c, c, s2);
     }
-    let inv = inverseSqrt(workgroup_sum(s2, t) / n + P.eps);
+    let inv = inverseSqrt(workgroup_sum(s2, id) / n + P.eps);
     let mb = (row / P.group) * P.mod_rs;
     for (var j = t; j < P.d; j = j + WG) {
         let v = (x[xb + j] - mean) * inv;
@@ -108,29 +99,31 @@ fn norm_modulated(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups
 }
 
 // The row's mean (0 for the RMS modes) and rsqrt(variance + eps), as the forward computes them.
-fn row_stats(xb: u32, t: u32, centred: bool) -> vec2<f32> {
+fn row_stats(xb: u32, id: Invocation, centred: bool) -> vec2<f32> {
+    let t = id.index;
     let n = f32(P.d);
     var mean = 0.0;
     if (centred) {
         var s = 0.0;
         for (var j = t; j < P.d; j = j + WG) { s = s + x[xb + j]; }
-        mean = workgroup_sum(s, t) / n;
+        mean = workgroup_sum(s, id) / n;
     }
     var s2 = 0.0;
     for (var j = t; j < P.d; j = j + WG) {
         let c = x[xb + j] - mean;
         s2 = fma(c, c, s2);
     }
-    return vec2<f32>(mean, inverseSqrt(workgroup_sum(s2, t) / n + P.eps));
+    return vec2<f32>(mean, inverseSqrt(workgroup_sum(s2, id) / n + P.eps));
 }
 
 // dx (to y) and dy ⊙ x̂ (to gx) of one row, given the effective weight of each column.
-fn row_backward(row: u32, t: u32, centred: bool, modulated: bool) {
+fn row_backward(row: u32, id: Invocation, centred: bool, modulated: bool) {
+    let t = id.index;
     let xb = P.x_offset + row * P.x_rs;
     let yb = P.y_offset + row * P.y_rs;
     let db = row * P.d;
     let n = f32(P.d);
-    let st = row_stats(xb, t, centred);
+    let st = row_stats(xb, id, centred);
     let mb = (row / P.group) * P.mod_rs + P.scale_offset;
     var s1 = 0.0;
     var s2 = 0.0;
@@ -148,8 +141,8 @@ fn row_backward(row: u32, t: u32, centred: bool, modulated: bool) {
         s1 = s1 + dxh;
         s2 = fma(dxh, xh, s2);
     }
-    let m1 = select(0.0, workgroup_sum(s1, t) / n, centred);
-    let m2 = workgroup_sum(s2, t) / n;
+    let m1 = select(0.0, workgroup_sum(s1, id) / n, centred);
+    let m2 = workgroup_sum(s2, id) / n;
     for (var j = t; j < P.d; j = j + WG) {
         let xh = (x[xb + j] - st.x) * st.y;
         var we = 1.0;
@@ -168,16 +161,16 @@ fn row_backward(row: u32, t: u32, centred: bool, modulated: bool) {
 
 @compute @workgroup_size(WG, 1, 1)
 fn norm_backward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
-                 @builtin(local_invocation_index) t: u32) {
+                 id: Invocation) {
     let row = linear_workgroup(wid, nwg);
     if (row >= P.rows) { return; }
-    row_backward(row, t, MODE == 0u || MODE == 3u, false);
+    row_backward(row, id, MODE == 0u || MODE == 3u, false);
 }
 
 @compute @workgroup_size(WG, 1, 1)
 fn norm_modulated_backward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
-                           @builtin(local_invocation_index) t: u32) {
+                           id: Invocation) {
     let row = linear_workgroup(wid, nwg);
     if (row >= P.rows) { return; }
-    row_backward(row, t, true, true);
+    row_backward(row, id, true, true);
 }

@@ -1,4 +1,5 @@
 // Optimiser steps on the device: the global gradient norm, its clipping factor, and AdamW.
+// The sums are workgroup reductions (reduce.wgsl or reduce_subgroup.wgsl).
 //
 // sumsq:      partial[slot + wg] = Σ over the wg-th chunk of CHUNK elements of g²
 // clip:       norm = sqrt(Σ partial[0..count]);  out = (norm, min(1, max_norm / (norm + 1e-6)))
@@ -28,34 +29,25 @@ const CHUNK: u32 = 1024u;  // elements per sumsq workgroup
 
 var<workgroup> red: array<f32, WG>;
 
-fn tree(t: u32) -> f32 {
-    workgroupBarrier();
-    for (var k = WG / 2u; k > 0u; k = k >> 1u) {
-        if (t < k) { red[t] = red[t] + red[t + k]; }
-        workgroupBarrier();
-    }
-    return red[0];
-}
-
 @compute @workgroup_size(WG, 1, 1)
 fn sumsq(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
-         @builtin(local_invocation_index) t: u32) {
+         id: Invocation) {
+    let t = id.index;
     let wg = linear_workgroup(wid, nwg);
     var s = 0.0;
     for (var i = wg * CHUNK + t; i < min(P.n, (wg + 1u) * CHUNK); i = i + WG) {
         s = fma(grad[i], grad[i], s);
     }
-    red[t] = s;
-    let total = tree(t);
+    let total = workgroup_sum(s, id);
     if (t == 0u) { partial[P.slot + wg] = total; }
 }
 
 @compute @workgroup_size(WG, 1, 1)
-fn clip(@builtin(local_invocation_index) t: u32) {
+fn clip(id: Invocation) {
+    let t = id.index;
     var s = 0.0;
     for (var i = t; i < P.count; i = i + WG) { s = s + partial[i]; }
-    red[t] = s;
-    let total = tree(t);
+    let total = workgroup_sum(s, id);
     if (t == 0u) {
         let norm = sqrt(total);
         coef[0] = norm;

@@ -1,5 +1,6 @@
 // Row softmax over the last dimension with max subtraction, y = softmax(scale * x), f32.
-// One workgroup per row.
+// One workgroup per row; the row max and sum by workgroup reductions (reduce.wgsl or
+// reduce_subgroup.wgsl).
 // x: (R, D) f32;  y: (R, D) f32
 // softmax_backward: x holds the forward's y, dy the output gradient;
 //   dx = scale · y ⊙ (dy − Σ_j dy_j·y_j)   dy, dx: (R, D) f32
@@ -18,49 +19,32 @@ var<workgroup> red: array<f32, WG>;
 
 @compute @workgroup_size(WG, 1, 1)
 fn softmax(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
-           @builtin(local_invocation_index) t: u32) {
+           id: Invocation) {
+    let t = id.index;
     let row = linear_workgroup(wid, nwg);
     if (row >= P.rows) { return; }
     let base = row * P.d;
 
     var m = -3.0e38;
     for (var j = t; j < P.d; j = j + WG) { m = max(m, P.scale * x[base + j]); }
-    red[t] = m;
-    workgroupBarrier();
-    for (var s = WG / 2u; s > 0u; s = s >> 1u) {
-        if (t < s) { red[t] = max(red[t], red[t + s]); }
-        workgroupBarrier();
-    }
-    let row_max = red[0];
-    workgroupBarrier();
+    let row_max = workgroup_max(m, id);
 
     var sum = 0.0;
     for (var j = t; j < P.d; j = j + WG) { sum = sum + exp(P.scale * x[base + j] - row_max); }
-    red[t] = sum;
-    workgroupBarrier();
-    for (var s = WG / 2u; s > 0u; s = s >> 1u) {
-        if (t < s) { red[t] = red[t] + red[t + s]; }
-        workgroupBarrier();
-    }
-    let inv = 1.0 / red[0];
+    let inv = 1.0 / workgroup_sum(sum, id);
 
     for (var j = t; j < P.d; j = j + WG) { y[base + j] = exp(P.scale * x[base + j] - row_max) * inv; }
 }
 
 @compute @workgroup_size(WG, 1, 1)
 fn softmax_backward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
-                    @builtin(local_invocation_index) t: u32) {
+                    id: Invocation) {
+    let t = id.index;
     let row = linear_workgroup(wid, nwg);
     if (row >= P.rows) { return; }
     let base = row * P.d;
     var s = 0.0;
     for (var j = t; j < P.d; j = j + WG) { s = fma(dy[base + j], x[base + j], s); }
-    red[t] = s;
-    workgroupBarrier();
-    for (var k = WG / 2u; k > 0u; k = k >> 1u) {
-        if (t < k) { red[t] = red[t] + red[t + k]; }
-        workgroupBarrier();
-    }
-    let dot = red[0];
+    let dot = workgroup_sum(s, id);
     for (var j = t; j < P.d; j = j + WG) { dx[base + j] = P.scale * x[base + j] * (dy[base + j] - dot); }
 }

@@ -381,6 +381,11 @@ pub struct BenchPolicyArgs {
     /// ops (`separate`: the CPU adapters'), or `fused,separate`: both in one run.
     #[arg(long, value_delimiter = ',')]
     sublayers: Vec<String>,
+    /// Workgroup reductions (norms, softmax) by subgroup operations (`subgroups`: the GPUs'
+    /// default where the adapter has them), by the barrier tree (`tree`: the CPU adapters'),
+    /// or `subgroups,tree`: both in one run.
+    #[arg(long, value_delimiter = ',')]
+    reductions: Vec<String>,
     /// Time every kernel of the control step with GPU timestamps and print the top kernels
     /// (the step's total then includes the timestamps' cost).
     #[arg(long)]
@@ -413,10 +418,12 @@ fn policy(a: BenchPolicyArgs) -> Result<()> {
         "fused",
         "separate",
     )?;
+    let reductions_list = reduction_choices(&ctx, &a.reductions)?;
     let modes: Vec<_> = attentions
         .iter()
         .flat_map(|at| norms_list.iter().map(move |n| (at, n)))
         .flat_map(|(at, n)| sublayers_list.iter().map(move |s| (at, n, s)))
+        .flat_map(|(at, n, s)| reductions_list.iter().map(move |r| (at, n, s, r)))
         .collect();
     let several = modes.len() > 1;
     let info = ctx.adapter_info().clone();
@@ -460,12 +467,21 @@ fn policy(a: BenchPolicyArgs) -> Result<()> {
         );
     }
     let mut rows = Vec::new();
-    for ((attention, row_attention), (norms, fused_norms), (sublayers, fused_sublayers)) in modes {
+    for (
+        (attention, row_attention),
+        (norms, fused_norms),
+        (sublayers, fused_sublayers),
+        (reductions, subgroups),
+    ) in modes
+    {
         ctx.set_row_attention(*row_attention);
         ctx.set_norm_prologue(*fused_norms);
         ctx.set_fused_sublayers(*fused_sublayers);
+        ctx.set_subgroup_reductions(*subgroups);
         if !a.json && several {
-            println!("norms {norms}, attention {attention}, sub-layers {sublayers}:");
+            println!(
+                "norms {norms}, attention {attention}, sub-layers {sublayers}, reductions {reductions}:"
+            );
         }
         for &n in &a.batch {
             let r = b.control_step(n)?;
@@ -490,6 +506,7 @@ fn policy(a: BenchPolicyArgs) -> Result<()> {
             v["norms"] = norms.clone().into();
             v["attention"] = attention.clone().into();
             v["sublayers"] = sublayers.clone().into();
+            v["reductions"] = reductions.clone().into();
             rows.push(v);
         }
     }
@@ -525,6 +542,24 @@ fn choices(
             o => bail!("--{flag}: `{o}` is neither {yes} nor {no}"),
         })
         .collect()
+}
+
+/// `--reductions` as [`choices`] parses it, refusing `subgroups` on an adapter without them.
+fn reduction_choices(ctx: &engine::Context, given: &[String]) -> Result<Vec<(String, bool)>> {
+    let list = choices(
+        "reductions",
+        given,
+        ctx.subgroup_reductions(),
+        "subgroups",
+        "tree",
+    )?;
+    if list.iter().any(|(_, on)| *on) && !ctx.features().contains(wgpu::Features::SUBGROUP) {
+        bail!(
+            "--reductions subgroups: adapter {} lacks wgpu's SUBGROUP feature",
+            ctx.adapter_info().name
+        );
+    }
+    Ok(list)
 }
 
 /// The top kernels of a profiled step: GPU ms, share of the timed total, calls, mean µs.
@@ -671,6 +706,10 @@ pub struct BenchTrainArgs {
     /// Timed repetitions (the median is reported), after one untimed step.
     #[arg(long, default_value_t = 3)]
     repeat: usize,
+    /// Workgroup reductions: `subgroups`, `tree`, or `subgroups,tree` side by side (the
+    /// adapter's default when absent; see `bench policy --reductions`).
+    #[arg(long, value_delimiter = ',')]
+    reductions: Vec<String>,
     /// Time every kernel of one more optimiser step with GPU timestamps; print the top ones.
     #[arg(long)]
     profile: bool,
@@ -683,6 +722,7 @@ pub struct BenchTrainArgs {
 fn train_bench(a: BenchTrainArgs) -> Result<()> {
     let preset = crate::policy_cli::preset(&a.config)?;
     let ctx = a.device.context()?;
+    let reductions = reduction_choices(&ctx, &a.reductions)?;
     let info = ctx.adapter_info().clone();
     let size = a.image_size.unwrap_or(preset.image_size());
     let vt = train::bench::visual_tokens(size);
@@ -703,25 +743,33 @@ fn train_bench(a: BenchTrainArgs) -> Result<()> {
         );
     }
     let mut rows = Vec::new();
-    for &n in &a.batch {
-        let r = b.step_profiled(&ctx, n, a.profile)?;
-        if !a.json {
-            println!(
-                "{:>5} {:>10.1} {:>10.1} {:>10.1} {:>10.1} {:>10.2} {:>7} {:>6}",
-                r.batch,
-                r.ms_per_step,
-                r.forward_ms,
-                r.backward_ms,
-                r.update_ms,
-                r.samples_per_s,
-                r.submits,
-                r.dispatches
-            );
-            if let Some(p) = &r.profile {
-                print_profile(p, r.ms_per_step);
-            }
+    for (reduction, subgroups) in &reductions {
+        ctx.set_subgroup_reductions(*subgroups);
+        if !a.json && reductions.len() > 1 {
+            println!("reductions {reduction}:");
         }
-        rows.push(r);
+        for &n in &a.batch {
+            let r = b.step_profiled(&ctx, n, a.profile)?;
+            if !a.json {
+                println!(
+                    "{:>5} {:>10.1} {:>10.1} {:>10.1} {:>10.1} {:>10.2} {:>7} {:>6}",
+                    r.batch,
+                    r.ms_per_step,
+                    r.forward_ms,
+                    r.backward_ms,
+                    r.update_ms,
+                    r.samples_per_s,
+                    r.submits,
+                    r.dispatches
+                );
+                if let Some(p) = &r.profile {
+                    print_profile(p, r.ms_per_step);
+                }
+            }
+            let mut v = serde_json::to_value(&r)?;
+            v["reductions"] = reduction.clone().into();
+            rows.push(v);
+        }
     }
     if a.json {
         let v = json!({"config": a.config, "adapter": info.name, "backend": format!("{:?}", info.backend),

@@ -20,8 +20,11 @@ fn info_reports_the_vulkan_adapter_as_json() {
     let norms = v["chosen"]["norms"].as_str().unwrap();
     let sublayers = v["chosen"]["attention sub-layers"].as_str().unwrap();
     let weights = v["chosen"]["weights"].as_str().unwrap();
+    let reductions = v["chosen"]["reductions"].as_str().unwrap();
+    let subgroups = v["chosen"]["subgroups"] == "yes";
     if device == "Cpu" {
         assert!(weights.starts_with("as stored"), "{weights}");
+        assert!(reductions.starts_with("workgroup tree"), "{reductions}");
         assert!(
             attention.starts_with("rows")
                 && norms.starts_with("separate")
@@ -29,6 +32,11 @@ fn info_reports_the_vulkan_adapter_as_json() {
             "{attention} / {norms} / {sublayers}"
         );
     } else {
+        assert_eq!(
+            reductions.starts_with("subgroup"),
+            subgroups,
+            "{reductions}"
+        );
         assert!(
             attention.starts_with("tiles")
                 && norms.starts_with("fused")

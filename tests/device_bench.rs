@@ -68,6 +68,30 @@ fn device_bench_runs_every_step_locally_and_writes_its_summary() {
         }
     }
     assert_eq!(steps["policy-f16"]["result"]["dtype"], "F16");
+    // the subgroup reductions beside the tree where the adapter has subgroups (lavapipe's
+    // Vulkan driver does): the same dispatches, one submit
+    if steps["info"]["result"]["chosen"]["subgroups"] == "yes" {
+        for name in ["policy-reductions", "train-reductions"] {
+            assert_eq!(steps[name]["status"], "ok", "{name}:\n{log}");
+        }
+        let rows = steps["policy-reductions"]["result"]["results"]
+            .as_array()
+            .unwrap();
+        assert_eq!(rows.len(), 4);
+        for r in rows.iter().filter(|r| r["reductions"] == "subgroups") {
+            let tree = rows
+                .iter()
+                .find(|t| t["reductions"] == "tree" && t["batch"] == r["batch"])
+                .unwrap();
+            assert_eq!(r["dispatches"], tree["dispatches"]);
+            assert_eq!(r["submits"], 1);
+        }
+    } else {
+        assert!(steps["policy-reductions"]["status"]
+            .as_str()
+            .unwrap()
+            .starts_with("skipped"));
+    }
     for name in ["eval-scripted", "eval-paravla"] {
         let e = &steps[name]["result"];
         assert_eq!(e["episodes"], 2, "{name}: {e}");

@@ -107,6 +107,10 @@ pub(crate) struct Inner {
     /// Checkpoints' f32 weight matrices are stored on the device as f16 (f32 accumulation; on
     /// by default on GPUs with shader-f16, off on CPU adapters).
     pub half_weights: std::sync::atomic::AtomicBool,
+    /// Workgroup reductions (norms, softmax, losses, the gradient norm) with subgroup
+    /// operations (shaders/reduce_subgroup.wgsl) instead of the barrier tree (reduce.wgsl); on
+    /// by default on GPUs with wgpu's SUBGROUP feature, never without it.
+    pub subgroup_reductions: std::sync::atomic::AtomicBool,
 }
 
 /// A device and queue plus paravla's caches. Cheap to clone.
@@ -236,6 +240,15 @@ impl Context {
         let fused_sublayers = choice("PARAVLA_SUBLAYERS", "fused", "separate", gpu)?;
         let f16 = device.features().contains(wgpu::Features::SHADER_F16);
         let half_weights = choice("PARAVLA_WEIGHTS", "f16", "stored", gpu && f16)?;
+        let subgroups = device.features().contains(wgpu::Features::SUBGROUP);
+        let subgroup_reductions =
+            choice("PARAVLA_REDUCTIONS", "subgroups", "tree", gpu && subgroups)?;
+        if subgroup_reductions && !subgroups {
+            return Err(Error::Limit(format!(
+                "PARAVLA_REDUCTIONS=subgroups: adapter {} lacks wgpu's SUBGROUP feature",
+                info.name
+            )));
+        }
         Ok(Self {
             inner: Arc::new(Inner {
                 kernels: KernelCache::default(),
@@ -257,6 +270,9 @@ impl Context {
                 // half the weight bytes a GPU streams per GEMM; not on CPU adapters (lavapipe
                 // reports shader-f16 too), whose numerics CI's references hold
                 half_weights: std::sync::atomic::AtomicBool::new(half_weights),
+                // fewer barriers per row reduction on GPUs; CPU adapters keep the tree, whose
+                // summation order the committed outcomes were made with
+                subgroup_reductions: std::sync::atomic::AtomicBool::new(subgroup_reductions),
             }),
         })
     }
@@ -348,6 +364,25 @@ impl Context {
             .store(on, std::sync::atomic::Ordering::Relaxed);
     }
 
+    /// Whether workgroup reductions use subgroup operations (shaders/reduce_subgroup.wgsl;
+    /// `PARAVLA_REDUCTIONS=subgroups|tree`).
+    pub fn subgroup_reductions(&self) -> bool {
+        self.inner
+            .subgroup_reductions
+            .load(std::sync::atomic::Ordering::Relaxed)
+    }
+
+    /// Chooses the workgroup reductions for what this context records from now on (the same
+    /// function either way, to f32 rounding). Subgroups need wgpu's SUBGROUP feature: without
+    /// it the tree stays. Returns the choice in effect.
+    pub fn set_subgroup_reductions(&self, on: bool) -> bool {
+        let on = on && self.features().contains(wgpu::Features::SUBGROUP);
+        self.inner
+            .subgroup_reductions
+            .store(on, std::sync::atomic::Ordering::Relaxed);
+        on
+    }
+
     pub fn device(&self) -> &wgpu::Device {
         &self.inner.device
     }
@@ -431,6 +466,15 @@ impl Context {
                     "one dispatch each where they fit (PARAVLA_SUBLAYERS)"
                 } else {
                     "separate ops (PARAVLA_SUBLAYERS)"
+                }
+                .into(),
+            ),
+            (
+                "reductions".into(),
+                if self.subgroup_reductions() {
+                    "subgroup operations (PARAVLA_REDUCTIONS)"
+                } else {
+                    "workgroup tree (PARAVLA_REDUCTIONS)"
                 }
                 .into(),
             ),

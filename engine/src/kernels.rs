@@ -17,7 +17,8 @@ use std::sync::{Arc, Mutex};
 use crate::context::Context;
 use crate::error::{Error, Result};
 
-/// One file of `shaders/` (each is prefixed with `common.wgsl`).
+/// One file of `shaders/` (each is prefixed with `common.wgsl`, and the families that reduce
+/// over a workgroup with `reduce.wgsl` or `reduce_subgroup.wgsl`).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub enum Family {
     Matmul,
@@ -37,6 +38,8 @@ pub enum Family {
 }
 
 const COMMON: &str = include_str!("../../shaders/common.wgsl");
+const REDUCE_TREE: &str = include_str!("../../shaders/reduce.wgsl");
+const REDUCE_SUBGROUP: &str = include_str!("../../shaders/reduce_subgroup.wgsl");
 
 impl Family {
     pub const ALL: [Family; 14] = [
@@ -94,9 +97,33 @@ impl Family {
         }
     }
 
-    /// The complete WGSL module: the common prelude then the family's file.
-    pub fn source(self) -> String {
-        format!("{COMMON}\n{}", self.body())
+    /// Whether the family's kernels reduce over a workgroup (`workgroup_sum`/`workgroup_max`
+    /// and the `Invocation` entry-point argument of reduce.wgsl).
+    pub fn reduces(self) -> bool {
+        matches!(
+            self,
+            Family::Norm | Family::Softmax | Family::Loss | Family::Optim
+        )
+    }
+
+    /// The complete WGSL module: the common prelude, the workgroup reductions where the family
+    /// reduces (with subgroup operations when `subgroups`; naga 30 takes them without WGSL's
+    /// `enable subgroups;`, from the device's SUBGROUP feature), then the family's file.
+    /// `subgroups` changes nothing for a family that does not reduce.
+    pub fn source(self, subgroups: bool) -> String {
+        if !self.reduces() {
+            return format!("{COMMON}\n{}", self.body());
+        }
+        if subgroups {
+            format!("{COMMON}\n{REDUCE_SUBGROUP}\n{}", self.body())
+        } else {
+            format!("{COMMON}\n{REDUCE_TREE}\n{}", self.body())
+        }
+    }
+
+    /// Whether `subgroups` gives this family another module (it reduces).
+    fn variant(self, subgroups: bool) -> bool {
+        subgroups && self.reduces()
     }
 }
 
@@ -192,13 +219,13 @@ pub fn check_kernel(source: &str, k: &KernelDef) -> std::result::Result<(), Stri
     let what = format!("{}::{}", k.family.file(), k.entry);
     let module = naga::front::wgsl::parse_str(source)
         .map_err(|e| format!("{what}: {}", e.emit_to_string(source)))?;
+    let capabilities = capabilities_for(source);
     let Some(ep) = module.entry_points.iter().position(|e| e.name == k.entry) else {
         return Err(format!("{what}: no entry point `{}` in the WGSL", k.entry));
     };
-    let info =
-        naga::valid::Validator::new(naga::valid::ValidationFlags::all(), REQUIRED_CAPABILITIES)
-            .validate(&module)
-            .map_err(|e| format!("{what}: {}", e.emit_to_string(source)))?;
+    let info = naga::valid::Validator::new(naga::valid::ValidationFlags::all(), capabilities)
+        .validate(&module)
+        .map_err(|e| format!("{what}: {}", e.emit_to_string(source)))?;
     let uses = info.get_entry_point(ep);
     let mut layouter = naga::proc::Layouter::default();
     layouter
@@ -303,11 +330,13 @@ pub(crate) struct Pipeline {
     pub layout: wgpu::BindGroupLayout,
 }
 
-type Key = (Family, &'static str, Vec<(&'static str, u64)>);
+/// (family, entry, override constants, the subgroup variant of a reducing family)
+type Key = (Family, &'static str, Vec<(&'static str, u64)>, bool);
 
 #[derive(Default)]
 pub(crate) struct KernelCache {
-    modules: Mutex<HashMap<Family, wgpu::ShaderModule>>,
+    /// one module per family and reduction variant
+    modules: Mutex<HashMap<(Family, bool), wgpu::ShaderModule>>,
     pipelines: Mutex<HashMap<Key, Arc<Pipeline>>>,
 }
 
@@ -342,12 +371,12 @@ fn layout_entry(i: usize, s: Slot) -> Option<wgpu::BindGroupLayoutEntry> {
 }
 
 impl Context {
-    fn module(&self, family: Family) -> Result<wgpu::ShaderModule> {
+    fn module(&self, family: Family, subgroups: bool) -> Result<wgpu::ShaderModule> {
         let mut modules = self.inner.kernels.modules.lock().unwrap();
-        if let Some(m) = modules.get(&family) {
+        if let Some(m) = modules.get(&(family, subgroups)) {
             return Ok(m.clone());
         }
-        let source = family.source();
+        let source = family.source(subgroups);
         if cfg!(debug_assertions) {
             for k in registry().into_iter().filter(|k| k.family == family) {
                 check_kernel(&source, k).map_err(|message| Error::Gpu {
@@ -363,7 +392,7 @@ impl Context {
             source: wgpu::ShaderSource::Wgsl(source.into()),
         });
         gpu_error(format!("shaders/{}", family.file()), scope)?;
-        modules.insert(family, m.clone());
+        modules.insert((family, subgroups), m.clone());
         Ok(m)
     }
 
@@ -378,16 +407,18 @@ impl Context {
             k.entry,
             k.overrides
         );
+        let subgroups = k.family.variant(self.subgroup_reductions());
         let key: Key = (
             k.family,
             k.entry,
             overrides.iter().map(|(n, v)| (*n, v.to_bits())).collect(),
+            subgroups,
         );
         let cache = &self.inner.kernels;
         if let Some(p) = cache.pipelines.lock().unwrap().get(&key) {
             return Ok(p.clone());
         }
-        let module = self.module(k.family)?;
+        let module = self.module(k.family, subgroups)?;
         let device = self.device();
         let entries: Vec<wgpu::BindGroupLayoutEntry> = k
             .bindings
@@ -432,24 +463,51 @@ impl Context {
     }
 }
 
-/// The only naga capability the kernels need: `unpack2x16float` (f16 weights), which every
-/// Vulkan, Metal and DX12 device has.
+/// The only naga capability the portable kernels need: `unpack2x16float` (f16 weights), which
+/// every Vulkan, Metal and DX12 device has.
 pub const REQUIRED_CAPABILITIES: naga::valid::Capabilities =
     naga::valid::Capabilities::SHADER_FLOAT16_IN_FLOAT32;
 
-/// Validates every shader family with naga alone (no adapter needed), and every registered
-/// kernel's Rust declaration against its WGSL ([`check_kernel`]).
+/// What a module needs: [`REQUIRED_CAPABILITIES`], and subgroup operations where it holds
+/// reduce_subgroup.wgsl (used on adapters with wgpu's SUBGROUP feature only).
+fn capabilities_for(source: &str) -> naga::valid::Capabilities {
+    if source.contains(REDUCE_SUBGROUP) {
+        REQUIRED_CAPABILITIES | naga::valid::Capabilities::SUBGROUP
+    } else {
+        REQUIRED_CAPABILITIES
+    }
+}
+
+/// Validates every shader family with naga alone (no adapter needed), both reduction variants
+/// of the families that reduce, and every registered kernel's Rust declaration against its
+/// WGSL ([`check_kernel`]).
 pub fn validate_all_shaders() -> std::result::Result<(), String> {
     for f in Family::ALL {
-        let src = f.source();
-        let module = naga::front::wgsl::parse_str(&src)
-            .map_err(|e| format!("{}: {}", f.file(), e.emit_to_string(&src)))?;
-        naga::valid::Validator::new(naga::valid::ValidationFlags::all(), REQUIRED_CAPABILITIES)
+        for subgroups in [false, true] {
+            if subgroups && !f.reduces() {
+                continue;
+            }
+            let src = f.source(subgroups);
+            let what = format!(
+                "{}{}",
+                f.file(),
+                if subgroups { " (subgroups)" } else { "" }
+            );
+            let module = naga::front::wgsl::parse_str(&src)
+                .map_err(|e| format!("{what}: {}", e.emit_to_string(&src)))?;
+            naga::valid::Validator::new(
+                naga::valid::ValidationFlags::all(),
+                capabilities_for(&src),
+            )
             .validate(&module)
-            .map_err(|e| format!("{}: {}", f.file(), e.emit_to_string(&src)))?;
+            .map_err(|e| format!("{what}: {}", e.emit_to_string(&src)))?;
+        }
     }
     for k in registry() {
-        check_kernel(&k.family.source(), k)?;
+        check_kernel(&k.family.source(false), k)?;
+        if k.family.reduces() {
+            check_kernel(&k.family.source(true), k)?;
+        }
     }
     Ok(())
 }

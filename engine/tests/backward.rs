@@ -254,144 +254,151 @@ fn norm64(x: &[f64], d: usize, kind: NormKind, w: &[f64], b: &[f64], eps: f64) -
 #[test]
 fn norm_backward_every_kind() {
     on_each_adapter(|| {
-        let kinds = [
-            NormKind::LayerNorm,
-            NormKind::T5Rms,
-            NormKind::GemmaRms,
-            NormKind::LayerNormPlain,
-        ];
-        for (i, kind) in kinds.into_iter().enumerate() {
-            for &(rows, d) in &[(1usize, 7usize), (5, 65), (3, 257)] {
-                let mut r = rng(50 + i as u64 + d as u64);
-                let x = rand_vec(&mut r, rows * d, 2.0);
-                let w = rand_vec(&mut r, d, 1.0);
-                let b = rand_vec(&mut r, d, 0.5);
-                let dy = rand_vec(&mut r, rows * d, 1.0);
-                let eps = 1e-5;
-                let (dx, dw, db) = cpu::norm_backward(&x, d, kind, Some(&w), eps, &dy);
-                if rows * d < 400 {
-                    let (x64, w64, b64) = (f64s(&x), f64s(&w), f64s(&b));
-                    let f = |v: &[f64]| dot(&norm64(v, d, kind, &w64, &b64, eps as f64), &dy);
-                    assert_matches_numeric(
-                        &f64s(&dx),
-                        &numeric_grad(&x64, f),
-                        &format!("{kind:?} dx"),
-                    );
-                    if kind != NormKind::LayerNormPlain {
-                        let f = |v: &[f64]| dot(&norm64(&x64, d, kind, v, &b64, eps as f64), &dy);
+        with_each_reduction(|| {
+            let kinds = [
+                NormKind::LayerNorm,
+                NormKind::T5Rms,
+                NormKind::GemmaRms,
+                NormKind::LayerNormPlain,
+            ];
+            for (i, kind) in kinds.into_iter().enumerate() {
+                for &(rows, d) in &[(1usize, 7usize), (5, 65), (3, 257)] {
+                    let mut r = rng(50 + i as u64 + d as u64);
+                    let x = rand_vec(&mut r, rows * d, 2.0);
+                    let w = rand_vec(&mut r, d, 1.0);
+                    let b = rand_vec(&mut r, d, 0.5);
+                    let dy = rand_vec(&mut r, rows * d, 1.0);
+                    let eps = 1e-5;
+                    let (dx, dw, db) = cpu::norm_backward(&x, d, kind, Some(&w), eps, &dy);
+                    if rows * d < 400 {
+                        let (x64, w64, b64) = (f64s(&x), f64s(&w), f64s(&b));
+                        let f = |v: &[f64]| dot(&norm64(v, d, kind, &w64, &b64, eps as f64), &dy);
                         assert_matches_numeric(
-                            &dw,
-                            &numeric_grad(&w64, f),
-                            &format!("{kind:?} dw"),
+                            &f64s(&dx),
+                            &numeric_grad(&x64, f),
+                            &format!("{kind:?} dx"),
                         );
+                        if kind != NormKind::LayerNormPlain {
+                            let f =
+                                |v: &[f64]| dot(&norm64(&x64, d, kind, v, &b64, eps as f64), &dy);
+                            assert_matches_numeric(
+                                &dw,
+                                &numeric_grad(&w64, f),
+                                &format!("{kind:?} dw"),
+                            );
+                        }
+                        if kind == NormKind::LayerNorm {
+                            let f =
+                                |v: &[f64]| dot(&norm64(&x64, d, kind, &w64, v, eps as f64), &dy);
+                            assert_matches_numeric(&db, &numeric_grad(&b64, f), "db");
+                        }
                     }
-                    if kind == NormKind::LayerNorm {
-                        let f = |v: &[f64]| dot(&norm64(&x64, d, kind, &w64, v, eps as f64), &dy);
-                        assert_matches_numeric(&db, &numeric_grad(&b64, f), "db");
-                    }
+                    let c = ctx();
+                    let xt = c.upload_f32(&[rows, d], &x).unwrap();
+                    let wt = c.upload_f32(&[d], &w).unwrap();
+                    let dyt = c.upload_f32(&[rows, d], &dy).unwrap();
+                    let (dwt, dbt) = (
+                        c.upload_f32(&[d], &vec![0.0; d]).unwrap(),
+                        c.upload_f32(&[d], &vec![0.0; d]).unwrap(),
+                    );
+                    let mut rec = c.recorder("norm backward");
+                    let grads = NormGrads {
+                        dw: Some(&dwt),
+                        db: Some(&dbt),
+                    };
+                    let dxt = ops::norm_backward(&mut rec, &xt, kind, Some(&wt), eps, &dyt, grads)
+                        .unwrap();
+                    rec.submit();
+                    let what = format!("{kind:?} {rows}x{d}");
+                    assert_close(&read(&dxt), &dx, TOL, &format!("{what} dx"));
+                    assert_close(&read(&dwt), &f32s(&dw), TOL, &format!("{what} dw"));
+                    assert_close(&read(&dbt), &f32s(&db), TOL, &format!("{what} db"));
                 }
-                let c = ctx();
-                let xt = c.upload_f32(&[rows, d], &x).unwrap();
-                let wt = c.upload_f32(&[d], &w).unwrap();
-                let dyt = c.upload_f32(&[rows, d], &dy).unwrap();
-                let (dwt, dbt) = (
-                    c.upload_f32(&[d], &vec![0.0; d]).unwrap(),
-                    c.upload_f32(&[d], &vec![0.0; d]).unwrap(),
-                );
-                let mut rec = c.recorder("norm backward");
-                let grads = NormGrads {
-                    dw: Some(&dwt),
-                    db: Some(&dbt),
-                };
-                let dxt =
-                    ops::norm_backward(&mut rec, &xt, kind, Some(&wt), eps, &dyt, grads).unwrap();
-                rec.submit();
-                let what = format!("{kind:?} {rows}x{d}");
-                assert_close(&read(&dxt), &dx, TOL, &format!("{what} dx"));
-                assert_close(&read(&dwt), &f32s(&dw), TOL, &format!("{what} dw"));
-                assert_close(&read(&dbt), &f32s(&db), TOL, &format!("{what} db"));
             }
-        }
+        })
     });
 }
 
 #[test]
 fn adaln_backward_reaches_strided_shift_and_scale_rows() {
     on_each_adapter(|| {
-        // 3 groups of 5 rows, modulation rows of 200 columns with shift at 17, scale at 80
-        let (groups, group, d, cols, shift_col, scale_col) = (3, 5, 61, 200, 17, 80);
-        let rows = groups * group;
-        let mut r = rng(77);
-        let x = rand_vec(&mut r, rows * d, 2.0);
-        let modv = rand_vec(&mut r, groups * cols, 0.7);
-        let dy = rand_vec(&mut r, rows * d, 1.0);
-        let eps = 1e-6;
-        let (dx, dshift, dscale) =
-            cpu::modulated_layer_norm_backward(&x, d, &modv, cols, group, scale_col, eps, &dy);
-        // finite differences through the forward twin's f64 formula
-        let fwd = |xv: &[f64], mv: &[f64]| -> f64 {
-            let n = norm64(xv, d, NormKind::LayerNormPlain, &[], &[], eps as f64);
-            n.iter()
-                .enumerate()
-                .map(|(i, v)| {
-                    let (rr, j) = (i / d, i % d);
-                    let g = rr / group;
-                    let y = v * (1.0 + mv[g * cols + scale_col + j]) + mv[g * cols + shift_col + j];
-                    y * dy[i] as f64
-                })
-                .sum()
-        };
-        let (x64, m64) = (f64s(&x), f64s(&modv));
-        assert_matches_numeric(
-            &f64s(&dx),
-            &numeric_grad(&x64, |v| fwd(v, &m64)),
-            "adaLN dx",
-        );
-        let dm = numeric_grad(&m64, |v| fwd(&x64, v));
-        let pick = |col: usize| -> Vec<f64> {
-            (0..groups * d)
-                .map(|e| dm[(e / d) * cols + col + e % d])
-                .collect()
-        };
-        assert_matches_numeric(&dshift, &pick(shift_col), "adaLN d shift");
-        assert_matches_numeric(&dscale, &pick(scale_col), "adaLN d scale");
-        let c = ctx();
-        let xt = c.upload_f32(&[rows, d], &x).unwrap();
-        let mt = c.upload_f32(&[groups, cols], &modv).unwrap();
-        let dyt = c.upload_f32(&[rows, d], &dy).unwrap();
-        let dmt = c
-            .upload_f32(&[groups, cols], &vec![0.0; groups * cols])
+        with_each_reduction(|| {
+            // 3 groups of 5 rows, modulation rows of 200 columns with shift at 17, scale at 80
+            let (groups, group, d, cols, shift_col, scale_col) = (3, 5, 61, 200, 17, 80);
+            let rows = groups * group;
+            let mut r = rng(77);
+            let x = rand_vec(&mut r, rows * d, 2.0);
+            let modv = rand_vec(&mut r, groups * cols, 0.7);
+            let dy = rand_vec(&mut r, rows * d, 1.0);
+            let eps = 1e-6;
+            let (dx, dshift, dscale) =
+                cpu::modulated_layer_norm_backward(&x, d, &modv, cols, group, scale_col, eps, &dy);
+            // finite differences through the forward twin's f64 formula
+            let fwd = |xv: &[f64], mv: &[f64]| -> f64 {
+                let n = norm64(xv, d, NormKind::LayerNormPlain, &[], &[], eps as f64);
+                n.iter()
+                    .enumerate()
+                    .map(|(i, v)| {
+                        let (rr, j) = (i / d, i % d);
+                        let g = rr / group;
+                        let y =
+                            v * (1.0 + mv[g * cols + scale_col + j]) + mv[g * cols + shift_col + j];
+                        y * dy[i] as f64
+                    })
+                    .sum()
+            };
+            let (x64, m64) = (f64s(&x), f64s(&modv));
+            assert_matches_numeric(
+                &f64s(&dx),
+                &numeric_grad(&x64, |v| fwd(v, &m64)),
+                "adaLN dx",
+            );
+            let dm = numeric_grad(&m64, |v| fwd(&x64, v));
+            let pick = |col: usize| -> Vec<f64> {
+                (0..groups * d)
+                    .map(|e| dm[(e / d) * cols + col + e % d])
+                    .collect()
+            };
+            assert_matches_numeric(&dshift, &pick(shift_col), "adaLN d shift");
+            assert_matches_numeric(&dscale, &pick(scale_col), "adaLN d scale");
+            let c = ctx();
+            let xt = c.upload_f32(&[rows, d], &x).unwrap();
+            let mt = c.upload_f32(&[groups, cols], &modv).unwrap();
+            let dyt = c.upload_f32(&[rows, d], &dy).unwrap();
+            let dmt = c
+                .upload_f32(&[groups, cols], &vec![0.0; groups * cols])
+                .unwrap();
+            let mut rec = c.recorder("adaln backward");
+            let dxt = ops::modulated_layer_norm_backward(
+                &mut rec,
+                &xt,
+                ModRows::contiguous(&mt),
+                group,
+                shift_col,
+                scale_col,
+                eps,
+                &dyt,
+                ModRows::contiguous(&dmt),
+            )
             .unwrap();
-        let mut rec = c.recorder("adaln backward");
-        let dxt = ops::modulated_layer_norm_backward(
-            &mut rec,
-            &xt,
-            ModRows::contiguous(&mt),
-            group,
-            shift_col,
-            scale_col,
-            eps,
-            &dyt,
-            ModRows::contiguous(&dmt),
-        )
-        .unwrap();
-        rec.submit();
-        assert_close(&read(&dxt), &dx, TOL, "adaLN dx");
-        let got = read(&dmt);
-        let cols_of = |col: usize| -> Vec<f32> {
-            (0..groups * d)
-                .map(|e| got[(e / d) * cols + col + e % d])
-                .collect()
-        };
-        assert_close(&cols_of(shift_col), &f32s(&dshift), TOL, "adaLN d shift");
-        assert_close(&cols_of(scale_col), &f32s(&dscale), TOL, "adaLN d scale");
-        // nothing else of the modulation gradient is touched
-        assert!(got.iter().enumerate().all(|(i, v)| {
-            let c = i % cols;
-            (shift_col..shift_col + d).contains(&c)
-                || (scale_col..scale_col + d).contains(&c)
-                || *v == 0.0
-        }));
+            rec.submit();
+            assert_close(&read(&dxt), &dx, TOL, "adaLN dx");
+            let got = read(&dmt);
+            let cols_of = |col: usize| -> Vec<f32> {
+                (0..groups * d)
+                    .map(|e| got[(e / d) * cols + col + e % d])
+                    .collect()
+            };
+            assert_close(&cols_of(shift_col), &f32s(&dshift), TOL, "adaLN d shift");
+            assert_close(&cols_of(scale_col), &f32s(&dscale), TOL, "adaLN d scale");
+            // nothing else of the modulation gradient is touched
+            assert!(got.iter().enumerate().all(|(i, v)| {
+                let c = i % cols;
+                (shift_col..shift_col + d).contains(&c)
+                    || (scale_col..scale_col + d).contains(&c)
+                    || *v == 0.0
+            }));
+        })
     });
 }
 
@@ -836,132 +843,140 @@ fn attention_backward_into_fused_qkv_and_shared_memory() {
 #[test]
 fn softmax_backward_matches() {
     on_each_adapter(|| {
-        let (rows, d) = (9, 131);
-        let mut r = rng(12);
-        let x = rand_vec(&mut r, rows * d, 3.0);
-        let dy = rand_vec(&mut r, rows * d, 1.0);
-        let y = cpu::softmax(&x, d, 0.7);
-        let want = cpu::softmax_backward(&y, &dy, d, 0.7);
-        let softmax64 = |v: &[f64]| -> Vec<f64> {
-            v.chunks_exact(d)
-                .flat_map(|row| {
-                    let mx = row.iter().cloned().fold(f64::MIN, f64::max);
-                    let e: Vec<f64> = row.iter().map(|a| (0.7 * (a - mx)).exp()).collect();
-                    let z: f64 = e.iter().sum();
-                    e.into_iter().map(move |a| a / z)
-                })
-                .collect()
-        };
-        let fd = numeric_grad(&f64s(&x[..d]), |v| dot(&softmax64(v), &dy[..d]));
-        assert_matches_numeric(&f64s(&want[..d]), &fd, "softmax row 0");
-        let c = ctx();
-        let (yt, dyt) = (
-            c.upload_f32(&[rows, d], &y).unwrap(),
-            c.upload_f32(&[rows, d], &dy).unwrap(),
-        );
-        let mut rec = c.recorder("softmax backward");
-        let dx = ops::softmax_backward(&mut rec, &yt, &dyt, 0.7).unwrap();
-        rec.submit();
-        assert_close(&read(&dx), &want, TOL, "softmax backward");
+        with_each_reduction(|| {
+            let (rows, d) = (9, 131);
+            let mut r = rng(12);
+            let x = rand_vec(&mut r, rows * d, 3.0);
+            let dy = rand_vec(&mut r, rows * d, 1.0);
+            let y = cpu::softmax(&x, d, 0.7);
+            let want = cpu::softmax_backward(&y, &dy, d, 0.7);
+            let softmax64 = |v: &[f64]| -> Vec<f64> {
+                v.chunks_exact(d)
+                    .flat_map(|row| {
+                        let mx = row.iter().cloned().fold(f64::MIN, f64::max);
+                        let e: Vec<f64> = row.iter().map(|a| (0.7 * (a - mx)).exp()).collect();
+                        let z: f64 = e.iter().sum();
+                        e.into_iter().map(move |a| a / z)
+                    })
+                    .collect()
+            };
+            let fd = numeric_grad(&f64s(&x[..d]), |v| dot(&softmax64(v), &dy[..d]));
+            assert_matches_numeric(&f64s(&want[..d]), &fd, "softmax row 0");
+            let c = ctx();
+            let (yt, dyt) = (
+                c.upload_f32(&[rows, d], &y).unwrap(),
+                c.upload_f32(&[rows, d], &dy).unwrap(),
+            );
+            let mut rec = c.recorder("softmax backward");
+            let dx = ops::softmax_backward(&mut rec, &yt, &dyt, 0.7).unwrap();
+            rec.submit();
+            assert_close(&read(&dx), &want, TOL, "softmax backward");
+        })
     });
 }
 
 #[test]
 fn weighted_mse_loss_and_gradient() {
     on_each_adapter(|| {
-        let n = 3 * 16 * 7 + 5;
-        let mut r = rng(13);
-        let v = rand_vec(&mut r, n, 2.0);
-        let u = rand_vec(&mut r, n, 2.0);
-        let w: Vec<f32> = (0..n)
-            .map(|i| if i % 11 == 3 { 0.0 } else { 1.0 })
-            .collect();
-        let denom: f64 = w.iter().map(|x| *x as f64).sum();
-        let (loss, dv) = cpu::mse_weighted(&v, &u, &w, denom);
-        let f = |x: &[f64]| -> f64 {
-            x.iter()
-                .zip(&u)
-                .zip(&w)
-                .map(|((a, b), c)| *c as f64 * (a - *b as f64).powi(2))
-                .sum::<f64>()
-                / denom
-        };
-        assert_matches_numeric(&f64s(&dv), &numeric_grad(&f64s(&v), f), "mse");
-        let c = ctx();
-        let up = |x: &[f32]| c.upload_f32(&[n], x).unwrap();
-        let mut rec = c.recorder("mse");
-        let (lt, dvt) = ops::mse_weighted(&mut rec, &up(&v), &up(&u), &up(&w), denom).unwrap();
-        rec.submit();
-        assert_close(&read(&lt), &[loss as f32], 1e-5, "loss");
-        assert_close(&read(&dvt), &dv, 1e-5, "dv");
+        with_each_reduction(|| {
+            let n = 3 * 16 * 7 + 5;
+            let mut r = rng(13);
+            let v = rand_vec(&mut r, n, 2.0);
+            let u = rand_vec(&mut r, n, 2.0);
+            let w: Vec<f32> = (0..n)
+                .map(|i| if i % 11 == 3 { 0.0 } else { 1.0 })
+                .collect();
+            let denom: f64 = w.iter().map(|x| *x as f64).sum();
+            let (loss, dv) = cpu::mse_weighted(&v, &u, &w, denom);
+            let f = |x: &[f64]| -> f64 {
+                x.iter()
+                    .zip(&u)
+                    .zip(&w)
+                    .map(|((a, b), c)| *c as f64 * (a - *b as f64).powi(2))
+                    .sum::<f64>()
+                    / denom
+            };
+            assert_matches_numeric(&f64s(&dv), &numeric_grad(&f64s(&v), f), "mse");
+            let c = ctx();
+            let up = |x: &[f32]| c.upload_f32(&[n], x).unwrap();
+            let mut rec = c.recorder("mse");
+            let (lt, dvt) = ops::mse_weighted(&mut rec, &up(&v), &up(&u), &up(&w), denom).unwrap();
+            rec.submit();
+            assert_close(&read(&lt), &[loss as f32], 1e-5, "loss");
+            assert_close(&read(&dvt), &dv, 1e-5, "dv");
+        })
     });
 }
 
 #[test]
 fn clipped_adamw_steps_match_torch_semantics() {
     on_each_adapter(|| {
-        let opt = ops::optim::AdamW {
-            beta1: 0.9,
-            beta2: 0.95,
-            eps: 1e-8,
-            weight_decay: 0.01,
-        };
-        let sizes = [5usize, 2049, 1];
-        let mut r = rng(14);
-        let params: Vec<Vec<f32>> = sizes.iter().map(|&n| rand_vec(&mut r, n, 1.0)).collect();
-        let c = ctx();
-        let pt: Vec<_> = params
-            .iter()
-            .map(|p| c.upload_f32(&[p.len()], p).unwrap())
-            .collect();
-        let zeros = |n: usize| c.upload_f32(&[n], &vec![0.0; n]).unwrap();
-        let (mt, vt): (Vec<_>, Vec<_>) = sizes.iter().map(|&n| (zeros(n), zeros(n))).unzip();
-        let mut p64: Vec<Vec<f64>> = params.iter().map(|p| f64s(p)).collect();
-        let mut m64: Vec<Vec<f64>> = sizes.iter().map(|&n| vec![0.0; n]).collect();
-        let mut v64 = m64.clone();
-        for step in 1..=4u64 {
-            let grads: Vec<Vec<f32>> = sizes.iter().map(|&n| rand_vec(&mut r, n, 3.0)).collect();
-            let gt: Vec<_> = grads
+        with_each_reduction(|| {
+            let opt = ops::optim::AdamW {
+                beta1: 0.9,
+                beta2: 0.95,
+                eps: 1e-8,
+                weight_decay: 0.01,
+            };
+            let sizes = [5usize, 2049, 1];
+            let mut r = rng(14);
+            let params: Vec<Vec<f32>> = sizes.iter().map(|&n| rand_vec(&mut r, n, 1.0)).collect();
+            let c = ctx();
+            let pt: Vec<_> = params
                 .iter()
-                .map(|g| c.upload_f32(&[g.len()], g).unwrap())
+                .map(|p| c.upload_f32(&[p.len()], p).unwrap())
                 .collect();
-            let lr = 1e-2 / step as f32;
-            let mut rec = c.recorder("adamw");
-            let refs: Vec<&engine::Tensor> = gt.iter().collect();
-            let coef = ops::optim::clip_factor(&mut rec, &refs, 10.0).unwrap();
-            for i in 0..sizes.len() {
-                ops::optim::adamw_step(
-                    &mut rec, &pt[i], &gt[i], &mt[i], &vt[i], &coef, &opt, lr, step,
-                )
-                .unwrap();
-            }
-            rec.submit();
-            let gs: Vec<&[f32]> = grads.iter().map(|g| g.as_slice()).collect();
-            let (norm, factor) = cpu::clip_factor(&gs, 10.0);
-            assert!(factor < 1.0, "the clip is exercised (norm {norm})");
-            let got = read(&coef);
-            assert!(
-                (got[0] as f64 - norm).abs() < 1e-4 * norm && (got[1] as f64 - factor).abs() < 1e-5
-            );
-            for i in 0..sizes.len() {
-                cpu::adamw_step(
-                    &mut p64[i],
-                    &grads[i],
-                    &mut m64[i],
-                    &mut v64[i],
-                    factor,
-                    &opt,
-                    lr as f64,
-                    step,
+            let zeros = |n: usize| c.upload_f32(&[n], &vec![0.0; n]).unwrap();
+            let (mt, vt): (Vec<_>, Vec<_>) = sizes.iter().map(|&n| (zeros(n), zeros(n))).unzip();
+            let mut p64: Vec<Vec<f64>> = params.iter().map(|p| f64s(p)).collect();
+            let mut m64: Vec<Vec<f64>> = sizes.iter().map(|&n| vec![0.0; n]).collect();
+            let mut v64 = m64.clone();
+            for step in 1..=4u64 {
+                let grads: Vec<Vec<f32>> =
+                    sizes.iter().map(|&n| rand_vec(&mut r, n, 3.0)).collect();
+                let gt: Vec<_> = grads
+                    .iter()
+                    .map(|g| c.upload_f32(&[g.len()], g).unwrap())
+                    .collect();
+                let lr = 1e-2 / step as f32;
+                let mut rec = c.recorder("adamw");
+                let refs: Vec<&engine::Tensor> = gt.iter().collect();
+                let coef = ops::optim::clip_factor(&mut rec, &refs, 10.0).unwrap();
+                for i in 0..sizes.len() {
+                    ops::optim::adamw_step(
+                        &mut rec, &pt[i], &gt[i], &mt[i], &vt[i], &coef, &opt, lr, step,
+                    )
+                    .unwrap();
+                }
+                rec.submit();
+                let gs: Vec<&[f32]> = grads.iter().map(|g| g.as_slice()).collect();
+                let (norm, factor) = cpu::clip_factor(&gs, 10.0);
+                assert!(factor < 1.0, "the clip is exercised (norm {norm})");
+                let got = read(&coef);
+                assert!(
+                    (got[0] as f64 - norm).abs() < 1e-4 * norm
+                        && (got[1] as f64 - factor).abs() < 1e-5
                 );
-                assert_close(
-                    &read(&pt[i]),
-                    &f32s(&p64[i]),
-                    1e-5,
-                    &format!("param {i} after step {step}"),
-                );
+                for i in 0..sizes.len() {
+                    cpu::adamw_step(
+                        &mut p64[i],
+                        &grads[i],
+                        &mut m64[i],
+                        &mut v64[i],
+                        factor,
+                        &opt,
+                        lr as f64,
+                        step,
+                    );
+                    assert_close(
+                        &read(&pt[i]),
+                        &f32s(&p64[i]),
+                        1e-5,
+                        &format!("param {i} after step {step}"),
+                    );
+                }
             }
-        }
+        })
     });
 }
 

@@ -27,6 +27,13 @@ fn runs_on_the_expected_backend() {
     let want = std::env::var("PARAVLA_EXPECT_BACKEND").unwrap_or_else(|_| "vulkan".into());
     let got = format!("{:?}", ctx().backend()).to_lowercase();
     assert_eq!(got, want, "adapter {:?}", ctx().adapter_info().name);
+    // lavapipe's Vulkan driver has subgroups: CI tests the subgroup reductions on it
+    if got == "vulkan" && ctx().adapter_info().name.contains("llvmpipe") {
+        assert!(
+            ctx().features().contains(wgpu::Features::SUBGROUP),
+            "lavapipe (Vulkan) without subgroups"
+        );
+    }
 }
 
 fn linear_case(m: usize, n: usize, k: usize, act: Activation, seed: u64) {
@@ -687,110 +694,116 @@ fn attention_reads_fused_qkv_columns() {
 #[test]
 fn norms_match_reference() {
     on_each_adapter(|| {
-        let c = ctx();
-        let kinds = [
-            NormKind::LayerNorm,
-            NormKind::T5Rms,
-            NormKind::GemmaRms,
-            NormKind::LayerNormPlain,
-        ];
-        let mut seed = 30;
-        for &(rows, d) in &[(1, 1), (7, 65), (65, 257), (3, 1024), (257, 7)] {
-            for kind in kinds {
-                seed += 1;
-                let mut r = rng(seed);
-                // offset rows so the mean matters
-                let x: Vec<f32> = rand_vec(&mut r, rows * d, 2.0)
-                    .iter()
-                    .map(|v| v + 0.7)
-                    .collect();
-                let w = rand_vec(&mut r, d, 1.5);
-                let b = rand_vec(&mut r, d, 0.5);
-                let (xt, wt, bt) = (
-                    c.upload_f32(&[rows, d], &x).unwrap(),
-                    c.upload_f32(&[d], &w).unwrap(),
-                    c.upload_f32(&[d], &b).unwrap(),
-                );
-                let y = poisoned(&[rows, d]);
-                let mut rec = c.recorder("norm");
-                ops::norm_into(&mut rec, &xt, kind, Some(&wt), Some(&bt), 1e-6, &y).unwrap();
-                rec.submit();
-                let want = cpu::norm(&x, d, kind, Some(&w), Some(&b), 1e-6);
-                assert_close(&read(&y), &want, TOL, &format!("{kind:?} {rows}x{d}"));
+        with_each_reduction(|| {
+            let c = ctx();
+            let kinds = [
+                NormKind::LayerNorm,
+                NormKind::T5Rms,
+                NormKind::GemmaRms,
+                NormKind::LayerNormPlain,
+            ];
+            let mut seed = 30;
+            for &(rows, d) in &[(1, 1), (7, 65), (65, 257), (3, 1024), (257, 7)] {
+                for kind in kinds {
+                    seed += 1;
+                    let mut r = rng(seed);
+                    // offset rows so the mean matters
+                    let x: Vec<f32> = rand_vec(&mut r, rows * d, 2.0)
+                        .iter()
+                        .map(|v| v + 0.7)
+                        .collect();
+                    let w = rand_vec(&mut r, d, 1.5);
+                    let b = rand_vec(&mut r, d, 0.5);
+                    let (xt, wt, bt) = (
+                        c.upload_f32(&[rows, d], &x).unwrap(),
+                        c.upload_f32(&[d], &w).unwrap(),
+                        c.upload_f32(&[d], &b).unwrap(),
+                    );
+                    let y = poisoned(&[rows, d]);
+                    let mut rec = c.recorder("norm");
+                    ops::norm_into(&mut rec, &xt, kind, Some(&wt), Some(&bt), 1e-6, &y).unwrap();
+                    rec.submit();
+                    let want = cpu::norm(&x, d, kind, Some(&w), Some(&b), 1e-6);
+                    assert_close(&read(&y), &want, TOL, &format!("{kind:?} {rows}x{d}"));
+                }
             }
-        }
-        // bf16 norm weights
-        let mut r = rng(39);
-        let (rows, d) = (7, 65);
-        let x = rand_vec(&mut r, rows * d, 2.0);
-        let w = rand_vec(&mut r, d, 1.5);
-        let b = rand_vec(&mut r, d, 0.5);
-        let (wt, wd) = to_half(DType::BF16, &w);
-        let (bt, bd) = to_half(DType::BF16, &b);
-        let xt = c.upload_f32(&[rows, d], &x).unwrap();
-        let y = poisoned(&[rows, d]);
-        let mut rec = c.recorder("norm bf16");
-        ops::norm_into(
-            &mut rec,
-            &xt,
-            NormKind::LayerNorm,
-            Some(&wt),
-            Some(&bt),
-            1e-5,
-            &y,
-        )
-        .unwrap();
-        rec.submit();
-        assert_close(
-            &read(&y),
-            &cpu::norm(&x, d, NormKind::LayerNorm, Some(&wd), Some(&bd), 1e-5),
-            TOL,
-            "bf16 LayerNorm",
-        );
+            // bf16 norm weights
+            let mut r = rng(39);
+            let (rows, d) = (7, 65);
+            let x = rand_vec(&mut r, rows * d, 2.0);
+            let w = rand_vec(&mut r, d, 1.5);
+            let b = rand_vec(&mut r, d, 0.5);
+            let (wt, wd) = to_half(DType::BF16, &w);
+            let (bt, bd) = to_half(DType::BF16, &b);
+            let xt = c.upload_f32(&[rows, d], &x).unwrap();
+            let y = poisoned(&[rows, d]);
+            let mut rec = c.recorder("norm bf16");
+            ops::norm_into(
+                &mut rec,
+                &xt,
+                NormKind::LayerNorm,
+                Some(&wt),
+                Some(&bt),
+                1e-5,
+                &y,
+            )
+            .unwrap();
+            rec.submit();
+            assert_close(
+                &read(&y),
+                &cpu::norm(&x, d, NormKind::LayerNorm, Some(&wd), Some(&bd), 1e-5),
+                TOL,
+                "bf16 LayerNorm",
+            );
+        })
     });
 }
 
 #[test]
 fn row_kernels_launch_more_than_65535_workgroups() {
     on_each_adapter(|| {
-        // 70,001 rows: one workgroup per row needs the 2-D workgroup grid.
-        let (rows, d) = (70_001, 3);
-        let mut r = rng(40);
-        let c = ctx();
-        let x = rand_vec(&mut r, rows * d, 3.0);
-        let xt = c.upload_f32(&[rows, d], &x).unwrap();
-        let y = poisoned(&[rows, d]);
-        let mut rec = c.recorder("softmax rows");
-        ops::softmax_into(&mut rec, &xt, 1.0, &y).unwrap();
-        rec.submit();
-        assert_close(
-            &read(&y),
-            &cpu::softmax(&x, d, 1.0),
-            TOL,
-            "softmax 70001 rows",
-        );
+        with_each_reduction(|| {
+            // 70,001 rows: one workgroup per row needs the 2-D workgroup grid.
+            let (rows, d) = (70_001, 3);
+            let mut r = rng(40);
+            let c = ctx();
+            let x = rand_vec(&mut r, rows * d, 3.0);
+            let xt = c.upload_f32(&[rows, d], &x).unwrap();
+            let y = poisoned(&[rows, d]);
+            let mut rec = c.recorder("softmax rows");
+            ops::softmax_into(&mut rec, &xt, 1.0, &y).unwrap();
+            rec.submit();
+            assert_close(
+                &read(&y),
+                &cpu::softmax(&x, d, 1.0),
+                TOL,
+                "softmax 70001 rows",
+            );
+        })
     });
 }
 
 #[test]
 fn softmax_matches_reference() {
     on_each_adapter(|| {
-        let c = ctx();
-        for (i, &(rows, d)) in [(1, 1), (7, 65), (65, 257), (2, 1030)].iter().enumerate() {
-            let mut r = rng(50 + i as u64);
-            let x = rand_vec(&mut r, rows * d, 8.0);
-            let xt = c.upload_f32(&[rows, d], &x).unwrap();
-            let y = poisoned(&[rows, d]);
-            let mut rec = c.recorder("softmax");
-            ops::softmax_into(&mut rec, &xt, 0.5, &y).unwrap();
-            rec.submit();
-            assert_close(
-                &read(&y),
-                &cpu::softmax(&x, d, 0.5),
-                TOL,
-                &format!("softmax {rows}x{d}"),
-            );
-        }
+        with_each_reduction(|| {
+            let c = ctx();
+            for (i, &(rows, d)) in [(1, 1), (7, 65), (65, 257), (2, 1030)].iter().enumerate() {
+                let mut r = rng(50 + i as u64);
+                let x = rand_vec(&mut r, rows * d, 8.0);
+                let xt = c.upload_f32(&[rows, d], &x).unwrap();
+                let y = poisoned(&[rows, d]);
+                let mut rec = c.recorder("softmax");
+                ops::softmax_into(&mut rec, &xt, 0.5, &y).unwrap();
+                rec.submit();
+                assert_close(
+                    &read(&y),
+                    &cpu::softmax(&x, d, 0.5),
+                    TOL,
+                    &format!("softmax {rows}x{d}"),
+                );
+            }
+        })
     });
 }
 
@@ -1074,53 +1087,62 @@ fn resample_normalize_matches_reference_on_odd_shapes() {
 #[test]
 fn modulated_layer_norm_matches_reference() {
     on_each_adapter(|| {
-        let c = ctx();
-        for (i, &(groups, group, d)) in [(1, 1, 1), (3, 16, 65), (2, 7, 257), (5, 1, 384)]
-            .iter()
-            .enumerate()
-        {
-            let mut r = rng(400 + i as u64);
-            let rows = groups * group;
-            let x: Vec<f32> = rand_vec(&mut r, rows * d, 2.0)
+        with_each_reduction(|| {
+            let c = ctx();
+            for (i, &(groups, group, d)) in [(1, 1, 1), (3, 16, 65), (2, 7, 257), (5, 1, 384)]
                 .iter()
-                .map(|v| v + 0.3)
-                .collect();
-            // modulation rows as a batched conditioning GEMM writes them: [.., shift, scale, gate, ..]
-            let cols = 4 * d + 3;
-            let m = rand_vec(&mut r, groups * cols, 0.8);
-            let (xt, mt) = (
-                c.upload_f32(&[rows, d], &x).unwrap(),
-                c.upload_f32(&[groups, cols], &m).unwrap(),
-            );
-            let mut rec = c.recorder("adaln");
-            let y = ops::modulated_layer_norm(
+                .enumerate()
+            {
+                let mut r = rng(400 + i as u64);
+                let rows = groups * group;
+                let x: Vec<f32> = rand_vec(&mut r, rows * d, 2.0)
+                    .iter()
+                    .map(|v| v + 0.3)
+                    .collect();
+                // modulation rows as a batched conditioning GEMM writes them: [.., shift, scale, gate, ..]
+                let cols = 4 * d + 3;
+                let m = rand_vec(&mut r, groups * cols, 0.8);
+                let (xt, mt) = (
+                    c.upload_f32(&[rows, d], &x).unwrap(),
+                    c.upload_f32(&[groups, cols], &m).unwrap(),
+                );
+                let mut rec = c.recorder("adaln");
+                let y = ops::modulated_layer_norm(
+                    &mut rec,
+                    &xt,
+                    ModRows::contiguous(&mt),
+                    group,
+                    3 + d,
+                    3 + 2 * d,
+                    1e-6,
+                )
+                .unwrap();
+                rec.submit();
+                let want =
+                    cpu::modulated_layer_norm(&x, d, &m, cols, group, 3 + d, 3 + 2 * d, 1e-6);
+                assert_close(
+                    &read(&y),
+                    &want,
+                    TOL,
+                    &format!("adaLN {groups}x{group}x{d}"),
+                );
+            }
+            let xt = c.upload_f32(&[6, 4], &[1.0; 24]).unwrap();
+            let mt = c.upload_f32(&[2, 8], &[0.5; 16]).unwrap();
+            let mut rec = c.recorder("adaln err");
+            assert!(ops::modulated_layer_norm(
                 &mut rec,
                 &xt,
                 ModRows::contiguous(&mt),
-                group,
-                3 + d,
-                3 + 2 * d,
-                1e-6,
+                4,
+                0,
+                4,
+                1e-6
             )
-            .unwrap();
-            rec.submit();
-            let want = cpu::modulated_layer_norm(&x, d, &m, cols, group, 3 + d, 3 + 2 * d, 1e-6);
-            assert_close(
-                &read(&y),
-                &want,
-                TOL,
-                &format!("adaLN {groups}x{group}x{d}"),
-            );
-        }
-        let xt = c.upload_f32(&[6, 4], &[1.0; 24]).unwrap();
-        let mt = c.upload_f32(&[2, 8], &[0.5; 16]).unwrap();
-        let mut rec = c.recorder("adaln err");
-        assert!(
-            ops::modulated_layer_norm(&mut rec, &xt, ModRows::contiguous(&mt), 4, 0, 4, 1e-6)
-                .unwrap_err()
-                .to_string()
-                .contains("whole groups")
-        );
+            .unwrap_err()
+            .to_string()
+            .contains("whole groups"));
+        })
     });
 }
 
@@ -1202,41 +1224,43 @@ fn matmul_gate_rows_per_group() {
 #[test]
 fn modulated_layer_norm_reads_strided_rows() {
     on_each_adapter(|| {
-        // the modulation rows of integration step s inside a (G, steps, width) tensor
-        let c = ctx();
-        let (groups, group, d, steps, s) = (3, 16, 65, 5, 3);
-        let width = 3 * d + 1;
-        let mut r = rng(510);
-        let x = rand_vec(&mut r, groups * group * d, 2.0);
-        let m = rand_vec(&mut r, groups * steps * width, 0.8);
-        let (xt, mt) = (
-            c.upload_f32(&[groups * group, d], &x).unwrap(),
-            c.upload_f32(&[groups, steps, width], &m).unwrap(),
-        );
-        let rows = ModRows {
-            tensor: &mt,
-            offset: s * width,
-            row_stride: steps * width,
-        };
-        let mut rec = c.recorder("adaln strided");
-        let y = ops::modulated_layer_norm(&mut rec, &xt, rows, group, 1, 1 + d, 1e-6).unwrap();
-        rec.submit();
-        let picked: Vec<f32> = (0..groups)
-            .flat_map(|g| m[(g * steps + s) * width..(g * steps + s + 1) * width].to_vec())
-            .collect();
-        let want = cpu::modulated_layer_norm(&x, d, &picked, width, group, 1, 1 + d, 1e-6);
-        assert_close(&read(&y), &want, TOL, "adaLN strided rows");
-        let mut rec = c.recorder("adaln strided err");
-        let past = ModRows {
-            offset: (s + 2) * width,
-            ..rows
-        };
-        assert!(
-            ops::modulated_layer_norm(&mut rec, &xt, past, group, 1, 1 + d, 1e-6)
-                .unwrap_err()
-                .to_string()
-                .contains("does not hold")
-        );
+        with_each_reduction(|| {
+            // the modulation rows of integration step s inside a (G, steps, width) tensor
+            let c = ctx();
+            let (groups, group, d, steps, s) = (3, 16, 65, 5, 3);
+            let width = 3 * d + 1;
+            let mut r = rng(510);
+            let x = rand_vec(&mut r, groups * group * d, 2.0);
+            let m = rand_vec(&mut r, groups * steps * width, 0.8);
+            let (xt, mt) = (
+                c.upload_f32(&[groups * group, d], &x).unwrap(),
+                c.upload_f32(&[groups, steps, width], &m).unwrap(),
+            );
+            let rows = ModRows {
+                tensor: &mt,
+                offset: s * width,
+                row_stride: steps * width,
+            };
+            let mut rec = c.recorder("adaln strided");
+            let y = ops::modulated_layer_norm(&mut rec, &xt, rows, group, 1, 1 + d, 1e-6).unwrap();
+            rec.submit();
+            let picked: Vec<f32> = (0..groups)
+                .flat_map(|g| m[(g * steps + s) * width..(g * steps + s + 1) * width].to_vec())
+                .collect();
+            let want = cpu::modulated_layer_norm(&x, d, &picked, width, group, 1, 1 + d, 1e-6);
+            assert_close(&read(&y), &want, TOL, "adaLN strided rows");
+            let mut rec = c.recorder("adaln strided err");
+            let past = ModRows {
+                offset: (s + 2) * width,
+                ..rows
+            };
+            assert!(
+                ops::modulated_layer_norm(&mut rec, &xt, past, group, 1, 1 + d, 1e-6)
+                    .unwrap_err()
+                    .to_string()
+                    .contains("does not hold")
+            );
+        })
     });
 }
 

@@ -234,7 +234,8 @@ fn text_feature_removal_is_exact_and_scoped() {
 #[test]
 fn the_gpu_defaults_give_the_same_policy() {
     // the whole policy on a GPU's choices (norms in the GEMMs, attention tiles, fused attention
-    // sub-layers) and then also with f16 weight matrices, against the CPU adapters' choices:
+    // sub-layers, subgroup reductions where the adapter has subgroups) and then also with f16
+    // weight matrices, against the CPU adapters' choices:
     // the same chunks to f32 rounding (f16's bound with f16 matrices), fewer dispatches, the
     // same shapes through the T5/DINOv2/expert chain
     testkit::on_each_adapter(|| {
@@ -249,6 +250,7 @@ fn the_gpu_defaults_give_the_same_policy() {
         gpu.set_norm_prologue(true);
         gpu.set_row_attention(false);
         gpu.set_fused_sublayers(true);
+        let subgroups = gpu.set_subgroup_reductions(true);
         let mut f = ParaVla::load(&gpu, &dir).unwrap();
         let got = f.chunks(&batch).unwrap();
         let n_gpu = f.last_dispatches;
@@ -266,7 +268,7 @@ fn the_gpu_defaults_give_the_same_policy() {
                 .fold(0f64, |m, (a, b)| m.max((a - b).abs()))
         };
         println!(
-            "GPU defaults: max |Δ| {:.2e}, with f16 matrices {:.2e}, of {scale:.3}; dispatches {n_gpu} vs {n_ctx}",
+            "GPU defaults (subgroup reductions: {subgroups}): max |Δ| {:.2e}, with f16 matrices {:.2e}, of {scale:.3}; dispatches {n_gpu} vs {n_ctx}",
             err(&g),
             err(&hf)
         );

@@ -59,6 +59,8 @@ pub fn adapters() -> &'static [Context] {
 
 thread_local! {
     static CURRENT: Cell<usize> = const { Cell::new(0) };
+    /// The context [`ctx`] returns instead of the adapter's, inside [`with_each_reduction`].
+    static OVERRIDE: Cell<Option<&'static Context>> = const { Cell::new(None) };
 }
 
 /// A new context on `c`'s adapter and backend (named as `adapters` parses it), weights as
@@ -85,9 +87,10 @@ pub fn fresh_ctx() -> Context {
 }
 
 /// A second context on the running test's adapter with a GPU's kernel choices (the norm
-/// prologue fused into the GEMMs, key-parallel attention tiles, fused attention sub-layers)
-/// where the adapter is a CPU one, so both sets of paths are tested on every adapter. Weights
-/// as stored (the f16 storage has its own test).
+/// prologue fused into the GEMMs, key-parallel attention tiles, fused attention sub-layers,
+/// subgroup reductions where the adapter has subgroups) where the adapter is a CPU one, so
+/// both sets of paths are tested on every adapter. Weights as stored (the f16 storage has its
+/// own test).
 pub fn gpu_defaults_ctx() -> &'static Context {
     static GPU_DEFAULTS: OnceLock<Vec<Context>> = OnceLock::new();
     let all = GPU_DEFAULTS.get_or_init(|| {
@@ -98,6 +101,7 @@ pub fn gpu_defaults_ctx() -> &'static Context {
                 f.set_norm_prologue(true);
                 f.set_row_attention(false);
                 f.set_fused_sublayers(true);
+                f.set_subgroup_reductions(true);
                 f
             })
             .collect()
@@ -106,9 +110,63 @@ pub fn gpu_defaults_ctx() -> &'static Context {
 }
 
 /// The context of the adapter the running test is on (the first selected one outside
-/// [`on_each_adapter`]).
+/// [`on_each_adapter`]; inside [`with_each_reduction`], the reduction variant's).
 pub fn ctx() -> &'static Context {
-    &adapters()[CURRENT.with(Cell::get)]
+    OVERRIDE
+        .with(Cell::get)
+        .unwrap_or(&adapters()[CURRENT.with(Cell::get)])
+}
+
+/// Per adapter: a context whose workgroup reductions are the barrier tree, and one whose are
+/// subgroup operations (None where the adapter lacks subgroups). The adapter's own context
+/// serves whichever it already uses.
+fn reduction_ctxs() -> &'static [(Context, Option<Context>)] {
+    static ALL: OnceLock<Vec<(Context, Option<Context>)>> = OnceLock::new();
+    ALL.get_or_init(|| {
+        adapters()
+            .iter()
+            .map(|c| {
+                let other = |on: bool| {
+                    let f = context_like(c);
+                    (f.set_subgroup_reductions(on) == on).then_some(f)
+                };
+                if c.subgroup_reductions() {
+                    (
+                        other(false).expect("the tree is always there"),
+                        Some(c.clone()),
+                    )
+                } else {
+                    (c.clone(), other(true))
+                }
+            })
+            .collect()
+    })
+}
+
+/// Runs `body` with [`ctx`] on a context whose workgroup reductions (norms, softmax, losses,
+/// the gradient norm) are the barrier tree, then again on one whose are subgroup operations
+/// where the adapter has them; a failure names the variant.
+pub fn with_each_reduction(body: impl Fn()) {
+    let (tree, subgroups): &'static (Context, Option<Context>) =
+        &reduction_ctxs()[CURRENT.with(Cell::get)];
+    let mut variants = vec![("workgroup tree", tree)];
+    match subgroups {
+        Some(c) => variants.push(("subgroup operations", c)),
+        None => println!("   (no subgroups on this adapter: the tree only)"),
+    }
+    for (what, c) in variants {
+        OVERRIDE.with(|o| o.set(Some(c)));
+        let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(&body));
+        OVERRIDE.with(|o| o.set(None));
+        if let Err(e) = r {
+            let msg = e
+                .downcast_ref::<String>()
+                .cloned()
+                .or_else(|| e.downcast_ref::<&str>().map(|s| s.to_string()))
+                .unwrap_or_default();
+            panic!("reductions by {what}: {msg}");
+        }
+    }
 }
 
 /// Runs `body` once on every selected adapter ([`ctx`] returns that adapter's context); a
