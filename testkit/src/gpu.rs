@@ -156,14 +156,9 @@ pub fn with_each_reduction(body: impl Fn()) {
     }
     for (what, c) in variants {
         OVERRIDE.with(|o| o.set(Some(c)));
-        let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(&body));
+        let r = run_catching(&body);
         OVERRIDE.with(|o| o.set(None));
-        if let Err(e) = r {
-            let msg = e
-                .downcast_ref::<String>()
-                .cloned()
-                .or_else(|| e.downcast_ref::<&str>().map(|s| s.to_string()))
-                .unwrap_or_default();
+        if let Err(msg) = r {
             panic!("reductions by {what}: {msg}");
         }
     }
@@ -176,17 +171,22 @@ pub fn on_each_adapter(body: impl Fn()) {
         CURRENT.with(|cur| cur.set(i));
         let name = c.adapter_info().name.clone();
         println!("== on adapter {name} ({:?})", c.backend());
-        let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(&body));
+        let r = run_catching(&body);
         CURRENT.with(|cur| cur.set(0));
-        if let Err(e) = r {
-            let msg = e
-                .downcast_ref::<String>()
-                .cloned()
-                .or_else(|| e.downcast_ref::<&str>().map(|s| s.to_string()))
-                .unwrap_or_default();
+        if let Err(msg) = r {
             panic!("on adapter {name} ({:?}): {msg}", c.backend());
         }
     }
+}
+
+/// Runs `body`, a panic caught as its message (for a wrapper that re-panics naming its case).
+fn run_catching(body: &impl Fn()) -> Result<(), String> {
+    std::panic::catch_unwind(std::panic::AssertUnwindSafe(body)).map_err(|e| {
+        e.downcast_ref::<String>()
+            .cloned()
+            .or_else(|| e.downcast_ref::<&str>().map(|s| s.to_string()))
+            .unwrap_or_default()
+    })
 }
 
 pub fn rng(seed: u64) -> StdRng {
