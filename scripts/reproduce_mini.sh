@@ -46,6 +46,21 @@ BIN=${BIN:-./target/release/paravla}
 [ -f third_party/all-MiniLM-L6-v2/model.safetensors ] || bash scripts/setup_minilm.sh
 mkdir -p "$OUT/starts" "$OUT/demos"
 
+# again CMD...: CMD, rerun (up to 3 times in all) when a signal killed it; every stage resumes
+# where it stopped, so a crash costs only the unfinished episodes or the steps since the last
+# checkpoint (Mesa's GL rasteriser, swrast_dri.so, segfaulted once in a render thread after
+# hours of recording, 2026-12-22). Any other failure stops the recipe.
+again() {
+  local try rc=0
+  for try in 1 2 3; do
+    "$@" && return 0
+    rc=$?
+    [ "$rc" -gt 128 ] || return "$rc"
+    [ "$try" -lt 3 ] && echo "!! $1 ${2:-} killed by signal $((rc - 128)); resuming" >&2
+  done
+  return "$rc"
+}
+
 echo "== 1. sampled starts (tasks $TASKS, $STARTS each, seed $SEED)"
 for t in ${TASKS//,/ }; do
   f="$OUT/starts/task$t.json"
@@ -58,7 +73,7 @@ echo "== 2. demonstrations from them (scripted expert, ${SIZE}px)"
 commit() { "$BIN" --version | sed -n 's/.*(commit \(.*\))$/\1/p' | grep . || echo unknown; }
 [ -f "$OUT/demos/commit" ] || commit > "$OUT/demos/commit"
 for t in ${TASKS//,/ }; do
-  "$BIN" demos record --tasks "$t" --starts "$OUT/starts/task$t.json" \
+  again "$BIN" demos record --tasks "$t" --starts "$OUT/starts/task$t.json" \
     --episodes-per-task "$STARTS" --size "$SIZE" --envs "$ENVS" --out "$OUT/demos/task$t" --quiet
 done
 # one folder for training: the saved episodes of every task
@@ -87,14 +102,19 @@ train() {
       echo "[schedule]"; echo "warmup_steps = $warm"; echo "decay_steps = $STEPS"; echo "decay_lr = 1e-4"
     } > "$dir/train.toml"
   fi
-  local resume=()
-  [ -f "$dir/run/train.toml" ] && resume=(--resume)
   if [ ! -d "$dir/run/final" ]; then
     echo "== train $name ($STEPS steps, batch $BATCH)"
     [ -f "$dir/train.commit" ] || commit > "$dir/train.commit"
-    "$BIN" train --policy "$dir/init" --data "$OUT/demos/all" --config "$dir/train.toml" \
-      --steps "$STEPS" --batch "$BATCH" --out "$dir/run" --feature-cache "$OUT/features" "${resume[@]}"
+    again train_run "$dir"
   fi
+}
+
+# train_run DIR: a new run, or the resumed one where DIR/run holds a started run
+train_run() {
+  local dir=$1 resume=()
+  [ -f "$dir/run/train.toml" ] && resume=(--resume)
+  "$BIN" train --policy "$dir/init" --data "$OUT/demos/all" --config "$dir/train.toml" \
+    --steps "$STEPS" --batch "$BATCH" --out "$dir/run" --feature-cache "$OUT/features" "${resume[@]}"
 }
 
 echo "== 3. ParaVLA-mini over the frozen all-MiniLM-L6-v2"
@@ -149,12 +169,12 @@ for m in "${MODELS[@]}"; do
   name=${m%%:*}; dir=${m#*:}
   pack "$name" "$dir" "$OUT/packed/$name"
   policy="$OUT/packed/$name"
-  "$BIN" eval --suite libero-goal --trials-per-task "$TRIALS" --task "$TASKS" --policy "$policy" \
+  again "$BIN" eval --suite libero-goal --trials-per-task "$TRIALS" --task "$TASKS" --policy "$policy" \
     --envs "$ENVS" --max-steps "$MAX_STEPS" --out "$dir/canonical.jsonl" --quiet
-  "$BIN" eval --suite libero-para --shard "$PARA_SHARD" --task "$TASKS" --policy "$policy" \
+  again "$BIN" eval --suite libero-para --shard "$PARA_SHARD" --task "$TASKS" --policy "$policy" \
     --envs "$ENVS" --max-steps "$MAX_STEPS" --out "$dir/libero-para.jsonl" --quiet
   if [ "$AUDIT" = 1 ]; then
-    "$BIN" probe audit --policy "$policy" --out "$dir/audit" --quiet
+    again "$BIN" probe audit --policy "$policy" --out "$dir/audit" --quiet
   fi
 done
 
