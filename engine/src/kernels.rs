@@ -111,14 +111,12 @@ impl Family {
     /// `enable subgroups;`, from the device's SUBGROUP feature), then the family's file.
     /// `subgroups` changes nothing for a family that does not reduce.
     pub fn source(self, subgroups: bool) -> String {
-        if !self.reduces() {
-            return format!("{COMMON}\n{}", self.body());
-        }
-        if subgroups {
-            format!("{COMMON}\n{REDUCE_SUBGROUP}\n{}", self.body())
-        } else {
-            format!("{COMMON}\n{REDUCE_TREE}\n{}", self.body())
-        }
+        let reduce = match (self.reduces(), subgroups) {
+            (false, _) => "",
+            (true, true) => REDUCE_SUBGROUP,
+            (true, false) => REDUCE_TREE,
+        };
+        format!("{COMMON}\n{reduce}\n{}", self.body())
     }
 
     /// Whether `subgroups` gives this family another module (it reduces).
@@ -483,10 +481,7 @@ fn capabilities_for(source: &str) -> naga::valid::Capabilities {
 /// WGSL ([`check_kernel`]).
 pub fn validate_all_shaders() -> std::result::Result<(), String> {
     for f in Family::ALL {
-        for subgroups in [false, true] {
-            if subgroups && !f.reduces() {
-                continue;
-            }
+        for subgroups in [false, true].into_iter().filter(|&s| f.variant(s) == s) {
             let src = f.source(subgroups);
             let what = format!(
                 "{}{}",
@@ -504,9 +499,11 @@ pub fn validate_all_shaders() -> std::result::Result<(), String> {
         }
     }
     for k in registry() {
-        check_kernel(&k.family.source(false), k)?;
-        if k.family.reduces() {
-            check_kernel(&k.family.source(true), k)?;
+        for subgroups in [false, true]
+            .into_iter()
+            .filter(|&s| k.family.variant(s) == s)
+        {
+            check_kernel(&k.family.source(subgroups), k)?;
         }
     }
     Ok(())
