@@ -28,10 +28,10 @@ source scripts/env.sh
 OUT=${OUT:-out/mini}
 if [ -n "${QUICK:-}" ]; then
   TASKS=${TASKS:-1,8}; STARTS=${STARTS:-2}; STEPS=${STEPS:-20}; BATCH=${BATCH:-4}
-  TRIALS=${TRIALS:-1}; PARA_SHARD=${PARA_SHARD:-0/1000}; MAX_STEPS=${MAX_STEPS:-40}
+  TRIALS=${TRIALS:-1}; PARA_SHARD=${PARA_SHARD:-0/1000}; MAX_STEPS=${MAX_STEPS:-40}; HELDOUT=${HELDOUT:-0}
 else
   TASKS=${TASKS:-0,1,2,3,4,5,6,7,8,9}; STARTS=${STARTS:-10}; STEPS=${STEPS:-2000}; BATCH=${BATCH:-16}
-  TRIALS=${TRIALS:-5}; PARA_SHARD=${PARA_SHARD:-0/32}; MAX_STEPS=${MAX_STEPS:-300}
+  TRIALS=${TRIALS:-5}; PARA_SHARD=${PARA_SHARD:-0/32}; MAX_STEPS=${MAX_STEPS:-300}; HELDOUT=${HELDOUT:-2}
 fi
 AUDIT=${AUDIT:-0}         # 1: also the Goal-100 audit of each model (paravla probe audit)
 SIZE=${SIZE:-98}          # mini's frame size (DINOv2 patch 14: a 7×7 grid)
@@ -39,6 +39,8 @@ SEED=${SEED:-1}
 ENVS=${ENVS:-8}
 CONTROL=${CONTROL:-1}     # 0: ParaVLA-mini only
 MINI=${MINI:-1}           # 0: the control only (ParaVLA-mini's outcomes, if wanted, already in $OUT)
+MINI_TRAIN=${MINI_TRAIN:-}  # extra train.toml lines of ParaVLA-mini (e.g. $'vision_blocks = 4\nvision_lr_scale = 1.0')
+HELDOUT_SEED=${HELDOUT_SEED:-$((SEED + 1000))}
 CONTROL_TEXT=${CONTROL_TEXT:-2,64,4}   # the control's text tower: layers, width, heads
 FLOW_STEPS=${FLOW_STEPS:-10}           # Euler steps of the packed policies
 BIN=${BIN:-./target/release/paravla}
@@ -76,19 +78,37 @@ for t in ${TASKS//,/ }; do
   again "$BIN" demos record --tasks "$t" --starts "$OUT/starts/task$t.json" \
     --episodes-per-task "$STARTS" --size "$SIZE" --envs "$ENVS" --out "$OUT/demos/task$t" --quiet
 done
-# one folder for training: the saved episodes of every task
-mkdir -p "$OUT/demos/all/episodes"
-: > "$OUT/demos/all/index.jsonl.tmp"
-for t in ${TASKS//,/ }; do
-  d="$OUT/demos/task$t"
-  [ -f "$d/index.jsonl" ] || continue
-  for f in "$d"/episodes/*.safetensors; do
-    [ -e "$f" ] && ln -sf "$(cd "$(dirname "$f")" && pwd)/$(basename "$f")" "$OUT/demos/all/episodes/"
+# merge DIR: one folder DIR/all of the saved episodes of every task's DIR/taskT
+merge() {
+  local root=$1 t d f
+  mkdir -p "$root/all/episodes"
+  : > "$root/all/index.jsonl.tmp"
+  for t in ${TASKS//,/ }; do
+    d="$root/task$t"
+    [ -f "$d/index.jsonl" ] || continue
+    for f in "$d"/episodes/*.safetensors; do
+      [ -e "$f" ] && ln -sf "$(cd "$(dirname "$f")" && pwd)/$(basename "$f")" "$root/all/episodes/"
+    done
+    cat "$d/index.jsonl" >> "$root/all/index.jsonl.tmp"
   done
-  cat "$d/index.jsonl" >> "$OUT/demos/all/index.jsonl.tmp"
-done
-mv "$OUT/demos/all/index.jsonl.tmp" "$OUT/demos/all/index.jsonl"
+  mv "$root/all/index.jsonl.tmp" "$root/all/index.jsonl"
+}
+merge "$OUT/demos"
 echo "$(wc -l < "$OUT/demos/all/index.jsonl") demonstrations"
+
+if [ "$HELDOUT" -gt 0 ]; then
+  # other sampled starts (another seed): the open-loop action error of each trained model on
+  # demonstrations it never saw (paravla demos action-error), beside its closed-loop success
+  echo "== 2b. held-out demonstrations ($HELDOUT sampled starts per task, seed $HELDOUT_SEED)"
+  mkdir -p "$OUT/heldout/starts"
+  for t in ${TASKS//,/ }; do
+    f="$OUT/heldout/starts/task$t.json"
+    [ -s "$f" ] || "$BIN" sim sample-init --task "$t" --seed "$HELDOUT_SEED" --count "$HELDOUT" --out "$f"
+    again "$BIN" demos record --tasks "$t" --starts "$f" --episodes-per-task "$HELDOUT" --size "$SIZE" \
+      --envs "$ENVS" --out "$OUT/heldout/task$t" --quiet
+  done
+  merge "$OUT/heldout"
+fi
 
 # train NAME DIR [EXTRA]: the run DIR/run from DIR/init with DIR/train.toml (written once,
 # EXTRA lines at its top)
@@ -122,7 +142,7 @@ echo "== 3. ParaVLA-mini over the frozen all-MiniLM-L6-v2"
   --out "$OUT/init" --seed "$SEED"
 MODELS=()
 if [ "$MINI" = 1 ]; then
-  train paravla-mini "$OUT"
+  train paravla-mini "$OUT" "$MINI_TRAIN"
   MODELS+=("paravla-mini:$OUT")
 fi
 if [ "$CONTROL" = 1 ]; then
@@ -169,6 +189,11 @@ for m in "${MODELS[@]}"; do
   name=${m%%:*}; dir=${m#*:}
   pack "$name" "$dir" "$OUT/packed/$name"
   policy="$OUT/packed/$name"
+  if [ "$HELDOUT" -gt 0 ] && [ ! -f "$dir/action-error.json" ]; then
+    "$BIN" demos action-error --policy "$policy" --data "$OUT/heldout/all" --out "$dir/action-error.json.tmp" \
+      > "$dir/action-error.md"
+    mv "$dir/action-error.json.tmp" "$dir/action-error.json"
+  fi
   again "$BIN" eval --suite libero-goal --trials-per-task "$TRIALS" --task "$TASKS" --policy "$policy" \
     --envs "$ENVS" --max-steps "$MAX_STEPS" --out "$dir/canonical.jsonl" --quiet
   again "$BIN" eval --suite libero-para --shard "$PARA_SHARD" --task "$TASKS" --policy "$policy" \
@@ -187,6 +212,10 @@ for m in "${MODELS[@]}"; do
     "$BIN" report "$dir/canonical.jsonl" --format md
     echo; echo "## LIBERO-Para (shard $PARA_SHARD)"; echo
     "$BIN" report "$dir/libero-para.jsonl" --canonical "$dir/canonical.jsonl" --format md
+    if [ -f "$dir/action-error.md" ]; then
+      echo; echo "## Open-loop action error on held-out demonstrations ($HELDOUT sampled starts per task, seed $HELDOUT_SEED)"; echo
+      cat "$dir/action-error.md"
+    fi
   } > "$dir/report.md"
   echo "$dir/report.md"
 done

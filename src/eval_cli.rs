@@ -425,6 +425,37 @@ pub enum DemosCommand {
     /// (both camera frames, 8-d state, 7-d action per step) as one safetensors file; failures
     /// are counted in meta.json, not saved. Resumes where it stopped.
     Record(DemosRecordArgs),
+    /// A policy's open-loop action error on demonstrations (held-out ones: recorded from other
+    /// sampled starts): at every --every-th step its whole chunk against the demonstrated
+    /// actions, per action dimension and per task (docs/demonstrations.md).
+    ActionError(DemosActionErrorArgs),
+}
+
+#[derive(Args)]
+pub struct DemosActionErrorArgs {
+    /// A checkpoint folder (or any policy spec that reads frames).
+    #[arg(long)]
+    policy: String,
+    /// A demonstrations folder (`paravla demos record`).
+    #[arg(long)]
+    data: PathBuf,
+    /// Only these episodes of the folder: A-B (inclusive, from 0) or A.
+    #[arg(long)]
+    episodes: Option<String>,
+    /// Ask at every this many steps of each episode (from step 0).
+    #[arg(long, default_value_t = 10)]
+    every: usize,
+    /// Observations per policy call.
+    #[arg(long, default_value_t = 16)]
+    batch: usize,
+    /// Flow noise: episode i's calls draw theirs from (seed + i, step).
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Also write the report as JSON here.
+    #[arg(long)]
+    out: Option<PathBuf>,
+    #[command(flatten)]
+    device: crate::DeviceArgs,
 }
 
 #[derive(Args)]
@@ -465,7 +496,10 @@ pub struct DemosRecordArgs {
 }
 
 pub fn demos(c: DemosCommand) -> Result<()> {
-    let DemosCommand::Record(a) = c;
+    let a = match c {
+        DemosCommand::Record(a) => a,
+        DemosCommand::ActionError(a) => return action_error(a),
+    };
     let scene = sim::Scene::load(
         &a.assets
             .clone()
@@ -577,4 +611,57 @@ fn stop_and_progress(
         .expect("a valid template"),
     );
     Ok((stop, bar))
+}
+
+fn action_error(a: DemosActionErrorArgs) -> Result<()> {
+    let episodes = a
+        .episodes
+        .as_deref()
+        .map(train::dataset::parse_range)
+        .transpose()?;
+    let mut policy = crate::policies(&a.device)?.load(&a.policy)?;
+    let o = eval::offline::Options {
+        every: a.every,
+        batch: a.batch,
+        seed: a.seed,
+        episodes,
+    };
+    let r = eval::offline::action_error(policy.as_mut(), &a.data, &o)?;
+    println!(
+        "{}: {} episodes of {}, every {} steps; chunk {}, executed {}",
+        r.policy, r.episodes, r.data, r.every, r.chunk, r.execute
+    );
+    println!(
+        "action std of the data: {} (|Δ|/std over dims {:?})",
+        fmt_dims(&r.action_std),
+        r.normalized_dims
+    );
+    println!("| task | instruction | episodes | frames | |Δ|/std (chunk) | |Δ|/std (executed) | gripper sign | mean |Δ| per dim (x y z rx ry rz g) |");
+    println!("|---|---|---|---|---|---|---|---|");
+    let row = |task: &str, instr: &str, eps: usize, e: &eval::offline::ActionError| {
+        println!(
+            "| {task} | {instr} | {eps} | {} | {:.4} | {:.4} | {:.3} | {} |",
+            e.frames,
+            e.normalized,
+            e.executed_normalized,
+            e.gripper_agreement,
+            fmt_dims(&e.abs)
+        )
+    };
+    for t in &r.tasks {
+        row(&t.task_id.to_string(), &t.instruction, t.episodes, &t.error);
+    }
+    row("all", "", r.episodes, &r.overall);
+    if let Some(p) = &a.out {
+        std::fs::write(p, serde_json::to_string_pretty(&r)? + "\n")
+            .with_context(|| format!("writing {}", p.display()))?;
+    }
+    Ok(())
+}
+
+fn fmt_dims(v: &[f64]) -> String {
+    v.iter()
+        .map(|x| format!("{x:.4}"))
+        .collect::<Vec<_>>()
+        .join(" ")
 }

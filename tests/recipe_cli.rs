@@ -14,8 +14,16 @@ use testkit::json;
 use testkit::st::{self, Data};
 
 /// Mean |chunk − demonstrated actions| / action std of `policy` on frames `ts` of a
-/// demonstration (one batched `paravla act`, the same flow noise for every policy).
-fn open_loop_error(policy: &Path, episode: &Path, ts: &[usize], size: usize, dir: &Path) -> f64 {
+/// demonstration (one batched `paravla act`, the same flow noise for every policy: episode seed
+/// `seed`, step t), and the mean |chunk − demonstrated| per action dimension.
+fn open_loop_error(
+    policy: &Path,
+    episode: &Path,
+    ts: &[usize],
+    size: usize,
+    dir: &Path,
+    seed: i64,
+) -> (f64, [f64; 7]) {
     let bytes = st::read(episode);
     let ep = SafeTensors::deserialize(&bytes).unwrap();
     let (_, header) = SafeTensors::read_metadata(&bytes).unwrap();
@@ -52,6 +60,12 @@ fn open_loop_error(policy: &Path, episode: &Path, ts: &[usize], size: usize, dir
             ),
             ("agentview", vec![b, size, size, 3], Data::U8(pick(av))),
             ("wrist", vec![b, size, size, 3], Data::U8(pick(wr))),
+            ("episode_seed", vec![b], Data::I64(vec![seed; b])),
+            (
+                "step",
+                vec![b],
+                Data::I64(ts.iter().map(|&t| t as i64).collect()),
+            ),
         ],
         Some(meta),
     );
@@ -73,17 +87,19 @@ fn open_loop_error(policy: &Path, episode: &Path, ts: &[usize], size: usize, dir
         "normalization.action.std",
     );
     let steps = action.len() / 7;
-    let (mut err, mut count) = (0.0, 0);
+    let (mut err, mut count, mut abs) = (0.0, 0, [0.0; 7]);
     for (i, &t) in ts.iter().enumerate() {
         for k in 0..16.min(steps - t) {
             for j in 0..7 {
                 let got = chunk[(i * 16 + k) * 7 + j] as f64;
-                err += ((got - action[(t + k) * 7 + j]) / std[j] as f64).abs();
-                count += 1;
+                let e = (got - action[(t + k) * 7 + j]).abs();
+                err += e / std[j] as f64;
+                abs[j] += e;
             }
+            count += 1;
         }
     }
-    err / count as f64
+    (err / (7 * count) as f64, abs.map(|a| a / count as f64))
 }
 
 #[test]
@@ -159,8 +175,9 @@ fn the_quick_mini_recipe_trains_packs_evaluates_and_reports_both_models() {
         .min()
         .unwrap();
     let ts = [0, 10, 20, 30];
-    let trained = open_loop_error(&out.join("packed/paravla-mini"), &episode, &ts, 98, &d);
-    let untrained = open_loop_error(&out.join("init"), &episode, &ts, 98, &d);
+    let packed = out.join("packed/paravla-mini");
+    let (trained, _) = open_loop_error(&packed, &episode, &ts, 98, &d, 0);
+    let (untrained, _) = open_loop_error(&out.join("init"), &episode, &ts, 98, &d, 0);
     println!(
         "open-loop |chunk − demonstration| / std: trained {trained:.3}, untrained {untrained:.3}"
     );
@@ -168,4 +185,52 @@ fn the_quick_mini_recipe_trains_packs_evaluates_and_reports_both_models() {
         trained < 0.8 * untrained,
         "trained {trained}, untrained {untrained}"
     );
+
+    // `paravla demos action-error` agrees with the same error computed here through `paravla
+    // act`: the first episode of task 8's folder, every 7th step, its flow noise from
+    // (seed 5 + episode 0, step)
+    let folder = out.join("demos/task8");
+    let first = std::fs::read_to_string(folder.join("index.jsonl")).unwrap();
+    let first: serde_json::Value = serde_json::from_str(first.lines().next().unwrap()).unwrap();
+    let episode = folder.join(first["file"].as_str().unwrap());
+    let steps = st::f64s(
+        &SafeTensors::deserialize(&st::read(&episode)).unwrap(),
+        "action",
+    )
+    .len()
+        / 7;
+    let ts: Vec<usize> = (0..steps).step_by(7).collect();
+    let (_, want) = open_loop_error(&packed, &episode, &ts, 98, &d, 5);
+    let report = d.join("action-error.json");
+    let printed = ok(&cli().output(&[
+        "demos",
+        "action-error",
+        "--policy",
+        packed.to_str().unwrap(),
+        "--data",
+        folder.to_str().unwrap(),
+        "--episodes",
+        "0",
+        "--every",
+        "7",
+        "--batch",
+        "5",
+        "--seed",
+        "5",
+        "--out",
+        report.to_str().unwrap(),
+    ]));
+    println!("{printed}");
+    let r = json(&report);
+    assert_eq!(r["episodes"], 1);
+    assert_eq!(r["overall"]["frames"], ts.len());
+    assert_eq!(r["tasks"][0]["instruction"], "put the bowl on the plate");
+    for (j, w) in want.iter().enumerate() {
+        let got = r["overall"]["abs"][j].as_f64().unwrap();
+        assert!(
+            (got - w).abs() <= 1e-5 * w.max(1e-3),
+            "dim {j}: {got} vs {w}"
+        );
+    }
+    assert!(printed.contains("| all |"), "{printed}");
 }

@@ -6,6 +6,7 @@ pub mod demos;
 pub mod episodes;
 pub mod error;
 pub mod metrics;
+pub mod offline;
 pub mod report;
 pub mod results;
 pub mod routes;
