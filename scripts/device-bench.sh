@@ -88,11 +88,12 @@ export LD_LIBRARY_PATH="$DIR/lib:${LD_LIBRARY_PATH:-}"
 export XDG_RUNTIME_DIR=${XDG_RUNTIME_DIR:-/tmp/paravla-xdg}; mkdir -p -m 700 "$XDG_RUNTIME_DIR"
 # sizes: the paper's on a GPU; tiny ones (seconds each on lavapipe) for --local
 if [ -n "$quick" ]; then
-  cfg=tiny; calls=3; batches=1,2; tbatches=2,4; min_time=0.02; kfilter=(--filter expert-a)
-  envs=2; episodes=(--limit 2 --max-steps 24); repeat=1
+  # one policy batch size and 2 serve clients: the steps' plumbing, not a measurement (CI)
+  cfg=tiny; calls=3; batches=2; tbatches=2,4; min_time=0.02; kfilter=(--filter expert-a)
+  envs=2; episodes=(--limit 2 --max-steps 24); repeat=1; clients=2
 else
   cfg=paper-a; calls=20; batches=1,16; tbatches=8,32; min_time=0.2; kfilter=()
-  envs=16; episodes=(--trials-per-task 2); repeat=2
+  envs=16; episodes=(--trials-per-task 2); repeat=2; clients=8
 fi
 : > "$OUT/steps.tsv"
 failed=0
@@ -158,7 +159,7 @@ else
 fi
 [ -n "$quick" ] || step dinov2 60 bench dinov2 --batch 1,8
 "$P" init paravla --config tiny --out "$WORK/tiny" > "$OUT/init-tiny.err" 2>&1 || true
-step serve 90 bench serve --policy "$WORK/tiny" --calls "$calls" --clients 8
+step serve 90 bench serve --policy "$WORK/tiny" --calls "$calls" --clients "$clients"
 eval_step eval-scripted 90 scripted
 eval_step eval-paravla 120 "$WORK/tiny"
 # the same control step in PyTorch eager (benches/policy_torch.py), where the machine has it

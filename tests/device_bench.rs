@@ -2,7 +2,7 @@
 //! tiny sizes on this machine's adapter with the test build's binary, so that it works the
 //! first time it meets a GPU (issue #18).
 
-mod common;
+use crate::common;
 use common::tmp;
 
 use std::process::Command;
@@ -48,10 +48,10 @@ fn device_bench_runs_every_step_locally_and_writes_its_summary() {
         assert_eq!(steps[name]["status"], "ok", "{name}:\n{log}");
         assert!(steps[name]["result"].is_object(), "{name} wrote no JSON");
     }
-    // every kernel choice side by side: 8 modes × 2 batch sizes, one submit each, and the
+    // every kernel choice side by side: 8 modes (× 1 batch size locally), one submit each, and the
     // fused sub-layers always fewer dispatches than the separate ops with the same norms
     let rows = steps["policy"]["result"]["results"].as_array().unwrap();
-    assert_eq!(rows.len(), 16);
+    assert_eq!(rows.len(), 8);
     for r in rows {
         assert_eq!(r["submits"], 1);
         if r["sublayers"] == "fused" {
@@ -77,7 +77,7 @@ fn device_bench_runs_every_step_locally_and_writes_its_summary() {
         let rows = steps["policy-reductions"]["result"]["results"]
             .as_array()
             .unwrap();
-        assert_eq!(rows.len(), 4);
+        assert_eq!(rows.len(), 2);
         for r in rows.iter().filter(|r| r["reductions"] == "subgroups") {
             let tree = rows
                 .iter()
