@@ -1,6 +1,6 @@
 //! The `paravla` binary end to end.
 
-mod common;
+use crate::common;
 use common::{assets, in_scene, run, shared};
 
 #[test]

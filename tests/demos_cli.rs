@@ -1,7 +1,7 @@
 //! `paravla demos record` and `paravla sim replay --demo`: a recorded scripted episode replays
 //! to the same states and success; failures are counted and not saved.
 
-mod common;
+use crate::common;
 use common::{in_scene, text, tmp};
 
 #[test]

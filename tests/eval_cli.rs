@@ -4,7 +4,7 @@ use std::collections::BTreeSet;
 use std::path::Path;
 use std::process::Command;
 
-mod common;
+use crate::common;
 use common::{in_scene, ok, paravla, quiet_in_scene as cmd, shared, tmp};
 use std::time::{Duration, Instant};
 

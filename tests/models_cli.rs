@@ -1,6 +1,6 @@
 //! `paravla tokenize` and `paravla encode-text` end to end against the Hugging Face fixtures.
 
-mod common;
+use crate::common;
 use common::{fixtures, paravla};
 
 #[test]

@@ -4,7 +4,7 @@
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
-mod common;
+use crate::common;
 use common::{ok, paravla, shared, tmp};
 
 fn init_tiny(d: &Path) -> PathBuf {

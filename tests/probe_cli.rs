@@ -6,7 +6,7 @@
 use std::collections::HashMap;
 use std::path::Path;
 
-mod common;
+use crate::common;
 use common::{in_scene, ok, paravla, tmp};
 
 fn numpy_reference(file: &Path) -> serde_json::Value {

@@ -4,7 +4,7 @@
 //! against each other; the trained policy's open-loop action error on its own training frames
 //! is below the untrained policy's.
 
-mod common;
+use crate::common;
 use std::collections::HashMap;
 use std::path::Path;
 

@@ -8,7 +8,7 @@ use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 
-mod common;
+use crate::common;
 use common::{ok, paravla, quiet_in_scene, tmp};
 
 const TOOLS: &str = concat!(

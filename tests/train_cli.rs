@@ -2,7 +2,7 @@
 //! written from docs/ (tests/reference/expert_grad.py), a tiny policy learning its recorded
 //! demonstration, and a killed run resuming to the same records.
 
-mod common;
+use crate::common;
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
@@ -927,7 +927,7 @@ fn a_text_encoder_from_scratch_trains_saves_and_resumes() {
 
 #[test]
 fn a_killed_run_resumes_to_the_same_records() {
-    let d = tmp("resume");
+    let d = tmp("train-resume");
     let init = d.join("init");
     tiny_policy(&init);
     let args = |out: &Path| -> Vec<String> {

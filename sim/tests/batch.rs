@@ -1,7 +1,7 @@
 //! Batched worlds are independent and deterministic: 1 or 8 threads, and a world inside a batch
 //! or alone, give bit-identical trajectories.
 
-mod common;
+use crate::common;
 
 use sim::{Batch, World};
 

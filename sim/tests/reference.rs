@@ -5,7 +5,7 @@
 
 use std::sync::OnceLock;
 
-mod common;
+use crate::common;
 use common::{f64s, fixtures, shared};
 
 use safetensors::SafeTensors;

@@ -1,7 +1,7 @@
 //! Rendered frames against robosuite's (../shared/libero/reference/img{0,1}): mean absolute
 //! difference at most 1/255 per channel, at 224² and 256², for both cameras.
 
-mod common;
+use crate::common;
 use common::{f64s, fixtures, shared};
 
 use safetensors::SafeTensors;

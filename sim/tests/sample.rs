@@ -2,7 +2,7 @@
 //! checked with the simulator's own predicates and contacts, and the checks themselves shown
 //! to reject bad starts.
 
-mod common;
+use crate::common;
 
 use sim::sample::{self, SampleConfig};
 use sim::tasks::{Predicate, NQ};
