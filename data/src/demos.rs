@@ -266,15 +266,25 @@ fn tensor<'a>(
 /// An episode's metadata, states and actions (the frames are left on disk).
 pub fn read_demo(path: &Path) -> Result<Demo> {
     let name = path.display().to_string();
+    demo_from(&name, &read_bytes(path)?)
+}
+
+/// An episode's metadata, states, actions and frames, from one read of the file.
+pub fn read_episode(path: &Path) -> Result<(Demo, DemoFrames)> {
+    let name = path.display().to_string();
     let bytes = read_bytes(path)?;
-    let meta = read_meta(&name, &bytes)?;
-    let start = read_start(&name, &bytes)?;
-    let st = safetensors::SafeTensors::deserialize(&bytes).map_err(|e| file_err(&name, e))?;
-    let (s, ts) = tensor(&name, &st, "state", Dtype::F32, &[STATE_DIM])?;
-    let (a, ta) = tensor(&name, &st, "action", Dtype::F64, &[ACTION_DIM])?;
+    Ok((demo_from(&name, &bytes)?, frames_from(&name, &bytes)?))
+}
+
+fn demo_from(name: &str, bytes: &[u8]) -> Result<Demo> {
+    let meta = read_meta(name, bytes)?;
+    let start = read_start(name, bytes)?;
+    let st = safetensors::SafeTensors::deserialize(bytes).map_err(|e| file_err(name, e))?;
+    let (s, ts) = tensor(name, &st, "state", Dtype::F32, &[STATE_DIM])?;
+    let (a, ta) = tensor(name, &st, "action", Dtype::F64, &[ACTION_DIM])?;
     if ts != ta {
         return Err(file_err(
-            &name,
+            name,
             format!("{ts} states but {ta} actions; every step has both"),
         ));
     }
@@ -297,17 +307,20 @@ pub fn read_demo(path: &Path) -> Result<Demo> {
 /// An episode's frames.
 pub fn read_frames(path: &Path) -> Result<DemoFrames> {
     let name = path.display().to_string();
-    let bytes = read_bytes(path)?;
-    let st = safetensors::SafeTensors::deserialize(&bytes).map_err(|e| file_err(&name, e))?;
+    frames_from(&name, &read_bytes(path)?)
+}
+
+fn frames_from(name: &str, bytes: &[u8]) -> Result<DemoFrames> {
+    let st = safetensors::SafeTensors::deserialize(bytes).map_err(|e| file_err(name, e))?;
     let av = st
         .tensor("agentview")
-        .map_err(|_| file_err(&name, "tensor `agentview` is missing"))?;
+        .map_err(|_| file_err(name, "tensor `agentview` is missing"))?;
     let size = av.shape().get(1).copied().unwrap_or(0);
-    let (a, ta) = tensor(&name, &st, "agentview", Dtype::U8, &[size, size, 3])?;
-    let (w, tw) = tensor(&name, &st, "wrist", Dtype::U8, &[size, size, 3])?;
+    let (a, ta) = tensor(name, &st, "agentview", Dtype::U8, &[size, size, 3])?;
+    let (w, tw) = tensor(name, &st, "wrist", Dtype::U8, &[size, size, 3])?;
     if ta != tw {
         return Err(file_err(
-            &name,
+            name,
             format!("{ta} agentview frames but {tw} wrist frames"),
         ));
     }

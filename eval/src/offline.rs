@@ -68,13 +68,13 @@ impl Sums {
         }
     }
 
-    fn error(&self, std: &[f64; ACTION_DIM]) -> ActionError {
+    /// The means, normalised over `dims` by `std`.
+    fn error(&self, std: &[f64; ACTION_DIM], dims: &[usize]) -> ActionError {
         let mean = |s: &[f64; ACTION_DIM], n: usize| s.map(|x| x / n.max(1) as f64);
         let abs = mean(&self.abs, self.steps);
         let executed = mean(&self.executed_abs, self.executed_steps);
-        let moving: Vec<usize> = (0..ACTION_DIM).filter(|&j| std[j] >= MIN_STD).collect();
         let norm = |m: &[f64; ACTION_DIM]| {
-            moving.iter().map(|&j| m[j] / std[j]).sum::<f64>() / moving.len().max(1) as f64
+            dims.iter().map(|&j| m[j] / std[j]).sum::<f64>() / dims.len().max(1) as f64
         };
         ActionError {
             frames: self.frames,
@@ -150,8 +150,12 @@ pub fn action_error(policy: &mut dyn Policy, dir: &Path, o: &Options) -> Result<
     let execute = policy.execute_len().unwrap_or(usize::MAX);
     let pid = policy.id();
 
-    // every evaluated step's action, for the normaliser
-    let mut demos_read = Vec::new();
+    // one read per episode; the normaliser's moments gather on the way (the errors are summed
+    // in action units and divided by the std only at the end)
+    let (mut sum, mut sumsq, mut count) = ([0.0; ACTION_DIM], [0.0; ACTION_DIM], 0usize);
+    let mut overall = Sums::default();
+    let mut tasks: BTreeMap<usize, (String, usize, Sums)> = BTreeMap::new();
+    let mut chunk_len = 0;
     for (i, (file, meta)) in folder
         .episodes
         .iter()
@@ -159,40 +163,10 @@ pub fn action_error(policy: &mut dyn Policy, dir: &Path, o: &Options) -> Result<
         .take(last + 1)
         .skip(first)
     {
-        let demo = demos::read_demo(file)?;
+        let (demo, frames) = demos::read_episode(file)?;
         if demo.steps() == 0 {
             return Err(file_err(file.display(), "an episode without steps"));
         }
-        demos_read.push((i, file.clone(), meta.clone(), demo));
-    }
-    let mut std = [0.0; ACTION_DIM];
-    {
-        let mut mean = [0.0; ACTION_DIM];
-        let mut count = 0usize;
-        for (_, _, _, d) in &demos_read {
-            for a in &d.action {
-                for j in 0..ACTION_DIM {
-                    mean[j] += a[j];
-                }
-                count += 1;
-            }
-        }
-        mean = mean.map(|m| m / count as f64);
-        for (_, _, _, d) in &demos_read {
-            for a in &d.action {
-                for j in 0..ACTION_DIM {
-                    std[j] += (a[j] - mean[j]).powi(2);
-                }
-            }
-        }
-        std = std.map(|s| (s / count as f64).sqrt());
-    }
-
-    let mut overall = Sums::default();
-    let mut tasks: BTreeMap<usize, (String, usize, Sums)> = BTreeMap::new();
-    let mut chunk_len = 0;
-    for (i, file, meta, demo) in &demos_read {
-        let frames = demos::read_frames(file)?;
         if frames.size != size {
             return Err(file_err(
                 file.display(),
@@ -202,6 +176,13 @@ pub fn action_error(policy: &mut dyn Policy, dir: &Path, o: &Options) -> Result<
                 ),
             ));
         }
+        for a in &demo.action {
+            for j in 0..ACTION_DIM {
+                sum[j] += a[j];
+                sumsq[j] += a[j] * a[j];
+            }
+        }
+        count += demo.steps();
         let ts: Vec<usize> = (0..demo.steps()).step_by(o.every).collect();
         let entry = tasks
             .entry(meta.task_id)
@@ -215,7 +196,7 @@ pub fn action_error(policy: &mut dyn Policy, dir: &Path, o: &Options) -> Result<
                     let (av, wr) = frames.at(t);
                     Observation {
                         env: slot,
-                        episode_seed: o.seed + *i as u64,
+                        episode_seed: o.seed + i as u64,
                         step: t as u64,
                         task_id: meta.task_id,
                         instruction: meta.instruction.clone(),
@@ -247,26 +228,31 @@ pub fn action_error(policy: &mut dyn Policy, dir: &Path, o: &Options) -> Result<
             }
         }
     }
+    // population std over every step of the evaluated episodes
+    let n = count as f64;
+    let std: [f64; ACTION_DIM] =
+        std::array::from_fn(|j| (sumsq[j] / n - (sum[j] / n).powi(2)).max(0.0).sqrt());
+    let dims: Vec<usize> = (0..ACTION_DIM).filter(|&j| std[j] >= MIN_STD).collect();
     Ok(Report {
         policy: pid,
         data: dir.display().to_string(),
-        episodes: demos_read.len(),
+        episodes: last + 1 - first,
         every: o.every,
         seed: o.seed,
         chunk: chunk_len,
         execute: execute.min(chunk_len),
         action_std: std,
-        normalized_dims: (0..ACTION_DIM).filter(|&j| std[j] >= MIN_STD).collect(),
-        overall: overall.error(&std),
+        overall: overall.error(&std, &dims),
         tasks: tasks
             .into_iter()
             .map(|(task_id, (instruction, episodes, s))| TaskError {
                 task_id,
                 instruction,
                 episodes,
-                error: s.error(&std),
+                error: s.error(&std, &dims),
             })
             .collect(),
+        normalized_dims: dims,
     })
 }
 
