@@ -6,7 +6,8 @@
 #                                       loader packages into .devbench/ (git-ignored, < 64 MiB)
 #   scripts/device-bench.sh run         there (carry .devbench): unpacks them, then runs info,
 #                                       bench kernels (f32, f16), bench policy (the kernel
-#                                       choices side by side; f16 weights), bench train, the
+#                                       choices side by side; f16 weights), bench train (the
+#                                       expert alone, then with DINOv2's last 2 blocks), the
 #                                       subgroup reductions against the tree (policy, train) where
 #                                       the adapter has subgroups, bench dinov2, bench serve, and eval episodes per minute with
 #                                       the scripted expert and a ParaVLA checkpoint at 16
@@ -148,6 +149,8 @@ step policy 240 bench policy --config "$cfg" --batch "$batches" --repeat "$repea
 # the GPUs' default weight storage for checkpoints (f32 matrices as f16), timed against the f32 above
 step policy-f16 90 bench policy --config "$cfg" --batch "$batches" --repeat "$repeat" --dtype f16
 step train 90 bench train --config "$cfg" --batch "$tbatches" --profile
+# the same step with DINOv2's last two blocks training with the expert (vision_blocks = 2)
+step train-vision 90 bench train --config "$cfg" --batch "$tbatches" --vision-blocks 2 --profile
 # the workgroup reductions (norms, softmax, losses) by subgroup operations against the barrier
 # tree, where the adapter has subgroups (the GPUs' default then)
 if grep -q '"subgroups": *"yes"' "$OUT/info.json" 2>/dev/null; then
@@ -201,6 +204,14 @@ for name in ("policy", "policy-f16", "policy-reductions"):
     for r in v.get("results", []):
         md.append(f"| {r.get('batch')} | {r.get('norms', '')} | {r.get('attention', '')} | {r.get('sublayers', '')} "
                   f"| {r.get('reductions', '')} | {r.get('ms_per_step', 0):.1f} | {r.get('dispatches')} |")
+for name in ("train", "train-vision"):
+    v = load(name)
+    if v:
+        md += ["", f"**{name}** ({v.get('config')}, DINOv2 blocks trained: {v.get('vision_blocks', 0)}):", "",
+               "| batch | ms per step | forward | backward | update | dispatches |", "|---:|---:|---:|---:|---:|---:|"]
+        for r in v.get("rows", []):
+            md.append(f"| {r.get('batch')} | {r.get('ms_per_step', 0):.1f} | {r.get('forward_ms', 0):.1f} "
+                      f"| {r.get('backward_ms', 0):.1f} | {r.get('update_ms', 0):.1f} | {r.get('dispatches')} |")
 v = load("train-reductions")
 if v:
     md += ["", f"**train-reductions** ({v.get('config')}):", "", "| batch | reductions | ms per step |", "|---:|---|---:|"]

@@ -297,12 +297,51 @@ fn attention_dq(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) 
     if (i >= P.lq) { return; }
     let hd = P.hd;
     let gb = P.q_offset + b * P.q_bs + i * P.q_rs + h * hd;
-    for (var d = 0u; d < hd; d = d + 1u) { grad[gb + d] = 0.0; }
-    for (var j = 0u; j < P.lk; j = j + 1u) {
-        if (!visible(b, i, j)) { continue; }
-        let ds = prob(b, h, i, j) * dscore(b, h, i, j) * P.scale;
-        let kb = P.k_offset + b * P.k_bs + j * P.k_rs + kv_head(h) * hd;
-        for (var d = 0u; d < hd; d = d + 1u) { grad[gb + d] = fma(ds, k[kb + d], grad[gb + d]); }
+    var acc: array<f32, ROW_HD>;
+    if (hd <= ROW_HD) {
+        // q_i, dO_i and the sum in registers: per key only k_j and v_j are read
+        var qr: array<f32, ROW_HD>;
+        var dr: array<f32, ROW_HD>;
+        let qb = P.q_offset + b * P.q_bs + i * P.q_rs + h * hd;
+        let ob = P.o_offset + b * P.o_bs + i * P.o_rs + h * hd;
+        for (var d = 0u; d < hd; d = d + 1u) {
+            qr[d] = q[qb + d];
+            dr[d] = dout[ob + d];
+            acc[d] = 0.0;
+        }
+        let st = ((b * P.heads + h) * P.lq + i) * 2u;
+        let lse = stats[st];
+        let delta = stats[st + 1u];
+        for (var j = 0u; j < P.lk; j = j + 1u) {
+            if (!visible(b, i, j)) { continue; }
+            let kb = P.k_offset + b * P.k_bs + j * P.k_rs + kv_head(h) * hd;
+            let vb = P.v_offset + b * P.v_bs + j * P.v_rs + kv_head(h) * hd;
+            var sc = 0.0;
+            var dp = 0.0;
+            for (var d = 0u; d < hd; d = d + 1u) {
+                sc = fma(qr[d], k[kb + d], sc);
+                dp = fma(dr[d], v[vb + d], dp);
+            }
+            sc = P.scale * sc;
+            if (HAS_BIAS) { sc = sc + bias[b * P.bias_bs + (h * P.lq + i) * P.lk + j]; }
+            let ds = exp(sc - lse) * (dp - delta) * P.scale;
+            for (var d = 0u; d < hd; d = d + 1u) { acc[d] = fma(ds, k[kb + d], acc[d]); }
+        }
+        for (var d = 0u; d < hd; d = d + 1u) { grad[gb + d] = acc[d]; }
+        return;
+    }
+    // wider heads: the sum in registers ROW_HD dimensions at a time, q_i and dO_i re-read (a
+    // store to `grad` per key and dimension is a scattered read-modify-write on llvmpipe)
+    for (var d0 = 0u; d0 < hd; d0 = d0 + ROW_HD) {
+        let n = min(ROW_HD, hd - d0);
+        for (var d = 0u; d < n; d = d + 1u) { acc[d] = 0.0; }
+        for (var j = 0u; j < P.lk; j = j + 1u) {
+            if (!visible(b, i, j)) { continue; }
+            let ds = prob(b, h, i, j) * dscore(b, h, i, j) * P.scale;
+            let kb = P.k_offset + b * P.k_bs + j * P.k_rs + kv_head(h) * hd + d0;
+            for (var d = 0u; d < n; d = d + 1u) { acc[d] = fma(ds, k[kb + d], acc[d]); }
+        }
+        for (var d = 0u; d < n; d = d + 1u) { grad[gb + d0 + d] = acc[d]; }
     }
 }
 
@@ -312,11 +351,52 @@ fn key_grad(j: u32, hk: u32, b: u32, dk: bool) {
     let hd = P.hd;
     var gb = P.v_offset + b * P.v_bs + j * P.v_rs + hk * hd;
     if (dk) { gb = P.k_offset + b * P.k_bs + j * P.k_rs + hk * hd; }
-    for (var d = 0u; d < hd; d = d + 1u) { grad[gb + d] = 0.0; }
     let shared_kv = P.k_bs == 0u && P.v_bs == 0u;
     var b0 = b;
     var b1 = b + 1u;
     if (shared_kv) { b0 = 0u; b1 = P.batch; }
+    var acc: array<f32, ROW_HD>;
+    if (hd <= ROW_HD) {
+        // k_j, v_j and the sum in registers: per query only q_i and dO_i are read
+        var kr: array<f32, ROW_HD>;
+        var vr: array<f32, ROW_HD>;
+        let kb = P.k_offset + b * P.k_bs + j * P.k_rs + hk * hd;
+        let vb = P.v_offset + b * P.v_bs + j * P.v_rs + hk * hd;
+        for (var d = 0u; d < hd; d = d + 1u) {
+            kr[d] = k[kb + d];
+            vr[d] = v[vb + d];
+            acc[d] = 0.0;
+        }
+        for (var h = hk * P.kv_group; h < (hk + 1u) * P.kv_group; h = h + 1u) {
+        for (var bb = b0; bb < b1; bb = bb + 1u) {
+            for (var i = 0u; i < P.lq; i = i + 1u) {
+                if (!visible(bb, i, j)) { continue; }
+                let qb = P.q_offset + bb * P.q_bs + i * P.q_rs + h * hd;
+                let ob = P.o_offset + bb * P.o_bs + i * P.o_rs + h * hd;
+                let st = ((bb * P.heads + h) * P.lq + i) * 2u;
+                var sc = 0.0;
+                for (var d = 0u; d < hd; d = d + 1u) { sc = fma(q[qb + d], kr[d], sc); }
+                sc = P.scale * sc;
+                if (HAS_BIAS) { sc = sc + bias[bb * P.bias_bs + (h * P.lq + i) * P.lk + j]; }
+                let p = exp(sc - stats[st]);
+                if (dk) {
+                    var dp = 0.0;
+                    for (var d = 0u; d < hd; d = d + 1u) { dp = fma(dout[ob + d], vr[d], dp); }
+                    let ds = p * (dp - stats[st + 1u]) * P.scale;
+                    for (var d = 0u; d < hd; d = d + 1u) { acc[d] = fma(ds, q[qb + d], acc[d]); }
+                } else {
+                    for (var d = 0u; d < hd; d = d + 1u) { acc[d] = fma(p, dout[ob + d], acc[d]); }
+                }
+            }
+        }
+        }
+        for (var d = 0u; d < hd; d = d + 1u) { grad[gb + d] = acc[d]; }
+        return;
+    }
+    // wider heads: ROW_HD dimensions at a time, as attention_dq
+    for (var d0 = 0u; d0 < hd; d0 = d0 + ROW_HD) {
+    let n = min(ROW_HD, hd - d0);
+    for (var d = 0u; d < n; d = d + 1u) { acc[d] = 0.0; }
     for (var h = hk * P.kv_group; h < (hk + 1u) * P.kv_group; h = h + 1u) {
     for (var bb = b0; bb < b1; bb = bb + 1u) {
         for (var i = 0u; i < P.lq; i = i + 1u) {
@@ -324,14 +404,16 @@ fn key_grad(j: u32, hk: u32, b: u32, dk: bool) {
             let p = prob(bb, h, i, j);
             if (dk) {
                 let ds = p * dscore(bb, h, i, j) * P.scale;
-                let qb = P.q_offset + bb * P.q_bs + i * P.q_rs + h * hd;
-                for (var d = 0u; d < hd; d = d + 1u) { grad[gb + d] = fma(ds, q[qb + d], grad[gb + d]); }
+                let qb = P.q_offset + bb * P.q_bs + i * P.q_rs + h * hd + d0;
+                for (var d = 0u; d < n; d = d + 1u) { acc[d] = fma(ds, q[qb + d], acc[d]); }
             } else {
-                let ob = P.o_offset + bb * P.o_bs + i * P.o_rs + h * hd;
-                for (var d = 0u; d < hd; d = d + 1u) { grad[gb + d] = fma(p, dout[ob + d], grad[gb + d]); }
+                let ob = P.o_offset + bb * P.o_bs + i * P.o_rs + h * hd + d0;
+                for (var d = 0u; d < n; d = d + 1u) { acc[d] = fma(p, dout[ob + d], acc[d]); }
             }
         }
     }
+    }
+    for (var d = 0u; d < n; d = d + 1u) { grad[gb + d0 + d] = acc[d]; }
     }
 }
 

@@ -710,6 +710,10 @@ pub struct BenchTrainArgs {
     /// adapter's default when absent; see `bench policy --reductions`).
     #[arg(long, value_delimiter = ',')]
     reductions: Vec<String>,
+    /// Train the last N blocks of the preset's (random) DINOv2 with the expert, as
+    /// `vision_blocks = N` in a train.toml does; 0: the vision frozen (cached features).
+    #[arg(long, default_value_t = 0)]
+    vision_blocks: usize,
     /// Time every kernel of one more optimiser step with GPU timestamps; print the top ones.
     #[arg(long)]
     profile: bool,
@@ -726,16 +730,30 @@ fn train_bench(a: BenchTrainArgs) -> Result<()> {
     let info = ctx.adapter_info().clone();
     let size = a.image_size.unwrap_or(preset.image_size());
     let vt = train::bench::visual_tokens(size);
-    let b = train::bench::TrainBench::new(&ctx, preset.expert(), a.text_tokens, vt, a.repeat)?;
+    let mut b = train::bench::TrainBench::new(&ctx, preset.expert(), a.text_tokens, vt, a.repeat)?;
+    if a.vision_blocks > 0 {
+        let dinov2 = models::dinov2::Dinov2Config {
+            grid: size / 14,
+            ..preset.dinov2()
+        };
+        b = b
+            .with_vision(&ctx, dinov2, a.vision_blocks)
+            .with_context(|| format!("--vision-blocks {}", a.vision_blocks))?;
+    }
     if !a.json {
         println!(
-            "train {} expert ({:.2}M parameters) on {} ({:?}); {} visual tokens ({size}² frames), {} text tokens",
+            "train {} expert ({:.2}M parameters) on {} ({:?}); {} visual tokens ({size}² frames), {} text tokens{}",
             a.config,
             b.config.params() as f64 / 1e6,
             info.name,
             info.backend,
             vt,
-            a.text_tokens
+            a.text_tokens,
+            if a.vision_blocks > 0 {
+                format!("; DINOv2's last {} blocks train with it", a.vision_blocks)
+            } else {
+                String::new()
+            }
         );
         println!(
             "{:>5} {:>10} {:>10} {:>10} {:>10} {:>10} {:>7} {:>6}",
@@ -773,7 +791,8 @@ fn train_bench(a: BenchTrainArgs) -> Result<()> {
     }
     if a.json {
         let v = json!({"config": a.config, "adapter": info.name, "backend": format!("{:?}", info.backend),
-            "params": b.config.params(), "visual_tokens": vt, "rows": rows});
+            "params": b.config.params(), "visual_tokens": vt, "vision_blocks": a.vision_blocks,
+            "rows": rows});
         println!("{}", serde_json::to_string_pretty(&v)?);
     }
     Ok(())

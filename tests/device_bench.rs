@@ -41,6 +41,7 @@ fn device_bench_runs_every_step_locally_and_writes_its_summary() {
         "policy",
         "policy-f16",
         "train",
+        "train-vision",
         "serve",
         "eval-scripted",
         "eval-paravla",
@@ -68,6 +69,21 @@ fn device_bench_runs_every_step_locally_and_writes_its_summary() {
         }
     }
     assert_eq!(steps["policy-f16"]["result"]["dtype"], "F16");
+    // the vision-training step: DINOv2's last 2 blocks forward and backward on top of the
+    // expert's step, one submit, more dispatches at every batch size
+    let (train, vision) = (&steps["train"]["result"], &steps["train-vision"]["result"]);
+    assert_eq!(train["vision_blocks"], 0);
+    assert_eq!(vision["vision_blocks"], 2);
+    let (tr, vr) = (
+        train["rows"].as_array().unwrap(),
+        vision["rows"].as_array().unwrap(),
+    );
+    assert_eq!(tr.len(), vr.len());
+    for (t, v) in tr.iter().zip(vr) {
+        assert_eq!(t["batch"], v["batch"]);
+        assert_eq!(v["submits"], 1);
+        assert!(v["dispatches"].as_u64() > t["dispatches"].as_u64(), "{v}");
+    }
     // the subgroup reductions beside the tree where the adapter has subgroups (lavapipe's
     // Vulkan driver does): the same dispatches, one submit
     if steps["info"]["result"]["chosen"]["subgroups"] == "yes" {

@@ -562,6 +562,17 @@ fn attention_backward_self_cross_bias_mask_causal() {
                 mask: false,
                 causal: false,
             },
+            // wider than the kernels' register block (ROW_HD = 64): two passes over the keys
+            AttnCase {
+                batch: 2,
+                lq: 3,
+                lk: 6,
+                heads: 2,
+                hd: 70,
+                bias: true,
+                mask: true,
+                causal: true,
+            },
         ];
         for (ci, cs) in cases.iter().enumerate() {
             let w = cs.heads * cs.hd;

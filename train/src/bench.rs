@@ -1,18 +1,23 @@
 //! `paravla bench train`: the trainable part (the expert and its projections) on random frozen
 //! features of the real shapes, one optimiser step split into forward, backward and update
 //! (three recordings of the same batch: forward; forward + backward; the whole step), with
-//! the dispatches and submits of a step. Wall clock from submit to read-back.
+//! the dispatches and submits of a step. Wall clock from submit to read-back. With
+//! `vision_blocks` the last blocks of a random DINOv2 train with the expert, as `train` does
+//! with `vision_blocks` in its train.toml: the samples' features are then those blocks' input,
+//! and forward and backward include them.
 
 use std::time::Instant;
 
 use engine::{Context, Tensor};
 use models::checkpoint::Checkpoint;
+use models::dinov2::{Dinov2, Dinov2Config};
+use models::dinov2_train::{Dinov2Tape, Dinov2Trainable};
 use models::expert::{Expert, ExpertConfig, Sample, TrainBatch};
 use serde::Serialize;
 
 use crate::config::OptimizerConfig;
 use crate::error::Result;
-use crate::trainer::Optimizer;
+use crate::trainer::{Optimizer, VisionStep, VisionTraining};
 
 /// Visual tokens of one sample: DINOv2's CLS and patches on both cameras of `image_size`².
 pub fn visual_tokens(image_size: usize) -> usize {
@@ -38,6 +43,8 @@ pub struct TrainBench {
     pub config: ExpertConfig,
     expert: Expert,
     optimizer: Optimizer,
+    /// The DINOv2 whose last blocks train (the optimiser holds their copies), if any.
+    vision: Option<Dinov2>,
     pub text_tokens: usize,
     pub visual_tokens: usize,
     pub repeat: usize,
@@ -79,10 +86,60 @@ impl TrainBench {
             config,
             expert,
             optimizer,
+            vision: None,
             text_tokens,
             visual_tokens,
             repeat: repeat.max(1),
         })
+    }
+
+    /// Trains the last `blocks` blocks of a random DINOv2 of `dinov2` (its width the expert's
+    /// `vis_dim`) with the expert, at the expert's learning rate.
+    pub fn with_vision(
+        mut self,
+        ctx: &Context,
+        dinov2: Dinov2Config,
+        blocks: usize,
+    ) -> Result<TrainBench> {
+        if dinov2.hidden != self.config.vis_dim {
+            return Err(crate::error::invalid(format!(
+                "a DINOv2 {} wide for an expert reading {} visual features",
+                dinov2.hidden, self.config.vis_dim
+            )));
+        }
+        let encoder = models::random::dinov2(ctx, dinov2, 5)?;
+        let model = Dinov2Trainable::new(&encoder, blocks, false)?;
+        self.optimizer.vision = Some(VisionTraining {
+            grads: model.zeros_like()?,
+            m: model.zeros_like()?,
+            v: model.zeros_like()?,
+            model,
+            blocks_lr_scale: 1.0,
+            patch_lr_scale: 1.0,
+        });
+        self.vision = Some(encoder);
+        Ok(self)
+    }
+
+    /// The trained DINOv2 blocks' forward into `batch`'s visual features, its tape and tokens
+    /// per camera (as `Optimizer::record_step_with` does).
+    fn vision_forward(
+        &self,
+        rec: &mut engine::Recorder,
+        batch: &mut TrainBatch,
+    ) -> Result<Option<(Dinov2Tape, usize)>> {
+        let (Some(encoder), Some(vt)) = (&self.vision, &self.optimizer.vision) else {
+            return Ok(None);
+        };
+        let c = &self.config;
+        let (nb, nv) = (batch.batch, batch.vis.shape()[1]);
+        let input = batch
+            .vis
+            .reshape(&[c.cameras * nb, nv / c.cameras, c.vis_dim])?;
+        let (y, tape) = vt.model.forward_train(rec, encoder, &input)?;
+        let t = y.shape()[1];
+        batch.set_vis(y.reshape(&[nb, c.cameras * t, c.vis_dim])?)?;
+        Ok(Some((tape, t)))
     }
 
     /// One batch of `b` samples with random features, every text of `text_tokens` tokens.
@@ -132,17 +189,34 @@ impl TrainBench {
         let c = &self.config;
         let (mut fwd, mut both, mut all, mut disp) = (vec![], vec![], vec![], 0);
         // one untimed step first: pipelines compile, the pool fills
+        let vision = self.vision.as_ref().map(|encoder| VisionStep {
+            encoder,
+            pixels: None,
+        });
         for k in 0..=self.repeat {
-            let batch = TrainBatch::new(ctx, c, &samples)?;
             let (f, _) = timed(ctx, "bench forward", |rec| {
+                let mut batch = TrainBatch::new(ctx, c, &samples)?;
+                self.vision_forward(rec, &mut batch)?;
                 Ok(e.forward_train(rec, &batch)?.loss)
             })?;
             let (fb, _) = timed(ctx, "bench forward+backward", |rec| {
+                let mut batch = TrainBatch::new(ctx, c, &samples)?;
                 o.grads.zero(rec)?;
-                Ok(e.loss_and_grads(rec, &batch, &o.grads)?)
+                let tape = self.vision_forward(rec, &mut batch)?;
+                let (loss, _, dvis) = e.loss_and_grads_with_inputs(rec, &batch, &o.grads)?;
+                if let (Some((tape, t)), Some(encoder), Some(vt)) = (tape, &self.vision, &o.vision)
+                {
+                    vt.grads.zero(rec)?;
+                    let dvis = dvis.reshape(&[c.cameras * samples.len(), t, c.vis_dim])?;
+                    vt.model.backward(rec, encoder, tape, &dvis, &vt.grads)?;
+                }
+                Ok(loss)
             })?;
             let (s, n) = timed(ctx, "bench step", |rec| {
-                Ok(o.record_step(rec, e, &samples, &[], 1e-9, k as u64 + 1)?.0)
+                Ok(
+                    o.record_step_with(rec, e, &samples, &[], vision.as_ref(), 1e-9, k as u64 + 1)?
+                        .0,
+                )
             })?;
             if k > 0 {
                 fwd.push(f);
@@ -157,7 +231,15 @@ impl TrainBench {
             let mut rec = ctx.recorder("bench step profiled");
             if rec.enable_profile() {
                 let out = o
-                    .record_step(&mut rec, e, &samples, &[], 1e-9, self.repeat as u64 + 2)?
+                    .record_step_with(
+                        &mut rec,
+                        e,
+                        &samples,
+                        &[],
+                        vision.as_ref(),
+                        1e-9,
+                        self.repeat as u64 + 2,
+                    )?
                     .0;
                 let r = rec.read(&out);
                 let (_, p) = rec.submit_profiled();

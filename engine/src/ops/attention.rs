@@ -123,6 +123,13 @@ const CONSTANTS: &[(&str, u32)] = &[
     ("MAX_HD", MAX_HEAD_DIM as u32),
     ("WG", BACKWARD_WG as u32),
 ];
+/// The backward's gradients: the forward's constants and the register block (`ROW_HD`).
+const BACKWARD_CONSTANTS: &[(&str, u32)] = &[
+    ("QT", QUERY_TILE as u32),
+    ("MAX_HD", MAX_HEAD_DIM as u32),
+    ("WG", BACKWARD_WG as u32),
+    ("ROW_HD", ROW_HEAD_DIM as u32),
+];
 const OVERRIDES: &[&str] = &["HAS_BIAS", "HAS_MASK", "CAUSAL", "HAS_LSE"];
 const ATTENTION: Kernel<AttentionParams> = Kernel::new(
     Family::Attention,
@@ -154,21 +161,21 @@ const ATTENTION_DQ: Kernel<AttentionParams> = Kernel::new(
     Family::Attention,
     "attention_dq",
     DQ_DK,
-    CONSTANTS,
+    BACKWARD_CONSTANTS,
     OVERRIDES,
 );
 const ATTENTION_DK: Kernel<AttentionParams> = Kernel::new(
     Family::Attention,
     "attention_dk",
     DQ_DK,
-    CONSTANTS,
+    BACKWARD_CONSTANTS,
     OVERRIDES,
 );
 const ATTENTION_DV: Kernel<AttentionParams> = Kernel::new(
     Family::Attention,
     "attention_dv",
     DQ_DK,
-    CONSTANTS,
+    BACKWARD_CONSTANTS,
     OVERRIDES,
 );
 pub(crate) const KERNELS: &[&KernelDef] = &[
