@@ -16,7 +16,7 @@ struct Params {
 }
 
 const WG: u32 = 256u;
-const CHUNK: u32 = 1024u;  // elements per sumsq workgroup
+const CHUNK: u32 = 8192u;  // elements per sumsq workgroup
 
 @group(0) @binding(0) var<uniform> P: Params;
 @group(0) @binding(1) var<storage, read> grad: array<f32>;

@@ -929,7 +929,8 @@ fn clipped_adamw_steps_match_torch_semantics() {
                 eps: 1e-8,
                 weight_decay: 0.01,
             };
-            let sizes = [5usize, 2049, 1];
+            // 17,000: three sum-of-squares chunks (CHUNK = 8,192), the others one each
+            let sizes = [5usize, 2049, 1, 17_000];
             let mut r = rng(14);
             let params: Vec<Vec<f32>> = sizes.iter().map(|&n| rand_vec(&mut r, n, 1.0)).collect();
             let c = ctx();

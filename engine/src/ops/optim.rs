@@ -28,9 +28,11 @@ struct OptimParams {
     _p0: u32,
 }
 
-/// Invocations per workgroup (`const WG`) and elements per sum-of-squares workgroup (`CHUNK`).
+/// Invocations per workgroup (`const WG`) and elements per sum-of-squares workgroup (`CHUNK`:
+/// 32 per invocation; at 1,024 the tree barriers made `sumsq` 7% of a ParaVLA-mini training
+/// step on lavapipe, at 8,192 under 2%, docs/performance.md).
 const WG: usize = 256;
-const CHUNK: usize = 1024;
+const CHUNK: usize = 8192;
 const CONSTANTS: &[(&str, u32)] = &[("WG", WG as u32), ("CHUNK", CHUNK as u32)];
 
 const SUMSQ: Kernel<OptimParams> = Kernel::new(
