@@ -116,6 +116,14 @@ fn row_stats(xb: u32, id: Invocation, centred: bool) -> vec2<f32> {
     return vec2<f32>(mean, inverseSqrt(workgroup_sum(s2, id) / n + P.eps));
 }
 
+// The effective weight w_eff of column j (the modulation's scale at mb in adaLN).
+fn weight_eff(j: u32, mb: u32, modulated: bool) -> f32 {
+    if (modulated) { return 1.0 + modv[mb + j]; }
+    if (MODE == 0u || MODE == 1u) { return decode(w[word_index(j, W_DTYPE)], j, W_DTYPE); }
+    if (MODE == 2u) { return 1.0 + decode(w[word_index(j, W_DTYPE)], j, W_DTYPE); }
+    return 1.0;
+}
+
 // dx (to y) and dy ⊙ x̂ (to gx) of one row, given the effective weight of each column.
 fn row_backward(row: u32, id: Invocation, centred: bool, modulated: bool) {
     let t = id.index;
@@ -129,14 +137,7 @@ fn row_backward(row: u32, id: Invocation, centred: bool, modulated: bool) {
     var s2 = 0.0;
     for (var j = t; j < P.d; j = j + WG) {
         let xh = (x[xb + j] - st.x) * st.y;
-        var we = 1.0;
-        if (modulated) {
-            we = 1.0 + modv[mb + j];
-        } else if (MODE == 0u || MODE == 1u) {
-            we = decode(w[word_index(j, W_DTYPE)], j, W_DTYPE);
-        } else if (MODE == 2u) {
-            we = 1.0 + decode(w[word_index(j, W_DTYPE)], j, W_DTYPE);
-        }
+        let we = weight_eff(j, mb, modulated);
         let dxh = dy[db + j] * we;
         s1 = s1 + dxh;
         s2 = fma(dxh, xh, s2);
@@ -145,14 +146,7 @@ fn row_backward(row: u32, id: Invocation, centred: bool, modulated: bool) {
     let m2 = workgroup_sum(s2, id) / n;
     for (var j = t; j < P.d; j = j + WG) {
         let xh = (x[xb + j] - st.x) * st.y;
-        var we = 1.0;
-        if (modulated) {
-            we = 1.0 + modv[mb + j];
-        } else if (MODE == 0u || MODE == 1u) {
-            we = decode(w[word_index(j, W_DTYPE)], j, W_DTYPE);
-        } else if (MODE == 2u) {
-            we = 1.0 + decode(w[word_index(j, W_DTYPE)], j, W_DTYPE);
-        }
+        let we = weight_eff(j, mb, modulated);
         let g = dy[db + j];
         y[yb + j] = st.y * (g * we - m1 - xh * m2);
         gx[db + j] = g * xh;
@@ -173,4 +167,63 @@ fn norm_modulated_backward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_w
     let row = linear_workgroup(wid, nwg);
     if (row >= P.rows) { return; }
     row_backward(row, id, true, true);
+}
+
+// norm_backward_rows, norm_modulated_backward_rows: the same backward with one invocation per
+// row (consecutive invocations, consecutive rows) and its sums serial in registers: no
+// workgroup memory, no barriers. llvmpipe runs a workgroup's invocations as SIMD lanes and
+// splits a shader at every barrier, so on CPU adapters this beats the workgroup per row above
+// (docs/performance.md); GPUs keep the workgroups (a row's columns spread over the threads).
+const ROWS_WG: u32 = 64u;
+
+fn row_backward_serial(row: u32, centred: bool, modulated: bool) {
+    let xb = P.x_offset + row * P.x_rs;
+    let yb = P.y_offset + row * P.y_rs;
+    let db = row * P.d;
+    let n = f32(P.d);
+    let mb = (row / P.group) * P.mod_rs + P.scale_offset;
+    var mean = 0.0;
+    if (centred) {
+        var s = 0.0;
+        for (var j = 0u; j < P.d; j = j + 1u) { s = s + x[xb + j]; }
+        mean = s / n;
+    }
+    var sq = 0.0;
+    for (var j = 0u; j < P.d; j = j + 1u) {
+        let c = x[xb + j] - mean;
+        sq = fma(c, c, sq);
+    }
+    let inv = inverseSqrt(sq / n + P.eps);
+    var s1 = 0.0;
+    var s2 = 0.0;
+    for (var j = 0u; j < P.d; j = j + 1u) {
+        let xh = (x[xb + j] - mean) * inv;
+        let dxh = dy[db + j] * weight_eff(j, mb, modulated);
+        s1 = s1 + dxh;
+        s2 = fma(dxh, xh, s2);
+    }
+    let m1 = select(0.0, s1 / n, centred);
+    let m2 = s2 / n;
+    for (var j = 0u; j < P.d; j = j + 1u) {
+        let xh = (x[xb + j] - mean) * inv;
+        let g = dy[db + j];
+        y[yb + j] = inv * (g * weight_eff(j, mb, modulated) - m1 - xh * m2);
+        gx[db + j] = g * xh;
+    }
+}
+
+@compute @workgroup_size(ROWS_WG, 1, 1)
+fn norm_backward_rows(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+                      @builtin(local_invocation_index) t: u32) {
+    let row = linear_workgroup(wid, nwg) * ROWS_WG + t;
+    if (row >= P.rows) { return; }
+    row_backward_serial(row, MODE == 0u || MODE == 3u, false);
+}
+
+@compute @workgroup_size(ROWS_WG, 1, 1)
+fn norm_modulated_backward_rows(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+                                @builtin(local_invocation_index) t: u32) {
+    let row = linear_workgroup(wid, nwg) * ROWS_WG + t;
+    if (row >= P.rows) { return; }
+    row_backward_serial(row, true, true);
 }

@@ -101,6 +101,9 @@ pub(crate) struct Inner {
     /// Attention forwards take `attention_rows` (one invocation per query, no barriers; on by
     /// default on CPU adapters) instead of the key-parallel tiles.
     pub row_attention: std::sync::atomic::AtomicBool,
+    /// Norm backwards take one invocation per row (no barriers; on by default on CPU adapters)
+    /// instead of a workgroup per row.
+    pub row_norm_backward: std::sync::atomic::AtomicBool,
     /// Attention sub-layers (norm, projections, attention, gated residual) run as one dispatch
     /// where they fit (ops::sublayer; on by default except on CPU adapters).
     pub fused_sublayers: std::sync::atomic::AtomicBool,
@@ -237,6 +240,7 @@ impl Context {
         };
         let norm_prologue = choice("PARAVLA_NORMS", "fused", "separate", gpu)?;
         let row_attention = choice("PARAVLA_ATTENTION", "rows", "tiles", !gpu)?;
+        let row_norm_backward = choice("PARAVLA_NORM_BACKWARD", "rows", "workgroups", !gpu)?;
         let fused_sublayers = choice("PARAVLA_SUBLAYERS", "fused", "separate", gpu)?;
         let f16 = device.features().contains(wgpu::Features::SHADER_F16);
         let half_weights = choice("PARAVLA_WEIGHTS", "f16", "stored", gpu && f16)?;
@@ -264,6 +268,9 @@ impl Context {
                 // fused GEMM is 4–10% slower (docs/performance.md), so the norms stay apart
                 norm_prologue: std::sync::atomic::AtomicBool::new(norm_prologue),
                 row_attention: std::sync::atomic::AtomicBool::new(row_attention),
+                // on lavapipe ~6x faster than a workgroup per row with its four barrier trees
+                // (docs/performance.md); GPUs spread a row's columns over the threads
+                row_norm_backward: std::sync::atomic::AtomicBool::new(row_norm_backward),
                 // on GPUs, up to three dispatches fewer per attention sub-layer; on CPU
                 // adapters 1.2-1.7x slower than the separate ops (docs/performance.md)
                 fused_sublayers: std::sync::atomic::AtomicBool::new(fused_sublayers),
@@ -330,6 +337,21 @@ impl Context {
     pub fn set_row_attention(&self, on: bool) {
         self.inner
             .row_attention
+            .store(on, std::sync::atomic::Ordering::Relaxed);
+    }
+
+    /// Whether norm backwards run one invocation per row (`norm_backward_rows`).
+    pub fn row_norm_backward(&self) -> bool {
+        self.inner
+            .row_norm_backward
+            .load(std::sync::atomic::Ordering::Relaxed)
+    }
+
+    /// Chooses the norm backward for what this context records from now on (the same function
+    /// either way, to f32 rounding).
+    pub fn set_row_norm_backward(&self, on: bool) {
+        self.inner
+            .row_norm_backward
             .store(on, std::sync::atomic::Ordering::Relaxed);
     }
 
@@ -457,6 +479,15 @@ impl Context {
                     "rows (PARAVLA_ATTENTION)"
                 } else {
                     "tiles (PARAVLA_ATTENTION)"
+                }
+                .into(),
+            ),
+            (
+                "norm backward".into(),
+                if self.row_norm_backward() {
+                    "one invocation per row (PARAVLA_NORM_BACKWARD)"
+                } else {
+                    "a workgroup per row (PARAVLA_NORM_BACKWARD)"
                 }
                 .into(),
             ),

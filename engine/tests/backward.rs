@@ -254,7 +254,7 @@ fn norm64(x: &[f64], d: usize, kind: NormKind, w: &[f64], b: &[f64], eps: f64) -
 #[test]
 fn norm_backward_every_kind() {
     on_each_adapter(|| {
-        with_each_reduction(|| {
+        with_each_norm_backward(|| {
             let kinds = [
                 NormKind::LayerNorm,
                 NormKind::T5Rms,
@@ -262,7 +262,8 @@ fn norm_backward_every_kind() {
                 NormKind::LayerNormPlain,
             ];
             for (i, kind) in kinds.into_iter().enumerate() {
-                for &(rows, d) in &[(1usize, 7usize), (5, 65), (3, 257)] {
+                // 70 rows: more than one workgroup of the one-invocation-per-row kernel (ROWS_WG = 64)
+                for &(rows, d) in &[(1usize, 7usize), (5, 65), (3, 257), (70, 9)] {
                     let mut r = rng(50 + i as u64 + d as u64);
                     let x = rand_vec(&mut r, rows * d, 2.0);
                     let w = rand_vec(&mut r, d, 1.0);
@@ -322,7 +323,7 @@ fn norm_backward_every_kind() {
 #[test]
 fn adaln_backward_reaches_strided_shift_and_scale_rows() {
     on_each_adapter(|| {
-        with_each_reduction(|| {
+        with_each_norm_backward(|| {
             // 3 groups of 5 rows, modulation rows of 200 columns with shift at 17, scale at 80
             let (groups, group, d, cols, shift_col, scale_col) = (3, 5, 61, 200, 17, 80);
             let rows = groups * group;

@@ -87,7 +87,8 @@ pub fn fresh_ctx() -> Context {
 }
 
 /// A second context on the running test's adapter with a GPU's kernel choices (the norm
-/// prologue fused into the GEMMs, key-parallel attention tiles, fused attention sub-layers,
+/// prologue fused into the GEMMs, key-parallel attention tiles, a workgroup per row in the norm
+/// backward, fused attention sub-layers,
 /// subgroup reductions where the adapter has subgroups) where the adapter is a CPU one, so
 /// both sets of paths are tested on every adapter. Weights as stored (the f16 storage has its
 /// own test).
@@ -100,6 +101,7 @@ pub fn gpu_defaults_ctx() -> &'static Context {
                 let f = context_like(c);
                 f.set_norm_prologue(true);
                 f.set_row_attention(false);
+                f.set_row_norm_backward(false);
                 f.set_fused_sublayers(true);
                 f.set_subgroup_reductions(true);
                 f
@@ -160,6 +162,54 @@ pub fn with_each_reduction(body: impl Fn()) {
         OVERRIDE.with(|o| o.set(None));
         if let Err(msg) = r {
             panic!("reductions by {what}: {msg}");
+        }
+    }
+}
+
+/// Per adapter: contexts whose norm backward is one invocation per row (tree reductions), a
+/// workgroup per row with the barrier tree, and a workgroup per row with subgroup operations
+/// (None where the adapter lacks subgroups).
+fn norm_backward_ctxs() -> &'static [[Option<Context>; 3]] {
+    static ALL: OnceLock<Vec<[Option<Context>; 3]>> = OnceLock::new();
+    ALL.get_or_init(|| {
+        adapters()
+            .iter()
+            .map(|c| {
+                let variant = |rows: bool, subgroups: bool| {
+                    let f = context_like(c);
+                    f.set_row_norm_backward(rows);
+                    (f.set_subgroup_reductions(subgroups) == subgroups).then_some(f)
+                };
+                [
+                    variant(true, false),
+                    variant(false, false),
+                    variant(false, true),
+                ]
+            })
+            .collect()
+    })
+}
+
+/// Runs `body` with [`ctx`] on a context whose norm backward is one invocation per row (the
+/// CPU adapters' default), then a workgroup per row with the barrier tree, then with subgroup
+/// operations where the adapter has them (the GPUs' default); a failure names the variant.
+pub fn with_each_norm_backward(body: impl Fn()) {
+    let names = [
+        "one invocation per row",
+        "a workgroup per row, barrier tree",
+        "a workgroup per row, subgroup operations",
+    ];
+    let ctxs = &norm_backward_ctxs()[CURRENT.with(Cell::get)];
+    for (what, c) in names.iter().zip(ctxs) {
+        let Some(c) = c else {
+            println!("   (no subgroups on this adapter: {what} left out)");
+            continue;
+        };
+        OVERRIDE.with(|o| o.set(Some(c)));
+        let r = run_catching(&body);
+        OVERRIDE.with(|o| o.set(None));
+        if let Err(msg) = r {
+            panic!("norm backward by {what}: {msg}");
         }
     }
 }

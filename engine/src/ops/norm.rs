@@ -54,12 +54,47 @@ const NORM_MODULATED_BACKWARD: Kernel<NormParams> = Kernel::new(
     &[],
     &[],
 );
+/// Invocations per workgroup of the one-row-per-invocation backward (`const ROWS_WG`).
+const ROWS_WG: usize = 64;
+const ROWS_CONSTANTS: &[(&str, u32)] = &[("ROWS_WG", ROWS_WG as u32)];
+/// One invocation per row, no barriers: the CPU adapters' backward (`Context::row_norm_backward`).
+const NORM_BACKWARD_ROWS: Kernel<NormParams> = Kernel::new(
+    Family::Norm,
+    "norm_backward_rows",
+    BACKWARD_SLOTS,
+    ROWS_CONSTANTS,
+    &["MODE", "W_DTYPE"],
+);
+const NORM_MODULATED_BACKWARD_ROWS: Kernel<NormParams> = Kernel::new(
+    Family::Norm,
+    "norm_modulated_backward_rows",
+    BACKWARD_SLOTS,
+    ROWS_CONSTANTS,
+    &[],
+);
 pub(crate) const KERNELS: &[&KernelDef] = &[
     &NORM.def,
     &NORM_MODULATED.def,
     &NORM_BACKWARD.def,
     &NORM_MODULATED_BACKWARD.def,
+    &NORM_BACKWARD_ROWS.def,
+    &NORM_MODULATED_BACKWARD_ROWS.def,
 ];
+
+/// The backward kernel and grid for `rows` rows: a workgroup per row, or on CPU adapters one
+/// invocation per row.
+fn backward_choice(
+    rec: &Recorder,
+    workgroups: &'static Kernel<NormParams>,
+    rows_kernel: &'static Kernel<NormParams>,
+    rows: usize,
+) -> (&'static Kernel<NormParams>, [u32; 3]) {
+    if rec.context().row_norm_backward() {
+        (rows_kernel, grid(rows.div_ceil(ROWS_WG)))
+    } else {
+        (workgroups, grid(rows))
+    }
+}
 
 #[repr(C)]
 #[derive(Clone, Copy, Pod, Zeroable)]
@@ -298,8 +333,9 @@ pub fn norm_backward(
     let (rows, d) = (x.rows(), x.cols());
     let p = NormParams::rows(rows, d, eps);
     let wdt = w.map(|t| t.dtype()).unwrap_or(DType::F32);
+    let (kernel, launch) = backward_choice(rec, &NORM_BACKWARD, &NORM_BACKWARD_ROWS, rows);
     rec.dispatch(
-        &NORM_BACKWARD,
+        kernel,
         &[("MODE", kind.mode() as f64), ("W_DTYPE", wdt.code() as f64)],
         &p,
         &[
@@ -311,7 +347,7 @@ pub fn norm_backward(
             Arg::T(dy),
             Arg::T(&gx),
         ],
-        grid(rows),
+        launch,
     )?;
     let sums = |rec: &mut Recorder, src: &Tensor, dst: Option<&Tensor>| -> Result<()> {
         let Some(dst) = dst else { return Ok(()) };
@@ -369,8 +405,14 @@ pub fn modulated_layer_norm_backward(
         scale_offset: u32_of(OP, "scale offset", modulation.offset + scale_col)?,
         ..NormParams::rows(rows, d, eps)
     };
-    rec.dispatch(
+    let (kernel, launch) = backward_choice(
+        rec,
         &NORM_MODULATED_BACKWARD,
+        &NORM_MODULATED_BACKWARD_ROWS,
+        rows,
+    );
+    rec.dispatch(
+        kernel,
         &[],
         &p,
         &[
@@ -382,7 +424,7 @@ pub fn modulated_layer_norm_backward(
             Arg::T(dy),
             Arg::T(&gx),
         ],
-        grid(rows),
+        launch,
     )?;
     let groups = rows / group;
     for (src, col) in [(dy, shift_col), (&gx, scale_col)] {
