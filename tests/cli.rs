@@ -21,9 +21,14 @@ fn info_reports_the_vulkan_adapter_as_json() {
     let sublayers = v["chosen"]["attention sub-layers"].as_str().unwrap();
     let weights = v["chosen"]["weights"].as_str().unwrap();
     let reductions = v["chosen"]["reductions"].as_str().unwrap();
+    let norm_backward = v["chosen"]["norm backward"].as_str().unwrap();
     let subgroups = v["chosen"]["subgroups"] == "yes";
     if device == "Cpu" {
         assert!(weights.starts_with("as stored"), "{weights}");
+        assert!(
+            norm_backward.starts_with("one invocation per row"),
+            "{norm_backward}"
+        );
         assert!(reductions.starts_with("workgroup tree"), "{reductions}");
         assert!(
             attention.starts_with("rows")
@@ -32,6 +37,10 @@ fn info_reports_the_vulkan_adapter_as_json() {
             "{attention} / {norms} / {sublayers}"
         );
     } else {
+        assert!(
+            norm_backward.starts_with("a workgroup per row"),
+            "{norm_backward}"
+        );
         assert_eq!(
             reductions.starts_with("subgroup"),
             subgroups,
