@@ -257,3 +257,71 @@ fn matmul_vec4(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_
     }
     store_tile(array<vec4<f32>, 4>(a0, a1, a2, a3), row0, col0, b);
 }
+
+// matmul_vec4_kn, matmul_vec4_kn_xt: the NN product (TRANS_W = 1: W stored (K, N), f32) with
+// the invocation's four W columns read as one vec4 per k (N and every W offset and stride a
+// multiple of 4); X element by element as `matmul` reads it (_kn), or, stored (K, M) (TRANS_X)
+// with M and every X offset and stride a multiple of 4, its four rows as one vec4 per k (_kn_xt;
+// a separate entry point: `x` and `xv` share a binding). These are a linear's backward
+// products, dX = dY·W and dW = dYᵀ·X: `matmul` loads 8 words per k for them, these 5 and 2.
+// Each output sums its products in the same order (k ascending, one fma each) as `matmul`: the
+// same bits.
+//
+// xv: (B, K, M) f32 as vec4s (_kn_xt): element (b, k, m) at (x_offset + b*x_bs + k*x_rs + m) / 4
+// wv: (B, K, N) f32 as vec4s: element (b, k, n) at (w_offset + b*w_bs + k*w_rs + n) / 4
+@compute @workgroup_size(WG_X, WG_Y, 1)
+fn matmul_vec4_kn(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>) {
+    let row0 = (wid.y * WG_Y + lid.y) * TILE;
+    let col0 = (wid.x * WG_X + lid.x) * TILE;
+    if (row0 >= P.m || col0 >= P.n) { return; }
+    let b = wid.z;
+    let wq = (P.w_offset + b * P.w_bs + col0) / 4u;
+    let wrs = P.w_rs / 4u;
+    // out-of-range rows read the last valid one (clamped) and are not stored
+    var xms = P.x_rs;
+    var xks = 1u;
+    if (TRANS_X) { xms = 1u; xks = P.x_rs; }
+    let xb = P.x_offset + b * P.x_bs;
+    let x0 = xb + min(row0, P.m - 1u) * xms;
+    let x1 = xb + min(row0 + 1u, P.m - 1u) * xms;
+    let x2 = xb + min(row0 + 2u, P.m - 1u) * xms;
+    let x3 = xb + min(row0 + 3u, P.m - 1u) * xms;
+    var a0 = vec4<f32>(0.0);
+    var a1 = vec4<f32>(0.0);
+    var a2 = vec4<f32>(0.0);
+    var a3 = vec4<f32>(0.0);
+    for (var kk = 0u; kk < P.k; kk = kk + 1u) {
+        let wk = bitcast<vec4<f32>>(wv[wq + kk * wrs]);
+        let xk = kk * xks;
+        a0 = fma(vec4<f32>(x[x0 + xk]), wk, a0);
+        a1 = fma(vec4<f32>(x[x1 + xk]), wk, a1);
+        a2 = fma(vec4<f32>(x[x2 + xk]), wk, a2);
+        a3 = fma(vec4<f32>(x[x3 + xk]), wk, a3);
+    }
+    store_tile(array<vec4<f32>, 4>(a0, a1, a2, a3), row0, col0, b);
+}
+
+@compute @workgroup_size(WG_X, WG_Y, 1)
+fn matmul_vec4_kn_xt(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>) {
+    let row0 = (wid.y * WG_Y + lid.y) * TILE;
+    let col0 = (wid.x * WG_X + lid.x) * TILE;
+    if (row0 >= P.m || col0 >= P.n) { return; }
+    let b = wid.z;
+    let wq = (P.w_offset + b * P.w_bs + col0) / 4u;
+    let wrs = P.w_rs / 4u;
+    let xq = (P.x_offset + b * P.x_bs + row0) / 4u;
+    let xrs = P.x_rs / 4u;
+    var a0 = vec4<f32>(0.0);
+    var a1 = vec4<f32>(0.0);
+    var a2 = vec4<f32>(0.0);
+    var a3 = vec4<f32>(0.0);
+    for (var kk = 0u; kk < P.k; kk = kk + 1u) {
+        let wk = bitcast<vec4<f32>>(wv[wq + kk * wrs]);
+        let xk = xv[xq + kk * xrs];
+        a0 = fma(vec4<f32>(xk.x), wk, a0);
+        a1 = fma(vec4<f32>(xk.y), wk, a1);
+        a2 = fma(vec4<f32>(xk.z), wk, a2);
+        a3 = fma(vec4<f32>(xk.w), wk, a3);
+    }
+    store_tile(array<vec4<f32>, 4>(a0, a1, a2, a3), row0, col0, b);
+}

@@ -452,6 +452,122 @@ fn vec4_matmul_matches_scalar_bits_and_reference() {
     });
 }
 
+/// `matmul_vec4_kn` and `_kn_xt` (NN products, W stored (K, N) read as vec4s along N; X as
+/// `matmul` reads it, or stored (K, M) as vec4s along M) against the CPU twin and, bit for bit,
+/// against the scalar-load `matmul`: batched strided views with padded rows, odd M and K, the
+/// epilogue; X transposed with M off the word grid takes `_kn`, W off the grid `matmul`.
+#[test]
+fn vec4_kn_matmul_matches_scalar_bits_and_reference() {
+    on_each_adapter(|| {
+        let c = ctx();
+        for (case, &(bt, m, n, k)) in [
+            (1, 7, 64, 13),
+            (2, 12, 36, 40),
+            (1, 16, 4, 1),
+            (3, 33, 8, 65),
+        ]
+        .iter()
+        .enumerate()
+        {
+            for x_transposed in [false, true] {
+                let mut r = rng(90 + case as u64);
+                // W (K, N) rows padded by 4, from element 4; X (M, K) rows of k + 3 from 1, or
+                // (K, M) rows padded by 4 from 4
+                let (wrs, woff) = (n + 4, 4);
+                let (xrs, xoff, xbs) = if x_transposed {
+                    (m + 4, 4, k * (m + 4))
+                } else {
+                    (k + 3, 1, m * (k + 3))
+                };
+                let x = rand_vec(&mut r, xoff + bt * xbs, 1.0);
+                let w = rand_vec(&mut r, woff + bt * k * wrs, 0.5);
+                let bias = rand_vec(&mut r, n, 0.5);
+                let res = rand_vec(&mut r, bt * m * n, 1.0);
+                let xt = c.upload_f32(&[x.len()], &x).unwrap();
+                let wt = c.upload_f32(&[w.len()], &w).unwrap();
+                let bt_ = c.upload_f32(&[n], &bias).unwrap();
+                let rt = c.upload_f32(&[bt, m, n], &res).unwrap();
+                let spec = Matmul {
+                    bias: Some(&bt_),
+                    residual: Some(View::contiguous(&rt)),
+                    act: Activation::Gelu,
+                    alpha: 0.5,
+                    x_transposed,
+                    w_transposed: true,
+                    ..Matmul::nt(
+                        bt,
+                        m,
+                        n,
+                        k,
+                        view(&xt, xoff, xrs, xbs),
+                        view(&wt, woff, wrs, k * wrs),
+                    )
+                };
+                let run = |vec4: bool, spec: &Matmul<'_>| {
+                    c.set_vec4_matmul(vec4);
+                    let y = poisoned(&[bt, m, n]);
+                    let mut rec = c.recorder("vec4 kn");
+                    ops::matmul_into(&mut rec, spec, View::contiguous(&y)).unwrap();
+                    let entries = rec.dispatched_entries().to_vec();
+                    rec.submit();
+                    c.set_vec4_matmul(true);
+                    (read(&y), entries)
+                };
+                let what = format!("{bt}x{m}x{n}x{k} x_transposed {x_transposed}");
+                let want_kernel = if x_transposed && m % 4 == 0 {
+                    "matmul_vec4_kn_xt"
+                } else {
+                    "matmul_vec4_kn"
+                };
+                let (fast, e) = run(true, &spec);
+                assert_eq!(e, [want_kernel], "{what}: the aligned product's kernel");
+                let (slow, e) = run(false, &spec);
+                assert_eq!(e, ["matmul"], "{what}: vec4 off");
+                assert!(
+                    fast.iter()
+                        .zip(&slow)
+                        .all(|(a, b)| a.to_bits() == b.to_bits()),
+                    "{what}: {want_kernel} and matmul differ in bits"
+                );
+                // the twin reads X as (M, K) rows: transpose the stored (K, M) ones
+                let xm: Vec<f32> = if x_transposed {
+                    (0..bt * m * k)
+                        .map(|e| {
+                            let (b, i, kk) = (e / (m * k), e / k % m, e % k);
+                            x[xoff + b * xbs + kk * xrs + i]
+                        })
+                        .collect()
+                } else {
+                    x[xoff..].to_vec()
+                };
+                let (mrs, mbs) = if x_transposed { (k, m * k) } else { (xrs, xbs) };
+                let want = cpu::matmul(
+                    bt,
+                    m,
+                    n,
+                    k,
+                    Mat::new(&xm, mrs, mbs),
+                    Mat::new(&w[woff..], wrs, k * wrs),
+                    true,
+                    Some(&bias),
+                    None,
+                    Some(Mat::new(&res, n, m * n)),
+                    Activation::Gelu,
+                    0.5,
+                );
+                assert_close(&fast, &want, TOL, &what);
+                // W one element off the word grid: the scalar kernel
+                let shifted = Matmul {
+                    w: view(&wt, woff + 1, wrs, k * wrs),
+                    ..spec
+                };
+                let (_, e) = run(true, &shifted);
+                assert_eq!(e, ["matmul"], "{what}: a misaligned W offset");
+            }
+        }
+    });
+}
+
 struct AttnCase {
     batch: usize,
     lq: usize,

@@ -177,7 +177,50 @@ const MATMUL_VEC4: Kernel<MatmulParams> = Kernel::new(
     &[("TILE", TILE as u32)],
     OVERRIDES,
 );
-pub(crate) const KERNELS: &[&KernelDef] = &[&MATMUL.def, &MATMUL_VEC4.def];
+/// NN (W stored (K, N), f32) with N and W's offset and strides aligned to a vec4 word, X as
+/// `matmul` reads it: a linear's dX = dY·W, the same order, 5 loads per k instead of 8.
+const MATMUL_VEC4_KN: Kernel<MatmulParams> = Kernel::new(
+    Family::Matmul,
+    "matmul_vec4_kn",
+    BINDINGS,
+    &[("TILE", TILE as u32)],
+    OVERRIDES,
+);
+/// The same with X stored (K, M) and aligned too, read as vec4s: a linear's dW = dYᵀ·X, 2
+/// loads per k.
+const MATMUL_VEC4_KN_XT: Kernel<MatmulParams> = Kernel::new(
+    Family::Matmul,
+    "matmul_vec4_kn_xt",
+    BINDINGS,
+    &[("TILE", TILE as u32)],
+    OVERRIDES,
+);
+pub(crate) const KERNELS: &[&KernelDef] = &[
+    &MATMUL.def,
+    &MATMUL_VEC4.def,
+    &MATMUL_VEC4_KN.def,
+    &MATMUL_VEC4_KN_XT.def,
+];
+
+/// Whether `matmul_vec4_kn` (and `_xt`) can run this product: W stored (K, N) in f32 with N and every W
+/// offset and stride a multiple of 4 (each invocation's four columns one vec4 word per k).
+fn vec4_kn_aligned(s: &Matmul<'_>, w_bs: usize) -> bool {
+    s.w_transposed
+        && s.w.tensor.dtype() == DType::F32
+        && [s.n, s.w.offset, s.w.row_stride, w_bs]
+            .iter()
+            .all(|v| v % 4 == 0)
+}
+
+/// Whether `matmul_vec4_kn_xt` can read X as vec4s: X stored (K, M) with M and every X offset
+/// and stride a multiple of 4.
+fn vec4_kn_x(s: &Matmul<'_>) -> bool {
+    let x_bs = if s.batch == 1 { 0 } else { s.x.batch_stride };
+    s.x_transposed
+        && [s.m, s.x.offset, s.x.row_stride, x_bs]
+            .iter()
+            .all(|v| v % 4 == 0)
+}
 
 /// Whether `matmul_vec4` can run this product: NT, X not transposed, and K plus every offset
 /// and stride of X (f32: 4 per word) and W (4 f32 or 8 halves per vec4 word) a whole number
@@ -354,7 +397,16 @@ pub fn matmul_into(rec: &mut Recorder, s: &Matmul<'_>, y: View<'_>) -> Result<()
         s.m.div_ceil(TILE * wg_y) as u32,
         s.batch as u32,
     ];
-    let kernel = if vec4 { &MATMUL_VEC4 } else { &MATMUL };
+    let kn = !vec4 && rec.context().vec4_matmul() && vec4_kn_aligned(s, w_bs);
+    let kernel = if vec4 {
+        &MATMUL_VEC4
+    } else if kn && vec4_kn_x(s) {
+        &MATMUL_VEC4_KN_XT
+    } else if kn {
+        &MATMUL_VEC4_KN
+    } else {
+        &MATMUL
+    };
     let mut args = vec![
         Arg::T(s.x.tensor),
         Arg::T(s.w.tensor),
