@@ -302,10 +302,9 @@ fn attention_dq(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) 
         // q_i, dO_i and the sum in registers: per key only k_j and v_j are read
         var qr: array<f32, ROW_HD>;
         var dr: array<f32, ROW_HD>;
-        let qb = P.q_offset + b * P.q_bs + i * P.q_rs + h * hd;
         let ob = P.o_offset + b * P.o_bs + i * P.o_rs + h * hd;
         for (var d = 0u; d < hd; d = d + 1u) {
-            qr[d] = q[qb + d];
+            qr[d] = q[gb + d];
             dr[d] = dout[ob + d];
             acc[d] = 0.0;
         }

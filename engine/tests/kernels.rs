@@ -357,6 +357,19 @@ fn view(t: &Tensor, offset: usize, row_stride: usize, batch_stride: usize) -> Vi
     }
 }
 
+/// `spec` into a poisoned (B, M, N) output with the vec4 kernels on or off: the output and the
+/// entry points dispatched.
+fn run_matmul(c: &engine::Context, vec4: bool, spec: &Matmul<'_>) -> (Vec<f32>, Vec<&'static str>) {
+    c.set_vec4_matmul(vec4);
+    let y = poisoned(&[spec.batch, spec.m, spec.n]);
+    let mut rec = c.recorder("vec4 matmul");
+    ops::matmul_into(&mut rec, spec, View::contiguous(&y)).unwrap();
+    let entries = rec.dispatched_entries().to_vec();
+    rec.submit();
+    c.set_vec4_matmul(true);
+    (read(&y), entries)
+}
+
 /// `matmul_vec4` (aligned NT products, vec4 loads along K) against the CPU twin and, bit for
 /// bit, against the scalar-load `matmul` it replaces: f32, f16 and bf16 weights, odd M and N,
 /// batched strided views with padded rows, the full epilogue; a view off the word grid takes the
@@ -404,16 +417,7 @@ fn vec4_matmul_matches_scalar_bits_and_reference() {
                         view(&wt, off, wrs, n * wrs),
                     )
                 };
-                let run = |vec4: bool, spec: &Matmul<'_>| {
-                    c.set_vec4_matmul(vec4);
-                    let y = poisoned(&[bt, m, n]);
-                    let mut rec = c.recorder("vec4");
-                    ops::matmul_into(&mut rec, spec, View::contiguous(&y)).unwrap();
-                    let entries = rec.dispatched_entries().to_vec();
-                    rec.submit();
-                    c.set_vec4_matmul(true);
-                    (read(&y), entries)
-                };
+                let run = |vec4: bool, spec: &Matmul<'_>| run_matmul(c, vec4, spec);
                 let what = format!("{dtype:?} {bt}x{m}x{n}x{k}");
                 let (fast, e) = run(true, &spec);
                 assert_eq!(e, ["matmul_vec4"], "{what}: the aligned product's kernel");
@@ -503,16 +507,7 @@ fn vec4_kn_matmul_matches_scalar_bits_and_reference() {
                         view(&wt, woff, wrs, k * wrs),
                     )
                 };
-                let run = |vec4: bool, spec: &Matmul<'_>| {
-                    c.set_vec4_matmul(vec4);
-                    let y = poisoned(&[bt, m, n]);
-                    let mut rec = c.recorder("vec4 kn");
-                    ops::matmul_into(&mut rec, spec, View::contiguous(&y)).unwrap();
-                    let entries = rec.dispatched_entries().to_vec();
-                    rec.submit();
-                    c.set_vec4_matmul(true);
-                    (read(&y), entries)
-                };
+                let run = |vec4: bool, spec: &Matmul<'_>| run_matmul(c, vec4, spec);
                 let what = format!("{bt}x{m}x{n}x{k} x_transposed {x_transposed}");
                 let want_kernel = if x_transposed && m % 4 == 0 {
                     "matmul_vec4_kn_xt"
