@@ -489,6 +489,12 @@ pub struct DemosRecordArgs {
     seed: u64,
     #[arg(long, default_value_t = 300)]
     max_steps: usize,
+    /// DART: execute each action with Gaussian noise of this σ on its six end-effector
+    /// dimensions (clipped to [-1, 1]; drawn from the episode's seed and step) while the
+    /// expert's own action is recorded as the label, so the data covers the states a
+    /// slightly-off policy reaches; 0 records the expert's own rollouts.
+    #[arg(long, default_value_t = 0.0)]
+    action_noise: f64,
     #[arg(long)]
     assets: Option<PathBuf>,
     #[arg(long)]
@@ -553,6 +559,26 @@ pub fn demos(c: DemosCommand) -> Result<()> {
     if eps.is_empty() {
         bail!("no episodes to record");
     }
+    if !(a.action_noise.is_finite() && a.action_noise >= 0.0) {
+        bail!(
+            "--action-noise {}: expected a σ of 0 or more",
+            a.action_noise
+        );
+    }
+    // a folder holds one kind of rollout: resuming with another σ would mix them
+    let meta = a.out.join("meta.json");
+    if let Ok(text) = std::fs::read_to_string(&meta) {
+        let v: serde_json::Value =
+            serde_json::from_str(&text).with_context(|| format!("{}", meta.display()))?;
+        let had = v["action_noise"].as_f64().unwrap_or(0.0);
+        if had != a.action_noise {
+            bail!(
+                "{} was recorded with --action-noise {had}; this run asks for {}: use another --out",
+                meta.display(),
+                a.action_noise
+            );
+        }
+    }
     let (stop, bar) = stop_and_progress(eps.len(), a.quiet)?;
     let cfg = RunConfig {
         envs: a.envs,
@@ -571,6 +597,7 @@ pub fn demos(c: DemosCommand) -> Result<()> {
         &eps,
         &a.out,
         a.size,
+        a.action_noise,
         &cfg,
         &stop,
         |p| bar.set_position(p.finished as u64),

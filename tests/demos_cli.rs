@@ -214,3 +214,81 @@ fn demonstrations_from_sampled_starts_name_and_keep_their_start() {
     assert!(text(&o).contains("exactly one task"), "{}", text(&o));
     let _ = std::fs::remove_dir_all(&d);
 }
+
+/// `--action-noise` (DART): the robot executes the expert's actions with Gaussian noise of the
+/// given σ on the six end-effector dimensions while the file keeps the expert's actions as the
+/// labels and what was sent as `executed_action` (format 3); the replay steps with the
+/// executed ones and reproduces the recording; a folder refuses a resume with another σ.
+#[test]
+fn noisy_rollouts_keep_the_experts_labels_and_replay_exactly() {
+    let d = tmp("dart");
+    let record = |noise: &str| {
+        in_scene(&[
+            "demos",
+            "record",
+            "--tasks",
+            "6",
+            "--episodes-per-task",
+            "1",
+            "--envs",
+            "1",
+            "--size",
+            "98",
+            "--action-noise",
+            noise,
+            "--out",
+            d.to_str().unwrap(),
+            "--quiet",
+        ])
+    };
+    let o = record("0.3");
+    assert!(o.status.success(), "{}", text(&o));
+    assert!(text(&o).contains("1 attempted, 1 saved"), "{}", text(&o));
+    let index = std::fs::read_to_string(d.join("index.jsonl")).unwrap();
+    let line: serde_json::Value = serde_json::from_str(index.lines().next().unwrap()).unwrap();
+    assert_eq!(line["action_noise"], 0.3);
+    let file = d.join(line["file"].as_str().unwrap());
+    let bytes = std::fs::read(&file).unwrap();
+    let (_, header) = safetensors::SafeTensors::read_metadata(&bytes).unwrap();
+    let meta = header.metadata().clone().unwrap();
+    assert_eq!(meta["format"], "paravla-demos/3");
+    assert_eq!(meta["action_noise"], "0.3");
+    let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+    let label: Vec<f64> = bytemuck::pod_collect_to_vec(st.tensor("action").unwrap().data());
+    let sent: Vec<f64> = bytemuck::pod_collect_to_vec(st.tensor("executed_action").unwrap().data());
+    assert_eq!(label.len(), sent.len());
+    // the gripper as the expert commands it; the other dimensions moved by N(0, 0.3²), clipped
+    let mut z = Vec::new();
+    for (l, s) in label.chunks_exact(7).zip(sent.chunks_exact(7)) {
+        assert_eq!(l[6], s[6]);
+        for k in 0..6 {
+            assert!(s[k].abs() <= 1.0, "{s:?}");
+            if s[k].abs() < 1.0 {
+                z.push((s[k] - l[k]) / 0.3);
+            }
+        }
+    }
+    let n = z.len() as f64;
+    let mean = z.iter().sum::<f64>() / n;
+    let sd = (z.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / n).sqrt();
+    assert!(
+        n > 100.0 && mean.abs() < 0.2 && (sd - 1.0).abs() < 0.15,
+        "{n} {mean} {sd}"
+    );
+    // the replay steps with the executed actions and lands on every recorded state
+    let r = in_scene(&["sim", "replay", "--demo", file.to_str().unwrap()]);
+    assert!(r.status.success(), "{}", text(&r));
+    assert!(
+        text(&r).contains("max |state − recorded| 0.00e0"),
+        "{}",
+        text(&r)
+    );
+    // the folder holds σ = 0.3 rollouts: another σ is refused, naming the file
+    let o = record("0");
+    assert!(!o.status.success());
+    assert!(
+        text(&o).contains("meta.json was recorded with --action-noise 0.3"),
+        "{}",
+        text(&o)
+    );
+}

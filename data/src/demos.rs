@@ -10,6 +10,9 @@
 //!                                 start_file (the starts file's digest), start_index,
 //!                                 start_state (JSON: 79 numbers), start_fixture_poses (JSON)
 //! ```
+//! Version 3 files were recorded with noise on the executed actions (`demos record
+//! --action-noise`, DART): `action` is still the expert's action at each step (the label),
+//! `executed_action` F64 (T, 7) what the robot was sent, and metadata `action_noise` its σ.
 //! Version 1 files (no sampled starts) read as before.
 //! Step t holds the observation the policy saw and the action it took; frames are in the
 //! policy's orientation (rotated 180°), top row first.
@@ -23,8 +26,10 @@ use safetensors::Dtype;
 use crate::{file_err, Result};
 
 pub const FORMAT: &str = "paravla-demos/2";
+/// Episodes whose executed actions carry noise (`executed_action` beside the labels).
+pub const FORMAT_EXECUTED: &str = "paravla-demos/3";
 /// The versions [`read_demo`] reads.
-pub const FORMATS_READ: [&str; 2] = ["paravla-demos/1", FORMAT];
+pub const FORMATS_READ: [&str; 3] = ["paravla-demos/1", FORMAT, FORMAT_EXECUTED];
 pub const STATE_DIM: usize = 8;
 pub const ACTION_DIM: usize = 7;
 
@@ -40,6 +45,8 @@ pub struct DemoMeta {
     /// A sampled start (`paravla sim sample-init`): which file (by digest) and which start in
     /// it; `init_state` and `fixture_episode` then do not apply.
     pub start: Option<StartRef>,
+    /// σ of the Gaussian noise added to the executed actions (version 3), if any.
+    pub action_noise: Option<f64>,
 }
 
 #[derive(Clone, Debug, PartialEq)]
@@ -69,12 +76,23 @@ pub struct Demo {
     /// The sampled start's state and fixture poses (version 2 files from sampled starts).
     pub start: Option<StartState>,
     pub state: Vec<[f32; STATE_DIM]>,
+    /// The expert's action at each step: the label a policy learns.
     pub action: Vec<[f64; ACTION_DIM]>,
+    /// What the robot was sent, where it differs from `action` (version 3: noise added).
+    pub executed: Option<Vec<[f64; ACTION_DIM]>>,
 }
 
 impl Demo {
     pub fn steps(&self) -> usize {
         self.action.len()
+    }
+
+    /// The action sent at step t (what a replay steps with).
+    pub fn executed_action(&self, t: usize) -> &[f64; ACTION_DIM] {
+        match &self.executed {
+            Some(e) => &e[t],
+            None => &self.action[t],
+        }
     }
 }
 
@@ -96,19 +114,34 @@ impl DemoFrames {
     }
 }
 
-/// Writes one episode of `steps` steps (beside, then renamed: never a torn file).
+/// Writes one episode of `steps` steps (beside, then renamed: never a torn file); `executed`:
+/// the actions sent where they differ from the labels `action` (version 3, with
+/// `meta.action_noise`).
+#[allow(clippy::too_many_arguments)]
 pub fn write_episode(
     path: &Path,
     meta: &DemoMeta,
     frames: &DemoFrames,
     state: &[f32],
     action: &[f64],
+    executed: Option<&[f64]>,
     start: Option<&StartState>,
 ) -> Result<()> {
     let t = action.len() / ACTION_DIM;
     let size = frames.size;
     let state_b: Vec<u8> = bytemuck::cast_slice(state).to_vec();
     let action_b: Vec<u8> = bytemuck::cast_slice(action).to_vec();
+    let executed_b: Option<Vec<u8>> = executed.map(|e| bytemuck::cast_slice(e).to_vec());
+    match (executed, meta.action_noise) {
+        (Some(e), Some(_)) if e.len() == action.len() => {}
+        (None, None) => {}
+        _ => {
+            return Err(file_err(
+                path.display(),
+                "executed actions need the noise's σ and one action per step (and the reverse)",
+            ))
+        }
+    }
     fn view<'b>(
         path: &Path,
         d: Dtype,
@@ -117,7 +150,7 @@ pub fn write_episode(
     ) -> Result<TensorView<'b>> {
         TensorView::new(d, shape, data).map_err(|e| file_err(path.display(), e))
     }
-    let tensors = vec![
+    let mut tensors = vec![
         (
             "agentview",
             view(path, Dtype::U8, vec![t, size, size, 3], &frames.agentview)?,
@@ -135,8 +168,19 @@ pub fn write_episode(
             view(path, Dtype::F64, vec![t, ACTION_DIM], &action_b)?,
         ),
     ];
+    if let Some(e) = &executed_b {
+        tensors.push((
+            "executed_action",
+            view(path, Dtype::F64, vec![t, ACTION_DIM], e)?,
+        ));
+    }
+    let format = if executed.is_some() {
+        FORMAT_EXECUTED
+    } else {
+        FORMAT
+    };
     let mut header: HashMap<String, String> = [
-        ("format", FORMAT.to_string()),
+        ("format", format.to_string()),
         ("key", meta.key.clone()),
         ("task_id", meta.task_id.to_string()),
         ("instruction", meta.instruction.clone()),
@@ -148,6 +192,9 @@ pub fn write_episode(
     .into_iter()
     .map(|(k, v)| (k.to_string(), v))
     .collect();
+    if let Some(sigma) = meta.action_noise {
+        header.insert("action_noise".into(), sigma.to_string());
+    }
     match (&meta.start, start) {
         (Some(r), Some(s)) => {
             header.insert("start_file".into(), r.file.clone());
@@ -207,6 +254,15 @@ fn read_meta(name: &str, bytes: &[u8]) -> Result<DemoMeta> {
         }),
         None => None,
     };
+    let action_noise = if format == FORMAT_EXECUTED {
+        Some(
+            field("action_noise")?
+                .parse()
+                .map_err(|_| file_err(name, "metadata `action_noise` is not a number"))?,
+        )
+    } else {
+        None
+    };
     Ok(DemoMeta {
         key: meta.get("key").cloned().unwrap_or_default(),
         task_id: num("task_id")?,
@@ -215,6 +271,7 @@ fn read_meta(name: &str, bytes: &[u8]) -> Result<DemoMeta> {
         fixture_episode: num("fixture_episode")?,
         wait_steps: num("wait_steps")?,
         start,
+        action_noise,
     })
 }
 
@@ -290,9 +347,28 @@ fn demo_from(name: &str, bytes: &[u8]) -> Result<Demo> {
     }
     let state: Vec<f32> = bytemuck::pod_collect_to_vec(s);
     let action: Vec<f64> = bytemuck::pod_collect_to_vec(a);
+    let executed = match meta.action_noise {
+        None => None,
+        Some(_) => {
+            let (e, te) = tensor(name, &st, "executed_action", Dtype::F64, &[ACTION_DIM])?;
+            if te != ta {
+                return Err(file_err(
+                    name,
+                    format!("{te} executed actions but {ta} actions"),
+                ));
+            }
+            let e: Vec<f64> = bytemuck::pod_collect_to_vec(e);
+            Some(
+                e.chunks_exact(ACTION_DIM)
+                    .map(|c| c.try_into().unwrap())
+                    .collect(),
+            )
+        }
+    };
     Ok(Demo {
         meta,
         start,
+        executed,
         state: state
             .chunks_exact(STATE_DIM)
             .map(|c| c.try_into().unwrap())
@@ -373,6 +449,7 @@ impl DemoFolder {
                     }),
                     None => None,
                 },
+                action_noise: v["action_noise"].as_f64(),
             };
             episodes.push((dir.join(s("file")?), meta));
         }

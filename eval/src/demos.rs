@@ -44,7 +44,25 @@ struct Buffer {
     wrist: Vec<u8>,
     state: Vec<f32>,
     action: Vec<f64>,
+    /// What was sent, with `action_noise` (the labels stay in `action`).
+    executed: Vec<f64>,
     steps: usize,
+}
+
+/// Counter stream of the executed-action noise ("DART").
+const NOISE_STREAM: u64 = 0x4441_5254;
+
+/// The expert's action `a` with N(0, σ²) added to its six end-effector dimensions (the gripper
+/// left as it is), each draw keyed by (episode seed, step, dimension), clipped to the action
+/// range [-1, 1]: DART's perturbed rollouts (Laskey et al., 2017), whose states the expert's
+/// labels then cover.
+pub fn noisy_action(a: &Action, sigma: f64, episode_seed: u64, step: u64) -> Action {
+    let mut out = *a;
+    for (k, v) in out.iter_mut().enumerate().take(6) {
+        let z = sim::sample::keyed_normal([NOISE_STREAM, episode_seed, step, k as u64]);
+        *v = (*v + sigma * z).clamp(-1.0, 1.0);
+    }
+    out
 }
 
 /// Wraps a policy, keeping every step's observation and action per environment slot; a slot's
@@ -57,6 +75,8 @@ pub struct DemoRecorder<'a> {
     wait_steps: usize,
     slots: HashMap<usize, Buffer>,
     error: Option<String>,
+    /// σ of the noise on the executed actions (0: the expert's own actions are executed).
+    action_noise: f64,
 }
 
 impl DemoRecorder<'_> {
@@ -79,6 +99,7 @@ impl DemoRecorder<'_> {
                         file: s.file.clone(),
                         index: s.index,
                     }),
+                    action_noise: (self.action_noise > 0.0).then_some(self.action_noise),
                 };
                 let start = ep.start.as_ref().map(|s| data::demos::StartState {
                     state: s.state.to_vec(),
@@ -99,6 +120,7 @@ impl DemoRecorder<'_> {
                     &frames,
                     &b.state,
                     &b.action,
+                    (self.action_noise > 0.0).then_some(&b.executed[..]),
                     start.as_ref(),
                 )?;
             }
@@ -112,8 +134,13 @@ impl Policy for DemoRecorder<'_> {
         self.inner.id()
     }
     fn identity(&self) -> String {
+        let noise = if self.action_noise > 0.0 {
+            format!(", executed actions with noise σ = {}", self.action_noise)
+        } else {
+            String::new()
+        };
         format!(
-            "{} recording demonstrations at {}px",
+            "{} recording demonstrations at {}px{noise}",
             self.inner.identity(),
             self.size
         )
@@ -141,8 +168,8 @@ impl Policy for DemoRecorder<'_> {
         if let Some(e) = &self.error {
             return Err(PolicyError(e.clone()));
         }
-        let chunks = self.inner.act(obs)?;
-        for (o, c) in obs.iter().zip(&chunks) {
+        let mut chunks = self.inner.act(obs)?;
+        for (o, c) in obs.iter().zip(chunks.iter_mut()) {
             if c.len() != 1 {
                 return Err(PolicyError(format!(
                     "demonstrations need a policy queried every step; {} returned {} actions",
@@ -159,6 +186,10 @@ impl Policy for DemoRecorder<'_> {
             b.wrist.extend_from_slice(&f.wrist);
             b.state.extend(o.state.iter().map(|v| *v as f32));
             b.action.extend_from_slice(&c[0]);
+            if self.action_noise > 0.0 {
+                c[0] = noisy_action(&c[0], self.action_noise, o.episode_seed, o.step);
+                b.executed.extend_from_slice(&c[0]);
+            }
             b.steps += 1;
         }
         Ok(chunks)
@@ -177,7 +208,9 @@ pub struct DemoSummary {
     pub per_task: BTreeMap<usize, TaskCount>,
 }
 
-/// Records `episodes` with `policy` into `dir` (resumes: finished episodes are kept).
+/// Records `episodes` with `policy` into `dir` (resumes: finished episodes are kept); with
+/// `action_noise` σ > 0 the robot executes each action with [`noisy_action`]'s noise while the
+/// policy's own action is kept as the label (version 3 files).
 #[allow(clippy::too_many_arguments)]
 pub fn record(
     scene: &Scene,
@@ -185,6 +218,7 @@ pub fn record(
     episodes: &[Episode],
     dir: &Path,
     size: usize,
+    action_noise: f64,
     cfg: &RunConfig,
     stop: &AtomicBool,
     progress: impl FnMut(runner::Progress),
@@ -204,6 +238,7 @@ pub fn record(
         wait_steps: cfg.wait_steps,
         slots: HashMap::new(),
         error: None,
+        action_noise,
     };
     let cfg = RunConfig {
         results: dir.join("results.jsonl"),
@@ -249,6 +284,9 @@ pub fn record(
                     line["start_file"] = s.file.clone().into();
                     line["start_index"] = s.index.into();
                 }
+                if action_noise > 0.0 {
+                    line["action_noise"] = action_noise.into();
+                }
                 index.push(line);
             }
         } else {
@@ -266,7 +304,8 @@ pub fn record(
     let ip = dir.join("index.jsonl");
     std::fs::write(&ip, lines).map_err(|e| file_err(ip.display(), e))?;
     let meta = serde_json::json!({
-        "format": FORMAT,
+        "format": if action_noise > 0.0 { data::demos::FORMAT_EXECUTED } else { FORMAT },
+        "action_noise": action_noise,
         "policy": policy_id,
         "image_size": size,
         "cameras": ["agentview", "wrist"],
@@ -350,7 +389,8 @@ pub fn replay(scene: &Scene, path: &Path) -> Result<DemoReplay> {
     }
     let mut max_state_err = 0f64;
     let mut first_success = None;
-    for (t, act) in demo.action.iter().enumerate() {
+    for t in 0..demo.steps() {
+        let act = demo.executed_action(t);
         for k in 0..8 {
             max_state_err =
                 max_state_err.max((out.obs[k] as f32 as f64 - demo.state[t][k] as f64).abs());

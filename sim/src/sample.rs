@@ -107,6 +107,14 @@ fn uniform(key: [u64; 5]) -> f64 {
     (h >> 11) as f64 * (1.0 / (1u64 << 53) as f64)
 }
 
+/// A standard normal draw keyed by its counters (Box–Muller over two keyed uniforms): the same
+/// value for the same key on every machine (e.g. `demos record --action-noise`).
+pub fn keyed_normal(key: [u64; 4]) -> f64 {
+    let u1 = 1.0 - uniform([key[0], key[1], key[2], key[3], 1]); // (0, 1]
+    let u2 = uniform([key[0], key[1], key[2], key[3], 2]);
+    (-2.0 * u1.ln()).sqrt() * (2.0 * std::f64::consts::PI * u2).cos()
+}
+
 struct Draws {
     key: [u64; 4],
     n: u64,
