@@ -38,6 +38,7 @@ SIZE=${SIZE:-98}          # mini's frame size (DINOv2 patch 14: a 7×7 grid)
 SEED=${SEED:-1}
 ENVS=${ENVS:-8}
 CONTROL=${CONTROL:-1}     # 0: ParaVLA-mini only
+NOISE=${NOISE:-0}         # σ > 0: also the expert's noisy rollouts from the same starts (DART), trained on too
 MINI=${MINI:-1}           # 0: the control only (ParaVLA-mini's outcomes, if wanted, already in $OUT)
 MINI_TRAIN=${MINI_TRAIN:-}  # extra train.toml lines of ParaVLA-mini (e.g. $'vision_blocks = 4\nvision_lr_scale = 1.0')
 HELDOUT_SEED=${HELDOUT_SEED:-$((SEED + 1000))}
@@ -96,6 +97,31 @@ merge() {
 merge "$OUT/demos"
 echo "$(wc -l < "$OUT/demos/all/index.jsonl") demonstrations"
 
+# the folder every model trains on: the demonstrations, and with NOISE their noisy twins
+DATA="$OUT/demos/all"
+if [ "$NOISE" != 0 ]; then
+  # DART (docs/demonstrations.md, "Noisy rollouts"): the expert's labels on the states that
+  # noisy execution reaches, so the policy sees how to recover from its own drift
+  echo "== 2c. noisy rollouts from the same starts (action noise σ = $NOISE)"
+  for t in ${TASKS//,/ }; do
+    again "$BIN" demos record --tasks "$t" --starts "$OUT/starts/task$t.json" --episodes-per-task "$STARTS" \
+      --size "$SIZE" --envs "$ENVS" --action-noise "$NOISE" --out "$OUT/noisy/task$t" --quiet
+  done
+  merge "$OUT/noisy"
+  # one folder of links to both; a noisy rollout has its clean twin's file name (the same
+  # start), so its link is prefixed
+  mkdir -p "$OUT/train/episodes"
+  for f in "$OUT/demos/all/episodes"/*.safetensors; do ln -sf "$(readlink -f "$f")" "$OUT/train/episodes/"; done
+  for f in "$OUT/noisy/all/episodes"/*.safetensors; do
+    [ -e "$f" ] && ln -sf "$(readlink -f "$f")" "$OUT/train/episodes/noisy-$(basename "$f")"
+  done
+  { cat "$OUT/demos/all/index.jsonl"; sed 's|"file":"episodes/|"file":"episodes/noisy-|' "$OUT/noisy/all/index.jsonl"; } \
+    > "$OUT/train/index.jsonl.tmp"
+  mv "$OUT/train/index.jsonl.tmp" "$OUT/train/index.jsonl"
+  DATA="$OUT/train"
+  echo "$(wc -l < "$OUT/noisy/all/index.jsonl") noisy rollouts"
+fi
+
 if [ "$HELDOUT" -gt 0 ]; then
   # other sampled starts (another seed): the open-loop action error of each trained model on
   # demonstrations it never saw (paravla demos action-error), beside its closed-loop success
@@ -133,7 +159,7 @@ train() {
 train_run() {
   local dir=$1 resume=()
   [ -f "$dir/run/train.toml" ] && resume=(--resume)
-  "$BIN" train --policy "$dir/init" --data "$OUT/demos/all" --config "$dir/train.toml" \
+  "$BIN" train --policy "$dir/init" --data "$DATA" --config "$dir/train.toml" \
     --steps "$STEPS" --batch "$BATCH" --out "$dir/run" --feature-cache "$OUT/features" "${resume[@]}"
 }
 
@@ -163,16 +189,17 @@ pack() {
   [ -f "$dest/config.json" ] || "$BIN" pack --policy "$dir/run/final" --out "$dest" --dtype f16 \
     --link third_party --flow-steps "$FLOW_STEPS"
   cp "$dir/train.toml" "$dest/train.toml"
-  local instructions
-  instructions=$(grep -o '"instruction":"[^"]*"' "$OUT/demos/all/index.jsonl" | sed 's/"instruction"://' \
+  local instructions noisy=""
+  [ "$NOISE" != 0 ] && noisy="; with the expert's noisy rollouts from the same starts (--action-noise $NOISE: executed actions noisy, labels the expert's)"
+  instructions=$(grep -o '"instruction":"[^"]*"' "$DATA/index.jsonl" | sed 's/"instruction"://' \
     | sort -u | paste -sd, - | sed 's/,/, /g')
   cat > "$dest/training.json" <<EOF
 {
   "model": "$name",
   "trained_on_instructions": [$instructions],
   "instruction_source": "each task's canonical LIBERO-Goal instruction only; no LIBERO-Para or Goal-100 paraphrase trained or selected this model",
-  "data": "scripted-expert demonstrations (paravla demos record --size $SIZE) from sampled starts (paravla sim sample-init --seed $SEED, $STARTS per task), tasks $TASKS",
-  "demonstrations": $(wc -l < "$OUT/demos/all/index.jsonl"),
+  "data": "scripted-expert demonstrations (paravla demos record --size $SIZE) from sampled starts (paravla sim sample-init --seed $SEED, $STARTS per task), tasks $TASKS$noisy",
+  "demonstrations": $(wc -l < "$DATA/index.jsonl"),
   "steps": $STEPS,
   "batch": $BATCH,
   "train_config": "train.toml",

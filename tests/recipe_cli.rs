@@ -2,7 +2,8 @@
 //! demonstrations from them, ParaVLA-mini over the pretrained all-MiniLM-L6-v2 and the control
 //! (a text tower from scratch) trained, packed, evaluated on official init states and reported
 //! against each other; the trained policy's open-loop action error on its own training frames
-//! is below the untrained policy's.
+//! is below the untrained policy's. The recipe runs with NOISE, so the noisy rollouts (DART)
+//! join the training folder.
 
 use crate::common;
 use std::collections::HashMap;
@@ -111,6 +112,8 @@ fn the_quick_mini_recipe_trains_packs_evaluates_and_reports_both_models() {
         .arg(root.join("scripts/reproduce_mini.sh"))
         .arg("--quick")
         .env("OUT", &out)
+        // with the expert's noisy rollouts (DART) trained on too
+        .env("NOISE", "0.1")
         .env("BIN", env!("CARGO_BIN_EXE_paravla"))
         .current_dir(root)
         .output()
@@ -123,6 +126,31 @@ fn the_quick_mini_recipe_trains_packs_evaluates_and_reports_both_models() {
     println!("{log}");
     assert!(r.status.success(), "the quick recipe failed:\n{log}");
 
+    // the training folder: every clean demonstration and every saved noisy rollout (its link
+    // prefixed, its labels the expert's), nothing else
+    let lines = |f: &Path| -> Vec<serde_json::Value> {
+        std::fs::read_to_string(f)
+            .unwrap()
+            .lines()
+            .map(|l| serde_json::from_str(l).unwrap())
+            .collect()
+    };
+    let (clean, noisy, train) = (
+        lines(&out.join("demos/all/index.jsonl")),
+        lines(&out.join("noisy/all/index.jsonl")),
+        lines(&out.join("train/index.jsonl")),
+    );
+    assert!(!noisy.is_empty(), "no noisy rollout was saved");
+    assert_eq!(train.len(), clean.len() + noisy.len());
+    for e in &train {
+        let file = e["file"].as_str().unwrap();
+        assert!(out.join("train").join(file).is_file(), "{file}");
+        assert_eq!(
+            file.starts_with("episodes/noisy-"),
+            e.get("action_noise").is_some(),
+            "{e}"
+        );
+    }
     // both models were trained on the two tasks' canonical instructions only
     for name in ["paravla-mini", "paravla-mini-control"] {
         let packed = out.join("packed").join(name);
@@ -138,6 +166,12 @@ fn the_quick_mini_recipe_trains_packs_evaluates_and_reports_both_models() {
             got,
             ["put the bowl on the plate", "put the bowl on the stove"],
             "{name}"
+        );
+        assert_eq!(t["demonstrations"], train.len(), "{name}");
+        assert!(
+            t["data"].as_str().unwrap().contains("--action-noise 0.1"),
+            "{name}: {}",
+            t["data"]
         );
         assert!(packed.join("train.toml").is_file());
         let cfg = json(&packed.join("config.json"));
