@@ -287,7 +287,10 @@ pub fn eval(a: EvalArgs) -> Result<()> {
     eprintln!(
         "{} episodes of {} ({}): {} run now ({} successes{}), {} already in {}{}",
         eps.len(),
-        if a.instructions.is_some() {
+        if a.starts.is_some() {
+            // canonical instructions from sampled starts, whatever --suite says
+            "libero-goal from sampled starts"
+        } else if a.instructions.is_some() {
             "the instruction set"
         } else {
             suite.name()

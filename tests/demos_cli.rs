@@ -198,6 +198,44 @@ fn demonstrations_from_sampled_starts_name_and_keep_their_start() {
         "{}",
         text(&r)
     );
+    // the same starts evaluated (`eval --starts`): canonical LIBERO-Goal episodes under the
+    // demonstration's key, whatever --suite says
+    let results = d.join("eval.jsonl");
+    let o = in_scene(&[
+        "eval",
+        "--starts",
+        starts.to_str().unwrap(),
+        "--task",
+        "6",
+        "--policy",
+        "scripted",
+        "--envs",
+        "2",
+        "--out",
+        results.to_str().unwrap(),
+        "--quiet",
+    ]);
+    assert!(o.status.success(), "{}", text(&o));
+    assert!(
+        text(&o).contains("2 episodes of libero-goal from sampled starts"),
+        "{}",
+        text(&o)
+    );
+    let rows: Vec<serde_json::Value> = std::fs::read_to_string(&results)
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(rows.len(), 2);
+    for r in &rows {
+        assert_eq!(r["suite"], "libero-goal");
+        assert_eq!(r["instruction"], "put the cream cheese in the bowl");
+    }
+    assert!(
+        rows.iter().any(|r| r["episode_key"] == line["key"]),
+        "{rows:?} vs {}",
+        line["key"]
+    );
     // a starts file belongs to one task
     let o = in_scene(&[
         "demos",
