@@ -221,11 +221,7 @@ fn demonstrations_from_sampled_starts_name_and_keep_their_start() {
         "{}",
         text(&o)
     );
-    let rows: Vec<serde_json::Value> = std::fs::read_to_string(&results)
-        .unwrap()
-        .lines()
-        .map(|l| serde_json::from_str(l).unwrap())
-        .collect();
+    let rows = testkit::jsonl(&results);
     assert_eq!(rows.len(), 2);
     for r in &rows {
         assert_eq!(r["suite"], "libero-goal");

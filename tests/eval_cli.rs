@@ -8,15 +8,6 @@ use crate::common;
 use common::{in_scene, ok, paravla, quiet_in_scene as cmd, shared, tmp};
 use std::time::{Duration, Instant};
 
-/// Every line of a results file as JSON.
-fn read_jsonl(p: &Path) -> Vec<serde_json::Value> {
-    std::fs::read_to_string(p)
-        .unwrap()
-        .lines()
-        .map(|l| serde_json::from_str(l).unwrap())
-        .collect()
-}
-
 /// Records without the wall time, as a set.
 fn records(p: &Path) -> BTreeSet<String> {
     std::fs::read_to_string(p)
@@ -48,7 +39,7 @@ fn noop_on_twenty_libero_para_episodes_end_to_end() {
     .output()
     .unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let lines: Vec<serde_json::Value> = read_jsonl(&out);
+    let lines: Vec<serde_json::Value> = testkit::jsonl(&out);
     assert_eq!(lines.len(), 20);
     for l in &lines {
         assert_eq!(
@@ -162,7 +153,7 @@ fn replayed_robosuite_pick_and_place_is_judged_a_success() {
     .output()
     .unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let lines: Vec<serde_json::Value> = read_jsonl(&out);
+    let lines: Vec<serde_json::Value> = testkit::jsonl(&out);
     let ep0 = lines
         .iter()
         .find(|l| l["episode_key"] == "put_the_cream_cheese_in_the_bowl_init0")
@@ -324,7 +315,7 @@ fn scripted_run(d: &Path, suite: &str, task: &str, limit: usize) -> Vec<serde_js
     .output()
     .unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let lines = read_jsonl(&out);
+    let lines = testkit::jsonl(&out);
     assert_eq!(lines.len(), limit);
     lines
 }
@@ -533,7 +524,7 @@ fn a_patched_evaluation_is_its_own_run() {
     assert!(!out.exists(), "nothing ran");
     let good = args(Some("block1.text_kv"));
     ok(&in_scene(&strs(&good)));
-    assert_eq!(read_jsonl(&out).len(), 1);
+    assert_eq!(testkit::jsonl(&out).len(), 1);
     let meta = std::fs::read_to_string(d.join("patched.jsonl.meta.json")).unwrap();
     assert!(
         meta.contains("patched at block1.text_kv from the canonical instruction"),

@@ -151,11 +151,7 @@ fn eval_runs_a_checkpoint_folder() {
         &assets,
         "--quiet",
     ]));
-    let lines: Vec<serde_json::Value> = std::fs::read_to_string(&out)
-        .unwrap()
-        .lines()
-        .map(|l| serde_json::from_str(l).unwrap())
-        .collect();
+    let lines = testkit::jsonl(&out);
     assert_eq!(lines.len(), 2);
     for l in &lines {
         assert_eq!(l["policy"], ck.display().to_string());
@@ -367,11 +363,7 @@ fn a_smolvla_folder_evaluates_and_benchmarks() {
         &assets,
         "--quiet",
     ]));
-    let lines: Vec<serde_json::Value> = std::fs::read_to_string(&out)
-        .unwrap()
-        .lines()
-        .map(|l| serde_json::from_str(l).unwrap())
-        .collect();
+    let lines = testkit::jsonl(&out);
     assert_eq!(lines.len(), 2);
     assert!(
         lines

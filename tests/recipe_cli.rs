@@ -128,17 +128,10 @@ fn the_quick_mini_recipe_trains_packs_evaluates_and_reports_both_models() {
 
     // the training folder: every clean demonstration and every saved noisy rollout (its link
     // prefixed, its labels the expert's), nothing else
-    let lines = |f: &Path| -> Vec<serde_json::Value> {
-        std::fs::read_to_string(f)
-            .unwrap()
-            .lines()
-            .map(|l| serde_json::from_str(l).unwrap())
-            .collect()
-    };
     let (clean, noisy, train) = (
-        lines(&out.join("demos/all/index.jsonl")),
-        lines(&out.join("noisy/all/index.jsonl")),
-        lines(&out.join("train/index.jsonl")),
+        testkit::jsonl(&out.join("demos/all/index.jsonl")),
+        testkit::jsonl(&out.join("noisy/all/index.jsonl")),
+        testkit::jsonl(&out.join("train/index.jsonl")),
     );
     assert!(!noisy.is_empty(), "no noisy rollout was saved");
     assert_eq!(train.len(), clean.len() + noisy.len());

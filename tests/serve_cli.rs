@@ -297,14 +297,6 @@ fn recorded_actions(d: &Path) -> PathBuf {
     file
 }
 
-fn records(path: &Path) -> Vec<serde_json::Value> {
-    std::fs::read_to_string(path)
-        .unwrap()
-        .lines()
-        .map(|l| serde_json::from_str(l).unwrap())
-        .collect()
-}
-
 #[test]
 fn a_served_replay_succeeds_at_the_in_process_step_and_sees_what_openpi_sends() {
     let d = tmp("serve-eval");
@@ -329,7 +321,7 @@ fn a_served_replay_succeeds_at_the_in_process_step_and_sees_what_openpi_sends() 
     .output()
     .unwrap();
     assert!(o.status.success(), "{}", testkit::cli::text(&o));
-    let r = records(&out);
+    let r = testkit::jsonl(&out);
     assert_eq!(r.len(), 1);
     assert_eq!(r[0]["success"], true, "{:?}", r[0]);
     assert_eq!(r[0]["steps"], 90);
@@ -433,7 +425,7 @@ fn a_server_killed_mid_run_loses_nothing_and_a_resume_finishes() {
     assert!(!o.status.success(), "{}", testkit::cli::text(&o));
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(err.contains(&url) && err.contains("resumes"), "{err}");
-    let first = records(&out);
+    let first = testkit::jsonl(&out);
     assert_eq!(first.len(), 2, "{first:?}");
     assert_eq!(first[0]["status"], "ok");
     assert_eq!(first[1]["status"], "error");
@@ -441,7 +433,7 @@ fn a_server_killed_mid_run_loses_nothing_and_a_resume_finishes() {
     let (_server, _) = standin(&acts, port, &[]);
     let o = eval();
     assert!(o.status.success(), "{}", testkit::cli::text(&o));
-    let all = records(&out);
+    let all = testkit::jsonl(&out);
     let ok_keys: Vec<&str> = all
         .iter()
         .filter(|r| r["status"] == "ok")

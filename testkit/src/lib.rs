@@ -87,6 +87,18 @@ pub fn json(path: &std::path::Path) -> serde_json::Value {
     serde_json::from_str(&text).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
 }
 
+/// A JSON-lines file (results, demonstration indexes), one value per line, parsed.
+pub fn jsonl(path: &std::path::Path) -> Vec<serde_json::Value> {
+    let text = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    text.lines()
+        .enumerate()
+        .map(|(i, l)| {
+            serde_json::from_str(l)
+                .unwrap_or_else(|e| panic!("{} line {}: {e}", path.display(), i + 1))
+        })
+        .collect()
+}
+
 /// A valid file damaged the way fuzzers damage it: each `(position, byte)` edit overwrites the
 /// byte at `position` (modulo the length), `insert` bytes go in at `at`, and the result is cut
 /// to `cut` bytes (modulo length + 1) when given. Property tests of parsers feed these.
