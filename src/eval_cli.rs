@@ -86,6 +86,11 @@ pub struct EvalArgs {
     /// episode's run.
     #[arg(long)]
     patch: Option<String>,
+    /// Each finished episode's trace into DIR/<episode key>/: the executed actions (wait steps
+    /// included: `sim replay --actions` replays them), the state after each step, and at each
+    /// policy call the two frames the policy saw as one PNG (docs/results.md, "Episode traces").
+    #[arg(long, value_name = "DIR")]
+    trace: Option<PathBuf>,
     /// Closed-loop wording-subspace removal from a `paravla probe subspace` output folder:
     /// each episode's instruction runs with that folder's directions removed, those of the fold
     /// where its task is held out.
@@ -260,6 +265,7 @@ pub fn eval(a: EvalArgs) -> Result<()> {
         results: a.out.clone(),
         patch: a.patch.clone(),
         render_mode: a.render_mode,
+        trace: a.trace.clone(),
     };
     let mut routed = match &a.routes {
         None => None,
@@ -592,6 +598,7 @@ pub fn demos(c: DemosCommand) -> Result<()> {
         results: a.out.join("results.jsonl"),
         patch: None,
         render_mode: a.render_mode,
+        trace: None,
     };
     let mut policy = eval::scripted::Scripted::default();
     let s = eval::demos::record(

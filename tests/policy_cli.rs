@@ -538,3 +538,119 @@ fn eval_routes_runs_route_conflict_conditions() {
     );
     let _ = std::fs::remove_dir_all(&d);
 }
+
+#[test]
+fn eval_trace_holds_what_the_policy_saw_and_replays_exactly() {
+    let d = tmp("eval-trace");
+    let ck = init_tiny(&d);
+    let (out, trace) = (d.join("r.jsonl"), d.join("trace"));
+    let assets = std::env::var("PARAVLA_LIBERO_ASSETS")
+        .unwrap_or_else(|_| shared().join("libero/scene/assets").display().to_string());
+    ok(&paravla(&[
+        "eval",
+        "--suite",
+        "libero-goal",
+        "--task",
+        "8",
+        "--limit",
+        "1",
+        "--max-steps",
+        "12",
+        "--policy",
+        ck.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--trace",
+        trace.to_str().unwrap(),
+        "--assets",
+        &assets,
+        "--quiet",
+    ]));
+    let key = "put_the_bowl_on_the_plate_init0";
+    let ep = testkit::json(&trace.join(key).join("episode.json"));
+    assert_eq!(ep["episode_key"], key);
+    assert_eq!(ep["steps"], 12);
+    assert_eq!(ep["init_state"], 0);
+    assert_eq!(ep["seed"], testkit::jsonl(&out)[0]["seed"]);
+    let states = ep["states"].as_array().unwrap();
+    assert_eq!(states.len(), 12);
+    let calls: Vec<u64> = ep["calls"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|c| c.as_u64().unwrap())
+        .collect();
+    assert!(calls[0] == 0 && calls.windows(2).all(|w| w[0] < w[1]) && calls.len() >= 2, "{calls:?}");
+
+    // the executed actions, wait steps first, replay to the same states bit for bit
+    let actions = trace.join(key).join("actions.json");
+    let acts = testkit::json(&actions);
+    let acts = acts.as_array().unwrap();
+    assert_eq!(acts.len(), 10 + 12);
+    assert!(acts[..10]
+        .iter()
+        .all(|a| a == &serde_json::json!([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0])));
+    let replay = d.join("replay.json");
+    ok(&common::in_scene(&[
+        "sim",
+        "replay",
+        "--task",
+        "8",
+        "--init-state",
+        "0",
+        "--actions",
+        actions.to_str().unwrap(),
+        "--out",
+        replay.to_str().unwrap(),
+    ]));
+    let rows = testkit::json(&replay);
+    for (k, s) in states.iter().enumerate() {
+        // row 0 is the reset, rows 1..=10 the wait steps
+        assert_eq!(&rows[11 + k]["obs"], s, "policy step {k}");
+    }
+
+    // each call's picture: the agent-view and the wrist frame the policy saw, side by side; the
+    // first is the policy view `sim render` makes of the state after the 10 wait steps
+    for c in &calls {
+        assert!(trace.join(key).join(format!("call{c:03}.png")).is_file(), "call {c}");
+    }
+    let (w, h, pic) = read_png(&trace.join(key).join("call000.png"));
+    assert_eq!(w, 2 * h);
+    for (half, cam) in ["agentview", "robot0_eye_in_hand"].iter().enumerate() {
+        let png = d.join(format!("{cam}.png"));
+        ok(&common::in_scene(&[
+            "sim",
+            "render",
+            "--task",
+            "8",
+            "--init-state",
+            "0",
+            "--wait-steps",
+            "10",
+            "--camera",
+            cam,
+            "--size",
+            &h.to_string(),
+            "--policy-view",
+            "--out",
+            png.to_str().unwrap(),
+        ]));
+        let (_, _, want) = read_png(&png);
+        let got: Vec<u8> = (0..h)
+            .flat_map(|r| pic[(r * w + half * h) * 3..(r * w + half * h + h) * 3].to_vec())
+            .collect();
+        assert!(got == want, "{cam}: the traced frame differs from sim render's");
+    }
+    let _ = std::fs::remove_dir_all(&d);
+}
+
+/// An 8-bit RGB PNG: (width, height, pixels top row first).
+fn read_png(p: &Path) -> (usize, usize, Vec<u8>) {
+    let dec = png::Decoder::new(std::io::BufReader::new(std::fs::File::open(p).unwrap()));
+    let mut r = dec.read_info().unwrap();
+    let mut buf = vec![0; r.output_buffer_size().unwrap()];
+    let info = r.next_frame(&mut buf).unwrap();
+    assert_eq!(info.color_type, png::ColorType::Rgb, "{}", p.display());
+    buf.truncate(info.buffer_size());
+    (info.width as usize, info.height as usize, buf)
+}

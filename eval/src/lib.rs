@@ -18,3 +18,4 @@ pub mod probe;
 pub mod runner;
 pub mod scripted;
 pub mod subspace;
+pub mod trace;

@@ -22,6 +22,7 @@ use sim::{Batch, Observer, Scene, StepOutput, WAIT_ACTION};
 use crate::episodes::Episode;
 use crate::error::{Error, Result};
 use crate::results::{EpisodeRecord, ResultsFile, RunIdentity, Status, FORMAT};
+use crate::trace::EpisodeTrace;
 
 #[derive(Clone, Debug)]
 pub struct RunConfig {
@@ -39,6 +40,9 @@ pub struct RunConfig {
     pub patch: Option<String>,
     /// How frames are rendered ([`sim::render::RenderMode`]); render threads follow `threads`.
     pub render_mode: RenderMode,
+    /// Each finished episode's trace (actions, states, the frames of each policy call) into
+    /// `DIR/<episode key>/` ([`crate::trace`]).
+    pub trace: Option<PathBuf>,
 }
 
 /// Per-episode seed: SplitMix64 of the base seed xor the FNV-1a hash of the episode key, so it
@@ -121,6 +125,7 @@ struct Slot {
     queue: VecDeque<Action>,
     last: StepOutput,
     t0: Instant,
+    trace: Option<EpisodeTrace>,
 }
 
 /// Where `ep` starts: its explicit start, else its task's init state with the fixture poses
@@ -199,6 +204,7 @@ pub fn run(
                     queue: VecDeque::new(),
                     last,
                     t0: Instant::now(),
+                    trace: cfg.trace.as_ref().map(|_| EpisodeTrace::default()),
                 });
                 next += 1;
             }
@@ -228,7 +234,7 @@ pub fn run(
             let seen = observer.observe_many(&mut batch.worlds_mut(&need), &tasks, &states)?;
             let mut obs = Vec::with_capacity(need.len());
             for (&i, seen) in need.iter().zip(seen) {
-                let s = slots[i].as_ref().unwrap();
+                let s = slots[i].as_mut().unwrap();
                 let ep = pending[s.ep].0;
                 obs.push(Observation {
                     env: i,
@@ -244,6 +250,10 @@ pub fn run(
                     }),
                     privileged: seen.privileged,
                 });
+                if let Some(t) = s.trace.as_mut() {
+                    let o = obs.last().unwrap();
+                    t.call(s.steps, o.frames.as_ref());
+                }
             }
             let chunks = match &cfg.patch {
                 None => policy.act_each(&obs),
@@ -301,6 +311,9 @@ pub fn run(
                     actions[i] = s.queue.pop_front().unwrap();
                     policy_step[i] = true;
                 }
+                if let Some(t) = s.trace.as_mut() {
+                    t.action(&actions[i]);
+                }
                 // the next policy call reads this step's observation
                 if s.wait_left == 0 && s.queue.is_empty() {
                     observer.before_step(batch.world_mut(i));
@@ -327,6 +340,9 @@ pub fn run(
             }
             if error.is_none() {
                 s.steps += 1;
+                if let Some(t) = s.trace.as_mut() {
+                    t.state(&s.last.obs);
+                }
             }
             let success = error.is_none() && outs[i].success;
             if error.is_some() || success || s.steps >= cfg.max_steps {
@@ -348,6 +364,17 @@ pub fn run(
                     task_id: ep.task_id,
                     wall_time_s: s.t0.elapsed().as_secs_f64(),
                 })?;
+                if let (Some(t), Some(dir)) = (&s.trace, &cfg.trace) {
+                    t.write(
+                        dir,
+                        ep,
+                        s.seed,
+                        cfg.wait_steps,
+                        success,
+                        s.steps,
+                        error.as_deref(),
+                    )?;
+                }
                 if let Some(why) = &error {
                     eprintln!(
                         "episode {} (seed {}): error at step {}: {why}",

@@ -49,6 +49,7 @@ fn cfg(out: &Path, seed: u64) -> RunConfig {
         results: out.to_path_buf(),
         patch: None,
         render_mode: Default::default(),
+        trace: None,
     }
 }
 
