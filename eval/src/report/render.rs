@@ -11,6 +11,16 @@ fn pct(x: f64) -> String {
     }
 }
 
+/// A p-value: four decimals, or two significant digits in exponent form below 1e-4, where four
+/// decimals would print an exact test's tiny p as 0.
+fn p_value(p: f64) -> String {
+    if p >= 1e-4 || p == 0.0 || !p.is_finite() {
+        format!("{p:.4}")
+    } else {
+        format!("{p:.1e}")
+    }
+}
+
 fn row(name: &str, g: &Group) -> String {
     format!(
         "| {name} | {} | {} | {} | [{}, {}] | {} |\n",
@@ -70,12 +80,12 @@ pub fn markdown(r: &Report) -> String {
     }
     if let Some(m) = &r.mcnemar {
         s.push_str(&format!(
-            "\nvs baseline: SR diff {} points over {} pairs; McNemar b = {}, c = {}, p = {:.4}\n",
+            "\nvs baseline: SR diff {} points over {} pairs; McNemar b = {}, c = {}, p = {}\n",
             pct(r.sr_diff.unwrap_or(f64::NAN)),
             m.pairs,
             m.b,
             m.c,
-            m.p
+            p_value(m.p)
         ));
     }
     s
@@ -108,4 +118,15 @@ pub fn svg_plots(r: &Report) -> (String, String) {
     }
     line.push_str(&format!("\"/>\n<text x=\"{pad}\" y=\"{}\">α = 0</text><text x=\"{}\" y=\"{}\">α = 1</text>\n</svg>\n", h - pad + 15.0, w - pad - 30.0, h - pad + 15.0));
     (bars, line)
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn p_values_below_four_decimals_keep_their_digits() {
+        assert_eq!(super::p_value(0.0072), "0.0072");
+        assert_eq!(super::p_value(1.0), "1.0000");
+        // exact McNemar 25 : 1: 2 · (1 + 26) / 2^26
+        assert_eq!(super::p_value(54.0 / 67_108_864.0), "8.0e-7");
+    }
 }
