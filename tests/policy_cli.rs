@@ -580,7 +580,10 @@ fn eval_trace_holds_what_the_policy_saw_and_replays_exactly() {
         .iter()
         .map(|c| c.as_u64().unwrap())
         .collect();
-    assert!(calls[0] == 0 && calls.windows(2).all(|w| w[0] < w[1]) && calls.len() >= 2, "{calls:?}");
+    assert!(
+        calls[0] == 0 && calls.windows(2).all(|w| w[0] < w[1]) && calls.len() >= 2,
+        "{calls:?}"
+    );
 
     // the executed actions, wait steps first, replay to the same states bit for bit
     let actions = trace.join(key).join("actions.json");
@@ -612,7 +615,10 @@ fn eval_trace_holds_what_the_policy_saw_and_replays_exactly() {
     // each call's picture: the agent-view and the wrist frame the policy saw, side by side; the
     // first is the policy view `sim render` makes of the state after the 10 wait steps
     for c in &calls {
-        assert!(trace.join(key).join(format!("call{c:03}.png")).is_file(), "call {c}");
+        assert!(
+            trace.join(key).join(format!("call{c:03}.png")).is_file(),
+            "call {c}"
+        );
     }
     let (w, h, pic) = read_png(&trace.join(key).join("call000.png"));
     assert_eq!(w, 2 * h);
@@ -639,7 +645,10 @@ fn eval_trace_holds_what_the_policy_saw_and_replays_exactly() {
         let got: Vec<u8> = (0..h)
             .flat_map(|r| pic[(r * w + half * h) * 3..(r * w + half * h + h) * 3].to_vec())
             .collect();
-        assert!(got == want, "{cam}: the traced frame differs from sim render's");
+        assert!(
+            got == want,
+            "{cam}: the traced frame differs from sim render's"
+        );
     }
     let _ = std::fs::remove_dir_all(&d);
 }
