@@ -29,16 +29,21 @@ OUT=${OUT:-out/mini}
 if [ -n "${QUICK:-}" ]; then
   TASKS=${TASKS:-1,8}; STARTS=${STARTS:-2}; STEPS=${STEPS:-20}; BATCH=${BATCH:-4}
   TRIALS=${TRIALS:-1}; PARA_SHARD=${PARA_SHARD:-0/1000}; MAX_STEPS=${MAX_STEPS:-40}; HELDOUT=${HELDOUT:-0}
+  NOISE=${NOISE:-0}
 else
-  TASKS=${TASKS:-0,1,2,3,4,5,6,7,8,9}; STARTS=${STARTS:-10}; STEPS=${STEPS:-2000}; BATCH=${BATCH:-16}
+  # the committed pair's settings (docs/reproduction.md): 4,000 steps over the clean
+  # demonstrations and their noisy twins (σ = 0.1); about 4.5 h on 2 cores, in resumable sittings
+  TASKS=${TASKS:-0,1,2,3,4,5,6,7,8,9}; STARTS=${STARTS:-10}; STEPS=${STEPS:-4000}; BATCH=${BATCH:-16}
   TRIALS=${TRIALS:-5}; PARA_SHARD=${PARA_SHARD:-0/32}; MAX_STEPS=${MAX_STEPS:-300}; HELDOUT=${HELDOUT:-2}
+  NOISE=${NOISE:-0.1}
 fi
 AUDIT=${AUDIT:-0}         # 1: also the Goal-100 audit of each model (paravla probe audit)
 SIZE=${SIZE:-98}          # mini's frame size (DINOv2 patch 14: a 7×7 grid)
 SEED=${SEED:-1}
 ENVS=${ENVS:-8}
 CONTROL=${CONTROL:-1}     # 0: ParaVLA-mini only
-NOISE=${NOISE:-0}         # σ > 0: also the expert's noisy rollouts from the same starts (DART), trained on too
+# NOISE (above): σ > 0 also records the expert's noisy rollouts from the same starts (DART) and
+# trains on them too; 0: the clean demonstrations only
 MINI=${MINI:-1}           # 0: the control only (ParaVLA-mini's outcomes, if wanted, already in $OUT)
 MINI_TRAIN=${MINI_TRAIN:-}  # extra train.toml lines of ParaVLA-mini (e.g. $'vision_blocks = 4\nvision_lr_scale = 1.0')
 HELDOUT_SEED=${HELDOUT_SEED:-$((SEED + 1000))}
@@ -264,7 +269,8 @@ if [ -n "${PUBLISH:-}" ]; then
     cp "$dir/report.md" "checkpoints/$name/results.md"
     # the per-episode outcomes behind results.md: a later comparison pairs with them
     mkdir -p "checkpoints/$name/outcomes"
-    cp "$dir/canonical.jsonl" "$dir/libero-para.jsonl" "checkpoints/$name/outcomes/"
+    cp "$dir/canonical.jsonl" "$dir/libero-para.jsonl" "$dir/canonical.jsonl.meta.json" \
+      "$dir/libero-para.jsonl.meta.json" "checkpoints/$name/outcomes/"
   done
   if [ -f "$OUT/comparison.md" ]; then cp "$OUT/comparison.md" checkpoints/comparison.md; fi
 fi
