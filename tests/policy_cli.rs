@@ -544,9 +544,7 @@ fn eval_trace_holds_what_the_policy_saw_and_replays_exactly() {
     let d = tmp("eval-trace");
     let ck = init_tiny(&d);
     let (out, trace) = (d.join("r.jsonl"), d.join("trace"));
-    let assets = std::env::var("PARAVLA_LIBERO_ASSETS")
-        .unwrap_or_else(|_| shared().join("libero/scene/assets").display().to_string());
-    ok(&paravla(&[
+    ok(&common::in_scene(&[
         "eval",
         "--suite",
         "libero-goal",
@@ -562,8 +560,6 @@ fn eval_trace_holds_what_the_policy_saw_and_replays_exactly() {
         out.to_str().unwrap(),
         "--trace",
         trace.to_str().unwrap(),
-        "--assets",
-        &assets,
         "--quiet",
     ]));
     let key = "put_the_bowl_on_the_plate_init0";
@@ -624,23 +620,7 @@ fn eval_trace_holds_what_the_policy_saw_and_replays_exactly() {
     assert_eq!(w, 2 * h);
     for (half, cam) in ["agentview", "robot0_eye_in_hand"].iter().enumerate() {
         let png = d.join(format!("{cam}.png"));
-        ok(&common::in_scene(&[
-            "sim",
-            "render",
-            "--task",
-            "8",
-            "--init-state",
-            "0",
-            "--wait-steps",
-            "10",
-            "--camera",
-            cam,
-            "--size",
-            &h.to_string(),
-            "--policy-view",
-            "--out",
-            png.to_str().unwrap(),
-        ]));
+        common::first_policy_view("8", cam, h, &png);
         let (_, _, want) = read_png(&png);
         let got: Vec<u8> = (0..h)
             .flat_map(|r| pic[(r * w + half * h) * 3..(r * w + half * h + h) * 3].to_vec())

@@ -350,23 +350,7 @@ fn a_served_replay_succeeds_at_the_in_process_step_and_sees_what_openpi_sends() 
     let mut pngs = Vec::new();
     for cam in ["agentview", "robot0_eye_in_hand"] {
         let png = d.join(format!("{cam}.png"));
-        ok(&common::in_scene(&[
-            "sim",
-            "render",
-            "--task",
-            "6",
-            "--init-state",
-            "0",
-            "--wait-steps",
-            "10",
-            "--camera",
-            cam,
-            "--size",
-            "256",
-            "--policy-view",
-            "--out",
-            png.to_str().unwrap(),
-        ]));
+        common::first_policy_view("6", cam, 256, &png);
         pngs.push(png);
     }
     let cmp: serde_json::Value = serde_json::from_str(&python(&[

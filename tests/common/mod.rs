@@ -41,6 +41,28 @@ pub fn in_scene(args: &[&str]) -> Output {
     Cli::with(env!("CARGO_BIN_EXE_paravla"), &["--assets", &assets()]).output(args)
 }
 
+/// The first frame an evaluated policy sees of `task`'s init state 0 from `camera`, `size`²:
+/// `sim render` after the 10 wait steps, rotated as policies read it, written to `png`.
+pub fn first_policy_view(task: &str, camera: &str, size: usize, png: &std::path::Path) {
+    ok(&in_scene(&[
+        "sim",
+        "render",
+        "--task",
+        task,
+        "--init-state",
+        "0",
+        "--wait-steps",
+        "10",
+        "--camera",
+        camera,
+        "--size",
+        &size.to_string(),
+        "--policy-view",
+        "--out",
+        png.to_str().unwrap(),
+    ]));
+}
+
 /// `paravla args --assets DIR --quiet` as a command (runs that are killed or interrupted).
 pub fn quiet_in_scene(args: &[&str]) -> Command {
     Cli::with(
