@@ -347,7 +347,7 @@ pub fn run(
             let success = error.is_none() && outs[i].success;
             if error.is_some() || success || s.steps >= cfg.max_steps {
                 let ep = pending[s.ep].0;
-                results.append(&EpisodeRecord {
+                let record = EpisodeRecord {
                     episode_key: ep.key.clone(),
                     status: if error.is_some() {
                         Status::Error
@@ -363,17 +363,10 @@ pub fn run(
                     suite: ep.suite.name().to_string(),
                     task_id: ep.task_id,
                     wall_time_s: s.t0.elapsed().as_secs_f64(),
-                })?;
+                };
+                results.append(&record)?;
                 if let (Some(t), Some(dir)) = (&s.trace, &cfg.trace) {
-                    t.write(
-                        dir,
-                        ep,
-                        s.seed,
-                        cfg.wait_steps,
-                        success,
-                        s.steps,
-                        error.as_deref(),
-                    )?;
+                    t.write(dir, ep, &record, cfg.wait_steps)?;
                 }
                 if let Some(why) = &error {
                     eprintln!(

@@ -20,6 +20,7 @@ use serde::Serialize;
 
 use crate::episodes::Episode;
 use crate::error::{file_err, Result};
+use crate::results::EpisodeRecord;
 
 /// One episode's trace, filled as it runs and written when it ends.
 #[derive(Default)]
@@ -72,17 +73,14 @@ impl EpisodeTrace {
         self.states.push(*state);
     }
 
-    /// Writes the episode's folder under `dir` (replacing one of an earlier, unfinished run).
-    #[allow(clippy::too_many_arguments)]
+    /// Writes the folder of `ep`, which ended as `record`, under `dir` (replacing one of an
+    /// earlier, unfinished run).
     pub fn write(
         &self,
         dir: &Path,
         ep: &Episode,
-        seed: u64,
+        record: &EpisodeRecord,
         wait_steps: usize,
-        success: bool,
-        steps: usize,
-        error: Option<&str>,
     ) -> Result<PathBuf> {
         let d = dir.join(&ep.key);
         if d.exists() {
@@ -92,7 +90,7 @@ impl EpisodeTrace {
         write_json(&d.join("actions.json"), &self.actions)?;
         let file = EpisodeFile {
             episode_key: &ep.key,
-            seed,
+            seed: record.seed,
             task_id: ep.task_id,
             instruction: &ep.instruction,
             init_state: ep.start.is_none().then_some(ep.init_state),
@@ -101,9 +99,9 @@ impl EpisodeTrace {
             start_index: ep.start.as_ref().map(|s| s.index),
             start_state: ep.start.as_ref().map(|s| &s.state[..]),
             wait_steps,
-            success,
-            steps,
-            error,
+            success: record.success,
+            steps: record.steps,
+            error: record.error.as_deref(),
             calls: &self.calls,
             states: &self.states,
         };
