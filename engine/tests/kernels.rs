@@ -358,8 +358,11 @@ fn view(t: &Tensor, offset: usize, row_stride: usize, batch_stride: usize) -> Vi
 }
 
 /// `spec` into a poisoned (B, M, N) output with the vec4 kernels on or off: the output and the
-/// entry points dispatched.
+/// entry points dispatched. The switch is the shared test context's, and two tests toggle it:
+/// a lock keeps one test's "off" from being turned back on by the other mid-recording.
 fn run_matmul(c: &engine::Context, vec4: bool, spec: &Matmul<'_>) -> (Vec<f32>, Vec<&'static str>) {
+    static VEC4_SWITCH: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    let _held = VEC4_SWITCH.lock().unwrap_or_else(|e| e.into_inner());
     c.set_vec4_matmul(vec4);
     let y = poisoned(&[spec.batch, spec.m, spec.n]);
     let mut rec = c.recorder("vec4 matmul");
