@@ -17,7 +17,10 @@
 # step's weights are evaluated). Every stage writes as it goes and resumes: rerun the same
 # command after a stop. Sizes come from the environment (defaults below); QUICK=1 (or --quick)
 # runs a few-minute plumbing check of every stage (2 tasks, 2 starts each, 20 steps; its
-# numbers mean nothing). PUBLISH=1 also packs both models into checkpoints/ (the main job's).
+# numbers mean nothing). PROBES=1 also runs the diagnostics on each trained model (the Goal-100
+# audit, activation patching, the wording subspace: docs/probes.md). PUBLISH=1 also packs both
+# models into checkpoints/ (the main job's; PUBLISH_DIR elsewhere), with the outcomes behind
+# their results and, with PROBES=1, their probe results.
 #
 #   scripts/reproduce_mini.sh                              # out/mini
 #   OUT=/tmp/mini-quick scripts/reproduce_mini.sh --quick
@@ -30,6 +33,9 @@ if [ -n "${QUICK:-}" ]; then
   TASKS=${TASKS:-1,8}; STARTS=${STARTS:-2}; STEPS=${STEPS:-20}; BATCH=${BATCH:-4}
   TRIALS=${TRIALS:-1}; PARA_SHARD=${PARA_SHARD:-0/1000}; MAX_STEPS=${MAX_STEPS:-40}; HELDOUT=${HELDOUT:-0}
   NOISE=${NOISE:-0}
+  # the probes at toy sizes: one test init state, 4 paraphrases per task, 4 directions
+  PROBE_INITS=${PROBE_INITS:-0}; PROBE_MEAN_INITS=${PROBE_MEAN_INITS:-1}
+  SUBSPACE_ARGS=${SUBSPACE_ARGS:---k 4 --folds 2 --paraphrases-per-task 4}
 else
   # the committed pair's settings (docs/reproduction.md): 4,000 steps over the clean
   # demonstrations and their noisy twins (σ = 0.1); about 4.5 h on 2 cores, in resumable sittings
@@ -37,7 +43,10 @@ else
   TRIALS=${TRIALS:-5}; PARA_SHARD=${PARA_SHARD:-0/32}; MAX_STEPS=${MAX_STEPS:-300}; HELDOUT=${HELDOUT:-2}
   NOISE=${NOISE:-0.1}
 fi
-AUDIT=${AUDIT:-0}         # 1: also the Goal-100 audit of each model (paravla probe audit)
+PROBES=${PROBES:-${AUDIT:-0}}   # 1: also each model's probes (AUDIT=1, its old name, still works)
+PROBE_INITS=${PROBE_INITS:-0-9}; PROBE_MEAN_INITS=${PROBE_MEAN_INITS:-10-19}   # Goal-100's
+SUBSPACE_ARGS=${SUBSPACE_ARGS:-}   # extra `probe subspace` options (its defaults: k 32, 5 folds)
+PUBLISH_DIR=${PUBLISH_DIR:-checkpoints}
 SIZE=${SIZE:-98}          # mini's frame size (DINOv2 patch 14: a 7×7 grid)
 SEED=${SEED:-1}
 ENVS=${ENVS:-8}
@@ -230,8 +239,18 @@ for m in "${MODELS[@]}"; do
     --envs "$ENVS" --max-steps "$MAX_STEPS" --out "$dir/canonical.jsonl" --quiet
   again "$BIN" eval --suite libero-para --shard "$PARA_SHARD" --task "$TASKS" --policy "$policy" \
     --envs "$ENVS" --max-steps "$MAX_STEPS" --out "$dir/libero-para.jsonl" --quiet
-  if [ "$AUDIT" = 1 ]; then
-    again "$BIN" probe audit --policy "$policy" --out "$dir/audit" --quiet
+  if [ "$PROBES" = 1 ]; then
+    # each writes its files when it is done (the .md or .svg last), so a finished probe is
+    # skipped on a rerun
+    probes="$dir/probes"
+    [ -f "$probes/commit" ] || { mkdir -p "$probes"; commit > "$probes/commit"; }
+    [ -f "$probes/audit/audit.md" ] || again "$BIN" probe audit --policy "$policy" --out "$probes/audit" \
+      --inits "$PROBE_INITS" --mean-inits "$PROBE_MEAN_INITS" --quiet
+    [ -f "$probes/audit/patch.svg" ] || again "$BIN" probe patch --policy "$policy" --out "$probes/audit" \
+      --inits "$PROBE_INITS" --quiet
+    # shellcheck disable=SC2086 # SUBSPACE_ARGS is a list of options
+    [ -f "$probes/subspace/subspace.svg" ] || again "$BIN" probe subspace --policy "$policy" \
+      --out "$probes/subspace" --inits "$PROBE_INITS" $SUBSPACE_ARGS --quiet
   fi
 done
 
@@ -261,17 +280,53 @@ if [ "$CONTROL" = 1 ] && [ -f "$OUT/canonical.jsonl" ] && [ -f "$OUT/libero-para
   } > "$OUT/comparison.md"
   echo "$OUT/comparison.md"
 fi
+# publish_probes DIR DEST: DIR/probes into DEST (audit/ with the patching, subspace.* beside
+# config.json), less the hidden-state arrays (19 MB each at Goal-100; the audit's command
+# rewrites them) and the subspace's directions; a README with the commands that made them
+publish_probes() {
+  local dir=$1 dest=$2 f
+  mkdir -p "$dest/audit"
+  for f in "$dir/probes/audit"/*; do
+    case $(basename "$f") in hidden-*) ;; *) cp "$f" "$dest/audit/" ;; esac
+  done
+  cp "$dir/probes/subspace/subspace.md" "$dir/probes/subspace/subspace.svg" \
+    "$dir/probes/subspace/subspace.json" "$dest/"
+  cat > "$dest/audit/README.md" <<EOF
+# Probe results of this checkpoint (scripts/reproduce_mini.sh, PROBES=1)
+
+Made by the binary of commit $(cat "$dir/probes/commit") on the packed model (the same bytes as
+this folder's); docs/probes.md says what each number means:
+
+    paravla probe audit --policy $dest --out $dest/audit --inits $PROBE_INITS --mean-inits $PROBE_MEAN_INITS
+    paravla probe patch --policy $dest --out $dest/audit --inits $PROBE_INITS
+    paravla probe subspace --policy $dest --out $dest --inits $PROBE_INITS${SUBSPACE_ARGS:+ $SUBSPACE_ARGS}
+
+audit.md/json/svg: Retrieval@1, R, Δpara, Δwrong and the action gap on Goal-100;
+actions.safetensors and trace.safetensors: the arrays \`paravla probe score --actions F\` rescores
+(the hidden-state arrays are left out: the audit's command writes them). patch.md/json/svg: the
+recovery of the paraphrase gap when each block's text K/V is the canonical instruction's.
+../subspace.md/json/svg: the wording subspace's removal against random and task directions.
+LIBERO-Para paraphrases enter these diagnoses only; they trained and selected nothing.
+EOF
+}
+
 if [ -n "${PUBLISH:-}" ]; then
   for m in "${MODELS[@]}"; do
     name=${m%%:*}; dir=${m#*:}
-    rm -rf "checkpoints/$name"
-    pack "$name" "$dir" "checkpoints/$name"
-    cp "$dir/report.md" "checkpoints/$name/results.md"
+    dest="$PUBLISH_DIR/$name"
+    rm -rf "$dest"
+    pack "$name" "$dir" "$dest"
+    cp "$dir/report.md" "$dest/results.md"
     # the per-episode outcomes behind results.md: a later comparison pairs with them
-    mkdir -p "checkpoints/$name/outcomes"
+    mkdir -p "$dest/outcomes"
     cp "$dir/canonical.jsonl" "$dir/libero-para.jsonl" "$dir/canonical.jsonl.meta.json" \
-      "$dir/libero-para.jsonl.meta.json" "checkpoints/$name/outcomes/"
+      "$dir/libero-para.jsonl.meta.json" "$dest/outcomes/"
+    if [ -f "$dir/probes/subspace/subspace.svg" ]; then
+      publish_probes "$dir" "$dest"
+    else
+      echo "note: $dest has no probe results (PROBES=1 runs them)" >&2
+    fi
   done
-  if [ -f "$OUT/comparison.md" ]; then cp "$OUT/comparison.md" checkpoints/comparison.md; fi
+  if [ -f "$OUT/comparison.md" ]; then cp "$OUT/comparison.md" "$PUBLISH_DIR/comparison.md"; fi
 fi
 echo "done: $OUT"

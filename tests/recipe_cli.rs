@@ -3,13 +3,14 @@
 //! (a text tower from scratch) trained, packed, evaluated on official init states and reported
 //! against each other; the trained policy's open-loop action error on its own training frames
 //! is below the untrained policy's. The recipe runs with NOISE, so the noisy rollouts (DART)
-//! join the training folder.
+//! join the training folder, and with PROBES and PUBLISH, so each model's probes run and the
+//! published folders carry the evaluated weights, their outcomes and their probe results.
 
 use crate::common;
 use std::collections::HashMap;
 use std::path::Path;
 
-use common::{cli, ok, tmp};
+use common::{cli, ok, paravla, tmp};
 use safetensors::SafeTensors;
 use testkit::json;
 use testkit::st::{self, Data};
@@ -114,6 +115,10 @@ fn the_quick_mini_recipe_trains_packs_evaluates_and_reports_both_models() {
         .env("OUT", &out)
         // with the expert's noisy rollouts (DART) trained on too
         .env("NOISE", "0.1")
+        // the probes at the quick sizes, everything published into a folder of the test's
+        .env("PROBES", "1")
+        .env("PUBLISH", "1")
+        .env("PUBLISH_DIR", d.join("pub"))
         .env("BIN", env!("CARGO_BIN_EXE_paravla"))
         .current_dir(root)
         .output()
@@ -194,6 +199,75 @@ fn the_quick_mini_recipe_trains_packs_evaluates_and_reports_both_models() {
     }
     let cmp = std::fs::read_to_string(out.join("comparison.md")).unwrap();
     assert_eq!(cmp.matches("McNemar").count(), 2, "{cmp}");
+
+    // published: the evaluated weights, the outcomes behind results.md, and the probe results
+    // of the same policy (its identity in the audit is the outcomes'), less the hidden states;
+    // the published arrays rescore to the audit's own numbers
+    let publish = d.join("pub");
+    assert_eq!(
+        std::fs::read_to_string(publish.join("comparison.md")).unwrap(),
+        cmp
+    );
+    for (name, dir) in [
+        ("paravla-mini", out.clone()),
+        ("paravla-mini-control", out.join("control")),
+    ] {
+        let (dest, packed) = (publish.join(name), out.join("packed").join(name));
+        for f in ["model.safetensors", "training.json"] {
+            assert!(
+                std::fs::read(dest.join(f)).unwrap() == std::fs::read(packed.join(f)).unwrap(),
+                "{name}: published {f} is not the evaluated one"
+            );
+        }
+        // the same configuration, where the link to the fetched MiniLM is relative to each
+        // folder (the control's text tower is inside it)
+        let config = |d: &Path| {
+            let mut c = json(&d.join("config.json"));
+            let text = d.join(c["text_encoder"]["path"].as_str().unwrap());
+            let text = text.canonicalize().unwrap();
+            let inside = text.strip_prefix(d.canonicalize().unwrap()).ok();
+            c["text_encoder"]["path"] = inside.unwrap_or(&text).to_str().unwrap().into();
+            c
+        };
+        assert_eq!(config(&dest), config(&packed), "{name}");
+        let meta = json(&dest.join("outcomes/canonical.jsonl.meta.json"));
+        let audit = json(&dest.join("audit/audit.json"));
+        assert_eq!(audit["identity"], meta["policy"], "{name}");
+        assert!(dest.join("audit/patch.json").is_file(), "{name}");
+        assert!(dest.join("subspace.md").is_file(), "{name}");
+        let hidden = |d: &Path| {
+            std::fs::read_dir(d)
+                .unwrap()
+                .filter(|e| {
+                    let e = e.as_ref().unwrap().file_name();
+                    e.to_string_lossy().starts_with("hidden-")
+                })
+                .count()
+        };
+        assert!(hidden(&dir.join("probes/audit")) > 0, "{name}");
+        assert_eq!(
+            hidden(&dest.join("audit")),
+            0,
+            "{name}: hidden states published"
+        );
+        let readme = std::fs::read_to_string(dest.join("audit/README.md")).unwrap();
+        let made_by = std::fs::read_to_string(dir.join("probes/commit")).unwrap();
+        assert!(readme.contains(made_by.trim()), "{readme}");
+        let chunk = &audit["points"][0];
+        assert_eq!(chunk["point"], "action chunk");
+        let actions = dest.join("audit").join(chunk["file"].as_str().unwrap());
+        let scored: serde_json::Value = serde_json::from_str(&ok(&paravla(&[
+            "probe",
+            "score",
+            "--actions",
+            actions.to_str().unwrap(),
+            "--json",
+        ])))
+        .unwrap();
+        for k in ["retrieval_at_1", "R", "gap", "n"] {
+            assert_eq!(scored[k], chunk["scores"][k], "{name}: {k}");
+        }
+    }
 
     // the trained policy follows its own demonstrations better than the untrained one
     let episode = std::fs::read_dir(out.join("demos/task1/episodes"))
