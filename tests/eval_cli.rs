@@ -24,7 +24,8 @@ fn records(p: &Path) -> BTreeSet<String> {
 #[test]
 fn noop_on_twenty_libero_para_episodes_end_to_end() {
     let d = tmp("noop");
-    let out = d.join("r.jsonl");
+    // in a folder that does not exist yet: eval makes it
+    let out = d.join("new/folder/r.jsonl");
     let o = cmd(&[
         "eval",
         "--suite",
