@@ -255,13 +255,6 @@ pub fn eval(a: EvalArgs) -> Result<()> {
             .set_removal(&point, map)
             .map_err(|e| anyhow::anyhow!("--remove-subspace {}: {e}", dir.display()))?;
     }
-    // the results file's folder, as `train --out` and `demos record --out` make theirs (without
-    // it the writer's lock beside the file could not be taken)
-    if let Some(dir) = a.out.parent().filter(|d| !d.as_os_str().is_empty()) {
-        std::fs::create_dir_all(dir).with_context(|| {
-            format!("--out {}: cannot create {}", a.out.display(), dir.display())
-        })?;
-    }
     let (stop, bar) = stop_and_progress(eps.len(), a.quiet)?;
     let cfg = RunConfig {
         envs: a.envs,

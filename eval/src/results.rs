@@ -194,6 +194,12 @@ impl ResultsFile {
     /// records of the same identity.
     pub fn open(path: &Path, identity: &RunIdentity) -> Result<ResultsFile> {
         let name = path.display().to_string();
+        // the file's folder, as `train --out` and `demos record --out` make theirs (the lock
+        // beside the file needs it)
+        if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+            std::fs::create_dir_all(dir)
+                .map_err(|e| file_err(&name, format!("cannot create its folder ({e})")))?;
+        }
         let lock = data::lock::exclusive(&lock_path(path), path)?;
         let mut records = Vec::new();
         let text = if path.exists() {
