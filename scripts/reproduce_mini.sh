@@ -8,13 +8,14 @@
 #   4. the control: the same recipe, data and seeds, its text features from a BERT tower trained
 #      from scratch with the expert (init --text-encoder-scratch, train_text_encoder = true)
 #   5. both packed as the committed checkpoints are (paravla pack: f16 weights, FLOW_STEPS Euler
-#      steps, the MiniLM linked from third_party/), then evaluated on official init states (the
+#      steps, ENSEMBLING's order, the MiniLM linked from third_party/), then evaluated on official init states (the
 #      evaluation set): canonical LIBERO-Goal (the first TRIALS init states of every task) and a
 #      LIBERO-Para shard, the same episodes and seeds for both
 #   6. the reports: SR, Wilson, PRIDE and the paraphrase drop per model; McNemar between them
 #
-# LIBERO-Para's paraphrases never train or select a model (no selection is made: the last
-# step's weights are evaluated). Every stage writes as it goes and resumes: rerun the same
+# LIBERO-Para's paraphrases never train or select a model (no checkpoint is selected: the last
+# step's weights are evaluated; the ensembling order was chosen on canonical episodes from
+# sampled validation starts, docs/reproduction.md). Every stage writes as it goes and resumes: rerun the same
 # command after a stop. Sizes come from the environment (defaults below); QUICK=1 (or --quick)
 # runs a few-minute plumbing check of every stage (2 tasks, 2 starts each, 20 steps; its
 # numbers mean nothing). PROBES=1 also runs the diagnostics on each trained model (the Goal-100
@@ -58,6 +59,7 @@ MINI_TRAIN=${MINI_TRAIN:-}  # extra train.toml lines of ParaVLA-mini (e.g. $'vis
 HELDOUT_SEED=${HELDOUT_SEED:-$((SEED + 1000))}
 CONTROL_TEXT=${CONTROL_TEXT:-2,64,4}   # the control's text tower: layers, width, heads
 FLOW_STEPS=${FLOW_STEPS:-10}           # Euler steps of the packed policies
+ENSEMBLING=${ENSEMBLING:-newest}       # temporal ensembling's heaviest prediction: newest or oldest (ACT's)
 BIN=${BIN:-./target/release/paravla}
 [ -x "$BIN" ] || cargo build --release --locked -q
 [ -f third_party/all-MiniLM-L6-v2/model.safetensors ] || bash scripts/setup_minilm.sh
@@ -201,7 +203,7 @@ pack() {
   local name=$1 dir=$2 dest=$3
   [ -f "$dest/training.json" ] && return 0
   [ -f "$dest/config.json" ] || "$BIN" pack --policy "$dir/run/final" --out "$dest" --dtype f16 \
-    --link third_party --flow-steps "$FLOW_STEPS"
+    --link third_party --flow-steps "$FLOW_STEPS" --ensembling "$ENSEMBLING"
   cp "$dir/train.toml" "$dest/train.toml"
   local instructions noisy=""
   [ "$NOISE" != 0 ] && noisy="; with the expert's noisy rollouts from the same starts (--action-noise $NOISE: executed actions noisy, labels the expert's)"
@@ -219,7 +221,7 @@ pack() {
   "train_config": "train.toml",
   "init_seed": $SEED,
   "model_selection": "none (the last step's weights)",
-  "packed": "f16 weights, f32 normalisation statistics, $FLOW_STEPS Euler steps",
+  "packed": "f16 weights, f32 normalisation statistics, $FLOW_STEPS Euler steps, temporal ensembling weighing the $ENSEMBLING prediction most",
   "commits": {"demonstrations": "$(cat "$OUT/demos/commit" 2>/dev/null || echo unknown)", "training": "$(cat "$dir/train.commit" 2>/dev/null || echo unknown)", "packing": "$(commit)"}
 }
 EOF

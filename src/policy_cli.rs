@@ -5,7 +5,7 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 use anyhow::{bail, Context as _, Result};
-use clap::{Args, Subcommand};
+use clap::{Args, Subcommand, ValueEnum};
 use models::paravla::{self, act_file, InitOptions, ParaVla, Preset};
 
 use crate::{DeviceArgs, WeightDtype};
@@ -407,6 +407,16 @@ pub struct PackArgs {
     /// Euler steps of the packed policy's flow sampling (default: the source's).
     #[arg(long)]
     flow_steps: Option<usize>,
+    /// Temporal ensembling's order: `oldest` weighs the oldest prediction of a step most
+    /// (ACT's), `newest` the newest (default: the source's).
+    #[arg(long, value_enum)]
+    ensembling: Option<EnsemblingOrder>,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+pub enum EnsemblingOrder {
+    Oldest,
+    Newest,
 }
 
 pub fn pack(a: PackArgs) -> Result<()> {
@@ -417,6 +427,7 @@ pub fn pack(a: PackArgs) -> Result<()> {
             dtype: a.dtype.into(),
             link: a.link,
             flow_steps: a.flow_steps,
+            oldest_first: a.ensembling.map(|e| matches!(e, EnsemblingOrder::Oldest)),
         },
     )?;
     println!(

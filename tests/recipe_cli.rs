@@ -174,6 +174,8 @@ fn the_quick_mini_recipe_trains_packs_evaluates_and_reports_both_models() {
         assert!(packed.join("train.toml").is_file());
         let cfg = json(&packed.join("config.json"));
         assert_eq!(cfg["flow"]["steps"], 10, "{name}");
+        // the recipe's ensembling order (chosen on the validation starts), not init's ACT order
+        assert_eq!(cfg["temporal_ensembling"]["oldest_first"], false, "{name}");
         let text = cfg["text_encoder"]["path"].as_str().unwrap().to_string();
         if name == "paravla-mini" {
             // linked, not copied: setup fetches it

@@ -21,6 +21,9 @@ pub struct PackOptions {
     pub link: Vec<PathBuf>,
     /// Euler steps of the packed policy's sampling (None: the source's).
     pub flow_steps: Option<usize>,
+    /// Temporal ensembling: whether the oldest prediction of a step weighs most (ACT's order)
+    /// or the newest (None: the source's).
+    pub oldest_first: Option<bool>,
 }
 
 /// `to` relative to the directory `from` (both absolute, canonical).
@@ -85,6 +88,9 @@ pub fn pack(src: &Path, dst: &Path, o: &PackOptions) -> Result<ParaVlaConfig> {
             return Err(file_err(cfg_path.display(), "flow steps must be ≥ 1"));
         }
         config.flow_steps = n;
+    }
+    if let Some(o) = o.oldest_first {
+        config.ensembling.oldest_first = o;
     }
     let out_cfg = dst.join("config.json");
     if out_cfg.exists() {
