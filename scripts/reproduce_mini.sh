@@ -220,7 +220,7 @@ pack() {
   "batch": $BATCH,
   "train_config": "train.toml",
   "init_seed": $SEED,
-  "model_selection": "none (the last step's weights)",
+  "model_selection": "none (the last step's weights); temporal ensembling $ENSEMBLING first (the default, newest, was chosen on canonical episodes from sampled validation starts of seed 1001: docs/reproduction.md)",
   "packed": "f16 weights, f32 normalisation statistics, $FLOW_STEPS Euler steps, temporal ensembling weighing the $ENSEMBLING prediction most",
   "commits": {"demonstrations": "$(cat "$OUT/demos/commit" 2>/dev/null || echo unknown)", "training": "$(cat "$dir/train.commit" 2>/dev/null || echo unknown)", "packing": "$(commit)"}
 }
