@@ -152,6 +152,70 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid
     }
 }
 
+/// Rows shared by the workgroup (from workgroup_id only, so every X load is uniform: llvmpipe
+/// can load it once and broadcast it) and the lanes along N, each with its own TN rows of W as
+/// vec4 words along K (a per-lane gather); no early return before the loop (clamped indices,
+/// guarded stores), so the loads stay uniform. Scalar accumulators, k ascending: the same bits.
+fn uniform_rows(tm: u32, tn: u32, wgx: u32) -> Variant {
+    uniform_rows_with(tm, tn, wgx, false)
+}
+
+/// `probe`: every lane takes column block 0 of its workgroup, so W's loads are uniform too (a
+/// timing probe of how much the per-lane loads cost; its output is not a product).
+fn uniform_rows_with(tm: u32, tn: u32, wgx: u32, probe: bool) -> Variant {
+    let mut body = String::new();
+    for i in 0..tm {
+        body += &format!("    let xr{i} = xv[min(row0 + {i}u, p.m - 1u) * kq + q];\n");
+    }
+    for j in 0..tn {
+        body += &format!("    let wc{j} = wv[min(col0 + {j}u, p.n - 1u) * kq + q];\n");
+    }
+    for t in ["x", "y", "z", "w"] {
+        for i in 0..tm {
+            for j in 0..tn {
+                body += &format!("    a{i}_{j} = fma(xr{i}.{t}, wc{j}.{t}, a{i}_{j});\n");
+            }
+        }
+    }
+    let mut decl = String::new();
+    let mut store = String::new();
+    for i in 0..tm {
+        for j in 0..tn {
+            decl += &format!("    var a{i}_{j} = 0.0;\n");
+            store += &format!(
+                "    if (row0 + {i}u < p.m && col0 + {j}u < p.n) {{ y[(row0 + {i}u) * p.n + col0 + {j}u] = a{i}_{j}; }}\n"
+            );
+        }
+    }
+    let src = format!(
+        r#"
+struct P {{ m: u32, n: u32, k: u32, _p: u32 }}
+@group(0) @binding(0) var<uniform> p: P;
+@group(0) @binding(1) var<storage, read> xv: array<vec4<f32>>;
+@group(0) @binding(2) var<storage, read> wv: array<vec4<f32>>;
+@group(0) @binding(3) var<storage, read_write> y: array<f32>;
+@compute @workgroup_size({wgx}, 1, 1)
+fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>) {{
+    let row0 = wid.y * {tm}u;
+    let col0 = (wid.x * {wgx}u + {lane}) * {tn}u;
+    let kq = p.k / 4u;
+{decl}    for (var q = 0u; q < kq; q = q + 1u) {{
+{body}    }}
+{store}}}
+"#,
+        lane = if probe { "0u" } else { "lid.x" }
+    );
+    Variant {
+        name: format!(
+            "uniform-rows {tm}x{tn} wg {wgx}{}",
+            if probe { " PROBE" } else { "" }
+        ),
+        src,
+        wg: (wgx, 1),
+        tile: (tm, tn),
+    }
+}
+
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let ctx = engine::Context::new(&engine::ContextOptions::default())?;
     let dev = ctx.device();
@@ -184,6 +248,14 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         vec4k(1, 8, 64, 1),
         vec4k_with(4, 4, 8, 8, false),
         vec4k_with(8, 4, 8, 8, false),
+        uniform_rows(4, 4, 64),
+        uniform_rows(8, 2, 64),
+        uniform_rows(16, 1, 64),
+        uniform_rows(8, 1, 64),
+        uniform_rows(8, 2, 8),
+        uniform_rows(8, 2, 32),
+        uniform_rows_with(4, 4, 64, true),
+        uniform_rows_with(16, 1, 64, true),
     ];
     for &(m, n, k) in &shapes {
         let xs: Vec<f32> = (0..m * k)
@@ -287,6 +359,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             let out: Vec<f32> = bytemuck::cast_slice(&slice.get_mapped_range().unwrap()).to_vec();
             rb.unmap();
             let same = match &reference {
+                // every lane of a probe computes the same column: only its time means anything
+                _ if v.name.ends_with("PROBE") => "timing only".to_string(),
                 None => {
                     reference = Some(out);
                     "reference".to_string()
