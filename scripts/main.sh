@@ -17,20 +17,7 @@ POLICY=${POLICY:-checkpoints/paravla-mini}
 BIN=${CARGO_TARGET_DIR:-target}/release/paravla
 OUT=out/main/$(basename "$POLICY")
 mkdir -p "$OUT"
-# again CMD...: CMD, rerun (up to 3 times in all) when a signal killed it; an evaluation resumes
-# from its results file, so a crash costs only the unfinished episodes. Debian 12's GL
-# rasteriser (Mesa 22.3.6 swrast_dri.so) segfaults now and then in a render thread
-# (docs/reproduction.md, "Crashes"; it did so in this script on 2026-12-25).
-again() {
-  local try rc=0
-  for try in 1 2 3; do
-    "$@" && return 0
-    rc=$?
-    [ "$rc" -gt 128 ] || return "$rc"
-    [ "$try" -lt 3 ] && echo "!! $1 ${2:-} killed by signal $((rc - 128)); resuming" >&2
-  done
-  return "$rc"
-}
+source scripts/again.sh   # again CMD: reruns CMD when a signal killed it (it resumes)
 "$BIN" info
 again "$BIN" eval --suite libero-goal --trials-per-task 2 --policy "$POLICY" --out "$OUT/canonical.jsonl" "$@"
 again "$BIN" eval --suite libero-para --shard 0/128 --policy "$POLICY" --out "$OUT/libero-para.jsonl" "$@"

@@ -8,15 +8,15 @@
 #   4. the control: the same recipe, data and seeds, its text features from a BERT tower trained
 #      from scratch with the expert (init --text-encoder-scratch, train_text_encoder = true)
 #   5. both packed as the committed checkpoints are (paravla pack: f16 weights, FLOW_STEPS Euler
-#      steps, ENSEMBLING's order, the MiniLM linked from third_party/), then evaluated on official init states (the
-#      evaluation set): canonical LIBERO-Goal (the first TRIALS init states of every task) and a
-#      LIBERO-Para shard, the same episodes and seeds for both
+#      steps, ENSEMBLING's order, the MiniLM linked from third_party/), then evaluated on
+#      official init states (the evaluation set): canonical LIBERO-Goal (the first TRIALS init
+#      states of every task) and a LIBERO-Para shard, the same episodes and seeds for both
 #   6. the reports: SR, Wilson, PRIDE and the paraphrase drop per model; McNemar between them
 #
 # LIBERO-Para's paraphrases never train or select a model (no checkpoint is selected: the last
 # step's weights are evaluated; the ensembling order was chosen on canonical episodes from
-# sampled validation starts, docs/reproduction.md). Every stage writes as it goes and resumes: rerun the same
-# command after a stop. Sizes come from the environment (defaults below); QUICK=1 (or --quick)
+# sampled validation starts, docs/reproduction.md). Every stage writes as it goes and resumes:
+# rerun the same command after a stop. Sizes come from the environment (defaults below); QUICK=1 (or --quick)
 # runs a few-minute plumbing check of every stage (2 tasks, 2 starts each, 20 steps; its
 # numbers mean nothing). PROBES=1 also runs the diagnostics on each trained model (the Goal-100
 # audit, activation patching, the wording subspace: docs/probes.md). PUBLISH=1 also packs both
@@ -65,20 +65,7 @@ BIN=${BIN:-./target/release/paravla}
 [ -f third_party/all-MiniLM-L6-v2/model.safetensors ] || bash scripts/setup_minilm.sh
 mkdir -p "$OUT/starts" "$OUT/demos"
 
-# again CMD...: CMD, rerun (up to 3 times in all) when a signal killed it; every stage resumes
-# where it stopped, so a crash costs only the unfinished episodes or the steps since the last
-# checkpoint (Mesa's GL rasteriser, swrast_dri.so, segfaulted once in a render thread after
-# hours of recording, 2026-12-22). Any other failure stops the recipe.
-again() {
-  local try rc=0
-  for try in 1 2 3; do
-    "$@" && return 0
-    rc=$?
-    [ "$rc" -gt 128 ] || return "$rc"
-    [ "$try" -lt 3 ] && echo "!! $1 ${2:-} killed by signal $((rc - 128)); resuming" >&2
-  done
-  return "$rc"
-}
+source scripts/again.sh   # again CMD: reruns CMD when a signal killed it (every stage resumes)
 
 echo "== 1. sampled starts (tasks $TASKS, $STARTS each, seed $SEED)"
 for t in ${TASKS//,/ }; do
