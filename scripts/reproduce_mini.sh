@@ -16,9 +16,9 @@
 # LIBERO-Para's paraphrases never train or select a model (no checkpoint is selected: the last
 # step's weights are evaluated; the ensembling order was chosen on canonical episodes from
 # sampled validation starts, docs/reproduction.md). Every stage writes as it goes and resumes:
-# rerun the same command after a stop. Sizes come from the environment (defaults below); QUICK=1 (or --quick)
-# runs a few-minute plumbing check of every stage (2 tasks, 2 starts each, 20 steps; its
-# numbers mean nothing). PROBES=1 also runs the diagnostics on each trained model (the Goal-100
+# rerun the same command after a stop. Sizes come from the environment (defaults below);
+# QUICK=1 (or --quick) runs a few-minute plumbing check of every stage (2 tasks, 2 starts each,
+# 20 steps; its numbers mean nothing). PROBES=1 also runs the diagnostics on each trained model (the Goal-100
 # audit, activation patching, the wording subspace: docs/probes.md). PUBLISH=1 also packs both
 # models into checkpoints/ (the main job's; PUBLISH_DIR elsewhere), with the outcomes behind
 # their results and, with PROBES=1, their probe results.
