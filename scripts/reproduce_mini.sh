@@ -49,6 +49,9 @@ PROBE_INITS=${PROBE_INITS:-0-9}; PROBE_MEAN_INITS=${PROBE_MEAN_INITS:-10-19}   #
 SUBSPACE_ARGS=${SUBSPACE_ARGS:-}   # extra `probe subspace` options (its defaults: k 32, 5 folds)
 PUBLISH_DIR=${PUBLISH_DIR:-checkpoints}
 SIZE=${SIZE:-98}          # mini's frame size (DINOv2 patch 14: a 7×7 grid)
+# the demonstrations' frames: exact (robosuite's) or fast (no MSAA, 2.65× faster on llvmpipe,
+# 26.5–27.4 dB PSNR from exact at 98²: docs/sim.md); the evaluations always render exact frames
+RENDER=${RENDER:-exact}
 SEED=${SEED:-1}
 ENVS=${ENVS:-8}
 CONTROL=${CONTROL:-1}     # 0: ParaVLA-mini only
@@ -67,20 +70,38 @@ mkdir -p "$OUT/starts" "$OUT/demos"
 
 source scripts/again.sh   # again CMD: reruns CMD when a signal killed it (every stage resumes)
 
-echo "== 1. sampled starts (tasks $TASKS, $STARTS each, seed $SEED)"
+# stage NAME: prints the stage and appends "epoch seconds, sitting, NAME" to $OUT/stages.tsv; a
+# stage's wall time is the gap to the next line of its sitting (a resumed stage adds a line in
+# its new sitting, so the sum over sittings is the recipe's wall time: stage_times below)
+SITTING="$(date +%s)-$$"
+stage() {
+  echo "== $*"
+  printf '%s\t%s\t%s\n' "$(date +%s)" "$SITTING" "$*" >> "$OUT/stages.tsv"
+}
+# stage_times: seconds per stage summed over sittings, and the total (a sitting cut off by a
+# kill loses its last stage's time: nothing marked its end)
+stage_times() {
+  awk -F'\t' '{ if ($2 == s && name != "") t[name] += $1 - prev; s = $2; prev = $1; name = $3;
+      if (!(name in seen)) { seen[name] = 1; order[n++] = name } }
+    END { for (i = 0; i < n; i++) { total += t[order[i]]
+            printf "%8.1f min  %s\n", t[order[i]] / 60, order[i] }
+          printf "%8.1f min  total wall time over every sitting\n", total / 60 }' "$OUT/stages.tsv"
+}
+
+stage "1. sampled starts (tasks $TASKS, $STARTS each, seed $SEED)"
 for t in ${TASKS//,/ }; do
   f="$OUT/starts/task$t.json"
   [ -s "$f" ] || "$BIN" sim sample-init --task "$t" --seed "$SEED" --count "$STARTS" --out "$f"
 done
 
-echo "== 2. demonstrations from them (scripted expert, ${SIZE}px)"
+stage "2. demonstrations from them (scripted expert, ${SIZE}px, $RENDER frames)"
 # the source commit of the binary that runs each stage (built into it: `paravla --version`, e.g.
 # "commit 1a2b3c4d5e6f" or "commit ...+modified"), for training.json
 commit() { "$BIN" --version | sed -n 's/.*(commit \(.*\))$/\1/p' | grep . || echo unknown; }
 [ -f "$OUT/demos/commit" ] || commit > "$OUT/demos/commit"
 for t in ${TASKS//,/ }; do
   again "$BIN" demos record --tasks "$t" --starts "$OUT/starts/task$t.json" \
-    --episodes-per-task "$STARTS" --size "$SIZE" --envs "$ENVS" --out "$OUT/demos/task$t" --quiet
+    --episodes-per-task "$STARTS" --size "$SIZE" --render-mode "$RENDER" --envs "$ENVS" --out "$OUT/demos/task$t" --quiet
 done
 # merge DIR: one folder DIR/all of the saved episodes of every task's DIR/taskT
 merge() {
@@ -105,10 +126,10 @@ DATA="$OUT/demos/all"
 if [ "$NOISE" != 0 ]; then
   # DART (docs/demonstrations.md, "Noisy rollouts"): the expert's labels on the states that
   # noisy execution reaches, so the policy sees how to recover from its own drift
-  echo "== 2c. noisy rollouts from the same starts (action noise σ = $NOISE)"
+  stage "2c. noisy rollouts from the same starts (action noise σ = $NOISE)"
   for t in ${TASKS//,/ }; do
     again "$BIN" demos record --tasks "$t" --starts "$OUT/starts/task$t.json" --episodes-per-task "$STARTS" \
-      --size "$SIZE" --envs "$ENVS" --action-noise "$NOISE" --out "$OUT/noisy/task$t" --quiet
+      --size "$SIZE" --render-mode "$RENDER" --envs "$ENVS" --action-noise "$NOISE" --out "$OUT/noisy/task$t" --quiet
   done
   merge "$OUT/noisy"
   # one folder of links to both; a noisy rollout has its clean twin's file name (the same
@@ -128,13 +149,13 @@ fi
 if [ "$HELDOUT" -gt 0 ]; then
   # other sampled starts (another seed): the open-loop action error of each trained model on
   # demonstrations it never saw (paravla demos action-error), beside its closed-loop success
-  echo "== 2b. held-out demonstrations ($HELDOUT sampled starts per task, seed $HELDOUT_SEED)"
+  stage "2b. held-out demonstrations ($HELDOUT sampled starts per task, seed $HELDOUT_SEED)"
   mkdir -p "$OUT/heldout/starts"
   for t in ${TASKS//,/ }; do
     f="$OUT/heldout/starts/task$t.json"
     [ -s "$f" ] || "$BIN" sim sample-init --task "$t" --seed "$HELDOUT_SEED" --count "$HELDOUT" --out "$f"
     again "$BIN" demos record --tasks "$t" --starts "$f" --episodes-per-task "$HELDOUT" --size "$SIZE" \
-      --envs "$ENVS" --out "$OUT/heldout/task$t" --quiet
+      --render-mode "$RENDER" --envs "$ENVS" --out "$OUT/heldout/task$t" --quiet
   done
   merge "$OUT/heldout"
 fi
@@ -152,7 +173,7 @@ train() {
     } > "$dir/train.toml"
   fi
   if [ ! -d "$dir/run/final" ]; then
-    echo "== train $name ($STEPS steps, batch $BATCH)"
+    stage "train $name ($STEPS steps, batch $BATCH)"
     [ -f "$dir/train.commit" ] || commit > "$dir/train.commit"
     again train_run "$dir"
   fi
@@ -201,7 +222,7 @@ pack() {
   "model": "$name",
   "trained_on_instructions": [$instructions],
   "instruction_source": "each task's canonical LIBERO-Goal instruction only; no LIBERO-Para or Goal-100 paraphrase trained or selected this model",
-  "data": "scripted-expert demonstrations (paravla demos record --size $SIZE) from sampled starts (paravla sim sample-init --seed $SEED, $STARTS per task), tasks $TASKS$noisy",
+  "data": "scripted-expert demonstrations (paravla demos record --size $SIZE --render-mode $RENDER) from sampled starts (paravla sim sample-init --seed $SEED, $STARTS per task), tasks $TASKS$noisy",
   "demonstrations": $(wc -l < "$DATA/index.jsonl"),
   "steps": $STEPS,
   "batch": $BATCH,
@@ -224,14 +245,17 @@ for m in "${MODELS[@]}"; do
       > "$dir/action-error.md"
     mv "$dir/action-error.json.tmp" "$dir/action-error.json"
   fi
+  stage "evaluate $name: canonical LIBERO-Goal"
   again "$BIN" eval --suite libero-goal --trials-per-task "$TRIALS" --task "$TASKS" --policy "$policy" \
     --envs "$ENVS" --max-steps "$MAX_STEPS" --out "$dir/canonical.jsonl" --quiet
+  stage "evaluate $name: LIBERO-Para"
   again "$BIN" eval --suite libero-para --shard "$PARA_SHARD" --task "$TASKS" --policy "$policy" \
     --envs "$ENVS" --max-steps "$MAX_STEPS" --out "$dir/libero-para.jsonl" --quiet
   if [ "$PROBES" = 1 ]; then
     # each writes its files when it is done (the .md or .svg last), so a finished probe is
     # skipped on a rerun
     probes="$dir/probes"
+    stage "probes of $name"
     [ -f "$probes/commit" ] || { mkdir -p "$probes"; commit > "$probes/commit"; }
     [ -f "$probes/audit/audit.md" ] || again "$BIN" probe audit --policy "$policy" --out "$probes/audit" \
       --inits "$PROBE_INITS" --mean-inits "$PROBE_MEAN_INITS" --quiet
@@ -243,7 +267,7 @@ for m in "${MODELS[@]}"; do
   fi
 done
 
-echo "== 6. reports"
+stage "6. reports"
 for m in "${MODELS[@]}"; do
   name=${m%%:*}; dir=${m#*:}
   {
@@ -318,4 +342,7 @@ if [ -n "${PUBLISH:-}" ]; then
   done
   if [ -f "$OUT/comparison.md" ]; then cp "$OUT/comparison.md" "$PUBLISH_DIR/comparison.md"; fi
 fi
+stage "done"
+echo "wall time by stage ($OUT/stages.tsv):"
+stage_times
 echo "done: $OUT"
