@@ -70,22 +70,31 @@ mkdir -p "$OUT/starts" "$OUT/demos"
 
 source scripts/again.sh   # again CMD: reruns CMD when a signal killed it (every stage resumes)
 
-# stage NAME: prints the stage and appends "epoch seconds, sitting, NAME" to $OUT/stages.tsv; a
-# stage's wall time is the gap to the next line of its sitting (a resumed stage adds a line in
-# its new sitting, so the sum over sittings is the recipe's wall time: stage_times below)
+# stage NAME: prints the stage and appends "epoch seconds, sitting, NAME" to $OUT/stages.tsv. A
+# stage's wall time runs to the next line of its sitting, or for a sitting's last stage to the
+# sitting's last heartbeat (OUT/stages.alive, every 20 s), so a sitting that was killed still
+# counts; a resumed stage adds a line in its new sitting. stage_times (below) sums over sittings.
 SITTING="$(date +%s)-$$"
+( while kill -0 $$ 2>/dev/null; do printf '%s\t%s\n' "$(date +%s)" "$SITTING" >> "$OUT/stages.alive"
+    sleep 20; done ) > /dev/null 2>&1 < /dev/null &
+HEARTBEAT=$!
+trap 'kill $HEARTBEAT 2>/dev/null' EXIT
 stage() {
   echo "== $*"
   printf '%s\t%s\t%s\n' "$(date +%s)" "$SITTING" "$*" >> "$OUT/stages.tsv"
 }
-# stage_times: seconds per stage summed over sittings, and the total (a sitting cut off by a
-# kill loses its last stage's time: nothing marked its end)
+# stage_times: minutes per stage summed over sittings, and the total
 stage_times() {
-  awk -F'\t' '{ if ($2 == s && name != "") t[name] += $1 - prev; s = $2; prev = $1; name = $3;
+  awk -F'\t' 'FNR == NR { alive[$2] = $1; next }
+    { if ($2 == s && name != "") t[name] += $1 - prev
+      else if (name != "" && alive[s] > prev) t[name] += alive[s] - prev
+      s = $2; prev = $1; name = $3
       if (!(name in seen)) { seen[name] = 1; order[n++] = name } }
-    END { for (i = 0; i < n; i++) { total += t[order[i]]
+    END { if (name != "" && alive[s] > prev) t[name] += alive[s] - prev
+          for (i = 0; i < n; i++) { total += t[order[i]]
             printf "%8.1f min  %s\n", t[order[i]] / 60, order[i] }
-          printf "%8.1f min  total wall time over every sitting\n", total / 60 }' "$OUT/stages.tsv"
+          printf "%8.1f min  total wall time over every sitting\n", total / 60 }' \
+    "$OUT/stages.alive" "$OUT/stages.tsv"
 }
 
 stage "1. sampled starts (tasks $TASKS, $STARTS each, seed $SEED)"
