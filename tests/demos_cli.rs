@@ -29,6 +29,7 @@ fn a_recorded_demonstration_replays_to_its_success() {
     let meta: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(d.join("meta.json")).unwrap()).unwrap();
     assert_eq!(meta["per_task"]["6"]["saved"], 1);
+    assert_eq!(meta["render_mode"], "exact", "{meta}");
     let file = d.join("episodes/put_the_cream_cheese_in_the_bowl_init0.safetensors");
     let bytes = std::fs::read(&file).unwrap();
     let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();

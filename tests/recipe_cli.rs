@@ -113,8 +113,9 @@ fn the_quick_mini_recipe_trains_packs_evaluates_and_reports_both_models() {
         .arg(root.join("scripts/reproduce_mini.sh"))
         .arg("--quick")
         .env("OUT", &out)
-        // with the expert's noisy rollouts (DART) trained on too
+        // with the expert's noisy rollouts (DART) trained on too, their frames rendered fast
         .env("NOISE", "0.1")
+        .env("RENDER", "fast")
         // the probes at the quick sizes, everything published into a folder of the test's
         .env("PROBES", "1")
         .env("PUBLISH", "1")
@@ -130,6 +131,14 @@ fn the_quick_mini_recipe_trains_packs_evaluates_and_reports_both_models() {
     );
     println!("{log}");
     assert!(r.status.success(), "the quick recipe failed:\n{log}");
+    // every stage's wall time, summed over the sittings (one here)
+    assert!(
+        log.contains("total wall time over every sitting") && log.contains("min  train paravla-mini "),
+        "{log}"
+    );
+    for d in ["demos/task1", "noisy/task8"] {
+        assert_eq!(json(&out.join(d).join("meta.json"))["render_mode"], "fast", "{d}");
+    }
 
     // the training folder: every clean demonstration and every saved noisy rollout (its link
     // prefixed, its labels the expert's), nothing else
@@ -167,7 +176,8 @@ fn the_quick_mini_recipe_trains_packs_evaluates_and_reports_both_models() {
         );
         assert_eq!(t["demonstrations"], train.len(), "{name}");
         assert!(
-            t["data"].as_str().unwrap().contains("--action-noise 0.1"),
+            t["data"].as_str().unwrap().contains("--action-noise 0.1")
+                && t["data"].as_str().unwrap().contains("--render-mode fast"),
             "{name}: {}",
             t["data"]
         );

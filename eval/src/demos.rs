@@ -308,6 +308,9 @@ pub fn record(
         "action_noise": action_noise,
         "policy": policy_id,
         "image_size": size,
+        // how the frames were made (docs/sim.md, "Render modes"): `fast` frames are not
+        // robosuite's (26.5–27.4 dB PSNR from them at 98²)
+        "render_mode": cfg.render_mode.name(),
         "cameras": ["agentview", "wrist"],
         "orientation": "policy view: rendered frames rotated 180° (openpi/lerobot), top row first",
         "state": "eef_pos(3), axis_angle(3), gripper_qpos(2)",
