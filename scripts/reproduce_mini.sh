@@ -55,6 +55,11 @@ RENDER=${RENDER:-exact}
 SEED=${SEED:-1}
 ENVS=${ENVS:-8}
 CONTROL=${CONTROL:-1}     # 0: ParaVLA-mini only
+# 1: the two models' pipelines (training, packing, evaluation, probes) side by side once the
+# data is recorded (the control starts when the mini's frozen features are cached): on the
+# 2-core VM two trainings together made 1.66× the steps per second of one alone (lavapipe leaves
+# the cores idle between dispatches; docs/reproduction.md); 0: one after the other
+PARALLEL=${PARALLEL:-1}
 # NOISE (above): σ > 0 also records the expert's noisy rollouts from the same starts (DART) and
 # trains on them too; 0: the clean demonstrations only
 MINI=${MINI:-1}           # 0: the control only (ParaVLA-mini's outcomes, if wanted, already in $OUT)
@@ -70,30 +75,43 @@ mkdir -p "$OUT/starts" "$OUT/demos"
 
 source scripts/again.sh   # again CMD: reruns CMD when a signal killed it (every stage resumes)
 
-# stage NAME: prints the stage and appends "epoch seconds, sitting, NAME" to $OUT/stages.tsv. A
-# stage's wall time runs to the next line of its sitting, or for a sitting's last stage to the
-# sitting's last heartbeat (OUT/stages.alive, every 20 s), so a sitting that was killed still
-# counts; a resumed stage adds a line in its new sitting. stage_times (below) sums over sittings.
+# stage NAME: prints the stage and appends "epoch seconds, track, NAME" to $OUT/stages.tsv. A
+# track is a sitting (one run of this script), or one model's pipeline in it when the two run
+# side by side (PARALLEL); a stage lasts until the next line of its track, its track's "end",
+# or the sitting's last heartbeat (OUT/stages.alive, every 20 s: a killed sitting still counts).
+# stage_times (below) sums each stage over sittings and gives the wall time.
 SITTING="$(date +%s)-$$"
+TRACK=$SITTING
 ( while kill -0 $$ 2>/dev/null; do printf '%s\t%s\n' "$(date +%s)" "$SITTING" >> "$OUT/stages.alive"
     sleep 20; done ) > /dev/null 2>&1 < /dev/null &
 HEARTBEAT=$!
 trap 'kill $HEARTBEAT 2>/dev/null' EXIT
 stage() {
-  echo "== $*"
-  printf '%s\t%s\t%s\n' "$(date +%s)" "$SITTING" "$*" >> "$OUT/stages.tsv"
+  [ "$*" = end ] || echo "== $*"
+  printf '%s\t%s\t%s\n' "$(date +%s)" "$TRACK" "$*" >> "$OUT/stages.tsv"
 }
-# stage_times: minutes per stage summed over sittings, and the total
+# stage_times: minutes per stage (summed over sittings; side-by-side stages overlap), and the
+# wall time: the union of the sittings' spans, first line to last heartbeat
 stage_times() {
   awk -F'\t' 'FNR == NR { alive[$2] = $1; next }
-    { if ($2 == s && name != "") t[name] += $1 - prev
-      else if (name != "" && alive[s] > prev) t[name] += alive[s] - prev
-      s = $2; prev = $1; name = $3
-      if (!(name in seen)) { seen[name] = 1; order[n++] = name } }
-    END { if (name != "" && alive[s] > prev) t[name] += alive[s] - prev
-          for (i = 0; i < n; i++) { total += t[order[i]]
-            printf "%8.1f min  %s\n", t[order[i]] / 60, order[i] }
-          printf "%8.1f min  total wall time over every sitting\n", total / 60 }' \
+    { split($2, p, "/"); sit = p[1]
+      if (!(sit in first)) { first[sit] = $1; sits[ns++] = sit }
+      if ($1 > last[sit]) last[sit] = $1
+      if ($2 in prev) t[name[$2]] += $1 - prev[$2]
+      prev[$2] = $1; name[$2] = $3
+      if ($3 != "end" && !($3 in seen)) { seen[$3] = 1; order[n++] = $3 } }
+    END {
+      for (tr in prev) { split(tr, p, "/")
+        if (name[tr] != "end" && alive[p[1]] > prev[tr]) t[name[tr]] += alive[p[1]] - prev[tr] }
+      for (i = 0; i < n; i++) printf "%8.1f min  %s\n", t[order[i]] / 60, order[i]
+      # the sittings as intervals, sorted by start, then merged
+      for (i = 0; i < ns; i++) { a[i] = first[sits[i]]; b[i] = alive[sits[i]] > last[sits[i]] ? alive[sits[i]] : last[sits[i]] }
+      for (i = 1; i < ns; i++) for (j = i; j > 0 && a[j] < a[j - 1]; j--) {
+        x = a[j]; a[j] = a[j - 1]; a[j - 1] = x; x = b[j]; b[j] = b[j - 1]; b[j - 1] = x }
+      for (i = 0; i < ns; i++) {
+        if (i == 0 || a[i] > hi) { wall += hi - lo; lo = a[i]; hi = b[i] } else if (b[i] > hi) hi = b[i] }
+      wall += hi - lo
+      printf "%8.1f min  wall time over every sitting (%d)\n", wall / 60, ns }' \
     "$OUT/stages.alive" "$OUT/stages.tsv"
 }
 
@@ -200,10 +218,7 @@ echo "== 3. ParaVLA-mini over the frozen all-MiniLM-L6-v2"
 [ "$MINI" = 0 ] || [ -d "$OUT/init" ] || "$BIN" init paravla --config mini --text-encoder third_party/all-MiniLM-L6-v2 \
   --out "$OUT/init" --seed "$SEED"
 MODELS=()
-if [ "$MINI" = 1 ]; then
-  train paravla-mini "$OUT" "$MINI_TRAIN"
-  MODELS+=("paravla-mini:$OUT")
-fi
+[ "$MINI" = 1 ] && MODELS+=("paravla-mini:$OUT")
 if [ "$CONTROL" = 1 ]; then
   echo "== 4. the control: a text tower ($CONTROL_TEXT) trained from scratch with the expert"
   mkdir -p "$OUT/control"
@@ -211,7 +226,6 @@ if [ "$CONTROL" = 1 ]; then
   [ -d "$OUT/control/init" ] || "$BIN" init paravla --config mini \
     --tokenizer third_party/all-MiniLM-L6-v2/tokenizer.json --text-encoder-scratch "$CONTROL_TEXT" \
     --out "$OUT/control/init" --seed "$SEED"
-  train paravla-mini-control "$OUT/control" "train_text_encoder = true"
   MODELS+=("paravla-mini-control:$OUT/control")
 fi
 
@@ -244,11 +258,12 @@ pack() {
 EOF
 }
 
-echo "== 5. pack, then evaluate on official init states (canonical: $TRIALS per task; LIBERO-Para shard $PARA_SHARD)"
-for m in "${MODELS[@]}"; do
-  name=${m%%:*}; dir=${m#*:}
+# evaluate NAME DIR: pack, then evaluate on official init states (canonical: TRIALS per task;
+# the LIBERO-Para shard), and with PROBES the diagnostics
+evaluate() {
+  local name=$1 dir=$2
   pack "$name" "$dir" "$OUT/packed/$name"
-  policy="$OUT/packed/$name"
+  local policy="$OUT/packed/$name"
   if [ "$HELDOUT" -gt 0 ] && [ ! -f "$dir/action-error.json" ]; then
     "$BIN" demos action-error --policy "$policy" --data "$OUT/heldout/all" --out "$dir/action-error.json.tmp" \
       > "$dir/action-error.md"
@@ -263,7 +278,7 @@ for m in "${MODELS[@]}"; do
   if [ "$PROBES" = 1 ]; then
     # each writes its files when it is done (the .md or .svg last), so a finished probe is
     # skipped on a rerun
-    probes="$dir/probes"
+    local probes="$dir/probes"
     stage "probes of $name"
     [ -f "$probes/commit" ] || { mkdir -p "$probes"; commit > "$probes/commit"; }
     [ -f "$probes/audit/audit.md" ] || again "$BIN" probe audit --policy "$policy" --out "$probes/audit" \
@@ -274,7 +289,39 @@ for m in "${MODELS[@]}"; do
     [ -f "$probes/subspace/subspace.svg" ] || again "$BIN" probe subspace --policy "$policy" \
       --out "$probes/subspace" --inits "$PROBE_INITS" $SUBSPACE_ARGS --quiet
   fi
-done
+}
+
+# pipeline NAME DIR [EXTRA]: one model trained (EXTRA: lines of its train.toml), then evaluate
+pipeline() {
+  TRACK="$SITTING/$1"
+  train "$1" "$2" "${3:-}"
+  evaluate "$1" "$2"
+  stage end
+}
+extra() { case $1 in paravla-mini) echo "$MINI_TRAIN" ;; *) echo "train_text_encoder = true" ;; esac; }
+
+# (this sitting's own line: the models' stages are on their own tracks)
+stage "5. the models trained, packed and evaluated (PARALLEL=$PARALLEL; canonical: $TRIALS per task; LIBERO-Para shard $PARA_SHARD)"
+if [ "$PARALLEL" = 1 ] && [ ${#MODELS[@]} = 2 ]; then
+  ( pipeline paravla-mini "$OUT" "$MINI_TRAIN" ) &
+  first=$!
+  # the second training reads the frozen features the first one caches before its first step
+  # (two encoders writing one cache would race)
+  while kill -0 "$first" 2>/dev/null && [ ! -s "$OUT/run/metrics.jsonl" ] && [ ! -d "$OUT/run/final" ]; do
+    sleep 5
+  done
+  ( pipeline paravla-mini-control "$OUT/control" "train_text_encoder = true" ) &
+  second=$!
+  failed=0
+  wait "$first" || failed=1
+  wait "$second" || failed=1
+  [ "$failed" = 0 ] || { echo "a model's pipeline failed (above); rerun to resume" >&2; exit 1; }
+else
+  for m in "${MODELS[@]}"; do
+    name=${m%%:*}; dir=${m#*:}
+    ( pipeline "$name" "$dir" "$(extra "$name")" )
+  done
+fi
 
 stage "6. reports"
 for m in "${MODELS[@]}"; do
