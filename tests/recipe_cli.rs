@@ -133,11 +133,16 @@ fn the_quick_mini_recipe_trains_packs_evaluates_and_reports_both_models() {
     assert!(r.status.success(), "the quick recipe failed:\n{log}");
     // every stage's wall time, summed over the sittings (one here)
     assert!(
-        log.contains("wall time over every sitting (1)") && log.contains("min  train paravla-mini "),
+        log.contains("wall time over every sitting (1)")
+            && log.contains("min  train paravla-mini "),
         "{log}"
     );
     for d in ["demos/task1", "noisy/task8"] {
-        assert_eq!(json(&out.join(d).join("meta.json"))["render_mode"], "fast", "{d}");
+        assert_eq!(
+            json(&out.join(d).join("meta.json"))["render_mode"],
+            "fast",
+            "{d}"
+        );
     }
 
     // the training folder: every clean demonstration and every saved noisy rollout (its link
