@@ -57,7 +57,7 @@ ENVS=${ENVS:-8}
 CONTROL=${CONTROL:-1}     # 0: ParaVLA-mini only
 # 1: the two models' pipelines (training, packing, evaluation, probes) side by side once the
 # data is recorded (the control starts when the mini's frozen features are cached): on the
-# 2-core VM two trainings together made 1.66× the steps per second of one alone (lavapipe leaves
+# 2-core VM two trainings together made 1.5–1.66× the steps per second of one (lavapipe leaves
 # the cores idle between dispatches; docs/reproduction.md); 0: one after the other
 PARALLEL=${PARALLEL:-1}
 # NOISE (above): σ > 0 also records the expert's noisy rollouts from the same starts (DART) and
@@ -218,7 +218,7 @@ echo "== 3. ParaVLA-mini over the frozen all-MiniLM-L6-v2"
 [ "$MINI" = 0 ] || [ -d "$OUT/init" ] || "$BIN" init paravla --config mini --text-encoder third_party/all-MiniLM-L6-v2 \
   --out "$OUT/init" --seed "$SEED"
 MODELS=()
-[ "$MINI" = 1 ] && MODELS+=("paravla-mini:$OUT")
+if [ "$MINI" = 1 ]; then MODELS+=("paravla-mini:$OUT"); fi
 if [ "$CONTROL" = 1 ]; then
   echo "== 4. the control: a text tower ($CONTROL_TEXT) trained from scratch with the expert"
   mkdir -p "$OUT/control"
@@ -298,19 +298,20 @@ pipeline() {
   evaluate "$1" "$2"
   stage end
 }
+# extra NAME: the model's own train.toml lines (the control's text tower trains with the expert)
 extra() { case $1 in paravla-mini) echo "$MINI_TRAIN" ;; *) echo "train_text_encoder = true" ;; esac; }
 
 # (this sitting's own line: the models' stages are on their own tracks)
 stage "5. the models trained, packed and evaluated (PARALLEL=$PARALLEL; canonical: $TRIALS per task; LIBERO-Para shard $PARA_SHARD)"
 if [ "$PARALLEL" = 1 ] && [ ${#MODELS[@]} = 2 ]; then
-  ( pipeline paravla-mini "$OUT" "$MINI_TRAIN" ) &
+  ( pipeline paravla-mini "$OUT" "$(extra paravla-mini)" ) &
   first=$!
   # the second training reads the frozen features the first one caches before its first step
   # (two encoders writing one cache would race)
   while kill -0 "$first" 2>/dev/null && [ ! -s "$OUT/run/metrics.jsonl" ] && [ ! -d "$OUT/run/final" ]; do
     sleep 5
   done
-  ( pipeline paravla-mini-control "$OUT/control" "train_text_encoder = true" ) &
+  ( pipeline paravla-mini-control "$OUT/control" "$(extra paravla-mini-control)" ) &
   second=$!
   failed=0
   wait "$first" || failed=1
