@@ -307,7 +307,7 @@ if [ "$PARALLEL" = 1 ] && [ ${#MODELS[@]} = 2 ]; then
   ( pipeline paravla-mini "$OUT" "$(extra paravla-mini)" ) &
   first=$!
   # the second training reads the frozen features the first one caches before its first step
-  # (two encoders writing one cache would race)
+  # (rather than encoding them a second time beside it)
   while kill -0 "$first" 2>/dev/null && [ ! -s "$OUT/run/metrics.jsonl" ] && [ ! -d "$OUT/run/final" ]; do
     sleep 5
   done

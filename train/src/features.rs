@@ -256,7 +256,10 @@ impl Features {
                         &halves,
                     )
                     .map_err(|e| file_err(path.display(), e))?;
-                    let tmp = path.with_extension("partial");
+                    // a temporary name of this process's own: two trainings encoding into one
+                    // cache (the recipe's models side by side) each write whole files, and the
+                    // last rename wins with the same bytes
+                    let tmp = path.with_extension(format!("partial-{}", std::process::id()));
                     safetensors::serialize_to_file(vec![("vis", view)], Some(meta.clone()), &tmp)
                         .map_err(|e| file_err(tmp.display(), e))?;
                     std::fs::rename(&tmp, &path).map_err(|e| file_err(path.display(), e))?;
