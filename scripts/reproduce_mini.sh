@@ -121,15 +121,61 @@ for t in ${TASKS//,/ }; do
   [ -s "$f" ] || "$BIN" sim sample-init --task "$t" --seed "$SEED" --count "$STARTS" --out "$f"
 done
 
-stage "2. demonstrations from them (scripted expert, ${SIZE}px, $RENDER frames)"
 # the source commit of the binary that runs each stage (built into it: `paravla --version`, e.g.
 # "commit 1a2b3c4d5e6f" or "commit ...+modified"), for training.json
 commit() { "$BIN" --version | sed -n 's/.*(commit \(.*\))$/\1/p' | grep . || echo unknown; }
 [ -f "$OUT/demos/commit" ] || commit > "$OUT/demos/commit"
-for t in ${TASKS//,/ }; do
-  again "$BIN" demos record --tasks "$t" --starts "$OUT/starts/task$t.json" \
-    --episodes-per-task "$STARTS" --size "$SIZE" --render-mode "$RENDER" --envs "$ENVS" --out "$OUT/demos/task$t" --quiet
-done
+# record DIR STARTS_DIR COUNT [OPTIONS]: every task's episodes from its starts file into DIR/taskT
+record() {
+  local dir=$1 starts=$2 count=$3 t
+  shift 3
+  for t in ${TASKS//,/ }; do
+    again "$BIN" demos record --tasks "$t" --starts "$starts/task$t.json" --episodes-per-task "$count" \
+      --size "$SIZE" --render-mode "$RENDER" --envs "$ENVS" --out "$dir/task$t" --quiet "$@"
+  done
+}
+# the clean demonstrations, then (HELDOUT) the held-out ones: one track
+record_clean() {
+  stage "2. demonstrations from them (scripted expert, ${SIZE}px, $RENDER frames)"
+  record "$OUT/demos" "$OUT/starts" "$STARTS"
+  if [ "$HELDOUT" -gt 0 ]; then
+    # other sampled starts (another seed): the open-loop action error of each trained model on
+    # demonstrations it never saw (paravla demos action-error), beside its closed-loop success
+    stage "2b. held-out demonstrations ($HELDOUT sampled starts per task, seed $HELDOUT_SEED)"
+    mkdir -p "$OUT/heldout/starts"
+    local t f
+    for t in ${TASKS//,/ }; do
+      f="$OUT/heldout/starts/task$t.json"
+      [ -s "$f" ] || "$BIN" sim sample-init --task "$t" --seed "$HELDOUT_SEED" --count "$HELDOUT" --out "$f"
+    done
+    record "$OUT/heldout" "$OUT/heldout/starts" "$HELDOUT"
+  fi
+}
+# NOISE: DART (docs/demonstrations.md, "Noisy rollouts"): the expert's labels on the states that
+# noisy execution reaches, so the policy sees how to recover from its own drift
+record_noisy() {
+  stage "2c. noisy rollouts from the same starts (action noise σ = $NOISE)"
+  record "$OUT/noisy" "$OUT/starts" "$STARTS" --action-noise "$NOISE"
+}
+if [ "$PARALLEL" = 1 ] && [ "$NOISE" != 0 ]; then
+  # (this sitting's own line: the recordings' stages are on their own tracks)
+  stage "2. the recordings side by side (PARALLEL=1: clean then held-out, and noisy)"
+  # the two recordings side by side, each on its own track: llvmpipe's GL leaves the cores idle
+  # while a frame's rasteriser threads finish, and two recordings together made 1.3x the
+  # control steps per second of one (8 worlds, 2 x 98² exact frames every step, 2-core VM:
+  # docs/reproduction.md, "The recipe in three hours")
+  ( TRACK="$SITTING/clean"; record_clean; stage end ) &
+  clean=$!
+  ( TRACK="$SITTING/noisy"; record_noisy; stage end ) &
+  noisy=$!
+  failed=0
+  wait "$clean" || failed=1
+  wait "$noisy" || failed=1
+  [ "$failed" = 0 ] || { echo "a recording failed (above); rerun to resume" >&2; exit 1; }
+else
+  record_clean
+  [ "$NOISE" = 0 ] || record_noisy
+fi
 # merge DIR: one folder DIR/all of the saved episodes of every task's DIR/taskT
 merge() {
   local root=$1 t d f
@@ -147,17 +193,11 @@ merge() {
 }
 merge "$OUT/demos"
 echo "$(wc -l < "$OUT/demos/all/index.jsonl") demonstrations"
+if [ "$HELDOUT" -gt 0 ]; then merge "$OUT/heldout"; fi
 
 # the folder every model trains on: the demonstrations, and with NOISE their noisy twins
 DATA="$OUT/demos/all"
 if [ "$NOISE" != 0 ]; then
-  # DART (docs/demonstrations.md, "Noisy rollouts"): the expert's labels on the states that
-  # noisy execution reaches, so the policy sees how to recover from its own drift
-  stage "2c. noisy rollouts from the same starts (action noise σ = $NOISE)"
-  for t in ${TASKS//,/ }; do
-    again "$BIN" demos record --tasks "$t" --starts "$OUT/starts/task$t.json" --episodes-per-task "$STARTS" \
-      --size "$SIZE" --render-mode "$RENDER" --envs "$ENVS" --action-noise "$NOISE" --out "$OUT/noisy/task$t" --quiet
-  done
   merge "$OUT/noisy"
   # one folder of links to both; a noisy rollout has its clean twin's file name (the same
   # start), so its link is prefixed
@@ -171,20 +211,6 @@ if [ "$NOISE" != 0 ]; then
   mv "$OUT/train/index.jsonl.tmp" "$OUT/train/index.jsonl"
   DATA="$OUT/train"
   echo "$(wc -l < "$OUT/noisy/all/index.jsonl") noisy rollouts"
-fi
-
-if [ "$HELDOUT" -gt 0 ]; then
-  # other sampled starts (another seed): the open-loop action error of each trained model on
-  # demonstrations it never saw (paravla demos action-error), beside its closed-loop success
-  stage "2b. held-out demonstrations ($HELDOUT sampled starts per task, seed $HELDOUT_SEED)"
-  mkdir -p "$OUT/heldout/starts"
-  for t in ${TASKS//,/ }; do
-    f="$OUT/heldout/starts/task$t.json"
-    [ -s "$f" ] || "$BIN" sim sample-init --task "$t" --seed "$HELDOUT_SEED" --count "$HELDOUT" --out "$f"
-    again "$BIN" demos record --tasks "$t" --starts "$f" --episodes-per-task "$HELDOUT" --size "$SIZE" \
-      --render-mode "$RENDER" --envs "$ENVS" --out "$OUT/heldout/task$t" --quiet
-  done
-  merge "$OUT/heldout"
 fi
 
 # train NAME DIR [EXTRA]: the run DIR/run from DIR/init with DIR/train.toml (written once,

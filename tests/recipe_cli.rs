@@ -137,6 +137,23 @@ fn the_quick_mini_recipe_trains_packs_evaluates_and_reports_both_models() {
             && log.contains("min  train paravla-mini "),
         "{log}"
     );
+    // the clean and the noisy recordings ran side by side (PARALLEL, the default): each on its
+    // own track of the sitting, the noisy one started before the clean one ended
+    let stages = std::fs::read_to_string(out.join("stages.tsv")).unwrap();
+    let at = |track: &str, what: &str| -> u64 {
+        stages
+            .lines()
+            .map(|l| l.split('\t').collect::<Vec<_>>())
+            .find(|f| f.len() == 3 && f[1].ends_with(track) && f[2].starts_with(what))
+            .unwrap_or_else(|| panic!("no {what:?} on a {track:?} track:\n{stages}"))[0]
+            .parse()
+            .unwrap()
+    };
+    assert!(
+        at("/noisy", "2c. noisy rollouts") <= at("/clean", "end"),
+        "{stages}"
+    );
+    assert!(at("/clean", "2. demonstrations") <= at("/noisy", "end"));
     for d in ["demos/task1", "noisy/task8"] {
         assert_eq!(
             json(&out.join(d).join("meta.json"))["render_mode"],
