@@ -1,6 +1,7 @@
 //! Matmul formulations on the default adapter, side by side, each checked against the first
 //! (issue #18's lavapipe kernels; docs/performance.md):
-//! `cargo run --release --example matmul_lab [-- M,N,K ...]`. Y = X·Wᵀ, f32, no epilogue. The
+//! `cargo run --release --example matmul_lab [-- M,N,K ...]` (`MATMUL_LAB_FILTER=named,PROBE`
+//! picks variants by name). Y = X·Wᵀ, f32, no epilogue. The
 //! engine's kernels are shaders/matmul.wgsl; this is where register blocks, workgroup shapes and
 //! load widths are tried before one goes there.
 
@@ -13,6 +14,9 @@ struct Variant {
     src: String,
     wg: (u32, u32),
     tile: (u32, u32), // rows, cols per invocation
+    /// naga's runtime checks (bounds, loop bounding, division guards) in the shader; false:
+    /// `create_shader_module_trusted` with them all off (a probe of what they cost)
+    checks: bool,
 }
 
 /// Scalar loads, a 4x4 register block per invocation (shaders/matmul.wgsl's core).
@@ -59,6 +63,7 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid
         src,
         wg: (wgx, wgy),
         tile: (4, 4),
+        checks: true,
     }
 }
 
@@ -70,8 +75,42 @@ fn vec4k(tm: u32, tn: u32, wgx: u32, wgy: u32) -> Variant {
 
 /// `arrays`: vec4 arrays; else f32 arrays read 4 scalars at a time (does the driver merge them?)
 fn vec4k_with(tm: u32, tn: u32, wgx: u32, wgy: u32, arrays: bool) -> Variant {
+    vec4k_probe(tm, tn, wgx, wgy, arrays, false, false)
+}
+
+/// The vec4-K kernel with its accumulators as named variables and its stores unrolled: `acc`,
+/// an array indexed by a loop variable at the store, may keep LLVM from holding it in
+/// registers (SROA splits an array only when every index is constant); shaders/matmul.wgsl
+/// names its accumulators. The same fmas in the same order: the same bits.
+fn vec4k_named(tm: u32, tn: u32, wgx: u32, wgy: u32) -> Variant {
+    vec4k_probe(tm, tn, wgx, wgy, true, false, true)
+}
+
+/// The vec4-K kernel with naga's runtime checks off (`create_shader_module_trusted`): the same
+/// source, so the same bits; what the bounds checks around each load cost.
+fn vec4k_unchecked(tm: u32, tn: u32, wgx: u32, wgy: u32) -> Variant {
+    Variant {
+        name: format!("vec4-K {tm}x{tn} wg {wgx}x{wgy} unchecked"),
+        checks: false,
+        ..vec4k(tm, tn, wgx, wgy)
+    }
+}
+
+/// `registers`: the loads of the K loop's first quad hoisted out of it, so the loop runs the same
+/// fmas and shuffles from registers alone: the arithmetic ceiling of the formulation with no
+/// load at all (a timing probe: its output is not the product).
+fn vec4k_probe(
+    tm: u32,
+    tn: u32,
+    wgx: u32,
+    wgy: u32,
+    arrays: bool,
+    registers: bool,
+    named: bool,
+) -> Variant {
     let nb = tn / 4;
     let mut body = String::new();
+    let mut loads = String::new();
     let ld = |buf: &str, base: String| {
         if arrays {
             format!("{buf}v[{base}]")
@@ -79,18 +118,26 @@ fn vec4k_with(tm: u32, tn: u32, wgx: u32, wgy: u32, arrays: bool) -> Variant {
             format!("vec4<f32>({buf}s[4u * ({base})], {buf}s[4u * ({base}) + 1u], {buf}s[4u * ({base}) + 2u], {buf}s[4u * ({base}) + 3u])")
         }
     };
+    // the probe loads the first quad (q = 0) once, before the loop
+    let q = if registers { "0u" } else { "q" };
     for i in 0..tm {
-        body += &format!(
+        loads += &format!(
             "    let xr{i} = {};\n",
-            ld("x", format!("min(row0 + {i}u, p.m - 1u) * kq + q"))
+            ld("x", format!("min(row0 + {i}u, p.m - 1u) * kq + {q}"))
         );
     }
     for j in 0..tn {
-        body += &format!(
+        loads += &format!(
             "    let wc{j} = {};\n",
-            ld("w", format!("min(col0 + {j}u, p.n - 1u) * kq + q"))
+            ld("w", format!("min(col0 + {j}u, p.n - 1u) * kq + {q}"))
         );
     }
+    let (hoisted, body_loads) = if registers {
+        (loads, String::new())
+    } else {
+        (String::new(), loads)
+    };
+    body = body_loads + &body;
     for t in ["x", "y", "z", "w"] {
         for b in 0..nb {
             let (j0, j1, j2, j3) = (4 * b, 4 * b + 1, 4 * b + 2, 4 * b + 3);
@@ -121,7 +168,7 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid
     if (row0 >= p.m || col0 >= p.n) {{ return; }}
     let kq = p.k / 4u;
     var acc: array<vec4<f32>, {na}>;
-    for (var q = 0u; q < kq; q = q + 1u) {{
+{hoisted}    for (var q = 0u; q < kq; q = q + 1u) {{
 {body}    }}
     for (var r = 0u; r < {tm}u; r = r + 1u) {{
         let row = row0 + r;
@@ -141,14 +188,44 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid
             "@group(0) @binding(1) var<storage, read> xs: array<f32>;\n@group(0) @binding(2) var<storage, read> ws: array<f32>;"
         }
     );
+    let src = if named {
+        let na = (tm * nb) as usize;
+        let mut s = src.replace(
+            &format!("    var acc: array<vec4<f32>, {na}>;\n"),
+            &(0..na)
+                .map(|a| format!("    var acc{a} = vec4<f32>(0.0);\n"))
+                .collect::<String>(),
+        );
+        for a in 0..na {
+            s = s.replace(&format!("acc[{a}]"), &format!("acc{a}"));
+        }
+        let store_loop = s.find("    for (var r = 0u;").expect("store loop");
+        let end = s.rfind("}").unwrap();
+        let mut stores = String::new();
+        for i in 0..tm {
+            for j in 0..tn {
+                let c = ["x", "y", "z", "w"][(j % 4) as usize];
+                stores += &format!(
+                    "    if (row0 + {i}u < p.m && col0 + {j}u < p.n) {{ y[(row0 + {i}u) * p.n + col0 + {j}u] = acc{}.{c}; }}\n",
+                    i * nb + j / 4
+                );
+            }
+        }
+        format!("{}{stores}{}", &s[..store_loop], &s[end..])
+    } else {
+        src
+    };
     Variant {
         name: format!(
-            "{} {tm}x{tn} wg {wgx}x{wgy}",
-            if arrays { "vec4-K" } else { "4scalar-K" }
+            "{} {tm}x{tn} wg {wgx}x{wgy}{}{}",
+            if arrays { "vec4-K" } else { "4scalar-K" },
+            if named { " named" } else { "" },
+            if registers { " registers PROBE" } else { "" }
         ),
         src,
         wg: (wgx, wgy),
         tile: (tm, tn),
+        checks: true,
     }
 }
 
@@ -213,6 +290,91 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid
         src,
         wg: (wgx, 1),
         tile: (tm, tn),
+        checks: true,
+    }
+}
+
+/// Rows through the subgroup (lavapipe: 8 lanes, one SIMD register): lane l of a subgroup loads
+/// the K quad of row l (l < R) and of its own TN columns of W, and every lane takes each row's
+/// quad from its lane with `subgroupBroadcast` (a register shuffle on llvmpipe) instead of
+/// loading it: 1 + TN per-lane loads per quad for R x TN x 4 fmas, against TM + TN for a TM x TN
+/// block. Workgroup of 64: eight subgroups of 8 lanes, the lanes along N and the subgroups along
+/// M (naga takes the subgroup builtins in 1-d workgroups only), tile 8R x 8TN; no
+/// early return (the subgroup operation wants every lane), clamped loads, guarded stores; k
+/// ascending with one fma each: the same bits. Needs subgroups of exactly 8 (checked).
+fn subgroup_rows(r: u32, tn: u32) -> Variant {
+    subgroup_rows_along(r, tn, false)
+}
+
+/// `along_n`: the eight subgroups of a workgroup side by side along N (tile R x 64TN: small M
+/// wastes no subgroup), else stacked along M (tile 8R x 8TN).
+fn subgroup_rows_along(r: u32, tn: u32, along_n: bool) -> Variant {
+    let mut body = String::new();
+    body += "    let xq = xv[min(row0 + min(lane, RM1), p.m - 1u) * kq + q];\n";
+    for j in 0..tn {
+        body += &format!("    let wc{j} = wv[min(col0 + {j}u, p.n - 1u) * kq + q];\n");
+    }
+    for i in 0..r {
+        body += &format!("    let xr{i} = subgroupBroadcast(xq, {i}u);\n");
+    }
+    for t in ["x", "y", "z", "w"] {
+        for i in 0..r {
+            for j in 0..tn {
+                body += &format!("    a{i}_{j} = fma(xr{i}.{t}, wc{j}.{t}, a{i}_{j});\n");
+            }
+        }
+    }
+    let mut decl = String::new();
+    let mut store = String::new();
+    for i in 0..r {
+        for j in 0..tn {
+            decl += &format!("    var a{i}_{j} = 0.0;\n");
+            store += &format!(
+                "    if (row0 + {i}u < p.m && col0 + {j}u < p.n) {{ y[(row0 + {i}u) * p.n + col0 + {j}u] = a{i}_{j}; }}\n"
+            );
+        }
+    }
+    let src = format!(
+        r#"
+
+struct P {{ m: u32, n: u32, k: u32, _p: u32 }}
+@group(0) @binding(0) var<uniform> p: P;
+@group(0) @binding(1) var<storage, read> xv: array<vec4<f32>>;
+@group(0) @binding(2) var<storage, read> wv: array<vec4<f32>>;
+@group(0) @binding(3) var<storage, read_write> y: array<f32>;
+const RM1: u32 = {rm1}u;
+@compute @workgroup_size(64, 1, 1)
+fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(subgroup_id) sg: u32,
+        @builtin(subgroup_invocation_id) lane: u32) {{
+    let row0 = {row0};
+    let col0 = {col0};
+    let kq = p.k / 4u;
+{decl}    for (var q = 0u; q < kq; q = q + 1u) {{
+{body}    }}
+{store}}}
+"#,
+        rm1 = r - 1,
+        row0 = if along_n {
+            format!("wid.y * {r}u")
+        } else {
+            format!("(wid.y * 8u + sg) * {r}u")
+        },
+        col0 = if along_n {
+            format!("(wid.x * 64u + sg * 8u + lane) * {tn}u")
+        } else {
+            format!("(wid.x * 8u + lane) * {tn}u")
+        },
+    );
+    Variant {
+        name: format!(
+            "subgroup-rows {r}x{tn}{}",
+            if along_n { " along N" } else { "" }
+        ),
+        src,
+        // the grid's arithmetic: 8 lanes along N, 8 subgroups along M (or N)
+        wg: if along_n { (64, 1) } else { (8, 8) },
+        tile: (r, tn),
+        checks: true,
     }
 }
 
@@ -256,7 +418,45 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         uniform_rows(8, 2, 32),
         uniform_rows_with(4, 4, 64, true),
         uniform_rows_with(16, 1, 64, true),
+        // what bounds vec4-K: its loads' checks, its loads at all
+        vec4k_unchecked(4, 4, 8, 8),
+        vec4k_named(4, 4, 8, 8),
+        vec4k_named(2, 4, 8, 8),
+        vec4k_named(4, 8, 8, 8),
+        vec4k_probe(4, 4, 8, 8, true, true, false),
+        vec4k_probe(4, 4, 8, 8, true, true, true),
+        vec4k_probe(2, 4, 8, 8, true, true, true),
     ];
+    let mut variants = variants;
+    // the subgroup kernels where the adapter's subgroups are 8 lanes wide (llvmpipe on AVX2)
+    let info = ctx.adapter_info();
+    if dev.features().contains(wgpu::Features::SUBGROUP)
+        && info.subgroup_min_size == 8
+        && info.subgroup_max_size == 8
+    {
+        for (r, tn) in [(4, 4), (8, 2), (8, 4), (4, 8), (8, 1)] {
+            variants.push(subgroup_rows(r, tn));
+        }
+        for (r, tn) in [(8, 2), (8, 4), (4, 4)] {
+            variants.push(subgroup_rows_along(r, tn, true));
+        }
+    } else {
+        println!(
+            "no subgroup kernels: subgroups {}..{}",
+            info.subgroup_min_size, info.subgroup_max_size
+        );
+    }
+    // MATMUL_LAB_FILTER=a,b: only the variants whose name contains one of them (and the first,
+    // the reference every other is checked against)
+    let variants: Vec<Variant> = match std::env::var("MATMUL_LAB_FILTER") {
+        Ok(f) => variants
+            .into_iter()
+            .enumerate()
+            .filter(|(i, v)| *i == 0 || f.split(',').any(|p| v.name.contains(p)))
+            .map(|(_, v)| v)
+            .collect(),
+        Err(_) => variants,
+    };
     for &(m, n, k) in &shapes {
         let xs: Vec<f32> = (0..m * k)
             .map(|i| ((i * 7919 % 1000) as f32) / 1000.0 - 0.5)
@@ -293,10 +493,20 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         let mut reference: Option<Vec<f32>> = None;
         println!("M={m} N={n} K={k}");
         for v in &variants {
-            let module = dev.create_shader_module(wgpu::ShaderModuleDescriptor {
+            let desc = wgpu::ShaderModuleDescriptor {
                 label: None,
                 source: wgpu::ShaderSource::Wgsl(v.src.as_str().into()),
-            });
+            };
+            let module = if v.checks {
+                dev.create_shader_module(desc)
+            } else {
+                // SAFETY: the lab's kernels clamp every index into its buffer (min(.., m - 1)
+                // and min(.., n - 1) on every row and column, K a multiple of 4) and their loops
+                // are bounded by K, so no check that naga would add can fire
+                unsafe {
+                    dev.create_shader_module_trusted(desc, wgpu::ShaderRuntimeChecks::unchecked())
+                }
+            };
             let pipe = dev.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
                 label: None,
                 layout: None,

@@ -122,17 +122,22 @@ fn store_tile(tile: array<vec4<f32>, 4>, row0: u32, col0: u32, b: u32) {
         for (var c = 0u; c < 4u; c = c + 1u) {
             let col = col0 + c;
             if (col >= P.n) { break; }
-            var v = P.alpha * acc[r][c];
-            if (HAS_BIAS) { v = v + decode(bias[word_index(col, B_DTYPE)], col, B_DTYPE); }
-            v = activate(v, ACT);
-            if (HAS_SCALE) { v = v * decode(scale[word_index(col, B_DTYPE)], col, B_DTYPE); }
-            if (HAS_GATE) { v = v * gate[P.g_offset + (row / P.g_group) * P.g_rs + col]; }
-            if (HAS_RES) { v = v + res[P.r_offset + b * P.r_bs + row * P.r_rs + col]; }
-            let yi = P.y_offset + b * P.y_bs + row * P.y_rs + col;
-            if (ACC) { v = v + y[yi]; }
-            y[yi] = v;
+            store_out(acc[r][c], row, col, b);
         }
     }
+}
+
+// The epilogue of one output (row, col) of batch b from its sum of products, and its store.
+fn store_out(sum: f32, row: u32, col: u32, b: u32) {
+    var v = P.alpha * sum;
+    if (HAS_BIAS) { v = v + decode(bias[word_index(col, B_DTYPE)], col, B_DTYPE); }
+    v = activate(v, ACT);
+    if (HAS_SCALE) { v = v * decode(scale[word_index(col, B_DTYPE)], col, B_DTYPE); }
+    if (HAS_GATE) { v = v * gate[P.g_offset + (row / P.g_group) * P.g_rs + col]; }
+    if (HAS_RES) { v = v + res[P.r_offset + b * P.r_bs + row * P.r_rs + col]; }
+    let yi = P.y_offset + b * P.y_bs + row * P.y_rs + col;
+    if (ACC) { v = v + y[yi]; }
+    y[yi] = v;
 }
 
 // matmul_vec4: the NT product (TRANS_W = 0, TRANS_X off) with X and W read as vec4 words along

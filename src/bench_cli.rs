@@ -142,12 +142,13 @@ fn kernels(a: KernelArgs) -> Result<()> {
     if !a.json {
         println!(
             "adapter: {} ({:?}, {}); weights {:?}; CPU reference: gemm crate on {threads} thread(s); \
-             linear layers also timed with the scalar-load matmul and attention with the other \
-             attention kernel (`other`: tiles on CPU adapters, rows on GPUs), in the same run",
+             linear layers also timed with the scalar-load matmul (`other`) and, where the subgroup \
+             matmul is the one chosen, with the vec4-load matmul (`vec4`), and attention with the \
+             other attention kernel (`other`: tiles on CPU adapters, rows on GPUs), in the same run",
             info.name, info.backend, info.driver_info, wdtype
         );
         println!(
-            "{:<9} {:<18} {:<22} {:>9} {:>9} {:>8} {:>6} {:>9} {:>9} {:>8} {:>9} {:>7}",
+            "{:<9} {:<18} {:<22} {:>9} {:>9} {:>8} {:>6} {:>9} {:>9} {:>8} {:>9} {:>7} {:>7}",
             "model",
             "kernel",
             "shape",
@@ -159,7 +160,8 @@ fn kernels(a: KernelArgs) -> Result<()> {
             "GFLOP/s",
             "GPU/CPU",
             "other",
-            "speedup"
+            "speedup",
+            "vec4"
         );
     }
     let mut rows = Vec::new();
@@ -185,10 +187,21 @@ fn kernels(a: KernelArgs) -> Result<()> {
         } else {
             None
         };
+        // the vec4-load matmul beside the subgroup one where that is the one chosen
+        let vec4_gflops =
+            if matches!(case.op, bench::BenchOp::Linear { .. }) && ctx.subgroup_matmul() {
+                ctx.set_subgroup_matmul(false);
+                let t = bench::time_gpu(&ctx, case, wdtype, a.min_time);
+                ctx.set_subgroup_matmul(true);
+                let t = t.with_context(|| format!("{} {} (vec4 matmul)", case.model, case.name))?;
+                Some(r.flop / t.gpu_seconds.unwrap_or(t.seconds) * 1e-9)
+            } else {
+                None
+            };
         let cell = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{v:.2}"));
         if !a.json {
             println!(
-                "{:<9} {:<18} {:<22} {:>9.3} {:>9.2} {:>8.2} {:>6} {:>9.3} {:>9.2} {:>8.3} {:>9} {:>7}",
+                "{:<9} {:<18} {:<22} {:>9.3} {:>9.2} {:>8.2} {:>6} {:>9.3} {:>9.2} {:>8.3} {:>9} {:>7} {:>7}",
                 case.model,
                 case.name,
                 case.shape(),
@@ -200,7 +213,8 @@ fn kernels(a: KernelArgs) -> Result<()> {
                 r.cpu_gflops(),
                 r.gpu_over_cpu(),
                 cell(scalar_gflops),
-                cell(scalar_gflops.map(|g| r.gpu_gflops() / g))
+                cell(scalar_gflops.map(|g| r.gpu_gflops() / g)),
+                cell(vec4_gflops)
             );
         }
         rows.push(json!({
@@ -212,6 +226,7 @@ fn kernels(a: KernelArgs) -> Result<()> {
             "cpu_ms": r.cpu_seconds * 1e3, "cpu_gflops": r.cpu_gflops(), "gpu_over_cpu": r.gpu_over_cpu(),
             "scalar_matmul_gflops": scalar_gflops.filter(|_| matches!(case.op, bench::BenchOp::Linear { .. })),
             "other_attention_gflops": scalar_gflops.filter(|_| matches!(case.op, bench::BenchOp::Attention { .. })),
+            "vec4_matmul_gflops": vec4_gflops,
         }));
     }
     if a.json {

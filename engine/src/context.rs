@@ -114,6 +114,13 @@ pub(crate) struct Inner {
     /// operations (shaders/reduce_subgroup.wgsl) instead of the barrier tree (reduce.wgsl); on
     /// by default on GPUs with wgpu's SUBGROUP feature, never without it.
     pub subgroup_reductions: std::sync::atomic::AtomicBool,
+    /// Aligned NT products without a prologue take `matmul_vec4_sg` (X's rows shared through
+    /// the subgroup; the same bits as `matmul_vec4`): on by default where the adapter's
+    /// subgroups are exactly 8 lanes (lavapipe), never elsewhere.
+    pub subgroup_matmul: std::sync::atomic::AtomicBool,
+    /// Whether `matmul_vec4_sg` can run here at all: wgpu's SUBGROUP feature and the adapter's
+    /// subgroup_min_size = subgroup_max_size = 8.
+    pub subgroup_matmul_fits: bool,
 }
 
 /// A device and queue plus paravla's caches. Cheap to clone.
@@ -253,6 +260,15 @@ impl Context {
                 info.name
             )));
         }
+        // the subgroup GEMM's tile is 8 rows wide: only where every subgroup has 8 lanes
+        let sg_fits = subgroups && info.subgroup_min_size == 8 && info.subgroup_max_size == 8;
+        let subgroup_matmul = choice("PARAVLA_MATMUL", "subgroups", "vec4", sg_fits)?;
+        if subgroup_matmul && !sg_fits {
+            return Err(Error::Limit(format!(
+                "PARAVLA_MATMUL=subgroups: adapter {} has no subgroups of exactly 8 lanes (SUBGROUP {}, sizes {}..{})",
+                info.name, subgroups, info.subgroup_min_size, info.subgroup_max_size
+            )));
+        }
         Ok(Self {
             inner: Arc::new(Inner {
                 kernels: KernelCache::default(),
@@ -280,6 +296,10 @@ impl Context {
                 // fewer barriers per row reduction on GPUs; CPU adapters keep the tree, whose
                 // summation order the committed outcomes were made with
                 subgroup_reductions: std::sync::atomic::AtomicBool::new(subgroup_reductions),
+                // 1.7-3.2x the GFLOP/s of matmul_vec4 on lavapipe (docs/performance.md), the
+                // same bits, so the committed outcomes stand
+                subgroup_matmul: std::sync::atomic::AtomicBool::new(subgroup_matmul),
+                subgroup_matmul_fits: sg_fits,
             }),
         })
     }
@@ -309,6 +329,24 @@ impl Context {
         self.inner
             .vec4_matmul
             .store(on, std::sync::atomic::Ordering::Relaxed);
+    }
+
+    /// Whether aligned NT matmuls without a prologue use `matmul_vec4_sg` (X's rows through
+    /// subgroups of 8; shaders/matmul_subgroup.wgsl); the same bits as `matmul_vec4`.
+    pub fn subgroup_matmul(&self) -> bool {
+        self.inner
+            .subgroup_matmul
+            .load(std::sync::atomic::Ordering::Relaxed)
+    }
+
+    /// Turns the subgroup matmul on or off for what this context records from now on; it stays
+    /// off where the adapter's subgroups are not exactly 8 lanes. Returns whether it is on.
+    pub fn set_subgroup_matmul(&self, on: bool) -> bool {
+        let on = on && self.inner.subgroup_matmul_fits;
+        self.inner
+            .subgroup_matmul
+            .store(on, std::sync::atomic::Ordering::Relaxed);
+        on
     }
 
     /// Whether norms are fused into the GEMMs that read them (ops::Prologue).
@@ -497,6 +535,15 @@ impl Context {
                     "one dispatch each where they fit (PARAVLA_SUBLAYERS)"
                 } else {
                     "separate ops (PARAVLA_SUBLAYERS)"
+                }
+                .into(),
+            ),
+            (
+                "matmul".into(),
+                if self.subgroup_matmul() {
+                    "rows through subgroups of 8 where aligned (PARAVLA_MATMUL)"
+                } else {
+                    "vec4 loads where aligned (PARAVLA_MATMUL)"
                 }
                 .into(),
             ),

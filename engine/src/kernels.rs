@@ -22,6 +22,9 @@ use crate::error::{Error, Result};
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub enum Family {
     Matmul,
+    /// matmul.wgsl with matmul_subgroup.wgsl appended: the GEMM that shares X's rows through
+    /// subgroups of 8 (compiled only where Context::subgroup_matmul holds)
+    MatmulSubgroup,
     Attention,
     Norm,
     Softmax,
@@ -40,10 +43,12 @@ pub enum Family {
 const COMMON: &str = include_str!("../../shaders/common.wgsl");
 const REDUCE_TREE: &str = include_str!("../../shaders/reduce.wgsl");
 const REDUCE_SUBGROUP: &str = include_str!("../../shaders/reduce_subgroup.wgsl");
+const MATMUL_SUBGROUP: &str = include_str!("../../shaders/matmul_subgroup.wgsl");
 
 impl Family {
-    pub const ALL: [Family; 14] = [
+    pub const ALL: [Family; 15] = [
         Family::Matmul,
+        Family::MatmulSubgroup,
         Family::Attention,
         Family::Norm,
         Family::Softmax,
@@ -62,6 +67,7 @@ impl Family {
     pub fn file(self) -> &'static str {
         match self {
             Family::Matmul => "matmul.wgsl",
+            Family::MatmulSubgroup => "matmul_subgroup.wgsl",
             Family::Attention => "attention.wgsl",
             Family::Norm => "norm.wgsl",
             Family::Softmax => "softmax.wgsl",
@@ -81,6 +87,11 @@ impl Family {
     fn body(self) -> &'static str {
         match self {
             Family::Matmul => include_str!("../../shaders/matmul.wgsl"),
+            Family::MatmulSubgroup => concat!(
+                include_str!("../../shaders/matmul.wgsl"),
+                "\n",
+                include_str!("../../shaders/matmul_subgroup.wgsl")
+            ),
             Family::Attention => include_str!("../../shaders/attention.wgsl"),
             Family::Norm => include_str!("../../shaders/norm.wgsl"),
             Family::Softmax => include_str!("../../shaders/softmax.wgsl"),
@@ -467,9 +478,9 @@ pub const REQUIRED_CAPABILITIES: naga::valid::Capabilities =
     naga::valid::Capabilities::SHADER_FLOAT16_IN_FLOAT32;
 
 /// What a module needs: [`REQUIRED_CAPABILITIES`], and subgroup operations where it holds
-/// reduce_subgroup.wgsl (used on adapters with wgpu's SUBGROUP feature only).
+/// reduce_subgroup.wgsl or matmul_subgroup.wgsl (used on adapters with wgpu's SUBGROUP feature only).
 fn capabilities_for(source: &str) -> naga::valid::Capabilities {
-    if source.contains(REDUCE_SUBGROUP) {
+    if source.contains(REDUCE_SUBGROUP) || source.contains(MATMUL_SUBGROUP) {
         REQUIRED_CAPABILITIES | naga::valid::Capabilities::SUBGROUP
     } else {
         REQUIRED_CAPABILITIES

@@ -361,26 +361,43 @@ fn view(t: &Tensor, offset: usize, row_stride: usize, batch_stride: usize) -> Vi
 /// entry points dispatched. The switch is the shared test context's, and two tests toggle it:
 /// a lock keeps one test's "off" from being turned back on by the other mid-recording.
 fn run_matmul(c: &engine::Context, vec4: bool, spec: &Matmul<'_>) -> (Vec<f32>, Vec<&'static str>) {
+    run_matmul_with(c, vec4, false, spec).0
+}
+
+/// `run_matmul` with the subgroup matmul (`matmul_vec4_sg`) on or off too; also whether it
+/// could be on (the adapter's subgroups are 8 lanes). The switches are restored as the shared
+/// context has them by default.
+fn run_matmul_with(
+    c: &engine::Context,
+    vec4: bool,
+    subgroups: bool,
+    spec: &Matmul<'_>,
+) -> ((Vec<f32>, Vec<&'static str>), bool) {
     static VEC4_SWITCH: std::sync::Mutex<()> = std::sync::Mutex::new(());
     let _held = VEC4_SWITCH.lock().unwrap_or_else(|e| e.into_inner());
+    let default_sg = c.subgroup_matmul();
     c.set_vec4_matmul(vec4);
+    let sg = c.set_subgroup_matmul(subgroups);
     let y = poisoned(&[spec.batch, spec.m, spec.n]);
     let mut rec = c.recorder("vec4 matmul");
     ops::matmul_into(&mut rec, spec, View::contiguous(&y)).unwrap();
     let entries = rec.dispatched_entries().to_vec();
     rec.submit();
     c.set_vec4_matmul(true);
-    (read(&y), entries)
+    c.set_subgroup_matmul(default_sg);
+    ((read(&y), entries), sg)
 }
 
 /// `matmul_vec4` (aligned NT products, vec4 loads along K) against the CPU twin and, bit for
 /// bit, against the scalar-load `matmul` it replaces: f32, f16 and bf16 weights, odd M and N,
 /// batched strided views with padded rows, the full epilogue; a view off the word grid takes the
-/// scalar kernel.
+/// scalar kernel. Where the adapter's subgroups are 8 lanes, `matmul_vec4_sg` (X's rows through
+/// the subgroup) gives the same bits too, with LayerScale and the adaLN gate as well.
 #[test]
 fn vec4_matmul_matches_scalar_bits_and_reference() {
     on_each_adapter(|| {
         let c = ctx();
+        let mut sg_ran = false;
         for dtype in [DType::F32, DType::F16, DType::BF16] {
             for (case, &(bt, m, n, k)) in [
                 (1, 7, 65, 40),
@@ -406,6 +423,17 @@ fn vec4_matmul_matches_scalar_bits_and_reference() {
                 };
                 let bt_ = c.upload_f32(&[n], &bias).unwrap();
                 let rt = c.upload_f32(&[bt, m, n], &res).unwrap();
+                // LayerScale and an adaLN gate (one row per output row) for the subgroup kernel
+                let gt = c
+                    .upload_f32(&[m, n], &rand_vec(&mut r, m * n, 1.0))
+                    .unwrap();
+                let sc = c.upload_f32(&[n], &rand_vec(&mut r, n, 1.0)).unwrap();
+                let gate = Gate {
+                    tensor: &gt,
+                    offset: 0,
+                    row_stride: n,
+                    group: 1,
+                };
                 let spec = Matmul {
                     bias: Some(&bt_),
                     residual: Some(View::contiguous(&rt)),
@@ -432,6 +460,29 @@ fn vec4_matmul_matches_scalar_bits_and_reference() {
                         .all(|(a, b)| a.to_bits() == b.to_bits()),
                     "{what}: matmul_vec4 and matmul differ in bits"
                 );
+                // X's rows through subgroups of 8, where the adapter has them (lavapipe)
+                if let ((sub, e), true) = run_matmul_with(c, true, true, &spec) {
+                    assert_eq!(e, ["matmul_vec4_sg"], "{what}: subgroups on");
+                    assert!(
+                        sub.iter()
+                            .zip(&slow)
+                            .all(|(a, b)| a.to_bits() == b.to_bits()),
+                        "{what}: matmul_vec4_sg and matmul differ in bits"
+                    );
+                    let gated = Matmul {
+                        gate: Some(gate),
+                        scale: Some(&sc),
+                        ..spec
+                    };
+                    let ((a, e), _) = run_matmul_with(c, true, true, &gated);
+                    assert_eq!(e, ["matmul_vec4_sg"], "{what}: gated");
+                    let (b, _) = run(false, &gated);
+                    assert!(
+                        a.iter().zip(&b).all(|(a, b)| a.to_bits() == b.to_bits()),
+                        "{what}: matmul_vec4_sg with scale and gate"
+                    );
+                    sg_ran = true;
+                }
                 let want = cpu::matmul(
                     bt,
                     m,
@@ -456,6 +507,16 @@ fn vec4_matmul_matches_scalar_bits_and_reference() {
                 assert_eq!(e, ["matmul"], "{what}: a misaligned X offset");
             }
         }
+        // the subgroup kernel ran wherever the adapter's subgroups are 8 lanes (lavapipe)
+        let i = c.adapter_info();
+        let fits = c.features().contains(wgpu::Features::SUBGROUP)
+            && i.subgroup_min_size == 8
+            && i.subgroup_max_size == 8;
+        assert_eq!(
+            sg_ran, fits,
+            "{}: subgroups {}..{}",
+            i.name, i.subgroup_min_size, i.subgroup_max_size
+        );
     });
 }
 

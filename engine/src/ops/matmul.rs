@@ -177,6 +177,23 @@ const MATMUL_VEC4: Kernel<MatmulParams> = Kernel::new(
     &[("TILE", TILE as u32)],
     OVERRIDES,
 );
+/// The same product with X's rows shared through subgroups of 8 (no prologue; only where
+/// Context::subgroup_matmul holds): 3 loads per K quad for 64 fmas instead of 8, the same order.
+const MATMUL_VEC4_SG: Kernel<MatmulParams> = Kernel::new(
+    Family::MatmulSubgroup,
+    "matmul_vec4_sg",
+    BINDINGS_VEC4,
+    &[
+        ("TILE", TILE as u32),
+        ("SG_ROWS", SG_ROWS as u32),
+        ("SG_COLS", SG_COLS as u32),
+    ],
+    OVERRIDES,
+);
+/// matmul_vec4_sg's workgroup tile: 8 rows (one per lane of a subgroup) by 64 invocations x 2
+/// columns.
+const SG_ROWS: usize = 8;
+const SG_COLS: usize = 2;
 /// NN (W stored (K, N), f32) with N and W's offset and strides aligned to a vec4 word, X as
 /// `matmul` reads it: a linear's dX = dY·W, the same order, 5 loads per k instead of 8.
 const MATMUL_VEC4_KN: Kernel<MatmulParams> = Kernel::new(
@@ -198,6 +215,7 @@ const MATMUL_VEC4_KN_XT: Kernel<MatmulParams> = Kernel::new(
 pub(crate) const KERNELS: &[&KernelDef] = &[
     &MATMUL.def,
     &MATMUL_VEC4.def,
+    &MATMUL_VEC4_SG.def,
     &MATMUL_VEC4_KN.def,
     &MATMUL_VEC4_KN_XT.def,
 ];
@@ -392,13 +410,20 @@ pub fn matmul_into(rec: &mut Recorder, s: &Matmul<'_>, y: View<'_>) -> Result<()
     if let Some(p) = &s.prologue {
         overrides.push(("PRO", if p.affine { 2.0 } else { 1.0 }));
     }
-    let groups = [
+    let mut groups = [
         s.n.div_ceil(TILE * wg_x) as u32,
         s.m.div_ceil(TILE * wg_y) as u32,
         s.batch as u32,
     ];
     let kn = !vec4 && rec.context().vec4_matmul() && vec4_kn_aligned(s, w_bs);
-    let kernel = if vec4 {
+    let sg = vec4 && s.prologue.is_none() && rec.context().subgroup_matmul();
+    if sg {
+        groups[0] = s.n.div_ceil(64 * SG_COLS) as u32;
+        groups[1] = s.m.div_ceil(SG_ROWS) as u32;
+    }
+    let kernel = if sg {
+        &MATMUL_VEC4_SG
+    } else if vec4 {
         &MATMUL_VEC4
     } else if kn && vec4_kn_x(s) {
         &MATMUL_VEC4_KN_XT
