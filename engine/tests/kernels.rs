@@ -523,27 +523,38 @@ fn vec4_matmul_matches_scalar_bits_and_reference() {
 /// `matmul_vec4_kn` and `_kn_xt` (NN products, W stored (K, N) read as vec4s along N; X as
 /// `matmul` reads it, or stored (K, M) as vec4s along M) against the CPU twin and, bit for bit,
 /// against the scalar-load `matmul`: batched strided views with padded rows, odd M and K, the
-/// epilogue; X transposed with M off the word grid takes `_kn`, W off the grid `matmul`.
+/// epilogue; X transposed with M off the word grid takes `_kn`, W off the grid `matmul`. With X
+/// (M, K) on the word grid, or (K, M) with M a multiple of 4, and subgroups of 8,
+/// `matmul_vec4_kn_sg` and `_kn_xt_sg` give the same bits (K not a multiple of 4 included).
 #[test]
 fn vec4_kn_matmul_matches_scalar_bits_and_reference() {
     on_each_adapter(|| {
         let c = ctx();
+        let mut sg_ran = false;
         for (case, &(bt, m, n, k)) in [
             (1, 7, 64, 13),
             (2, 12, 36, 40),
             (1, 16, 4, 1),
             (3, 33, 8, 65),
+            (2, 9, 132, 24),
+            (2, 20, 132, 27),
         ]
         .iter()
         .enumerate()
         {
-            for x_transposed in [false, true] {
+            // X (M, K) off the word grid, (K, M), or (M, K) on it (K a multiple of 4)
+            for (x_transposed, x_aligned) in [(false, false), (true, false), (false, true)] {
+                if x_aligned && k % 4 != 0 {
+                    continue;
+                }
                 let mut r = rng(90 + case as u64);
                 // W (K, N) rows padded by 4, from element 4; X (M, K) rows of k + 3 from 1, or
-                // (K, M) rows padded by 4 from 4
+                // (K, M) rows padded by 4 from 4, or (M, K) rows padded by 4 from 4
                 let (wrs, woff) = (n + 4, 4);
                 let (xrs, xoff, xbs) = if x_transposed {
                     (m + 4, 4, k * (m + 4))
+                } else if x_aligned {
+                    (k + 4, 4, m * (k + 4))
                 } else {
                     (k + 3, 1, m * (k + 3))
                 };
@@ -588,6 +599,27 @@ fn vec4_kn_matmul_matches_scalar_bits_and_reference() {
                         .all(|(a, b)| a.to_bits() == b.to_bits()),
                     "{what}: {want_kernel} and matmul differ in bits"
                 );
+                // X on the word grid ((M, K), or (K, M) with M a multiple of 4): its rows
+                // through subgroups of 8, where the adapter has them
+                let sg_kernel = if x_aligned {
+                    Some("matmul_vec4_kn_sg")
+                } else if x_transposed && m % 4 == 0 {
+                    Some("matmul_vec4_kn_xt_sg")
+                } else {
+                    None
+                };
+                if let Some(name) = sg_kernel {
+                    if let ((sub, e), true) = run_matmul_with(c, true, true, &spec) {
+                        assert_eq!(e, [name], "{what}: subgroups on");
+                        assert!(
+                            sub.iter()
+                                .zip(&slow)
+                                .all(|(a, b)| a.to_bits() == b.to_bits()),
+                            "{what}: {name} and matmul differ in bits"
+                        );
+                        sg_ran = true;
+                    }
+                }
                 // the twin reads X as (M, K) rows: transpose the stored (K, M) ones
                 let xm: Vec<f32> = if x_transposed {
                     (0..bt * m * k)
@@ -624,6 +656,11 @@ fn vec4_kn_matmul_matches_scalar_bits_and_reference() {
                 assert_eq!(e, ["matmul"], "{what}: a misaligned W offset");
             }
         }
+        let i = c.adapter_info();
+        let fits = c.features().contains(wgpu::Features::SUBGROUP)
+            && i.subgroup_min_size == 8
+            && i.subgroup_max_size == 8;
+        assert_eq!(sg_ran, fits, "{}: matmul_vec4_kn_sg", i.name);
     });
 }
 

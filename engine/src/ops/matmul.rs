@@ -190,6 +190,33 @@ const MATMUL_VEC4_SG: Kernel<MatmulParams> = Kernel::new(
     ],
     OVERRIDES,
 );
+/// NN (W stored (K, N), f32, aligned as for `matmul_vec4_kn`) with X (M, K) aligned as
+/// `matmul_vec4` reads it, X's rows through subgroups of 8: a linear's dX = dY·W with 5 loads
+/// per K quad instead of 20, the same order.
+const MATMUL_VEC4_KN_SG: Kernel<MatmulParams> = Kernel::new(
+    Family::MatmulSubgroup,
+    "matmul_vec4_kn_sg",
+    BINDINGS,
+    &[
+        ("TILE", TILE as u32),
+        ("SG_ROWS", SG_ROWS as u32),
+        ("SG_COLS", SG_COLS as u32),
+    ],
+    OVERRIDES,
+);
+/// NN with X stored (K, M) as for `matmul_vec4_kn_xt`, X's rows through subgroups of 8: a
+/// linear's dW = dYᵀ·X with 5 loads per four k instead of 8, the same order.
+const MATMUL_VEC4_KN_XT_SG: Kernel<MatmulParams> = Kernel::new(
+    Family::MatmulSubgroup,
+    "matmul_vec4_kn_xt_sg",
+    BINDINGS,
+    &[
+        ("TILE", TILE as u32),
+        ("SG_ROWS", SG_ROWS as u32),
+        ("SG_COLS", SG_COLS as u32),
+    ],
+    OVERRIDES,
+);
 /// matmul_vec4_sg's workgroup tile: 8 rows (one per lane of a subgroup) by 64 invocations x 2
 /// columns.
 const SG_ROWS: usize = 8;
@@ -217,6 +244,8 @@ pub(crate) const KERNELS: &[&KernelDef] = &[
     &MATMUL_VEC4.def,
     &MATMUL_VEC4_SG.def,
     &MATMUL_VEC4_KN.def,
+    &MATMUL_VEC4_KN_SG.def,
+    &MATMUL_VEC4_KN_XT_SG.def,
     &MATMUL_VEC4_KN_XT.def,
 ];
 
@@ -416,13 +445,27 @@ pub fn matmul_into(rec: &mut Recorder, s: &Matmul<'_>, y: View<'_>) -> Result<()
         s.batch as u32,
     ];
     let kn = !vec4 && rec.context().vec4_matmul() && vec4_kn_aligned(s, w_bs);
-    let sg = vec4 && s.prologue.is_none() && rec.context().subgroup_matmul();
-    if sg {
+    let subgroups = rec.context().subgroup_matmul();
+    let sg = vec4 && s.prologue.is_none() && subgroups;
+    // dX = dY·W of a linear: X (M, K) on vec4 words as matmul_vec4 reads it
+    let kn_sg = kn && subgroups && !s.x_transposed && {
+        let x_bs = if s.batch == 1 { 0 } else { s.x.batch_stride };
+        [s.k, s.x.offset, s.x.row_stride, x_bs]
+            .iter()
+            .all(|v| v % 4 == 0)
+    };
+    // dW = dYᵀ·X of a linear: X stored (K, M) on vec4 words
+    let kn_xt_sg = kn && subgroups && vec4_kn_x(s);
+    if sg || kn_sg || kn_xt_sg {
         groups[0] = s.n.div_ceil(64 * SG_COLS) as u32;
         groups[1] = s.m.div_ceil(SG_ROWS) as u32;
     }
     let kernel = if sg {
         &MATMUL_VEC4_SG
+    } else if kn_sg {
+        &MATMUL_VEC4_KN_SG
+    } else if kn_xt_sg {
+        &MATMUL_VEC4_KN_XT_SG
     } else if vec4 {
         &MATMUL_VEC4
     } else if kn && vec4_kn_x(s) {
