@@ -296,7 +296,7 @@ impl Context {
                 // fewer barriers per row reduction on GPUs; CPU adapters keep the tree, whose
                 // summation order the committed outcomes were made with
                 subgroup_reductions: std::sync::atomic::AtomicBool::new(subgroup_reductions),
-                // 1.7-3.2x the GFLOP/s of matmul_vec4 on lavapipe (docs/performance.md), the
+                // 2.0-4.8x the GFLOP/s of matmul_vec4 on lavapipe (docs/performance.md), the
                 // same bits, so the committed outcomes stand
                 subgroup_matmul: std::sync::atomic::AtomicBool::new(subgroup_matmul),
                 subgroup_matmul_fits: sg_fits,
