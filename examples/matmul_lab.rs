@@ -229,6 +229,22 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid
     }
 }
 
+/// Scalar accumulators a{i}_{j} of a TM x TN block: their declarations and their guarded stores
+/// (rows row0.., columns col0..).
+fn scalar_block(tm: u32, tn: u32) -> (String, String) {
+    let mut decl = String::new();
+    let mut store = String::new();
+    for i in 0..tm {
+        for j in 0..tn {
+            decl += &format!("    var a{i}_{j} = 0.0;\n");
+            store += &format!(
+                "    if (row0 + {i}u < p.m && col0 + {j}u < p.n) {{ y[(row0 + {i}u) * p.n + col0 + {j}u] = a{i}_{j}; }}\n"
+            );
+        }
+    }
+    (decl, store)
+}
+
 /// Rows shared by the workgroup (from workgroup_id only, so every X load is uniform: llvmpipe
 /// can load it once and broadcast it) and the lanes along N, each with its own TN rows of W as
 /// vec4 words along K (a per-lane gather); no early return before the loop (clamped indices,
@@ -254,16 +270,7 @@ fn uniform_rows_with(tm: u32, tn: u32, wgx: u32, probe: bool) -> Variant {
             }
         }
     }
-    let mut decl = String::new();
-    let mut store = String::new();
-    for i in 0..tm {
-        for j in 0..tn {
-            decl += &format!("    var a{i}_{j} = 0.0;\n");
-            store += &format!(
-                "    if (row0 + {i}u < p.m && col0 + {j}u < p.n) {{ y[(row0 + {i}u) * p.n + col0 + {j}u] = a{i}_{j}; }}\n"
-            );
-        }
-    }
+    let (decl, store) = scalar_block(tm, tn);
     let src = format!(
         r#"
 struct P {{ m: u32, n: u32, k: u32, _p: u32 }}
@@ -324,16 +331,7 @@ fn subgroup_rows_along(r: u32, tn: u32, along_n: bool) -> Variant {
             }
         }
     }
-    let mut decl = String::new();
-    let mut store = String::new();
-    for i in 0..r {
-        for j in 0..tn {
-            decl += &format!("    var a{i}_{j} = 0.0;\n");
-            store += &format!(
-                "    if (row0 + {i}u < p.m && col0 + {j}u < p.n) {{ y[(row0 + {i}u) * p.n + col0 + {j}u] = a{i}_{j}; }}\n"
-            );
-        }
-    }
+    let (decl, store) = scalar_block(r, tn);
     let src = format!(
         r#"
 

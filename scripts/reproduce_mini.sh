@@ -125,6 +125,13 @@ done
 # "commit 1a2b3c4d5e6f" or "commit ...+modified"), for training.json
 commit() { "$BIN" --version | sed -n 's/.*(commit \(.*\))$/\1/p' | grep . || echo unknown; }
 [ -f "$OUT/demos/commit" ] || commit > "$OUT/demos/commit"
+# wait_both PID PID WHAT: waits for both; stops the sitting if either failed
+wait_both() {
+  local failed=0
+  wait "$1" || failed=1
+  wait "$2" || failed=1
+  [ "$failed" = 0 ] || { echo "$3 failed (above); rerun to resume" >&2; exit 1; }
+}
 # record DIR STARTS_DIR COUNT [OPTIONS]: every task's episodes from its starts file into DIR/taskT
 record() {
   local dir=$1 starts=$2 count=$3 t
@@ -167,11 +174,7 @@ if [ "$PARALLEL" = 1 ] && [ "$NOISE" != 0 ]; then
   ( TRACK="$SITTING/clean"; record_clean; stage end ) &
   clean=$!
   ( TRACK="$SITTING/noisy"; record_noisy; stage end ) &
-  noisy=$!
-  failed=0
-  wait "$clean" || failed=1
-  wait "$noisy" || failed=1
-  [ "$failed" = 0 ] || { echo "a recording failed (above); rerun to resume" >&2; exit 1; }
+  wait_both "$clean" $! "a recording"
 else
   record_clean
   [ "$NOISE" = 0 ] || record_noisy
@@ -338,11 +341,7 @@ if [ "$PARALLEL" = 1 ] && [ ${#MODELS[@]} = 2 ]; then
     sleep 5
   done
   ( pipeline paravla-mini-control "$OUT/control" "$(extra paravla-mini-control)" ) &
-  second=$!
-  failed=0
-  wait "$first" || failed=1
-  wait "$second" || failed=1
-  [ "$failed" = 0 ] || { echo "a model's pipeline failed (above); rerun to resume" >&2; exit 1; }
+  wait_both "$first" $! "a model's pipeline"
 else
   for m in "${MODELS[@]}"; do
     name=${m%%:*}; dir=${m#*:}

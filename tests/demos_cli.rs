@@ -1,5 +1,6 @@
 //! `paravla demos record` and `paravla sim replay --demo`: a recorded scripted episode replays
-//! to the same states and success; failures are counted and not saved.
+//! to the same states and success, and is recorded again where a stopped run left its result
+//! without its file; failures are counted and not saved.
 
 use crate::common;
 use common::{in_scene, text, tmp};
@@ -56,6 +57,46 @@ fn a_recorded_demonstration_replays_to_its_success() {
         "{}",
         text(&r)
     );
+    // a success whose file is gone (what a build that recorded results before writing the
+    // episode's file left after a crash) is recorded again by a rerun, to the same bytes
+    std::fs::remove_file(&file).unwrap();
+    let o = in_scene(&[
+        "demos",
+        "record",
+        "--tasks",
+        "6",
+        "--episodes-per-task",
+        "1",
+        "--envs",
+        "1",
+        "--out",
+        d.to_str().unwrap(),
+        "--quiet",
+    ]);
+    assert!(o.status.success(), "{}", text(&o));
+    assert!(
+        text(&o).contains("1 successful episodes have no saved file")
+            && text(&o).contains("1 attempted, 1 saved, 0 failed"),
+        "{}",
+        text(&o)
+    );
+    // the same tensors and metadata (the header's key order is the writer's HashMap's)
+    let again = std::fs::read(&file).unwrap();
+    let st2 = safetensors::SafeTensors::deserialize(&again).unwrap();
+    for name in ["action", "state", "agentview", "wrist"] {
+        assert!(
+            st.tensor(name).unwrap().data() == st2.tensor(name).unwrap().data(),
+            "{name} differs"
+        );
+    }
+    let meta_of = |b: &[u8]| {
+        safetensors::SafeTensors::read_metadata(b)
+            .unwrap()
+            .1
+            .metadata()
+            .clone()
+    };
+    assert_eq!(meta_of(&bytes), meta_of(&again));
     // a tampered demonstration does not replay to its recording
     let (_, header) = safetensors::SafeTensors::read_metadata(&bytes).unwrap();
     let meta = header.metadata().clone().unwrap();

@@ -66,7 +66,7 @@ pub fn noisy_action(a: &Action, sigma: f64, episode_seed: u64, step: u64) -> Act
 }
 
 /// Wraps a policy, keeping every step's observation and action per environment slot; a slot's
-/// episode is written to `partial/` when the slot starts its next one.
+/// episode is written to `partial/` when it ends, before the runner records its result.
 pub struct DemoRecorder<'a> {
     inner: &'a mut dyn Policy,
     size: usize,
@@ -150,6 +150,9 @@ impl Policy for DemoRecorder<'_> {
     }
     fn privileged(&self) -> bool {
         self.inner.privileged()
+    }
+    fn episode_end(&mut self, env: usize) -> std::result::Result<(), PolicyError> {
+        self.flush(env).map_err(|e| PolicyError(e.to_string()))
     }
     fn reset(&mut self, env: usize, key: &str) {
         if let Err(e) = self.flush(env) {
@@ -245,6 +248,7 @@ pub fn record(
         patch: None,
         ..cfg.clone()
     };
+    forget_unsaved(&cfg.results, dir)?;
     let run = runner::run(scene, &mut rec, episodes, &cfg, stop, progress)?;
     let slots: Vec<usize> = rec.slots.keys().copied().collect();
     for env in slots {
@@ -326,6 +330,52 @@ pub fn record(
     )
     .map_err(|e| file_err(mp.display(), e))?;
     Ok(DemoSummary { run, per_task })
+}
+
+/// Drops from a recording's results file the successes whose episode file is in neither
+/// `partial/` nor `episodes/`, so that the run records them again: results that a build before
+/// [`Policy::episode_end`] wrote for episodes whose frames were still in memory when the process
+/// died (a render-thread crash, a kill). Says how many on stderr.
+fn forget_unsaved(results: &Path, dir: &Path) -> Result<()> {
+    if !results.exists() {
+        return Ok(());
+    }
+    let text = std::fs::read_to_string(results).map_err(|e| file_err(results.display(), e))?;
+    let mut kept = String::new();
+    let mut lost = Vec::new();
+    for line in text.lines() {
+        let r: crate::results::EpisodeRecord = match serde_json::from_str(line) {
+            Ok(r) => r,
+            // anything else (a torn last line) is the results file's own business
+            Err(_) => {
+                kept.push_str(line);
+                kept.push('\n');
+                continue;
+            }
+        };
+        let name = format!("{}.safetensors", r.episode_key);
+        if r.success
+            && !dir.join("partial").join(&name).exists()
+            && !dir.join("episodes").join(&name).exists()
+        {
+            lost.push(r.episode_key);
+        } else {
+            kept.push_str(line);
+            kept.push('\n');
+        }
+    }
+    if !lost.is_empty() {
+        eprintln!(
+            "{}: {} successful episodes have no saved file ({}); recording them again",
+            results.display(),
+            lost.len(),
+            lost.join(", ")
+        );
+        let tmp = results.with_extension("jsonl.tmp");
+        std::fs::write(&tmp, kept).map_err(|e| file_err(tmp.display(), e))?;
+        std::fs::rename(&tmp, results).map_err(|e| file_err(results.display(), e))?;
+    }
+    Ok(())
 }
 
 /// A demonstration replayed from its start: every row, the largest difference between a

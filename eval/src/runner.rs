@@ -364,10 +364,16 @@ pub fn run(
                     task_id: ep.task_id,
                     wall_time_s: s.t0.elapsed().as_secs_f64(),
                 };
-                results.append(&record)?;
+                // the episode's data first (the recorder's file, the trace), then its result:
+                // a run stopped in between reruns the episode rather than losing its data
+                policy.episode_end(i).map_err(|e| Error::Policy {
+                    policy: policy_id.clone(),
+                    message: e.to_string(),
+                })?;
                 if let (Some(t), Some(dir)) = (&s.trace, &cfg.trace) {
                     t.write(dir, ep, &record, cfg.wait_steps)?;
                 }
+                results.append(&record)?;
                 if let Some(why) = &error {
                     eprintln!(
                         "episode {} (seed {}): error at step {}: {why}",

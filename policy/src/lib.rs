@@ -132,6 +132,12 @@ pub trait Policy {
     }
     /// A new episode starts in slot `env`.
     fn reset(&mut self, _env: usize, _episode_key: &str) {}
+    /// The episode in slot `env` has ended; the runner calls this before it records the
+    /// episode's result, so a policy that keeps per-episode data (the demonstration recorder)
+    /// writes it here and a recorded result always has its data, whatever stops the run next.
+    fn episode_end(&mut self, _env: usize) -> Result<(), PolicyError> {
+        Ok(())
+    }
     /// The actions to execute for each observation, then ask again.
     fn act(&mut self, obs: &[Observation]) -> Result<Vec<Vec<Action>>, PolicyError>;
     /// The whole sampled chunk per observation, before temporal ensembling and truncation to

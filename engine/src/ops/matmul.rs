@@ -183,11 +183,7 @@ const MATMUL_VEC4_SG: Kernel<MatmulParams> = Kernel::new(
     Family::MatmulSubgroup,
     "matmul_vec4_sg",
     BINDINGS_VEC4,
-    &[
-        ("TILE", TILE as u32),
-        ("SG_ROWS", SG_ROWS as u32),
-        ("SG_COLS", SG_COLS as u32),
-    ],
+    SG_CONSTANTS,
     OVERRIDES,
 );
 /// NN (W stored (K, N), f32, aligned as for `matmul_vec4_kn`) with X (M, K) aligned as
@@ -197,11 +193,7 @@ const MATMUL_VEC4_KN_SG: Kernel<MatmulParams> = Kernel::new(
     Family::MatmulSubgroup,
     "matmul_vec4_kn_sg",
     BINDINGS,
-    &[
-        ("TILE", TILE as u32),
-        ("SG_ROWS", SG_ROWS as u32),
-        ("SG_COLS", SG_COLS as u32),
-    ],
+    SG_CONSTANTS,
     OVERRIDES,
 );
 /// NN with X stored (K, M) as for `matmul_vec4_kn_xt`, X's rows through subgroups of 8: a
@@ -210,17 +202,18 @@ const MATMUL_VEC4_KN_XT_SG: Kernel<MatmulParams> = Kernel::new(
     Family::MatmulSubgroup,
     "matmul_vec4_kn_xt_sg",
     BINDINGS,
-    &[
-        ("TILE", TILE as u32),
-        ("SG_ROWS", SG_ROWS as u32),
-        ("SG_COLS", SG_COLS as u32),
-    ],
+    SG_CONSTANTS,
     OVERRIDES,
 );
-/// matmul_vec4_sg's workgroup tile: 8 rows (one per lane of a subgroup) by 64 invocations x 2
-/// columns.
+/// The subgroup kernels' workgroup tile: 8 rows (one per lane of a subgroup) by 64 invocations
+/// x 2 columns (shaders/matmul_subgroup.wgsl's SG_ROWS, SG_COLS).
 const SG_ROWS: usize = 8;
 const SG_COLS: usize = 2;
+const SG_CONSTANTS: &[(&str, u32)] = &[
+    ("TILE", TILE as u32),
+    ("SG_ROWS", SG_ROWS as u32),
+    ("SG_COLS", SG_COLS as u32),
+];
 /// NN (W stored (K, N), f32) with N and W's offset and strides aligned to a vec4 word, X as
 /// `matmul` reads it: a linear's dX = dY·W, the same order, 5 loads per k instead of 8.
 const MATMUL_VEC4_KN: Kernel<MatmulParams> = Kernel::new(
