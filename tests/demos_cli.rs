@@ -8,19 +8,22 @@ use common::{in_scene, text, tmp};
 #[test]
 fn a_recorded_demonstration_replays_to_its_success() {
     let d = tmp("ok");
-    let o = in_scene(&[
-        "demos",
-        "record",
-        "--tasks",
-        "6",
-        "--episodes-per-task",
-        "1",
-        "--envs",
-        "1",
-        "--out",
-        d.to_str().unwrap(),
-        "--quiet",
-    ]);
+    let record = || {
+        in_scene(&[
+            "demos",
+            "record",
+            "--tasks",
+            "6",
+            "--episodes-per-task",
+            "1",
+            "--envs",
+            "1",
+            "--out",
+            d.to_str().unwrap(),
+            "--quiet",
+        ])
+    };
+    let o = record();
     assert!(o.status.success(), "{}", text(&o));
     assert!(
         text(&o).contains("1 attempted, 1 saved, 0 failed"),
@@ -60,19 +63,7 @@ fn a_recorded_demonstration_replays_to_its_success() {
     // a success whose file is gone (what a build that recorded results before writing the
     // episode's file left after a crash) is recorded again by a rerun, to the same bytes
     std::fs::remove_file(&file).unwrap();
-    let o = in_scene(&[
-        "demos",
-        "record",
-        "--tasks",
-        "6",
-        "--episodes-per-task",
-        "1",
-        "--envs",
-        "1",
-        "--out",
-        d.to_str().unwrap(),
-        "--quiet",
-    ]);
+    let o = record();
     assert!(o.status.success(), "{}", text(&o));
     assert!(
         text(&o).contains("1 successful episodes have no saved file")
