@@ -181,41 +181,28 @@ fn matmul_vec4_kn_xt_sg(@builtin(workgroup_id) wid: vec3<u32>, @builtin(subgroup
     let xrs = P.x_rs / 4u;
     let wc = (P.w_offset + b * P.w_bs + min(col0, P.n - 2u)) / 2u;
     let wrs = P.w_rs / 2u;
-    var a0 = vec2<f32>(0.0);
-    var a1 = vec2<f32>(0.0);
-    var a2 = vec2<f32>(0.0);
-    var a3 = vec2<f32>(0.0);
-    var a4 = vec2<f32>(0.0);
-    var a5 = vec2<f32>(0.0);
-    var a6 = vec2<f32>(0.0);
-    var a7 = vec2<f32>(0.0);
+    // the lane's 8 x 2 sums, row r at acc[r] (constant indices only: registers)
+    var acc = array<vec2<f32>, 8>();
     let kq = P.k / 4u;
     for (var q = 0u; q < kq; q = q + 1u) {
         let k0 = 4u * q;
         let xs = xv[xq + (k0 + lane / 2u) * xrs];
         // k0 + j: rows 0-3 from lane 2j, rows 4-7 from lane 2j + 1
-        var acc = array<vec2<f32>, 8>(a0, a1, a2, a3, a4, a5, a6, a7);
         acc = fma_k8(acc, subgroupBroadcast(xs, 0u), subgroupBroadcast(xs, 1u), wv2[wc + k0 * wrs]);
         acc = fma_k8(acc, subgroupBroadcast(xs, 2u), subgroupBroadcast(xs, 3u), wv2[wc + (k0 + 1u) * wrs]);
         acc = fma_k8(acc, subgroupBroadcast(xs, 4u), subgroupBroadcast(xs, 5u), wv2[wc + (k0 + 2u) * wrs]);
         acc = fma_k8(acc, subgroupBroadcast(xs, 6u), subgroupBroadcast(xs, 7u), wv2[wc + (k0 + 3u) * wrs]);
-        a0 = acc[0]; a1 = acc[1]; a2 = acc[2]; a3 = acc[3];
-        a4 = acc[4]; a5 = acc[5]; a6 = acc[6]; a7 = acc[7];
     }
     // the K left over: row l's value at k from lane l (component e % 4 of X's vec4 word)
     let xe = xb + min(row0 + lane, P.m - 1u);
     for (var k = 4u * kq; k < P.k; k = k + 1u) {
         let e = xe + k * P.x_rs;
         let v = xv[e / 4u][e % 4u];
-        let w = wv2[wc + k * wrs];
-        a0 = fma_k(a0, subgroupBroadcast(v, 0u), w);
-        a1 = fma_k(a1, subgroupBroadcast(v, 1u), w);
-        a2 = fma_k(a2, subgroupBroadcast(v, 2u), w);
-        a3 = fma_k(a3, subgroupBroadcast(v, 3u), w);
-        a4 = fma_k(a4, subgroupBroadcast(v, 4u), w);
-        a5 = fma_k(a5, subgroupBroadcast(v, 5u), w);
-        a6 = fma_k(a6, subgroupBroadcast(v, 6u), w);
-        a7 = fma_k(a7, subgroupBroadcast(v, 7u), w);
+        let lo = vec4<f32>(subgroupBroadcast(v, 0u), subgroupBroadcast(v, 1u),
+                           subgroupBroadcast(v, 2u), subgroupBroadcast(v, 3u));
+        let hi = vec4<f32>(subgroupBroadcast(v, 4u), subgroupBroadcast(v, 5u),
+                           subgroupBroadcast(v, 6u), subgroupBroadcast(v, 7u));
+        acc = fma_k8(acc, lo, hi, wv2[wc + k * wrs]);
     }
-    store_rows(array<vec2<f32>, 8>(a0, a1, a2, a3, a4, a5, a6, a7), row0, col0, b);
+    store_rows(acc, row0, col0, b);
 }
